@@ -1,0 +1,229 @@
+"""The control-law interface shared by every law, and the gain schema.
+
+A law is a pure computation (style.md, "Computing apart from acting"):
+
+    (t, q, qd, ref, z)  ->  LawOutput(tau, zdot, diag)
+
+* ``t`` time [s]; ``q``, ``qd`` measured joint positions [rad] and rates [rad/s], shape (n,);
+* ``ref`` the reference, shape (k, d): row 0 the desired value, row j its j-th time derivative
+  (task-space laws: d = m, x_d and derivatives in [m], [m/s], ...; joint-space laws: d = n);
+* ``z`` the law's internal state, shape (n_z,) (parameter estimates, integrals, observers);
+* ``tau`` joint torque [N m], shape (n,); ``zdot`` dz/dt, shape (n_z,);
+* ``diag`` named diagnostics (errors, sub-task values, Lyapunov functions, ...), scalars or
+  arrays, recorded by the simulator and, later, streamed as telemetry.
+
+The same law runs in the continuous simulator (zdot integrated with the plant), in the sampled
+simulator and realtime loop (z advanced once per sample), and in tests. Only the loop applies
+torques to a device.
+
+Gains: each law declares its gains as a tuple of :class:`GainSpec` (name, unit, range, default,
+size). That one declaration drives validation (:meth:`GainSchema.validate`), the pydantic model
+used by the REST API (:meth:`GainSchema.model`) and, later, the dashboard's sliders
+(:meth:`GainSchema.describe`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+import pydantic
+from numpy.typing import NDArray
+
+from robots import Robot
+
+Array = NDArray[np.float64]
+
+
+class GainError(ValueError):
+    """A bad gain: names the gain, the value and what is allowed."""
+
+    def __init__(self, law: str, name: str, value: Any, allowed: str):
+        self.law, self.name, self.value, self.allowed = law, name, value, allowed
+        super().__init__(f"{law}: gain {name!r} = {value!r} is not allowed; {allowed}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSpec:
+    """One gain of a law.
+
+    size: 1 for a scalar, otherwise the length of the vector (the diagonal of a diagonal gain
+    matrix such as alpha = diag(...) or K_r = diag(...)); ``"n"``/``"m"``/``"p"`` stand for
+    the robot's joint count, task size and parameter count and are resolved per robot.
+    """
+
+    name: str
+    unit: str
+    lo: float
+    hi: float
+    default: float | Sequence[float]
+    size: int | str = 1
+    description: str = ""
+    equation: str = ""
+    log_scale: bool = False
+
+    def resolve(self, robot: Robot | None) -> int:
+        if isinstance(self.size, int):
+            return self.size
+        if robot is None:
+            raise ValueError(f"gain {self.name} has size {self.size!r}, which needs a robot")
+        return {"n": robot.n, "m": robot.m, "p": robot.p}[self.size]
+
+
+class GainSchema:
+    """The gains of one law, resolved for one robot."""
+
+    def __init__(self, law: str, specs: Sequence[GainSpec], robot: Robot | None = None):
+        self.law = law
+        self.specs = tuple(specs)
+        self.by_name = {s.name: s for s in self.specs}
+        self.sizes = {s.name: s.resolve(robot) for s in self.specs}
+
+    def names(self) -> list[str]:
+        return [s.name for s in self.specs]
+
+    def allowed(self, spec: GainSpec) -> str:
+        size = self.sizes[spec.name]
+        shape = "a number" if size == 1 else f"a number or a list of {size} numbers"
+        return f"allowed: {shape}, each finite in [{spec.lo:g}, {spec.hi:g}] {spec.unit}".rstrip()
+
+    def listing(self) -> str:
+        """One line per gain: name, size, range, unit, default (for error messages and CLIs)."""
+        rows = []
+        for s in self.specs:
+            size = self.sizes[s.name]
+            sz = "" if size == 1 else f"[{size}]"
+            rows.append(f"  {s.name}{sz}: [{s.lo:g}, {s.hi:g}] {s.unit} (default {s.default})".rstrip())
+        return "\n".join(rows)
+
+    def defaults(self) -> dict[str, Array | float]:
+        return {s.name: self._coerce(s, s.default) for s in self.specs}
+
+    def _coerce(self, spec: GainSpec, value: Any) -> Array | float:
+        size = self.sizes[spec.name]
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise GainError(self.law, spec.name, value, self.allowed(spec)) from None
+        if arr.ndim == 0 and size > 1:
+            arr = np.full(size, float(arr))
+        if (size == 1 and arr.ndim != 0 and arr.shape != (1,)) or (size > 1 and arr.shape != (size,)):
+            raise GainError(self.law, spec.name, value, self.allowed(spec))
+        if not np.all(np.isfinite(arr)) or np.any(arr < spec.lo) or np.any(arr > spec.hi):
+            raise GainError(self.law, spec.name, value, self.allowed(spec))
+        return float(arr.reshape(-1)[0]) if size == 1 else arr.copy()
+
+    def validate(self, values: Mapping[str, Any] | None = None, base: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Return a full, validated gain dict: ``base`` (default: the defaults) updated by
+        ``values``. Unknown names raise :class:`GainError` listing the valid ones; nothing is
+        changed on error."""
+        out = dict(self.defaults() if base is None else base)
+        for name, value in (values or {}).items():
+            spec = self.by_name.get(name)
+            if spec is None:
+                raise GainError(
+                    self.law, name, value, "unknown gain; valid gains:\n" + self.listing()
+                )
+            out[name] = self._coerce(spec, value)
+        return out
+
+    @cached_property
+    def model(self) -> type[pydantic.BaseModel]:
+        """A pydantic model of partial gain updates (every field optional), finite-only."""
+        fields: dict[str, Any] = {}
+        for s in self.specs:
+            size = self.sizes[s.name]
+            num = pydantic.confloat(ge=s.lo, le=s.hi, allow_inf_nan=False)
+            typ: Any = num if size == 1 else (num | pydantic.conlist(num, min_length=size, max_length=size))
+            fields[s.name] = (
+                typ | None,
+                pydantic.Field(default=None, description=f"{s.description} [{s.unit}] {s.equation}".strip()),
+            )
+        cls = pydantic.create_model(
+            f"{self.law.title().replace('-', '').replace('_', '')}Gains",
+            __config__=pydantic.ConfigDict(extra="forbid"),
+            **fields,
+        )
+        return cls
+
+    def describe(self) -> list[dict[str, Any]]:
+        """JSON-ready schema: what the REST API publishes and the sliders are built from."""
+        out = []
+        for s in self.specs:
+            d = self._coerce(s, s.default)
+            out.append({
+                "name": s.name, "unit": s.unit, "min": s.lo, "max": s.hi,
+                "default": d.tolist() if isinstance(d, np.ndarray) else d,
+                "size": self.sizes[s.name], "description": s.description,
+                "equation": s.equation, "log_scale": s.log_scale,
+                "step": _nice_step(s.lo, s.hi),
+            })
+        return out
+
+
+def _nice_step(lo: float, hi: float) -> float:
+    span = hi - lo
+    return 10.0 ** math.floor(math.log10(span / 1000.0)) if span > 0 else 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LawOutput:
+    """What a law returns: torque (n,) [N m], state derivative (n_z,), named diagnostics."""
+
+    tau: Array
+    zdot: Array
+    diag: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+class Law(ABC):
+    """Base class of the control laws (see module docstring)."""
+
+    #: registry name, e.g. "ch3-null-space"
+    name: str = "law"
+    #: gain declarations
+    gain_specs: tuple[GainSpec, ...] = ()
+    #: the reference this law needs: "task" (d = m) or "joint" (d = n)
+    ref_space: str = "task"
+    #: number of reference derivatives needed beyond the value (k = ref_order + 1 rows)
+    ref_order: int = 1
+
+    def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None):
+        self.robot = robot
+        self.schema = GainSchema(self.name, self.gain_specs, robot)
+        self.gains = self.schema.validate(gains)
+
+    # -- the pure computation ------------------------------------------------------------------
+    @abstractmethod
+    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        """Torque, internal-state derivative and diagnostics (see module docstring)."""
+
+    @property
+    def n_z(self) -> int:
+        """Size of the internal state."""
+        return 0
+
+    def initial_state(self) -> Array:
+        """z(0), shape (n_z,)."""
+        return np.zeros(self.n_z)
+
+    def state_names(self) -> list[str]:
+        return [f"z{i}" for i in range(self.n_z)]
+
+    def with_gains(self, updates: Mapping[str, Any]) -> Law:
+        """A copy with some gains changed (validated; the original is untouched)."""
+        new = type(self).__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.gains = self.schema.validate(updates, base=self.gains)
+        return new
+
+    @property
+    def ref_dim(self) -> int:
+        return self.robot.m if self.ref_space == "task" else self.robot.n
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r} on {self.robot.name!r}>"

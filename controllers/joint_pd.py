@@ -1,0 +1,52 @@
+"""Joint-space PD with optional gravity compensation: the law used to test the loop.
+
+.. math:: \\tau = G(\\theta) + K_p (\\theta_d - \\theta) + K_d (\\dot\\theta_d - \\dot\\theta)
+
+(G only with ``gravity_compensation``). Not a thesis law; the thesis laws follow in
+``controllers/`` one per file. Reference: joint space, ``ref = [theta_d, thetadot_d]``, shape (2, n).
+With K_p = K_d = 0 and gravity compensation it is the pure gravity-compensation law.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from robots import Robot
+
+from .base import Array, GainSpec, Law, LawOutput
+
+
+class JointPD(Law):
+    name = "joint-pd"
+    ref_space = "joint"
+    ref_order = 1
+    gain_specs = (
+        GainSpec("Kp", "N m/rad", 0.0, 1000.0, 1.0, "n", "proportional gain, diagonal of K_p"),
+        GainSpec("Kd", "N m s/rad", 0.0, 100.0, 0.05, "n", "derivative gain, diagonal of K_d"),
+    )
+
+    def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None, gravity_compensation: bool = True):
+        super().__init__(robot, gains)
+        self.gravity_compensation = bool(gravity_compensation)
+
+    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        e = ref[0] - q
+        ed = ref[1] - qd
+        tau = self.gains["Kp"] * e + self.gains["Kd"] * ed
+        if self.gravity_compensation:
+            tau = tau + self.robot.gravity(q)
+        return LawOutput(tau=tau, zdot=np.zeros(0), diag={"e_joint": e})
+
+
+class ZeroTorque(Law):
+    """tau = 0: the unforced plant."""
+
+    name = "zero"
+    ref_space = "joint"
+    ref_order = 0
+
+    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        return LawOutput(tau=np.zeros(self.robot.n), zdot=np.zeros(0), diag={})

@@ -1,0 +1,52 @@
+"""Robot bodies: kinematics, dynamics, regressors and limits. Imports nothing above it.
+
+Use :func:`get_robot` to build a robot by name, :func:`available_robots` to list the names.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
+from .omni import Omni, Omni2D
+from .planar_nlink import PlanarNLink
+from .planar_rrr import PlanarRRR
+from .urdf import UrdfRobot, builtin_urdf
+
+_BUILTIN: dict[str, Callable[..., Robot]] = {
+    "omni": Omni,
+    "omni_2d": Omni2D,
+    "planar_rrr": PlanarRRR,
+    "planar_nlink": PlanarNLink,
+    "planar_rrr_urdf": lambda **kw: UrdfRobot(builtin_urdf("planar_rrr.urdf"), frame="tip", axes="xy", name="planar_rrr_urdf", **kw),
+    "omni_urdf": lambda **kw: UrdfRobot(builtin_urdf("omni.urdf"), frame="tip", axes="xyz", name="omni_urdf", **kw),
+}
+
+
+def available_robots() -> list[str]:
+    """Names accepted by :func:`get_robot` (plus ``urdf:PATH`` for any URDF file)."""
+    return [*list(_BUILTIN), "urdf:PATH"]
+
+
+def get_robot(name: str, **options: Any) -> Robot:
+    """Build a robot by name.
+
+    ``name`` is a built-in name or ``urdf:PATH`` (options ``frame``, ``axes``). Options are
+    passed to the robot's constructor (e.g. ``n=7`` for ``planar_nlink``). Unknown names raise
+    :class:`UnknownRobotError` listing the available ones.
+    """
+    if name.startswith("urdf:"):
+        return UrdfRobot(name[5:], **options)
+    try:
+        factory = _BUILTIN[name]
+    except KeyError:
+        raise UnknownRobotError(name, available_robots()) from None
+    return factory(**options)
+
+
+__all__ = [
+    "JointLimitError", "Limits", "Omni", "Omni2D", "PlanarNLink", "PlanarRRR", "Robot",
+    "RobotError", "ShapeError", "UnknownRobotError", "UrdfRobot", "available_robots",
+    "builtin_urdf", "get_robot",
+]

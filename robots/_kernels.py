@@ -1,0 +1,183 @@
+"""Compiled building blocks shared by the closed-form robot models.
+
+Every built-in robot is written once as a few *raw* closed forms that accept real or complex
+joint vectors (forward kinematics, Jacobian, the mass-matrix basis, the gravity basis). All
+derived quantities are built here from those forms, generically and exactly:
+
+* the mass matrix :math:`M(\\theta) = \\sum_i \\phi_i B_i(\\theta)` is linear in the dynamic
+  parameters :math:`\\phi` (Property 5, (2.38)), so a robot gives the basis
+  :math:`B \\in \\mathbb{R}^{p \\times n \\times n}`;
+* :math:`\\partial M / \\partial \\theta_k` comes from a complex-step derivative of the basis,
+  which is exact to rounding (no subtractive cancellation), and the Coriolis matrix is built
+  from it with Christoffel symbols of the first kind (see ../shared/model-notes.md: the printed
+  Coriolis matrices (2.52) and (2.60) violate Property 4 (2.37); the Christoffel form satisfies
+  it to rounding);
+* :math:`\\dot J = \\sum_k \\partial J/\\partial\\theta_k \\dot\\theta_k` is the complex-step
+  directional derivative of :math:`J` along :math:`\\dot\\theta`, exact to rounding;
+* the dynamic regressor of (2.38)/(3.8) is assembled column by column from the bases.
+
+Kernels that other compiled code calls (the simulator, later the control laws) have the fixed
+numba signatures defined below, so they can be passed around as first-class functions and are
+still cached on disk. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numba as nb
+import numpy as np
+from numba import types as nt
+
+warnings.filterwarnings("ignore", category=nb.NumbaExperimentalFeatureWarning)
+
+#: Complex-step size. Any tiny value works: the derivative is Im f(x + i h) / h, exact to rounding.
+H_CS = 1e-30
+
+_V = nt.float64[::1]
+_M = nt.float64[:, ::1]
+
+#: Signatures of the robot kernels (P is the robot's packed parameter vector).
+SIG_FK = _V(_V, _V)  # fk(q, P) -> x (m,)
+SIG_JAC = _M(_V, _V)  # jac(q, P) -> J (m, n)
+SIG_JDOT = _M(_V, _V, _V)  # jdot(q, qd, P) -> dJ/dt (m, n)
+SIG_MASS = _M(_V, _V)  # mass(q, P) -> M (n, n)
+SIG_COR = _M(_V, _V, _V)  # coriolis(q, qd, P) -> C (n, n)
+SIG_GRAV = _V(_V, _V)  # gravity(q, P) -> G (n,)
+SIG_POT = nt.float64(_V, _V)  # potential(q, P) -> U [J]
+SIG_REG = _M(_V, _V, _V, _V, _V)  # regressor(q, qd, v, a, P) -> Y (n, p_dyn + n)
+SIG_VREG = _M(_V, _V, _V)  # vel_regressor(q, qd, P) -> W_j (m, p_kin)
+
+KERNEL_SIGNATURES = (SIG_FK, SIG_JAC, SIG_JDOT, SIG_MASS, SIG_COR, SIG_GRAV, SIG_POT, SIG_REG, SIG_VREG)
+#: numba type of the kernel tuple (fk, jac, jdot, mass, coriolis, gravity, potential, regressor,
+#: vel_regressor), as accepted by compiled code such as the simulator.
+ROBOT_KERNELS_TYPE = nt.Tuple(tuple(nt.FunctionType(s) for s in KERNEL_SIGNATURES))
+
+
+@nb.njit(cache=True)
+def cstep(q, k):
+    """Return q as complex with an imaginary perturbation H_CS on joint k."""
+    qc = q.astype(np.complex128)
+    qc[k] += 1j * H_CS
+    return qc
+
+
+@nb.njit(cache=True)
+def cdir(q, qd):
+    """Return q + i H_CS qd, for a complex-step directional derivative along qd."""
+    return q.astype(np.complex128) + 1j * H_CS * qd
+
+
+@nb.njit(cache=True)
+def contract(basis, phi):
+    """Sum_i phi_i basis[i]: basis (p, n, n) -> (n, n)."""
+    p, n, _ = basis.shape
+    out = np.zeros((n, n))
+    for i in range(p):
+        if phi[i] != 0.0:
+            out += phi[i] * basis[i]
+    return out
+
+
+@nb.njit(cache=True)
+def contract_vec(basis, phi):
+    """Sum_i phi_i basis[i]: basis (p, n) -> (n,)."""
+    p, n = basis.shape
+    out = np.zeros(n)
+    for i in range(p):
+        out += phi[i] * basis[i]
+    return out
+
+
+@nb.njit(cache=True)
+def christoffel(dM, qd):
+    """Coriolis matrix from mass-matrix derivatives (Christoffel symbols of the first kind).
+
+    C_ij = sum_k 1/2 (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) qd_k.
+
+    Parameters: dM, shape (n, n, n), dM[k] = dM/dq_k; qd, shape (n,) [rad/s].
+    Returns C, shape (n, n) [kg m^2/s]. With it, dM/dt - 2C is skew-symmetric (2.37) and
+    C(q, a) b = C(q, b) a (Property 7, (2.43)).
+    """
+    n = qd.shape[0]
+    C = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s += (dM[k, i, j] + dM[j, i, k] - dM[i, j, k]) * qd[k]
+            C[i, j] = 0.5 * s
+    return C
+
+
+@nb.njit(cache=True)
+def regressor_from_bases(B, dB, Gb, qd, v, a):
+    """Dynamic regressor, (2.38) and (3.8): Y phi = M a + C(q, qd) v + G + F_d qd.
+
+    B (p, n, n) mass basis; dB (n, p, n, n) its joint derivatives; Gb (p, n) gravity basis.
+    Returns Y of shape (n, p + n): the p dynamic columns, then n viscous-friction columns
+    diag(qd) (used only when the friction coefficients are part of phi).
+    """
+    p, n, _ = B.shape
+    Y = np.zeros((n, p + n))
+    dMi = np.empty((n, n, n))
+    for i in range(p):
+        for k in range(n):
+            dMi[k] = dB[k, i]
+        Ci = christoffel(dMi, qd)
+        Y[:, i] = B[i] @ a + Ci @ v + Gb[i]
+    for j in range(n):
+        Y[j, p + j] = qd[j]
+    return Y
+
+
+@nb.njit(cache=True)
+def cholesky_solve(A, b):
+    """Solve A x = b for a small symmetric positive-definite A (n <= ~10).
+
+    Returns x filled with NaN when A is not positive-definite, so that callers can report it
+    (the Omni's mass matrix (2.49) is indefinite outside its workspace).
+    """
+    n = b.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return np.full(n, np.nan)
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= L[i, k] * y[k]
+        y[i] = t / L[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        t = y[i]
+        for k in range(i + 1, n):
+            t -= L[k, i] * x[k]
+        x[i] = t / L[i, i]
+    return x
+
+
+@nb.njit(cache=True)
+def forward_dynamics(rk, q, qd, tau, P, fd):
+    """Joint acceleration of (2.33)-(2.34) without disturbance:
+
+    qdd = M^-1 (tau - C(q, qd) qd - G(q) - F_d qd).
+
+    rk is the robot kernel tuple; fd, shape (n,), the viscous friction coefficients [N m s/rad].
+    Returns qdd, shape (n,) [rad/s^2]; NaN where M is not positive-definite.
+    """
+    M = rk[3](q, P)
+    C = rk[4](q, qd, P)
+    G = rk[5](q, P)
+    rhs = tau - C @ qd - G - fd * qd
+    return cholesky_solve(M, rhs)

@@ -1,0 +1,171 @@
+"""Any URDF arm through pinocchio (``pin``), and the URDFs of the built-in arms.
+
+:class:`UrdfRobot` implements the :class:`robots.base.Robot` interface with pinocchio. The task
+is the position of one frame (default: the last frame of the model) in the world frame, reduced
+to the chosen axes (e.g. ``"xy"`` for a planar arm). It runs on the general (Python) path of the
+simulator: no compiled kernels.
+
+Coriolis matrix and regressor use the Christoffel form, as the closed-form robots do. Since
+``h(w) = C(q, w) w`` is the unique quadratic velocity term (RNEA with zero acceleration, minus
+gravity) and the Christoffel form is symmetric bilinear (Property 7, (2.43)), polarization gives
+``C(q, qd) v = (h(qd + v) - h(qd - v)) / 4`` exactly. The regressor of (2.38) is
+``Y(q, qd, v, a) = Y_p(q, 0, a) + (Y_p(q, qd + v, 0) - Y_p(q, qd - v, 0)) / 4`` with pinocchio's
+joint-torque regressor Y_p; phi holds pinocchio's 10 dynamic parameters per body
+(m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz about the joint frame).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from .base import Array, Limits, Robot, RobotError, _c, _finite_vector
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def builtin_urdf(filename: str) -> str:
+    """Path of a URDF shipped with the package (robots/urdf/)."""
+    return str(resources.files("robots") / "urdf" / filename)
+
+
+class UrdfRobot(Robot):
+    """A serial arm read from a URDF file with pinocchio."""
+
+    kernels = None
+
+    def __init__(
+        self,
+        path: str,
+        frame: str | None = None,
+        axes: str = "xyz",
+        fd: Sequence[float] | None = None,
+        regress_friction: bool = False,
+        limits: Limits | None = None,
+        name: str | None = None,
+    ):
+        import pinocchio as pin
+
+        self._pin = pin
+        if not os.path.isfile(path):
+            raise RobotError(f"URDF file not found: {path!r}")
+        try:
+            self.model = pin.buildModelFromUrdf(path)
+        except Exception as exc:  # pinocchio raises ValueError/RuntimeError variants
+            raise RobotError(f"could not read URDF {path!r}: {exc}") from exc
+        if self.model.nq != self.model.nv:
+            raise RobotError(f"{path}: only revolute/prismatic joints are supported (nq != nv)")
+        self.data = self.model.createData()
+        self.path = path
+        self.name = name or f"urdf:{os.path.basename(path)}"
+        self.description = f"URDF arm {os.path.basename(path)} through pinocchio"
+        self.urdf_path = path
+        self.n = self.model.nq
+        if any(c not in _AXES for c in axes) or not axes or len(set(axes)) != len(axes):
+            raise RobotError(f"axes must be distinct letters from 'xyz', got {axes!r}")
+        self.axes = [_AXES[c] for c in axes]
+        self.m = len(self.axes)
+        self.task_names = tuple(c.upper() for c in axes)
+        self.joint_names = tuple(self.model.names[1:])
+        frames = [f.name for f in self.model.frames]
+        frame = frame or frames[-1]
+        if frame not in frames:
+            raise RobotError(f"unknown frame {frame!r} in {path}; frames: {', '.join(frames)}")
+        self.frame = frame
+        self.fid = self.model.getFrameId(frame)
+        self.phi_dyn_names = tuple(
+            f"{w}_{body}"
+            for body in self.joint_names
+            for w in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
+        )
+        self.kin_names = ()
+        phi_dyn = np.concatenate(
+            [self.model.inertias[i].toDynamicParameters() for i in range(1, self.model.njoints)]
+        )
+        if limits is None:
+            lo = np.array(self.model.lowerPositionLimit, float)
+            hi = np.array(self.model.upperPositionLimit, float)
+            eff = np.array(self.model.effortLimit, float)
+            lo = np.where(np.isfinite(lo) & (lo < hi), lo, -np.pi)
+            hi = np.where(np.isfinite(hi) & (lo < hi), hi, np.pi)
+            eff = np.where(np.isfinite(eff) & (eff > 0), eff, 1.0)
+            limits = Limits(q_min=lo, q_max=hi, tau_max=eff)
+        if fd is None:
+            fd = np.array(self.model.damping, float)
+        super().__init__(phi_dyn, [], fd, regress_friction, limits)
+
+    def replace(self, **changes: Any) -> Robot:
+        if "phi_dyn" in changes or "phi_kin" in changes:
+            raise RobotError("UrdfRobot parameters come from the URDF; edit the file instead")
+        kw: dict[str, Any] = dict(
+            path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
+            fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name,
+        )
+        kw.update(changes)
+        return UrdfRobot(**kw)
+
+    # -- model ------------------------------------------------------------------------------
+    def fk(self, q: Array) -> Array:
+        pin = self._pin
+        pin.framesForwardKinematics(self.model, self.data, _c(q))
+        return np.array(self.data.oMf[self.fid].translation)[self.axes]
+
+    def jacobian(self, q: Array, phi_kin: Array | None = None) -> Array:
+        if phi_kin is not None:
+            raise RobotError("UrdfRobot has no kinematic parameter vector")
+        pin = self._pin
+        J = pin.computeFrameJacobian(self.model, self.data, _c(q), self.fid, pin.LOCAL_WORLD_ALIGNED)
+        return np.array(J[:3])[self.axes]
+
+    def jacobian_dot(self, q: Array, qd: Array) -> Array:
+        pin = self._pin
+        pin.computeJointJacobiansTimeVariation(self.model, self.data, _c(q), _c(qd))
+        pin.updateFramePlacements(self.model, self.data)
+        dJ = pin.getFrameJacobianTimeVariation(self.model, self.data, self.fid, pin.LOCAL_WORLD_ALIGNED)
+        return np.array(dJ[:3])[self.axes]
+
+    def mass(self, q: Array) -> Array:
+        M = np.array(self._pin.crba(self.model, self.data, _c(q)))
+        return np.triu(M) + np.triu(M, 1).T
+
+    def _h(self, q: Array, w: Array) -> Array:
+        """C(q, w) w + G(q) (RNEA with zero acceleration)."""
+        return np.array(self._pin.rnea(self.model, self.data, q, w, np.zeros(self.n)))
+
+    def coriolis(self, q: Array, qd: Array) -> Array:
+        q, qd = _c(q), _c(qd)
+        C = np.empty((self.n, self.n))
+        for j in range(self.n):
+            e = np.zeros(self.n)
+            e[j] = 1.0
+            C[:, j] = 0.25 * (self._h(q, qd + e) - self._h(q, qd - e))
+        return C
+
+    def gravity(self, q: Array) -> Array:
+        return np.array(self._pin.computeGeneralizedGravity(self.model, self.data, _c(q)))
+
+    def potential(self, q: Array) -> float:
+        return float(self._pin.computePotentialEnergy(self.model, self.data, _c(q)))
+
+    def regressor(self, q: Array, qd: Array, v: Array, a: Array) -> Array:
+        pin = self._pin
+        q, qd, v, a = _c(q), _c(qd), _c(v), _c(a)
+        z = np.zeros(self.n)
+        Yp = lambda w, acc: np.array(pin.computeJointTorqueRegressor(self.model, self.data, q, w, acc))  # noqa: E731
+        Y = Yp(z, a) + 0.25 * (Yp(qd + v, z) - Yp(qd - v, z))
+        return np.hstack([Y, np.diag(qd)]) if self.regress_friction else Y
+
+    def velocity_regressor(self, q: Array, qd: Array) -> Array:
+        raise RobotError(
+            f"{self.name}: a URDF arm has no link-length regressor W_j; the Chapter 5 laws "
+            "need a built-in arm (omni, omni_2d, planar_rrr, planar_nlink)"
+        )
+
+    def forward_dynamics(self, q: Array, qd: Array, tau: Array) -> Array:
+        q, qd = _c(q), _c(qd)
+        tau = _finite_vector("tau", tau, self.n, self.name) - self.fd * qd
+        return np.array(self._pin.aba(self.model, self.data, q, qd, tau))

@@ -1,0 +1,127 @@
+"""The simulated plant: a robot's rigid-body dynamics with hard stops.
+
+Integrates ``M(q) qdd + C(q, qd) qd + G(q) + F_d qd = tau + tau_stop`` where ``tau_stop`` is a
+stiff spring-damper at each joint limit (active beyond the limit; the damper acts only while the
+joint moves further in, so it never pulls the joint into the stop). Robots with compiled kernels
+use ``sim._plant``; others (URDF) use the same equations through Python.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from robots import Robot
+
+from . import _plant
+from .integrators import METHOD_ID, TABLEAUX, check_method
+
+Array = np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class HardStops:
+    """Joint hard stops at the robot's position limits.
+
+    stiffness [N m/rad], damping [N m s/rad], transition delta [rad] of the progressive spring
+    (``sim._plant.stop_torque``); enabled=False removes them. The defaults hold the built-in
+    arms' torque limits within a few hundredths of a radian and stay well inside the stability
+    region of ODE3/RK4 at 1 ms for their mass matrices.
+    """
+
+    enabled: bool = True
+    stiffness: float = 20.0
+    damping: float = 0.1
+    delta: float = 0.005
+
+    def __post_init__(self) -> None:
+        for name in ("stiffness", "damping", "delta"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"hard stop {name} must be finite and >= 0, got {v!r}")
+
+    def vector(self) -> Array:
+        if self.delta <= 0:
+            raise ValueError(f"hard stop delta must be > 0, got {self.delta!r}")
+        return np.array([self.stiffness, self.damping, self.delta]) if self.enabled else np.zeros(3)
+
+
+class Plant:
+    """A robot plus hard stops; state y = [q, qd], shape (2n,)."""
+
+    def __init__(self, robot: Robot, stops: HardStops | None = None):
+        self.robot = robot
+        self.stops = stops or HardStops()
+        self._stop = self.stops.vector()
+        self._qmin = np.ascontiguousarray(robot.limits.q_min, float)
+        self._qmax = np.ascontiguousarray(robot.limits.q_max, float)
+        self._fd = np.ascontiguousarray(robot.fd, float)
+        self.compiled = robot.kernels is not None
+
+    def stop_torque(self, q: Array, qd: Array) -> Array:
+        k, b, delta = self._stop
+        t = np.zeros_like(q)
+        if k > 0:
+            for i in range(len(q)):
+                if q[i] > self._qmax[i]:
+                    t[i] = _plant.stop_torque(q[i] - self._qmax[i], qd[i], k, b, delta)
+                elif q[i] < self._qmin[i]:
+                    t[i] = -_plant.stop_torque(self._qmin[i] - q[i], -qd[i], k, b, delta)
+        return t
+
+    def stop_potential(self, q: Array) -> float:
+        """Energy stored in the stop springs [J]."""
+        k, _, d = self._stop
+        if k == 0:
+            return 0.0
+        pen = np.maximum(q - self._qmax, 0.0) + np.maximum(self._qmin - q, 0.0)
+        return float(k * np.sum(pen**2 / 2 - d * pen + d * d * np.log1p(pen / d)))
+
+    def accel(self, q: Array, qd: Array, tau: Array) -> Array:
+        """qdd for applied joint torque tau (actuators plus external), shape (n,) [rad/s^2]."""
+        q = np.ascontiguousarray(q, float)
+        qd = np.ascontiguousarray(qd, float)
+        tau = np.ascontiguousarray(tau, float)
+        if self.compiled:
+            return _plant.stop_torque_and_accel(
+                self.robot.kernels, self.robot.P, self._fd, q, qd, tau, self._qmin, self._qmax, self._stop
+            )
+        try:
+            return self.robot.forward_dynamics(q, qd, tau + self.stop_torque(q, qd))
+        except Exception:
+            return np.full(self.robot.n, np.nan)
+
+    def steps(self, y: Array, tau: Array, h: float, nsub: int, method: str = "rk4") -> tuple[int, int]:
+        """Advance y in place by nsub steps of h [s] with tau held.
+
+        Returns (0, -1), or (the 1-based failing step, the joint whose position or rate became
+        non-finite); y then holds the last finite state."""
+        check_method(method)
+        tau = np.ascontiguousarray(tau, float)
+        n = self.robot.n
+        if self.compiled:
+            info = np.full(1, -1, dtype=np.int64)
+            status = int(_plant.plant_steps(
+                self.robot.kernels, self.robot.P, self._fd, y, tau, float(h), int(nsub),
+                METHOD_ID[method], self._qmin, self._qmax, self._stop, info,
+            ))
+            return status, (int(info[0]) % n if status else -1)
+        c, A, b = TABLEAUX[method]
+        for step in range(nsub):
+            ks = []
+            for i in range(len(b)):
+                yi = y.copy()
+                for j in range(i):
+                    yi += h * A[i, j] * ks[j]
+                ks.append(np.concatenate([yi[n:], self.accel(yi[:n], yi[n:], tau)]))
+            new = y + h * sum(bi * ki for bi, ki in zip(b, ks, strict=True))
+            bad = np.flatnonzero(~np.isfinite(new))
+            if bad.size:
+                return step + 1, int(bad[0]) % n
+            y[:] = new
+        return 0, -1
+
+    def energy(self, q: Array, qd: Array) -> float:
+        """Kinetic + gravity potential + stop-spring energy [J]."""
+        return self.robot.energy(q, qd) + self.stop_potential(np.asarray(q, float))

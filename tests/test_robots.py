@@ -1,0 +1,199 @@
+"""Properties of every robot model (Chapter 2), each asserted numerically."""
+
+import numpy as np
+import pytest
+
+from robots import JointLimitError, UnknownRobotError, available_robots, get_robot
+from robots.omni import Omni
+from robots.planar_rrr import P_THESIS, PlanarRRR, lumped_from_physical, physical_parameters
+from robots.urdf_gen import GENERATORS
+
+from .conftest import random_states
+
+
+def fd_jacobian(f, q, h=1e-6):
+    return np.column_stack([(f(q + h * e) - f(q - h * e)) / (2 * h) for e in np.eye(len(q))])
+
+
+def test_mass_symmetric_positive_definite(robot):
+    for q, *_ in random_states(robot, 50):
+        M = robot.mass(q)
+        assert np.allclose(M, M.T, atol=1e-15, rtol=0)
+        assert np.linalg.eigvalsh(M).min() > 1e-6
+
+
+def test_property4_skew(robot):
+    """Mdot - 2C skew-symmetric to 1e-9 (2.37); Mdot from central differences of M."""
+    for q, qd, *_ in random_states(robot, 20, seed=1):
+        h = 1e-6
+        Mdot = (robot.mass(q + h * qd) - robot.mass(q - h * qd)) / (2 * h)
+        S = Mdot - 2 * robot.coriolis(q, qd)
+        scale = max(1.0, np.abs(Mdot).max())
+        assert np.abs(S + S.T).max() < 1e-9 * scale
+
+
+def test_property7_switching(robot):
+    """C(q, a) b = C(q, b) a (2.43) for the Christoffel form."""
+    for q, a, b, _ in random_states(robot, 10, seed=2):
+        assert np.allclose(robot.coriolis(q, a) @ b, robot.coriolis(q, b) @ a, atol=1e-13)
+
+
+def test_dynamic_regressor_identity(robot):
+    """Y(q, qd, v, a) phi = M a + C(q, qd) v + G + F_d qd (2.38), (3.8)."""
+    r = robot if robot.kernels is None else robot.with_friction(np.linspace(0.01, 0.03, robot.n))
+    for q, qd, v, a in random_states(r, 20, seed=3):
+        Y = r.regressor(q, qd, v, a)
+        assert Y.shape == (r.n, r.p)
+        rhs = r.mass(q) @ a + r.coriolis(q, qd) @ v + r.gravity(q) + r.friction(qd)
+        assert np.allclose(Y @ r.phi, rhs, rtol=1e-12, atol=1e-14)
+        # and it is a real regressor: a different phi gives a different torque
+        assert np.abs(Y @ (1.1 * r.phi) - rhs).max() > 1e-6 * np.abs(rhs).max()
+
+
+def test_velocity_regressor_identity(builtin):
+    """W_j(q, qd) phi_kin = J qd (2.29), and J is linear in phi_kin."""
+    r = builtin
+    for q, qd, *_ in random_states(r, 20, seed=4):
+        W = r.velocity_regressor(q, qd)
+        assert np.allclose(W @ r.phi_kin, r.jacobian(q) @ qd, atol=1e-15)
+        other = 1.3 * r.phi_kin
+        assert np.allclose(W @ other, r.jacobian(q, phi_kin=other) @ qd, atol=1e-15)
+
+
+def test_jacobian_against_finite_differences(robot):
+    for q, *_ in random_states(robot, 20, seed=5):
+        assert np.allclose(robot.jacobian(q), fd_jacobian(robot.fk, q), atol=1e-9)
+
+
+def test_jacobian_dot_exact(robot):
+    """dJ/dt along (q, qd) to 1e-8 relative, against a Richardson-extrapolated difference."""
+    for q, qd, *_ in random_states(robot, 20, seed=6):
+        def d(h):
+            return (robot.jacobian(q + h * qd) - robot.jacobian(q - h * qd)) / (2 * h)
+        ref = (4 * d(1e-4) - d(2e-4)) / 3
+        Jd = robot.jacobian_dot(q, qd)
+        assert np.abs(Jd - ref).max() <= 1e-8 * max(1.0, np.abs(ref).max()) + 1e-12
+
+
+def test_gravity_is_gradient_of_potential(robot):
+    for q, *_ in random_states(robot, 10, seed=7):
+        g_fd = fd_jacobian(lambda x: np.array([robot.potential(x)]), q)[0]
+        assert np.allclose(robot.gravity(q), g_fd, atol=1e-8)
+
+
+def test_omni_limits_keep_mass_positive_definite():
+    """model-notes: M of (2.49) is indefinite outside the workspace; the limits keep it PD."""
+    o = Omni()
+    lo, hi = o.limits.q_min, o.limits.q_max
+    worst = min(
+        np.linalg.eigvalsh(o.mass(np.array([0.0, a, b]))).min()
+        for a in np.linspace(lo[1], hi[1], 40) for b in np.linspace(lo[2], hi[2], 40)
+    )
+    assert worst > 5e-5
+    # ... and the note's counter-example is indeed indefinite
+    assert o.mass(np.array([0.0, 0.0, -np.pi / 2]))[0, 0] < 0
+
+
+def test_rrr_m13_correction():
+    """M13 = p5 + p7 (c3 + c23), not the printed p7 (c3 + c23)."""
+    r = PlanarRRR()
+    q = np.array([0.1, 0.7, -0.4])
+    p = dict(zip(r.phi_names, P_THESIS))
+    assert r.mass(q)[0, 2] == pytest.approx(p["p5"] + p["p7"] * (np.cos(q[2]) + np.cos(q[1] + q[2])), rel=1e-14)
+
+
+def test_rrr_physical_parameters_roundtrip():
+    ph = physical_parameters()
+    lumped = lumped_from_physical(ph["m"], ph["lc"], ph["I"])
+    # p3..p7 exact, p1 = 2 p6 and p2 = 2 p7 within the printed rounding (0.5 % and 3.4 %)
+    assert np.allclose(lumped[2:], P_THESIS[2:], rtol=1e-12)
+    assert lumped[0] == pytest.approx(P_THESIS[0], rel=0.006)
+    assert lumped[1] == pytest.approx(P_THESIS[1], rel=0.04)
+
+
+def test_rrr_closed_form_matches_pinocchio():
+    """The lumped model and the physical URDF through pinocchio agree to a few percent."""
+    r, u = get_robot("planar_rrr"), get_robot("planar_rrr_urdf")
+    for q, qd, *_ in random_states(r, 30, seed=8):
+        assert np.allclose(r.fk(q), u.fk(q), atol=1e-12)
+        assert np.allclose(r.jacobian(q), u.jacobian(q), atol=1e-12)
+        M, Mu = r.mass(q), u.mass(q)
+        assert np.linalg.norm(M - Mu) / np.linalg.norm(M) < 0.02
+        h, hu = r.coriolis(q, qd) @ qd, u.coriolis(q, qd) @ qd
+        assert np.linalg.norm(h - hu) <= 0.05 * np.linalg.norm(h) + 1e-9
+    # with the lumped parameters a physical arm implies, the match is exact (to the URDF's 9 digits)
+    ph = physical_parameters()
+    exact = PlanarRRR(phi_dyn=lumped_from_physical(ph["m"], ph["lc"], ph["I"]))
+    for q, qd, *_ in random_states(r, 10, seed=9):
+        assert np.allclose(exact.mass(q), u.mass(q), rtol=1e-7, atol=1e-12)
+        assert np.allclose(exact.coriolis(q, qd), u.coriolis(q, qd), rtol=1e-7, atol=1e-10)
+
+
+def test_omni_urdf_kinematics_match_closed_form():
+    o, u = Omni(), get_robot("omni_urdf")
+    for q, *_ in random_states(o, 30, seed=10):
+        assert np.allclose(u.fk(Omni.urdf_joint_angles(q)), o.fk(q), atol=1e-12)
+
+
+def test_nlink_matches_pinocchio_for_equivalent_urdf(tmp_path):
+    """A 4-link arm under gravity: closed form vs pinocchio on the same physical parameters."""
+    L, m, c, I = [0.3, 0.25, 0.2, 0.15], [1.0, 0.8, 0.5, 0.3], [0.15, 0.1, 0.12, 0.05], [0.01, 0.008, 0.004, 0.002]
+    r = get_robot("planar_nlink", lengths=L, masses=m, com=c, inertias=I, gravity=9.81)
+    links = []
+    for i in range(4):
+        x0 = 0.0 if i == 0 else L[i - 1]
+        parent = "base" if i == 0 else f"l{i}"
+        links.append(
+            f'<joint name="j{i + 1}" type="revolute"><parent link="{parent}"/><child link="l{i + 1}"/>'
+            f'<origin xyz="{x0} 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="5" velocity="9"/></joint>'
+            f'<link name="l{i + 1}"><inertial><origin xyz="{c[i]} 0 0"/><mass value="{m[i]}"/>'
+            f'<inertia ixx="{I[i]}" ixy="0" ixz="0" iyy="{I[i]}" iyz="0" izz="{I[i]}"/></inertial></link>'
+        )
+    # gravity along -y of the plane: build the arm in the world's x-z plane rotated so that
+    # pinocchio's -z gravity is the arm's -y: rotate the base by +90 deg about x
+    urdf = (
+        '<robot name="n4"><link name="world"/><joint name="fix" type="fixed"><parent link="world"/>'
+        '<child link="base"/><origin rpy="1.5707963267948966 0 0"/></joint><link name="base"/>'
+        + "".join(links)
+        + f'<joint name="tipj" type="fixed"><parent link="l4"/><child link="tip"/><origin xyz="{L[3]} 0 0"/></joint><link name="tip"/></robot>'
+    )
+    path = tmp_path / "n4.urdf"
+    path.write_text(urdf)
+    u = get_robot(f"urdf:{path}", frame="tip", axes="xz")
+    for q, qd, *_ in random_states(r, 10, seed=11):
+        assert np.allclose(r.mass(q), u.mass(q), rtol=1e-9, atol=1e-12)
+        assert np.allclose(r.coriolis(q, qd), u.coriolis(q, qd), rtol=1e-9, atol=1e-12)
+        assert np.allclose(r.gravity(q), u.gravity(q), rtol=1e-9, atol=1e-10)
+        assert np.allclose(r.fk(q), u.fk(q), atol=1e-12)
+
+
+def test_shipped_urdfs_are_generated():
+    from robots import builtin_urdf
+
+    for name, gen in GENERATORS.items():
+        with open(builtin_urdf(name)) as fh:
+            assert fh.read() == gen(), f"{name} is stale: run python -m robots.urdf_gen"
+
+
+def test_unknown_robot_lists_available():
+    with pytest.raises(UnknownRobotError) as err:
+        get_robot("ur5e")
+    msg = str(err.value)
+    for name in ("omni", "omni_2d", "planar_rrr", "planar_nlink", "urdf:PATH"):
+        assert name in msg
+    assert set(err.value.available) == set(available_robots())
+
+
+def test_limit_error_names_joint_value_and_limits():
+    r = PlanarRRR()
+    with pytest.raises(JointLimitError) as err:
+        r.check_within_limits([0.0, 3.0, 0.0])
+    e = err.value
+    assert (e.joint, e.value, e.lower, e.upper) == ("theta2", 3.0, -2.8, 2.8)
+    assert "theta2" in str(e) and "3" in str(e) and "-2.8" in str(e)
+
+
+@pytest.mark.parametrize("bad", [[0.0, np.nan, 0.0], [0.0, np.inf, 0.0], [0.0, 1.0]])
+def test_non_finite_or_misshaped_state_rejected(bad):
+    with pytest.raises(ValueError, match="q"):
+        PlanarRRR().check_within_limits(bad)
