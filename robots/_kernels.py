@@ -16,9 +16,9 @@ derived quantities are built here from those forms, generically and exactly:
   directional derivative of :math:`J` along :math:`\\dot\\theta`, exact to rounding;
 * the dynamic regressor of (2.38)/(3.8) is assembled column by column from the bases.
 
-Kernels that other compiled code calls (the simulator, later the control laws) have the fixed
-numba signatures defined below, so they can be passed around as first-class functions and are
-still cached on disk. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
+The robot-level kernels have the fixed numba signatures defined below (eagerly compiled and
+cached on disk; cheap to call from Python). Compiled code reaches them through
+``robots._dispatch``, by the robot's integer model id. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
 """
 
 from __future__ import annotations
@@ -49,9 +49,6 @@ SIG_REG = _M(_V, _V, _V, _V, _V)  # regressor(q, qd, v, a, P) -> Y (n, p_dyn + n
 SIG_VREG = _M(_V, _V, _V)  # vel_regressor(q, qd, P) -> W_j (m, p_kin)
 
 KERNEL_SIGNATURES = (SIG_FK, SIG_JAC, SIG_JDOT, SIG_MASS, SIG_COR, SIG_GRAV, SIG_POT, SIG_REG, SIG_VREG)
-#: numba type of the kernel tuple (fk, jac, jdot, mass, coriolis, gravity, potential, regressor,
-#: vel_regressor), as accepted by compiled code such as the simulator.
-ROBOT_KERNELS_TYPE = nt.Tuple(tuple(nt.FunctionType(s) for s in KERNEL_SIGNATURES))
 
 
 @nb.njit(cache=True)
@@ -165,19 +162,3 @@ def cholesky_solve(A, b):
             t -= L[k, i] * x[k]
         x[i] = t / L[i, i]
     return x
-
-
-@nb.njit(cache=True)
-def forward_dynamics(rk, q, qd, tau, P, fd):
-    """Joint acceleration of (2.33)-(2.34) without disturbance:
-
-    qdd = M^-1 (tau - C(q, qd) qd - G(q) - F_d qd).
-
-    rk is the robot kernel tuple; fd, shape (n,), the viscous friction coefficients [N m s/rad].
-    Returns qdd, shape (n,) [rad/s^2]; NaN where M is not positive-definite.
-    """
-    M = rk[3](q, P)
-    C = rk[4](q, qd, P)
-    G = rk[5](q, P)
-    rhs = tau - C @ qd - G - fd * qd
-    return cholesky_solve(M, rhs)

@@ -13,8 +13,9 @@ Conventions (all robots):
   linearly, ``W_j(q, qd) phi_kin = J(q) qd`` (Property 1, (2.29)), which Chapter 5 uses.
 
 A :class:`Robot` is a frozen description plus methods. Closed-form robots also expose
-``kernels``: a tuple of compiled functions with fixed signatures (see ``robots._kernels``) that
-compiled code (the simulator, the laws) calls directly without Python overhead. Robots without
+``kernels``, a tuple of compiled functions with fixed signatures (see ``robots._kernels``), and a
+``model_id`` through which compiled code (the simulator, the laws) calls them directly
+(``robots._dispatch``). Robots without
 kernels (URDF through pinocchio) implement the methods in Python and run on the general path.
 """
 
@@ -30,6 +31,8 @@ from numpy.typing import NDArray
 from . import _kernels as K
 
 Array = NDArray[np.float64]
+#: anything np.asarray turns into a float vector
+Vector = Sequence[float] | NDArray[Any]
 
 
 class RobotError(ValueError):
@@ -91,6 +94,7 @@ class Robot:
     fd: viscous friction coefficients, shape (n,) [N m s/rad].
     limits: :class:`Limits`.
     kernels: compiled kernel tuple or None (see module docstring).
+    model_id: the closed form's id for compiled code (``robots._dispatch``), or -1.
     P: packed parameter vector passed to the kernels.
     """
 
@@ -103,14 +107,16 @@ class Robot:
     kin_names: tuple[str, ...]
     limits: Limits
     kernels: tuple[Any, ...] | None = None
+    #: id of the closed form in ``robots._dispatch`` (-1: none; the robot runs through Python)
+    model_id: int = -1
     description: str = ""
     urdf_path: str | None = None
 
     def __init__(
         self,
-        phi_dyn: Sequence[float],
-        phi_kin: Sequence[float],
-        fd: Sequence[float] | None = None,
+        phi_dyn: Vector,
+        phi_kin: Vector,
+        fd: Vector | None = None,
         regress_friction: bool = False,
         limits: Limits | None = None,
     ):
@@ -156,7 +162,7 @@ class Robot:
         kw.update(changes)
         return type(self)(**kw)  # type: ignore[arg-type]
 
-    def with_friction(self, fd: Sequence[float], regressed: bool = True) -> Robot:
+    def with_friction(self, fd: Vector, regressed: bool = True) -> Robot:
         """A copy with viscous friction F_d = diag(fd) [N m s/rad]."""
         return self.replace(fd=fd, regress_friction=regressed)
 
@@ -220,12 +226,12 @@ class Robot:
     # -- derived --------------------------------------------------------------------------------
     def friction(self, qd: Array) -> Array:
         """Viscous friction torque F_d qd, shape (n,) [N m]."""
-        return self.fd * np.asarray(qd, dtype=float)
+        return np.asarray(self.fd * np.asarray(qd, dtype=float), dtype=np.float64)
 
     def forward_dynamics(self, q: Array, qd: Array, tau: Array) -> Array:
         """Joint acceleration of (2.33) for torque tau, shape (n,) [rad/s^2]."""
         rhs = np.asarray(tau, float) - self.coriolis(q, qd) @ qd - self.gravity(q) - self.friction(qd)
-        return np.linalg.solve(self.mass(q), rhs)
+        return np.asarray(np.linalg.solve(self.mass(q), rhs), dtype=np.float64)
 
     def energy(self, q: Array, qd: Array) -> float:
         """Total mechanical energy 1/2 qd^T M qd + U(q) [J]."""

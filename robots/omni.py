@@ -183,6 +183,7 @@ def vel_regressor3(q, qd, P):
 class Omni(Robot):
     """PHANToM Omni, 3 actuated joints, (2.46)-(2.53)."""
 
+    model_id = 0  # robots._dispatch.OMNI
     name = "omni"
     description = "PHANToM Omni haptic device, 3 actuated joints, Section 2.2.1, (2.46)-(2.53)"
     n = 3
@@ -223,6 +224,7 @@ class Omni(Robot):
 # 2-DOF planar use: theta1 = 0, joints [theta2, theta3], task [Y, Z]
 # ---------------------------------------------------------------------------------------------
 NP2 = 6  # k4, k6, k7, k8, k9, k10
+K_2D = tuple(K_THESIS[i] for i in (3, 5, 6, 7, 8, 9))
 
 
 @nb.njit(cache=True)
@@ -332,6 +334,7 @@ def vel_regressor2(q, qd, P):
 class Omni2D(Robot):
     """The Omni as a 2-DOF planar arm (joint 1 fixed at 0), Sections 6.3 and 8.4."""
 
+    model_id = 1  # robots._dispatch.OMNI_2D
     name = "omni_2d"
     description = "PHANToM Omni as a 2-DOF planar arm in Y-Z (theta1 = 0), Sections 6.3 and 8.4"
     n = 2
@@ -350,7 +353,7 @@ class Omni2D(Robot):
 
     def __init__(
         self,
-        phi_dyn=tuple(K_THESIS[i] for i in (3, 5, 6, 7, 8, 9)),
+        phi_dyn=K_2D,
         phi_kin=(L1, L2),
         fd=None,
         regress_friction=False,

@@ -175,6 +175,7 @@ def vel_regressor(q, qd, P):
 class PlanarRRR(Robot):
     """Planar 3-DOF RRR arm of Section 2.2.2 (redundant for the 2-D position task)."""
 
+    model_id = 2  # robots._dispatch.PLANAR_RRR
     name = "planar_rrr"
     description = "Planar 3-DOF RRR arm, Section 2.2.2, (2.54)-(2.61), M13 corrected"
     n = 3
@@ -207,7 +208,7 @@ def physical_parameters(p=P_THESIS, l=0.127, m=(0.5, 0.6, 0.1), lc1=0.0635):
 
     Returns dict with keys m (3,), lc (3,), I (3,) in [kg], [m], [kg m^2].
     """
-    p1, p2, p3, p4, p5, p6, p7 = p
+    _p1, _p2, p3, p4, p5, p6, p7 = p
     m1, m2, m3 = m
     lc3 = p7 / (m3 * l)
     I3 = p5 - m3 * lc3**2
@@ -224,7 +225,7 @@ def physical_parameters(p=P_THESIS, l=0.127, m=(0.5, 0.6, 0.1), lc1=0.0635):
 
 def lumped_from_physical(mass_, lc, inertia, l=0.127):
     """The lumped p1..p7 of (2.59) for a physical planar 3R arm with equal links l."""
-    m1, m2, m3 = mass_
+    _m1, m2, m3 = mass_
     a1, a2, a3 = (inertia[i] + mass_[i] * lc[i] ** 2 for i in range(3))
     p5 = a3
     p7 = m3 * l * lc[2]

@@ -17,13 +17,12 @@ joint-torque regressor Y_p; phi holds pinocchio's 10 dynamic parameters per body
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
 from importlib import resources
 from typing import Any
 
 import numpy as np
 
-from .base import Array, Limits, Robot, RobotError, _c, _finite_vector
+from .base import Array, Limits, Robot, RobotError, Vector, _c, _finite_vector
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -43,7 +42,7 @@ class UrdfRobot(Robot):
         path: str,
         frame: str | None = None,
         axes: str = "xyz",
-        fd: Sequence[float] | None = None,
+        fd: Vector | None = None,
         regress_friction: bool = False,
         limits: Limits | None = None,
         name: str | None = None,

@@ -1,8 +1,8 @@
 """Compiled plant integration for robots with kernels (held torque between samples).
 
 One plant step costs a few microseconds here, against tens of microseconds for the same step
-through Python. Signatures are explicit so that the functions are cached on disk although they
-take the robot's kernel tuple as an argument.
+through Python. The robot is named by its model id
+(``robots._dispatch``), so the functions are cached on disk and cheap to call from Python.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numba as nb
 import numpy as np
 from numba import types as nt
 
-from robots import _kernels as K
+from robots import _dispatch as D
 
 _V = nt.float64[::1]
 _I = nt.int64
@@ -43,8 +43,8 @@ def stop_torque(pen, qd, k, b, delta):
     return -t
 
 
-@nb.njit(_V(K.ROBOT_KERNELS_TYPE, _V, _V, _V, _V, _V, _V, _V, _V), cache=True)
-def stop_torque_and_accel(rk, P, fd, q, qd, tau, qmin, qmax, stop):
+@nb.njit(_V(_I, _V, _V, _V, _V, _V, _V, _V, _V), cache=True)
+def stop_torque_and_accel(model, P, fd, q, qd, tau, qmin, qmax, stop):
     """Joint acceleration with hard stops, shape (n,) [rad/s^2].
 
     stop = [k, b, delta]: stiffness [N m/rad], damping [N m s/rad], transition [rad] of
@@ -58,20 +58,20 @@ def stop_torque_and_accel(rk, P, fd, q, qd, tau, qmin, qmax, stop):
                 t[i] += stop_torque(q[i] - qmax[i], qd[i], k, b, delta)
             elif q[i] < qmin[i]:
                 t[i] -= stop_torque(qmin[i] - q[i], -qd[i], k, b, delta)
-    return K.forward_dynamics(rk, q, qd, t, P, fd)
+    return D.forward_dynamics(model, q, qd, t, P, fd)
 
 
-@nb.njit(_I(K.ROBOT_KERNELS_TYPE, _V, _V, _V, _V, nt.float64, _I, _I, _V, _V, _V, nt.int64[::1]), cache=True)
-def plant_steps(rk, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
+@nb.njit(_I(_I, _V, _V, _V, _V, nt.float64, _I, _I, _V, _V, _V, nt.int64[::1]), cache=True)
+def plant_steps(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
     """Advance y = [q, qd] (shape (2n,), in place) by nsub steps of size h [s] with torque tau
     held. method 0 = ODE3, 1 = RK4. Returns 0, or the 1-based step at which the state stopped
     being finite (or M stopped being positive-definite); y then holds the last finite state and
     info[0] the index (0..2n-1) of the first non-finite entry of the new state."""
     n = tau.shape[0]
     if method == 0:
-        C, A, B = _C3, _A3, _B3
+        _C, A, B = _C3, _A3, _B3
     else:
-        C, A, B = _C4, _A4, _B4
+        _C, A, B = _C4, _A4, _B4
     s = B.shape[0]
     kq = np.empty((s, n))
     kv = np.empty((s, n))
@@ -86,7 +86,7 @@ def plant_steps(rk, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
                     for r in range(n):
                         yi[r] += h * a * kq[j, r]
                         yi[n + r] += h * a * kv[j, r]
-            acc = stop_torque_and_accel(rk, P, fd, yi[:n].copy(), yi[n:].copy(), tau, qmin, qmax, stop)
+            acc = stop_torque_and_accel(model, P, fd, yi[:n].copy(), yi[n:].copy(), tau, qmin, qmax, stop)
             for r in range(n):
                 kq[i, r] = yi[n + r]
                 kv[i, r] = acc[r]

@@ -41,7 +41,7 @@ def check_method(method: str) -> str:
 def rk_step(f: Callable[[float, Array], Array], t: float, y: Array, h: float, method: str = "rk4") -> Array:
     """One fixed step of an explicit Runge-Kutta method. f(t, y) -> dy/dt, shapes (N,)."""
     c, A, b = TABLEAUX[method]
-    k = []
+    k: list[Array] = []
     for i in range(len(b)):
         yi = y.copy()
         for j in range(i):
@@ -63,4 +63,4 @@ def integrate(f: Callable[[float, Array], Array], t0: float, y0: Array, h: float
     for i in range(steps):
         y = rk_step(f, t0 + i * h, y, h, method)
         ys[i + 1] = y
-    return t0 + h * np.arange(steps + 1), ys
+    return np.asarray(t0 + h * np.arange(steps + 1), dtype=np.float64), ys

@@ -57,7 +57,7 @@ class Plant:
         self._qmin = np.ascontiguousarray(robot.limits.q_min, float)
         self._qmax = np.ascontiguousarray(robot.limits.q_max, float)
         self._fd = np.ascontiguousarray(robot.fd, float)
-        self.compiled = robot.kernels is not None
+        self.compiled = robot.model_id >= 0
 
     def stop_torque(self, q: Array, qd: Array) -> Array:
         k, b, delta = self._stop
@@ -85,7 +85,7 @@ class Plant:
         tau = np.ascontiguousarray(tau, float)
         if self.compiled:
             return _plant.stop_torque_and_accel(
-                self.robot.kernels, self.robot.P, self._fd, q, qd, tau, self._qmin, self._qmax, self._stop
+                self.robot.model_id, self.robot.P, self._fd, q, qd, tau, self._qmin, self._qmax, self._stop
             )
         try:
             return self.robot.forward_dynamics(q, qd, tau + self.stop_torque(q, qd))
@@ -103,13 +103,13 @@ class Plant:
         if self.compiled:
             info = np.full(1, -1, dtype=np.int64)
             status = int(_plant.plant_steps(
-                self.robot.kernels, self.robot.P, self._fd, y, tau, float(h), int(nsub),
+                self.robot.model_id, self.robot.P, self._fd, y, tau, float(h), int(nsub),
                 METHOD_ID[method], self._qmin, self._qmax, self._stop, info,
             ))
             return status, (int(info[0]) % n if status else -1)
-        c, A, b = TABLEAUX[method]
+        _c, A, b = TABLEAUX[method]
         for step in range(nsub):
-            ks = []
+            ks: list[Array] = []
             for i in range(len(b)):
                 yi = y.copy()
                 for j in range(i):

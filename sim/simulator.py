@@ -32,6 +32,7 @@ import numpy as np
 
 from controllers import Law
 from robots import Robot, ShapeError
+from robots.base import Vector
 
 from .integrators import check_method, rk_step
 from .plant import HardStops, Plant
@@ -39,7 +40,7 @@ from .result import SimResult
 
 Array = np.ndarray
 Reference = Callable[[float], Array]
-ExternalTorque = Callable[[float, Array, Array], Array]
+ExternalTorque = Callable[[float, Array, Array], Array | float]
 
 
 class SimulationError(RuntimeError):
@@ -132,8 +133,8 @@ def _first_bad(v: Array) -> int:
 def simulate(
     robot: Robot,
     law: Law,
-    q0: Sequence[float],
-    qd0: Sequence[float] | None = None,
+    q0: Vector,
+    qd0: Vector | None = None,
     *,
     duration: float,
     dt: float = 1e-3,
@@ -142,7 +143,7 @@ def simulate(
     reference: Reference | None = None,
     tau_ext: ExternalTorque | None = None,
     options: SimOptions | None = None,
-    z0: Sequence[float] | None = None,
+    z0: Vector | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> SimResult:
     """Simulate ``law`` on ``robot`` from (q0, qd0) for ``duration`` seconds.

@@ -98,7 +98,7 @@ def test_rrr_m13_correction():
     """M13 = p5 + p7 (c3 + c23), not the printed p7 (c3 + c23)."""
     r = PlanarRRR()
     q = np.array([0.1, 0.7, -0.4])
-    p = dict(zip(r.phi_names, P_THESIS))
+    p = dict(zip(r.phi_names, P_THESIS, strict=False))
     assert r.mass(q)[0, 2] == pytest.approx(p["p5"] + p["p7"] * (np.cos(q[2]) + np.cos(q[1] + q[2])), rel=1e-14)
 
 
