@@ -8,6 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from . import _cache  # noqa: F401  (first: sets numba's cache directory)
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
 from .omni import Omni, Omni2D
 from .planar_nlink import PlanarNLink

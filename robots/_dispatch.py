@@ -5,14 +5,17 @@ through these functions. Calling compiled code from Python with first-class func
 costs ~100-400 us per call in numba (it types the function objects on every call); an integer
 id and arrays cost ~1 us, and the functions stay cached on disk. Each built-in closed-form robot
 has a ``model_id``; adding one means adding a branch to each function here.
+
+The fixed arms use the generated, unrolled kernels (robots/_gen_*.py); the N-link arm uses its
+generic forms.
 """
 
 from __future__ import annotations
 
 import numba as nb
 
+from . import _gen_omni, _gen_omni2d, _gen_rrr, omni, planar_nlink, planar_rrr
 from . import _kernels as K
-from . import omni, planar_nlink, planar_rrr
 
 OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
 
@@ -21,11 +24,11 @@ OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
 @nb.njit(cache=True)
 def fk(model, q, P):
     if model == OMNI:
-        return omni.fk3(q, P)
+        return _gen_omni.fk3(q, P)
     elif model == OMNI_2D:
-        return omni.fk2(q, P)
+        return _gen_omni2d.fk2(q, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.fk(q, P)
+        return _gen_rrr.fk(q, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.fk(q, P)
     raise ValueError("unknown model id")
@@ -34,11 +37,11 @@ def fk(model, q, P):
 @nb.njit(cache=True)
 def jac(model, q, P):
     if model == OMNI:
-        return omni.jac3(q, P)
+        return _gen_omni.jac3(q, P)
     elif model == OMNI_2D:
-        return omni.jac2(q, P)
+        return _gen_omni2d.jac2(q, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.jac(q, P)
+        return _gen_rrr.jac(q, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.jac(q, P)
     raise ValueError("unknown model id")
@@ -47,11 +50,11 @@ def jac(model, q, P):
 @nb.njit(cache=True)
 def jdot(model, q, qd, P):
     if model == OMNI:
-        return omni.jdot3(q, qd, P)
+        return _gen_omni.jdot3(q, qd, P)
     elif model == OMNI_2D:
-        return omni.jdot2(q, qd, P)
+        return _gen_omni2d.jdot2(q, qd, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.jdot(q, qd, P)
+        return _gen_rrr.jdot(q, qd, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.jdot(q, qd, P)
     raise ValueError("unknown model id")
@@ -60,11 +63,11 @@ def jdot(model, q, qd, P):
 @nb.njit(cache=True)
 def mass(model, q, P):
     if model == OMNI:
-        return omni.mass3(q, P)
+        return _gen_omni.mass3(q, P)
     elif model == OMNI_2D:
-        return omni.mass2(q, P)
+        return _gen_omni2d.mass2(q, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.mass(q, P)
+        return _gen_rrr.mass(q, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.mass(q, P)
     raise ValueError("unknown model id")
@@ -73,11 +76,11 @@ def mass(model, q, P):
 @nb.njit(cache=True)
 def coriolis(model, q, qd, P):
     if model == OMNI:
-        return omni.coriolis3(q, qd, P)
+        return _gen_omni.coriolis3(q, qd, P)
     elif model == OMNI_2D:
-        return omni.coriolis2(q, qd, P)
+        return _gen_omni2d.coriolis2(q, qd, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.coriolis(q, qd, P)
+        return _gen_rrr.coriolis(q, qd, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.coriolis(q, qd, P)
     raise ValueError("unknown model id")
@@ -86,11 +89,11 @@ def coriolis(model, q, qd, P):
 @nb.njit(cache=True)
 def gravity(model, q, P):
     if model == OMNI:
-        return omni.gravity3(q, P)
+        return _gen_omni.gravity3(q, P)
     elif model == OMNI_2D:
-        return omni.gravity2(q, P)
+        return _gen_omni2d.gravity2(q, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.gravity(q, P)
+        return _gen_rrr.gravity(q, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.gravity(q, P)
     raise ValueError("unknown model id")
@@ -112,11 +115,11 @@ def potential(model, q, P):
 @nb.njit(cache=True)
 def regressor(model, q, qd, v, a, P):
     if model == OMNI:
-        return omni.regressor3(q, qd, v, a, P)
+        return _gen_omni.regressor3(q, qd, v, a, P)
     elif model == OMNI_2D:
-        return omni.regressor2(q, qd, v, a, P)
+        return _gen_omni2d.regressor2(q, qd, v, a, P)
     elif model == PLANAR_RRR:
-        return planar_rrr.regressor(q, qd, v, a, P)
+        return _gen_rrr.regressor(q, qd, v, a, P)
     elif model == PLANAR_NLINK:
         return planar_nlink.regressor(q, qd, v, a, P)
     raise ValueError("unknown model id")
@@ -135,10 +138,15 @@ def vel_regressor(model, q, qd, P):
     raise ValueError("unknown model id")
 
 
-
 @nb.njit(cache=True)
 def forward_dynamics(model, q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd), (2.33)-(2.34); NaN where M is not positive-definite."""
+    if model == OMNI:
+        return _gen_omni.accel3(q, qd, tau, P, fd)
+    elif model == OMNI_2D:
+        return _gen_omni2d.accel2(q, qd, tau, P, fd)
+    elif model == PLANAR_RRR:
+        return _gen_rrr.accel(q, qd, tau, P, fd)
     rhs = tau - coriolis(model, q, qd, P) @ qd - gravity(model, q, P) - fd * qd
     return K.cholesky_solve(mass(model, q, P), rhs)
 

@@ -107,6 +107,7 @@ class Robot:
     kin_names: tuple[str, ...]
     limits: Limits
     kernels: tuple[Any, ...] | None = None
+    reference_kernels: tuple[Any, ...] | None = None
     #: id of the closed form in ``robots._dispatch`` (-1: none; the robot runs through Python)
     model_id: int = -1
     description: str = ""

@@ -28,6 +28,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from . import _gen_omni as G3
+from . import _gen_omni2d as G2
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
 
@@ -201,7 +203,9 @@ class Omni(Robot):
         q_max=np.array([1.0, 1.75, 1.25]),
         tau_max=np.array([F_PEAK * (L1 + L2), F_PEAK * (L1 + L2), F_PEAK * L2]),
     )
-    kernels = kernels_of(fk3, jac3, jdot3, mass3, coriolis3, gravity3, potential3, regressor3, vel_regressor3)
+    #: generated, unrolled kernels; ``reference_kernels`` are the generic forms they are tested against
+    kernels = kernels_of(G3.fk3, G3.jac3, G3.jdot3, G3.mass3, G3.coriolis3, G3.gravity3, potential3, G3.regressor3, vel_regressor3)
+    reference_kernels = kernels_of(fk3, jac3, jdot3, mass3, coriolis3, gravity3, potential3, regressor3, vel_regressor3)
     urdf_path = "omni.urdf"
 
     def __init__(self, phi_dyn=K_THESIS, phi_kin=(L1, L2), fd=None, regress_friction=False, limits=None):
@@ -348,7 +352,8 @@ class Omni2D(Robot):
         q_max=Omni.limits.q_max[1:].copy(),
         tau_max=Omni.limits.tau_max[1:].copy(),
     )
-    kernels = kernels_of(fk2, jac2, jdot2, mass2, coriolis2, gravity2, potential2, regressor2, vel_regressor2)
+    kernels = kernels_of(G2.fk2, G2.jac2, G2.jdot2, G2.mass2, G2.coriolis2, G2.gravity2, potential2, G2.regressor2, vel_regressor2)
+    reference_kernels = kernels_of(fk2, jac2, jdot2, mass2, coriolis2, gravity2, potential2, regressor2, vel_regressor2)
     urdf_path = "omni.urdf"
 
     def __init__(

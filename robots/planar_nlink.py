@@ -200,6 +200,7 @@ class PlanarNLink(Robot):
     task_names = ("X", "Y")
     kin_names: tuple[str, ...] = ()
     kernels = kernels_of(fk, jac, jdot, mass, coriolis, gravity, potential, regressor, vel_regressor)
+    reference_kernels = kernels
 
     def __init__(
         self,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from . import _gen_rrr as G
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
 
@@ -192,7 +193,9 @@ class PlanarRRR(Robot):
         q_max=np.array([np.pi, 2.8, 2.8]),
         tau_max=np.array([0.3, 0.3, 0.3]),
     )
-    kernels = kernels_of(fk, jac, jdot, mass, coriolis, gravity, potential, regressor, vel_regressor)
+    #: generated, unrolled kernels; ``reference_kernels`` are the generic forms they are tested against
+    kernels = kernels_of(G.fk, G.jac, G.jdot, G.mass, G.coriolis, G.gravity, potential, G.regressor, vel_regressor)
+    reference_kernels = kernels_of(fk, jac, jdot, mass, coriolis, gravity, potential, regressor, vel_regressor)
     urdf_path = "planar_rrr.urdf"
 
     def __init__(self, phi_dyn=P_THESIS, phi_kin=L_THESIS, fd=None, regress_friction=False, limits=None):

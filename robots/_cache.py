@@ -1,0 +1,52 @@
+"""Where numba caches compiled code, keyed on the sources.
+
+numba invalidates a cached function only when its *own* source file changes, not when a
+function it calls (in another module) does: after an edit or an upgrade, a caller could keep
+running stale compiled code of its callees. We therefore point numba's cache at a directory
+named by a hash of every source file of the packages that hold compiled code (robots, sim,
+controllers) and of the numba version. Any change gives a fresh cache.
+
+Must run before any ``@njit(cache=True)`` function is defined: ``robots/__init__.py`` imports it
+first. The base directory is ``$TELETUNE_CACHE_DIR`` or ``$XDG_CACHE_HOME/teletune``
+(default ``~/.cache/teletune``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+_PACKAGES = ("robots", "sim", "controllers")
+
+
+def source_hash() -> str:
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha1()
+    import numba
+
+    h.update(numba.__version__.encode())
+    for pkg in _PACKAGES:
+        for path in sorted((root / pkg).rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def configure() -> Path:
+    base = os.environ.get("TELETUNE_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "teletune"
+    )
+    path = Path(base) / f"numba-{source_hash()}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return path  # unwritable: numba falls back to its own locators
+    import numba
+
+    os.environ["NUMBA_CACHE_DIR"] = str(path)
+    numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]
+    return path
+
+
+CACHE_DIR = configure()
