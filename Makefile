@@ -14,9 +14,10 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 # Installs everything and starts the dashboard on the built-in simulator. Until the dashboard
-# exists it runs a closed-loop simulation and writes its time series and figures to out/demo/.
+# exists it runs the thesis study of Section 3.4 (exact-model law with null-space control) and
+# writes its time series and figures to out/ch3-emk-nullspace/.
 run: install
-	$(VENV)/bin/teletune demo --out out/demo
+	$(VENV)/bin/teletune run ch3-emk-nullspace
 
 # Test-only system packages (Debian): chromium for the browser tests, gcc for the stand-in libHD.
 system-test-deps:

@@ -150,3 +150,27 @@ def forward_dynamics(model, q, qd, tau, P, fd):
     rhs = tau - coriolis(model, q, qd, P) @ qd - gravity(model, q, P) - fd * qd
     return K.cholesky_solve(mass(model, q, P), rhs)
 
+
+
+@nb.njit(cache=True)
+def fk_any(model, q, P):
+    """f(q) for real or complex q (complex steps through the kinematics, for exact derivatives)."""
+    if model == OMNI:
+        return omni._fk3(q, P)
+    elif model == OMNI_2D:
+        return omni._fk2(q, P)
+    elif model == PLANAR_RRR:
+        return planar_rrr._fk(q, P)
+    return planar_nlink._fk(q, P)
+
+
+@nb.njit(cache=True)
+def jac_any(model, q, P):
+    """J(q) for real or complex q."""
+    if model == OMNI:
+        return omni._jac3(q, P)
+    elif model == OMNI_2D:
+        return omni._jac2(q, P)
+    elif model == PLANAR_RRR:
+        return planar_rrr._jac(q, P)
+    return planar_nlink._jac(q, P)

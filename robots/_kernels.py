@@ -162,3 +162,33 @@ def cholesky_solve(A, b):
             t -= L[k, i] * x[k]
         x[i] = t / L[i, i]
     return x
+
+
+def sin_(x):
+    """sin for real x, or for a complex-step argument a + i b with |b| tiny:
+    sin a + i b cos a (exact: cosh b = 1 and sinh b = b in floating point for |b| <= 1e-20).
+    Two real trig calls instead of libm's complex sine. Compiled code only (see overloads)."""
+    return np.sin(x)
+
+
+def cos_(x):
+    """cos for real x, or cos a - i b sin a for a complex-step argument (see sin_)."""
+    return np.cos(x)
+
+
+@nb.extending.overload(sin_)
+def _ov_sin(x):
+    if isinstance(x, nt.Complex):
+        def impl(x):
+            return complex(np.sin(x.real), x.imag * np.cos(x.real))
+        return impl
+    return lambda x: np.sin(x)
+
+
+@nb.extending.overload(cos_)
+def _ov_cos(x):
+    if isinstance(x, nt.Complex):
+        def impl(x):
+            return complex(np.cos(x.real), -x.imag * np.sin(x.real))
+        return impl
+    return lambda x: np.cos(x)

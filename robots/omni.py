@@ -55,11 +55,11 @@ NP3 = 10
 @nb.njit(cache=True)
 def _fk3(q, P):
     l1, l2, ly, lz = P[NP3], P[NP3 + 1], P[NP3 + 2], P[NP3 + 3]
-    s1, c1 = np.sin(q[0]), np.cos(q[0])
-    rho = l1 * np.cos(q[1]) + l2 * np.sin(q[2])
+    s1, c1 = K.sin_(q[0]), K.cos_(q[0])
+    rho = l1 * K.cos_(q[1]) + l2 * K.sin_(q[2])
     x = np.empty(3, dtype=q.dtype)  # (2.46)
     x[0] = -s1 * rho
-    x[1] = -l2 * np.cos(q[2]) + l1 * np.sin(q[1]) + ly
+    x[1] = -l2 * K.cos_(q[2]) + l1 * K.sin_(q[1]) + ly
     x[2] = c1 * rho - lz
     return x
 
@@ -67,9 +67,9 @@ def _fk3(q, P):
 @nb.njit(cache=True)
 def _jac3(q, P):
     l1, l2 = P[NP3], P[NP3 + 1]
-    s1, c1 = np.sin(q[0]), np.cos(q[0])
-    s2, c2 = np.sin(q[1]), np.cos(q[1])
-    s3, c3 = np.sin(q[2]), np.cos(q[2])
+    s1, c1 = K.sin_(q[0]), K.cos_(q[0])
+    s2, c2 = K.sin_(q[1]), K.cos_(q[1])
+    s3, c3 = K.sin_(q[2]), K.cos_(q[2])
     rho = l1 * c2 + l2 * s3
     J = np.empty((3, 3), dtype=q.dtype)  # (2.47)
     J[0, 0] = -c1 * rho
@@ -87,13 +87,13 @@ def _jac3(q, P):
 @nb.njit(cache=True)
 def _mass_basis3(q, P):
     """B (10, 3, 3) with M = sum_i k_i B_i, (2.49)."""
-    s2, c2 = np.sin(q[1]), np.cos(q[1])
-    s3 = np.sin(q[2])
-    s23 = np.sin(q[1] - q[2])
+    s2, c2 = K.sin_(q[1]), K.cos_(q[1])
+    s3 = K.sin_(q[2])
+    s23 = K.sin_(q[1] - q[2])
     B = np.zeros((NP3, 3, 3), dtype=q.dtype)
     B[0, 0, 0] = 1.0  # k1
-    B[1, 0, 0] = np.cos(2.0 * q[1])  # k2 c_{2.2}
-    B[2, 0, 0] = np.cos(2.0 * q[2])  # k3 c_{2.3}
+    B[1, 0, 0] = K.cos_(2.0 * q[1])  # k2 c_{2.2}
+    B[2, 0, 0] = K.cos_(2.0 * q[2])  # k3 c_{2.3}
     B[3, 0, 0] = c2 * s3  # k4 c2 s3
     B[3, 1, 2] = -0.5 * s23  # -0.5 k4 s_{2-3}
     B[3, 2, 1] = -0.5 * s23
@@ -235,8 +235,8 @@ K_2D = tuple(K_THESIS[i] for i in (3, 5, 6, 7, 8, 9))
 def _fk2(q, P):
     l1, l2, ly, lz = P[NP2], P[NP2 + 1], P[NP2 + 2], P[NP2 + 3]
     x = np.empty(2, dtype=q.dtype)  # (2.46) with theta1 = 0
-    x[0] = -l2 * np.cos(q[1]) + l1 * np.sin(q[0]) + ly
-    x[1] = l1 * np.cos(q[0]) + l2 * np.sin(q[1]) - lz
+    x[0] = -l2 * K.cos_(q[1]) + l1 * K.sin_(q[0]) + ly
+    x[1] = l1 * K.cos_(q[0]) + l2 * K.sin_(q[1]) - lz
     return x
 
 
@@ -244,17 +244,17 @@ def _fk2(q, P):
 def _jac2(q, P):
     l1, l2 = P[NP2], P[NP2 + 1]
     J = np.empty((2, 2), dtype=q.dtype)  # rows Y, Z of (2.47), columns 2-3, theta1 = 0
-    J[0, 0] = l1 * np.cos(q[0])
-    J[0, 1] = l2 * np.sin(q[1])
-    J[1, 0] = -l1 * np.sin(q[0])
-    J[1, 1] = l2 * np.cos(q[1])
+    J[0, 0] = l1 * K.cos_(q[0])
+    J[0, 1] = l2 * K.sin_(q[1])
+    J[1, 0] = -l1 * K.sin_(q[0])
+    J[1, 1] = l2 * K.cos_(q[1])
     return J
 
 
 @nb.njit(cache=True)
 def _mass_basis2(q, P):
     """B (6, 2, 2): the theta2-theta3 block of (2.49)."""
-    s23 = np.sin(q[0] - q[1])
+    s23 = K.sin_(q[0] - q[1])
     B = np.zeros((NP2, 2, 2), dtype=q.dtype)
     B[0, 0, 1] = -0.5 * s23  # k4
     B[0, 1, 0] = -0.5 * s23

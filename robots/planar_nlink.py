@@ -48,8 +48,8 @@ def _fk(q, P):
     phi = _abs_angles(q)
     x = np.zeros(2, dtype=q.dtype)
     for j in range(n):
-        x[0] += L[j] * np.cos(phi[j])
-        x[1] += L[j] * np.sin(phi[j])
+        x[0] += L[j] * K.cos_(phi[j])
+        x[1] += L[j] * K.sin_(phi[j])
     return x
 
 
@@ -61,8 +61,8 @@ def _point_jac(q, P, i, phi):
     J = np.zeros((2, n), dtype=q.dtype)
     for k in range(i):
         for j in range(k, i):
-            J[0, k] -= L[j] * np.sin(phi[j])
-            J[1, k] += L[j] * np.cos(phi[j])
+            J[0, k] -= L[j] * K.sin_(phi[j])
+            J[1, k] += L[j] * K.cos_(phi[j])
     return J
 
 
@@ -80,7 +80,7 @@ def _mass_basis(q, P):
         Jo = _point_jac(q, P, i, phi)
         a = np.zeros(n, dtype=q.dtype)
         a[: i + 1] = 1.0
-        ci, si = np.cos(phi[i]), np.sin(phi[i])
+        ci, si = K.cos_(phi[i]), K.sin_(phi[i])
         u = -si * Jo[0] + ci * Jo[1]  # J_o^T u'(phi_i)
         w = ci * Jo[0] + si * Jo[1]  # J_o^T u(phi_i)
         B[4 * i] = Jo.T @ Jo

@@ -40,8 +40,8 @@ def _fk(q, P):
     a12 = q[0] + q[1]
     a123 = a12 + q[2]
     x = np.empty(2, dtype=q.dtype)
-    x[0] = l1 * np.cos(a1) + l2 * np.cos(a12) + l3 * np.cos(a123)  # (2.54)
-    x[1] = l1 * np.sin(a1) + l2 * np.sin(a12) + l3 * np.sin(a123)
+    x[0] = l1 * K.cos_(a1) + l2 * K.cos_(a12) + l3 * K.cos_(a123)  # (2.54)
+    x[1] = l1 * K.sin_(a1) + l2 * K.sin_(a12) + l3 * K.sin_(a123)
     return x
 
 
@@ -51,8 +51,8 @@ def _jac(q, P):
     a1 = q[0]
     a12 = q[0] + q[1]
     a123 = a12 + q[2]
-    s1, s12, s123 = np.sin(a1), np.sin(a12), np.sin(a123)
-    c1, c12, c123 = np.cos(a1), np.cos(a12), np.cos(a123)
+    s1, s12, s123 = K.sin_(a1), K.sin_(a12), K.sin_(a123)
+    c1, c12, c123 = K.cos_(a1), K.cos_(a12), K.cos_(a123)
     J = np.empty((2, 3), dtype=q.dtype)  # (2.55)
     J[0, 0] = -l1 * s1 - l2 * s12 - l3 * s123
     J[0, 1] = -l2 * s12 - l3 * s123
@@ -66,9 +66,9 @@ def _jac(q, P):
 @nb.njit(cache=True)
 def _mass_basis(q, P):
     """B (7, 3, 3) with M = sum_i p_i B_i, (2.59) with the M13 correction."""
-    c2 = np.cos(q[1])
-    c3 = np.cos(q[2])
-    c23 = np.cos(q[1] + q[2])
+    c2 = K.cos_(q[1])
+    c3 = K.cos_(q[2])
+    c23 = K.cos_(q[1] + q[2])
     B = np.zeros((NP, 3, 3), dtype=q.dtype)
     # p1: M11 = p1 c2
     B[0, 0, 0] = c2

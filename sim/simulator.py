@@ -145,6 +145,7 @@ def simulate(
     options: SimOptions | None = None,
     z0: Vector | None = None,
     progress: Callable[[float], None] | None = None,
+    fast: bool = True,
 ) -> SimResult:
     """Simulate ``law`` on ``robot`` from (q0, qd0) for ``duration`` seconds.
 
@@ -161,6 +162,9 @@ def simulate(
     tau_ext: (t, q, qd) -> external joint torque [N m] (operator, environment), shape (n,).
     options: :class:`SimOptions`. z0: initial law state (default ``law.initial_state()``).
     progress: called with the fraction done, at most ~100 times.
+    fast: use the compiled loop (``sim._fast``) when the law, the robot and the reference are
+        all compiled and no Python-only option (noise, quantisation, tau_ext) is set. The
+        result is the same computation; ``info["engine"]`` says which ran.
     """
     opts = options or SimOptions()
     n = robot.n
@@ -191,7 +195,7 @@ def simulate(
     )
     plant = Plant(robot, opts.stops)
     meas = _Measurement(n, opts)
-    rec = SimResult.recorder(robot, law, opts, mode=mode, dt=dt, rate=rate)
+    rec = SimResult.recorder(robot, law, opts, mode=mode, dt=dt, rate=rate, engine="python")
     ext = tau_ext or (lambda t, q, qd: 0.0)
 
     def fail(msg: str, t: float, joint: int | None) -> SimulationError:
@@ -210,6 +214,12 @@ def simulate(
             raise fail(f"law torque is {tau[j]}", t, j)
         applied = np.clip(tau, -tau_max, tau_max) if opts.saturate else tau
         return out, applied
+
+    if _compiled_ok(robot, law, reference, opts, tau_ext, fast):
+        return _simulate_compiled(
+            robot, law, reference, q0a, qd0a, z, plant, opts, tau_max, dt, nsteps,
+            mode, sub if mode == "sampled" else 1, rec,
+        )
 
     t0 = _time.perf_counter()
     wall = 0.0
@@ -278,3 +288,49 @@ def simulate(
     if progress:
         progress(1.0)
     return rec.finish(wall)
+
+
+def _compiled_ok(robot: Robot, law: Law, reference: Any, opts: SimOptions, tau_ext: Any, fast: bool) -> bool:
+    from controllers.null_space import CompiledTaskLaw
+    from controllers.trajectories import Trajectory
+
+    return (
+        fast
+        and isinstance(law, CompiledTaskLaw)
+        and isinstance(reference, Trajectory)
+        and robot.model_id >= 0
+        and law.robot.model_id == robot.model_id
+        and tau_ext is None
+        and opts.quantization is None
+        and opts.noise_q == 0.0
+        and opts.noise_qd == 0.0
+    )
+
+
+def _simulate_compiled(robot, law, traj, q0, qd0, z0, plant, opts, tau_max, dt, nsteps, mode, sub, rec) -> SimResult:
+    from . import _fast
+    from .integrators import METHOD_ID
+
+    t0 = _time.perf_counter()
+    y0 = np.concatenate([q0, qd0, z0])
+    T, Q, QD, TAU, TAUC, Z, DG, REF, X, status, t_fail, i_fail = _fast.run(
+        robot.model_id, robot.P, plant._fd, law.law_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
+        traj.kind, traj.R, y0, float(dt), int(nsteps), METHOD_ID[opts.method], int(mode == "sampled"),
+        int(sub), bool(opts.saturate), np.ascontiguousarray(tau_max, float), plant._qmin, plant._qmax,
+        plant._stop, law.n_diag, int(opts.record_every),
+    )
+    wall = _time.perf_counter() - t0
+    res = SimResult(
+        t=T, q=Q, qd=QD, tau=TAU, tau_cmd=TAUC, z=Z, x=X, ref=REF, diag=law.split_diag(DG),
+        info=dict(rec.info, samples=len(T), wall_time_s=wall, engine="compiled"),
+        joint_names=tuple(robot.joint_names), task_names=tuple(robot.task_names),
+        state_names=tuple(law.state_names()),
+    )
+    if status:
+        n = robot.n
+        j = int(i_fail)
+        what = "law torque is not finite" if status == 1 else "state became non-finite (or the mass matrix indefinite)"
+        joint = robot.joint_names[j % n] if 0 <= j < 2 * n else None
+        where = f" in joint {joint!r}" if joint else ""
+        raise SimulationError(f"t = {t_fail:.6g} s: {what}{where}", float(t_fail), joint, res)
+    return res

@@ -1,9 +1,12 @@
 """The ``teletune`` command line.
 
 * ``teletune robots [--json]``: the available robots.
-* ``teletune demo [--robot NAME] [--duration S] [--out DIR] [--json]``: a closed-loop
-  simulation (joint PD with gravity compensation through a sequence of poses) that writes its
-  time series and figures. It stands in for the dashboard until that exists.
+* ``teletune demo [--robot NAME] [--duration S] [--out DIR] [--json]``: a joint PD
+  simulation through a sequence of poses, with its time series and figures.
+* ``teletune scenarios [--json]``: the built-in thesis scenarios.
+* ``teletune run ID|FILE [--set path=value ...] [--duration S] [--mode continuous|sampled]
+  [--rate HZ] [--out DIR] [--json]``: one scenario; writes CSV, .mat and PNG figures, and with
+  ``--json`` a summary object on the last line of stdout.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -95,6 +99,144 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from teletune.scenario import builtin_ids, load
+
+    rows = []
+    for sid in builtin_ids():
+        d = load(sid).data
+        rows.append({"id": sid, "title": d.get("title", ""), "thesis": d.get("thesis", ""),
+                     "robot": d.get("robot"), "duration": d.get("duration"), "method": d.get("method", "ode3"),
+                     "dt": d.get("dt")})
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        for r in rows:
+            print(f"{r['id']:<24} {r['robot']:<11} {r['duration']:>6g} s  {r['title']}")
+    return 0
+
+
+def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int = 400) -> str | None:
+    """Warn when lambda_max(M^-1 K_r) T exceeds 2, beyond which the zero-order-hold loop on the
+    r-dynamics M r_dot = -K_r r + ... is unstable (model-notes: K_r = 3 on the RRR arm gives
+    about 3.5 at 1 kHz). Evaluated at q0 and, seeded, over the joint range: the worst case."""
+    Kr = law.gains.get("Kr") if hasattr(law, "gains") else None
+    if Kr is None:
+        return None
+    K = np.diag(np.broadcast_to(np.asarray(Kr, float), (robot.n,)))
+    rng = np.random.default_rng(0)
+    qs = [np.asarray(q0, float), *rng.uniform(robot.limits.q_min, robot.limits.q_max, (samples, robot.n))]
+
+    def lam(q: np.ndarray) -> float:
+        return float(np.max(np.linalg.eigvals(np.linalg.solve(robot.mass(q), K)).real))
+
+    worst = max(lam(q) for q in qs)
+    value, at_q0 = worst / rate, lam(qs[0]) / rate
+    if value > 2.0:
+        return (f"warning: lambda_max(M^-1 K_r) T = {value:.3g} > 2 at {rate:g} Hz (worst case over the "
+                f"joint range; {at_q0:.3g} at q0): the sampled loop cannot hold these gains with a "
+                f"zero-order hold; expect oscillation or divergence. Lower K_r by {value / 2:.3g}x or "
+                f"raise the rate above {worst / 2.0:.4g} Hz.")
+    return None
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from controllers import GainError
+    from robots import RobotError
+    from sim import SimulationError, simulate
+    from teletune.figures import task_figures
+    from teletune.scenario import ScenarioError, load
+
+    try:
+        sc = load(args.scenario)
+        sets = list(args.set or [])
+        if args.duration is not None:
+            sets.append(f"duration={args.duration!r}")
+        if args.mode is not None:
+            sets.append(f'mode="{args.mode}"')
+        if args.rate is not None:
+            sets.append(f"rate={args.rate!r}")
+        sc = sc.with_overrides(sets) if sets else sc
+        built = sc.build()
+    except GainError as exc:
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return 2
+    except (ScenarioError, RobotError, ValueError, KeyError) as exc:
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return 2
+    robot, law, kw = built["robot"], built["law"], built["kwargs"]
+    if kw["mode"] == "sampled":
+        if kw["rate"] is None:
+            print("teletune run: sampled mode needs --rate HZ", file=sys.stderr)
+            return 2
+        warn = sampled_gain_warning(robot, law, built["q0"], float(kw["rate"]))
+        if warn:
+            print(warn, file=sys.stderr)
+    bar = tqdm(total=100, desc=sc.id, unit="%", file=sys.stderr, disable=args.json)
+    done = [0]
+
+    def progress(frac: float) -> None:
+        k = int(frac * 100)
+        bar.update(k - done[0])
+        done[0] = k
+
+    t0 = time.perf_counter()
+    failed = None
+    res: Any = None
+    try:
+        res = simulate(robot, law, built["q0"], built["qd0"], progress=progress, **kw)
+    except SimulationError as exc:
+        failed, res = exc, exc.result
+    except ValueError as exc:
+        bar.close()
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return 2
+    bar.close()
+    wall = time.perf_counter() - t0
+    out = Path(args.out or f"out/{sc.id}")
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    if res is not None and len(res.t):
+        files = [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat")]
+        files += task_figures(res, out, sc.id, law)
+    summary = summarize(sc.id, res, wall, law)
+    summary["files"] = [str(f) for f in files]
+    if failed is not None:
+        summary["error"] = str(failed)
+        print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{sc.id}: e_final {summary['e_final']:.3g} m, e_max {summary['e_max']:.3g} m, "
+              f"tau_max {summary['tau_max']:.3g} N m, {summary['steps']} steps in {summary['wall_time_s']:.2f} s; "
+              f"files in {out}/")
+    return 1 if failed is not None else 0
+
+
+def summarize(scenario: str, res, wall: float, law=None) -> dict:
+    """The run's summary: errors, sub-task, torque, steps, times (the --json keys)."""
+    e = np.atleast_2d(res.diag["e"].T).T if "e" in res.diag else np.zeros((len(res.t), 1))
+    en = np.linalg.norm(e, axis=1)
+    ys = res.diag.get("ys") if getattr(law, "subtasks", ()) else None
+    ys_final = None if ys is None else float(np.linalg.norm(np.atleast_1d(ys[-1])))
+    dt = float(res.info.get("dt", 0.0))
+    return {
+        "scenario": scenario,
+        "e_final": float(en[-1]),
+        "e_rms": float(np.sqrt(np.mean(en**2))),
+        "e_max": float(en.max()),
+        "ys_final": ys_final,
+        "tau_max": float(np.abs(res.tau).max()),
+        "steps": round(res.t[-1] / dt) if dt else len(res.t) - 1,
+        "sim_time_s": float(res.t[-1]),
+        "wall_time_s": wall,
+        "engine": res.info.get("engine"),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teletune", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -107,6 +249,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/demo")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser("scenarios", help="list the built-in thesis scenarios")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_scenarios)
+    p = sub.add_parser("run", help="run one scenario and write its data and figures")
+    p.add_argument("scenario", help="a built-in scenario id or a TOML file")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override, e.g. gains.Kr=5 (repeatable)")
+    p.add_argument("--duration", type=float)
+    p.add_argument("--mode", choices=["continuous", "sampled"])
+    p.add_argument("--rate", type=float, help="law rate in sampled mode [Hz]")
+    p.add_argument("--out", help="output folder (default out/ID)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_run)
     args = parser.parse_args(argv)
     return int(args.func(args))
 

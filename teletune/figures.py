@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -49,4 +50,52 @@ def joint_figures(res: SimResult, out: Path, title: str) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend()
     files.append(_save(fig, out / "task_path.png"))
+    return files
+
+
+def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Path]:
+    """Figures mirroring the thesis's for a task-space study: task errors, torques, joints,
+    desired vs actual trajectory, parameter estimates (adaptive laws), sub-task function."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = joint_figures(res, out, title)
+    e = np.atleast_2d(res.diag["e"].T).T
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for j, name in enumerate(res.task_names[: e.shape[1]]):
+        ax.plot(res.t, e[:, j] * 1e3, label=f"e_{name}")
+    ax.set(xlabel="time [s]", ylabel="task error [mm]", title=f"{title}: task-space tracking error e(t)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    files.append(_save(fig, out / "task_error.png"))
+
+    m = res.x.shape[1]
+    fig, axs = plt.subplots(m, 1, figsize=(7, 2.2 * m), sharex=True, squeeze=False)
+    axes = list(axs[:, 0])
+    for j, ax in enumerate(axes):
+        ax.plot(res.t, res.ref[:, j], "--", label="desired")
+        ax.plot(res.t, res.x[:, j], label="actual")
+        ax.set(ylabel=f"{res.task_names[j]} [m]")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    axes[0].set_title(f"{title}: desired and actual task-space trajectories")
+    axes[-1].set_xlabel("time [s]")
+    files.append(_save(fig, out / "desired_vs_actual.png"))
+
+    if "ys" in res.diag:
+        ys = np.atleast_2d(res.diag["ys"].T).T
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        for j in range(ys.shape[1]):
+            ax.plot(res.t, ys[:, j], label=f"y_s{j + 1}" if ys.shape[1] > 1 else "y_s")
+        ax.set(xlabel="time [s]", ylabel="sub-task function y_s", title=f"{title}: sub-task function")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        files.append(_save(fig, out / "subtask.png"))
+
+    if res.z.shape[1] > 0:
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        for j, name in enumerate(res.state_names):
+            ax.plot(res.t, res.z[:, j], label=name)
+        ax.set(xlabel="time [s]", ylabel="estimate", title=f"{title}: parameter estimates")
+        ax.grid(alpha=0.3)
+        ax.legend(ncol=2, fontsize=8)
+        files.append(_save(fig, out / "estimates.png"))
     return files

@@ -1,0 +1,48 @@
+"""The Chapter 3 study ch3-emk-nullspace: 60 s at 1 kHz, continuous ODE3 (three law
+evaluations per step, each with the exact r_a_dot), wall time against real time.
+
+Baseline: the same law and loop interpreted by Python/NumPy (NUMBA_DISABLE_JIT=1, in a child
+process of this run because numba reads that variable at import), timed on 1 s of the study and
+scaled to 60 s. Run: .venv/bin/python benchmarks/ch3_study.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def run(duration: float, repeats: int) -> float:
+    from sim import simulate
+    from teletune.scenario import load
+
+    b = load("ch3-emk-nullspace").with_overrides([f"duration={duration}"]).build()
+    simulate(b["robot"], b["law"], b["q0"], b["qd0"], **dict(b["kwargs"], duration=0.01))  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = simulate(b["robot"], b["law"], b["q0"], b["qd0"], **b["kwargs"])
+        best = min(best, time.perf_counter() - t0)
+    assert res.t[-1] == duration
+    return best
+
+
+def main() -> None:
+    if "--interpreted" in sys.argv:
+        print(json.dumps({"wall_1s": run(1.0, 1)}))
+        return
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    out = subprocess.run([sys.executable, __file__, "--interpreted"], env=env, capture_output=True, text=True, check=True)
+    numpy_60 = 60.0 * json.loads(out.stdout.strip().splitlines()[-1])["wall_1s"]
+    compiled = run(60.0, 3)
+    print("ch3-emk-nullspace, 60 s at 1 kHz, continuous ODE3 (180,000 law evaluations)")
+    print(f"  NumPy (same code interpreted, scaled from 1 s): {numpy_60:8.1f} s  ({60 / numpy_60:.2f}x real time)")
+    print(f"  compiled (numba):                              {compiled:8.3f} s  ({60 / compiled:.0f}x real time)")
+    print(f"  speed-up: {numpy_60 / compiled:.0f}x; target <= 0.5 s: {'met' if compiled <= 0.5 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

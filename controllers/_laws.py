@@ -1,0 +1,432 @@
+"""Compiled cores of the task-space laws of Chapters 3 and 4, and the sub-task functions.
+
+Exact time derivatives by complex step. The auxiliary signal r_a of (3.5) and
+J̄^-1 (x̄̇_d + alpha e) of (4.10) depend only on theta and t. With q_c = q + i h qd and the
+reference advanced along its derivatives (x_d + i h ẋ_d, ẋ_d + i h ẍ_d), one evaluation in
+complex arithmetic gives r_a (real part) and dr_a/dt (imaginary part / h) exactly to rounding:
+no backward differences of past samples, no truncation error. Everything in this path is
+therefore written without conjugation or absolute values of complex numbers.
+
+Sub-tasks (packed rows S[k] = [kind, p0, ..., p5, target], one row per sub-task):
+
+* 1 joint target (3.39): y = theta_j - target (p0 = j);
+* 2 laser/camera tracer (4.28): y = l1/2 + l2 cos theta2 + l3 cos(theta2 + theta3) - target
+  (p0..p2 = l1, l2, l3; the planar RRR arm);
+* 3 joint equalisation (Section 8.4): y = (theta_a - theta_b)^2 - target (p0 = a, p1 = b);
+* 4 joint-limit avoidance: y = sum_i w_i ((theta_i - mid_i) / half_i)^2 - target with
+  mid, half the centre and half-range of the limits, on joints p0..p0+p1-1 (w_i = 1/count);
+  the limits are passed in the law's extra parameters.
+
+Packed gains G and configuration cfg are documented at each law.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from robots import _dispatch as D
+from robots._kernels import H_CS
+
+JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS = 1, 2, 3, 4
+SUB_COLS = 8
+
+
+@nb.njit(cache=True)
+def mv(A, x):
+    """A x for small matrices, by loops (numba's @ goes through BLAS, slow at this size).
+    Same dtype for A and x (real, or complex under complex step)."""
+    r, c = A.shape
+    out = np.zeros(r, dtype=A.dtype)
+    for i in range(r):
+        s = out[i]
+        for j in range(c):
+            s += A[i, j] * x[j]
+        out[i] = s
+    return out
+
+
+@nb.njit(cache=True)
+def mtv(A, x):
+    """A^T x for small matrices, by loops."""
+    r, c = A.shape
+    out = np.zeros(c, dtype=A.dtype)
+    for i in range(r):
+        for j in range(c):
+            out[j] += A[i, j] * x[i]
+    return out
+
+
+@nb.njit(cache=True)
+def mm(A, B):
+    """A B for small matrices, by loops."""
+    r, k = A.shape
+    c = B.shape[1]
+    out = np.zeros((r, c), dtype=A.dtype)
+    for i in range(r):
+        for j in range(c):
+            s = out[i, j]
+            for t in range(k):
+                s += A[i, t] * B[t, j]
+            out[i, j] = s
+    return out
+
+
+@nb.njit(cache=True)
+def mmt(A):
+    """A A^T (plain transpose, no conjugation), by loops."""
+    r, k = A.shape
+    out = np.zeros((r, r), dtype=A.dtype)
+    for i in range(r):
+        for j in range(i, r):
+            s = out[i, j]
+            for t in range(k):
+                s += A[i, t] * A[j, t]
+            out[i, j] = s
+            out[j, i] = s
+    return out
+
+
+@nb.njit(cache=True)
+def subtask_eval(S, q, lim):
+    """y_s (k,) and J_s = dy_s/dtheta (k, n) for real or complex q; lim = [q_min, q_max] (2, n)."""
+    k = S.shape[0]
+    n = q.shape[0]
+    ys = np.zeros(k, dtype=q.dtype)
+    Js = np.zeros((k, n), dtype=q.dtype)
+    for r in range(k):
+        kind = int(S[r, 0])
+        target = S[r, SUB_COLS - 1]
+        if kind == JOINT_TARGET:
+            j = int(S[r, 1])
+            ys[r] = q[j] - target  # (3.39)
+            Js[r, j] = 1.0
+        elif kind == TRACER:
+            l1, l2, l3 = S[r, 1], S[r, 2], S[r, 3]
+            ys[r] = 0.5 * l1 + l2 * np.cos(q[1]) + l3 * np.cos(q[1] + q[2]) - target  # (4.28)
+            Js[r, 1] = -l2 * np.sin(q[1]) - l3 * np.sin(q[1] + q[2])
+            Js[r, 2] = -l3 * np.sin(q[1] + q[2])
+        elif kind == JOINT_EQUALISATION:
+            a, b = int(S[r, 1]), int(S[r, 2])
+            d = q[a] - q[b]
+            ys[r] = d * d - target  # g = (theta2 - theta3)^2, Section 8.4
+            Js[r, a] = 2.0 * d
+            Js[r, b] = -2.0 * d
+        elif kind == JOINT_LIMITS:
+            j0, cnt = int(S[r, 1]), int(S[r, 2])
+            acc = q[0] * 0.0
+            for i in range(j0, j0 + cnt):
+                mid = 0.5 * (lim[0, i] + lim[1, i])
+                half = 0.5 * (lim[1, i] - lim[0, i])
+                u = (q[i] - mid) / half
+                acc = acc + u * u / cnt
+                Js[r, i] = 2.0 * u / (half * cnt)
+            ys[r] = acc - target
+    return ys, Js
+
+
+@nb.njit(cache=True)
+def solve_sym(A, B):
+    """X = A^-1 B for a small symmetric A with positive-definite real part (LDL^T, no
+    conjugation: valid under complex step). B is (k, c)."""
+    k = A.shape[0]
+    L = np.zeros((k, k), dtype=A.dtype)
+    d = np.zeros(k, dtype=A.dtype)
+    for j in range(k):
+        s = A[j, j]
+        for r in range(j):
+            s = s - L[j, r] * L[j, r] * d[r]
+        d[j] = s
+        L[j, j] = 1.0
+        for i in range(j + 1, k):
+            t = A[i, j]
+            for r in range(j):
+                t = t - L[i, r] * L[j, r] * d[r]
+            L[i, j] = t / d[j]
+    X = B.copy()
+    c = B.shape[1]
+    for col in range(c):
+        for i in range(k):
+            for r in range(i):
+                X[i, col] = X[i, col] - L[i, r] * X[r, col]
+        for i in range(k):
+            X[i, col] = X[i, col] / d[i]
+        for i in range(k - 1, -1, -1):
+            for r in range(i + 1, k):
+                X[i, col] = X[i, col] - L[r, i] * X[r, col]
+    return X
+
+
+@nb.njit(cache=True)
+def cstep_vec(a, b):
+    """a + i H_CS b (one allocation): a point advanced along b by a complex step."""
+    out = np.empty(a.shape[0], dtype=np.complex128)
+    for i in range(a.shape[0]):
+        out[i] = complex(a[i], H_CS * b[i])
+    return out
+
+
+@nb.njit(cache=True)
+def right_pinv(J):
+    """J^+ = J^T (J J^T)^-1 (n, m) for full row rank J (m, n), m <= 3 by the adjugate of
+    J J^T, larger m by LDL^T. No conjugation: valid under complex step."""
+    m, n = J.shape
+    A = mmt(J)
+    Ai = np.empty((m, m), dtype=J.dtype)
+    if m == 1:
+        Ai[0, 0] = 1.0 / A[0, 0]
+    elif m == 2:
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
+        Ai[0, 0] = A[1, 1] / det
+        Ai[1, 1] = A[0, 0] / det
+        Ai[0, 1] = -A[0, 1] / det
+        Ai[1, 0] = Ai[0, 1]
+    elif m == 3:
+        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[1, 2]
+        c01 = A[0, 2] * A[1, 2] - A[0, 1] * A[2, 2]
+        c02 = A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]
+        c11 = A[0, 0] * A[2, 2] - A[0, 2] * A[0, 2]
+        c12 = A[0, 1] * A[0, 2] - A[0, 0] * A[1, 2]
+        c22 = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
+        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+        Ai[0, 0], Ai[0, 1], Ai[0, 2] = c00 / det, c01 / det, c02 / det
+        Ai[1, 0], Ai[1, 1], Ai[1, 2] = Ai[0, 1], c11 / det, c12 / det
+        Ai[2, 0], Ai[2, 1], Ai[2, 2] = Ai[0, 2], Ai[1, 2], c22 / det
+    else:
+        Ai = solve_sym(A, np.eye(m).astype(J.dtype))
+    Jp = np.zeros((n, m), dtype=J.dtype)
+    for i in range(n):
+        for a in range(m):
+            s = Jp[i, a]
+            for b in range(m):
+                s += J[b, i] * Ai[b, a]
+            Jp[i, a] = s
+    return Jp
+
+
+@nb.njit(cache=True)
+def solve_general(A, b):
+    """x = A^-1 b (Gaussian elimination, pivoting on the real parts) and the smallest pivot's
+    real magnitude, a singularity measure of A."""
+    n = A.shape[0]
+    M = A.copy()
+    x = b.copy()
+    smallest = np.inf
+    for j in range(n):
+        p = j
+        for i in range(j + 1, n):
+            if abs(M[i, j].real) > abs(M[p, j].real):
+                p = i
+        if p != j:
+            for c in range(n):
+                tmp = M[j, c]
+                M[j, c] = M[p, c]
+                M[p, c] = tmp
+            tmp2 = x[j]
+            x[j] = x[p]
+            x[p] = tmp2
+        piv = M[j, j]
+        smallest = min(smallest, abs(piv.real))
+        if piv.real == 0.0:
+            return x * np.nan, 0.0
+        for i in range(j + 1, n):
+            f = M[i, j] / piv
+            for c in range(j, n):
+                M[i, c] = M[i, c] - f * M[j, c]
+            x[i] = x[i] - f * x[j]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for c in range(i + 1, n):
+            s = s - M[i, c] * x[c]
+        x[i] = s / M[i, i]
+    return x, smallest
+
+
+@nb.njit(cache=True)
+def _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p):
+    """Y(q, qd, r_a, r_a_dot) phi of (3.8)/(4.13) and the update Gamma Y^T r of (3.28)/(4.15).
+
+    Adaptive: Y phi_hat with phi_hat = z. Exact model: Y phi with phi = the law robot's
+    parameters P[:p]. Loops over the first p columns of Y (no slice copy)."""
+    n = q.shape[0]
+    Y = D.regressor(model, q, qd, ra, ra_dot, P)
+    if adaptive == 1:
+        tau = np.zeros(n)
+        zdot = np.zeros(p)
+        for i in range(n):
+            s = 0.0
+            for j in range(p):
+                s += Y[i, j] * z[j]
+                zdot[j] += Y[i, j] * r[i]
+            tau[i] = s
+        return tau, Gam * zdot
+    tau = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(p):
+            s += Y[i, j] * P[j]
+        tau[i] = s
+    return tau, np.zeros(0)
+
+
+# --------------------------------------------------------------------------------------------
+# Chapter 3: null-space control for one redundant DOF
+# --------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def ch3_ra(model, P, q, xd, xd_dot, alpha, ks, null_mode, S, lim, eps):
+    """r_a of (3.5) with the null-space controller h of (3.15) (null_mode 1), (3.17) (2) or
+    none (0). Real or complex inputs. Returns r_a, e, y_s, J_s, J, ||J_s (I - J+ J)||^2."""
+    n = q.shape[0]
+    m = xd.shape[0]
+    x = D.fk_any(model, q, P)
+    J = D.jac_any(model, q, P)
+    e = xd - x  # (3.1)
+    u = np.empty(m, dtype=q.dtype)
+    for i in range(m):
+        u[i] = xd_dot[i] + alpha[i] * e[i]
+    Jp = right_pinv(J)  # J+ = J^T (J J^T)^-1, (n, m)
+    N = mm(Jp, J)
+    for i in range(n):  # I_n - J+ J, in place
+        for j in range(n):
+            N[i, j] = -N[i, j]
+        N[i, i] += 1.0
+    ys, Js = subtask_eval(S, q, lim)
+    Jpu = mv(Jp, u)
+    h = np.zeros(n, dtype=q.dtype)
+    w = mtv(N, Js[0])  # J_s (I - J+ J) = ((I - J+J) J_s^T)^T, shape (n,)
+    den = w[0] * 0.0
+    jsj = w[0] * 0.0
+    for i in range(n):
+        den += w[i] * w[i]
+        jsj += Js[0, i] * Jpu[i]
+    if null_mode == 1:
+        if den.real > eps * eps:  # singularity condition (3.16)
+            gain = (ks * ys[0] + jsj) / den
+            for i in range(n):
+                h[i] = -w[i] * gain  # (3.15): (I - J+J) J_s^T = w^T since I - J+J is symmetric
+    elif null_mode == 2:
+        for i in range(n):
+            h[i] = -ks * w[i] * ys[0]  # (3.17)
+    ra = Jpu  # (3.5): r_a = J+ u + (I - J+J) h, accumulated in place
+    for i in range(n):
+        acc = ra[i]
+        for j in range(n):
+            acc += N[i, j] * h[j]
+        ra[i] = acc
+    return ra, e, ys, Js, J, den
+
+
+@nb.njit(cache=True)
+def ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """Chapter 3 laws.
+
+    G = [alpha (m), K_r (n), k_s, Gamma (p), eps]; cfg = [adaptive, null_mode, ys_term, p].
+    Torque (3.9) (ys_term = 1) or (3.10) (0), with phi (exact model, the law robot's
+    parameters) or the estimate phi_hat = z (adaptive, (3.27)-(3.28)).
+    diag = [e (m), y_s, r (n), ||J_s (I - J+J)||^2, singular flag].
+    """
+    n = q.shape[0]
+    m = ref.shape[1]
+    adaptive, null_mode, ys_term, p = cfg[0], cfg[1], cfg[2], cfg[3]
+    alpha = G[:m]
+    Kr = G[m : m + n]
+    ks = G[m + n]
+    Gam = G[m + n + 1 : m + n + 1 + p]
+    eps = G[m + n + 1 + p]
+    qc = cstep_vec(q, qd)  # along (qd, t): theta + i h thetadot, x_d + i h xdot_d, ...
+    xdc = cstep_vec(ref[0], ref[1])
+    xddc = cstep_vec(ref[1], ref[2])
+    rac, ec, ysc, Jsc, Jc, den = ch3_ra(model, P, qc, xdc, xddc, alpha, ks, null_mode, S, lim, eps)
+    ra = rac.real.copy()
+    ra_dot = rac.imag / H_CS  # dr_a/dt along (qd, t), exact: (3.8)
+    e = ec.real.copy()
+    ys = ysc.real[0]
+    Js = Jsc.real[0].copy()
+    J = Jc.real.copy()
+    r = ra - qd  # (3.6)
+    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p)  # (3.8)
+    tau += Kr * r + mtv(J, e)  # (3.9)/(3.10)/(3.27)
+    if ys_term == 1 and null_mode != 0:
+        tau -= ys * Js  # - y_s J_s^T of (3.9)
+    diag = np.empty(m + n + 3)
+    diag[:m] = e
+    diag[m] = ys
+    diag[m + 1 : m + 1 + n] = r
+    diag[m + 1 + n] = den.real
+    diag[m + 2 + n] = 1.0 if (null_mode == 1 and den.real <= eps * eps) else 0.0
+    return tau, zdot, diag
+
+
+# --------------------------------------------------------------------------------------------
+# Chapter 4: extended-Jacobian adaptive control
+# --------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def ch4_ra(model, P, q, xd, xd_dot, alpha, S, lim):
+    """J̄^-1 (x̄̇_d + alpha e) of (4.10) with x̄ = [f(q); y_s(q)] (4.4), x̄_d = [x_d; 0] (4.7)
+    (the sub-task targets are inside y_s). Returns it, e (n,), J̄, the smallest pivot of J̄."""
+    n = q.shape[0]
+    m = xd.shape[0]
+    x = D.fk_any(model, q, P)
+    J = D.jac_any(model, q, P)
+    ys, Js = subtask_eval(S, q, lim)
+    Jb = np.empty((n, n), dtype=q.dtype)  # (4.6)
+    Jb[:m] = J
+    Jb[m:] = Js
+    e = np.empty(n, dtype=q.dtype)  # (4.8)
+    e[:m] = xd - x
+    e[m:] = -ys
+    u = np.empty(n, dtype=q.dtype)
+    u[:m] = xd_dot
+    u[m:] = 0.0
+    u = u + alpha * e
+    ra, piv = solve_general(Jb, u)
+    if not piv > 0.0:
+        ra = np.zeros(n, dtype=q.dtype)  # singular J-bar: see ch4_eval
+    return ra, e, Jb, piv
+
+
+@nb.njit(cache=True)
+def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """Chapter 4 law (4.14)-(4.15).
+
+    G = [alpha (n), K_r (n), Gamma (p), eps]; cfg = [adaptive, p].
+    diag = [e (n), r (n), smallest pivot of J̄, singular flag].
+    """
+    n = q.shape[0]
+    adaptive, p = cfg[0], cfg[1]
+    alpha = G[:n]
+    Kr = G[n : 2 * n]
+    Gam = G[2 * n : 2 * n + p]
+    eps = G[2 * n + p]
+    qc = cstep_vec(q, qd)  # along (qd, t): theta + i h thetadot, x_d + i h xdot_d, ...
+    xdc = cstep_vec(ref[0], ref[1])
+    xddc = cstep_vec(ref[1], ref[2])
+    rac, ec, Jbc, piv = ch4_ra(model, P, qc, xdc, xddc, alpha, S, lim)
+    if piv <= eps:
+        # J-bar singular (4.6): no J-bar^-1. Fall back to r_a = 0 (pure damping, tau = Y phi - K_r qd
+        # + J-bar^T e) for this evaluation and report singular = 1, rather than divide by ~0.
+        rac = np.zeros(n, dtype=np.complex128)
+    ra = rac.real.copy()
+    ra_dot = rac.imag / H_CS  # d/dt of J̄^-1 (x̄̇_d + alpha e), exact: (4.13)
+    e = ec.real.copy()
+    Jb = Jbc.real.copy()
+    r = ra - qd  # (4.10)
+    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p)  # (4.13)
+    tau += Kr * r + mtv(Jb, e)  # (4.14)
+    diag = np.empty(2 * n + 2)
+    diag[:n] = e
+    diag[n : 2 * n] = r
+    diag[2 * n] = piv
+    diag[2 * n + 1] = 1.0 if piv <= eps else 0.0
+    return tau, zdot, diag
+
+
+CH3, CH4 = 1, 2
+
+
+@nb.njit(cache=True)
+def law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """Dispatch on the law id (CH3, CH4): (tau, zdot, diag)."""
+    if law == CH3:
+        return ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+    return ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)

@@ -1,0 +1,113 @@
+"""Sub-task functions y_s(theta) and their Jacobians J_s = dy_s/dtheta (3.13), (4.3).
+
+Each sub-task packs into one row for the compiled laws (see controllers._laws); the Jacobians
+are analytic. ``evaluate(subtasks, robot, q)`` returns (y_s, J_s) with shapes (k,), (k, n).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from robots import Robot
+
+from . import _laws as L
+
+
+class SubtaskError(ValueError):
+    """A sub-task that does not fit the robot: names the field, the value and what is allowed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Subtask:
+    def row(self, robot: Robot) -> np.ndarray:
+        raise NotImplementedError
+
+    def _joint(self, robot: Robot, field: str, j: int) -> int:
+        if not isinstance(j, int) or not 0 <= j < robot.n:
+            raise SubtaskError(f"{type(self).__name__}.{field} = {j!r}: allowed joint indices 0..{robot.n - 1} ({', '.join(robot.joint_names)})")
+        return j
+
+
+@dataclasses.dataclass(frozen=True)
+class JointTarget(Subtask):
+    """y_s = theta_j - target (3.39): drives joint j to ``target`` [rad]."""
+
+    joint: int = 0
+    target: float = 0.5
+
+    def row(self, robot: Robot) -> np.ndarray:
+        return _row(L.JOINT_TARGET, [self._joint(robot, "joint", self.joint)], self.target)
+
+
+@dataclasses.dataclass(frozen=True)
+class LaserTracer(Subtask):
+    """Laser/camera tracer (4.28): y_s = l1/2 + l2 cos theta2 + l3 cos(theta2 + theta3) - target [m].
+
+    Defined for the planar RRR arm; the link lengths default to the robot's."""
+
+    target: float = 0.0
+
+    def row(self, robot: Robot) -> np.ndarray:
+        if robot.n != 3 or robot.m != 2 or len(robot.phi_kin) != 3:
+            raise SubtaskError(f"LaserTracer (4.28) is defined for a planar 3-link arm, not {robot.name!r}")
+        return _row(L.TRACER, list(robot.phi_kin), self.target)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointEqualisation(Subtask):
+    """g = (theta_a - theta_b)^2 - target [rad^2] (Section 8.4 uses theta2, theta3 of the RRR arm)."""
+
+    a: int = 1
+    b: int = 2
+    target: float = 0.0
+
+    def row(self, robot: Robot) -> np.ndarray:
+        a, b = self._joint(robot, "a", self.a), self._joint(robot, "b", self.b)
+        if a == b:
+            raise SubtaskError("JointEqualisation needs two different joints")
+        return _row(L.JOINT_EQUALISATION, [a, b], self.target)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointLimitAvoidance(Subtask):
+    """y = mean over joints j0..j0+count-1 of ((theta_i - mid_i) / half_range_i)^2 - target:
+    zero at the centre of the range, 1 at the limits."""
+
+    first: int = 0
+    count: int = 0  # 0: all joints from ``first``
+    target: float = 0.0
+
+    def row(self, robot: Robot) -> np.ndarray:
+        j0 = self._joint(robot, "first", self.first)
+        cnt = self.count or robot.n - j0
+        if not 1 <= cnt <= robot.n - j0:
+            raise SubtaskError(f"JointLimitAvoidance.count = {self.count!r}: allowed 1..{robot.n - j0}")
+        return _row(L.JOINT_LIMITS, [j0, cnt], self.target)
+
+
+def _row(kind: int, params: Sequence[float], target: float) -> np.ndarray:
+    if not np.isfinite(target):
+        raise SubtaskError(f"sub-task target must be finite, got {target!r}")
+    r = np.zeros(L.SUB_COLS)
+    r[0] = kind
+    r[1 : 1 + len(params)] = params
+    r[-1] = target
+    return r
+
+
+def pack(subtasks: Sequence[Subtask], robot: Robot) -> np.ndarray:
+    """Rows (k, SUB_COLS); k >= 1 (a zero row means no sub-task)."""
+    rows = [s.row(robot) for s in subtasks] or [np.zeros(L.SUB_COLS)]
+    return np.ascontiguousarray(np.array(rows))
+
+
+def limits_array(robot: Robot) -> np.ndarray:
+    return np.ascontiguousarray(np.vstack([robot.limits.q_min, robot.limits.q_max]))
+
+
+def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(y_s (k,), J_s (k, n)) at q."""
+    return L.subtask_eval(pack(subtasks, robot), np.ascontiguousarray(q, float), limits_array(robot))

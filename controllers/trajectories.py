@@ -1,0 +1,142 @@
+"""Reference trajectories x_d(t) with derivatives, evaluated by compiled code (controllers._traj).
+
+Calling a trajectory, ``traj(t)``, returns an array (4, m): x_d, dx_d/dt, d2x_d/dt2 and
+d3x_d/dt3 [m, m/s, m/s^2, m/s^3]. Laws take the rows they need.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import _traj
+
+
+class TrajectoryError(ValueError):
+    """A bad trajectory specification: names the field and the value."""
+
+
+class Trajectory:
+    kind: int
+    R: np.ndarray
+    m: int
+    description: str = ""
+
+    def __call__(self, t: float) -> np.ndarray:
+        return _traj.traj_eval(self.kind, self.R, float(t))
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} m={self.m} {self.description}>"
+
+
+class Sines(Trajectory):
+    """x_i(t) = c_i + sum_k a_k sin(w_k t + ph_k) (1 - exp(-lam_k t)) (lam_k = 0: no ramp).
+
+    constants: (m,) [m]; terms: (axis, a [m], w [rad/s], ph [rad], lam [1/s]) tuples.
+    """
+
+    kind = _traj.SINES
+
+    def __init__(self, constants: Sequence[float], terms: Sequence[Sequence[float]], description: str = ""):
+        c = np.asarray(constants, float)
+        if c.ndim != 1 or not np.all(np.isfinite(c)):
+            raise TrajectoryError(f"constants must be a finite vector, got {constants!r}")
+        rows = []
+        for i, term in enumerate(terms):
+            if len(term) != 5 or not np.all(np.isfinite(np.asarray(term, float))):
+                raise TrajectoryError(f"terms[{i}] must be finite (axis, a, w, ph, lam), got {term!r}")
+            ax, lam = term[0], term[4]
+            if int(ax) != ax or not 0 <= ax < len(c):
+                raise TrajectoryError(f"terms[{i}] axis {ax!r} must be an integer in [0, {len(c) - 1}]")
+            if lam < 0:
+                raise TrajectoryError(f"terms[{i}] lam must be >= 0, got {lam!r}")
+            rows.append([float(v) for v in term])
+        self.m = len(c)
+        self.R = np.concatenate([[self.m, len(rows)], c, np.asarray(rows, float).reshape(-1)])
+        self.description = description
+
+
+class PiecewisePolynomial(Trajectory):
+    """x_d(t) from polynomial pieces: breaks (K+1,) [s], coefficients (K, deg+1, m), highest
+    power first, in powers of (t - break_k). Held constant outside the breaks."""
+
+    kind = _traj.PPOLY
+
+    def __init__(self, breaks: Sequence[float] | np.ndarray, coeffs: np.ndarray, description: str = ""):
+        br = np.asarray(breaks, float)
+        c = np.asarray(coeffs, float)
+        if c.ndim != 3 or br.shape != (c.shape[0] + 1,) or np.any(np.diff(br) <= 0):
+            raise TrajectoryError("breaks must increase and have one more entry than coefficient pieces")
+        if not (np.all(np.isfinite(br)) and np.all(np.isfinite(c))):
+            raise TrajectoryError("breaks and coefficients must be finite")
+        self.m = c.shape[2]
+        self.R = np.concatenate([[self.m, c.shape[0], c.shape[1] - 1], br, c.reshape(-1)])
+        self.description = description
+
+
+def min_jerk(waypoints: Sequence[Sequence[float]], times: Sequence[float]) -> PiecewisePolynomial:
+    """Minimum-jerk moves through waypoints (m,) at the given times [s], at rest at each one.
+
+    Each segment is x = x0 + (x1 - x0)(10 s^3 - 15 s^4 + 6 s^5), s = (t - t0)/(t1 - t0).
+    """
+    W = np.asarray(waypoints, float)
+    T = np.asarray(times, float)
+    if W.ndim != 2 or len(W) < 2 or T.shape != (len(W),):
+        raise TrajectoryError("min_jerk needs at least two waypoints (m,) and one time per waypoint")
+    if np.any(np.diff(T) <= 0):
+        raise TrajectoryError(f"waypoint times must increase, got {list(T)}")
+    coeffs = np.zeros((len(W) - 1, 6, W.shape[1]))
+    for k in range(len(W) - 1):
+        d = T[k + 1] - T[k]
+        dx = W[k + 1] - W[k]
+        # powers 5..0 of (t - t0)
+        coeffs[k, 0] = 6 * dx / d**5
+        coeffs[k, 1] = -15 * dx / d**4
+        coeffs[k, 2] = 10 * dx / d**3
+        coeffs[k, 5] = W[k]
+    return PiecewisePolynomial(T, coeffs, "minimum-jerk through waypoints")
+
+
+def from_csv(path: str | Path) -> PiecewisePolynomial:
+    """A cubic spline (scipy, not-a-knot) through samples in a CSV with columns t, x1, ..., xm."""
+    from scipy.interpolate import CubicSpline
+
+    path = Path(path)
+    try:
+        with path.open() as fh:
+            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    except OSError as exc:
+        raise TrajectoryError(f"cannot read trajectory CSV {path}: {exc}") from exc
+    try:
+        data = np.array([[float(v) for v in r] for r in rows[1:] if r], float)
+    except ValueError as exc:
+        raise TrajectoryError(f"{path}: every row after the header must be numbers ({exc})") from exc
+    if data.ndim != 2 or data.shape[0] < 4 or data.shape[1] < 2:
+        raise TrajectoryError(f"{path}: need a header and at least 4 rows of t, x1, ...")
+    if not np.all(np.isfinite(data)):
+        raise TrajectoryError(f"{path}: non-finite values")
+    sp = CubicSpline(data[:, 0], data[:, 1:], axis=0)
+    coeffs = np.transpose(sp.c, (1, 0, 2))  # (deg+1, K, m) -> (K, deg+1, m)
+    return PiecewisePolynomial(sp.x, coeffs, f"cubic spline of {path.name}")
+
+
+# -- the thesis trajectories ---------------------------------------------------------------
+HALF_PI = 0.5 * np.pi
+
+
+def thesis_3_40() -> Sines:
+    """(3.40): X = 0.02 sin(0.1 t), Y = 0.15 - 0.02 cos(0.1 t) [m]."""
+    return Sines([0.0, 0.15], [(0, 0.02, 0.1, 0.0, 0.0), (1, -0.02, 0.1, HALF_PI, 0.0)], "(3.40)")
+
+
+def thesis_4_27() -> Sines:
+    """(4.27): X = 0.017 + 0.02 sin(0.1 t)(1 - e^-0.1t), Y = 0.1905 - 0.02 cos(0.1 t)(1 - e^-0.1t)."""
+    return Sines([0.017, 0.1905], [(0, 0.02, 0.1, 0.0, 0.1), (1, -0.02, 0.1, HALF_PI, 0.1)], "(4.27)")
+
+
+def thesis_6_11() -> Sines:
+    """(6.11): Y = -0.08 - 0.02 cos(0.1 t), Z = -0.04 + 0.02 sin(0.1 t) [m]."""
+    return Sines([-0.08, -0.04], [(0, -0.02, 0.1, HALF_PI, 0.0), (1, 0.02, 0.1, 0.0, 0.0)], "(6.11)")

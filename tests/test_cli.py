@@ -1,0 +1,79 @@
+"""The teletune command line, run as a user would (a real subprocess)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from scipy.io import loadmat
+
+
+def teletune(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "teletune.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def test_scenarios_lists_the_thesis_studies():
+    p = teletune("scenarios", "--json")
+    assert p.returncode == 0, p.stderr
+    ids = {r["id"] for r in json.loads(p.stdout)}
+    assert {"ch3-emk", "ch3-emk-nullspace", "ch3-adaptive", "ch3-adaptive-nullspace", "ch4-extended-adaptive"} <= ids
+
+
+def test_run_json_and_files(tmp_path):
+    p = teletune("run", "ch3-emk-nullspace", "--duration", "5", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    for key in ("scenario", "e_final", "e_rms", "e_max", "ys_final", "tau_max", "steps", "sim_time_s", "wall_time_s"):
+        assert key in s
+    assert s["scenario"] == "ch3-emk-nullspace" and s["steps"] == 5000 and s["sim_time_s"] == pytest.approx(5.0)
+    assert s["e_final"] < 1e-3 < s["e_max"]
+    assert s["ys_final"] < 0.01
+    for f in ("timeseries.csv", "timeseries.mat", "task_error.png", "torques.png", "joints.png", "desired_vs_actual.png", "subtask.png"):
+        assert (tmp_path / f).stat().st_size > 1000, f
+    mat = loadmat(tmp_path / "timeseries.mat")
+    assert mat["q"].shape == (5001, 3)
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert "q.theta1" in header and "e.0" in header
+
+
+def test_run_without_subtask_reports_null_ys(tmp_path):
+    p = teletune("run", "ch3-emk", "--duration", "1", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1])["ys_final"] is None
+
+
+def test_bad_gain_lists_valid_gains(tmp_path):
+    p = teletune("run", "ch3-emk-nullspace", "--set", "gains.Kq=3", "--out", str(tmp_path))
+    assert p.returncode == 2
+    for word in ("Kq", "alpha", "Kr", "ks", "Gamma", "[0, 1000]"):
+        assert word in p.stderr
+    p = teletune("run", "ch3-emk-nullspace", "--set", "gains.Kr=nan", "--out", str(tmp_path))
+    assert p.returncode == 2 and "Kr" in p.stderr and "finite" in p.stderr
+    p = teletune("run", "ch3-emk-nullspace", "--set", "gainz.Kr=1", "--out", str(tmp_path))
+    assert p.returncode == 2 and "valid keys" in p.stderr
+    assert not (tmp_path / "timeseries.csv").exists()  # nothing written on bad input
+
+
+def test_unknown_scenario_lists_builtins():
+    p = teletune("run", "ch9-nope")
+    assert p.returncode == 2 and "ch3-emk-nullspace" in p.stderr
+
+
+def test_sampled_mode_warns_about_gains(tmp_path):
+    """model-notes: K_r = 3 at 1 kHz is beyond what the zero-order-hold loop holds (~3.5 > 2)."""
+    p = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--rate", "1000", "--duration", "0.05",
+                 "--out", str(tmp_path), "--json")
+    assert "warning: lambda_max(M^-1 K_r) T" in p.stderr
+    value = float(p.stderr.split("T = ")[1].split()[0])
+    assert 2.5 < value < 4.5
+    p2 = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--rate", "8000", "--set", "dt=0.000125",
+                  "--duration", "0.05", "--out", str(tmp_path), "--json")
+    assert "warning" not in p2.stderr and p2.returncode == 0, p2.stderr
+
+
+def test_demo(tmp_path):
+    p = teletune("demo", "--robot", "omni", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["e_joint_final"] < 1e-4
+    assert (tmp_path / "joints.png").stat().st_size > 1000
