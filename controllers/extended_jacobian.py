@@ -19,7 +19,7 @@ import numpy as np
 from robots import Robot
 
 from . import _laws as L
-from .base import Array, GainSpec
+from .base import GainSpec
 from .null_space import CompiledTaskLaw
 from .subtasks import Subtask
 
@@ -48,25 +48,12 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
                 f"the extended Jacobian needs n - m = {robot.n - robot.m} sub-tasks for {robot.name!r}, got {len(subtasks)}"
             )
         self.adaptive = bool(adaptive)
-        super().__init__(robot, gains, subtasks)
-        self.phi_hat0 = np.array(robot.phi if phi_hat0 is None else phi_hat0, float)
-        if self.phi_hat0.shape != (robot.p,) or not np.all(np.isfinite(self.phi_hat0)):
-            raise ValueError(f"phi_hat0 must be {robot.p} finite numbers, got {phi_hat0!r}")
+        super().__init__(robot, gains, subtasks, phi_hat0)
 
     def _pack(self) -> None:
         g = self.gains
         self.G = np.concatenate([g["alpha"], g["Kr"], g["Gamma"], [g["eps"]]])
         self.cfg = np.array([int(self.adaptive), self.robot.p], dtype=np.int64)
-
-    @property
-    def n_z(self) -> int:
-        return self.robot.p if self.adaptive else 0
-
-    def initial_state(self) -> Array:
-        return self.phi_hat0.copy() if self.adaptive else np.zeros(0)
-
-    def state_names(self) -> list[str]:
-        return [f"{n}_hat" for n in self.robot.phi_names] if self.adaptive else []
 
     def diag_layout(self) -> list[tuple[str, int]]:
         k = self.robot.n - self.robot.m

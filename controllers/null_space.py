@@ -39,7 +39,15 @@ class CompiledTaskLaw(Law):
     ref_space = "task"
     ref_order = 2
 
-    def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None, subtasks: Sequence[Subtask] = ()):
+    adaptive: bool = False
+
+    def __init__(
+        self,
+        robot: Robot,
+        gains: Mapping[str, Any] | None = None,
+        subtasks: Sequence[Subtask] = (),
+        phi_hat0: Sequence[float] | None = None,
+    ):
         if robot.model_id < 0:
             raise ValueError(
                 f"{self.name} runs as a compiled kernel and needs a closed-form robot "
@@ -50,6 +58,22 @@ class CompiledTaskLaw(Law):
         self.S = pack(self.subtasks, robot)
         self.lim = limits_array(robot)
         self._pack()
+        self.phi_hat0 = np.array(robot.phi if phi_hat0 is None else phi_hat0, float)
+        if self.phi_hat0.shape != (robot.p,) or not np.all(np.isfinite(self.phi_hat0)):
+            raise ValueError(
+                f"phi_hat0 must be {robot.p} finite numbers ({', '.join(robot.phi_names)}), got {phi_hat0!r}"
+            )
+
+    @property
+    def n_z(self) -> int:
+        """Adaptive laws carry the parameter estimate phi_hat (p,) as their state."""
+        return self.robot.p if self.adaptive else 0
+
+    def initial_state(self) -> Array:
+        return self.phi_hat0.copy() if self.adaptive else np.zeros(0)
+
+    def state_names(self) -> list[str]:
+        return [f"{n}_hat" for n in self.robot.phi_names] if self.adaptive else []
 
     def _pack(self) -> None:
         raise NotImplementedError
@@ -117,26 +141,13 @@ class NullSpaceLaw(CompiledTaskLaw):
         if null_space != "none" and len(subtasks) != 1:
             raise ValueError(f"Chapter 3 null-space control takes exactly one sub-task, got {len(subtasks)}")
         self.adaptive, self.null_space, self.torque = bool(adaptive), null_space, torque
-        super().__init__(robot, gains, subtasks)
-        self.phi_hat0 = np.array(robot.phi if phi_hat0 is None else phi_hat0, float)
-        if self.phi_hat0.shape != (robot.p,) or not np.all(np.isfinite(self.phi_hat0)):
-            raise ValueError(f"phi_hat0 must be {robot.p} finite numbers ({', '.join(robot.phi_names)}), got {phi_hat0!r}")
+        super().__init__(robot, gains, subtasks, phi_hat0)
 
     def _pack(self) -> None:
         g = self.gains
         self.G = np.concatenate([g["alpha"], g["Kr"], [g["ks"]], g["Gamma"], [g["eps"]]])
         mode = {"none": 0, "3.15": 1, "3.17": 2}[self.null_space]
         self.cfg = np.array([int(self.adaptive), mode, int(self.torque == "3.9"), self.robot.p], dtype=np.int64)
-
-    @property
-    def n_z(self) -> int:
-        return self.robot.p if self.adaptive else 0
-
-    def initial_state(self) -> Array:
-        return self.phi_hat0.copy() if self.adaptive else np.zeros(0)
-
-    def state_names(self) -> list[str]:
-        return [f"{n}_hat" for n in self.robot.phi_names] if self.adaptive else []
 
     def diag_layout(self) -> list[tuple[str, int]]:
         return [("e", self.robot.m), ("ys", 1), ("r", self.robot.n), ("js_null_sq", 1), ("singular", 1)]
