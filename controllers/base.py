@@ -53,8 +53,8 @@ class GainSpec:
     """One gain of a law.
 
     size: 1 for a scalar, otherwise the length of the vector (the diagonal of a diagonal gain
-    matrix such as alpha = diag(...) or K_r = diag(...)); ``"n"``/``"m"``/``"p"`` stand for
-    the robot's joint count, task size and parameter count and are resolved per robot.
+    matrix such as alpha = diag(...) or K_r = diag(...)); "n", "m", "p" and "pk" stand for the
+    robot's joint count, task size, dynamic and kinematic parameter counts, resolved per robot.
     """
 
     name: str
@@ -72,7 +72,7 @@ class GainSpec:
             return self.size
         if robot is None:
             raise ValueError(f"gain {self.name} has size {self.size!r}, which needs a robot")
-        return {"n": robot.n, "m": robot.m, "p": robot.p}[self.size]
+        return {"n": robot.n, "m": robot.m, "p": robot.p, "pk": len(robot.kin_names)}[self.size]
 
 
 class GainSchema:
@@ -207,8 +207,9 @@ class Law(ABC):
         """Size of the internal state."""
         return 0
 
-    def initial_state(self) -> Array:
-        """z(0), shape (n_z,)."""
+    def initial_state(self, q0: Array | None = None, qd0: Array | None = None, ref0: Array | None = None) -> Array:
+        """z(0), shape (n_z,). Laws whose state starts from the initial measurement (e.g. r(0)
+        in (5.14)) use q0, qd0 and the reference at t = 0; the simulator passes them."""
         return np.zeros(self.n_z)
 
     def state_names(self) -> list[str]:

@@ -69,7 +69,7 @@ class CompiledTaskLaw(Law):
         """Adaptive laws carry the parameter estimate phi_hat (p,) as their state."""
         return self.robot.p if self.adaptive else 0
 
-    def initial_state(self) -> Array:
+    def initial_state(self, q0: Array | None = None, qd0: Array | None = None, ref0: Array | None = None) -> Array:
         return self.phi_hat0.copy() if self.adaptive else np.zeros(0)
 
     def state_names(self) -> list[str]:

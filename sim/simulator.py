@@ -174,15 +174,15 @@ def simulate(
         raise ValueError(f"mode must be 'continuous' or 'sampled', got {mode!r}")
     q0a = robot.check_within_limits(q0)
     qd0a = robot.check_q(np.zeros(n) if qd0 is None else qd0, "qd0")
-    z = np.asarray(law.initial_state() if z0 is None else z0, float).copy()
-    if z.shape != (law.n_z,):
-        raise ShapeError(f"z0 must have shape ({law.n_z},), got {z.shape}")
     if reference is None:
         if law.ref_space != "joint":
             raise ValueError(f"law {law.name!r} tracks a task-space reference; pass reference=")
         hold = np.zeros((law.ref_order + 1, n))
         hold[0] = q0a
         reference = lambda t: hold  # noqa: E731
+    z = np.asarray(law.initial_state(q0a, qd0a, reference(0.0)) if z0 is None else z0, float).copy()
+    if z.shape != (law.n_z,):
+        raise ShapeError(f"z0 must have shape ({law.n_z},), got {z.shape}")
     nsteps = steps_for(duration, dt)
     if mode == "sampled":
         if rate is None:

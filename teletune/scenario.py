@@ -30,7 +30,9 @@ import numpy as np
 
 from controllers import GainError, Law
 from controllers.extended_jacobian import ExtendedJacobianLaw
-from controllers.null_space import NullSpaceLaw
+from controllers.null_space import CompiledTaskLaw, NullSpaceLaw
+from controllers.output_feedback import OutputFeedbackLaw
+from controllers.robust import RobustLaw
 from controllers.subtasks import (
     JointEqualisation,
     JointLimitAvoidance,
@@ -45,6 +47,7 @@ from controllers.trajectories import (
     min_jerk,
     thesis_3_40,
     thesis_4_27,
+    thesis_5_39,
     thesis_6_11,
 )
 from robots import Robot, get_robot
@@ -59,12 +62,15 @@ TOP_KEYS = {
     "id", "title", "thesis", "notes", "robot", "robot_options", "q0", "qd0", "duration", "dt",
     "method", "mode", "rate", "law", "gains", "subtasks", "trajectory", "options",
 }
-LAW_TYPES: dict[str, Any] = {"ch3-null-space": NullSpaceLaw, "ch4-extended-jacobian": ExtendedJacobianLaw}
+LAW_TYPES: dict[str, Any] = {
+    "ch3-null-space": NullSpaceLaw, "ch4-extended-jacobian": ExtendedJacobianLaw,
+    "ch5-robust": RobustLaw, "ch6-output-feedback": OutputFeedbackLaw,
+}
 SUBTASK_TYPES: dict[str, type[Subtask]] = {
     "joint_target": JointTarget, "laser_tracer": LaserTracer,
     "joint_equalisation": JointEqualisation, "joint_limits": JointLimitAvoidance,
 }
-THESIS_TRAJECTORIES = {"3.40": thesis_3_40, "4.27": thesis_4_27, "6.11": thesis_6_11}
+THESIS_TRAJECTORIES = {"3.40": thesis_3_40, "4.27": thesis_4_27, "5.39": thesis_5_39, "6.11": thesis_6_11}
 OPTION_KEYS = {"saturate", "tau_max", "hard_stops", "noise_q", "noise_qd", "quantization", "seed", "record_every"}
 
 
@@ -155,8 +161,13 @@ class Scenario:
                 fields = [f.name for f in dataclasses.fields(SUBTASK_TYPES[kind])]
                 raise ScenarioError(f"subtasks[{i}] ({kind}): {exc}; fields: {', '.join(fields)}") from None
         gains = self.data.get("gains", {})
+        cls = LAW_TYPES[typ]
+        if not issubclass(cls, CompiledTaskLaw) and subtasks:
+            raise ScenarioError(f"law {typ!r} takes no sub-tasks; remove [[subtasks]]")
         try:
-            return LAW_TYPES[typ](robot, gains, subtasks, **spec)
+            if issubclass(cls, CompiledTaskLaw):
+                return cls(robot, gains, subtasks, **spec)
+            return cls(robot, gains, **spec)
         except GainError:
             raise
         except TypeError as exc:
