@@ -15,7 +15,9 @@ Sub-tasks (packed rows S[k] = [kind, p0, ..., p5, target], one row per sub-task)
 * 3 joint equalisation (Section 8.4): y = (theta_a - theta_b)^2 - target (p0 = a, p1 = b);
 * 4 joint-limit avoidance: y = sum_i w_i ((theta_i - mid_i) / half_i)^2 - target with
   mid, half the centre and half-range of the limits, on joints p0..p0+p1-1 (w_i = 1/count);
-  the limits are passed in the law's extra parameters.
+  the limits are passed in the law's extra parameters;
+* 5 manipulability: y = w(theta) - target with w = sqrt(det(J J^T)) (Yoshikawa);
+  dw/dtheta_k = w tr(J+ dJ/dtheta_k), from the analytic dJ/dtheta of the robot.
 
 Packed gains G and configuration cfg are documented at each law.
 """
@@ -28,7 +30,7 @@ import numpy as np
 from robots import _dispatch as D
 from robots._kernels import H_CS
 
-JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS = 1, 2, 3, 4
+JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS, MANIPULABILITY = 1, 2, 3, 4, 5
 SUB_COLS = 8
 
 
@@ -88,8 +90,9 @@ def mmt(A):
 
 
 @nb.njit(cache=True)
-def subtask_eval(S, q, lim):
-    """y_s (k,) and J_s = dy_s/dtheta (k, n) for real or complex q; lim = [q_min, q_max] (2, n)."""
+def subtask_eval(S, q, lim, model, P):
+    """y_s (k,) and J_s = dy_s/dtheta (k, n) for real or complex q; lim = [q_min, q_max] (2, n);
+    model, P: the robot, for the sub-tasks that need its kinematics (manipulability)."""
     k = S.shape[0]
     n = q.shape[0]
     ys = np.zeros(k, dtype=q.dtype)
@@ -122,6 +125,27 @@ def subtask_eval(S, q, lim):
                 acc = acc + u * u / cnt
                 Js[r, i] = 2.0 * u / (half * cnt)
             ys[r] = acc - target
+        elif kind == MANIPULABILITY:
+            J = D.jac_any(model, q, P)
+            Hk = D.djac_any(model, q, P)
+            A = mmt(J)
+            m = A.shape[0]
+            det = A[0, 0]
+            if m == 2:
+                det = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
+            elif m == 3:
+                det = (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[1, 2])
+                       - A[0, 1] * (A[0, 1] * A[2, 2] - A[1, 2] * A[0, 2])
+                       + A[0, 2] * (A[0, 1] * A[1, 2] - A[1, 1] * A[0, 2]))
+            w = np.sqrt(det)
+            Jp = right_pinv(J)
+            for k2 in range(n):
+                tr = q[0] * 0.0
+                for i in range(n):
+                    for a in range(m):
+                        tr = tr + Jp[i, a] * Hk[k2, a, i]
+                Js[r, k2] = w * tr
+            ys[r] = w - target
     return ys, Js
 
 
@@ -290,7 +314,7 @@ def ch3_ra(model, P, q, xd, xd_dot, alpha, ks, null_mode, S, lim, eps):
         for j in range(n):
             N[i, j] = -N[i, j]
         N[i, i] += 1.0
-    ys, Js = subtask_eval(S, q, lim)
+    ys, Js = subtask_eval(S, q, lim, model, P)
     Jpu = mv(Jp, u)
     h = np.zeros(n, dtype=q.dtype)
     w = mtv(N, Js[0])  # J_s (I - J+ J) = ((I - J+J) J_s^T)^T, shape (n,)
@@ -368,7 +392,7 @@ def ch4_ra(model, P, q, xd, xd_dot, alpha, S, lim):
     m = xd.shape[0]
     x = D.fk_any(model, q, P)
     J = D.jac_any(model, q, P)
-    ys, Js = subtask_eval(S, q, lim)
+    ys, Js = subtask_eval(S, q, lim, model, P)
     Jb = np.empty((n, n), dtype=q.dtype)  # (4.6)
     Jb[:m] = J
     Jb[m:] = Js

@@ -88,6 +88,21 @@ class JointLimitAvoidance(Subtask):
         return _row(L.JOINT_LIMITS, [j0, cnt], self.target)
 
 
+@dataclasses.dataclass(frozen=True)
+class Manipulability(Subtask):
+    """y = sqrt(det(J J^T)) - target [m^m]: drives Yoshikawa's manipulability to ``target``
+    (the laws drive y_s to zero, so choose the value to hold, e.g. above the current one)."""
+
+    target: float = 0.0
+
+    def row(self, robot: Robot) -> np.ndarray:
+        if robot.model_id < 0:
+            raise SubtaskError(f"Manipulability needs a closed-form robot's dJ/dtheta, not {robot.name!r}")
+        if robot.m > 3:
+            raise SubtaskError(f"Manipulability supports m <= 3 task coordinates, got {robot.m}")
+        return _row(L.MANIPULABILITY, [], self.target)
+
+
 def _row(kind: int, params: Sequence[float], target: float) -> np.ndarray:
     if not np.isfinite(target):
         raise SubtaskError(f"sub-task target must be finite, got {target!r}")
@@ -110,4 +125,4 @@ def limits_array(robot: Robot) -> np.ndarray:
 
 def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(y_s (k,), J_s (k, n)) at q."""
-    return L.subtask_eval(pack(subtasks, robot), np.ascontiguousarray(q, float), limits_array(robot))
+    return L.subtask_eval(pack(subtasks, robot), np.ascontiguousarray(q, float), limits_array(robot), robot.model_id, robot.P)

@@ -174,3 +174,16 @@ def jac_any(model, q, P):
     elif model == PLANAR_RRR:
         return planar_rrr._jac(q, P)
     return planar_nlink._jac(q, P)
+
+
+@nb.njit(cache=True)
+def djac_any(model, q, P):
+    """dJ/dtheta_k, shape (n, m, n) ([k] along joint k), for real or complex q."""
+    if model == OMNI:
+        return omni._djac3(q, P)
+    elif model == OMNI_2D:
+        return omni._djac2(q, P)
+    elif model == PLANAR_RRR:
+        return planar_nlink.planar_djac(q, P[7:10])
+    n = q.shape[0]
+    return planar_nlink.planar_djac(q, P[4 * n : 5 * n])

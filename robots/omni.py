@@ -85,6 +85,38 @@ def _jac3(q, P):
 
 
 @nb.njit(cache=True)
+def _djac3(q, P):
+    """dJ/dtheta_k of (2.47), shape (3, 3, 3): [k] is the derivative along joint k (real or
+    complex q)."""
+    l1, l2 = P[NP3], P[NP3 + 1]
+    s1, c1 = K.sin_(q[0]), K.cos_(q[0])
+    s2, c2 = K.sin_(q[1]), K.cos_(q[1])
+    s3, c3 = K.sin_(q[2]), K.cos_(q[2])
+    rho = l1 * c2 + l2 * s3
+    H = np.zeros((3, 3, 3), dtype=q.dtype)
+    # d/dtheta1
+    H[0, 0, 0] = s1 * rho
+    H[0, 0, 1] = l1 * c1 * s2
+    H[0, 0, 2] = -l2 * c1 * c3
+    H[0, 2, 0] = -c1 * rho
+    H[0, 2, 1] = l1 * s1 * s2
+    H[0, 2, 2] = -l2 * s1 * c3
+    # d/dtheta2 (d rho = -l1 s2)
+    H[1, 0, 0] = c1 * l1 * s2
+    H[1, 0, 1] = l1 * s1 * c2
+    H[1, 1, 1] = -l1 * s2
+    H[1, 2, 0] = s1 * l1 * s2
+    H[1, 2, 1] = -l1 * c1 * c2
+    # d/dtheta3 (d rho = l2 c3)
+    H[2, 0, 0] = -c1 * l2 * c3
+    H[2, 0, 2] = l2 * s1 * s3
+    H[2, 1, 2] = l2 * c3
+    H[2, 2, 0] = -s1 * l2 * c3
+    H[2, 2, 2] = -l2 * c1 * s3
+    return H
+
+
+@nb.njit(cache=True)
 def _mass_basis3(q, P):
     """B (10, 3, 3) with M = sum_i k_i B_i, (2.49)."""
     s2, c2 = K.sin_(q[1]), K.cos_(q[1])
@@ -249,6 +281,18 @@ def _jac2(q, P):
     J[1, 0] = -l1 * K.sin_(q[0])
     J[1, 1] = l2 * K.cos_(q[1])
     return J
+
+
+@nb.njit(cache=True)
+def _djac2(q, P):
+    """dJ/dtheta_k of the 2-DOF Jacobian, shape (2, 2, 2)."""
+    l1, l2 = P[NP2], P[NP2 + 1]
+    H = np.zeros((2, 2, 2), dtype=q.dtype)
+    H[0, 0, 0] = -l1 * K.sin_(q[0])
+    H[0, 1, 0] = -l1 * K.cos_(q[0])
+    H[1, 0, 1] = l2 * K.cos_(q[1])
+    H[1, 1, 1] = -l2 * K.sin_(q[1])
+    return H
 
 
 @nb.njit(cache=True)

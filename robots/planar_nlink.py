@@ -72,6 +72,22 @@ def _jac(q, P):
 
 
 @nb.njit(cache=True)
+def planar_djac(q, L):
+    """dJ/dtheta_r of a planar chain's end-effector Jacobian, shape (n, 2, n), link lengths L:
+    column k of J is sum_{j>=k} l_j u'(phi_j), so its derivative along r is
+    sum_{j>=max(k,r)} l_j [-cos phi_j, -sin phi_j]."""
+    n = q.shape[0]
+    phi = _abs_angles(q)
+    H = np.zeros((n, 2, n), dtype=q.dtype)
+    for r in range(n):
+        for k in range(n):
+            for j in range(max(k, r), n):
+                H[r, 0, k] -= L[j] * K.cos_(phi[j])
+                H[r, 1, k] -= L[j] * K.sin_(phi[j])
+    return H
+
+
+@nb.njit(cache=True)
 def _mass_basis(q, P):
     n = q.shape[0]
     phi = _abs_angles(q)

@@ -203,6 +203,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         files += task_figures(res, out, sc.id, law)
     summary = summarize(sc.id, res, wall, law)
     summary["files"] = [str(f) for f in files]
+    if hasattr(law, "gain_conditions"):  # Ch5: (5.21)-(5.23) where they can be evaluated
+        summary["gain_conditions"] = law.gain_conditions()
+        for eq in ("5.22", "5.23"):
+            c = summary["gain_conditions"][eq]
+            if not c["holds"] and not args.json:
+                print(f"note: gain condition ({eq}) does not hold: {c}", file=sys.stderr)
     if failed is not None:
         summary["error"] = str(failed)
         print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)

@@ -90,7 +90,18 @@ def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Pat
         ax.legend()
         files.append(_save(fig, out / "subtask.png"))
 
-    if res.z.shape[1] > 0:
+    if "e_hat" in res.diag:  # Ch6, Figure 6.2: tracking error against its observer
+        eh = np.atleast_2d(res.diag["e_hat"].T).T
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        for j, name in enumerate(res.task_names[: eh.shape[1]]):
+            ax.plot(res.t, e[:, j] * 1e3, label=f"e_{name}")
+            ax.plot(res.t, eh[:, j] * 1e3, "--", label=f"observed e_{name}")
+        ax.set(xlabel="time [s]", ylabel="error [mm]", title=f"{title}: tracking error vs observed error")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        files.append(_save(fig, out / "observer.png"))
+
+    if res.z.shape[1] > 0 and "e_hat" not in res.diag:
         fig, ax = plt.subplots(figsize=(7, 3.6))
         for j, name in enumerate(res.state_names):
             ax.plot(res.t, res.z[:, j], label=name)

@@ -38,6 +38,7 @@ from controllers.subtasks import (
     JointLimitAvoidance,
     JointTarget,
     LaserTracer,
+    Manipulability,
     Subtask,
 )
 from controllers.trajectories import (
@@ -69,6 +70,7 @@ LAW_TYPES: dict[str, Any] = {
 SUBTASK_TYPES: dict[str, type[Subtask]] = {
     "joint_target": JointTarget, "laser_tracer": LaserTracer,
     "joint_equalisation": JointEqualisation, "joint_limits": JointLimitAvoidance,
+    "manipulability": Manipulability,
 }
 THESIS_TRAJECTORIES = {"3.40": thesis_3_40, "4.27": thesis_4_27, "5.39": thesis_5_39, "6.11": thesis_6_11}
 OPTION_KEYS = {"saturate", "tau_max", "hard_stops", "noise_q", "noise_qd", "quantization", "seed", "record_every"}

@@ -77,3 +77,13 @@ def test_demo(tmp_path):
     s = json.loads(p.stdout.strip().splitlines()[-1])
     assert s["e_joint_final"] < 1e-4
     assert (tmp_path / "joints.png").stat().st_size > 1000
+
+
+def test_run_ch5_reports_gain_conditions(tmp_path):
+    p = teletune("run", "ch5-robust", "--duration", "1", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    gc = s["gain_conditions"]
+    assert gc["5.22"]["holds"] is True and isinstance(gc["5.23"]["holds"], bool)
+    assert "not evaluable" in gc["5.21"]
+    assert (tmp_path / "estimates.png").exists()

@@ -204,3 +204,20 @@ def test_ch4_lyapunov_unsaturated():
     V = _lyapunov(b, res, b["robot"].phi, b["law"].gains["Gamma"], with_ys=False)
     assert np.diff(V).max() <= 1e-7 * V[0]
     assert V[-1] < 0.5 * V[0]
+
+
+def test_ch3_drives_manipulability_to_its_target():
+    """The null-space controller (3.15) with y_s = w(theta) - w_d raises the RRR arm's
+    manipulability by 2 % (a value on the self-motion manifold of the held end-effector
+    position) while the end-effector stays put."""
+    from controllers.subtasks import Manipulability, evaluate
+    from controllers.trajectories import Sines
+
+    q0 = np.array([0.3, 1.2, 0.8])
+    w0 = evaluate([Manipulability(0.0)], RRR, q0)[0][0]
+    law = NullSpaceLaw(RRR, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [Manipulability(1.02 * w0)])
+    res = simulate(RRR, law, q0, duration=10.0, reference=Sines(list(RRR.fk(q0)), []))
+    assert abs(res.diag["ys"][0]) == pytest.approx(0.02 * w0, rel=1e-9)
+    assert abs(res.diag["ys"][-1]) < 1e-9
+    assert np.linalg.norm(res.diag["e"][-1]) < 1e-9
+    assert res.diag["singular"].max() == 0.0

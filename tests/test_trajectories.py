@@ -76,9 +76,10 @@ def test_bad_trajectory_input():
 
 
 SUBTASKS = {
-    "planar_rrr": [ST.JointTarget(0, 0.5), ST.LaserTracer(), ST.JointEqualisation(1, 2), ST.JointLimitAvoidance()],
-    "omni": [ST.JointTarget(2, 0.1), ST.JointEqualisation(1, 2), ST.JointLimitAvoidance(1, 2)],
-    "planar_nlink": [ST.JointEqualisation(0, 3), ST.JointLimitAvoidance()],
+    "planar_rrr": [ST.JointTarget(0, 0.5), ST.LaserTracer(), ST.JointEqualisation(1, 2), ST.JointLimitAvoidance(), ST.Manipulability(0.01)],
+    "omni": [ST.JointTarget(2, 0.1), ST.JointEqualisation(1, 2), ST.JointLimitAvoidance(1, 2), ST.Manipulability()],
+    "omni_2d": [ST.Manipulability(0.005)],
+    "planar_nlink": [ST.JointEqualisation(0, 3), ST.JointLimitAvoidance(), ST.Manipulability()],
 }
 
 
@@ -110,3 +111,28 @@ def test_subtask_errors_name_the_field():
         ST.evaluate([ST.JointTarget(5, 0.0)], r, r.home)
     with pytest.raises(ST.SubtaskError, match="planar 3-link"):
         ST.evaluate([ST.LaserTracer()], r, r.home)
+
+
+@pytest.mark.parametrize("name", ["omni", "omni_2d", "planar_rrr", "planar_nlink"])
+def test_jacobian_derivative_against_finite_differences(name):
+    from robots import _dispatch as D
+
+    r = get_robot(name)
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        q = rng.uniform(r.limits.q_min + 0.1, r.limits.q_max - 0.1)
+        H = D.djac_any(r.model_id, q, r.P)
+        h = 1e-6
+        for k, e in enumerate(np.eye(r.n)):
+            fd = (r.jacobian(q + h * e) - r.jacobian(q - h * e)) / (2 * h)
+            assert np.allclose(H[k], fd, atol=1e-8), k
+
+
+def test_manipulability_value():
+    r = get_robot("planar_rrr")
+    q = np.array([0.2, 0.9, -0.6])
+    ys, _ = ST.evaluate([ST.Manipulability(0.0)], r, q)
+    J = r.jacobian(q)
+    assert ys[0] == pytest.approx(np.sqrt(np.linalg.det(J @ J.T)), rel=1e-12)
+    with pytest.raises(ST.SubtaskError, match="closed-form"):
+        ST.evaluate([ST.Manipulability()], get_robot("planar_rrr_urdf"), q)
