@@ -267,11 +267,12 @@ def solve_general(A, b):
 
 
 @nb.njit(cache=True)
-def _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p):
+def _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p):
     """Y(q, qd, r_a, r_a_dot) phi of (3.8)/(4.13) and the update Gamma Y^T r of (3.28)/(4.15).
 
-    Adaptive: Y phi_hat with phi_hat = z. Exact model: Y phi with phi = the law robot's
-    parameters P[:p]. Loops over the first p columns of Y (no slice copy)."""
+    Adaptive: Y phi_hat with phi_hat = z. Exact model: Y phi with phi the law robot's parameter
+    vector (passed at the end of the packed gains; it includes the friction coefficients when
+    they are regressed). Loops over the first p columns of Y (no slice copy)."""
     n = q.shape[0]
     Y = D.regressor(model, q, qd, ra, ra_dot, P)
     if adaptive == 1:
@@ -288,7 +289,7 @@ def _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p):
     for i in range(n):
         s = 0.0
         for j in range(p):
-            s += Y[i, j] * P[j]
+            s += Y[i, j] * phi[j]
         tau[i] = s
     return tau, np.zeros(0)
 
@@ -344,7 +345,7 @@ def ch3_ra(model, P, q, xd, xd_dot, alpha, ks, null_mode, S, lim, eps):
 def ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     """Chapter 3 laws.
 
-    G = [alpha (m), K_r (n), k_s, Gamma (p), eps]; cfg = [adaptive, null_mode, ys_term, p].
+    G = [alpha (m), K_r (n), k_s, Gamma (p), eps, phi (p)]; cfg = [adaptive, null_mode, ys_term, p].
     Torque (3.9) (ys_term = 1) or (3.10) (0), with phi (exact model, the law robot's
     parameters) or the estimate phi_hat = z (adaptive, (3.27)-(3.28)).
     diag = [e (m), y_s, r (n), ||J_s (I - J+J)||^2, singular flag].
@@ -357,25 +358,33 @@ def ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     ks = G[m + n]
     Gam = G[m + n + 1 : m + n + 1 + p]
     eps = G[m + n + 1 + p]
+    phi = G[m + n + 2 + p : m + n + 2 + 2 * p]
     qc = cstep_vec(q, qd)  # along (qd, t): theta + i h thetadot, x_d + i h xdot_d, ...
     xdc = cstep_vec(ref[0], ref[1])
     xddc = cstep_vec(ref[1], ref[2])
     rac, ec, ysc, Jsc, Jc, den = ch3_ra(model, P, qc, xdc, xddc, alpha, ks, null_mode, S, lim, eps)
-    ra = rac.real.copy()
-    ra_dot = rac.imag / H_CS  # dr_a/dt along (qd, t), exact: (3.8)
-    e = ec.real.copy()
-    ys = ysc.real[0]
-    Js = Jsc.real[0].copy()
-    J = Jc.real.copy()
-    r = ra - qd  # (3.6)
-    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p)  # (3.8)
-    tau += Kr * r + mtv(J, e)  # (3.9)/(3.10)/(3.27)
-    if ys_term == 1 and null_mode != 0:
-        tau -= ys * Js  # - y_s J_s^T of (3.9)
-    diag = np.empty(m + n + 3)
-    diag[:m] = e
+    ys = ysc[0].real
+    ra = np.empty(n)
+    ra_dot = np.empty(n)
+    r = np.empty(n)
+    diag = np.empty(m + n + 3)  # [e (m), y_s, r (n), ||J_s (I - J+J)||^2, singular]
+    for i in range(n):
+        ra[i] = rac[i].real
+        ra_dot[i] = rac[i].imag / H_CS  # dr_a/dt along (qd, t), exact: (3.8)
+        r[i] = ra[i] - qd[i]  # (3.6)
+        diag[m + 1 + i] = r[i]
+    for a in range(m):
+        diag[a] = ec[a].real
+    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p)  # (3.8)
+    sub = ys_term == 1 and null_mode != 0
+    for i in range(n):
+        t_i = tau[i] + Kr[i] * r[i]  # (3.9)/(3.10)/(3.27): + K_r r
+        for a in range(m):
+            t_i += Jc[a, i].real * diag[a]  # + J^T e
+        if sub:
+            t_i -= ys * Jsc[0, i].real  # - y_s J_s^T of (3.9)
+        tau[i] = t_i
     diag[m] = ys
-    diag[m + 1 : m + 1 + n] = r
     diag[m + 1 + n] = den.real
     diag[m + 2 + n] = 1.0 if (null_mode == 1 and den.real <= eps * eps) else 0.0
     return tau, zdot, diag
@@ -413,7 +422,7 @@ def ch4_ra(model, P, q, xd, xd_dot, alpha, S, lim):
 def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     """Chapter 4 law (4.14)-(4.15).
 
-    G = [alpha (n), K_r (n), Gamma (p), eps]; cfg = [adaptive, p].
+    G = [alpha (n), K_r (n), Gamma (p), eps, phi (p)]; cfg = [adaptive, p].
     diag = [e (n), r (n), smallest pivot of J̄, singular flag].
     """
     n = q.shape[0]
@@ -422,6 +431,7 @@ def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     Kr = G[n : 2 * n]
     Gam = G[2 * n : 2 * n + p]
     eps = G[2 * n + p]
+    phi = G[2 * n + p + 1 : 2 * n + 2 * p + 1]
     qc = cstep_vec(q, qd)  # along (qd, t): theta + i h thetadot, x_d + i h xdot_d, ...
     xdc = cstep_vec(ref[0], ref[1])
     xddc = cstep_vec(ref[1], ref[2])
@@ -435,7 +445,7 @@ def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     e = ec.real.copy()
     Jb = Jbc.real.copy()
     r = ra - qd  # (4.10)
-    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, Gam, r, adaptive, p)  # (4.13)
+    tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p)  # (4.13)
     tau += Kr * r + mtv(Jb, e)  # (4.14)
     diag = np.empty(2 * n + 2)
     diag[:n] = e

@@ -52,7 +52,7 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
 
     def _pack(self) -> None:
         g = self.gains
-        self.G = np.concatenate([g["alpha"], g["Kr"], g["Gamma"], [g["eps"]]])
+        self.G = np.concatenate([g["alpha"], g["Kr"], g["Gamma"], [g["eps"]], self.robot.phi])
         self.cfg = np.array([int(self.adaptive), self.robot.p], dtype=np.int64)
 
     def diag_layout(self) -> list[tuple[str, int]]:

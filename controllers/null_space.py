@@ -145,7 +145,7 @@ class NullSpaceLaw(CompiledTaskLaw):
 
     def _pack(self) -> None:
         g = self.gains
-        self.G = np.concatenate([g["alpha"], g["Kr"], [g["ks"]], g["Gamma"], [g["eps"]]])
+        self.G = np.concatenate([g["alpha"], g["Kr"], [g["ks"]], g["Gamma"], [g["eps"]], self.robot.phi])
         mode = {"none": 0, "3.15": 1, "3.17": 2}[self.null_space]
         self.cfg = np.array([int(self.adaptive), mode, int(self.torque == "3.9"), self.robot.p], dtype=np.int64)
 

@@ -109,7 +109,10 @@ class Scenario:
             except tomllib.TOMLDecodeError:
                 value = raw.strip()  # a bare string, e.g. law.null_space=3.17
             if keys[0] not in TOP_KEYS:
-                raise ScenarioError(f"--set {path}: unknown key {keys[0]!r}; valid keys: {', '.join(sorted(TOP_KEYS))}")
+                raise ScenarioError(
+                    f"--set {path}: unknown key {keys[0]!r}; valid keys: {', '.join(sorted(TOP_KEYS))}"
+                    f"\nvalid gains (gains.NAME):\n{self._gain_listing()}"
+                )
             node = data
             for k in keys[:-1]:
                 node = node.setdefault(k, {})
@@ -119,6 +122,12 @@ class Scenario:
         out = Scenario(data, self.source)
         out.build()  # validate everything now
         return out
+
+    def _gain_listing(self) -> str:
+        try:
+            return self.build()["law"].schema.listing()
+        except Exception:  # the file itself is broken: nothing to list
+            return "  (unavailable: the scenario does not build)"
 
     # -- building --------------------------------------------------------------------------
     def build(self) -> dict[str, Any]:

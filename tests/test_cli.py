@@ -50,7 +50,7 @@ def test_bad_gain_lists_valid_gains(tmp_path):
     p = teletune("run", "ch3-emk-nullspace", "--set", "gains.Kr=nan", "--out", str(tmp_path))
     assert p.returncode == 2 and "Kr" in p.stderr and "finite" in p.stderr
     p = teletune("run", "ch3-emk-nullspace", "--set", "gainz.Kr=1", "--out", str(tmp_path))
-    assert p.returncode == 2 and "valid keys" in p.stderr
+    assert p.returncode == 2 and "valid keys" in p.stderr and "Kr[3]: [0, 1000]" in p.stderr
     assert not (tmp_path / "timeseries.csv").exists()  # nothing written on bad input
 
 
@@ -87,3 +87,33 @@ def test_run_ch5_reports_gain_conditions(tmp_path):
     assert gc["5.22"]["holds"] is True and isinstance(gc["5.23"]["holds"], bool)
     assert "not evaluable" in gc["5.21"]
     assert (tmp_path / "estimates.png").exists()
+
+
+def test_run_a_users_own_scenario_file(tmp_path):
+    """Scenarios are plain TOML: a user's file with a minimum-jerk move runs like a built-in."""
+    f = tmp_path / "mine.toml"
+    f.write_text("""
+id = "my-move"
+robot = "planar_rrr"
+q0 = [0.0, 1.5, 1.5]
+duration = 4.0
+[law]
+type = "ch3-null-space"
+null_space = "3.15"
+[gains]
+alpha = 5.0
+Kr = 3.0
+ks = 2.0
+[[subtasks]]
+type = "joint_target"
+joint = 0
+target = 0.3
+[trajectory]
+type = "min_jerk"
+waypoints = [[0.01025, 0.1446], [0.03, 0.16]]
+times = [0.0, 2.0]
+""")
+    p = teletune("run", str(f), "--out", str(tmp_path / "out"), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["scenario"] == "my-move" and s["e_final"] < 1e-3 and s["ys_final"] < 0.05

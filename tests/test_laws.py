@@ -221,3 +221,22 @@ def test_ch3_drives_manipulability_to_its_target():
     assert abs(res.diag["ys"][-1]) < 1e-9
     assert np.linalg.norm(res.diag["e"][-1]) < 1e-9
     assert res.diag["singular"].max() == 0.0
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_ch3_with_regressed_friction(adaptive):
+    """A plant with viscous friction F_d: the exact-model law uses the full phi (friction
+    included); the adaptive law estimates it with the other parameters."""
+    fd = [0.002, 0.001, 0.0005]
+    plant = RRR.with_friction(fd)
+    law = NullSpaceLaw(plant, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)], adaptive=adaptive,
+                       phi_hat0=np.concatenate([RRR.phi, np.zeros(3)]) if adaptive else None)
+    assert law.robot.p == 10
+    res = simulate(plant, law, [0, 1.5, 1.5], duration=20.0, reference=thesis_3_40())
+    assert np.linalg.norm(res.diag["e"][-1]) < 1e-5
+    assert abs(res.q[-1, 0] - 0.5) < 1e-4
+    if not adaptive:
+        # with the exact model the closed loop is (3.11): V1 of (3.19) decreases monotonically
+        r, e, ys = res.diag["r"], res.diag["e"], res.diag["ys"]
+        V = 0.5 * np.sum(e * e, 1) + 0.5 * np.array([ri @ plant.mass(q) @ ri for ri, q in zip(r, res.q, strict=True)]) + 0.5 * ys**2
+        assert np.diff(V).max() <= 1e-9 * V[0]
