@@ -1,0 +1,125 @@
+"""Chapter 7: passive decomposition of a bilateral teleoperator with similar master and slave.
+
+For a :class:`robots.pair.PairRobot` with square Jacobians (n1 = n2 = m):
+
+.. math::
+    \\bar M_i = J_i^{-T} M_i J_i^{-1} \\;(7.3)-(7.4),\\quad
+    \\bar\\phi = (\\bar M_2^{-1}\\bar M_1 + I)^{-1} \\;(7.2),\\quad
+    S = \\begin{bmatrix}(I-\\bar\\phi)J_1 & \\bar\\phi J_2\\\\ J_1 & -J_2\\end{bmatrix} \\;(7.1)
+
+    [\\dot x_L; \\dot x_E] = S [\\dot\\theta_1; \\dot\\theta_2] \\;(7.5),\\qquad
+    \\bar M = S^{-T} \\mathrm{diag}(M_1, M_2) S^{-1} \\;(7.7)
+
+    \\bar C = S^{-T}\\mathrm{diag}(C_1, C_2)S^{-1} - S^{-T}\\mathrm{diag}(M_1, M_2)S^{-1}\\dot S S^{-1} \\;(7.8),
+    \\quad [\\tau_{f_L}; \\tau_{f_E}] = S^{-T}[\\tau_{f_1}; \\tau_{f_2}] \\;(7.9)
+
+    \\tau_E = \\bar C_{EL}\\dot x_L - K_v \\dot x_E - K_p x_E - \\tau_{f_E} \\;(7.13),\\quad
+    \\tau_L = \\bar C_{LE}\\dot x_E \\;(7.16),\\quad [\\tau_1; \\tau_2] = S^T[\\tau_L; \\tau_E] \\;(7.10)
+
+with x_E = x_1 - x_2. S-dot is exact: it is assembled from the exact dJ_i/dt (complex step)
+and dM_i/dt = C_i + C_i^T (Christoffel C, Property 4), with
+d(A^-1)/dt = -A^-1 (dA/dt) A^-1 for every inverse.
+
+Gravity: the teleoperator model (2.44) has none; with ``gravity_compensation`` (default) the
+law adds G(theta) of each arm, which turns a plant with gravity (the Omni, (2.51)) into (2.44).
+
+Reference input: the measured external joint torques, ``ref[0] = [tau_f1; tau_f2]`` (2n,) [N m]
+(human on the master, environment on the slave; (7.13) needs tau_fE). The force observer of
+Chapter 8 will supply an estimate where no sensor exists.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from robots.pair import PairRobot
+
+from .base import Array, GainSchema, GainSpec, Law, LawOutput
+
+
+def _inv_dot(A_inv: np.ndarray, A_dot: np.ndarray) -> np.ndarray:
+    """d(A^-1)/dt = -A^-1 A_dot A^-1."""
+    return -A_inv @ A_dot @ A_inv
+
+
+class PassiveDecompositionLaw(Law):
+    name = "ch7-passive-decomposition"
+    ref_space = "forces"
+    ref_order = 0
+    gain_specs = (
+        GainSpec("Kv", "N s/m", 0.0, 1000.0, 10.0, "m", "shape damping, diagonal of K_v", "(7.13)"),
+        GainSpec("Kp", "N/m", 0.0, 10000.0, 20.0, "m", "shape stiffness, diagonal of K_p", "(7.13)"),
+    )
+
+    def __init__(self, robot: PairRobot, gains: Mapping[str, Any] | None = None, gravity_compensation: bool = True):
+        if not isinstance(robot, PairRobot):
+            raise TypeError(f"{self.name} needs a robots.pair.PairRobot, got {type(robot).__name__}")
+        if not (robot.n1 == robot.n2 == robot.master.m):
+            raise ValueError(
+                f"{self.name} is for similar, non-redundant arms (n1 = n2 = m); got n1 = {robot.n1}, "
+                f"n2 = {robot.n2}, m = {robot.master.m} (Chapter 8 handles a redundant slave)"
+            )
+        self.k = robot.n1
+        self.gravity_compensation = bool(gravity_compensation)
+        self.robot = robot
+        # gain sizes "m" are the task size of one arm (the master's), not the pair's 2m
+        self.schema = GainSchema(self.name, self.gain_specs, robot.master)
+        self.gains = self.schema.validate(gains)
+
+    @property
+    def ref_dim(self) -> int:
+        return self.robot.n
+
+    def decomposition(self, q: Array, qd: Array) -> dict[str, Array]:
+        """S, S-dot, M-bar, C-bar and the task velocities at (q, qd)."""
+        pair: PairRobot = self.robot  # type: ignore[assignment]
+        k = self.k
+        (q1, q2), (d1, d2) = pair.split(q), pair.split(qd)
+        arms = ((pair.master, q1, d1), (pair.slave, q2, d2))
+        J, Jd, M, C = [], [], [], []
+        for arm, qq, dd in arms:
+            J.append(arm.jacobian(qq))
+            Jd.append(arm.jacobian_dot(qq, dd))
+            M.append(arm.mass(qq))
+            C.append(arm.coriolis(qq, dd))
+        Ji = [np.linalg.inv(j) for j in J]
+        Jid = [_inv_dot(Ji[i], Jd[i]) for i in range(2)]
+        Mb = [Ji[i].T @ M[i] @ Ji[i] for i in range(2)]  # (7.3), (7.4)
+        Mbd = [Jid[i].T @ M[i] @ Ji[i] + Ji[i].T @ (C[i] + C[i].T) @ Ji[i] + Ji[i].T @ M[i] @ Jid[i] for i in range(2)]
+        M2i = np.linalg.inv(Mb[1])
+        A = M2i @ Mb[0] + np.eye(k)
+        Ad = _inv_dot(M2i, Mbd[1]) @ Mb[0] + M2i @ Mbd[0]
+        phi = np.linalg.inv(A)  # (7.2)
+        phid = _inv_dot(phi, Ad)
+        Ik = np.eye(k)
+        S = np.block([[(Ik - phi) @ J[0], phi @ J[1]], [J[0], -J[1]]])  # (7.1)
+        Sd = np.block([[-phid @ J[0] + (Ik - phi) @ Jd[0], phid @ J[1] + phi @ Jd[1]], [Jd[0], -Jd[1]]])
+        Si = np.linalg.inv(S)
+        Mfull = pair.mass(q)
+        Mbar = Si.T @ Mfull @ Si  # (7.7)
+        Cbar = Si.T @ pair.coriolis(q, qd) @ Si - Mbar @ Sd @ Si  # (7.8)
+        xdot = S @ qd  # (7.5)
+        return {"S": S, "S_dot": Sd, "S_inv": Si, "M_bar": Mbar, "C_bar": Cbar, "xdot_L": xdot[:k], "xdot_E": xdot[k:]}
+
+    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        pair: PairRobot = self.robot  # type: ignore[assignment]
+        k, g = self.k, self.gains
+        d = self.decomposition(q, qd)
+        x = pair.fk(q)
+        xE = x[:k] - x[k:]  # (7.15): x_E = x_1 - x_2
+        tau_f = np.asarray(ref[0], float)
+        tfLE = d["S_inv"].T @ tau_f  # (7.9)
+        Cb = d["C_bar"]
+        tauE = Cb[k:, :k] @ d["xdot_L"] - g["Kv"] * d["xdot_E"] - g["Kp"] * xE - tfLE[k:]  # (7.13)
+        tauL = Cb[:k, k:] @ d["xdot_E"]  # (7.16)
+        tau = d["S"].T @ np.concatenate([tauL, tauE])  # (7.10) inverted: [tau1; tau2] = S^T [tau_L; tau_E]
+        if self.gravity_compensation:
+            tau = tau + pair.gravity(q)  # (2.44) has no gravity; this makes the Omni plant (2.44)
+        off = np.abs(d["M_bar"][:k, k:]).max() / np.abs(d["M_bar"]).max()
+        return LawOutput(tau, np.zeros(0), {
+            "xE": xE, "xdot_E": d["xdot_E"], "xdot_L": d["xdot_L"], "Mbar_offdiag": off,
+            "tau_fL": tfLE[:k],
+        })

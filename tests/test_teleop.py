@@ -1,0 +1,85 @@
+"""Chapter 7 passive decomposition: the decomposition's properties and the closed loop."""
+
+import numpy as np
+import pytest
+
+from controllers.passive_decomposition import PassiveDecompositionLaw
+from robots import get_robot
+from robots.pair import PairRobot
+from sim import simulate
+
+PAIR = PairRobot(get_robot("omni"), get_robot("omni"))
+LAW = PassiveDecompositionLaw(PAIR, {"Kv": 10.0, "Kp": 20.0})
+
+
+def _states(count, seed):
+    rng = np.random.default_rng(seed)
+    lo, hi = PAIR.limits.q_min + 0.15, PAIR.limits.q_max - 0.15
+    for _ in range(count):
+        yield rng.uniform(lo, hi), rng.standard_normal(6)
+
+
+def test_pair_is_block_diagonal_2_45():
+    q, qd = next(_states(1, 0))
+    M, C = PAIR.mass(q), PAIR.coriolis(q, qd)
+    assert np.array_equal(M[:3, 3:], np.zeros((3, 3))) and np.array_equal(C[3:, :3], np.zeros((3, 3)))
+    assert np.allclose(M[:3, :3], PAIR.master.mass(q[:3]))
+
+
+def test_mbar_block_diagonal_7_7():
+    for q, qd in _states(20, 1):
+        d = LAW.decomposition(q, qd)
+        Mb = d["M_bar"]
+        assert np.abs(Mb[:3, 3:]).max() <= 1e-10 * np.abs(Mb).max()
+        assert np.allclose(Mb, Mb.T, atol=1e-12 * np.abs(Mb).max())
+
+
+def test_s_dot_exact():
+    """S-dot against a Richardson central difference of S along the motion."""
+    for q, qd in _states(10, 2):
+        d = LAW.decomposition(q, qd)
+
+        def S(h):
+            return LAW.decomposition(q + h * qd, qd)["S"]
+
+        def dS(h):
+            return (S(h) - S(-h)) / (2 * h)
+
+        fd = (4 * dS(1e-4) - dS(2e-4)) / 3
+        assert np.abs(d["S_dot"] - fd).max() <= 1e-7 * max(1.0, np.abs(fd).max())
+
+
+def _forces(t):
+    """Section 7.4: tau_f1 = 1e-3 [sin, cos, sin](2 pi t), tau_f2 = 1e-3 [cos, sin, cos](2 pi t)."""
+    s, c = np.sin(2 * np.pi * t), np.cos(2 * np.pi * t)
+    return np.array([s, c, s, c, s, c]) * 1e-3
+
+
+def test_shape_system_coordinates_and_locked_system_obeys_7_17():
+    q0 = np.array([0.0, 0.26, -0.37, 0.15, 0.45, -0.2])  # slave away from the master
+    res = simulate(PAIR, LAW, q0, duration=3.0, dt=1e-3, reference=lambda t: _forces(t)[None, :],
+                   tau_ext=lambda t, q, qd: _forces(t))
+    xE = np.linalg.norm(res.diag["xE"], axis=1)
+    assert xE[0] > 0.02
+    # x_E = x1 - x2 -> 0 (7.14)-(7.15): (7.14) with K_p/K_v = 2 /s decays like exp(-2 t)
+    assert xE[-1] < 5e-3 * xE[0]
+    assert xE[1500] < 0.1 * xE[0]
+    assert res.diag["Mbar_offdiag"].max() < 1e-10
+    # (7.17): M_L xdd_L + C_L xd_L = tau_fL along the run (xdd_L by central differences)
+    dt = res.t[1] - res.t[0]
+    xdL = res.diag["xdot_L"]
+    xddL = (xdL[2:] - xdL[:-2]) / (2 * dt)
+    worst = 0.0
+    for k in range(200, len(res.t) - 2, 50):
+        d = LAW.decomposition(res.q[k + 1], res.qd[k + 1])
+        lhs = d["M_bar"][:3, :3] @ xddL[k] + d["C_bar"][:3, :3] @ xdL[k + 1]
+        rhs = res.diag["tau_fL"][k + 1]
+        worst = max(worst, np.abs(lhs - rhs).max() / max(np.abs(rhs).max(), 1e-6))
+    assert worst < 0.02
+
+
+def test_needs_similar_square_arms():
+    with pytest.raises(ValueError, match="Chapter 8"):
+        PassiveDecompositionLaw(PairRobot(get_robot("omni_2d"), get_robot("planar_rrr")))
+    with pytest.raises(TypeError):
+        PassiveDecompositionLaw(get_robot("omni"))
