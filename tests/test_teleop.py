@@ -83,3 +83,23 @@ def test_needs_similar_square_arms():
         PassiveDecompositionLaw(PairRobot(get_robot("omni_2d"), get_robot("planar_rrr")))
     with pytest.raises(TypeError):
         PassiveDecompositionLaw(get_robot("omni"))
+
+
+@pytest.mark.parametrize("name", ["omni_2d", "omni"])
+def test_force_observer_converges_to_a_constant_force(name):
+    """(8.21)-(8.24): a constant force pushing on the arm (held by a PD with gravity
+    compensation) is estimated to 1 % within 2 s, with the thesis's gains K_f = 10 diag(5, 4),
+    K_l = 0.5 diag(5, 4) (the Omni 3-DOF uses 50 on its first joint)."""
+    from controllers import JointPD
+    from controllers.force_observer import ObservedLaw
+
+    r = get_robot(name)
+    kf = [50.0, 40.0] if r.n == 2 else [50.0, 50.0, 40.0]
+    kl = [2.5, 2.0] if r.n == 2 else [2.5, 2.5, 2.0]
+    law = ObservedLaw(JointPD(r, {"Kp": 0.5, "Kd": 0.02}), {"Kf": kf, "Kl": kl})
+    f = np.array([0.02, -0.015, 0.01])[: r.n]  # [N m] at the joints
+    res = simulate(r, law, r.home, duration=3.0, dt=1e-3, tau_ext=lambda t, q, qd: f)
+    est = res.diag["tau_f_hat"]
+    k2 = np.searchsorted(res.t, 2.0)
+    assert np.abs(est[k2:] - f).max() < 0.01 * np.abs(f).max()
+    assert np.abs(est[5] - f).max() > 0.1 * np.abs(f).max()  # it did have to converge
