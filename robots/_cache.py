@@ -3,8 +3,9 @@
 numba invalidates a cached function only when its *own* source file changes, not when a
 function it calls (in another module) does: after an edit or an upgrade, a caller could keep
 running stale compiled code of its callees. We therefore point numba's cache at a directory
-named by a hash of every source file of the packages that hold compiled code (robots, sim,
-controllers) and of the numba version. Any change gives a fresh cache.
+named by a hash of the numba version and of every source file that holds compiled code (those
+mentioning numba or njit) in robots, sim and controllers. Any change to them gives a fresh
+cache; edits to pure-Python files do not cost a recompilation.
 
 Must run before any ``@njit(cache=True)`` function is defined: ``robots/__init__.py`` imports it
 first. The base directory is ``$TELETUNE_CACHE_DIR`` or ``$XDG_CACHE_HOME/teletune``
@@ -28,8 +29,11 @@ def source_hash() -> str:
     h.update(numba.__version__.encode())
     for pkg in _PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
+            src = path.read_bytes()
+            if b"njit" not in src and b"numba" not in src:
+                continue  # pure Python: its edits cannot make compiled code stale
             h.update(str(path.relative_to(root)).encode())
-            h.update(path.read_bytes())
+            h.update(src)
     return h.hexdigest()[:16]
 
 

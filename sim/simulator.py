@@ -216,10 +216,14 @@ def simulate(
         return out, applied
 
     if _compiled_ok(robot, law, reference, opts, tau_ext, fast):
-        return _simulate_compiled(
+        # one compiled call: progress is reported at its end (a 60 s study takes ~0.5 s)
+        res = _simulate_compiled(
             robot, law, reference, q0a, qd0a, z, plant, opts, tau_max, dt, nsteps,
             mode, sub if mode == "sampled" else 1, rec,
         )
+        if progress:
+            progress(1.0)
+        return res
 
     t0 = _time.perf_counter()
     wall = 0.0

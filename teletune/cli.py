@@ -39,9 +39,22 @@ def _cmd_robots(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
+def _progress_bar(desc: str, disable: bool):
+    """A tqdm bar on stderr (percent of simulated time) and the callback that advances it."""
     from tqdm import tqdm
 
+    bar = tqdm(total=100, desc=desc, unit="%", file=sys.stderr, disable=disable)
+    done = [0]
+
+    def progress(frac: float) -> None:
+        k = int(frac * 100)
+        bar.update(k - done[0])
+        done[0] = k
+
+    return bar, progress
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
     from controllers import JointPD
     from robots import RobotError, get_robot
     from sim import SimOptions, SimulationError, simulate
@@ -64,13 +77,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     mass_scale = float(np.linalg.eigvalsh(robot.mass(robot.home)).max())
     w = 2 * np.pi * 2.0  # ~2 Hz closed-loop bandwidth, damping ratio ~0.9
     law = JointPD(robot, {"Kp": min(mass_scale * w * w, 1000.0), "Kd": min(1.8 * mass_scale * w, 100.0)})
-    bar = tqdm(total=100, desc=f"simulating {robot.name}", unit="%", file=sys.stderr, disable=args.json)
-    done = [0]
-
-    def progress(frac: float) -> None:
-        k = int(frac * 100)
-        bar.update(k - done[0])
-        done[0] = k
+    bar, progress = _progress_bar(f"simulating {robot.name}", disable=args.json)
 
     t0 = time.perf_counter()
     try:
@@ -141,8 +148,6 @@ def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int =
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from controllers import GainError
     from robots import RobotError
     from sim import SimulationError, simulate
@@ -174,13 +179,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         warn = sampled_gain_warning(robot, law, built["q0"], float(kw["rate"]))
         if warn:
             print(warn, file=sys.stderr)
-    bar = tqdm(total=100, desc=sc.id, unit="%", file=sys.stderr, disable=args.json)
-    done = [0]
-
-    def progress(frac: float) -> None:
-        k = int(frac * 100)
-        bar.update(k - done[0])
-        done[0] = k
+    bar, progress = _progress_bar(sc.id, disable=args.json)
 
     t0 = time.perf_counter()
     failed = None
