@@ -1,6 +1,8 @@
-"""Chapter 7: passive decomposition of a bilateral teleoperator with similar master and slave.
+"""Chapters 7-8: passive decomposition of a bilateral teleoperator.
 
-For a :class:`robots.pair.PairRobot` with square Jacobians (n1 = n2 = m):
+Chapter 7 (similar arms, square Jacobians n1 = n2 = m) and Chapter 8 (a redundant slave,
+n2 > m: J_2^+ in (8.4) for J_2^-1, the non-square S with S^+ = S^T (S S^T)^-1 (8.6) for S^-1,
+and the null-space torque (8.19)-(8.20) on the slave). For a :class:`robots.pair.PairRobot`:
 
 .. math::
     \\bar M_i = J_i^{-T} M_i J_i^{-1} \\;(7.3)-(7.4),\\quad
@@ -16,7 +18,21 @@ For a :class:`robots.pair.PairRobot` with square Jacobians (n1 = n2 = m):
     \\tau_E = \\bar C_{EL}\\dot x_L - K_v \\dot x_E - K_p x_E - \\tau_{f_E} \\;(7.13),\\quad
     \\tau_L = \\bar C_{LE}\\dot x_E \\;(7.16),\\quad [\\tau_1; \\tau_2] = S^T[\\tau_L; \\tau_E] \\;(7.10)
 
-with x_E = x_1 - x_2. S-dot is exact: it is assembled from the exact dJ_i/dt (complex step)
+with x_E = x_1 - x_2. Chapter 8 adds to the slave torque
+``(I - J_2^+ J_2) tau_null`` with ``tau_null = -K_null grad g`` (8.19)-(8.20), g a sub-task
+(default: joint equalisation (theta_2.2 - theta_2.3)^2 of Section 8.4).
+
+Null-space projector: (8.19) uses the Moore-Penrose J_2^+, and that projector does *not* keep
+the end-effector still: J_2 M_2^-1 (I - J_2^+ J_2) tau is as large as for a generic torque
+(tests/test_teleop.py). ``projector="dynamic"`` uses the dynamically consistent
+``I - J_2^T Jbar_2^T`` with ``Jbar_2 = M_2^-1 J_2^T (J_2 M_2^-1 J_2^T)^-1``, for which that
+acceleration is zero to rounding; ``"thesis"`` (the default) reproduces (8.19). Caution: (8.20)
+has no null-space damping. With the dynamically consistent projector nothing else damps the
+slave's self-motion, and with K_null = 1.2 it runs away (tens of rad/s within seconds). With
+the thesis projector the coupling into the task motion damps it. A damped tau_null is future
+work.
+
+S-dot is exact: it is assembled from the exact dJ_i/dt (complex step)
 and dM_i/dt = C_i + C_i^T (Christoffel C, Property 4), with
 d(A^-1)/dt = -A^-1 (dA/dt) A^-1 for every inverse.
 
@@ -38,6 +54,7 @@ import numpy as np
 from robots.pair import PairRobot
 
 from .base import Array, GainSchema, GainSpec, Law, LawOutput
+from .subtasks import JointEqualisation, Subtask, evaluate
 
 
 def _inv_dot(A_inv: np.ndarray, A_dot: np.ndarray) -> np.ndarray:
@@ -52,17 +69,32 @@ class PassiveDecompositionLaw(Law):
     gain_specs = (
         GainSpec("Kv", "N s/m", 0.0, 1000.0, 10.0, "m", "shape damping, diagonal of K_v", "(7.13)"),
         GainSpec("Kp", "N/m", 0.0, 10000.0, 20.0, "m", "shape stiffness, diagonal of K_p", "(7.13)"),
+        GainSpec("K_null", "N m", 0.0, 100.0, 1.2, 1, "null-space gain K_null (times I)", "(8.20)"),
     )
 
-    def __init__(self, robot: PairRobot, gains: Mapping[str, Any] | None = None, gravity_compensation: bool = True):
+    def __init__(
+        self,
+        robot: PairRobot,
+        gains: Mapping[str, Any] | None = None,
+        gravity_compensation: bool = True,
+        subtask: Subtask | None = None,
+        projector: str = "thesis",
+    ):
         if not isinstance(robot, PairRobot):
             raise TypeError(f"{self.name} needs a robots.pair.PairRobot, got {type(robot).__name__}")
-        if not (robot.n1 == robot.n2 == robot.master.m):
+        if robot.n1 != robot.master.m or robot.n2 < robot.master.m:
             raise ValueError(
-                f"{self.name} is for similar, non-redundant arms (n1 = n2 = m); got n1 = {robot.n1}, "
-                f"n2 = {robot.n2}, m = {robot.master.m} (Chapter 8 handles a redundant slave)"
+                f"{self.name} needs a non-redundant master (n1 = m) and a slave with n2 >= m; got "
+                f"n1 = {robot.n1}, n2 = {robot.n2}, m = {robot.master.m}"
             )
+        if projector not in ("thesis", "dynamic"):
+            raise ValueError(f"projector must be 'thesis' (8.19) or 'dynamic', got {projector!r}")
         self.k = robot.n1
+        self.redundant = robot.n2 > robot.master.m
+        self.projector = projector
+        if self.redundant and subtask is None:
+            subtask = JointEqualisation(1, 2) if robot.n2 >= 3 else None
+        self.subtask = subtask
         self.gravity_compensation = bool(gravity_compensation)
         self.robot = robot
         # gain sizes "m" are the task size of one arm (the master's), not the pair's 2m
@@ -85,8 +117,14 @@ class PassiveDecompositionLaw(Law):
             Jd.append(arm.jacobian_dot(qq, dd))
             M.append(arm.mass(qq))
             C.append(arm.coriolis(qq, dd))
-        Ji = [np.linalg.inv(j) for j in J]
-        Jid = [_inv_dot(Ji[i], Jd[i]) for i in range(2)]
+        # J_1^-1 (7.3)/(8.3); J_2^-1 or J_2^+ (7.4)/(8.4). d(J^+)/dt = -J^+ Jd J^+ + (I - J^+J) Jd^T (J J^T)^-1,
+        # which reduces to d(J^-1)/dt for a square J.
+        Ji, Jid = [], []
+        for i in range(2):
+            A_inv = np.linalg.inv(J[i] @ J[i].T)
+            Jp = J[i].T @ A_inv
+            Ji.append(Jp)
+            Jid.append(-Jp @ Jd[i] @ Jp + (np.eye(J[i].shape[1]) - Jp @ J[i]) @ Jd[i].T @ A_inv)
         Mb = [Ji[i].T @ M[i] @ Ji[i] for i in range(2)]  # (7.3), (7.4)
         Mbd = [Jid[i].T @ M[i] @ Ji[i] + Ji[i].T @ (C[i] + C[i].T) @ Ji[i] + Ji[i].T @ M[i] @ Jid[i] for i in range(2)]
         M2i = np.linalg.inv(Mb[1])
@@ -97,12 +135,22 @@ class PassiveDecompositionLaw(Law):
         Ik = np.eye(k)
         S = np.block([[(Ik - phi) @ J[0], phi @ J[1]], [J[0], -J[1]]])  # (7.1)
         Sd = np.block([[-phid @ J[0] + (Ik - phi) @ Jd[0], phid @ J[1] + phi @ Jd[1]], [Jd[0], -Jd[1]]])
-        Si = np.linalg.inv(S)
+        Si = S.T @ np.linalg.inv(S @ S.T)  # S^-1 (square, Ch7) or S^+ (8.6)
         Mfull = pair.mass(q)
         Mbar = Si.T @ Mfull @ Si  # (7.7)
         Cbar = Si.T @ pair.coriolis(q, qd) @ Si - Mbar @ Sd @ Si  # (7.8)
         xdot = S @ qd  # (7.5)
-        return {"S": S, "S_dot": Sd, "S_inv": Si, "M_bar": Mbar, "C_bar": Cbar, "xdot_L": xdot[:k], "xdot_E": xdot[k:]}
+        return {"S": S, "S_dot": Sd, "S_inv": Si, "M_bar": Mbar, "C_bar": Cbar, "xdot_L": xdot[:k], "xdot_E": xdot[k:],
+                "J2": J[1], "J2_pinv": Ji[1], "M2": M[1]}
+
+    def null_space_projector(self, d: dict[str, Array]) -> Array:
+        """(I - J_2^+ J_2) of (8.19), or the dynamically consistent I - J_2^T Jbar_2^T."""
+        J2, n2 = d["J2"], self.robot.n2  # type: ignore[attr-defined]
+        if self.projector == "thesis":
+            return np.eye(n2) - d["J2_pinv"] @ J2
+        M2i = np.linalg.inv(d["M2"])
+        Jbar = M2i @ J2.T @ np.linalg.inv(J2 @ M2i @ J2.T)
+        return np.eye(n2) - J2.T @ Jbar.T
 
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         pair: PairRobot = self.robot  # type: ignore[assignment]
@@ -116,10 +164,15 @@ class PassiveDecompositionLaw(Law):
         tauE = Cb[k:, :k] @ d["xdot_L"] - g["Kv"] * d["xdot_E"] - g["Kp"] * xE - tfLE[k:]  # (7.13)
         tauL = Cb[:k, k:] @ d["xdot_E"]  # (7.16)
         tau = d["S"].T @ np.concatenate([tauL, tauE])  # (7.10) inverted: [tau1; tau2] = S^T [tau_L; tau_E]
+        tau_null = np.zeros(pair.n2)
+        if self.redundant and self.subtask is not None:
+            _, grad = evaluate([self.subtask], pair.slave, pair.split(q)[1])
+            tau_null = self.null_space_projector(d) @ (-g["K_null"] * grad[0])  # (8.19)-(8.20)
+            tau = tau + np.concatenate([np.zeros(pair.n1), tau_null])
         if self.gravity_compensation:
             tau = tau + pair.gravity(q)  # (2.44) has no gravity; this makes the Omni plant (2.44)
         off = np.abs(d["M_bar"][:k, k:]).max() / np.abs(d["M_bar"]).max()
         return LawOutput(tau, np.zeros(0), {
             "xE": xE, "xdot_E": d["xdot_E"], "xdot_L": d["xdot_L"], "Mbar_offdiag": off,
-            "tau_fL": tfLE[:k],
+            "tau_fL": tfLE[:k], "tau_null": tau_null,
         })

@@ -78,11 +78,68 @@ def test_shape_system_coordinates_and_locked_system_obeys_7_17():
     assert worst < 0.02
 
 
-def test_needs_similar_square_arms():
-    with pytest.raises(ValueError, match="Chapter 8"):
-        PassiveDecompositionLaw(PairRobot(get_robot("omni_2d"), get_robot("planar_rrr")))
+def test_needs_a_non_redundant_master():
+    with pytest.raises(ValueError, match="non-redundant master"):
+        PassiveDecompositionLaw(PairRobot(get_robot("planar_rrr"), get_robot("omni_2d")))
     with pytest.raises(TypeError):
         PassiveDecompositionLaw(get_robot("omni"))
+
+
+# -- Chapter 8: a redundant slave -------------------------------------------------------------
+PAIR8 = PairRobot(get_robot("omni_2d"), get_robot("planar_rrr"))
+
+
+def _slave_near(x_target, guess=(0.0, 1.57, 1.57)):
+    from scipy.optimize import least_squares
+
+    s = PAIR8.slave
+    return least_squares(lambda q: s.fk(q) - x_target, guess, bounds=(s.limits.q_min, s.limits.q_max)).x
+
+
+def test_ch8_mbar_block_diagonal_8_8():
+    law = PassiveDecompositionLaw(PAIR8, {"Kv": [15.0, 10.0], "Kp": [7.5, 5.0]})
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        q = np.concatenate([rng.uniform([0.2, 0.1], [1.2, 0.9]), rng.uniform([-1, 0.5, 0.5], [1, 2, 2])])
+        Mb = law.decomposition(q, rng.standard_normal(5))["M_bar"]
+        assert Mb.shape == (4, 4)
+        assert np.abs(Mb[:2, 2:]).max() <= 1e-10 * np.abs(Mb).max()
+
+
+def test_ch8_null_space_projectors():
+    """(8.19)'s Moore-Penrose projector moves the slave's end-effector; the dynamically
+    consistent one does not (J_2 M_2^-1 P tau = 0)."""
+    rng = np.random.default_rng(6)
+    for projector, expect_zero in (("dynamic", True), ("thesis", False)):
+        law = PassiveDecompositionLaw(PAIR8, projector=projector)
+        worst, scale = 0.0, 0.0
+        for _ in range(10):
+            q = np.concatenate([rng.uniform([0.2, 0.1], [1.2, 0.9]), rng.uniform([-1, 0.5, 0.5], [1, 2, 2])])
+            d = law.decomposition(q, np.zeros(5))
+            tau = rng.standard_normal(3)
+            acc = d["J2"] @ np.linalg.solve(d["M2"], law.null_space_projector(d) @ tau)
+            worst = max(worst, np.abs(acc).max())
+            scale = max(scale, np.abs(d["J2"] @ np.linalg.solve(d["M2"], tau)).max())
+        if expect_zero:
+            assert worst < 1e-10 * scale
+        else:
+            assert worst > 0.05 * scale
+
+
+def test_ch8_coordination_and_subtask():
+    """Omni 2-DOF master at [0.55, 0.43] (Section 8.4), slave 2 cm away in task space:
+    x_E -> 0 while g = (theta_2.2 - theta_2.3)^2 decreases under tau_null."""
+    q1 = np.array([0.55, 0.43])
+    x1 = PAIR8.master.fk(q1)
+    q2 = _slave_near(x1 + np.array([0.02, -0.01]), guess=(0.3, 1.2, 0.4))
+    law = PassiveDecompositionLaw(PAIR8, {"Kv": [15.0, 10.0], "Kp": [7.5, 5.0], "K_null": 1.2})
+    res = simulate(PAIR8, law, np.concatenate([q1, q2]), duration=4.0, dt=1e-3,
+                   reference=lambda t: np.zeros((1, 5)))
+    xE = np.linalg.norm(res.diag["xE"], axis=1)
+    g = (res.q[:, 3] - res.q[:, 4]) ** 2
+    # (8.15) with K_p/K_v = 0.5 /s: x_E decays like exp(-0.5 t), 0.135 after 4 s
+    assert xE[0] > 0.02 and xE[-1] < 0.2 * xE[0] and xE[2000] < 0.5 * xE[0]
+    assert g[-1] < 0.5 * g[0]
 
 
 @pytest.mark.parametrize("name", ["omni_2d", "omni"])
