@@ -1,0 +1,175 @@
+"""Virtual walls in a robot's task space: the spring-damper (8.25) on penetration, J^T f on the
+joints (8.26).
+
+A wall is a half-space (a point on its surface and an outward normal, pointing into free space)
+or an axis-aligned box (centre and half-extents; the outside is free space). With penetration
+depth p >= 0 along the outward normal n and penetration rate p_dot:
+
+.. math:: f = (K_s p + K_d \\dot p)\\, n \\;(8.25),\\qquad \\tau = J^T f \\;(8.26)
+
+The force acts only in contact and never pulls: K_s p + K_d p_dot is clipped at zero, so the
+damper cannot hold the end-effector in the wall as it leaves.
+
+Switching a wall on while the end-effector is inside it gives no force step: the wall arms only
+once the end-effector has been outside it, so contact starts after an approach from free space.
+Walls can be added, moved, resized and removed between calls (:class:`Environment`).
+
+Passivity of a sampled wall (Colgate and Schenkel): a virtual spring K and damper B rendered at
+period T are passive when the device's physical damping b satisfies b > K T / 2 + |B|.
+:meth:`Wall.passivity` reports it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from robots import Robot
+
+Array = np.ndarray
+
+
+class WallError(ValueError):
+    """A bad wall: names the field, the value and what is allowed."""
+
+
+def _vec(name: str, v: Any, m: int) -> Array:
+    a = np.asarray(v, float)
+    if a.shape != (m,) or not np.all(np.isfinite(a)):
+        raise WallError(f"{name} must be {m} finite numbers, got {v!r}")
+    return a
+
+
+@dataclasses.dataclass
+class Wall:
+    """Base of the walls. stiffness K_s [N/m], damping K_d [N s/m] (scalars, >= 0)."""
+
+    stiffness: float = 100.0
+    damping: float = 1.0
+    enabled: bool = True
+    armed: bool = dataclasses.field(default=False, init=False)
+
+    def __post_init__(self) -> None:
+        for name in ("stiffness", "damping"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+                raise WallError(f"wall {name} must be a finite number >= 0, got {v!r}")
+
+    def penetration(self, x: Array) -> tuple[float, Array]:
+        """Depth p >= 0 [m] and the outward unit normal at the nearest surface point."""
+        raise NotImplementedError
+
+    def force(self, x: Array, xd: Array) -> Array:
+        """Task-space force on the end-effector [N], shape (m,) (8.25)."""
+        p, n = self.penetration(x)
+        if p <= 0.0:
+            self.armed = True  # free space reached: contact may start from here
+            return np.zeros_like(x)
+        if not (self.enabled and self.armed):
+            return np.zeros_like(x)
+        p_dot = -float(xd @ n)  # moving against the normal deepens the penetration
+        mag = max(self.stiffness * p + self.damping * p_dot, 0.0)  # never pulls
+        return mag * n
+
+    def passivity(self, rate_hz: float, device_damping: float) -> dict[str, Any]:
+        """Colgate-Schenkel: passive when b > K T / 2 + |B| (b the device's damping [N s/m])."""
+        need = self.stiffness / (2.0 * rate_hz) + abs(self.damping)
+        return {"passive": bool(device_damping > need), "required_damping": need, "device_damping": device_damping}
+
+
+@dataclasses.dataclass
+class HalfSpace(Wall):
+    """Free space is {x : (x - point) . normal >= 0}."""
+
+    point: Any = None
+    normal: Any = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.point is None or self.normal is None:
+            raise WallError("HalfSpace needs point and normal")
+        self.point = np.asarray(self.point, float)
+        n = np.asarray(self.normal, float)
+        if not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0:
+            raise WallError(f"normal must be a non-zero finite vector, got {self.normal!r}")
+        self.normal = n / np.linalg.norm(n)
+
+    def penetration(self, x: Array) -> tuple[float, Array]:
+        return max(-float((x - self.point) @ self.normal), 0.0), self.normal
+
+
+@dataclasses.dataclass
+class Box(Wall):
+    """A solid axis-aligned box (centre, half-extents [m]); free space is outside it."""
+
+    center: Any = None
+    half: Any = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.center is None or self.half is None:
+            raise WallError("Box needs center and half")
+        self.center = np.asarray(self.center, float)
+        self.half = np.asarray(self.half, float)
+        if self.half.shape != self.center.shape or np.any(self.half <= 0) or not np.all(np.isfinite(self.half)):
+            raise WallError(f"half extents must be > 0 and match the centre, got {self.half!r}")
+
+    def penetration(self, x: Array) -> tuple[float, Array]:
+        d = x - self.center
+        gap = self.half - np.abs(d)  # > 0 on every axis when inside
+        if np.any(gap <= 0):
+            return 0.0, np.zeros_like(x)
+        k = int(np.argmin(gap))  # leave through the nearest face
+        n = np.zeros_like(x)
+        n[k] = 1.0 if d[k] >= 0 else -1.0
+        return float(gap[k]), n
+
+
+class Environment:
+    """The walls around one arm; ``joint_torque`` is the tau_ext of the simulator (8.26)."""
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.walls: dict[str, Wall] = {}
+
+    def add(self, name: str, wall: Wall) -> None:
+        if name in self.walls:
+            raise WallError(f"a wall named {name!r} exists; walls: {', '.join(self.walls)}")
+        wall.armed = False  # armed once the end-effector is seen outside it
+        self.walls[name] = wall
+
+    def update(self, name: str, **fields: Any) -> Wall:
+        """Move, resize or retune a wall (e.g. ``point=``, ``half=``, ``stiffness=``). It disarms
+        until the end-effector is next outside it, so a wall moved onto the end-effector gives
+        no force step either."""
+        old = self.walls.get(name)
+        if old is None:
+            raise WallError(f"no wall named {name!r}; walls: {', '.join(self.walls) or 'none'}")
+        kw = {f.name: getattr(old, f.name) for f in dataclasses.fields(old) if f.init}
+        unknown = set(fields) - set(kw)
+        if unknown:
+            raise WallError(f"unknown wall fields {sorted(unknown)}; allowed: {', '.join(kw)}")
+        kw.update(fields)
+        new = type(old)(**kw)  # validated like a new wall; the old one stays on error
+        self.walls[name] = new
+        return new
+
+    def remove(self, name: str) -> Wall:
+        try:
+            return self.walls.pop(name)
+        except KeyError:
+            raise WallError(f"no wall named {name!r}; walls: {', '.join(self.walls) or 'none'}") from None
+
+    def task_force(self, q: Array, qd: Array) -> Array:
+        x = self.robot.fk(q)
+        xd = self.robot.jacobian(q) @ qd
+        f = np.zeros(self.robot.m)
+        for w in self.walls.values():
+            f += w.force(x, xd)
+        return f
+
+    def joint_torque(self, t: float, q: Array, qd: Array) -> Array:
+        """tau = J^T f (8.26) [N m], shape (n,)."""
+        return self.robot.jacobian(q).T @ self.task_force(q, qd)
