@@ -194,7 +194,7 @@ def cstep_vec(a, b):
 def right_pinv(J):
     """J^+ = J^T (J J^T)^-1 (n, m) for full row rank J (m, n), m <= 3 by the adjugate of
     J J^T, larger m by LDL^T. No conjugation: valid under complex step."""
-    m, n = J.shape
+    m = J.shape[0]
     A = mmt(J)
     Ai = np.empty((m, m), dtype=J.dtype)
     if m == 1:
@@ -218,14 +218,7 @@ def right_pinv(J):
         Ai[2, 0], Ai[2, 1], Ai[2, 2] = Ai[0, 2], Ai[1, 2], c22 / det
     else:
         Ai = solve_sym(A, np.eye(m).astype(J.dtype))
-    Jp = np.zeros((n, m), dtype=J.dtype)
-    for i in range(n):
-        for a in range(m):
-            s = Jp[i, a]
-            for b in range(m):
-                s += J[b, i] * Ai[b, a]
-            Jp[i, a] = s
-    return Jp
+    return mm(J.T, Ai)
 
 
 @nb.njit(cache=True)

@@ -228,3 +228,9 @@ class Law(ABC):
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r} on {self.robot.name!r}>"
+
+
+def require_non_redundant(law_name: str, robot: Robot) -> None:
+    """The laws with a square Jacobian (Chapters 5-6) need n = m."""
+    if robot.n != robot.m:
+        raise ValueError(f"{law_name} is for non-redundant arms (n = m); {robot.name} has n = {robot.n}, m = {robot.m}")

@@ -26,7 +26,7 @@ import numpy as np
 
 from robots import Robot
 
-from .base import Array, GainSpec, Law, LawOutput
+from .base import Array, GainSpec, Law, LawOutput, require_non_redundant
 
 
 def sdu(A: Array) -> tuple[Array, Array, Array]:
@@ -66,8 +66,7 @@ class OutputFeedbackLaw(Law):
     )
 
     def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None):
-        if robot.n != robot.m:
-            raise ValueError(f"{self.name} is for non-redundant arms (n = m); {robot.name} has n = {robot.n}, m = {robot.m}")
+        require_non_redundant(self.name, robot)
         super().__init__(robot, gains)
 
     @property

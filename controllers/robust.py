@@ -34,7 +34,7 @@ import numpy as np
 
 from robots import Robot
 
-from .base import Array, GainSpec, Law, LawOutput
+from .base import Array, GainSpec, Law, LawOutput, require_non_redundant
 
 
 class RobustLaw(Law):
@@ -58,8 +58,7 @@ class RobustLaw(Law):
         phi_j_min: Sequence[float] | None = None,
         phi_j_max: Sequence[float] | None = None,
     ):
-        if robot.n != robot.m:
-            raise ValueError(f"{self.name} is for non-redundant arms (n = m); {robot.name} has n = {robot.n}, m = {robot.m}")
+        require_non_redundant(self.name, robot)
         if len(robot.kin_names) == 0:
             raise ValueError(f"{self.name} needs a robot with a link-length regressor W_j, not {robot.name!r}")
         self.pk = len(robot.kin_names)

@@ -100,20 +100,29 @@ def min_jerk(waypoints: Sequence[Sequence[float]], times: Sequence[float]) -> Pi
     return PiecewisePolynomial(T, coeffs, "minimum-jerk through waypoints")
 
 
-def from_csv(path: str | Path) -> PiecewisePolynomial:
-    """A cubic spline (scipy, not-a-knot) through samples in a CSV with columns t, x1, ..., xm."""
-    from scipy.interpolate import CubicSpline
+def read_numeric_csv(path: str | Path, what: str, error: type[ValueError] = ValueError) -> np.ndarray:
+    """The rows after the header of a CSV of numbers (``#`` lines skipped), as a 2-D array.
 
+    Raises ``error`` naming the file when it cannot be read or a row is not numbers. ``what``
+    names the file's role in the messages (e.g. "trajectory CSV")."""
     path = Path(path)
     try:
         with path.open() as fh:
             rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
     except OSError as exc:
-        raise TrajectoryError(f"cannot read trajectory CSV {path}: {exc}") from exc
+        raise error(f"cannot read {what} {path}: {exc}") from exc
     try:
-        data = np.array([[float(v) for v in r] for r in rows[1:] if r], float)
+        return np.array([[float(v) for v in r] for r in rows[1:]], float)
     except ValueError as exc:
-        raise TrajectoryError(f"{path}: every row after the header must be numbers ({exc})") from exc
+        raise error(f"{path}: every row after the header must be numbers ({exc})") from exc
+
+
+def from_csv(path: str | Path) -> PiecewisePolynomial:
+    """A cubic spline (scipy, not-a-knot) through samples in a CSV with columns t, x1, ..., xm."""
+    from scipy.interpolate import CubicSpline
+
+    path = Path(path)
+    data = read_numeric_csv(path, "trajectory CSV", TrajectoryError)
     if data.ndim != 2 or data.shape[0] < 4 or data.shape[1] < 2:
         raise TrajectoryError(f"{path}: need a header and at least 4 rows of t, x1, ...")
     if not np.all(np.isfinite(data)):

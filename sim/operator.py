@@ -17,12 +17,12 @@ f_m = scale R^T f_s, so that the power f.v is the same on both sides.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from controllers.trajectories import read_numeric_csv
 from robots import Robot
 
 Array = np.ndarray
@@ -94,15 +94,7 @@ class RecordedForce:
 
     def __init__(self, robot: Robot, path: str | Path):
         path = Path(path)
-        try:
-            with path.open() as fh:
-                rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
-        except OSError as exc:
-            raise OperatorError(f"cannot read force recording {path}: {exc}") from exc
-        try:
-            data = np.array([[float(v) for v in r] for r in rows[1:]], float)
-        except ValueError as exc:
-            raise OperatorError(f"{path}: rows after the header must be numbers ({exc})") from exc
+        data = read_numeric_csv(path, "force recording", OperatorError)
         if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != robot.m + 1:
             raise OperatorError(f"{path}: need at least 2 rows of t and {robot.m} force columns")
         if not np.all(np.isfinite(data)) or np.any(np.diff(data[:, 0]) <= 0):

@@ -15,7 +15,7 @@ import numpy as np
 from robots import Robot
 
 from . import _plant
-from .integrators import METHOD_ID, TABLEAUX, check_method
+from .integrators import METHOD_ID, check_method, rk_step
 
 Array = np.ndarray
 
@@ -107,15 +107,11 @@ class Plant:
                 METHOD_ID[method], self._qmin, self._qmax, self._stop, info,
             ))
             return status, (int(info[0]) % n if status else -1)
-        _c, A, b = TABLEAUX[method]
+        def f(t: float, yy: Array) -> Array:
+            return np.concatenate([yy[n:], self.accel(yy[:n], yy[n:], tau)])
+
         for step in range(nsub):
-            ks: list[Array] = []
-            for i in range(len(b)):
-                yi = y.copy()
-                for j in range(i):
-                    yi += h * A[i, j] * ks[j]
-                ks.append(np.concatenate([yi[n:], self.accel(yi[:n], yi[n:], tau)]))
-            new = y + h * sum(bi * ki for bi, ki in zip(b, ks, strict=True))
+            new = rk_step(f, 0.0, y, h, method)
             bad = np.flatnonzero(~np.isfinite(new))
             if bad.size:
                 return step + 1, int(bad[0]) % n

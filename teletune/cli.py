@@ -165,10 +165,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             sets.append(f"rate={args.rate!r}")
         sc = sc.with_overrides(sets) if sets else sc
         built = sc.build()
-    except GainError as exc:
-        print(f"teletune run: {exc}", file=sys.stderr)
-        return 2
-    except (ScenarioError, RobotError, ValueError, KeyError) as exc:
+    except (GainError, ScenarioError, RobotError, ValueError, KeyError) as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
     robot, law, kw = built["robot"], built["law"], built["kwargs"]
