@@ -33,3 +33,5 @@ lint: install
 
 bench: install
 	$(PY) benchmarks/plant_step.py
+	$(PY) benchmarks/ch3_study.py
+	$(PY) benchmarks/teleop_law.py

@@ -39,6 +39,16 @@ d(A^-1)/dt = -A^-1 (dA/dt) A^-1 for every inverse.
 Gravity: the teleoperator model (2.44) has none; with ``gravity_compensation`` (default) the
 law adds G(theta) of each arm, which turns a plant with gravity (the Omni, (2.51)) into (2.44).
 
+Master-to-slave mapping: ``mapping`` (any object with ``offset`` (k,), ``R`` (k, k) and
+``scale``, e.g. :class:`sim.operator.TaskMapping`) expresses the master's task coordinates in
+the slave's frame, x_1' = offset + scale R x_1, J_1' = scale R J_1, before the decomposition. It is
+an exact change of the master's task coordinates, so (7.1)-(7.17) hold for x_1' unchanged;
+x_E = x_1' - x_2. Without it (the thesis) x_1' = x_1.
+
+Implementation: for closed-form arms (both with a model id) :meth:`compute` runs the compiled
+kernel of ``controllers._teleop`` (a few microseconds); :meth:`reference_compute` is the same
+law in plain NumPy (~0.3 ms), used for URDF arms and as the tests' reference.
+
 Reference input: the measured external joint torques, ``ref[0] = [tau_f1; tau_f2]`` (2n,) [N m]
 (human on the master, environment on the slave; (7.13) needs tau_fE). The force observer of
 Chapter 8 will supply an estimate where no sensor exists.
@@ -53,8 +63,9 @@ import numpy as np
 
 from robots.pair import PairRobot
 
+from . import _teleop
 from .base import Array, GainSchema, GainSpec, Law, LawOutput
-from .subtasks import JointEqualisation, Subtask, evaluate
+from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
 
 
 def _inv_dot(A_inv: np.ndarray, A_dot: np.ndarray) -> np.ndarray:
@@ -79,6 +90,7 @@ class PassiveDecompositionLaw(Law):
         gravity_compensation: bool = True,
         subtask: Subtask | None = None,
         projector: str = "thesis",
+        mapping: Any = None,
     ):
         if not isinstance(robot, PairRobot):
             raise TypeError(f"{self.name} needs a robots.pair.PairRobot, got {type(robot).__name__}")
@@ -99,7 +111,38 @@ class PassiveDecompositionLaw(Law):
         self.robot = robot
         # gain sizes "m" are the task size of one arm (the master's), not the pair's 2m
         self.schema = GainSchema(self.name, self.gain_specs, robot.master)
+        self.set_mapping(mapping)
+        self.compiled = robot.master.model_id >= 0 and robot.slave.model_id >= 0
+        if self.compiled:
+            sub = [self.subtask] if (self.redundant and self.subtask is not None) else []
+            self._sub = pack(sub, robot.slave)
+            self._lim2 = limits_array(robot.slave)
+            self._cfg = np.array([float(projector == "dynamic"), float(self.gravity_compensation), float(bool(sub))])
         self.gains = self.schema.validate(gains)
+
+    @property
+    def gains(self) -> dict[str, Any]:
+        return self._gains
+
+    @gains.setter
+    def gains(self, value: dict[str, Any]) -> None:
+        self._gains = value
+        k = self.k
+        self._G = np.concatenate([np.broadcast_to(value["Kv"], (k,)), np.broadcast_to(value["Kp"], (k,)),
+                                  [float(np.asarray(value["K_null"]).reshape(-1)[0])]]).astype(float)
+
+    def set_mapping(self, mapping: Any) -> None:
+        """Set the master-to-slave task mapping (None: the identity of the thesis)."""
+        k = self.k
+        if mapping is None:
+            self._Amap, self._xoff = np.eye(k), np.zeros(k)
+        else:
+            A = float(mapping.scale) * np.asarray(mapping.R, float)
+            off = np.asarray(mapping.offset, float)
+            if A.shape != (k, k) or off.shape != (k,):
+                raise ValueError(f"mapping must be for {k} task coordinates, got R {A.shape}, offset {off.shape}")
+            self._Amap, self._xoff = np.ascontiguousarray(A), np.ascontiguousarray(off)
+        self.mapping = mapping
 
     @property
     def ref_dim(self) -> int:
@@ -112,9 +155,10 @@ class PassiveDecompositionLaw(Law):
         (q1, q2), (d1, d2) = pair.split(q), pair.split(qd)
         arms = ((pair.master, q1, d1), (pair.slave, q2, d2))
         J, Jd, M, C = [], [], [], []
-        for arm, qq, dd in arms:
-            J.append(arm.jacobian(qq))
-            Jd.append(arm.jacobian_dot(qq, dd))
+        for i, (arm, qq, dd) in enumerate(arms):
+            A = self._Amap if i == 0 else np.eye(k)  # the master in the slave's task frame
+            J.append(A @ arm.jacobian(qq))
+            Jd.append(A @ arm.jacobian_dot(qq, dd))
             M.append(arm.mass(qq))
             C.append(arm.coriolis(qq, dd))
         # J_1^-1 (7.3)/(8.3); J_2^-1 or J_2^+ (7.4)/(8.4). d(J^+)/dt = -J^+ Jd J^+ + (I - J^+J) Jd^T (J J^T)^-1,
@@ -143,6 +187,17 @@ class PassiveDecompositionLaw(Law):
         return {"S": S, "S_dot": Sd, "S_inv": Si, "M_bar": Mbar, "C_bar": Cbar, "xdot_L": xdot[:k], "xdot_E": xdot[k:],
                 "J2": J[1], "J2_pinv": Ji[1], "M2": M[1]}
 
+    def zoh_number(self, q: Array, rate: float) -> float:
+        """lambda_max(Mbar_E^-1 K_v) T at q [-]: the shape damper's step in a zero-order-hold
+        loop at ``rate`` [Hz]. Beyond 2 a held damper alone is unstable; with the stiffness
+        and the coupling terms, runs here diverged from about 1.7 (Section 8.4's gains at
+        100 Hz), so warnings start at 1.5."""
+        k = self.k
+        d = self.decomposition(np.asarray(q, float), np.zeros(self.robot.n))
+        ME = d["M_bar"][k:, k:]
+        Kv = np.diag(np.broadcast_to(np.asarray(self.gains["Kv"], float), (k,)))
+        return float(np.max(np.linalg.eigvals(np.linalg.solve(ME, Kv)).real)) / float(rate)
+
     def null_space_projector(self, d: dict[str, Array]) -> Array:
         """(I - J_2^+ J_2) of (8.19), or the dynamically consistent I - J_2^T Jbar_2^T."""
         J2, n2 = d["J2"], self.robot.n2  # type: ignore[attr-defined]
@@ -152,12 +207,40 @@ class PassiveDecompositionLaw(Law):
         Jbar = M2i @ J2.T @ np.linalg.inv(J2 @ M2i @ J2.T)
         return np.eye(n2) - J2.T @ Jbar.T
 
+    def task_error(self, q: Array) -> Array:
+        """x_E = x_1' - x_2 (7.15) [m], shape (k,), with the master mapped into the slave's frame."""
+        pair: PairRobot = self.robot  # type: ignore[assignment]
+        x = pair.fk(q)
+        return self._xoff + self._Amap @ x[: self.k] - x[self.k :]
+
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        if not self.compiled:
+            return self.reference_compute(t, q, qd, ref, z)
+        pair: PairRobot = self.robot  # type: ignore[assignment]
+        tau, dg = _teleop.pd_eval(
+            pair.master.model_id, pair.master.P, pair.slave.model_id, pair.slave.P,
+            np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
+            np.ascontiguousarray(np.asarray(ref, float).reshape(-1, self.robot.n)[0]),
+            self._Amap, self._xoff, self._G, self._cfg, self._sub, self._lim2,
+        )
+        return LawOutput(tau, np.zeros(0), self._split_diag(dg))
+
+    def _split_diag(self, dg: Array) -> dict[str, Any]:
+        sizes = {"k": self.k, "n2": self.robot.n2, 1: 1}  # type: ignore[attr-defined]
+        out: dict[str, Any] = {}
+        i = 0
+        for name, key in _teleop.DIAG_LAYOUT:
+            w = sizes[key]
+            out[name] = dg[i] if key == 1 else dg[i : i + w]
+            i += w
+        return out
+
+    def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        """The law in plain NumPy (the compiled kernel's reference)."""
         pair: PairRobot = self.robot  # type: ignore[assignment]
         k, g = self.k, self.gains
         d = self.decomposition(q, qd)
-        x = pair.fk(q)
-        xE = x[:k] - x[k:]  # (7.15): x_E = x_1 - x_2
+        xE = self.task_error(q)  # (7.15): x_E = x_1 - x_2
         tau_f = np.asarray(ref[0], float)
         tfLE = d["S_inv"].T @ tau_f  # (7.9)
         Cb = d["C_bar"]
@@ -165,8 +248,10 @@ class PassiveDecompositionLaw(Law):
         tauL = Cb[:k, k:] @ d["xdot_E"]  # (7.16)
         tau = d["S"].T @ np.concatenate([tauL, tauE])  # (7.10) inverted: [tau1; tau2] = S^T [tau_L; tau_E]
         tau_null = np.zeros(pair.n2)
+        gval = 0.0
         if self.redundant and self.subtask is not None:
-            _, grad = evaluate([self.subtask], pair.slave, pair.split(q)[1])
+            y, grad = evaluate([self.subtask], pair.slave, pair.split(q)[1])
+            gval = float(y[0])
             tau_null = self.null_space_projector(d) @ (-g["K_null"] * grad[0])  # (8.19)-(8.20)
             tau = tau + np.concatenate([np.zeros(pair.n1), tau_null])
         if self.gravity_compensation:
@@ -174,5 +259,5 @@ class PassiveDecompositionLaw(Law):
         off = np.abs(d["M_bar"][:k, k:]).max() / np.abs(d["M_bar"]).max()
         return LawOutput(tau, np.zeros(0), {
             "xE": xE, "xdot_E": d["xdot_E"], "xdot_L": d["xdot_L"], "Mbar_offdiag": off,
-            "tau_fL": tfLE[:k], "tau_null": tau_null,
+            "tau_fL": tfLE[:k], "tau_null": tau_null, "g": gval,
         })

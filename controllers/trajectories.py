@@ -77,7 +77,7 @@ class PiecewisePolynomial(Trajectory):
         self.description = description
 
 
-def min_jerk(waypoints: Sequence[Sequence[float]], times: Sequence[float]) -> PiecewisePolynomial:
+def min_jerk(waypoints: Sequence[Sequence[float]] | Sequence[np.ndarray], times: Sequence[float]) -> PiecewisePolynomial:
     """Minimum-jerk moves through waypoints (m,) at the given times [s], at rest at each one.
 
     Each segment is x = x0 + (x1 - x0)(10 s^3 - 15 s^4 + 6 s^5), s = (t - t0)/(t1 - t0).

@@ -28,6 +28,8 @@ import numpy as np
 
 from robots import Robot
 
+from . import _plant
+
 Array = np.ndarray
 
 
@@ -73,6 +75,12 @@ class Wall:
         mag = max(self.stiffness * p + self.damping * p_dot, 0.0)  # never pulls
         return mag * n
 
+    def row(self) -> Array:
+        """This wall as one row of the compiled elements (``sim._plant.ELEM_COLS``)."""
+        r = np.zeros(_plant.ELEM_COLS)
+        r[1:5] = [float(self.enabled), float(self.armed), self.stiffness, self.damping]
+        return r
+
     def passivity(self, rate_hz: float, device_damping: float) -> dict[str, Any]:
         """Colgate-Schenkel: passive when b > K T / 2 + |B| (b the device's damping [N s/m])."""
         need = self.stiffness / (2.0 * rate_hz) + abs(self.damping)
@@ -98,6 +106,13 @@ class HalfSpace(Wall):
 
     def penetration(self, x: Array) -> tuple[float, Array]:
         return max(-float((x - self.point) @ self.normal), 0.0), self.normal
+
+    def row(self) -> Array:
+        r = super().row()
+        m = len(self.point)
+        r[0] = _plant.HALF_SPACE
+        r[5 : 5 + m], r[8 : 8 + m] = self.point, self.normal
+        return r
 
 
 @dataclasses.dataclass
@@ -125,6 +140,13 @@ class Box(Wall):
         n = np.zeros_like(x)
         n[k] = 1.0 if d[k] >= 0 else -1.0
         return float(gap[k]), n
+
+    def row(self) -> Array:
+        r = super().row()
+        m = len(self.center)
+        r[0] = _plant.BOX
+        r[5 : 5 + m], r[8 : 8 + m] = self.center, self.half
+        return r
 
 
 class Environment:
@@ -161,6 +183,19 @@ class Environment:
             return self.walls.pop(name)
         except KeyError:
             raise WallError(f"no wall named {name!r}; walls: {', '.join(self.walls) or 'none'}") from None
+
+    def pack(self) -> Array:
+        """The walls as compiled element rows (k, ELEM_COLS), port 0 (environment); with
+        :meth:`unpack_armed` the plant's arming is carried back after a step."""
+        for w in self.walls.values():
+            if len(getattr(w, "point", getattr(w, "center", ()))) != self.robot.m:
+                raise WallError(f"a wall has the wrong dimension for {self.robot.name} (m = {self.robot.m})")
+        rows = [w.row() for w in self.walls.values()]
+        return np.ascontiguousarray(np.array(rows).reshape(len(rows), _plant.ELEM_COLS))
+
+    def unpack_armed(self, W: Array) -> None:
+        for w, r in zip(self.walls.values(), W, strict=False):
+            w.armed = bool(r[2] > 0.5)
 
     def task_force(self, q: Array, qd: Array) -> Array:
         x = self.robot.fk(q)

@@ -21,9 +21,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from controllers.trajectories import read_numeric_csv
 from robots import Robot
+
+from . import _plant
 
 Array = np.ndarray
 
@@ -70,7 +73,7 @@ class VirtualCoupling:
     stiffness K [N/m], damping B [N s/m]; ``target`` (m,) [m] may be moved between calls.
     """
 
-    def __init__(self, robot: Robot, target: Sequence[float], stiffness: float = 50.0, damping: float = 1.0):
+    def __init__(self, robot: Robot, target: ArrayLike, stiffness: float = 50.0, damping: float = 1.0):
         self.robot = robot
         for name, v in (("stiffness", stiffness), ("damping", damping)):
             if not np.isfinite(v) or v < 0:
@@ -78,8 +81,17 @@ class VirtualCoupling:
         self.K, self.B = float(stiffness), float(damping)
         self.target = _finite("target", target, (robot.m,))
 
-    def move(self, target: Sequence[float]) -> None:
+    def move(self, target: ArrayLike) -> None:
         self.target = _finite("target", target, (self.robot.m,))
+
+    def row(self) -> Array:
+        """The coupling as a compiled element (``sim._plant``), operator port, so the plant
+        evaluates it at every solver stage."""
+        r = np.zeros(_plant.ELEM_COLS)
+        m = self.robot.m
+        r[0], r[1], r[2], r[3], r[4], r[11] = _plant.COUPLING, 1.0, 1.0, self.K, self.B, 1.0
+        r[5 : 5 + m] = self.target
+        return r
 
     def force(self, q: Array, qd: Array) -> Array:
         x = self.robot.fk(q)
@@ -111,7 +123,7 @@ class RecordedForce:
 class TaskMapping:
     """x_slave = offset + scale R x_master (see module docstring)."""
 
-    def __init__(self, offset: Sequence[float], rotation: Sequence[Sequence[float]] | Array | None = None, scale: float = 1.0):
+    def __init__(self, offset: ArrayLike, rotation: Sequence[Sequence[float]] | Array | None = None, scale: float = 1.0):
         self.offset = _finite("offset", offset)
         m = len(self.offset)
         self.R = np.eye(m) if rotation is None else _finite("rotation", rotation, (m, m))
@@ -122,10 +134,11 @@ class TaskMapping:
         self.scale = float(scale)
 
     @classmethod
-    def coordinating(cls, x_master0: Sequence[float], x_slave0: Sequence[float], rotation=None, scale: float = 1.0) -> TaskMapping:
+    def coordinating(cls, x_master0: ArrayLike, x_slave0: ArrayLike, rotation=None, scale: float = 1.0) -> TaskMapping:
         """The mapping that puts both start poses into coordination: offset = x_s0 - s R x_m0."""
-        R = np.eye(len(x_master0)) if rotation is None else np.asarray(rotation, float)
-        return cls(np.asarray(x_slave0, float) - scale * R @ np.asarray(x_master0, float), R, scale)
+        xm = np.asarray(x_master0, float)
+        R = np.eye(len(xm)) if rotation is None else np.asarray(rotation, float)
+        return cls(np.asarray(x_slave0, float) - scale * R @ xm, R, scale)
 
     def to_slave(self, x_master: Array) -> Array:
         return self.offset + self.scale * self.R @ x_master

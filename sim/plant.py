@@ -15,7 +15,7 @@ import numpy as np
 from robots import Robot
 
 from . import _plant
-from .integrators import METHOD_ID, check_method, rk_step
+from .integrators import METHOD_ID, TABLEAUX, check_method, rk_step
 
 Array = np.ndarray
 
@@ -115,6 +115,43 @@ class Plant:
             bad = np.flatnonzero(~np.isfinite(new))
             if bad.size:
                 return step + 1, int(bad[0]) % n
+            y[:] = new
+        return 0, -1
+
+    def steps_elements(
+        self, y: Array, tau: Array, h: float, nsub: int, method: str, W: Array, acc: Array
+    ) -> tuple[int, int]:
+        """:meth:`steps` with task-space elements W (walls, couplings; ``sim._plant``) acting at
+        every solver stage; acc (2,) accumulates the energy into the arm through the
+        environment and operator ports [J]. W's armed flags are updated in place."""
+        check_method(method)
+        tau = np.ascontiguousarray(tau, float)
+        n = self.robot.n
+        if self.compiled:
+            info = np.full(1, -1, dtype=np.int64)
+            status = int(_plant.plant_steps_elements(
+                self.robot.model_id, self.robot.P, self._fd, y, tau, float(h), int(nsub),
+                METHOD_ID[method], self._qmin, self._qmax, self._stop, info, W, acc,
+            ))
+            return status, (int(info[0]) % n if status else -1)
+        _, a, b = TABLEAUX[method]
+        r = self.robot
+        for step in range(nsub):
+            ks: list[Array] = []
+            ps: list[Array] = []
+            for i in range(len(b)):
+                yi = y + h * sum((a[i][j] * ks[j] for j in range(i)), np.zeros_like(y))
+                q, qd = yi[:n], yi[n:]
+                J = r.jacobian(q)
+                xd = J @ qd
+                f = _plant.elements_force(r.fk(q), xd, W, 1 if i == 0 else 0)
+                ks.append(np.concatenate([qd, self.accel(q, qd, tau + J.T @ f.sum(axis=0))]))
+                ps.append(f @ xd)
+            new = y + h * sum(bi * ki for bi, ki in zip(b, ks, strict=True))
+            bad = np.flatnonzero(~np.isfinite(new))
+            if bad.size:
+                return step + 1, int(bad[0]) % n
+            acc += h * sum(bi * pi for bi, pi in zip(b, ps, strict=True))
             y[:] = new
         return 0, -1
 

@@ -34,7 +34,8 @@ from controllers import Law
 from robots import Robot, ShapeError
 from robots.base import Vector
 
-from .integrators import check_method, rk_step
+from . import _plant
+from .integrators import TABLEAUX, check_method, rk_step
 from .plant import HardStops, Plant
 from .result import SimResult
 
@@ -146,6 +147,7 @@ def simulate(
     z0: Vector | None = None,
     progress: Callable[[float], None] | None = None,
     fast: bool = True,
+    environment: Any = None,
 ) -> SimResult:
     """Simulate ``law`` on ``robot`` from (q0, qd0) for ``duration`` seconds.
 
@@ -162,6 +164,10 @@ def simulate(
     tau_ext: (t, q, qd) -> external joint torque [N m] (operator, environment), shape (n,).
     options: :class:`SimOptions`. z0: initial law state (default ``law.initial_state()``).
     progress: called with the fraction done, at most ~100 times.
+    environment: a :class:`sim.environment.Environment` of ``robot`` (walls (8.25)-(8.26)).
+        Unlike ``tau_ext`` it acts at every solver stage in both modes, so in sampled mode
+        the wall is not held over a sample; the energy it puts into the arm is
+        ``info["energy_environment"]`` [J] and its task force the diagnostic ``f_env``.
     fast: use the compiled loop (``sim._fast``) when the law, the robot and the reference are
         all compiled and no Python-only option (noise, quantisation, tau_ext) is set. The
         result is the same computation; ``info["engine"]`` says which ran.
@@ -197,6 +203,18 @@ def simulate(
     meas = _Measurement(n, opts)
     rec = SimResult.recorder(robot, law, opts, mode=mode, dt=dt, rate=rate, engine="python")
     ext = tau_ext or (lambda t, q, qd: 0.0)
+    if environment is not None and environment.robot is not robot:
+        raise ValueError("environment must be an Environment of the simulated robot")
+    W = environment.pack() if environment is not None else np.zeros((0, 12))
+    e_acc = np.zeros(2)
+    env_on = W.shape[0] > 0
+
+    def env_force(q: Array, qd: Array, update: int) -> tuple[Array, Array, float]:
+        """(J^T f, f, f . xdot) of the walls at (q, qd)."""
+        J = robot.jacobian(q)
+        xd = J @ qd
+        f = _plant.elements_force(robot.fk(q), xd, W, update).sum(axis=0)
+        return J.T @ f, f, float(f @ xd)
 
     def fail(msg: str, t: float, joint: int | None) -> SimulationError:
         name = robot.joint_names[joint] if joint is not None and joint >= 0 else None
@@ -215,7 +233,7 @@ def simulate(
         applied = np.clip(tau, -tau_max, tau_max) if opts.saturate else tau
         return out, applied
 
-    if _compiled_ok(robot, law, reference, opts, tau_ext, fast):
+    if _compiled_ok(robot, law, reference, opts, tau_ext, fast) and not env_on:
         # one compiled call: progress is reported at its end (a 60 s study takes ~0.5 s)
         res = _simulate_compiled(
             robot, law, reference, q0a, qd0a, z, plant, opts, tau_max, dt, nsteps,
@@ -225,6 +243,12 @@ def simulate(
             progress(1.0)
         return res
 
+    def _with_env(out: Any, yy: Array) -> Any:
+        if not env_on:
+            return out
+        _, fe, _ = env_force(yy[:n], yy[n : 2 * n], 0)
+        return dataclasses.replace(out, diag={**out.diag, "f_env": fe})
+
     t0 = _time.perf_counter()
     wall = 0.0
     y = np.concatenate([q0a, qd0a, z])
@@ -232,13 +256,20 @@ def simulate(
 
     if mode == "continuous":
         captured: list[Any] = []
+        powers: list[float] = []
 
         def f(t: float, yy: Array) -> Array:
             q, qd, zz = yy[:n], yy[n : 2 * n], yy[2 * n :]
             out, applied = law_torque(t, q, qd, zz)
-            if not captured:
+            first = not captured
+            if first:
                 captured.append((out, applied))
-            qdd = plant.accel(q, qd, applied + ext(t, q, qd))
+            tq = applied + ext(t, q, qd)
+            if env_on:
+                te, _, pw = env_force(q, qd, int(first))
+                tq = tq + te
+                powers.append(pw)
+            qdd = plant.accel(q, qd, tq)
             if _first_bad(qdd) >= 0:
                 _raise_plant(q, qd, t)
             return np.concatenate([qd, qdd, np.asarray(out.zdot, float)])
@@ -253,10 +284,13 @@ def simulate(
             t = i * dt
             meas.draw()
             captured.clear()
+            powers.clear()
             y_new = rk_step(f, t, y, dt, opts.method)
+            if env_on:
+                e_acc[0] += dt * float(np.dot(TABLEAUX[opts.method][2], powers))
             if i % opts.record_every == 0:
                 out, applied = captured[0]
-                rec.add(t, y[:n], y[n : 2 * n], y[2 * n :], out, applied, reference(t))
+                rec.add(t, y[:n], y[n : 2 * n], y[2 * n :], _with_env(out, y), applied, reference(t))
             j = _first_bad(y_new)
             if j >= 0:
                 wall = _time.perf_counter() - t0
@@ -267,7 +301,7 @@ def simulate(
         t_end = nsteps * dt
         meas.draw()
         out, applied = law_torque(t_end, y[:n], y[n : 2 * n], y[2 * n :])
-        rec.add(t_end, y[:n], y[n : 2 * n], y[2 * n :], out, applied, reference(t_end))
+        rec.add(t_end, y[:n], y[n : 2 * n], y[2 * n :], _with_env(out, y), applied, reference(t_end))
     else:
         Ts = sub * dt
         yp = y[: 2 * n].copy()
@@ -276,12 +310,15 @@ def simulate(
             meas.draw()
             out, applied = law_torque(t, yp[:n], yp[n:], z)
             if k % opts.record_every == 0 or k == nsamples:
-                rec.add(t, yp[:n], yp[n:], z, out, applied, reference(t))
+                rec.add(t, yp[:n], yp[n:], z, _with_env(out, yp), applied, reference(t))
             if k == nsamples:
                 break
             zdot = np.asarray(out.zdot, float)
             extk = np.asarray(ext(t, yp[:n], yp[n:]), float) * np.ones(n)
-            status, joint = plant.steps(yp, applied + extk, dt, sub, opts.method)
+            if env_on:  # walls act at every solver stage, not held over the sample
+                status, joint = plant.steps_elements(yp, applied + extk, dt, sub, opts.method, W, e_acc)
+            else:
+                status, joint = plant.steps(yp, applied + extk, dt, sub, opts.method)
             if status:
                 wall = _time.perf_counter() - t0
                 raise fail("state became non-finite (or the mass matrix indefinite)", t + status * dt, joint)
@@ -291,6 +328,9 @@ def simulate(
     wall = _time.perf_counter() - t0
     if progress:
         progress(1.0)
+    if environment is not None:
+        environment.unpack_armed(W)
+        rec.info["energy_environment"] = float(e_acc[0])
     return rec.finish(wall)
 
 

@@ -6,7 +6,10 @@
 * ``teletune scenarios [--json]``: the built-in thesis scenarios.
 * ``teletune run ID|FILE [--set path=value ...] [--duration S] [--mode continuous|sampled]
   [--rate HZ] [--out DIR] [--json]``: one scenario; writes CSV, .mat and PNG figures, and with
-  ``--json`` a summary object on the last line of stdout.
+  ``--json`` a summary object on the last line of stdout. Teleoperation scenarios (Chapters
+  7-8) add xE_final, xE_rms, g_final, f_contact_max, energy_operator, energy_environment.
+* ``teletune delay ID [--delays 0,0.005,0.02] [--jitter S] [--loss P]``: a teleoperation
+  scenario over delayed channels, with the figure delay.png.
 """
 
 from __future__ import annotations
@@ -112,14 +115,15 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     rows = []
     for sid in builtin_ids():
         d = load(sid).data
+        robot = d.get("robot") or f"{d.get('master')}->{d.get('slave')}"
         rows.append({"id": sid, "title": d.get("title", ""), "thesis": d.get("thesis", ""),
-                     "robot": d.get("robot"), "duration": d.get("duration"), "method": d.get("method", "ode3"),
+                     "robot": robot, "kind": d.get("kind", "single"), "duration": d.get("duration"), "method": d.get("method", "ode3"),
                      "dt": d.get("dt")})
     if args.json:
         print(json.dumps(rows))
     else:
         for r in rows:
-            print(f"{r['id']:<24} {r['robot']:<11} {r['duration']:>6g} s  {r['title']}")
+            print(f"{r['id']:<28} {r['robot']:<20} {r['duration']:>6g} s  {r['title']}")
     return 0
 
 
@@ -168,6 +172,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except (GainError, ScenarioError, RobotError, ValueError, KeyError) as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
+    if built.get("kind") == "teleop":
+        return _run_teleop(args, sc, built)
     robot, law, kw = built["robot"], built["law"], built["kwargs"]
     if kw["mode"] == "sampled":
         if kw["rate"] is None:
@@ -218,6 +224,118 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 1 if failed is not None else 0
 
 
+ZOH_WARN = 1.5
+
+
+def _zoh_max(law, q_rows: np.ndarray, rate: float, samples: int = 200) -> float:
+    idx = np.unique(np.linspace(0, len(q_rows) - 1, min(samples, len(q_rows))).astype(int))
+    return max(law.zoh_number(q_rows[i], rate) for i in idx)
+
+
+def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
+    from sim import SimulationError
+    from sim.teleop import metrics, simulate_teleop
+    from teletune.figures import teleop_figures
+
+    setup, law = built["setup"], built["law"]
+    zoh0 = law.zoh_number(built["q0"], setup.rate)
+    if zoh0 > ZOH_WARN and not args.json:
+        print(f"warning: lambda_max(Mbar_E^-1 K_v) T = {zoh0:.3g} > {ZOH_WARN} at {setup.rate:g} Hz at the start: "
+              f"the sampled loop is near or beyond what a zero-order hold can hold; expect divergence. "
+              f"Lower K_v or raise the rate.", file=sys.stderr)
+    bar, progress = _progress_bar(sc.id, disable=args.json)
+    t0 = time.perf_counter()
+    failed = None
+    res: Any = None
+    try:
+        res = simulate_teleop(setup, built["q0"], duration=built["duration"], progress=progress)
+    except SimulationError as exc:
+        failed, res = exc, exc.result
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    out = Path(args.out or f"out/{sc.id}")
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    if res is not None and len(res.t):
+        files = [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat")]
+        files += teleop_figures(res, out, sc.id, setup)
+    summary: dict[str, Any] = {
+        "scenario": sc.id, **metrics(res),
+        "tau_max": float(np.abs(res.tau).max()),
+        "steps": round(res.t[-1] * setup.rate), "sim_time_s": float(res.t[-1]), "wall_time_s": wall,
+        "engine": res.info.get("engine"), "rate_hz": setup.rate,
+        "zoh_number_max": _zoh_max(law, res.q, setup.rate),
+        "channel": res.info.get("channel"), "files": [str(f) for f in files],
+    }
+    if failed is not None:
+        summary["error"] = str(failed)
+        print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        g = summary["g_final"]
+        print(f"{sc.id}: |x_E| final {summary['xE_final']:.3g} m, rms {summary['xE_rms']:.3g} m, "
+              f"g final {'-' if g is None else f'{g:.3g}'}, contact force max {summary['f_contact_max']:.3g} N, "
+              f"energy in: operator {summary['energy_operator']:.3g} J, environment {summary['energy_environment']:.3g} J; "
+              f"{summary['steps']} samples in {wall:.2f} s; files in {out}/")
+    return 1 if failed is not None else 0
+
+
+def _cmd_delay(args: argparse.Namespace) -> int:
+    """The same teleoperation scenario over channels with several delays: delay.png and a table."""
+    from controllers import GainError
+    from robots import RobotError
+    from sim import SimulationError
+    from sim.teleop import metrics, simulate_teleop
+    from teletune.figures import delay_figure
+    from teletune.scenario import ScenarioError, load
+
+    try:
+        delays = [float(v) for v in args.delays.split(",")]
+        sc = load(args.scenario)
+        if sc.kind != "teleop":
+            raise ScenarioError(f"{args.scenario} is not a teleoperation scenario (kind = teleop)")
+        base = list(args.set or []) + ([f"duration={args.duration!r}"] if args.duration else [])
+        variants = [sc.with_overrides([*base, f"channel.delay={d!r}", f"channel.jitter={args.jitter!r}",
+                                       f"channel.loss={args.loss!r}"]) for d in delays]
+    except (GainError, ScenarioError, RobotError, ValueError, KeyError) as exc:
+        print(f"teletune delay: {exc}", file=sys.stderr)
+        return 2
+    runs: list[tuple[str, Any]] = []
+    rows = []
+    bar, progress = _progress_bar(f"{sc.id} delays", disable=args.json)
+    for i, (d, v) in enumerate(zip(delays, variants, strict=True)):
+        built = v.build()
+
+        def part(f: float, i: int = i) -> None:
+            progress((i + f) / len(delays))
+
+        res: Any = None
+        try:
+            res = simulate_teleop(built["setup"], built["q0"], duration=built["duration"], progress=part)
+            err = None
+        except SimulationError as exc:
+            res, err = exc.result, str(exc)
+        runs.append((f"delay {d * 1e3:g} ms", res))
+        rows.append({"delay_s": d, "bounded": err is None and bool(np.all(np.isfinite(res.q))), "error": err,
+                     **(metrics(res) if len(res.t) else {})})
+    bar.close()
+    out = Path(args.out or f"out/{sc.id}-delay")
+    fig = delay_figure(runs, out, sc.id)
+    summary = {"scenario": sc.id, "jitter_s": args.jitter, "loss": args.loss, "runs": rows, "files": [str(fig)]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for r in rows:
+            state = "bounded" if r["bounded"] else f"diverged ({r['error']})"
+            print(f"delay {r['delay_s'] * 1e3:7.3g} ms: {state}, |x_E| max {r.get('xE_max', float('nan')):.3g} m")
+        print(f"figure: {fig}")
+    return 0
+
+
 def summarize(scenario: str, res, wall: float, law=None) -> dict:
     """The run's summary: errors, sub-task, torque, steps, times (the --json keys)."""
     e = np.atleast_2d(res.diag["e"].T).T if "e" in res.diag else np.zeros((len(res.t), 1))
@@ -263,6 +381,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/ID)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("delay", help="run a teleoperation scenario over delayed channels; figure delay.png")
+    p.add_argument("scenario")
+    p.add_argument("--delays", default="0,0.005,0.02,0.05", help="one-way delays [s], comma-separated")
+    p.add_argument("--jitter", type=float, default=0.0, help="jitter [s] on top of each delay")
+    p.add_argument("--loss", type=float, default=0.0, help="packet-loss probability")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE")
+    p.add_argument("--duration", type=float)
+    p.add_argument("--out", help="output folder (default out/ID-delay)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_delay)
     args = parser.parse_args(argv)
     return int(args.func(args))
 

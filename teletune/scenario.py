@@ -61,7 +61,7 @@ class ScenarioError(ValueError):
 
 TOP_KEYS = {
     "id", "title", "thesis", "notes", "robot", "robot_options", "q0", "qd0", "duration", "dt",
-    "method", "mode", "rate", "law", "gains", "subtasks", "trajectory", "options",
+    "method", "mode", "rate", "law", "gains", "subtasks", "trajectory", "options", "kind",
 }
 LAW_TYPES: dict[str, Any] = {
     "ch3-null-space": NullSpaceLaw, "ch4-extended-jacobian": ExtendedJacobianLaw,
@@ -108,20 +108,34 @@ class Scenario:
                 value = tomllib.loads(f"v = {raw.strip()}")["v"]
             except tomllib.TOMLDecodeError:
                 value = raw.strip()  # a bare string, e.g. law.null_space=3.17
-            if keys[0] not in TOP_KEYS:
+            if keys[0] not in self._top_keys():
                 raise ScenarioError(
-                    f"--set {path}: unknown key {keys[0]!r}; valid keys: {', '.join(sorted(TOP_KEYS))}"
+                    f"--set {path}: unknown key {keys[0]!r}; valid keys: {', '.join(sorted(self._top_keys()))}"
                     f"\nvalid gains (gains.NAME):\n{self._gain_listing()}"
                 )
-            node = data
+            node: Any = data
             for k in keys[:-1]:
-                node = node.setdefault(k, {})
-                if not isinstance(node, dict):
+                if isinstance(node, list):  # walls.0.stiffness: an index into an array of tables
+                    if not k.isdigit() or int(k) >= len(node):
+                        raise ScenarioError(f"--set {path}: {k!r} is not an index of the {len(node)} entries")
+                    node = node[int(k)]
+                else:
+                    node = node.setdefault(k, {})
+                if not isinstance(node, dict | list):
                     raise ScenarioError(f"--set {path}: {k!r} is not a table")
+            if isinstance(node, list):
+                raise ScenarioError(f"--set {path}: give a key inside one entry, e.g. {path}.0.KEY")
             node[keys[-1]] = value
         out = Scenario(data, self.source)
         out.build()  # validate everything now
         return out
+
+    def _top_keys(self) -> set[str]:
+        if self.kind == "teleop":
+            from teletune.teleop_scenario import TELEOP_KEYS
+
+            return TELEOP_KEYS
+        return TOP_KEYS
 
     def _gain_listing(self) -> str:
         try:
@@ -130,9 +144,20 @@ class Scenario:
             return "  (unavailable: the scenario does not build)"
 
     # -- building --------------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        return str(self.data.get("kind", "single"))
+
     def build(self) -> dict[str, Any]:
-        """Robot, law, trajectory and simulate() arguments, all validated."""
+        """Robot, law, trajectory and simulate() arguments, all validated; for ``kind =
+        "teleop"`` the :class:`sim.teleop.Teleop` (see ``teletune.teleop_scenario``)."""
         d = self.data
+        if self.kind == "teleop":
+            from teletune.teleop_scenario import build_teleop
+
+            return build_teleop(d, self.source, ScenarioError)
+        if self.kind != "single":
+            raise ScenarioError(f"{self.source}: kind = {self.kind!r}; allowed: single, teleop")
         unknown = set(d) - TOP_KEYS
         if unknown:
             raise ScenarioError(f"{self.source}: unknown keys {sorted(unknown)}; valid keys: {', '.join(sorted(TOP_KEYS))}")

@@ -117,3 +117,41 @@ times = [0.0, 2.0]
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])
     assert s["scenario"] == "my-move" and s["e_final"] < 1e-3 and s["ys_final"] < 0.05
+
+
+def test_run_teleop_json_keys_and_figures(tmp_path):
+    p = teletune("run", "ch8-teleop-redundant", "--duration", "12", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    for key in ("xE_final", "xE_rms", "g_final", "f_contact_max", "energy_operator", "energy_environment"):
+        assert key in s, key
+    assert s["steps"] == 12000 and s["xE_final"] < 1e-3 and s["g_final"] < 1e-4 and s["f_contact_max"] > 1e-4
+    for f in ("ee_positions.png", "ee_paths.png", "shape.png", "torques.png", "slave_joints.png", "forces.png",
+              "energy.png", "timeseries.csv", "timeseries.mat"):
+        assert (tmp_path / f).stat().st_size > 1000, f
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert "q.slave.theta3" in header and "f_env.1" in header and "E_op" in header
+
+
+def test_run_teleop_bad_override_names_the_key(tmp_path):
+    p = teletune("run", "ch7-teleop", "--set", "channel.delay=-1", "--out", str(tmp_path))
+    assert p.returncode == 2 and "delay" in p.stderr and "allowed" in p.stderr
+    p = teletune("run", "ch7-teleop", "--set", "gains.Kv=nan", "--out", str(tmp_path))
+    assert p.returncode == 2 and "Kv" in p.stderr
+
+
+def test_run_ch7_without_sim_forces_gives_null_g(tmp_path):
+    p = teletune("run", "ch7-teleop", "--duration", "1", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["g_final"] is None and s["f_contact_max"] == 0.0 and s["xE_final"] < 1e-12
+
+
+def test_delay_study_figure(tmp_path):
+    p = teletune("delay", "ch7-teleop-offset", "--delays", "0,0.05", "--duration", "8", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert [r["delay_s"] for r in s["runs"]] == [0.0, 0.05]
+    assert all(r["bounded"] for r in s["runs"])
+    assert s["runs"][1]["xE_final"] > 10 * s["runs"][0]["xE_final"]  # delay leaves a residual
+    assert (tmp_path / "delay.png").stat().st_size > 5000

@@ -1,0 +1,259 @@
+"""Teleoperation runs (sim.teleop): compiled law, walls at the plant step, channel, energy,
+the Chapter 7-8 scenarios."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from controllers.passive_decomposition import PassiveDecompositionLaw
+from robots import get_robot
+from robots.pair import PairRobot
+from sim import SimOptions, SimulationError, _plant, simulate
+from sim.channel import Channel, ChannelError
+from sim.environment import Box, Environment, HalfSpace
+from sim.operator import SinusoidalForces, TaskMapping, VirtualCoupling
+from sim.plant import HardStops, Plant
+from sim.teleop import Teleop, metrics, simulate_teleop
+from teletune.scenario import load
+
+
+def _rot(k, a):
+    R = np.eye(k)
+    R[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return R
+
+
+@pytest.mark.parametrize("arms", [("omni", "omni"), ("omni_2d", "planar_rrr")])
+@pytest.mark.parametrize("projector", ["thesis", "dynamic"])
+def test_compiled_law_equals_the_numpy_reference(arms, projector):
+    pair = PairRobot(get_robot(arms[0]), get_robot(arms[1]))
+    k = pair.master.m
+    rng = np.random.default_rng(3)
+    for mapping in (None, TaskMapping(rng.normal(size=k) * 0.1, _rot(k, 0.4), 1.7)):
+        law = PassiveDecompositionLaw(pair, {"Kv": 12.0, "Kp": 17.0, "K_null": 0.8}, projector=projector, mapping=mapping)
+        assert law.compiled
+        for _ in range(5):
+            q = rng.uniform(pair.limits.q_min + 0.1, pair.limits.q_max - 0.1)
+            qd, ref = rng.normal(size=pair.n), rng.normal(size=(1, pair.n)) * 0.01
+            a = law.compute(0.0, q, qd, ref, np.zeros(0))
+            b = law.reference_compute(0.0, q, qd, ref, np.zeros(0))
+            assert np.abs(a.tau - b.tau).max() <= 1e-10 * np.abs(b.tau).max()
+            for key in b.diag:
+                assert np.allclose(a.diag[key], b.diag[key], rtol=1e-9, atol=1e-12), key
+
+
+def test_mapping_enters_x_E():
+    pair = PairRobot(get_robot("omni_2d"), get_robot("planar_rrr"))
+    q = np.array([0.55, 0.43, 0.0, 1.57, 1.57])
+    xm, xs = pair.master.fk(q[:2]), pair.slave.fk(q[2:])
+    law = PassiveDecompositionLaw(pair, mapping=TaskMapping.coordinating(xm, xs, scale=2.0))
+    assert np.allclose(law.task_error(q), 0.0, atol=1e-15)
+    out = law.compute(0.0, q, np.zeros(5), np.zeros((1, 5)), np.zeros(0))
+    assert np.allclose(out.diag["xE"], 0.0, atol=1e-15)
+    q2 = q.copy()
+    q2[0] += 0.01  # move the master: x_E = 2 J_1 dq to first order
+    assert np.allclose(law.task_error(q2), 2.0 * pair.master.jacobian(q[:2]) @ [0.01, 0.0], atol=2e-5)
+
+
+# -- walls and couplings at the plant step ---------------------------------------------------
+
+
+def _walls(robot):
+    env = Environment(robot)
+    x = robot.fk(np.array([0.0, 1.5, 1.5]))
+    env.add("floor", HalfSpace(stiffness=80.0, damping=1.5, point=x + np.array([0.0, 0.01]), normal=[0.0, 1.0]))
+    env.add("block", Box(stiffness=50.0, damping=0.5, center=x + np.array([0.03, 0.0]), half=[0.02, 0.05]))
+    return env
+
+
+def test_compiled_element_forces_equal_the_wall_classes():
+    r = get_robot("planar_rrr")
+    env = _walls(r)
+    for w in env.walls.values():
+        w.armed = True
+    W = env.pack()
+    rng = np.random.default_rng(4)
+    x0 = r.fk(np.array([0.0, 1.5, 1.5]))
+    hits = 0
+    for _ in range(200):
+        q = np.array([0.0, 1.5, 1.5]) + rng.normal(size=3) * 0.05
+        qd = rng.normal(size=3)
+        tau_c, f, _ = _plant.elements_torque(r.model_id, r.P, q, qd, W.copy(), 0)
+        tau_py = env.joint_torque(0.0, q, qd)
+        assert np.allclose(tau_c, tau_py, rtol=1e-12, atol=1e-15)
+        hits += bool(np.any(f != 0))
+    assert hits > 20  # the states do reach the walls
+    assert np.linalg.norm(x0) > 0
+
+
+def test_python_and_compiled_plant_with_elements_agree():
+    r = get_robot("planar_rrr")
+    env = _walls(r)
+    cp = VirtualCoupling(r, r.fk(np.array([0.0, 1.5, 1.5])) + np.array([0.01, -0.03]), 5.0, 0.2)
+    rows = np.vstack([env.pack(), cp.row()])
+    y0 = np.array([0.0, 1.45, 1.45, 0.0, 0.0, 0.0])
+    out = []
+    for compiled in (True, False):
+        p = Plant(r, HardStops())
+        p.compiled = compiled
+        y, W, acc = y0.copy(), rows.copy(), np.zeros(2)
+        assert p.steps_elements(y, np.zeros(3), 1e-3, 300, "rk4", W, acc) == (0, -1)
+        out.append((y, W, acc))
+    assert np.allclose(out[0][0], out[1][0], rtol=1e-11, atol=1e-13)
+    assert np.allclose(out[0][2], out[1][2], rtol=1e-10, atol=1e-15)
+    assert np.array_equal(out[0][1][:, 2], out[1][1][:, 2])  # same arming
+
+
+def test_wall_energy_bookkeeping_and_bounce_at_the_plant_step():
+    """An unactuated arm thrown onto an undamped wall: the only external work is the wall's, so
+    E_env equals the change of kinetic energy at every instant, and after the bounce the
+    energy is back (a conservative wall, integrated at the plant step)."""
+    from controllers import ZeroTorque
+
+    r = get_robot("planar_rrr")
+    q0 = np.array([0.0, 1.5, 1.5])
+    qd0 = np.array([0.0, 0.0, -0.6])
+    x0 = r.fk(q0)
+    J = r.jacobian(q0)
+    env = Environment(r)
+    env.add("wall", HalfSpace(stiffness=40.0, damping=0.0, point=x0 + 0.004 * (J @ qd0) / np.linalg.norm(J @ qd0) * 2,
+                              normal=-(J @ qd0) / np.linalg.norm(J @ qd0)))
+    res = simulate(r, ZeroTorque(r), q0, qd0, duration=0.4, dt=1e-4, mode="sampled", rate=1000.0,
+                   options=SimOptions(method="rk4"), environment=env)
+    ke = np.array([0.5 * qd @ r.mass(q) @ qd for q, qd in zip(res.q, res.qd, strict=True)])
+    f = np.linalg.norm(res.diag["f_env"], axis=1)
+    assert f.max() > 0.01  # it did hit the wall
+    assert f[-1] == 0.0  # and left it
+    assert abs(ke[-1] - ke[0]) <= 1e-4 * ke[0]
+    assert abs(res.info["energy_environment"] - (ke[-1] - ke[0])) <= 1e-4 * ke[0]
+
+
+# -- the channel ------------------------------------------------------------------------------
+
+
+def test_channel_constant_delay_and_hold():
+    ch = Channel(delay=0.005)
+    got = []
+    for k in range(20):
+        t = k * 1e-3
+        ch.send(t, k)
+        got.append(ch.receive(t))
+    assert got[4] == (None, float("inf"))
+    assert got[5][0] == 0 and got[19][0] == 14
+    assert got[19][1] == pytest.approx(0.005)
+
+
+def test_channel_jitter_and_loss_are_seeded_and_never_go_back_in_time():
+    def run(seed):
+        ch = Channel(delay=0.01, jitter=0.004, loss=0.2, seed=seed)
+        seq = []
+        for k in range(5000):
+            t = k * 1e-3
+            ch.send(t, k)
+            seq.append(ch.receive(t)[0])
+        return ch, seq
+
+    ch, a = run(7)
+    _, b = run(7)
+    _, c = run(8)
+    assert a == b and a != c
+    vals = [v for v in a if v is not None]
+    assert all(x <= y for x, y in itertools.pairwise(vals))  # newest by send time only
+    assert ch.stats.lost / ch.stats.sent == pytest.approx(0.2, abs=0.02)
+    assert 0.010 <= ch.stats.max_age_s  # at least the constant delay
+    assert ch.stats.discarded > 0  # jitter reorders packets; the overtaken ones are dropped
+
+
+@pytest.mark.parametrize("field,value", [("delay", -1.0), ("jitter", float("nan")), ("loss", 1.0), ("loss", "x")])
+def test_channel_bad_values_name_the_field(field, value):
+    with pytest.raises(ChannelError, match=field):
+        Channel(**{field: value})
+
+
+# -- runs ---------------------------------------------------------------------------------
+
+
+def _run(sid, sets=(), duration=None):
+    sc = load(sid)
+    if sets or duration:
+        sc = sc.with_overrides([*sets, *([f"duration={duration}"] if duration else [])])
+    b = sc.build()
+    return b, simulate_teleop(b["setup"], b["q0"], duration=b["duration"])
+
+
+def test_ch7_offset_coordinates_and_is_passive():
+    _, res = _run("ch7-teleop-offset")
+    xn = res.diag["xE_norm"]
+    assert xn[0] == pytest.approx(0.0362, abs=5e-4)
+    assert xn[-1] < 1e-8  # x_E -> 0 (7.14)
+    # passivity of the teleoperator at its two ports: the energy the operator and the
+    # environment put in is never below minus the initial storage 1/2 Kp |x_E(0)|^2
+    V0 = 0.5 * 20.0 * xn[0] ** 2
+    assert np.all(res.diag["E_op"] + res.diag["E_env"] >= -V0)
+    assert abs(res.diag["E_op"][-1]) > 1e-5  # the ports did exchange energy
+
+
+def test_ch7_over_a_delayed_lossy_channel_stays_bounded_and_is_reproducible():
+    sets = ["channel.delay=0.05", "channel.jitter=0.005", "channel.loss=0.1", "channel.seed=3"]
+    _, a = _run("ch7-teleop-offset", sets, duration=4)
+    _, b = _run("ch7-teleop-offset", sets, duration=4)
+    assert np.array_equal(a.q, b.q)
+    tail = a.diag["xE_norm"][a.t > 3.0]
+    assert tail.max() < 1e-3  # bounded, and well below x_E(0) = 3.6 cm
+    assert tail.max() > 1e-8  # but the delay leaves a residual that the ideal channel does not
+    assert a.info["channel"]["to_slave"]["lost"] > 0
+    assert a.diag["age_to_slave"].max() >= 0.05
+
+
+def test_ch8_redundant_slave_pushed_into_the_wall():
+    b, res = _run("ch8-teleop-redundant")
+    m = metrics(res)
+    assert m["xE_final"] < 2e-4  # coordinated
+    assert m["g_final"] < 1e-6  # the sub-task theta_2.2 = theta_2.3 is met (Figure 8.5)
+    assert m["f_contact_max"] > 1e-3  # the slave pressed on the surface
+    x2 = res.x[:, 2:]
+    wall = b["setup"].environment.walls["surface"]
+    top = wall.center[1] + wall.half[1]
+    assert x2[-1, 1] < top - 0.003  # still in contact at the end, a few mm in
+    assert x2[:, 1].min() > top - 0.03  # and never deep
+    # the observer's estimate of the human's torque (8.24) follows the coupling's in the hold phase
+    hold = res.t > 15.0
+    est, true = res.diag["tau_f_hat"][hold], res.diag["tau_op"][hold]
+    assert np.abs(est - true).max() < 0.3 * np.abs(true).max() + 2e-4
+
+
+def test_ch8_at_100_hz_with_the_thesis_kv_diverges_and_with_the_scenario_kv_holds():
+    b, res = _run("ch8-teleop-redundant-100hz")
+    assert metrics(res)["xE_final"] < 2e-4
+    assert b["law"].zoh_number(b["q0"], 100.0) < 1.5
+    sc = load("ch8-teleop-redundant-100hz").with_overrides(["gains.Kv=[15, 10]"])
+    bt = sc.build()
+    assert bt["law"].zoh_number(bt["q0"], 100.0) > 1.5  # the warning fires
+    with pytest.raises(SimulationError) as info:
+        simulate_teleop(bt["setup"], bt["q0"], duration=bt["duration"])
+    assert 5.0 < info.value.t < 20.0 and len(info.value.result.t) > 500  # samples kept
+
+
+def test_virtual_fixture_on_the_master():
+    """A half-space on the master (a virtual fixture) stops an operator pushing into it."""
+    pair = PairRobot(get_robot("omni_2d"), get_robot("omni_2d"))
+    q0 = np.array([0.55, 0.43, 0.55, 0.43])
+    x0 = pair.master.fk(q0[:2])
+    fix = Environment(pair.master)
+    fix.add("fixture", HalfSpace(stiffness=30.0, damping=0.5, point=x0 + np.array([0.0, -0.01]), normal=[0.0, 1.0]))
+    setup = Teleop(pair, PassiveDecompositionLaw(pair), fixtures=fix,
+                   coupling=VirtualCoupling(pair.master, x0 + np.array([0.0, -0.05]), 3.0, 0.3))
+    res = simulate_teleop(setup, q0, duration=3.0)
+    z = res.x[:, 1]
+    assert z.min() > x0[1] - 0.01 - 0.01  # held near the surface, not 4 cm further at the target
+    assert np.linalg.norm(res.diag["f_fix"][-1]) > 0.05
+    assert res.diag["E_fix"][-1] < 0  # the fixture took energy out
+
+
+def test_section_7_4_forces_are_the_thesis_sinusoids():
+    t = 0.3
+    f1 = SinusoidalForces.section_7_4_master()(t, None, None)
+    f2 = SinusoidalForces.section_7_4_slave()(t, None, None)
+    s, c = np.sin(2 * np.pi * t), np.cos(2 * np.pi * t)
+    assert np.allclose(f1, 1e-3 * np.array([s, c, s])) and np.allclose(f2, 1e-3 * np.array([c, s, c]))
