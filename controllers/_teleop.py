@@ -12,7 +12,7 @@ Arguments of :func:`pd_eval`:
   [tau_f1; tau_f2] (n1 + n2,) [rad, rad/s, N m];
 * Amap (k, k), xoff (k,): the master-to-slave task mapping x_1' = xoff + Amap x_1 (Amap = scale R);
   identity and zero reproduce the thesis;
-* G = [Kv (k), Kp (k), K_null]; cfg = [projector (0 thesis (8.19), 1 dynamically consistent),
+* G = [Kv (k), Kp (k), K_null, D_null]; cfg = [projector (0 thesis (8.19), 1 dynamically consistent),
   gravity compensation (0/1), has sub-task (0/1)];
 * Ssub, lim2: the slave's packed sub-task row (``controllers.subtasks.pack``) and limits.
 
@@ -120,6 +120,7 @@ def pd_eval(m1, P1, m2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     Kv = G[:k]
     Kp = G[k : 2 * k]
     Knull = G[2 * k]
+    Dnull = G[2 * k + 1]
     tauLE = np.zeros(2 * k)
     for i in range(k):
         sE = 0.0
@@ -144,7 +145,8 @@ def pd_eval(m1, P1, m2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
             Pn = -mm(_t(J2), _t(Jbar))  # I - J_2^T Jbar_2^T
         for i in range(n2):
             Pn[i, i] += 1.0
-        tau_null = mv(Pn, -Knull * grad)  # (8.20): tau_null = -K_null dg/dtheta_2
+        # (8.20): tau_null = -K_null dg/dtheta_2, plus the optional (non-thesis) damping -D_null qd_2
+        tau_null = mv(Pn, -Knull * grad - Dnull * d2)
         for i in range(n2):
             tau[n1 + i] += tau_null[i]
     if cfg[1] > 0.5:

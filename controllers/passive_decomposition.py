@@ -29,8 +29,10 @@ the end-effector still: J_2 M_2^-1 (I - J_2^+ J_2) tau is as large as for a gene
 acceleration is zero to rounding; ``"thesis"`` (the default) reproduces (8.19). Caution: (8.20)
 has no null-space damping. With the dynamically consistent projector nothing else damps the
 slave's self-motion, and with K_null = 1.2 it runs away (tens of rad/s within seconds). With
-the thesis projector the coupling into the task motion damps it. A damped tau_null is future
-work.
+the thesis projector the coupling into the task motion damps it. The gain ``D_null`` (not in
+the thesis, default 0) adds a damping term, tau_null = -K_null grad g - D_null theta_2-dot,
+inside the same projector; with the dynamically consistent projector it damps the self-motion
+without moving the end-effector (tests/test_teleop.py).
 
 S-dot is exact: it is assembled from the exact dJ_i/dt (complex step)
 and dM_i/dt = C_i + C_i^T (Christoffel C, Property 4), with
@@ -81,6 +83,8 @@ class PassiveDecompositionLaw(Law):
         GainSpec("Kv", "N s/m", 0.0, 1000.0, 10.0, "m", "shape damping, diagonal of K_v", "(7.13)"),
         GainSpec("Kp", "N/m", 0.0, 10000.0, 20.0, "m", "shape stiffness, diagonal of K_p", "(7.13)"),
         GainSpec("K_null", "N m", 0.0, 100.0, 1.2, 1, "null-space gain K_null (times I)", "(8.20)"),
+        GainSpec("D_null", "N m s/rad", 0.0, 100.0, 0.0, 1,
+                 "null-space damping D_null (not in the thesis; 0 reproduces (8.20))", "(8.20)"),
     )
 
     def __init__(
@@ -129,7 +133,8 @@ class PassiveDecompositionLaw(Law):
         self._gains = value
         k = self.k
         self._G = np.concatenate([np.broadcast_to(value["Kv"], (k,)), np.broadcast_to(value["Kp"], (k,)),
-                                  [float(np.asarray(value["K_null"]).reshape(-1)[0])]]).astype(float)
+                                  [float(np.asarray(value["K_null"]).reshape(-1)[0]),
+                                   float(np.asarray(value["D_null"]).reshape(-1)[0])]]).astype(float)
 
     def set_mapping(self, mapping: Any) -> None:
         """Set the master-to-slave task mapping (None: the identity of the thesis)."""
@@ -252,7 +257,9 @@ class PassiveDecompositionLaw(Law):
         if self.redundant and self.subtask is not None:
             y, grad = evaluate([self.subtask], pair.slave, pair.split(q)[1])
             gval = float(y[0])
-            tau_null = self.null_space_projector(d) @ (-g["K_null"] * grad[0])  # (8.19)-(8.20)
+            qd2 = pair.split(qd)[1]
+            # (8.19)-(8.20), plus the optional damping -D_null qd_2 (not in the thesis)
+            tau_null = self.null_space_projector(d) @ (-g["K_null"] * grad[0] - g["D_null"] * qd2)
             tau = tau + np.concatenate([np.zeros(pair.n1), tau_null])
         if self.gravity_compensation:
             tau = tau + pair.gravity(q)  # (2.44) has no gravity; this makes the Omni plant (2.44)

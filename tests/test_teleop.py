@@ -6,7 +6,7 @@ import pytest
 from controllers.passive_decomposition import PassiveDecompositionLaw
 from robots import get_robot
 from robots.pair import PairRobot
-from sim import simulate
+from sim import SimulationError, simulate
 
 PAIR = PairRobot(get_robot("omni"), get_robot("omni"))
 LAW = PassiveDecompositionLaw(PAIR, {"Kv": 10.0, "Kp": 20.0})
@@ -160,3 +160,30 @@ def test_force_observer_converges_to_a_constant_force(name):
     k2 = np.searchsorted(res.t, 2.0)
     assert np.abs(est[k2:] - f).max() < 0.01 * np.abs(f).max()
     assert np.abs(est[5] - f).max() > 0.1 * np.abs(f).max()  # it did have to converge
+
+
+def test_damped_null_space_with_the_dynamic_projector():
+    """With the dynamically consistent projector and no null-space damping the slave's
+    self-motion runs away (the finding reported on (8.20)); D_null > 0 (not in the thesis)
+    keeps it bounded, g still decreases, and the end-effector acceleration from tau_null is
+    zero to rounding."""
+    q1 = np.array([0.55, 0.43])
+    q0 = np.concatenate([q1, _slave_near(PAIR8.master.fk(q1), guess=(0.3, 1.2, 0.4))])
+    peak = {}
+    for D in (0.0, 0.2):
+        law = PassiveDecompositionLaw(PAIR8, {"Kv": [15.0, 10.0], "Kp": [7.5, 5.0], "K_null": 1.2, "D_null": D},
+                                      projector="dynamic")
+        try:
+            res = simulate(PAIR8, law, q0, duration=6.0, dt=1e-3, reference=lambda t: np.zeros((1, 5)))
+        except SimulationError as exc:  # the undamped run may blow up
+            res = exc.result
+        peak[D] = np.abs(res.qd[:, 2:]).max()
+        if D > 0:
+            g = (res.q[:, 3] - res.q[:, 4]) ** 2
+            assert g[-1] < 0.2 * g[0]
+            q, qd = res.q[-1], res.qd[-1]
+            d = law.decomposition(q, qd)
+            out = law.compute(0.0, q, qd, np.zeros((1, 5)), np.zeros(0))
+            acc = d["J2"] @ np.linalg.solve(d["M2"], out.diag["tau_null"])
+            assert np.abs(acc).max() < 1e-9 * max(1e-12, np.abs(d["J2"] @ np.linalg.solve(d["M2"], np.ones(3))).max())
+    assert peak[0.0] > 10.0 and peak[0.2] < 0.5
