@@ -69,6 +69,52 @@ from . import _teleop
 from .base import Array, GainSchema, GainSpec, Law, LawOutput
 from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
 
+_EMPTY = np.zeros(0)
+
+
+class _LazyDiag(dict):
+    """The diagnostics, unpacked from the kernel's vector on first access (the realtime loop
+    reads one entry; unpacking all costs more than the law)."""
+
+    def __init__(self, law: PassiveDecompositionLaw, dg: np.ndarray):
+        super().__init__()
+        self._law, self._dg, self._done = law, dg, False
+
+    def _fill(self) -> None:
+        if not self._done:
+            self._done = True
+            super().update(self._law._split_diag(self._dg))
+
+    def __getitem__(self, key):  # type: ignore[no-untyped-def]
+        self._fill()
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):  # type: ignore[no-untyped-def, override]
+        if key == "g" and not self._done:
+            return float(self._dg[-1])
+        self._fill()
+        return super().get(key, default)
+
+    def __iter__(self):  # type: ignore[no-untyped-def]
+        self._fill()
+        return super().__iter__()
+
+    def keys(self):  # type: ignore[no-untyped-def, override]
+        self._fill()
+        return super().keys()
+
+    def items(self):  # type: ignore[no-untyped-def, override]
+        self._fill()
+        return super().items()
+
+    def __len__(self) -> int:
+        self._fill()
+        return super().__len__()
+
+    def __contains__(self, key) -> bool:  # type: ignore[no-untyped-def, override]
+        self._fill()
+        return super().__contains__(key)
+
 
 def _inv_dot(A_inv: np.ndarray, A_dot: np.ndarray) -> np.ndarray:
     """d(A^-1)/dt = -A^-1 A_dot A^-1."""
@@ -222,13 +268,14 @@ class PassiveDecompositionLaw(Law):
         if not self.compiled:
             return self.reference_compute(t, q, qd, ref, z)
         pair: PairRobot = self.robot  # type: ignore[assignment]
+        r = np.asarray(ref, float)
         tau, dg = _teleop.pd_eval(
             pair.master.model_id, pair.master.P, pair.slave.model_id, pair.slave.P,
             np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
-            np.ascontiguousarray(np.asarray(ref, float).reshape(-1, self.robot.n)[0]),
+            np.ascontiguousarray(r if r.ndim == 1 else r.reshape(-1, self.robot.n)[0]),
             self._Amap, self._xoff, self._G, self._cfg, self._sub, self._lim2,
         )
-        return LawOutput(tau, np.zeros(0), self._split_diag(dg))
+        return LawOutput(tau, _EMPTY, _LazyDiag(self, dg))
 
     def _split_diag(self, dg: Array) -> dict[str, Any]:
         sizes = {"k": self.k, "n2": self.robot.n2, 1: 1}  # type: ignore[attr-defined]

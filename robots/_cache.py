@@ -18,7 +18,7 @@ import hashlib
 import os
 from pathlib import Path
 
-_PACKAGES = ("robots", "sim", "controllers")
+_PACKAGES = ("robots", "sim", "controllers", "server")
 
 
 def source_hash() -> str:

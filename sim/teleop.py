@@ -162,6 +162,7 @@ def simulate_teleop(
             "rate": setup.rate, "engine": "teleop"}
     t_wall = _time.perf_counter()
     every = max(1, nsamples // 100)
+    sites = Sites(setup, q0a, qd0a)
 
     def result() -> SimResult:
         k = len(cols["t"])
@@ -193,26 +194,8 @@ def simulate_teleop(
         tf1 = obs.estimate(q1, d1, w) if obs is not None else tau_op + te1
         tf2 = te2 + tau_sl
         # 2.-3. channel and the two sites
-        setup.to_slave.send(t, (q1, d1, tf1))
-        setup.to_master.send(t, (q2, d2, tf2))
-        # before the first packet arrives each site knows the other's initial state (hand-shake)
-        pk, age_s = setup.to_slave.receive(t)
-        rq1, rd1, rtf1 = pk if pk is not None else (q0a[:n1], qd0a[:n1], zero1)
-        pk, age_m = setup.to_master.receive(t)
-        rq2, rd2, rtf2 = pk if pk is not None else (q0a[n1:], qd0a[n1:], np.zeros(n2))
-        age_s, age_m = min(age_s, t), min(age_m, t)
         try:
-            if setup.to_slave.ideal and setup.to_master.ideal:
-                out = law.compute(t, np.concatenate([q1, q2]), np.concatenate([d1, d2]),
-                                  np.concatenate([tf1, tf2])[None], np.zeros(0))
-                tau_cmd = np.asarray(out.tau, float)
-                out_m = out
-            else:
-                out_m = law.compute(t, np.concatenate([q1, rq2]), np.concatenate([d1, rd2]),
-                                    np.concatenate([tf1, rtf2])[None], np.zeros(0))
-                out_s = law.compute(t, np.concatenate([rq1, q2]), np.concatenate([rd1, d2]),
-                                    np.concatenate([rtf1, tf2])[None], np.zeros(0))
-                tau_cmd = np.concatenate([out_m.tau[:n1], out_s.tau[n1:]])
+            tau_cmd, out_m, age_s, age_m, rtf2 = sites.torque(t, q1, d1, q2, d2, tf1, tf2)
         except (np.linalg.LinAlgError, ZeroDivisionError) as exc:
             raise fail(f"the law failed ({exc})", t, pair, -1) from None
         bad = np.flatnonzero(~np.isfinite(tau_cmd))
@@ -269,6 +252,44 @@ def simulate_teleop(
     if progress:
         progress(1.0)
     return result()
+
+
+class Sites:
+    """Steps 2-3 of a sample: both sites send their packets and evaluate the law with the
+    other arm's newest packet (one evaluation when both channel directions are ideal).
+    Used by :func:`simulate_teleop` and by the realtime worker."""
+
+    def __init__(self, setup: Teleop, q0: Array, qd0: Array):
+        n1 = setup.pair.n1
+        self.setup = setup
+        # before the first packet arrives each site knows the other's initial state (hand-shake)
+        self.init_master = (q0[:n1].copy(), qd0[:n1].copy(), np.zeros(n1))
+        self.init_slave = (q0[n1:].copy(), qd0[n1:].copy(), np.zeros(setup.pair.n2))
+
+    def torque(self, t: float, q1: Array, d1: Array, q2: Array, d2: Array, tf1: Array, tf2: Array):
+        """(tau_cmd (n,), the master site's LawOutput, packet ages to slave / to master [s],
+        the tau_f2 the master site used)."""
+        st, law, n1 = self.setup, self.setup.law, self.setup.pair.n1
+        if st.to_slave.ideal and st.to_master.ideal:  # the thesis's centralised controller
+            out = law.compute(t, np.concatenate((q1, q2)), np.concatenate((d1, d2)),
+                              np.concatenate((tf1, tf2)), np.zeros(0))
+            return out.tau, out, 0.0, 0.0, tf2
+        st.to_slave.send(t, (q1, d1, tf1))
+        st.to_master.send(t, (q2, d2, tf2))
+        pk, age_s = st.to_slave.receive(t)
+        rq1, rd1, rtf1 = pk if pk is not None else self.init_master
+        pk, age_m = st.to_master.receive(t)
+        rq2, rd2, rtf2 = pk if pk is not None else self.init_slave
+        age_s, age_m = min(age_s, t), min(age_m, t)
+        if st.to_slave.ideal and st.to_master.ideal:
+            out = law.compute(t, np.concatenate([q1, q2]), np.concatenate([d1, d2]),
+                              np.concatenate([tf1, tf2])[None], np.zeros(0))
+            return np.asarray(out.tau, float), out, age_s, age_m, tf2
+        out_m = law.compute(t, np.concatenate([q1, rq2]), np.concatenate([d1, rd2]),
+                            np.concatenate([tf1, rtf2])[None], np.zeros(0))
+        out_s = law.compute(t, np.concatenate([rq1, q2]), np.concatenate([rd1, d2]),
+                            np.concatenate([rtf1, tf2])[None], np.zeros(0))
+        return np.concatenate([out_m.tau[:n1], out_s.tau[n1:]]), out_m, age_s, age_m, rtf2
 
 
 def J1T(pair: PairRobot, q1: Array, f: Array) -> Array:

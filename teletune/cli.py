@@ -158,6 +158,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from teletune.figures import task_figures
     from teletune.scenario import ScenarioError, load
 
+    if getattr(args, "realtime", False):
+        return _run_realtime(args)
     try:
         sc = load(args.scenario)
         sets = list(args.set or [])
@@ -283,6 +285,118 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
     return 1 if failed is not None else 0
 
 
+def _run_realtime(args: argparse.Namespace) -> int:
+    """``teletune run ID --realtime``: the scenario in the realtime worker, against a device."""
+    from pydantic import ValidationError
+
+    from controllers import GainError
+    from robots import RobotError
+    from server.devices import DeviceUnavailable
+    from server.experiment import ExperimentSpec
+    from server.recorder import Recorder, loop_stats
+    from server.worker import WorkerError, WorkerHandle
+    from teletune.scenario import ScenarioError, load
+
+    try:
+        sc = load(args.scenario)
+        data = sc.data
+        rate = args.rate or (float(data.get("rate", 1000.0)) if sc.kind == "teleop" else 1000.0)
+        duration = args.duration if args.duration is not None else float(data.get("duration", 10.0))
+        spec = ExperimentSpec.model_validate({
+            "scenario": args.scenario, "sets": list(args.set or []), "device": args.device, "rate": rate,
+            "duration": duration, "libhd": args.libhd, "law_wrapper": args.law_wrapper,
+        })
+        handle = WorkerHandle(spec)
+    except (GainError, ScenarioError, RobotError, ValueError, KeyError, ValidationError) as exc:
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"out/{sc.id}-realtime")
+    try:
+        info = handle.start()
+    except DeviceUnavailable as exc:
+        print(f"teletune run: {exc}", file=sys.stderr)
+        handle.close()
+        return 2
+    except WorkerError as exc:
+        print(f"teletune run: {exc}", file=sys.stderr)
+        handle.close()
+        return 1
+    cols = info["columns"]
+    rec = Recorder(handle.ring, cols, out)
+    bar, progress = _progress_bar(f"{sc.id} (realtime, {args.device})", disable=args.json)
+    it = cols.index("t")
+    rec.callbacks.append(lambda rows: progress(min(1.0, float(rows[-1, it]) / duration)))
+    rec.start()
+    faults: list[dict] = []
+    t0 = time.perf_counter()
+    try:
+        while handle.alive:
+            for kind, payload in handle.events():
+                if kind in ("fault", "command_error", "hold") and not args.json:
+                    print(f"\n{kind}: {payload}", file=sys.stderr)
+                if kind == "fault":
+                    faults.append(payload)
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        handle.stop()
+    for kind, payload in handle.events():
+        if kind == "fault":
+            faults.append(payload)
+    bar.close()
+    died = handle.finished is None
+    rows = rec.finish()
+    fin = handle.finished or {}
+    summary: dict[str, Any] = {"scenario": sc.id, "realtime": True, "device": args.device, "rate_hz": rate,
+                               "wall_time_s": time.perf_counter() - t0, "samples": len(rows),
+                               "telemetry_lost": rec.lost}
+    summary.update(_realtime_metrics(rows, cols, info["kind"]))
+    summary["loop"] = loop_stats(rows, cols, rate, fin.get("missed"))
+    summary["os_realtime"] = info.get("realtime")
+    summary["faults"] = faults
+    summary["stop_reason"] = fin.get("reason", "worker died")
+    if died:
+        summary["error"] = f"the worker died (exit code {handle.exitcode}); the samples up to then are kept in {out}/"
+        print(f"teletune run: {summary['error']}", file=sys.stderr)
+    summary["files"] = [str(out / "timeseries.csv"), str(out / "telemetry.f64")]
+    handle.close()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        lp = summary["loop"]
+        print(f"{sc.id} (realtime): {lp['ticks']} ticks at {lp['rate_hz']:.1f} Hz, missed {lp['missed_ticks']}, "
+              f"wake late p99 {lp['wake_late_p99_us']:.1f} us, compute p99 {lp['compute_p99_us']:.1f} us; files in {out}/")
+    return 1 if died or summary["stop_reason"].startswith("error") else 0
+
+
+def _realtime_metrics(rows: np.ndarray, cols: list[str], kind: str) -> dict[str, Any]:
+    """The run summary's error keys from the recorded columns."""
+    if len(rows) == 0:
+        return {}
+
+    def block(prefix: str) -> np.ndarray:
+        idx = [i for i, c in enumerate(cols) if c == prefix or c.startswith(prefix + ".")]
+        return rows[:, idx]
+
+    out: dict[str, Any] = {"tau_max": float(np.abs(block("tau")).max()), "sim_time_s": float(rows[-1, cols.index("t")])}
+    if kind == "teleop":
+        xn = block("xE_norm")[:, 0]
+        fe = block("f_env")
+        g = block("g")[:, 0]
+        out.update({"xE_final": float(xn[-1]), "xE_rms": float(np.sqrt(np.mean(xn**2))), "xE_max": float(xn.max()),
+                    "g_final": float(g[-1]) if np.any(g != 0) else None,
+                    "f_contact_max": float(np.linalg.norm(fe, axis=1).max()),
+                    "energy_operator": float(block("E_op")[-1, 0]), "energy_environment": float(block("E_env")[-1, 0])})
+    else:
+        e = block("diag.e")
+        if e.shape[1]:
+            en = np.linalg.norm(e, axis=1)
+            out.update({"e_final": float(en[-1]), "e_rms": float(np.sqrt(np.mean(en**2))), "e_max": float(en.max())})
+        ys = block("diag.ys")
+        out["ys_final"] = float(np.linalg.norm(ys[-1])) if ys.shape[1] else None
+    return out
+
+
 def _cmd_delay(args: argparse.Namespace) -> int:
     """The same teleoperation scenario over channels with several delays: delay.png and a table."""
     from controllers import GainError
@@ -377,7 +491,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override, e.g. gains.Kr=5 (repeatable)")
     p.add_argument("--duration", type=float)
     p.add_argument("--mode", choices=["continuous", "sampled"])
-    p.add_argument("--rate", type=float, help="law rate in sampled mode [Hz]")
+    p.add_argument("--rate", type=float, help="law rate in sampled mode, or the loop rate with --realtime [Hz]")
+    p.add_argument("--realtime", action="store_true", help="run in the realtime worker against a device, in real time")
+    p.add_argument("--device", choices=["sim", "omni"], default="sim", help="with --realtime: the device")
+    p.add_argument("--libhd", help="with --device omni: path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
+    p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION", help="with --realtime: wrap the law (plugins, tests)")
     p.add_argument("--out", help="output folder (default out/ID)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)

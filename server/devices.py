@@ -1,0 +1,162 @@
+"""Devices the realtime worker drives: a simulated arm, or the PHANToM Omni through libHD.
+
+A device holds the torque it was last given (zero-order hold) and reports its joint state:
+
+* :class:`SimDevice`: any built-in robot. ``read(t)`` integrates the compiled plant from the
+  previous read to t [s] with the held torque (RK4, steps of at most ``max_step``), with
+  walls and the operator's coupling acting at every solver stage (``sim._plant``), so the
+  simulation runs in real time, driven by the loop's deadlines.
+* :class:`OmniDevice`: the Omni through :mod:`server.hd`. It needs libHD; without it,
+  :func:`open_device` raises :class:`DeviceUnavailable` saying what to install.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robots import Robot
+from sim import HardStops, Plant
+
+Array = np.ndarray
+
+
+class DeviceUnavailable(RuntimeError):
+    """The device cannot be used on this machine; the message says why and what to install."""
+
+
+class DeviceFault(RuntimeError):
+    pass
+
+
+class Device:
+    name = "device"
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.tau = np.zeros(robot.n)
+
+    def read(self, t: float) -> tuple[Array, Array]:
+        raise NotImplementedError
+
+    def write(self, tau: Array) -> None:
+        self.tau = np.asarray(tau, float).copy()
+
+    def faults(self) -> list[str]:
+        return []
+
+    def clear_faults(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.write(np.zeros(self.robot.n))
+
+
+class SimDevice(Device):
+    name = "sim"
+
+    def __init__(self, robot: Robot, q0: Array, qd0: Array | None = None, max_step: float = 1e-3,
+                 elements: Array | None = None, stops: HardStops | None = None):
+        super().__init__(robot)
+        if robot.model_id < 0:
+            raise DeviceUnavailable(f"the simulated device needs a closed-form robot, not {robot.name!r}")
+        self.plant = Plant(robot, stops or HardStops())
+        self.y = np.concatenate([robot.check_within_limits(q0), np.zeros(robot.n) if qd0 is None else np.asarray(qd0, float)])
+        self.t = 0.0
+        self.max_step = float(max_step)
+        self.W = np.zeros((0, 12)) if elements is None else np.ascontiguousarray(elements, float)
+        self.energy = np.zeros(2)  # [environment, operator] port energies [J]
+        self.frozen = False
+        self._faults: list[str] = []
+        self._info = np.full(1, -1, dtype=np.int64)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled plant functions now (from numba's cache, ~10-50 ms the first time),
+        not in the first ticks of the loop."""
+        from sim import _plant
+
+        r, pl = self.robot, self.plant
+        y = self.y.copy()
+        _plant.plant_steps(r.model_id, r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop, self._info.copy())
+        W = self.W.copy() if self.W.shape[0] else np.zeros((1, _plant.ELEM_COLS))
+        _plant.plant_steps_elements(r.model_id, r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
+                                    self._info.copy(), W, np.zeros(2))
+        _plant.elements_torque(r.model_id, r.P, y[: r.n].copy(), y[r.n :].copy(), W, 0)
+        r.fk(y[: r.n])
+        r.jacobian(y[: r.n])
+        r.gravity(y[: r.n])
+
+    def write(self, tau: Array) -> None:
+        self.tau = np.ascontiguousarray(tau, dtype=float)
+
+    def read(self, t: float) -> tuple[Array, Array]:
+        from sim import _plant
+
+        n = self.robot.n
+        span = t - self.t
+        if span > 0 and not self.frozen:
+            k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
+            h = span / k
+            pl, r = self.plant, self.robot
+            # the compiled plant directly (Plant.steps* add ~10 us of checks per call)
+            if self.W.shape[0]:
+                status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, 1,
+                                                     pl._qmin, pl._qmax, pl._stop, self._info, self.W, self.energy)
+            else:
+                status = _plant.plant_steps(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, 1,
+                                            pl._qmin, pl._qmax, pl._stop, self._info)
+            if status:
+                self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
+        self.t = max(self.t, t)
+        return self.y[:n].copy(), self.y[n:].copy()
+
+    def faults(self) -> list[str]:
+        return list(self._faults)
+
+
+class OmniDevice(Device):
+    """The Omni (3 joints) through libHD; joint angles as the HD API reports them."""
+
+    name = "omni"
+
+    def __init__(self, robot: Robot, libhd: str | None = None, device_name: str | None = None):
+        from . import hd
+
+        super().__init__(robot)
+        if robot.n != 3:
+            raise DeviceUnavailable(f"the omni device drives a 3-joint Omni model, not {robot.name!r} (n = {robot.n})")
+        try:
+            self.lib = hd.load(libhd)
+        except hd.HDUnavailable as exc:
+            raise DeviceUnavailable(f"omni: {exc}") from None
+        try:
+            self.dev = hd.HDDevice(self.lib, device_name)
+        except hd.HDError as exc:
+            raise DeviceUnavailable(f"omni: {exc}") from None
+
+    def read(self, t: float) -> tuple[Array, Array]:
+        return self.dev.state()
+
+    def write(self, tau: Array) -> None:
+        super().write(tau)
+        self.dev.set_torque(self.tau)
+
+    def faults(self) -> list[str]:
+        return self.dev.latched()
+
+    def clear_faults(self) -> None:
+        self.dev.clear_faults()
+
+    def close(self) -> None:
+        self.dev.close()
+
+
+DEVICES = ("sim", "omni")
+
+
+def open_device(name: str, robot: Robot, q0: Array, libhd: str | None = None, **sim_options) -> Device:
+    if name == "sim":
+        return SimDevice(robot, q0, **sim_options)
+    if name == "omni":
+        return OmniDevice(robot, libhd)
+    raise DeviceUnavailable(f"device = {name!r}; allowed: {', '.join(DEVICES)}")

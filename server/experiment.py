@@ -1,0 +1,465 @@
+"""One experiment inside the realtime worker: devices, law, safety, one tick at a time.
+
+:class:`ExperimentSpec` (pydantic, validated in the parent before anything starts) names a
+scenario (built-in id or TOML path) with overrides, the device, the rate and the duration.
+:func:`build` turns it into an :class:`ArmExperiment` (a single-arm law and its trajectory)
+or a :class:`TeleopExperiment` (Chapters 7-8: master and slave, operator, walls, channel).
+
+``tick(k, t, dt, timing)`` is everything one loop tick does after waking: read the devices,
+evaluate the law, check it, pass it through :class:`server.safety.Safety`, write the devices,
+advance the law's state by forward Euler over the measured dt, and return the telemetry record.
+
+Faults latch until a ``reset_fault`` command: a non-finite torque (``law_nonfinite``), a law
+that raises (``law_exception``), a device error (its name, e.g. ``HD_COMM_ERROR``), more than
+20 missed ticks in a row (``missed_ticks``, which also stops the run). While a fault is
+latched the devices get zero torque and the loop keeps running.
+
+Heartbeat (teleoperation with ``heartbeat_timeout``): when the operator's heartbeat is older
+than the timeout, the slave holds the position it had at that moment with a joint PD plus
+gravity compensation (a real position hold, not the last torque), and the master gets zero
+torque. A new heartbeat resumes teleoperation (bumpless through the rate limit).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from controllers import GainError
+from sim import _plant
+from sim.environment import Box, HalfSpace, WallError
+
+from .devices import Device, SimDevice, open_device
+from .safety import ForceLimit, Safety
+
+Array = np.ndarray
+
+FAULT_BITS = {"law_nonfinite": 1, "law_exception": 2, "missed_ticks": 4, "device": 8}
+MISS_RUN_LIMIT = 20
+
+
+class ExperimentSpec(BaseModel):
+    """What to run in the worker (all validated; errors name the field and the value)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scenario: str
+    sets: list[str] = Field(default_factory=list, description="scenario overrides path=value")
+    device: Literal["sim", "omni"] = "sim"
+    rate: float = Field(1000.0, gt=0, le=20000, allow_inf_nan=False, description="loop rate [Hz]")
+    duration: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]; None: until stopped")
+    heartbeat_timeout: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]")
+    torque_rate: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                      description="torque rate limit [N m/s]; default: full range in 20 ms")
+    libhd: str | None = None
+    realtime: bool = Field(True, description="ask for SCHED_FIFO, a CPU and a small timer slack")
+    telemetry_capacity: int = Field(1 << 16, ge=1024, le=1 << 24)
+    stop_on_missed: bool = True
+    law_wrapper: str | None = Field(None, description="MODULE:FUNCTION taking and returning the law (plugins, tests)")
+
+    @field_validator("rate")
+    @classmethod
+    def _rate(cls, v: float) -> float:
+        return float(v)
+
+
+def _zero_diag(diag: dict[str, Any]) -> list[tuple[str, int]]:
+    out = []
+    for key, v in diag.items():
+        a = np.atleast_1d(np.asarray(v, float)).ravel()
+        out.append((key, len(a)))
+    return out
+
+
+class _Base:
+    """Common parts: columns, faults, commands."""
+
+    kind = "base"
+    law: Any
+    rec: Array
+
+    def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        """One tick at deadline k, time t [s], dt [s] since the previous executed tick;
+        timing = (wake lateness [s], wake time [s], missed ticks so far, missed just before)."""
+        raise NotImplementedError
+
+    def __init__(self, spec: ExperimentSpec):
+        self.spec = spec
+        self.faults: dict[str, str] = {}
+        self.paused = False
+        self.stop_requested = False
+        self.columns: list[tuple[str, int]] = [
+            ("t", 1), ("tick", 1), ("wall", 1), ("late_us", 1), ("compute_us", 1), ("missed", 1),
+            ("miss_run", 1), ("fault", 1), ("paused", 1), ("hold", 1),
+        ]
+        self.events: list[tuple[str, Any]] = []
+        self.t_law = 0.0
+        self.last_heartbeat = 0.0
+
+    def fault(self, key: str, message: str) -> None:
+        if key not in self.faults:
+            self.faults[key] = message
+            self.events.append(("fault", {"fault": key, "message": message}))
+
+    @property
+    def fault_code(self) -> int:
+        return sum(FAULT_BITS.get(k.split(":")[0], 8) for k in self.faults)
+
+    def names(self) -> list[str]:
+        out = []
+        for name, w in self.columns:
+            out += [name] if w == 1 else [f"{name}.{j}" for j in range(w)]
+        return out
+
+    def offsets(self) -> dict[str, int]:
+        out, i = {}, 0
+        for name, w in self.columns:
+            out[name] = i
+            i += w
+        return out
+
+    @property
+    def width(self) -> int:
+        return sum(w for _, w in self.columns)
+
+    # -- commands ------------------------------------------------------------------------
+    def command(self, cmd: dict[str, Any], now: float) -> None:
+        typ = cmd.get("type")
+        if typ == "pause":
+            self.paused = True
+            self._freeze(True)
+        elif typ == "resume":
+            self.paused = False
+            self._freeze(False)
+        elif typ == "stop":
+            self.stop_requested = True
+        elif typ == "reset_fault":
+            for d in self.devices():
+                d.clear_faults()
+            self.faults.clear()
+        elif typ == "heartbeat":
+            self.last_heartbeat = now
+        elif typ == "gains":
+            self.set_gains(cmd.get("values", {}))
+        elif typ in ("wall_add", "wall_update", "wall_remove"):
+            self.walls(cmd)
+        elif typ == "operator_target":
+            self.operator_target(np.asarray(cmd.get("target"), float))
+        else:
+            raise ValueError(f"unknown command type {typ!r}")
+
+    def _freeze(self, on: bool) -> None:
+        for d in self.devices():
+            if isinstance(d, SimDevice):
+                d.frozen = on
+
+    def devices(self) -> list[Device]:
+        raise NotImplementedError
+
+    def set_gains(self, values: dict[str, Any]) -> None:
+        self.law = self.law.with_gains(values)  # validated again; all at once, between ticks
+
+    def walls(self, cmd: dict[str, Any]) -> None:
+        raise ValueError("this experiment has no environment")
+
+    def operator_target(self, target: Array) -> None:
+        raise ValueError("this experiment has no operator coupling")
+
+    def close(self) -> None:
+        for d in self.devices():
+            try:
+                d.close()
+            except Exception:
+                pass
+
+    def zero(self) -> None:
+        for d in self.devices():
+            d.write(np.zeros(d.robot.n))
+
+    def _safety(self, robot: Any, tau_max: Array | None = None) -> Safety:
+        tmax = np.asarray(robot.limits.tau_max if tau_max is None else tau_max, float)
+        rate = self.spec.torque_rate if self.spec.torque_rate is not None else tmax / 0.02
+        flim = ForceLimit() if robot.name == "omni" else None
+        return Safety(tmax, rate, flim, robot.jacobian if flim else None)
+
+
+class ArmExperiment(_Base):
+    """A single-arm law (Chapters 3-6, or joint PD) tracking its scenario's trajectory."""
+
+    kind = "arm"
+
+    def __init__(self, spec: ExperimentSpec, built: dict[str, Any]):
+        super().__init__(spec)
+        self.robot, self.law, self.traj = built["robot"], built["law"], built["trajectory"]
+        opts = built["kwargs"]["options"]
+        self.device = open_device(spec.device, self.robot, built["q0"], spec.libhd)
+        self.safety = self._safety(self.robot, opts.tau_max)
+        q, qd = self.device.read(0.0)
+        self.z = np.asarray(self.law.initial_state(q, qd, self.traj(0.0)), float)
+        out = self.law.compute(0.0, q, qd, self.traj(0.0), self.z)  # warm-up (compiles or loads)
+        self.diag_cols = _zero_diag(out.diag)
+        n, m = self.robot.n, self.robot.m
+        self.columns += [("q", n), ("qd", n), ("tau", n), ("tau_cmd", n), ("x", m), ("xd", m), ("z", self.law.n_z)]
+        self.columns += [(f"diag.{k}", w) for k, w in self.diag_cols]
+        self.rec = np.zeros(self.width)
+        self.hold_q = None
+
+    def devices(self) -> list[Device]:
+        return [self.device]
+
+    def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        d = self.device
+        q, qd = d.read(t)
+        if not self.paused:
+            self.t_law += dt
+        tl = self.t_law
+        ref = self.traj(tl)
+        tau_cmd = np.zeros(self.robot.n)
+        diag: dict[str, Any] = {}
+        if not self.paused:
+            try:
+                out = self.law.compute(tl, q, qd, ref, self.z)
+                tau_cmd = np.asarray(out.tau, float)
+                diag = dict(out.diag)
+                if not (np.all(np.isfinite(tau_cmd)) and np.all(np.isfinite(out.zdot))):
+                    self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque or state")
+                elif not self.faults:
+                    self.z = self.z + dt * np.asarray(out.zdot, float)
+            except Exception as exc:
+                self.fault("law_exception", f"t = {tl:.4f} s: {type(exc).__name__}: {exc}")
+        for f in d.faults():
+            self.fault(f"device:{f}", f"device fault {f}")
+        if self.faults or self.paused:
+            tau = self.safety.zero()
+        else:
+            tau = self.safety.apply(tau_cmd, q, dt)
+        d.write(tau)
+        return self._record(k, t, timing, q, qd, tau, tau_cmd, ref, diag)
+
+    def _record(self, k, t, timing, q, qd, tau, tau_cmd, ref, diag) -> Array:
+        r = self.rec
+        late, wall, missed, run = timing
+        n, m = self.robot.n, self.robot.m
+        vals = [t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, float(self.paused), 0.0]
+        r[: len(vals)] = vals
+        i = len(vals)
+        for v, w in ((q, n), (qd, n), (tau, n), (tau_cmd, n), (self.robot.fk(q), m), (ref[0], m), (self.z, self.law.n_z)):
+            r[i : i + w] = np.nan_to_num(np.asarray(v, float)[:w], nan=np.nan) if w else 0
+            i += w
+        for key, w in self.diag_cols:
+            v = diag.get(key)
+            r[i : i + w] = np.atleast_1d(np.asarray(v, float)).ravel()[:w] if v is not None else np.nan
+            i += w
+        return r
+
+
+class TeleopExperiment(_Base):
+    """Chapters 7-8 in real time: master device (sim or omni), simulated slave, the scenario's
+    operator (or the browser's handle, through ``operator_target``), walls, observer, channel."""
+
+    kind = "teleop"
+
+    def __init__(self, spec: ExperimentSpec, built: dict[str, Any]):
+        from sim.teleop import Sites
+
+        super().__init__(spec)
+        self.setup = st = built["setup"]
+        self.pair, self.law = st.pair, st.law
+        p = self.pair
+        q0 = built["q0"]
+        self.env = st.environment
+        W1 = []
+        if st.fixtures is not None:
+            W1 += list(st.fixtures.pack())
+        if st.coupling is not None:
+            W1.append(st.coupling.row())
+        self.W1 = np.array(W1, float).reshape(len(W1), _plant.ELEM_COLS)
+        W2 = self.env.pack() if self.env is not None else np.zeros((0, _plant.ELEM_COLS))
+        if spec.device == "sim":
+            self.master: Device = SimDevice(p.master, q0[: p.n1], elements=self.W1, stops=st.stops)
+        else:
+            self.master = open_device(spec.device, p.master, q0[: p.n1], spec.libhd)
+        self.slave = SimDevice(p.slave, q0[p.n1 :], elements=W2, stops=st.stops)
+        self.safe = (self._safety(p.master), self._safety(p.slave))
+        self.sites = Sites(st, q0, np.zeros(p.n))
+        self.obs = st.observer
+        self.w = self.obs.initial_state(np.zeros(p.n1)) if self.obs is not None else np.zeros(0)
+        self.target_override: Array | None = None
+        self.e_joint = np.zeros(2)
+        Ms = p.slave.mass(q0[p.n1 :])
+        lam = float(np.linalg.eigvalsh(Ms).max())
+        wn = 2 * np.pi * 2.0
+        self.hold_gains = (lam * wn * wn, 2 * 0.7 * lam * wn)
+        self.hold_q: Array | None = None
+        self.sites.torque(0.0, q0[: p.n1], np.zeros(p.n1), q0[p.n1 :], np.zeros(p.n2), np.zeros(p.n1), np.zeros(p.n2))
+        k, m = p.master.m, p.slave.m
+        self.columns += [("q", p.n), ("qd", p.n), ("tau", p.n), ("tau_cmd", p.n), ("x", p.m), ("xE", k),
+                         ("xE_norm", 1), ("g", 1), ("f_env", m), ("f_op", k), ("tau_op", p.n1),
+                         ("tau_f_hat", p.n1), ("E_op", 1), ("E_env", 1)]
+        self.rec = np.zeros(self.width)
+        self._off = self.offsets()
+
+    def devices(self) -> list[Device]:
+        return [self.master, self.slave]
+
+    def set_gains(self, values: dict[str, Any]) -> None:
+        self.law = self.setup.law = self.law.with_gains(values)  # the sites use setup.law
+
+    def operator_target(self, target: Array) -> None:
+        m = self.pair.master.m
+        if self.setup.coupling is None:
+            raise ValueError("this scenario's operator is not a virtual coupling; no target to move")
+        if target.shape != (m,) or not np.all(np.isfinite(target)):
+            raise ValueError(f"operator target must be {m} finite numbers [m], got {target.tolist()}")
+        self.target_override = target.copy()
+
+    def walls(self, cmd: dict[str, Any]) -> None:
+        if self.env is None:
+            from sim.environment import Environment
+
+            self.env = Environment(self.pair.slave)
+        typ, name = cmd["type"], str(cmd.get("name"))
+        try:
+            if typ == "wall_add":
+                spec = dict(cmd.get("wall", {}))
+                kind = spec.pop("type", "box")
+                self.env.add(name, (Box if kind == "box" else HalfSpace)(**spec))
+            elif typ == "wall_update":
+                self.env.update(name, **cmd.get("fields", {}))
+            else:
+                self.env.remove(name)
+        except (WallError, TypeError) as exc:
+            raise ValueError(str(exc)) from None
+        if isinstance(self.slave, SimDevice):
+            self.env.unpack_armed(self.slave.W) if typ == "wall_remove" else None
+            self.slave.W = self.env.pack()
+
+    def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        p, st = self.pair, self.setup
+        n1 = p.n1
+        if not self.paused:
+            self.t_law += dt
+        tl = self.t_law
+        if st.coupling is not None and isinstance(self.master, SimDevice):
+            tgt = self.target_override if self.target_override is not None else (
+                st.coupling_target(tl) if st.coupling_target is not None else st.coupling.target)
+            self.master.W[-1, 5 : 5 + p.master.m] = tgt
+        q1, d1 = self.master.read(t)
+        q2, d2 = self.slave.read(t)
+        tau_op = np.asarray(st.operator(tl, q1, d1), float) if st.operator else np.zeros(n1)
+        tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
+        te1, f1 = _forces(p.master, q1, d1, self.master)
+        te2, f2 = _forces(p.slave, q2, d2, self.slave)
+        tf1 = self.obs.estimate(q1, d1, self.w) if self.obs is not None else tau_op + te1
+        tf2 = te2 if tau_sl is None else te2 + tau_sl
+        tau_cmd = np.zeros(p.n)
+        g = 0.0
+        hold = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        if not self.paused and not hold:
+            self.hold_q = None
+            try:
+                tau_cmd, out_m, _, _, _ = self.sites.torque(tl, q1, d1, q2, d2, tf1, tf2)
+                g = float(out_m.diag.get("g", 0.0))
+                if not np.all(np.isfinite(tau_cmd)):
+                    self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque")
+            except Exception as exc:
+                self.fault("law_exception", f"t = {tl:.4f} s: {type(exc).__name__}: {exc}")
+        elif hold and not self.paused:
+            if self.hold_q is None:
+                self.hold_q = q2.copy()
+                self.events.append(("hold", {"t": t, "q": self.hold_q.tolist()}))
+            kp, kd = self.hold_gains
+            tau_cmd = np.concatenate([np.zeros(n1), kp * (self.hold_q - q2) - kd * d2 + p.slave.gravity(q2)])
+        for dev in self.devices():
+            for f in dev.faults():
+                self.fault(f"device:{f}", f"device fault {f}")
+        if self.faults or self.paused:
+            tau = np.concatenate([self.safe[0].zero(), self.safe[1].zero()])
+        else:
+            tau = np.concatenate([self.safe[0].apply(tau_cmd[:n1], q1, dt), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
+        if isinstance(self.master, SimDevice) and st.operator:
+            self.master.write(tau[:n1] + tau_op)  # the modelled human's joint torque acts on the sim master
+        else:
+            self.master.write(tau[:n1])
+        self.slave.write(tau[n1:] if tau_sl is None else tau[n1:] + tau_sl)  # the modelled environment torque
+        if self.obs is not None and not self.paused:
+            self.w = self.w + dt * self.obs.derivative(q1, d1, tau[:n1], self.w)
+        # energy of the joint-torque models: tau . theta-dot over the tick
+        self.e_joint[0] += float(tau_op @ d1) * dt
+        if tau_sl is not None:
+            self.e_joint[1] += float(tau_sl @ d2) * dt
+        return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold)
+
+    def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold) -> Array:
+        p, r, o = self.pair, self.rec, self._off
+        late, wall, missed, run = timing
+        r[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, float(self.paused), float(hold))
+        n1 = p.n1
+        r[o["q"] : o["q"] + n1] = q1
+        r[o["q"] + n1 : o["q"] + p.n] = q2
+        r[o["qd"] : o["qd"] + n1] = d1
+        r[o["qd"] + n1 : o["qd"] + p.n] = d2
+        r[o["tau"] : o["tau"] + p.n] = tau
+        r[o["tau_cmd"] : o["tau_cmd"] + p.n] = tau_cmd
+        x1, x2 = p.master.fk(q1), p.slave.fk(q2)
+        r[o["x"] : o["x"] + p.master.m] = x1
+        r[o["x"] + p.master.m : o["x"] + p.m] = x2
+        xE = self.law._xoff + self.law._Amap @ x1 - x2
+        r[o["xE"] : o["xE"] + len(xE)] = xE
+        r[o["xE_norm"]] = np.sqrt(xE @ xE)
+        r[o["g"]] = g
+        r[o["f_env"] : o["f_env"] + p.slave.m] = f2[0]
+        r[o["f_op"] : o["f_op"] + p.master.m] = f1[1]
+        top = tau_op + (p.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
+        r[o["tau_op"] : o["tau_op"] + n1] = top
+        r[o["tau_f_hat"] : o["tau_f_hat"] + n1] = tf1
+        r[o["E_op"]] = (self.master.energy[1] if isinstance(self.master, SimDevice) else 0.0) + self.e_joint[0]
+        r[o["E_env"]] = (self.slave.energy[0] if isinstance(self.slave, SimDevice) else 0.0) + self.e_joint[1]
+        return r
+
+
+def _forces(arm: Any, q: Array, qd: Array, dev: Device) -> tuple[Array, Array]:
+    W = dev.W if isinstance(dev, SimDevice) else np.zeros((0, _plant.ELEM_COLS))
+    if W.shape[0] == 0:
+        return np.zeros(arm.n), np.zeros((2, arm.m))
+    tau, f, _ = _plant.elements_torque(arm.model_id, arm.P, q, qd, W.copy(), 0)
+    return tau, f
+
+
+def build(spec: ExperimentSpec) -> _Base:
+    """Build the experiment named by ``spec`` (scenario, overrides, device)."""
+    from teletune.scenario import load
+
+    sc = load(spec.scenario)
+    if spec.sets:
+        sc = sc.with_overrides(spec.sets)
+    built = sc.build()
+    if spec.law_wrapper:
+        wrap_law(built, spec.law_wrapper)
+    if built.get("kind") == "teleop":
+        return TeleopExperiment(spec, built)
+    return ArmExperiment(spec, built)
+
+
+def wrap_law(built: dict[str, Any], target: str) -> None:
+    """Replace the built law by ``FUNCTION(law)`` of ``MODULE:FUNCTION``."""
+    import importlib
+
+    mod, _, fn = target.partition(":")
+    if not mod or not fn:
+        raise ValueError(f"law_wrapper = {target!r}: expected MODULE:FUNCTION")
+    law = getattr(importlib.import_module(mod), fn)(built["law"])
+    built["law"] = law
+    if built.get("kind") == "teleop":
+        built["setup"].law = law
+
+
+def validate_gains(exp_law: Any, values: dict[str, Any]) -> dict[str, Any]:
+    """Validate a gain update against the law's schema in the parent (raises GainError)."""
+    exp_law.schema.validate(values, base=exp_law.gains)
+    return values
+
+
+__all__ = ["ExperimentSpec", "GainError", "build", "validate_gains"]

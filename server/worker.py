@@ -1,0 +1,304 @@
+"""The realtime worker: one experiment in its own OS process (multiprocessing, spawn).
+
+Parent side, :class:`WorkerHandle`:
+
+* ``start()`` spawns the process, which builds the experiment, opens the devices, warms up
+  the compiled code and only then starts its clock; ``start`` returns the worker's start
+  message (telemetry columns, what realtime means the OS granted) or raises the worker's
+  error (e.g. :class:`server.devices.DeviceUnavailable` naming what to install);
+* ``send(command)`` validates the command (gains against the law's schema, walls, targets) and
+  puts it on a bounded queue without blocking: a full queue raises :class:`CommandQueueFull`;
+* ``reader()`` is a :class:`server.telemetry.Reader` on the shared ring; ``events()`` drains
+  the worker's messages (faults, holds, the end);
+* ``wait()`` / ``stop()``; ``alive`` and ``exitcode`` report a worker that died.
+
+Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick
+drains at most ``MAX_COMMANDS_PER_TICK`` commands (applied between ticks, all at once), runs
+``experiment.tick``, and writes the telemetry record. It checks every tick that its parent is
+alive: if not, it zeroes the torques and exits (well within 100 ms). More than 20 missed ticks
+in a row latch ``missed_ticks`` and stop the run safely (zero torque).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+
+from . import telemetry
+from .experiment import MISS_RUN_LIMIT, ExperimentSpec
+
+MAX_COMMANDS_PER_TICK = 8
+COMMAND_QUEUE_SIZE = 256
+COMMAND_TYPES = {"gains", "pause", "resume", "stop", "reset_fault", "heartbeat", "wall_add", "wall_update",
+                 "wall_remove", "operator_target"}
+
+
+class WorkerError(RuntimeError):
+    """The worker failed to start, or died; the message says how."""
+
+
+class CommandQueueFull(RuntimeError):
+    pass
+
+
+class CommandError(ValueError):
+    """A command refused before it reached the worker: names the field, the value, what is allowed."""
+
+
+def _ctx() -> Any:
+    return mp.get_context("spawn")
+
+
+def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
+    from .experiment import build
+    from .rt import DeadlineClock, realtime_setup
+
+    spec = ExperimentSpec.model_validate_json(spec_json)
+    exp = None
+    writer = None
+    try:
+        exp = build(spec)
+        ring = telemetry.Ring.attach(ring_name)
+        if ring.width != exp.width:
+            raise WorkerError(f"telemetry ring has width {ring.width}, the experiment needs {exp.width}")
+        writer = telemetry.Writer(ring)
+        rt = realtime_setup() if spec.realtime else {"sched": "other", "cpu": None, "timer_slack_ns": None}
+        ev_q.put(("started", {"columns": exp.names(), "kind": exp.kind, "realtime": rt, "pid": os.getpid(),
+                              "rate": spec.rate}))
+    except BaseException as exc:  # report and leave: nothing has moved yet
+        ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
+        if exp is not None:
+            exp.close()
+        return
+    # warm-up: a tick at t = 0 with dt = 0 changes nothing (no time passes for the plant, the
+    # law's state or the rate limit) but loads every compiled function it touches
+    for _ in range(3):
+        exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
+        writer_probe = exp.rec.copy()
+    del writer_probe
+    exp.events.clear()
+    exp.last_heartbeat = 0.0
+    clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
+    n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
+    T = clock.T
+    missed_total = 0
+    prev_k = -1
+    prev_now = 0.0
+    reason = "duration"
+    try:
+        while True:
+            if os.getppid() != parent_pid:  # the parent died: stop the arm and leave at once
+                exp.zero()
+                exp.close()
+                if writer is not None:
+                    writer.finish()
+                os._exit(0)
+            w = clock.wait()
+            if n_ticks is not None and w.k >= n_ticks:  # ticks 0 .. n_ticks - 1
+                missed_total += n_ticks - 1 - prev_k  # deadlines skipped before the end
+                break
+            t0 = time.perf_counter()
+            missed_total += w.missed
+            for _ in range(MAX_COMMANDS_PER_TICK):
+                try:
+                    cmd = cmd_q.get_nowait()
+                except queue.Empty:
+                    break
+                try:
+                    exp.command(cmd, w.now)
+                except Exception as exc:
+                    ev_q.put(("command_error", {"command": cmd, "message": str(exc)}))
+            if w.missed > MISS_RUN_LIMIT:
+                exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {MISS_RUN_LIMIT})")
+            dt = (w.k - prev_k) * T if prev_k >= 0 else 0.0
+            rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, missed_total, w.missed))
+            rec[4] = (time.perf_counter() - t0) * 1e6
+            writer.write(rec)
+            for ev in exp.events:
+                ev_q.put(ev)
+            exp.events.clear()
+            prev_k, prev_now = w.k, w.now
+            if exp.stop_requested:
+                reason = "stopped"
+                break
+            if "missed_ticks" in exp.faults and spec.stop_on_missed:
+                exp.zero()
+                reason = "safe_stop"
+                break
+    except BaseException as exc:
+        reason = f"error: {type(exc).__name__}: {exc}"
+        ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
+    finally:
+        exp.zero()
+        exp.close()
+        if writer is not None:
+            writer.finish()
+        ev_q.put(("finished", {"reason": reason, "ticks": writer._count if writer else 0, "missed": missed_total,
+                               "faults": dict(exp.faults), "t_end": prev_k * T, "wall_end": prev_now}))
+
+
+class WorkerHandle:
+    """Start, command and watch one worker (see module docstring)."""
+
+    def __init__(self, spec: ExperimentSpec | dict[str, Any]):
+        self.spec = spec if isinstance(spec, ExperimentSpec) else ExperimentSpec.model_validate(spec)
+        from .experiment import build
+
+        # build once in the parent: validates the scenario and gives the law's schema and the
+        # telemetry width (no devices are opened here)
+        self._probe = _probe(self.spec)
+        self.width = self._probe["width"]
+        self.law = self._probe["law"]
+        self._build = build
+        ctx = _ctx()
+        self.ring = telemetry.Ring.create(self.width, self.spec.telemetry_capacity)
+        self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
+        self.ev_q = ctx.Queue()
+        self.proc = ctx.Process(target=worker_main, name="teletune-worker", daemon=True,
+                                args=(self.spec.model_dump_json(), self.ring.name, self.cmd_q, self.ev_q, os.getpid()))
+        self.info: dict[str, Any] = {}
+        self.finished: dict[str, Any] | None = None
+        self._events: list[tuple[str, Any]] = []
+
+    @property
+    def columns(self) -> list[str]:
+        return self.info.get("columns", self._probe["columns"])
+
+    def start(self, timeout: float = 180.0) -> dict[str, Any]:
+        self.proc.start()
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            try:
+                kind, payload = self.ev_q.get(timeout=0.2)
+            except queue.Empty:
+                if not self.proc.is_alive():
+                    raise WorkerError(f"the worker died while starting (exit code {self.proc.exitcode})") from None
+                continue
+            if kind == "started":
+                self.info = payload
+                return payload
+            if kind == "error":
+                self.proc.join(5)
+                if payload["type"] == "DeviceUnavailable":
+                    from .devices import DeviceUnavailable
+
+                    raise DeviceUnavailable(payload["message"])
+                raise WorkerError(f"the worker could not start: {payload['type']}: {payload['message']}")
+            self._events.append((kind, payload))
+        self.kill()
+        raise WorkerError(f"the worker did not start within {timeout} s")
+
+    def validate(self, cmd: dict[str, Any]) -> dict[str, Any]:
+        typ = cmd.get("type")
+        if typ not in COMMAND_TYPES:
+            raise CommandError(f"command type = {typ!r}; allowed: {', '.join(sorted(COMMAND_TYPES))}")
+        if typ == "gains":
+            vals = cmd.get("values")
+            if not isinstance(vals, dict) or not vals:
+                raise CommandError("gains command needs values = {name: value, ...}")
+            self.law.schema.validate(vals, base=self.law.gains)  # GainError names gain, value, range
+            self.law = self.law.with_gains(vals)
+        if typ == "operator_target":
+            tgt = np.asarray(cmd.get("target"), float)
+            if tgt.ndim != 1 or not np.all(np.isfinite(tgt)):
+                raise CommandError(f"operator target must be finite numbers [m], got {cmd.get('target')!r}")
+        if typ in ("wall_add", "wall_update", "wall_remove") and not isinstance(cmd.get("name"), str):
+            raise CommandError(f"{typ} needs a wall name, got {cmd.get('name')!r}")
+        if typ == "wall_add":
+            from sim.environment import Box, HalfSpace, WallError
+
+            spec = dict(cmd.get("wall", {}))
+            kind = spec.pop("type", "box")
+            if kind not in ("box", "half_space"):
+                raise CommandError(f"wall type = {kind!r}; allowed: box, half_space")
+            try:
+                (Box if kind == "box" else HalfSpace)(**spec)
+            except (WallError, TypeError) as exc:
+                raise CommandError(f"wall {cmd['name']!r}: {exc}") from None
+        return cmd
+
+    def send(self, cmd: dict[str, Any]) -> None:
+        self.validate(cmd)
+        try:
+            self.cmd_q.put_nowait(cmd)
+        except queue.Full:
+            raise CommandQueueFull(f"the worker's command queue is full ({COMMAND_QUEUE_SIZE} commands); retry later") from None
+
+    def reader(self, start: int | None = 0) -> telemetry.Reader:
+        return telemetry.Reader(self.ring, start)
+
+    def events(self) -> list[tuple[str, Any]]:
+        out, self._events = self._events, []
+        while True:
+            try:
+                ev = self.ev_q.get_nowait()
+            except (queue.Empty, OSError, ValueError):
+                break
+            out.append(ev)
+            if ev[0] == "finished":
+                self.finished = ev[1]
+        return out
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.proc.exitcode
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.proc.join(timeout)
+        return not self.proc.is_alive()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.proc.is_alive():
+            try:
+                self.cmd_q.put({"type": "stop"}, timeout=1.0)
+            except queue.Full:
+                pass
+            self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.kill()
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(5)
+
+    def close(self) -> None:
+        self.stop()
+        for q in (self.cmd_q, self.ev_q):
+            q.close()
+            q.cancel_join_thread()
+        self.ring.close()
+
+
+def _probe(spec: ExperimentSpec) -> dict[str, Any]:
+    """Columns, width and law of ``spec`` without opening any device (the parent's check)."""
+    from teletune.scenario import load
+
+    sc = load(spec.scenario)
+    if spec.sets:
+        sc = sc.with_overrides(spec.sets)
+    built = sc.build()
+    if spec.law_wrapper:
+        from .experiment import wrap_law
+
+        wrap_law(built, spec.law_wrapper)
+    probe_spec = spec.model_copy(update={"device": "sim"})
+    from .experiment import ArmExperiment, TeleopExperiment
+
+    if built.get("kind") == "teleop":
+        exp: Any = TeleopExperiment(probe_spec, built)
+    else:
+        exp = ArmExperiment(probe_spec, built)
+    out = {"width": exp.width, "columns": exp.names(), "law": exp.law, "kind": exp.kind}
+    exp.close()
+    return out

@@ -1,0 +1,75 @@
+"""Law wrappers that misbehave on purpose, for the realtime worker's safety tests
+(``ExperimentSpec.law_wrapper`` / ``teletune run --law-wrapper faulty_laws:NAME``)."""
+
+import os
+import time
+
+import numpy as np
+
+from controllers import LawOutput
+
+T_FAULT = 0.3  # [s] of law time
+
+
+class _Wrap:
+    def __init__(self, law):
+        self.inner = law
+        self.__dict__.update({k: v for k, v in law.__dict__.items() if k not in ("inner",)})
+        self.name = law.name
+        self.ref_space, self.ref_order = law.ref_space, law.ref_order
+        self.done = False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    @property
+    def n_z(self):
+        return self.inner.n_z
+
+    def initial_state(self, *a):
+        return self.inner.initial_state(*a)
+
+    def with_gains(self, updates):
+        w = type(self)(self.inner.with_gains(updates))
+        w.done = self.done
+        return w
+
+    def task_error(self, q):
+        return self.inner.task_error(q)
+
+
+class NaNAfter(_Wrap):
+    def compute(self, t, q, qd, ref, z):
+        out = self.inner.compute(t, q, qd, ref, z)
+        if t >= T_FAULT:
+            tau = np.array(out.tau, float)
+            tau[0] = np.nan
+            return LawOutput(tau, out.zdot, out.diag)
+        return out
+
+
+class RaiseAfter(_Wrap):
+    def compute(self, t, q, qd, ref, z):
+        if t >= T_FAULT:
+            raise RuntimeError("the law broke on purpose")
+        return self.inner.compute(t, q, qd, ref, z)
+
+
+class StallOnce(_Wrap):
+    """Blocks the loop for 30 ms once: more than 20 ticks are missed in a row at 1 kHz."""
+
+    def compute(self, t, q, qd, ref, z):
+        if t >= T_FAULT and not self.done:
+            self.done = True
+            time.sleep(0.03)
+        return self.inner.compute(t, q, qd, ref, z)
+
+
+class DieAfter(_Wrap):
+    def compute(self, t, q, qd, ref, z):
+        if t >= T_FAULT:
+            os._exit(3)
+        return self.inner.compute(t, q, qd, ref, z)
+
+
+nan_after, raise_after, stall_once, die_after = NaNAfter, RaiseAfter, StallOnce, DieAfter

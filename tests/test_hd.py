@@ -1,0 +1,119 @@
+"""The libHD binding (server.hd) and the omni device, against a stand-in libHD built with gcc.
+
+The PHANToM Omni cannot be attached here; tests/data/fake_libhd.c exports the HD functions
+the binding calls and simulates a 3-joint device with a 1 ms scheduler thread, so the ctypes
+layer (signatures, handles, error codes, the scheduler callback) is exercised for real."""
+
+import ctypes
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server import hd
+
+SRC = Path(__file__).parent / "data" / "fake_libhd.c"
+
+
+@pytest.fixture(scope="session")
+def fake_lib(tmp_path_factory):
+    if shutil.which("gcc") is None:
+        pytest.fail("gcc is needed to build the stand-in libHD (make test installs it)")
+    out = tmp_path_factory.mktemp("hd") / "libHD.so"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", str(out), str(SRC), "-lpthread"], check=True)
+    return str(out)
+
+
+def test_missing_library_says_what_to_install(monkeypatch, tmp_path):
+    monkeypatch.delenv("TELETUNE_LIBHD", raising=False)
+    with pytest.raises(hd.HDUnavailable, match="OpenHaptics"):
+        hd.load(str(tmp_path / "nowhere" / "libHD.so"))
+
+
+def test_a_library_that_is_not_libhd_is_refused(tmp_path):
+    c = tmp_path / "other.c"
+    c.write_text("int f(void) { return 1; }\n")
+    so = tmp_path / "libother.so"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-o", str(so), str(c)], check=True)
+    with pytest.raises(hd.HDUnavailable, match="lacks hdInitDevice"):
+        hd.load(str(so))
+
+
+def test_import_does_not_load_the_library(fake_lib):
+    """Even with TELETUNE_LIBHD pointing at a library, importing loads nothing (lazy)."""
+    import os
+
+    code = "import server.hd, server.devices, server.worker; print(open('/proc/self/maps').read())"
+    env = dict(os.environ, TELETUNE_LIBHD=fake_lib)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    assert fake_lib not in p.stdout
+    code2 = "import server.hd as h; h.load(); print(open('/proc/self/maps').read())"
+    p2 = subprocess.run([sys.executable, "-c", code2], capture_output=True, text=True, env=env)
+    assert fake_lib in p2.stdout  # and load() does find it through the variable
+
+
+def test_device_round_trip_errors_and_unschedule(fake_lib):
+    lib = hd.load(fake_lib)
+    raw = ctypes.CDLL(fake_lib)  # the same library: the test hooks
+    raw.fake_active_callbacks.restype = ctypes.c_int
+    dev = hd.HDDevice(lib)
+    try:
+        assert raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 1 and raw.fake_enabled(hd.HD_MAX_FORCE_CLAMPING) == 1
+        time.sleep(0.05)
+        q, _ = dev.state()
+        assert np.allclose(q, [0.1, 0.2, 0.3], atol=1e-9)  # the fake's joint angles
+        assert raw.fake_active_callbacks() == 1 and dev.callbacks > 10
+        dev.set_torque(np.array([0.01, -0.02, 0.0]))  # N m
+        time.sleep(0.05)
+        buf = (ctypes.c_double * 3)()
+        raw.fake_last_torque(buf)
+        assert np.allclose(list(buf), [10.0, -20.0, 0.0])  # written in mN m
+        q1, qd1 = dev.state()
+        assert qd1[0] > 0 and qd1[1] < 0 and q1[0] > 0.1  # the simulated joints move with the torque
+        raw.fake_push_error(0x0302)
+        raw.fake_push_error(0x1234)  # a code the binding does not know: named, no KeyError
+        time.sleep(0.05)
+        assert dev.latched() == ["HD_COMM_ERROR", "HD_UNKNOWN_0x1234"]
+        raw.fake_last_torque(buf)
+        assert list(buf) == [0.0, 0.0, 0.0]  # a latched fault zeroes the torque
+        dev.clear_faults()
+    finally:
+        dev.close()
+    assert raw.fake_active_callbacks() == 0 and raw.fake_scheduler_running() == 0
+
+
+def test_failed_init_is_caught_by_the_right_invalid_handle(fake_lib):
+    lib = hd.load(fake_lib)
+    with pytest.raises(hd.HDError) as info:
+        hd.HDDevice(lib, "missing")
+    assert info.value.name == "HD_DEVICE_FAULT" and "hdInitDevice" in str(info.value)
+
+
+def teletune(*args, env=None):
+    import os
+
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "teletune.cli", *args], capture_output=True, text=True, timeout=600, env=e)
+
+
+def test_cli_omni_without_library_is_a_clear_error_and_sim_still_works(tmp_path):
+    p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", str(tmp_path / "libHD.so"),
+                 "--duration", "0.2", "--out", str(tmp_path / "a"))
+    assert p.returncode == 2 and "OpenHaptics" in p.stderr and "--device sim" in p.stderr
+    p = teletune("run", "ch5-robust", "--realtime", "--duration", "0.2", "--out", str(tmp_path / "b"), "--json")
+    assert p.returncode == 0, p.stderr
+
+
+def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):
+    p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", fake_lib, "--duration", "1",
+                 "--out", str(tmp_path), "--json", env={"FAKE_HD_ERROR_AFTER": "300"})
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert [f["fault"] for f in s["faults"]] == ["device:HD_COMM_ERROR"]
+    assert s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 1000

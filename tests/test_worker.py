@@ -1,0 +1,296 @@
+"""The realtime worker (issue 5): telemetry ring, clock, safety, and the real worker process."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from multiprocessing import get_context
+
+import numpy as np
+import pytest
+
+from controllers import GainError
+from server import telemetry
+from server.recorder import Recorder, loop_stats
+from server.rt import DeadlineClock
+from server.safety import ForceLimit, Safety
+from server.worker import CommandError, CommandQueueFull, WorkerHandle
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+if HERE not in sys.path:  # faulty_laws, for the law_wrapper tests (the spawned worker inherits sys.path)
+    sys.path.insert(0, HERE)
+
+# -- telemetry ring -----------------------------------------------------------------------
+
+
+def test_ring_reader_gets_everything_and_is_told_what_it_lost():
+    ring = telemetry.Ring.create(width=3, capacity=64)
+    try:
+        w = telemetry.Writer(ring)
+        r = telemetry.Reader(ring, 0)
+        for i in range(50):
+            w.write(np.array([i, 2 * i, -i], float))
+        b = r.read()
+        assert b.lost == 0 and b.first == 0 and np.array_equal(b.rows[:, 0], np.arange(50))
+        for i in range(50, 500):
+            w.write(np.array([i, 2 * i, -i], float))
+        b = r.read()  # fell behind by 450 > capacity: oldest dropped, counted
+        assert b.lost + len(b.rows) == 450 and b.lost > 0
+        assert np.array_equal(b.rows[:, 0], np.arange(b.first, 500)) and np.array_equal(b.rows[:, 1], 2 * b.rows[:, 0])
+        assert r.read().rows.shape == (0, 3)
+    finally:
+        ring.close()
+
+
+def _writer_proc(name, n):
+    ring = telemetry.Ring.attach(name)
+    w = telemetry.Writer(ring)
+    for i in range(n):
+        w.write(np.full(ring.width, float(i)))  # every column = the index: a torn row shows
+    w.finish()
+    ring.close()
+
+
+def test_ring_across_processes_never_returns_a_torn_row():
+    ring = telemetry.Ring.create(width=16, capacity=256)
+    try:
+        p = get_context("spawn").Process(target=_writer_proc, args=(ring.name, 200_000))
+        p.start()
+        r = telemetry.Reader(ring, 0)
+        got, lost = 0, 0
+        rng = np.random.default_rng(0)
+        while True:
+            b = r.read()
+            got += len(b.rows)
+            lost += b.lost
+            if len(b.rows):
+                assert np.all(b.rows == b.rows[:, :1])  # whole rows only
+                assert np.array_equal(b.rows[:, 0], np.arange(b.first, b.first + len(b.rows)))
+            if ring.closed and r.pos == ring.count:
+                break
+            time.sleep(rng.uniform(0, 2e-4))
+        p.join()
+        assert got + lost == 200_000 and got > 1000
+    finally:
+        ring.close()
+
+
+# -- clock and safety -------------------------------------------------------------------
+
+
+def test_clock_skips_and_counts_late_ticks():
+    clock = DeadlineClock(1000.0)
+    executed, missed = [], 0
+    for i in range(60):
+        w = clock.wait()
+        executed.append(w.k)
+        missed += w.missed
+        assert w.late <= 1e-4 + 1e-9
+        if i == 30:
+            time.sleep(0.0035)  # a stall: the next 3 deadlines pass
+    assert missed >= 3
+    assert executed[-1] + 1 == len(executed) + missed  # deadlines = samples + missed
+
+
+def test_saturation_force_limit_and_rate_limit():
+    s = Safety(np.array([1.0, 1.0]), rate=100.0)
+    out = s.apply(np.array([5.0, -5.0]), np.zeros(2), 1e-3)
+    assert np.allclose(out, [0.1, -0.1])  # rate limit: 100 N m/s * 1 ms
+    for _ in range(20):
+        out = s.apply(np.array([5.0, -5.0]), np.zeros(2), 1e-3)
+    assert np.allclose(out, [1.0, -1.0]) and s.flags["saturated"]  # saturated at tau_max
+    assert np.allclose(s.zero(), 0.0)  # stopping is immediate
+
+    fl = ForceLimit()
+    J = np.eye(3) * 0.1  # tau = J^T f: 5 N asks for 0.5 N m per axis
+    s = Safety(np.full(3, 10.0), rate=1e9, force_limit=fl, jacobian=lambda q: J)
+    f_of = lambda tau: np.linalg.norm(np.linalg.solve(J.T, tau))  # noqa: E731
+    tau = s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), 1e-3)
+    assert f_of(tau) == pytest.approx(3.3, rel=1e-3)  # the peak at first
+    for _ in range(2500):  # held 2.5 s: ramped down to the continuous 0.88 N
+        tau = s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), 1e-3)
+    assert f_of(tau) == pytest.approx(0.88, rel=1e-3)
+    for _ in range(2500):  # released: recovers
+        s.apply(np.zeros(3), np.zeros(3), 1e-3)
+    assert fl.allowed == pytest.approx(3.3)
+
+
+# -- the worker process ------------------------------------------------------------------
+
+
+def _run(spec, until=None, commands=(), timeout=60.0):
+    """Start a worker, record it, optionally send commands at given times; return data, columns, events, handle."""
+    spec = dict(spec)
+    out = spec.pop("out")
+    h = WorkerHandle(spec)
+    info = h.start()
+    rec = Recorder(h.ring, info["columns"], out).start()
+    events = []
+    t0 = time.monotonic()
+    pending = sorted(commands, key=lambda c: c[0])
+    while h.alive and time.monotonic() - t0 < timeout:
+        now = time.monotonic() - t0
+        while pending and pending[0][0] <= now:
+            h.send(pending.pop(0)[1])
+        events += h.events()
+        if until and until(h):
+            break
+        time.sleep(0.01)
+    h.wait(10)
+    events += h.events()
+    data = rec.finish(csv_name=None)
+    return data, info["columns"], events, h
+
+
+def _col(data, cols, name):
+    idx = [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]
+    return data[:, idx]
+
+
+def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
+    data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 1.5, "out": str(tmp_path)})
+    fin = h.finished
+    h.close()
+    assert fin["reason"] == "duration"
+    stats = loop_stats(data, cols, 1000.0, fin["missed"])
+    assert stats["ticks"] + stats["missed_ticks"] == 1500  # duration x rate - missed
+    assert stats["ticks"] == len(data) and stats["period_p50_us"] == pytest.approx(1000.0, abs=5.0)
+    t = _col(data, cols, "t")[:, 0]
+    assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(1.499, abs=0.002)
+    xE = _col(data, cols, "xE_norm")[:, 0]
+    assert xE[0] == pytest.approx(0.0362, abs=1e-3) and xE[-1] < 0.5 * xE[0]  # coordinating
+
+
+def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
+    spec = {"scenario": "ch7-teleop-offset", "duration": 0.8, "law_wrapper": "faulty_laws:nan_after", "out": str(tmp_path)}
+    data, cols, events, h = _run(spec, commands=[(0.65, {"type": "reset_fault"})])
+    h.close()
+    t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
+    faults = [e for e in events if e[0] == "fault"]
+    assert faults and faults[0][1]["fault"] == "law_nonfinite"
+    on = (fault > 0) & (t > 0.31)
+    assert on.sum() > 100 and np.all(tau[on] == 0.0)  # zero torque while latched
+    assert np.all(np.isfinite(tau))
+    assert t[-1] > 0.79  # the loop kept running to the end
+
+
+def test_law_that_raises_latches_and_the_loop_keeps_running(tmp_path):
+    spec = {"scenario": "ch7-teleop-offset", "duration": 0.6, "law_wrapper": "faulty_laws:raise_after", "out": str(tmp_path)}
+    data, cols, events, h = _run(spec)
+    h.close()
+    msgs = [e[1] for e in events if e[0] == "fault"]
+    assert msgs[0]["fault"] == "law_exception" and "on purpose" in msgs[0]["message"]
+    t, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "tau")
+    assert np.all(tau[t > 0.31] == 0.0) and t[-1] > 0.59
+
+
+def test_more_than_20_missed_ticks_in_a_row_is_a_safe_stop(tmp_path):
+    spec = {"scenario": "ch7-teleop-offset", "duration": 2.0, "law_wrapper": "faulty_laws:stall_once", "out": str(tmp_path)}
+    data, cols, _, h = _run(spec)
+    fin = h.finished
+    h.close()
+    assert fin["reason"] == "safe_stop" and "missed_ticks" in fin["faults"]
+    assert _col(data, cols, "miss_run").max() > 20
+    assert _col(data, cols, "t")[-1, 0] < 0.5  # stopped right after the stall at 0.3 s
+
+
+def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "teletune.cli", "run", "ch7-teleop-offset", "--realtime", "--duration", "2",
+                        "--law-wrapper", "faulty_laws:die_after", "--out", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=HERE))
+    assert p.returncode == 1 and "worker died" in p.stderr, (p.returncode, p.stderr[-2000:], p.stdout[-600:])
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert "exit code 3" in s["error"]
+    assert s["sim_time_s"] == pytest.approx(0.3, abs=0.01)  # recorded up to the moment it died
+    assert (tmp_path / "timeseries.csv").read_text().count("\n") == s["samples"] + 1
+
+
+PARENT = """
+import os, sys, time
+sys.path.insert(0, {here!r})
+from server.worker import WorkerHandle
+h = WorkerHandle({{"scenario": "ch7-teleop-offset", "duration": 60}})
+h.start()
+print(h.proc.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def _gone(pid):
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return any(line.startswith("State:") and ("Z" in line or "X" in line) for line in fh)
+    except FileNotFoundError:
+        return True
+
+
+def test_parent_death_stops_the_worker_within_100_ms():
+    p = subprocess.Popen([sys.executable, "-c", PARENT.format(here=HERE)], stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(p.stdout.readline())
+        assert not _gone(pid)
+        time.sleep(0.3)
+        os.kill(p.pid, signal.SIGKILL)
+        t0 = time.monotonic()
+        while not _gone(pid) and time.monotonic() - t0 < 2.0:
+            time.sleep(0.002)
+        elapsed = time.monotonic() - t0
+    finally:
+        p.kill()
+    assert _gone(pid)
+    assert elapsed < 0.1, f"the worker took {elapsed * 1e3:.0f} ms to exit"
+
+
+def test_heartbeat_loss_holds_the_slave_in_place(tmp_path):
+    beats = [(0.1 * i, {"type": "heartbeat"}) for i in range(1, 12)]  # up to 1.1 s, then silence
+    spec = {"scenario": "ch8-teleop-redundant", "duration": 3.0, "heartbeat_timeout": 0.25, "out": str(tmp_path)}
+    data, cols, events, h = _run(spec, commands=beats)
+    h.close()
+    t, hold = _col(data, cols, "t")[:, 0], _col(data, cols, "hold")[:, 0]
+    q = _col(data, cols, "q")[:, 2:]
+    qd = _col(data, cols, "qd")[:, 2:]
+    assert hold[t < 1.0].max() == 0.0 and hold[t > 1.6].min() == 1.0
+    held = t > 2.0
+    assert np.abs(qd[held]).max() < 0.02  # at rest
+    assert np.abs(q[held] - q[held][0]).max() < 2e-3  # and in place, under a position hold
+    assert any(e[0] == "hold" for e in events)
+
+
+def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded(tmp_path):
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30})
+    with pytest.raises(GainError, match="Kp"):
+        h.send({"type": "gains", "values": {"Kp": float("nan")}})
+    with pytest.raises(CommandError, match="allowed"):
+        h.send({"type": "explode"})
+    info = h.start()
+    rec = Recorder(h.ring, info["columns"], tmp_path).start()
+    time.sleep(0.5)
+    h.send({"type": "gains", "values": {"Kp": 200.0, "Kv": 30.0}})
+    time.sleep(0.5)
+    full = 0
+    for _ in range(2000):  # a flood: the queue is bounded, the excess is refused, nothing blocks
+        try:
+            h.send({"type": "heartbeat"})
+        except CommandQueueFull:
+            full += 1
+    time.sleep(0.3)
+    h.stop()
+    data = rec.finish(csv_name=None)
+    cols = info["columns"]
+    h.close()
+    assert full > 0
+    tau = _col(data, cols, "tau")
+    step = np.abs(np.diff(tau, axis=0)).max()
+    tau_max = 3.3 * 0.3  # the largest joint limit of the Omni is below this
+    assert step <= tau_max / 0.02 * 1e-3 * 2 + 1e-12  # never more than the rate limit per tick (x2: a missed tick)
+    xE = _col(data, cols, "xE_norm")[:, 0]
+    t = _col(data, cols, "t")[:, 0]
+    def rate(a, b):  # decay rate of |x_E| [1/s] over [a, b]
+        sel = (t > a) & (t < b)
+        return -np.polyfit(t[sel], np.log(xE[sel]), 1)[0]
+
+    # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after the change at ~0.5 s
+    assert rate(0.1, 0.4) == pytest.approx(2.0, rel=0.3)
+    assert rate(0.8, 1.1) > 2.0 * rate(0.1, 0.4)
