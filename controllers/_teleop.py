@@ -36,6 +36,46 @@ DIAG_LAYOUT = (("xE", "k"), ("xdot_E", "k"), ("xdot_L", "k"), ("Mbar_offdiag", 1
 
 
 @nb.njit(cache=True)
+def small_inv(A):
+    """Inverse of a small square matrix by Gauss-Jordan elimination with partial pivoting
+    (LAPACK through np.linalg.inv costs microseconds of setup at these sizes). A singular
+    matrix gives inf/nan entries, which the caller's finiteness checks catch."""
+    n = A.shape[0]
+    M = np.empty((n, 2 * n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = A[i, j]
+            M[i, n + j] = 1.0 if i == j else 0.0
+    for c in range(n):
+        p = c
+        best = abs(M[c, c])
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > best:
+                best = abs(M[r, c])
+                p = r
+        if p != c:
+            for j in range(2 * n):
+                tmp = M[c, j]
+                M[c, j] = M[p, j]
+                M[p, j] = tmp
+        piv = M[c, c]
+        inv_piv = 1.0 / piv
+        for j in range(2 * n):
+            M[c, j] *= inv_piv
+        for r in range(n):
+            if r != c:
+                f = M[r, c]
+                if f != 0.0:
+                    for j in range(2 * n):
+                        M[r, j] -= f * M[c, j]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = M[i, n + j]
+    return out
+
+
+@nb.njit(cache=True)
 def _t(A):
     return np.ascontiguousarray(A.T)
 
@@ -44,7 +84,7 @@ def _t(A):
 def _pinv_and_dot(J, Jd):
     """J^+ = J^T (J J^T)^-1 and d(J^+)/dt = -J^+ Jd J^+ + (I - J^+ J) Jd^T (J J^T)^-1 (exact;
     the inverse and its derivative for a square J)."""
-    Ainv = np.linalg.inv(mmt(J))
+    Ainv = small_inv(mmt(J))
     Jp = mm(_t(J), Ainv)
     n = J.shape[1]
     N = -mm(Jp, J)
@@ -80,12 +120,12 @@ def pd_eval(m1, P1, m2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     Mb2 = mm(mm(_t(Jp2), M2), Jp2)
     Mbd1 = mm(mm(_t(Jpd1), M1), Jp1) + mm(mm(_t(Jp1), C1 + _t(C1)), Jp1) + mm(mm(_t(Jp1), M1), Jpd1)
     Mbd2 = mm(mm(_t(Jpd2), M2), Jp2) + mm(mm(_t(Jp2), C2 + _t(C2)), Jp2) + mm(mm(_t(Jp2), M2), Jpd2)
-    M2i = np.linalg.inv(Mb2)
+    M2i = small_inv(Mb2)
     A = mm(M2i, Mb1)
     for i in range(k):
         A[i, i] += 1.0
     Ad = -mm(mm(mm(M2i, Mbd2), M2i), Mb1) + mm(M2i, Mbd1)
-    phi = np.linalg.inv(A)  # (7.2)
+    phi = small_inv(A)  # (7.2)
     phid = -mm(mm(phi, Ad), phi)
     Iphi = -phi.copy()
     for i in range(k):
@@ -102,7 +142,7 @@ def pd_eval(m1, P1, m2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     Sd[k:, :n1] = Jd1
     Sd[k:, n1:] = -Jd2
     St = _t(S)
-    Si = mm(St, np.linalg.inv(mmt(S)))  # S^-1 (Ch7) or S^+ = S^T (S S^T)^-1 (8.6)
+    Si = mm(St, small_inv(mmt(S)))  # S^-1 (Ch7) or S^+ = S^T (S S^T)^-1 (8.6)
     Mf = np.zeros((n, n))
     Cf = np.zeros((n, n))
     Mf[:n1, :n1] = M1
@@ -140,8 +180,8 @@ def pd_eval(m1, P1, m2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
         if cfg[0] < 0.5:
             Pn = -mm(Jp2, J2)  # (8.19): I - J_2^+ J_2
         else:
-            M2inv = np.linalg.inv(M2)
-            Jbar = mm(mm(M2inv, _t(J2)), np.linalg.inv(mm(mm(J2, M2inv), _t(J2))))
+            M2inv = small_inv(M2)
+            Jbar = mm(mm(M2inv, _t(J2)), small_inv(mm(mm(J2, M2inv), _t(J2))))
             Pn = -mm(_t(J2), _t(Jbar))  # I - J_2^T Jbar_2^T
         for i in range(n2):
             Pn[i, i] += 1.0

@@ -57,6 +57,8 @@ class ExperimentSpec(BaseModel):
     realtime: bool = Field(True, description="ask for SCHED_FIFO, a CPU and a small timer slack")
     telemetry_capacity: int = Field(1 << 16, ge=1024, le=1 << 24)
     stop_on_missed: bool = True
+    miss_run_limit: int = Field(MISS_RUN_LIMIT, ge=1, le=100000,
+                                description="more missed ticks in a row than this: fault and safe stop")
     law_wrapper: str | None = Field(None, description="MODULE:FUNCTION taking and returning the law (plugins, tests)")
 
     @field_validator("rate")
@@ -92,7 +94,7 @@ class _Base:
         self.stop_requested = False
         self.columns: list[tuple[str, int]] = [
             ("t", 1), ("tick", 1), ("wall", 1), ("late_us", 1), ("compute_us", 1), ("missed", 1),
-            ("miss_run", 1), ("fault", 1), ("paused", 1), ("hold", 1),
+            ("miss_run", 1), ("fault", 1), ("paused", 1), ("hold", 1), ("busy_us", 1),
         ]
         self.events: list[tuple[str, Any]] = []
         self.t_law = 0.0
@@ -244,7 +246,7 @@ class ArmExperiment(_Base):
         n, m = self.robot.n, self.robot.m
         vals = [t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, float(self.paused), 0.0]
         r[: len(vals)] = vals
-        i = len(vals)
+        i = len(vals) + 1  # busy_us is filled by the worker
         for v, w in ((q, n), (qd, n), (tau, n), (tau_cmd, n), (self.robot.fk(q), m), (ref[0], m), (self.z, self.law.n_z)):
             r[i : i + w] = np.nan_to_num(np.asarray(v, float)[:w], nan=np.nan) if w else 0
             i += w
@@ -288,6 +290,7 @@ class TeleopExperiment(_Base):
         self.w = self.obs.initial_state(np.zeros(p.n1)) if self.obs is not None else np.zeros(0)
         self.target_override: Array | None = None
         self.e_joint = np.zeros(2)
+        self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
         Ms = p.slave.mass(q0[p.n1 :])
         lam = float(np.linalg.eigvalsh(Ms).max())
         wn = 2 * np.pi * 2.0
@@ -300,12 +303,107 @@ class TeleopExperiment(_Base):
                          ("tau_f_hat", p.n1), ("E_op", 1), ("E_env", 1)]
         self.rec = np.zeros(self.width)
         self._off = self.offsets()
+        self._fast = self._fast_args()
+        self._argv: list[Any] | None = None
+
+    def _fast_args(self) -> dict[str, Any] | None:
+        """The compiled tick's fixed arguments, or None when this experiment needs the Python
+        tick (a non-simulated master, a delayed channel, a wrapped law, other operator models)."""
+        from controllers.passive_decomposition import PassiveDecompositionLaw
+        from controllers.trajectories import Trajectory
+        from sim.operator import SinusoidalForces
+
+        st, p = self.setup, self.pair
+        ok = (isinstance(self.master, SimDevice) and isinstance(self.slave, SimDevice)
+              and st.to_slave.ideal and st.to_master.ideal
+              and type(self.law) is PassiveDecompositionLaw and self.law.compiled
+              and (st.operator is None or isinstance(st.operator, SinusoidalForces))
+              and (st.slave_forces is None or isinstance(st.slave_forces, SinusoidalForces))
+              and (st.coupling_target is None or isinstance(getattr(st.coupling_target, "traj", None), Trajectory))
+              and (self.obs is None or p.master.model_id >= 0))
+        if not ok:
+            return None
+
+        def sines(op: Any, n: int) -> tuple[bool, Array, float, Array]:
+            if op is None:
+                return False, np.zeros(n), 0.0, np.zeros(n)
+            return True, np.ascontiguousarray(op.a, float), float(op.f), np.ascontiguousarray(op.ph, float)
+
+        traj = getattr(st.coupling_target, "traj", None)
+        names = ["q", "qd", "tau", "tau_cmd", "x", "xE", "xE_norm", "g", "f_env", "f_op", "tau_op", "tau_f_hat", "E_op", "E_env"]
+        kf = np.broadcast_to(self.obs.gains["Kf"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
+        kl = np.broadcast_to(self.obs.gains["Kl"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
+        return {
+            "op": sines(st.operator, p.n1), "sl": sines(st.slave_forces, p.n2),
+            "traj": (traj.kind, np.ascontiguousarray(traj.R, float)) if traj is not None else (0, np.zeros(1)),
+            "Kf": np.ascontiguousarray(kf, float), "Kl": np.ascontiguousarray(kl, float),
+            "off": np.array([self._off[k] for k in names], dtype=np.int64), "info": np.full(1, -1, dtype=np.int64),
+        }
+
+    def _fast_argv(self) -> list[Any]:
+        """The compiled tick's arguments. Arrays are passed once and updated in place by the
+        kernel; the per-tick scalars are the slots ``_SLOTS``. Rebuilt whenever an array may
+        have been replaced (a Python tick, a gain, wall or target change)."""
+        f, p, law, st = self._fast, self.pair, self.law, self.setup
+        assert f is not None
+        ma, sl = self.master, self.slave
+        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
+        ma.tau = np.ascontiguousarray(ma.tau, float).copy()
+        sl.tau = np.ascontiguousarray(sl.tau, float).copy()
+        s1, s2 = self.safe
+        s1.prev, s2.prev = np.ascontiguousarray(s1.prev).copy(), np.ascontiguousarray(s2.prev).copy()
+        cp_traj = st.coupling is not None and st.coupling_target is not None and self.target_override is None
+        if st.coupling is not None and self.target_override is not None:
+            ma.W[-1, 5 : 5 + p.master.m] = self.target_override
+        op, so = f["op"], f["sl"]
+        return [
+            0.0, 0.0, 0.0, ma.max_step,
+            p.master.model_id, p.master.P, ma.plant._fd, ma.y, ma.tau, ma.plant._qmin, ma.plant._qmax, ma.plant._stop,
+            ma.W, ma.energy, 0.0,
+            p.slave.model_id, p.slave.P, sl.plant._fd, sl.y, sl.tau, sl.plant._qmin, sl.plant._qmax, sl.plant._stop,
+            sl.W, sl.energy, 0.0,
+            op[0], op[1], op[2], op[3], so[0], so[1], so[2], so[3],
+            cp_traj, f["traj"][0], f["traj"][1],
+            law._Amap, law._xoff, law._G, law._cfg, law._sub, law._lim2,
+            self.obs is not None, f["Kf"], f["Kl"], self.w,
+            s1.tau_max, s1.rate, s1.force_limit is not None, np.inf, s1.prev,
+            s2.tau_max, s2.rate, s2.force_limit is not None, np.inf, s2.prev,
+            self.e_joint, self.rec, f["off"], f["info"],
+        ]
+
+    # per-tick argument slots of the compiled tick: t 0, tl 1, dt 2, span1 14, span2 25,
+    # allowed1 50, allowed2 55 (tests/test_worker.py checks them against the signature)
+
+    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        from . import _fast_tick
+
+        if self._argv is None:
+            self._argv = self._fast_argv()
+        a, ma, sl = self._argv, self.master, self.slave
+        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
+        s1, s2 = self.safe
+        a[0], a[1], a[2], a[14], a[25] = t, self.t_law, dt, t - ma.t, t - sl.t
+        a[50] = s1.force_limit.allowed if s1.force_limit else np.inf
+        a[55] = s2.force_limit.allowed if s2.force_limit else np.inf
+        status, fm1, fm2 = _fast_tick.teleop_tick(*a)
+        ma.t, sl.t = max(ma.t, t), max(sl.t, t)
+        for s_, fm in ((s1, fm1), (s2, fm2)):
+            if s_.force_limit is not None:
+                s_.force_limit.update(fm, dt)
+        if status == 1:
+            self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite torque")
+        elif status == 2:
+            self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
+        late, wall, missed, run = timing
+        self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
+        return self.rec
 
     def devices(self) -> list[Device]:
         return [self.master, self.slave]
 
     def set_gains(self, values: dict[str, Any]) -> None:
         self.law = self.setup.law = self.law.with_gains(values)  # the sites use setup.law
+        self._argv = None
 
     def operator_target(self, target: Array) -> None:
         m = self.pair.master.m
@@ -314,6 +412,7 @@ class TeleopExperiment(_Base):
         if target.shape != (m,) or not np.all(np.isfinite(target)):
             raise ValueError(f"operator target must be {m} finite numbers [m], got {target.tolist()}")
         self.target_override = target.copy()
+        self._argv = None
 
     def walls(self, cmd: dict[str, Any]) -> None:
         if self.env is None:
@@ -335,6 +434,7 @@ class TeleopExperiment(_Base):
         if isinstance(self.slave, SimDevice):
             self.env.unpack_armed(self.slave.W) if typ == "wall_remove" else None
             self.slave.W = self.env.pack()
+        self._argv = None
 
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         p, st = self.pair, self.setup
@@ -342,6 +442,11 @@ class TeleopExperiment(_Base):
         if not self.paused:
             self.t_law += dt
         tl = self.t_law
+        hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        if self._fast is not None and self.use_fast and not self.paused and not self.faults and not hold_now:
+            self.hold_q = None
+            return self._fast_tick(k, t, dt, timing)
+        self._argv = None  # the Python tick may replace the arrays the compiled tick holds
         if st.coupling is not None and isinstance(self.master, SimDevice):
             tgt = self.target_override if self.target_override is not None else (
                 st.coupling_target(tl) if st.coupling_target is not None else st.coupling.target)

@@ -101,6 +101,7 @@ def loop_stats(data: np.ndarray, columns: list[str], rate: float, missed: int | 
         "period_max_us": float(period.max()) if len(period) else None,
         "wake_late_p50_us": pct(late, 50), "wake_late_p99_us": pct(late, 99),
         "compute_p99_us": pct(comp, 99),
+        "busy_p99_us": pct(data[1:, c["busy_us"]], 99) if "busy_us" in c else None,
         "missed_ticks": int(data[-1, c["missed"]] if missed is None else missed),
         "longest_miss_run": int(data[:, c["miss_run"]].max()),
     }

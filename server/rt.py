@@ -20,6 +20,46 @@ import time
 from typing import Any
 
 PR_SET_TIMERSLACK = 29
+CLOCK_MONOTONIC = 1
+
+_spin = None
+
+
+def compiled_spin():
+    """A spin-wait in compiled code, ``spin(deadline_ns, buf) -> now_ns``, on
+    clock_gettime(CLOCK_MONOTONIC) (the clock of time.monotonic_ns). A Python spin loop
+    runs the interpreter for the whole spin and leaves the caches and branch predictors
+    trained on itself: the tick after it runs about 3x slower than with warm caches. The
+    compiled loop is a few instructions. Compiled once per process (about 0.5 s; it calls
+    libc through ctypes, which numba cannot cache); None where that is not possible."""
+    global _spin
+    if _spin is not None:
+        return _spin
+    try:
+        import numba as nb
+        import numpy as np
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        cg = libc.clock_gettime
+        cg.argtypes = [ctypes.c_int, ctypes.c_void_p]
+        cg.restype = ctypes.c_int
+
+        @nb.njit
+        def spin(deadline_ns, buf):  # pragma: no cover - compiled
+            while True:
+                cg(CLOCK_MONOTONIC, buf.ctypes.data)
+                now = buf[0] * 1000000000 + buf[1]
+                if now >= deadline_ns:
+                    return now
+
+        buf = np.zeros(2, dtype=np.int64)
+        spin(0, buf)
+        if abs(spin(0, buf) - time.monotonic_ns()) > 10_000_000:  # not the same clock: do not use it
+            return None
+        _spin = (spin, buf)
+    except Exception:
+        _spin = None
+    return _spin
 
 
 def realtime_setup(priority: int | None = 50, cpu: int | None = -1, timer_slack_ns: int = 1000) -> dict[str, Any]:
@@ -64,7 +104,7 @@ class Wake:
 class DeadlineClock:
     """Absolute deadlines t0 + k T (time.monotonic_ns)."""
 
-    def __init__(self, rate: float, spin: float = 2e-4, late_limit: float | None = None):
+    def __init__(self, rate: float, spin: float = 2e-4, late_limit: float | None = None, compiled: bool = True):
         if not rate > 0:
             raise ValueError(f"rate must be > 0 [Hz], got {rate!r}")
         self.T = 1.0 / rate
@@ -73,6 +113,8 @@ class DeadlineClock:
         self.t0_ns = time.monotonic_ns()
         self.k = -1
         self.late_log: list[float] = []  # lateness of the missed wakes [s]
+        self._spin = compiled_spin() if compiled else None
+        self.t0_ns = time.monotonic_ns()  # after the spin's compilation
 
     def now(self) -> float:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
@@ -89,9 +131,13 @@ class DeadlineClock:
             remaining = deadline - self.now()
             if remaining > self.spin:
                 time.sleep(remaining - self.spin)
-            while self.now() < deadline:
-                pass
-            now = self.now()
+            if self._spin is not None:
+                fn, buf = self._spin
+                now = (fn(self.t0_ns + round(deadline * 1e9), buf) - self.t0_ns) * 1e-9
+            else:
+                while self.now() < deadline:
+                    pass
+                now = self.now()
             late = now - deadline
             if late <= self.late_limit:
                 self.k = k

@@ -12,9 +12,11 @@ Parent side, :class:`WorkerHandle`:
   the worker's messages (faults, holds, the end);
 * ``wait()`` / ``stop()``; ``alive`` and ``exitcode`` report a worker that died.
 
-Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick
-drains at most ``MAX_COMMANDS_PER_TICK`` commands (applied between ticks, all at once), runs
-``experiment.tick``, and writes the telemetry record. It checks every tick that its parent is
+Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick runs
+``experiment.tick`` (wake to torque written: the ``compute_us`` column), writes the telemetry
+record, then takes at most ``MAX_COMMANDS_PER_TICK`` commands within ``COMMAND_BUDGET_S`` of
+the wake; they are applied before the next tick, all at once. ``busy_us`` is the previous
+tick's whole time, commands and telemetry included. It checks every tick that its parent is
 alive: if not, it zeroes the torques and exits (well within 100 ms). More than 20 missed ticks
 in a row latch ``missed_ticks`` and stop the run safely (zero torque).
 """
@@ -31,9 +33,10 @@ from typing import Any
 import numpy as np
 
 from . import telemetry
-from .experiment import MISS_RUN_LIMIT, ExperimentSpec
+from .experiment import ExperimentSpec
 
-MAX_COMMANDS_PER_TICK = 8
+MAX_COMMANDS_PER_TICK = 4
+COMMAND_BUDGET_S = 1.5e-4  # [s] from the wake: no more commands are taken in this tick after it
 COMMAND_QUEUE_SIZE = 256
 COMMAND_TYPES = {"gains", "pause", "resume", "stop", "reset_fault", "heartbeat", "wall_add", "wall_update",
                  "wall_remove", "operator_target"}
@@ -88,6 +91,7 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
     n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
     T = clock.T
     missed_total = 0
+    busy_prev = 0.0
     prev_k = -1
     prev_now = 0.0
     reason = "duration"
@@ -105,7 +109,18 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                 break
             t0 = time.perf_counter()
             missed_total += w.missed
+            if w.missed > spec.miss_run_limit:
+                exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})")
+            dt = (w.k - prev_k) * T if prev_k >= 0 else 0.0
+            rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, missed_total, w.missed))
+            rec[4] = (time.perf_counter() - t0) * 1e6  # compute: wake to torque written
+            rec[10] = busy_prev
+            writer.write(rec)
+            # between this tick and the next: the commands, all applied before the next tick,
+            # within a time budget so that a flood cannot take the loop's time
             for _ in range(MAX_COMMANDS_PER_TICK):
+                if time.perf_counter() - t0 > COMMAND_BUDGET_S:
+                    break
                 try:
                     cmd = cmd_q.get_nowait()
                 except queue.Empty:
@@ -114,16 +129,11 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                     exp.command(cmd, w.now)
                 except Exception as exc:
                     ev_q.put(("command_error", {"command": cmd, "message": str(exc)}))
-            if w.missed > MISS_RUN_LIMIT:
-                exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {MISS_RUN_LIMIT})")
-            dt = (w.k - prev_k) * T if prev_k >= 0 else 0.0
-            rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, missed_total, w.missed))
-            rec[4] = (time.perf_counter() - t0) * 1e6
-            writer.write(rec)
             for ev in exp.events:
                 ev_q.put(ev)
             exp.events.clear()
             prev_k, prev_now = w.k, w.now
+            busy_prev = (time.perf_counter() - t0) * 1e6
             if exp.stop_requested:
                 reason = "stopped"
                 break
@@ -182,6 +192,7 @@ class WorkerHandle:
                 continue
             if kind == "started":
                 self.info = payload
+                self._leave_cpu(payload.get("realtime", {}).get("cpu"))
                 return payload
             if kind == "error":
                 self.proc.join(5)
@@ -193,6 +204,20 @@ class WorkerHandle:
             self._events.append((kind, payload))
         self.kill()
         raise WorkerError(f"the worker did not start within {timeout} s")
+
+    @staticmethod
+    def _leave_cpu(cpu: int | None) -> None:
+        """Move this (parent) process, and the processes it starts later, off the worker's CPU,
+        when another CPU remains: the API, the dashboard and any reader then never compete
+        with the loop for its core."""
+        if cpu is None or not hasattr(os, "sched_setaffinity"):
+            return
+        try:
+            others = set(os.sched_getaffinity(0)) - {cpu}
+            if others:
+                os.sched_setaffinity(0, others)
+        except OSError:
+            pass
 
     def validate(self, cmd: dict[str, Any]) -> dict[str, Any]:
         typ = cmd.get("type")

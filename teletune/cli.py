@@ -305,6 +305,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         spec = ExperimentSpec.model_validate({
             "scenario": args.scenario, "sets": list(args.set or []), "device": args.device, "rate": rate,
             "duration": duration, "libhd": args.libhd, "law_wrapper": args.law_wrapper,
+            "miss_run_limit": args.miss_limit,
         })
         handle = WorkerHandle(spec)
     except (GainError, ScenarioError, RobotError, ValueError, KeyError, ValidationError) as exc:
@@ -366,7 +367,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         lp = summary["loop"]
         print(f"{sc.id} (realtime): {lp['ticks']} ticks at {lp['rate_hz']:.1f} Hz, missed {lp['missed_ticks']}, "
               f"wake late p99 {lp['wake_late_p99_us']:.1f} us, compute p99 {lp['compute_p99_us']:.1f} us; files in {out}/")
-    return 1 if died or summary["stop_reason"].startswith("error") else 0
+    return 1 if died or summary["stop_reason"] == "safe_stop" or summary["stop_reason"].startswith("error") else 0
 
 
 def _realtime_metrics(rows: np.ndarray, cols: list[str], kind: str) -> dict[str, Any]:
@@ -496,6 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", choices=["sim", "omni"], default="sim", help="with --realtime: the device")
     p.add_argument("--libhd", help="with --device omni: path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
     p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION", help="with --realtime: wrap the law (plugins, tests)")
+    p.add_argument("--miss-limit", type=int, default=20,
+                   help="with --realtime: safe stop after more missed ticks in a row than this (default 20)")
     p.add_argument("--out", help="output folder (default out/ID)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)

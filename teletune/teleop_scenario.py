@@ -55,8 +55,15 @@ TELEOP_KEYS = {
 }
 
 
-class _Err(ValueError):
-    pass
+class TargetPath:
+    """t -> the position row of a trajectory (the coupling's moving target); ``traj`` is kept
+    so that compiled code can evaluate it."""
+
+    def __init__(self, traj: Any):
+        self.traj = traj
+
+    def __call__(self, t: float) -> np.ndarray:
+        return self.traj(t)[0]
 
 
 def build_teleop(data: dict[str, Any], source: str, error: type[ValueError]) -> dict[str, Any]:
@@ -178,8 +185,7 @@ def _operator(setup: Teleop, data: dict[str, Any], xm0: np.ndarray, source: str,
         times = spec.get("times", [0.0] * len(pts))
         setup.coupling = VirtualCoupling(master, pts[0], spec.get("stiffness", 50.0), spec.get("damping", 1.0))
         if len(pts) > 1:
-            traj = min_jerk(pts, times)
-            setup.coupling_target = lambda t: traj(t)[0]
+            setup.coupling_target = TargetPath(min_jerk(pts, times))
     elif typ == "recorded":
         path = Path(str(spec.get("path", "")))
         if not path.is_absolute():

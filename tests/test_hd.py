@@ -106,12 +106,18 @@ def test_cli_omni_without_library_is_a_clear_error_and_sim_still_works(tmp_path)
     p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", str(tmp_path / "libHD.so"),
                  "--duration", "0.2", "--out", str(tmp_path / "a"))
     assert p.returncode == 2 and "OpenHaptics" in p.stderr and "--device sim" in p.stderr
-    p = teletune("run", "ch5-robust", "--realtime", "--duration", "0.2", "--out", str(tmp_path / "b"), "--json")
+    p = teletune("run", "ch5-robust", "--realtime", "--duration", "0.2", "--miss-limit", "500", "--out", str(tmp_path / "b"),
+                 "--json")
     assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    keys = {"ticks", "rate_hz", "period_p50_us", "period_p99_us", "period_max_us", "wake_late_p50_us",
+            "wake_late_p99_us", "compute_p99_us", "missed_ticks", "longest_miss_run"}
+    assert keys <= set(s["loop"]) and s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 200
+    assert s["e_final"] < 0.01 and s["samples"] == s["loop"]["ticks"]
 
 
 def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):
-    p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", fake_lib, "--duration", "1",
+    p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", fake_lib, "--duration", "1", "--miss-limit", "500",
                  "--out", str(tmp_path), "--json", env={"FAKE_HD_ERROR_AFTER": "300"})
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])

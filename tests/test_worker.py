@@ -124,6 +124,7 @@ def _run(spec, until=None, commands=(), timeout=60.0):
     """Start a worker, record it, optionally send commands at given times; return data, columns, events, handle."""
     spec = dict(spec)
     out = spec.pop("out")
+    spec.setdefault("miss_run_limit", 500)  # host stalls on a shared VM must not stop the tests that are not about them
     h = WorkerHandle(spec)
     info = h.start()
     rec = Recorder(h.ring, info["columns"], out).start()
@@ -187,7 +188,8 @@ def test_law_that_raises_latches_and_the_loop_keeps_running(tmp_path):
 
 
 def test_more_than_20_missed_ticks_in_a_row_is_a_safe_stop(tmp_path):
-    spec = {"scenario": "ch7-teleop-offset", "duration": 2.0, "law_wrapper": "faulty_laws:stall_once", "out": str(tmp_path)}
+    spec = {"scenario": "ch7-teleop-offset", "duration": 2.0, "law_wrapper": "faulty_laws:stall_once", "out": str(tmp_path),
+            "miss_run_limit": 20}
     data, cols, _, h = _run(spec)
     fin = h.finished
     h.close()
@@ -198,7 +200,7 @@ def test_more_than_20_missed_ticks_in_a_row_is_a_safe_stop(tmp_path):
 
 def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
     p = subprocess.run([sys.executable, "-m", "teletune.cli", "run", "ch7-teleop-offset", "--realtime", "--duration", "2",
-                        "--law-wrapper", "faulty_laws:die_after", "--out", str(tmp_path), "--json"],
+                        "--law-wrapper", "faulty_laws:die_after", "--miss-limit", "500", "--out", str(tmp_path), "--json"],
                        capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=HERE))
     assert p.returncode == 1 and "worker died" in p.stderr, (p.returncode, p.stderr[-2000:], p.stdout[-600:])
     s = json.loads(p.stdout.strip().splitlines()[-1])
@@ -211,7 +213,7 @@ PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
 from server.worker import WorkerHandle
-h = WorkerHandle({{"scenario": "ch7-teleop-offset", "duration": 60}})
+h = WorkerHandle({{"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000}})
 h.start()
 print(h.proc.pid, flush=True)
 time.sleep(60)
@@ -259,7 +261,7 @@ def test_heartbeat_loss_holds_the_slave_in_place(tmp_path):
 
 
 def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded(tmp_path):
-    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30})
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30, "miss_run_limit": 500})
     with pytest.raises(GainError, match="Kp"):
         h.send({"type": "gains", "values": {"Kp": float("nan")}})
     with pytest.raises(CommandError, match="allowed"):
@@ -294,3 +296,36 @@ def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded
     # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after the change at ~0.5 s
     assert rate(0.1, 0.4) == pytest.approx(2.0, rel=0.3)
     assert rate(0.8, 1.1) > 2.0 * rate(0.1, 0.4)
+
+
+@pytest.mark.parametrize("scenario", ["ch7-teleop-offset", "ch8-teleop-redundant", "ch8-teleop-redundant-100hz"])
+def test_compiled_tick_equals_the_python_tick(scenario):
+    """server/_fast_tick.py against TeleopExperiment's Python tick, in-process, over 2500
+    ticks with a gain change and a moved operator target in the middle."""
+    from server.experiment import ExperimentSpec, build
+
+    recs = []
+    for fast in (True, False):
+        exp = build(ExperimentSpec(scenario=scenario))
+        exp.use_fast = fast
+        assert exp._fast is not None
+        rows = []
+        for k in range(2500):
+            if k == 1000:
+                exp.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 1.0)
+            if k == 1500 and exp.setup.coupling is not None:
+                exp.command({"type": "operator_target", "target": list(exp.pair.master.fk(exp.master.y[:2]) + 0.002)}, 1.5)
+            rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
+        recs.append(np.array(rows))
+    scale = np.abs(recs[1]).max(axis=0) + 1e-12
+    assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
+
+
+def test_compiled_tick_argument_slots():
+    import inspect
+
+    from server import _fast_tick
+
+    params = list(inspect.signature(_fast_tick.teleop_tick.py_func).parameters)
+    slots = {"t": 0, "tl": 1, "dt": 2, "span1": 14, "span2": 25, "allowed1": 50, "allowed2": 55}
+    assert {name: params[i] for name, i in slots.items()} == {k: k for k in slots}

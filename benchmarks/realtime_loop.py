@@ -1,0 +1,167 @@
+"""The realtime worker against a bare loop on the same machine, in the same run.
+
+1. Bare loop: a spawned process with the worker's realtime settings and clock
+   (server.rt), doing nothing in its ticks, for the same duration. This is the machine's
+   floor: on a shared VM the host alone makes a sleep-then-spin loop miss some ticks.
+2. Worker: teleoperation of two simulated Omnis (ch7-teleop) at 1 kHz, the recorder on, and
+   a reader taking the newest sample at 60 Hz (as the dashboard will).
+3. The same with a CPU-heavy telemetry reader (another process re-reading the whole ring
+   and computing over it without pause).
+4. The same with a command flood (a thread sending commands as fast as the bounded queue
+   takes them).
+
+The host's noise drifts over minutes, so the four conditions are interleaved: ``--rounds``
+rounds of duration/rounds seconds each, bare loop first in every round, and the statistics
+pooled over the rounds.
+
+Reported: missed-tick rate, p99 wake lateness, p99 compute, each against the bare loop.
+Targets (issue 5): missed ticks and p99 wake lateness within 1.5x of the bare loop's,
+p99 compute < 200 us, and 3. and 4. changing neither.
+
+Run: .venv/bin/python benchmarks/realtime_loop.py [--duration 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+
+def bare_loop(duration: float, rate: float, out: mp.Queue) -> None:
+    from server.rt import DeadlineClock, realtime_setup
+
+    realtime_setup()
+    clock = DeadlineClock(rate)
+    n = round(duration * rate)
+    late, missed, prev = [], 0, -1
+    while True:
+        w = clock.wait()
+        if w.k >= n:
+            missed += n - 1 - prev
+            break
+        missed += w.missed
+        late.append(w.late)
+        prev = w.k
+    out.put({"ticks": len(late), "missed": missed, "late": np.array(late)})
+
+
+def run_bare(duration: float, rate: float) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=bare_loop, args=(duration, rate, q))
+    p.start()
+    r = q.get()
+    p.join()
+    return {"n": round(duration * rate), "missed": r["missed"], "late_us": r["late"] * 1e6, "compute_us": np.zeros(1)}
+
+
+def heavy_reader(ring_name: str, stop: mp.Event) -> None:
+    from server import telemetry
+
+    ring = telemetry.Ring.attach(ring_name)
+    while not stop.is_set():  # re-read everything, compute, forever
+        rows = telemetry.Reader(ring, max(0, ring.count - ring.capacity + 1)).read().rows
+        if len(rows):
+            np.fft.rfft(rows, axis=0)
+    ring.close()
+
+
+def run_worker(duration: float, rate: float, mode: str) -> dict:
+    from server.recorder import Recorder, loop_stats
+    from server.worker import CommandQueueFull, WorkerHandle
+
+    h = WorkerHandle({"scenario": "ch7-teleop", "duration": duration, "rate": rate})
+    info = h.start()
+    cols = info["columns"]
+    rec = Recorder(h.ring, cols, tempfile.mkdtemp(prefix="teletune-bench-")).start()
+    stop = threading.Event()
+    reader = h.reader(None)
+
+    def view() -> None:  # the dashboard: the newest sample at 60 Hz
+        while not stop.is_set():
+            reader.latest()
+            time.sleep(1 / 60)
+
+    threads = [threading.Thread(target=view, daemon=True)]
+    sent = refused = 0
+    if mode == "flood":
+        def flood() -> None:
+            nonlocal sent, refused
+            while not stop.is_set():
+                try:
+                    h.send({"type": "heartbeat"})
+                    sent += 1
+                except CommandQueueFull:
+                    refused += 1
+                    time.sleep(0)
+        threads.append(threading.Thread(target=flood, daemon=True))
+    procs = []
+    pstop = mp.get_context("spawn").Event()
+    if mode == "heavy_reader":
+        p = mp.get_context("spawn").Process(target=heavy_reader, args=(h.ring.name, pstop))
+        p.start()
+        procs.append(p)
+    for t in threads:
+        t.start()
+    while h.alive:
+        time.sleep(0.1)
+    stop.set()
+    pstop.set()
+    for p in procs:
+        p.join(10)
+    h.events()
+    data = rec.finish(csv_name=None)
+    st = loop_stats(data, cols, rate, (h.finished or {}).get("missed"))
+    h.close()
+    out = {"n": round(duration * rate), "missed": st["missed_ticks"], "late_us": data[:, cols.index("late_us")],
+           "compute_us": data[:, cols.index("compute_us")], "sent": sent, "refused": refused}
+    return out
+
+
+def pooled(runs: list[dict]) -> dict:
+    n = sum(r["n"] for r in runs)
+    missed = sum(r["missed"] for r in runs)
+    late = np.concatenate([r["late_us"] for r in runs])
+    comp = np.concatenate([r["compute_us"] for r in runs])
+    return {"missed": missed, "missed_rate": missed / n, "wake_late_p99_us": float(np.percentile(late, 99)),
+            "compute_p99_us": float(np.percentile(comp, 99)), "sent": sum(r.get("sent", 0) for r in runs),
+            "refused": sum(r.get("refused", 0) for r in runs)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--rounds", type=int, default=6)
+    args = ap.parse_args()
+    D, R = args.duration, args.rate
+    seg = D / args.rounds
+    modes = (("worker", "plain"), ("worker + heavy reader", "heavy_reader"), ("worker + command flood", "flood"))
+    runs: dict[str, list[dict]] = {"bare loop": [], **{label: [] for label, _ in modes}}
+    for _ in range(args.rounds):
+        runs["bare loop"].append(run_bare(seg, R))
+        for label, mode in modes:
+            runs[label].append(run_worker(seg, R, mode))
+    res = {k: pooled(v) for k, v in runs.items()}
+    b = res["bare loop"]
+    print(f"{D:g} s at {R:g} Hz per condition, in {args.rounds} interleaved rounds; ch7-teleop (two simulated Omnis), "
+          f"recorder on, telemetry read at 60 Hz")
+    print(f"{'':<26} {'missed':>8} {'rate':>8} {'x bare':>7} {'wake p99':>10} {'x bare':>7} {'compute p99':>12}")
+    for label, r in res.items():
+        mr = r["missed_rate"] / b["missed_rate"] if b["missed_rate"] else float("nan")
+        wl = r["wake_late_p99_us"] / b["wake_late_p99_us"] if b["wake_late_p99_us"] else float("nan")
+        print(f"{label:<26} {r['missed']:>8d} {100 * r['missed_rate']:>7.3f}% {mr:>7.2f} {r['wake_late_p99_us']:>8.1f}us"
+              f" {wl:>7.2f} {r['compute_p99_us']:>10.1f}us")
+    f = res["worker + command flood"]
+    print(f"command flood: {f['sent']} commands taken, {f['refused']} refused (queue full)")
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
