@@ -5,6 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from controllers._teleop import small_inv
+
 
 @nb.njit(cache=True)
 def apply(tau, tau_max, prev, step, JT, allowed):
@@ -21,12 +23,15 @@ def apply(tau, tau_max, prev, step, JT, allowed):
         out[i] = v
     fmag = 0.0
     if JT.shape[0] == n and JT.shape[1] == n:
-        f = np.linalg.solve(JT, out)
+        Ji = small_inv(JT)  # tau = J^T f; a singular J^T gives a non-finite |f| and no scaling
         s = 0.0
         for i in range(n):
-            s += f[i] * f[i]
+            fi = 0.0
+            for j in range(n):
+                fi += Ji[i, j] * out[j]
+            s += fi * fi
         fmag = np.sqrt(s)
-        if fmag > allowed and fmag > 0.0:
+        if np.isfinite(fmag) and fmag > allowed and fmag > 0.0:
             c = allowed / fmag
             for i in range(n):
                 out[i] *= c

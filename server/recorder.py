@@ -105,3 +105,26 @@ def loop_stats(data: np.ndarray, columns: list[str], rate: float, missed: int | 
         "missed_ticks": int(data[-1, c["missed"]] if missed is None else missed),
         "longest_miss_run": int(data[:, c["miss_run"]].max()),
     }
+
+
+class LiveStats:
+    """Loop statistics over the most recent records (a sliding window), for live display:
+    the command line's progress bar now, the dashboard and ``GET /api/experiments/{id}`` later."""
+
+    def __init__(self, columns: list[str], rate: float, window_s: float = 1.0):
+        self.columns, self.rate = columns, rate
+        self.window = max(2, int(rate * window_s))
+        self.buf = np.zeros((0, len(columns)))
+
+    def update(self, rows: np.ndarray) -> None:
+        self.buf = np.vstack([self.buf, rows])[-self.window :]
+
+    def stats(self) -> dict[str, Any]:
+        return loop_stats(self.buf, self.columns, self.rate)
+
+    def line(self) -> str:
+        s = self.stats()
+        if not s["ticks"]:
+            return ""
+        return (f"{s['rate_hz']:.0f} Hz, missed {s['missed_ticks']}, late p99 {s['wake_late_p99_us']:.0f} us, "
+                f"compute p99 {s['compute_p99_us']:.0f} us")

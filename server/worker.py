@@ -72,22 +72,21 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
             raise WorkerError(f"telemetry ring has width {ring.width}, the experiment needs {exp.width}")
         writer = telemetry.Writer(ring)
         rt = realtime_setup() if spec.realtime else {"sched": "other", "cpu": None, "timer_slack_ns": None}
+        # warm-up: a tick at t = 0 with dt = 0 changes nothing (no time passes for the plant,
+        # the law's state or the rate limit) but loads every compiled function it touches
+        for _ in range(3):
+            exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
+        exp.events.clear()
+        exp.last_heartbeat = 0.0
+        clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
         ev_q.put(("started", {"columns": exp.names(), "kind": exp.kind, "realtime": rt, "pid": os.getpid(),
-                              "rate": spec.rate}))
+                              "rate": spec.rate, "compiled_spin": clock._spin is not None}))
     except BaseException as exc:  # report and leave: nothing has moved yet
         ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
         if exp is not None:
             exp.close()
         return
-    # warm-up: a tick at t = 0 with dt = 0 changes nothing (no time passes for the plant, the
-    # law's state or the rate limit) but loads every compiled function it touches
-    for _ in range(3):
-        exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
-        writer_probe = exp.rec.copy()
-    del writer_probe
-    exp.events.clear()
-    exp.last_heartbeat = 0.0
-    clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
+    clock.restart()  # t = 0 is now: the parent has just been told the loop starts
     n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
     T = clock.T
     missed_total = 0

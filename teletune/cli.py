@@ -293,7 +293,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
     from robots import RobotError
     from server.devices import DeviceUnavailable
     from server.experiment import ExperimentSpec
-    from server.recorder import Recorder, loop_stats
+    from server.recorder import LiveStats, Recorder, loop_stats
     from server.worker import WorkerError, WorkerHandle
     from teletune.scenario import ScenarioError, load
 
@@ -326,7 +326,15 @@ def _run_realtime(args: argparse.Namespace) -> int:
     rec = Recorder(handle.ring, cols, out)
     bar, progress = _progress_bar(f"{sc.id} (realtime, {args.device})", disable=args.json)
     it = cols.index("t")
-    rec.callbacks.append(lambda rows: progress(min(1.0, float(rows[-1, it]) / duration)))
+    live = LiveStats(cols, rate)
+
+    def on_rows(rows: np.ndarray) -> None:  # the recorder's thread: progress and live loop statistics
+        progress(min(1.0, float(rows[-1, it]) / duration))
+        live.update(rows)
+        if not args.json:
+            bar.set_postfix_str(live.line(), refresh=False)
+
+    rec.callbacks.append(on_rows)
     rec.start()
     faults: list[dict] = []
     t0 = time.perf_counter()

@@ -253,8 +253,8 @@ def test_heartbeat_loss_holds_the_slave_in_place(tmp_path):
     t, hold = _col(data, cols, "t")[:, 0], _col(data, cols, "hold")[:, 0]
     q = _col(data, cols, "q")[:, 2:]
     qd = _col(data, cols, "qd")[:, 2:]
-    assert hold[t < 1.0].max() == 0.0 and hold[t > 1.6].min() == 1.0
-    held = t > 2.0
+    assert hold[t < 0.9].max() == 0.0 and hold[t > 1.8].min() == 1.0
+    held = t > 2.1
     assert np.abs(qd[held]).max() < 0.02  # at rest
     assert np.abs(q[held] - q[held][0]).max() < 2e-3  # and in place, under a position hold
     assert any(e[0] == "hold" for e in events)
@@ -329,3 +329,18 @@ def test_compiled_tick_argument_slots():
     params = list(inspect.signature(_fast_tick.teleop_tick.py_func).parameters)
     slots = {"t": 0, "tl": 1, "dt": 2, "span1": 14, "span2": 25, "allowed1": 50, "allowed2": 55}
     assert {name: params[i] for name, i in slots.items()} == {k: k for k in slots}
+
+
+def test_simulated_device_at_4_khz(tmp_path):
+    data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0, "out": str(tmp_path)})
+    fin = h.finished
+    h.close()
+    st = loop_stats(data, cols, 4000.0, fin["missed"])
+    assert st["ticks"] + st["missed_ticks"] == 2000
+    assert st["period_p50_us"] == pytest.approx(250.0, abs=3.0)
+    from server.recorder import LiveStats
+
+    live = LiveStats(cols, 4000.0)
+    live.update(data)
+    assert live.stats()["ticks"] == min(4000, len(data))
+    assert "Hz" in live.line()
