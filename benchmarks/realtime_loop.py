@@ -9,6 +9,9 @@
    and computing over it without pause).
 4. The same with a command flood (a thread sending commands as fast as the bounded queue
    takes them).
+5. The compute floor: the bare loop running a fixed compiled workload each tick, as long
+   with warm caches as the worker's compiled tick (25 us); its p99 wall time is what this
+   host and cold caches make of that much work.
 
 The host's noise drifts over minutes, so the four conditions are interleaved: ``--rounds``
 rounds of duration/rounds seconds each, bare loop first in every round, and the statistics
@@ -33,32 +36,57 @@ import time
 import numpy as np
 
 
-def bare_loop(duration: float, rate: float, out: mp.Queue) -> None:
+def bare_loop(duration: float, rate: float, work_us: float, out: mp.Queue) -> None:
+    """The floor: the worker's clock and settings; with work_us > 0, each tick runs a fixed
+    compiled workload that takes work_us with warm caches, and its wall time is the
+    "compute" floor (what the host and cold caches make of a fixed amount of work)."""
+    import numba as nb
+
     from server.rt import DeadlineClock, realtime_setup
 
+    @nb.njit(cache=False)
+    def work(a, reps):
+        s = 0.0
+        for _ in range(reps):
+            for i in range(a.shape[0]):
+                s += np.sin(a[i] + s * 1e-9)
+        return s
+
+    a = np.linspace(0, 1, 256)
+    reps = 1
+    if work_us > 0:
+        work(a, 1)
+        t = time.perf_counter()
+        work(a, 1000)
+        per = (time.perf_counter() - t) / 1000
+        reps = max(1, round(work_us * 1e-6 / per))
     realtime_setup()
     clock = DeadlineClock(rate)
     n = round(duration * rate)
-    late, missed, prev = [], 0, -1
+    late, comp, missed, prev = [], [], 0, -1
     while True:
         w = clock.wait()
         if w.k >= n:
             missed += n - 1 - prev
             break
+        if work_us > 0:
+            t0 = time.perf_counter()
+            work(a, reps)
+            comp.append(time.perf_counter() - t0)
         missed += w.missed
         late.append(w.late)
         prev = w.k
-    out.put({"ticks": len(late), "missed": missed, "late": np.array(late)})
+    out.put({"ticks": len(late), "missed": missed, "late": np.array(late), "comp": np.array(comp or [0.0])})
 
 
-def run_bare(duration: float, rate: float) -> dict:
+def run_bare(duration: float, rate: float, work_us: float = 0.0) -> dict:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=bare_loop, args=(duration, rate, q))
+    p = ctx.Process(target=bare_loop, args=(duration, rate, work_us, q))
     p.start()
     r = q.get()
     p.join()
-    return {"n": round(duration * rate), "missed": r["missed"], "late_us": r["late"] * 1e6, "compute_us": np.zeros(1)}
+    return {"n": round(duration * rate), "missed": r["missed"], "late_us": r["late"] * 1e6, "compute_us": r["comp"] * 1e6}
 
 
 def heavy_reader(ring_name: str, stop: mp.Event) -> None:
@@ -139,13 +167,17 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--work-us", type=float, default=25.0,
+                    help="the fixed workload of the compute floor [us, warm caches]; 25 us is the compiled tick's")
     args = ap.parse_args()
     D, R = args.duration, args.rate
     seg = D / args.rounds
     modes = (("worker", "plain"), ("worker + heavy reader", "heavy_reader"), ("worker + command flood", "flood"))
-    runs: dict[str, list[dict]] = {"bare loop": [], **{label: [] for label, _ in modes}}
+    work_label = f"bare loop + {args.work_us:g} us fixed work"
+    runs: dict[str, list[dict]] = {"bare loop": [], work_label: [], **{label: [] for label, _ in modes}}
     for _ in range(args.rounds):
         runs["bare loop"].append(run_bare(seg, R))
+        runs[work_label].append(run_bare(seg, R, args.work_us))
         for label, mode in modes:
             runs[label].append(run_worker(seg, R, mode))
     res = {k: pooled(v) for k, v in runs.items()}

@@ -23,6 +23,7 @@ in a row latch ``missed_ticks`` and stop the run safely (zero torque).
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import os
 import queue
@@ -86,6 +87,14 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         if exp is not None:
             exp.close()
         return
+    # The cyclic garbage collector would run inside ticks, at whatever moment allocations
+    # trigger it. Freeze what exists now (modules, the experiment) and collect the young
+    # generations on a schedule instead, after the torque write: gen 0 every second, gen 1
+    # every 10 s. (Cycles that survive into gen 2 during a run are only freed at its end.)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    gc_every = max(1, round(spec.rate))
     clock.restart()  # t = 0 is now: the parent has just been told the loop starts
     n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
     T = clock.T
@@ -132,6 +141,8 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                 ev_q.put(ev)
             exp.events.clear()
             prev_k, prev_now = w.k, w.now
+            if w.k % gc_every == 0:
+                gc.collect(1 if w.k % (10 * gc_every) == 0 else 0)
             busy_prev = (time.perf_counter() - t0) * 1e6
             if exp.stop_requested:
                 reason = "stopped"
@@ -144,6 +155,7 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         reason = f"error: {type(exc).__name__}: {exc}"
         ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
     finally:
+        gc.enable()
         exp.zero()
         exp.close()
         if writer is not None:
