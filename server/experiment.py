@@ -534,7 +534,7 @@ def _forces(arm: Any, q: Array, qd: Array, dev: Device) -> tuple[Array, Array]:
 
 
 def build(spec: ExperimentSpec) -> _Base:
-    """Build the experiment named by ``spec`` (scenario, overrides, device)."""
+    """Build the experiment named by ``spec`` (scenario, overrides, law wrapper, device)."""
     from teletune.scenario import load
 
     sc = load(spec.scenario)
@@ -546,6 +546,15 @@ def build(spec: ExperimentSpec) -> _Base:
     if built.get("kind") == "teleop":
         return TeleopExperiment(spec, built)
     return ArmExperiment(spec, built)
+
+
+def probe(spec: ExperimentSpec) -> dict[str, Any]:
+    """Width, columns, law and kind of ``spec``'s experiment, built on simulated devices (no
+    hardware is opened): the parent's check before it starts a worker."""
+    exp = build(spec.model_copy(update={"device": "sim"}))
+    out = {"width": exp.width, "columns": exp.names(), "law": exp.law, "kind": exp.kind}
+    exp.close()
+    return out
 
 
 def wrap_law(built: dict[str, Any], target: str) -> None:

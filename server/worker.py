@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from . import telemetry
-from .experiment import ExperimentSpec
+from .experiment import ExperimentSpec, probe
 
 MAX_COMMANDS_PER_TICK = 4
 COMMAND_BUDGET_S = 1.5e-4  # [s] from the wake: no more commands are taken in this tick after it
@@ -169,14 +169,11 @@ class WorkerHandle:
 
     def __init__(self, spec: ExperimentSpec | dict[str, Any]):
         self.spec = spec if isinstance(spec, ExperimentSpec) else ExperimentSpec.model_validate(spec)
-        from .experiment import build
-
         # build once in the parent: validates the scenario and gives the law's schema and the
         # telemetry width (no devices are opened here)
-        self._probe = _probe(self.spec)
+        self._probe = probe(self.spec)
         self.width = self._probe["width"]
         self.law = self._probe["law"]
-        self._build = build
         ctx = _ctx()
         self.ring = telemetry.Ring.create(self.width, self.spec.telemetry_capacity)
         self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
@@ -314,27 +311,3 @@ class WorkerHandle:
             q.close()
             q.cancel_join_thread()
         self.ring.close()
-
-
-def _probe(spec: ExperimentSpec) -> dict[str, Any]:
-    """Columns, width and law of ``spec`` without opening any device (the parent's check)."""
-    from teletune.scenario import load
-
-    sc = load(spec.scenario)
-    if spec.sets:
-        sc = sc.with_overrides(spec.sets)
-    built = sc.build()
-    if spec.law_wrapper:
-        from .experiment import wrap_law
-
-        wrap_law(built, spec.law_wrapper)
-    probe_spec = spec.model_copy(update={"device": "sim"})
-    from .experiment import ArmExperiment, TeleopExperiment
-
-    if built.get("kind") == "teleop":
-        exp: Any = TeleopExperiment(probe_spec, built)
-    else:
-        exp = ArmExperiment(probe_spec, built)
-    out = {"width": exp.width, "columns": exp.names(), "law": exp.law, "kind": exp.kind}
-    exp.close()
-    return out

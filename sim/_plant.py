@@ -61,58 +61,6 @@ def stop_torque_and_accel(model, P, fd, q, qd, tau, qmin, qmax, stop):
     return D.forward_dynamics(model, q, qd, t, P, fd)
 
 
-@nb.njit(_I(_I, _V, _V, _V, _V, nt.float64, _I, _I, _V, _V, _V, nt.int64[::1]), cache=True)
-def plant_steps(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
-    """Advance y = [q, qd] (shape (2n,), in place) by nsub steps of size h [s] with torque tau
-    held. method 0 = ODE3, 1 = RK4. Returns 0, or the 1-based step at which the state stopped
-    being finite (or M stopped being positive-definite); y then holds the last finite state and
-    info[0] the index (0..2n-1) of the first non-finite entry of the new state."""
-    n = tau.shape[0]
-    if method == 0:
-        _C, A, B = _C3, _A3, _B3
-    else:
-        _C, A, B = _C4, _A4, _B4
-    s = B.shape[0]
-    kq = np.empty((s, n))
-    kv = np.empty((s, n))
-    yi = np.empty(2 * n)
-    for step in range(nsub):
-        for i in range(s):
-            for r in range(2 * n):
-                yi[r] = y[r]
-            for j in range(i):
-                a = A[i, j]
-                if a != 0.0:
-                    for r in range(n):
-                        yi[r] += h * a * kq[j, r]
-                        yi[n + r] += h * a * kv[j, r]
-            acc = stop_torque_and_accel(model, P, fd, yi[:n].copy(), yi[n:].copy(), tau, qmin, qmax, stop)
-            for r in range(n):
-                kq[i, r] = yi[n + r]
-                kv[i, r] = acc[r]
-        ok = True
-        new = y.copy()
-        for r in range(n):
-            dq = 0.0
-            dv = 0.0
-            for i in range(s):
-                dq += B[i] * kq[i, r]
-                dv += B[i] * kv[i, r]
-            new[r] = y[r] + h * dq
-            new[n + r] = y[n + r] + h * dv
-            if ok and not np.isfinite(new[r]):
-                ok = False
-                info[0] = r
-            if ok and not np.isfinite(new[n + r]):
-                ok = False
-                info[0] = n + r
-        if not ok:
-            return step + 1
-        for r in range(2 * n):
-            y[r] = new[r]
-    return 0
-
-
 # ---- task-space elements at the plant step (walls (8.25)-(8.26), the operator's coupling) ----
 #: element kinds: half-space wall, box wall, spring-damper coupling to a target
 HALF_SPACE, BOX, COUPLING = 1, 2, 3
@@ -227,13 +175,18 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
                         yi[n + r] += h * a * kv[j, r]
             qi = yi[:n].copy()
             qdi = yi[n:].copy()
-            te, _, pw = elements_torque(model, P, qi, qdi, W, 1 if i == 0 else 0)
-            acc_i = stop_torque_and_accel(model, P, fd, qi, qdi, tau + te, qmin, qmax, stop)
+            if W.shape[0] > 0:
+                te, _, pw = elements_torque(model, P, qi, qdi, W, 1 if i == 0 else 0)
+                acc_i = stop_torque_and_accel(model, P, fd, qi, qdi, tau + te, qmin, qmax, stop)
+                kp[i, 0] = pw[0]
+                kp[i, 1] = pw[1]
+            else:
+                acc_i = stop_torque_and_accel(model, P, fd, qi, qdi, tau, qmin, qmax, stop)
+                kp[i, 0] = 0.0
+                kp[i, 1] = 0.0
             for r in range(n):
                 kq[i, r] = yi[n + r]
                 kv[i, r] = acc_i[r]
-            kp[i, 0] = pw[0]
-            kp[i, 1] = pw[1]
         ok = True
         new = y.copy()
         for r in range(n):
@@ -258,3 +211,14 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
         for r in range(2 * n):
             y[r] = new[r]
     return 0
+
+
+@nb.njit(_I(_I, _V, _V, _V, _V, nt.float64, _I, _I, _V, _V, _V, nt.int64[::1]), cache=True)
+def plant_steps(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
+    """Advance y = [q, qd] (shape (2n,), in place) by nsub steps of size h [s] with torque tau
+    held. method 0 = ODE3, 1 = RK4. Returns 0, or the 1-based step at which the state stopped
+    being finite (or M stopped being positive-definite); y then holds the last finite state and
+    info[0] the index (0..2n-1) of the first non-finite entry of the new state.
+    (:func:`plant_steps_elements` with no elements.)"""
+    return plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info,
+                                np.zeros((0, ELEM_COLS)), np.zeros(2))

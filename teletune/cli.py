@@ -200,11 +200,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
-    if res is not None and len(res.t):
-        files = [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat")]
-        files += task_figures(res, out, sc.id, law)
+    files = _write_outputs(res, out, lambda: task_figures(res, out, sc.id, law))
     summary = summarize(sc.id, res, wall, law)
     summary["files"] = [str(f) for f in files]
     if hasattr(law, "gain_conditions"):  # Ch5: (5.21)-(5.23) where they can be evaluated
@@ -257,11 +253,7 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
         bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
-    if res is not None and len(res.t):
-        files = [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat")]
-        files += teleop_figures(res, out, sc.id, setup)
+    files = _write_outputs(res, out, lambda: teleop_figures(res, out, sc.id, setup))
     summary: dict[str, Any] = {
         "scenario": sc.id, **metrics(res),
         "tau_max": float(np.abs(res.tau).max()),
@@ -457,6 +449,14 @@ def _cmd_delay(args: argparse.Namespace) -> int:
             print(f"delay {r['delay_s'] * 1e3:7.3g} ms: {state}, |x_E| max {r.get('xE_max', float('nan')):.3g} m")
         print(f"figure: {fig}")
     return 0
+
+
+def _write_outputs(res: Any, out: Path, figures: Any) -> list[Path]:
+    """timeseries.csv, timeseries.mat and the figures of a run (nothing when it has no samples)."""
+    out.mkdir(parents=True, exist_ok=True)
+    if res is None or not len(res.t):
+        return []
+    return [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat"), *figures()]
 
 
 def summarize(scenario: str, res, wall: float, law=None) -> dict:
