@@ -24,10 +24,6 @@ class DeviceUnavailable(RuntimeError):
     """The device cannot be used on this machine; the message says why and what to install."""
 
 
-class DeviceFault(RuntimeError):
-    pass
-
-
 class Device:
     name = "device"
 

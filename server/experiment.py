@@ -25,9 +25,8 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
-from controllers import GainError
 from sim import _plant
 from sim.environment import Box, HalfSpace, WallError
 
@@ -61,18 +60,10 @@ class ExperimentSpec(BaseModel):
                                 description="more missed ticks in a row than this: fault and safe stop")
     law_wrapper: str | None = Field(None, description="MODULE:FUNCTION taking and returning the law (plugins, tests)")
 
-    @field_validator("rate")
-    @classmethod
-    def _rate(cls, v: float) -> float:
-        return float(v)
 
-
-def _zero_diag(diag: dict[str, Any]) -> list[tuple[str, int]]:
-    out = []
-    for key, v in diag.items():
-        a = np.atleast_1d(np.asarray(v, float)).ravel()
-        out.append((key, len(a)))
-    return out
+def _diag_sizes(diag: dict[str, Any]) -> list[tuple[str, int]]:
+    """(name, number of values) of a law's diagnostics: their telemetry columns."""
+    return [(key, np.asarray(v, float).size) for key, v in diag.items()]
 
 
 class _Base:
@@ -201,12 +192,11 @@ class ArmExperiment(_Base):
         q, qd = self.device.read(0.0)
         self.z = np.asarray(self.law.initial_state(q, qd, self.traj(0.0)), float)
         out = self.law.compute(0.0, q, qd, self.traj(0.0), self.z)  # warm-up (compiles or loads)
-        self.diag_cols = _zero_diag(out.diag)
+        self.diag_cols = _diag_sizes(out.diag)
         n, m = self.robot.n, self.robot.m
         self.columns += [("q", n), ("qd", n), ("tau", n), ("tau_cmd", n), ("x", m), ("xd", m), ("z", self.law.n_z)]
         self.columns += [(f"diag.{k}", w) for k, w in self.diag_cols]
         self.rec = np.zeros(self.width)
-        self.hold_q = None
 
     def devices(self) -> list[Device]:
         return [self.device]
@@ -461,7 +451,7 @@ class TeleopExperiment(_Base):
         tf2 = te2 if tau_sl is None else te2 + tau_sl
         tau_cmd = np.zeros(p.n)
         g = 0.0
-        hold = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        hold = hold_now
         if not self.paused and not hold:
             self.hold_q = None
             try:
@@ -570,10 +560,4 @@ def wrap_law(built: dict[str, Any], target: str) -> None:
         built["setup"].law = law
 
 
-def validate_gains(exp_law: Any, values: dict[str, Any]) -> dict[str, Any]:
-    """Validate a gain update against the law's schema in the parent (raises GainError)."""
-    exp_law.schema.validate(values, base=exp_law.gains)
-    return values
-
-
-__all__ = ["ExperimentSpec", "GainError", "build", "validate_gains"]
+__all__ = ["ExperimentSpec", "build", "probe"]

@@ -112,7 +112,6 @@ class DeadlineClock:
         self.late_limit = 0.1 * self.T if late_limit is None else late_limit
         self.t0_ns = time.monotonic_ns()
         self.k = -1
-        self.late_log: list[float] = []  # lateness of the missed wakes [s]
         self._spin = compiled_spin() if compiled else None
         self.t0_ns = time.monotonic_ns()  # after the spin's compilation
 
@@ -144,7 +143,6 @@ class DeadlineClock:
                 return Wake(k, deadline, now, late, missed)
             # too late for this deadline: skip it (and any others already past)
             missed += 1
-            self.late_log.append(late)
             k += 1
             while k * self.T + self.late_limit < self.now():
                 missed += 1

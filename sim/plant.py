@@ -15,7 +15,7 @@ import numpy as np
 from robots import Robot
 
 from . import _plant
-from .integrators import METHOD_ID, TABLEAUX, check_method, rk_step
+from .integrators import METHOD_ID, TABLEAUX, check_method
 
 Array = np.ndarray
 
@@ -97,26 +97,7 @@ class Plant:
 
         Returns (0, -1), or (the 1-based failing step, the joint whose position or rate became
         non-finite); y then holds the last finite state."""
-        check_method(method)
-        tau = np.ascontiguousarray(tau, float)
-        n = self.robot.n
-        if self.compiled:
-            info = np.full(1, -1, dtype=np.int64)
-            status = int(_plant.plant_steps(
-                self.robot.model_id, self.robot.P, self._fd, y, tau, float(h), int(nsub),
-                METHOD_ID[method], self._qmin, self._qmax, self._stop, info,
-            ))
-            return status, (int(info[0]) % n if status else -1)
-        def f(t: float, yy: Array) -> Array:
-            return np.concatenate([yy[n:], self.accel(yy[:n], yy[n:], tau)])
-
-        for step in range(nsub):
-            new = rk_step(f, 0.0, y, h, method)
-            bad = np.flatnonzero(~np.isfinite(new))
-            if bad.size:
-                return step + 1, int(bad[0]) % n
-            y[:] = new
-        return 0, -1
+        return self.steps_elements(y, tau, h, nsub, method, np.zeros((0, _plant.ELEM_COLS)), np.zeros(2))
 
     def steps_elements(
         self, y: Array, tau: Array, h: float, nsub: int, method: str, W: Array, acc: Array
@@ -142,6 +123,10 @@ class Plant:
             for i in range(len(b)):
                 yi = y + h * sum((a[i][j] * ks[j] for j in range(i)), np.zeros_like(y))
                 q, qd = yi[:n], yi[n:]
+                if W.shape[0] == 0:
+                    ks.append(np.concatenate([qd, self.accel(q, qd, tau)]))
+                    ps.append(np.zeros(2))
+                    continue
                 J = r.jacobian(q)
                 xd = J @ qd
                 f = _plant.elements_force(r.fk(q), xd, W, 1 if i == 0 else 0)

@@ -209,17 +209,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
             c = summary["gain_conditions"][eq]
             if not c["holds"] and not args.json:
                 print(f"note: gain condition ({eq}) does not hold: {c}", file=sys.stderr)
-    if failed is not None:
-        summary["error"] = str(failed)
-        print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"{sc.id}: e_final {summary['e_final']:.3g} m, e_max {summary['e_max']:.3g} m, "
-              f"tau_max {summary['tau_max']:.3g} N m, {summary['steps']} steps in {summary['wall_time_s']:.2f} s; "
-              f"files in {out}/")
-    return 1 if failed is not None else 0
+    return _report(args, summary, out, failed,
+                   f"{sc.id}: e_final {summary['e_final']:.3g} m, e_max {summary['e_max']:.3g} m, "
+                   f"tau_max {summary['tau_max']:.3g} N m, {summary['steps']} steps in {summary['wall_time_s']:.2f} s")
 
 
 ZOH_WARN = 1.5
@@ -262,19 +254,12 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
         "zoh_number_max": _zoh_max(law, res.q, setup.rate),
         "channel": res.info.get("channel"), "files": [str(f) for f in files],
     }
-    if failed is not None:
-        summary["error"] = str(failed)
-        print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        g = summary["g_final"]
-        print(f"{sc.id}: |x_E| final {summary['xE_final']:.3g} m, rms {summary['xE_rms']:.3g} m, "
-              f"g final {'-' if g is None else f'{g:.3g}'}, contact force max {summary['f_contact_max']:.3g} N, "
-              f"energy in: operator {summary['energy_operator']:.3g} J, environment {summary['energy_environment']:.3g} J; "
-              f"{summary['steps']} samples in {wall:.2f} s; files in {out}/")
-    return 1 if failed is not None else 0
+    g = summary["g_final"]
+    return _report(args, summary, out, failed,
+                   f"{sc.id}: |x_E| final {summary['xE_final']:.3g} m, rms {summary['xE_rms']:.3g} m, "
+                   f"g final {'-' if g is None else f'{g:.3g}'}, contact force max {summary['f_contact_max']:.3g} N, "
+                   f"energy in: operator {summary['energy_operator']:.3g} J, environment {summary['energy_environment']:.3g} J; "
+                   f"{summary['steps']} samples in {wall:.2f} s")
 
 
 def _run_realtime(args: argparse.Namespace) -> int:
@@ -449,6 +434,17 @@ def _cmd_delay(args: argparse.Namespace) -> int:
             print(f"delay {r['delay_s'] * 1e3:7.3g} ms: {state}, |x_E| max {r.get('xE_max', float('nan')):.3g} m")
         print(f"figure: {fig}")
     return 0
+
+
+def _report(args: argparse.Namespace, summary: dict, out: Path, failed: Exception | None, line: str) -> int:
+    """The end of a run: the error (samples kept), summary.json, the JSON or the one-line
+    summary; exit code 1 when the run failed."""
+    if failed is not None:
+        summary["error"] = str(failed)
+        print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary) if args.json else f"{line}; files in {out}/")
+    return 1 if failed is not None else 0
 
 
 def _write_outputs(res: Any, out: Path, figures: Any) -> list[Path]:
