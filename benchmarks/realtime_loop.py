@@ -4,16 +4,19 @@
    (server.rt), doing nothing in its ticks, for the same duration. This is the machine's
    floor: on a shared VM the host alone makes a sleep-then-spin loop miss some ticks.
 2. Worker: teleoperation of two simulated Omnis (ch7-teleop) at 1 kHz, the recorder on, and
-   a reader taking the newest sample at 60 Hz (as the dashboard will).
+   a reader taking the newest sample at 60 Hz (as the dashboard will). The whole loop is
+   compiled (server/_fast_loop.py).
 3. The same with a CPU-heavy telemetry reader (another process re-reading the whole ring
    and computing over it without pause).
 4. The same with a command flood (a thread sending commands as fast as the bounded queue
    takes them).
-5. The compute floor: the bare loop running a fixed compiled workload each tick, as long
+5. The worker with the Python loop around the compiled tick (``compiled_loop`` off): what
+   the compiled loop gains.
+6. The compute floor: the bare loop running a fixed compiled workload each tick, as long
    with warm caches as the worker's compiled tick (25 us); its p99 wall time is what this
    host and cold caches make of that much work.
 
-The host's noise drifts over minutes, so the four conditions are interleaved: ``--rounds``
+The host's noise drifts over minutes, so the conditions are interleaved: ``--rounds``
 rounds of duration/rounds seconds each, bare loop first in every round, and the statistics
 pooled over the rounds.
 
@@ -104,7 +107,7 @@ def run_worker(duration: float, rate: float, mode: str) -> dict:
     from server.recorder import Recorder, loop_stats
     from server.worker import CommandQueueFull, WorkerHandle
 
-    h = WorkerHandle({"scenario": "ch7-teleop", "duration": duration, "rate": rate})
+    h = WorkerHandle({"scenario": "ch7-teleop", "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop"})
     info = h.start()
     cols = info["columns"]
     rec = Recorder(h.ring, cols, tempfile.mkdtemp(prefix="teletune-bench-")).start()
@@ -172,7 +175,8 @@ def main() -> None:
     args = ap.parse_args()
     D, R = args.duration, args.rate
     seg = D / args.rounds
-    modes = (("worker", "plain"), ("worker + heavy reader", "heavy_reader"), ("worker + command flood", "flood"))
+    modes = (("worker", "plain"), ("worker + heavy reader", "heavy_reader"), ("worker + command flood", "flood"),
+             ("worker, Python loop", "python_loop"))
     work_label = f"bare loop + {args.work_us:g} us fixed work"
     runs: dict[str, list[dict]] = {"bare loop": [], work_label: [], **{label: [] for label, _ in modes}}
     for _ in range(args.rounds):

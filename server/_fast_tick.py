@@ -24,6 +24,9 @@ from sim import _plant
 
 from . import _safety
 
+#: slots of the per-tick array ``sc``, the first argument of :func:`teleop_tick`
+SC_TL, SC_DT, SC_SPAN1, SC_SPAN2, SC_ALLOWED1, SC_ALLOWED2 = range(6)
+
 
 @nb.njit(cache=True)
 def _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, info):
@@ -54,17 +57,20 @@ def _elements(model, P, q, qd, W, n, m):
 
 @nb.njit(cache=True)
 def teleop_tick(
-    t, tl, dt, max_step,
-    m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1,
-    m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2,
+    sc, max_step,
+    m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1,
+    m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2,
     op_on, opA, opf, opph, sl_on, slA, slf, slph,
     cp_traj, tk, R,
     Amap, xoff, G, cfg, Ssub, lim2,
     obs_on, Kf, Kl, w,
-    tmax1, rate1, flim1, allowed1, prev1,
-    tmax2, rate2, flim2, allowed2, prev2,
+    tmax1, rate1, flim1, prev1,
+    tmax2, rate2, flim2, prev2,
     e_joint, rec, off, info,
 ):
+    # the per-tick values (SC_*): law time, dt, how far each plant must advance, the force
+    # each arm may exert now (inf: no force limit)
+    tl, dt, span1, span2, allowed1, allowed2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5]
     n1 = hold1.shape[0]
     n2 = hold2.shape[0]
     k = Amap.shape[0]

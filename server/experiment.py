@@ -59,6 +59,8 @@ class ExperimentSpec(BaseModel):
     miss_run_limit: int = Field(MISS_RUN_LIMIT, ge=1, le=100000,
                                 description="more missed ticks in a row than this: fault and safe stop")
     law_wrapper: str | None = Field(None, description="MODULE:FUNCTION taking and returning the law (plugins, tests)")
+    compiled_loop: bool = Field(True, description="run the whole loop compiled where the experiment has a compiled "
+                                "tick (False: the Python loop around it; for comparison and debugging)")
 
 
 def _diag_sizes(diag: dict[str, Any]) -> list[tuple[str, int]]:
@@ -90,6 +92,18 @@ class _Base:
         self.events: list[tuple[str, Any]] = []
         self.t_law = 0.0
         self.last_heartbeat = 0.0
+
+    # the compiled tick and loop (server._fast_tick, server._fast_loop): TeleopExperiment in
+    # its common case; nothing here
+    @property
+    def fast_capable(self) -> bool:
+        return False
+
+    def fast_ready(self, t: float) -> bool:
+        return False
+
+    def fast_status(self, status: int) -> None:
+        pass
 
     def fault(self, key: str, message: str) -> None:
         if key not in self.faults:
@@ -294,7 +308,8 @@ class TeleopExperiment(_Base):
         self.rec = np.zeros(self.width)
         self._off = self.offsets()
         self._fast = self._fast_args()
-        self._argv: list[Any] | None = None
+        self._argv: tuple[Any, ...] | None = None
+        self._sc = np.zeros(6)
 
     def _fast_args(self) -> dict[str, Any] | None:
         """The compiled tick's fixed arguments, or None when this experiment needs the Python
@@ -330,10 +345,10 @@ class TeleopExperiment(_Base):
             "off": np.array([self._off[k] for k in names], dtype=np.int64), "info": np.full(1, -1, dtype=np.int64),
         }
 
-    def _fast_argv(self) -> list[Any]:
-        """The compiled tick's arguments. Arrays are passed once and updated in place by the
-        kernel; the per-tick scalars are the slots ``_SLOTS``. Rebuilt whenever an array may
-        have been replaced (a Python tick, a gain, wall or target change)."""
+    def _fast_argv(self) -> tuple[Any, ...]:
+        """The compiled tick's arguments after the per-tick array ``sc``. Arrays are passed once
+        and updated in place by the kernel. Rebuilt whenever an array may have been replaced
+        (a Python tick, a gain, wall or target change)."""
         f, p, law, st = self._fast, self.pair, self.law, self.setup
         assert f is not None
         ma, sl = self.master, self.slave
@@ -346,44 +361,61 @@ class TeleopExperiment(_Base):
         if st.coupling is not None and self.target_override is not None:
             ma.W[-1, 5 : 5 + p.master.m] = self.target_override
         op, so = f["op"], f["sl"]
-        return [
-            0.0, 0.0, 0.0, ma.max_step,
+        return (
+            ma.max_step,
             p.master.model_id, p.master.P, ma.plant._fd, ma.y, ma.tau, ma.plant._qmin, ma.plant._qmax, ma.plant._stop,
-            ma.W, ma.energy, 0.0,
+            ma.W, ma.energy,
             p.slave.model_id, p.slave.P, sl.plant._fd, sl.y, sl.tau, sl.plant._qmin, sl.plant._qmax, sl.plant._stop,
-            sl.W, sl.energy, 0.0,
+            sl.W, sl.energy,
             op[0], op[1], op[2], op[3], so[0], so[1], so[2], so[3],
             cp_traj, f["traj"][0], f["traj"][1],
             law._Amap, law._xoff, law._G, law._cfg, law._sub, law._lim2,
             self.obs is not None, f["Kf"], f["Kl"], self.w,
-            s1.tau_max, s1.rate, s1.force_limit is not None, np.inf, s1.prev,
-            s2.tau_max, s2.rate, s2.force_limit is not None, np.inf, s2.prev,
+            s1.tau_max, s1.rate, s1.force_limit is not None, s1.prev,
+            s2.tau_max, s2.rate, s2.force_limit is not None, s2.prev,
             self.e_joint, self.rec, f["off"], f["info"],
-        ]
+        )
 
-    # per-tick argument slots of the compiled tick: t 0, tl 1, dt 2, span1 14, span2 25,
-    # allowed1 50, allowed2 55 (tests/test_worker.py checks them against the signature)
+    @property
+    def fast_capable(self) -> bool:
+        """Whether this experiment has the compiled tick (and so the compiled loop)."""
+        return self._fast is not None and self.use_fast
 
-    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
-        from . import _fast_tick
+    def fast_ready(self, t: float) -> bool:
+        """Whether tick time t [s] can run as the compiled tick (the common case)."""
+        hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        return self.fast_capable and not self.paused and not self.faults and not hold_now
 
+    def fast_args(self) -> tuple[Any, ...]:
+        """The compiled tick's arguments after ``sc`` (see :func:`server._fast_tick.teleop_tick`)."""
         if self._argv is None:
             self._argv = self._fast_argv()
-        a, ma, sl = self._argv, self.master, self.slave
-        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
-        s1, s2 = self.safe
-        a[0], a[1], a[2], a[14], a[25] = t, self.t_law, dt, t - ma.t, t - sl.t
-        a[50] = s1.force_limit.allowed if s1.force_limit else np.inf
-        a[55] = s2.force_limit.allowed if s2.force_limit else np.inf
-        status, fm1, fm2 = _fast_tick.teleop_tick(*a)
-        ma.t, sl.t = max(ma.t, t), max(sl.t, t)
-        for s_, fm in ((s1, fm1), (s2, fm2)):
-            if s_.force_limit is not None:
-                s_.force_limit.update(fm, dt)
+        self.hold_q = None
+        return self._argv
+
+    def fast_status(self, status: int) -> None:
+        """Latch what a compiled tick's status reports (0 nothing, 1 law, 2 plant)."""
         if status == 1:
             self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite torque")
         elif status == 2:
             self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
+
+    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        from . import _fast_tick as F
+
+        ma, sl = self.master, self.slave
+        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
+        s1, s2 = self.safe
+        sc = self._sc
+        sc[F.SC_TL], sc[F.SC_DT], sc[F.SC_SPAN1], sc[F.SC_SPAN2] = self.t_law, dt, t - ma.t, t - sl.t
+        sc[F.SC_ALLOWED1] = s1.force_limit.allowed if s1.force_limit else np.inf
+        sc[F.SC_ALLOWED2] = s2.force_limit.allowed if s2.force_limit else np.inf
+        status, fm1, fm2 = F.teleop_tick(sc, *self.fast_args())
+        ma.t, sl.t = max(ma.t, t), max(sl.t, t)
+        for s_, fm in ((s1, fm1), (s2, fm2)):
+            if s_.force_limit is not None:
+                s_.force_limit.update(fm, dt)
+        self.fast_status(status)
         late, wall, missed, run = timing
         self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
         return self.rec
@@ -433,8 +465,7 @@ class TeleopExperiment(_Base):
             self.t_law += dt
         tl = self.t_law
         hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
-        if self._fast is not None and self.use_fast and not self.paused and not self.faults and not hold_now:
-            self.hold_q = None
+        if self.fast_ready(t):
             return self._fast_tick(k, t, dt, timing)
         self._argv = None  # the Python tick may replace the arrays the compiled tick holds
         if st.coupling is not None and isinstance(self.master, SimDevice):

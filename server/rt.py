@@ -4,7 +4,7 @@
 going where the OS refuses (no privilege, no such CPU, not Linux): it returns what it got.
 
 :class:`DeadlineClock` schedules tick k at t0 + k T on the monotonic clock. ``wait`` sleeps to
-``spin`` before the deadline, then spins. A wake more than ``late_limit`` (0.1 T) after its
+``spin`` before the deadline, then spins (compiled: :mod:`server._rtclock`). A wake more than ``late_limit`` (0.1 T) after its
 deadline misses that tick: the tick is not run (no control update, no sample), it is counted,
 and the clock moves on to the next deadline. So the samples are always within 0.1 T of their
 deadlines, and the number of samples equals the deadlines passed minus the missed ticks.
@@ -19,49 +19,11 @@ import os
 import time
 from typing import Any
 
+import numpy as np
+
+from . import _rtclock
+
 PR_SET_TIMERSLACK = 29
-CLOCK_MONOTONIC = 1
-
-_spin = None
-
-
-def compiled_spin():
-    """A spin-wait in compiled code, ``spin(deadline_ns, buf) -> now_ns``, on
-    clock_gettime(CLOCK_MONOTONIC) (the clock of time.monotonic_ns). A Python spin loop
-    runs the interpreter for the whole spin and leaves the caches and branch predictors
-    trained on itself: the tick after it runs about 3x slower than with warm caches. The
-    compiled loop is a few instructions. Compiled once per process (about 0.5 s; it calls
-    libc through ctypes, which numba cannot cache); None where that is not possible."""
-    global _spin
-    if _spin is not None:
-        return _spin
-    try:
-        import numba as nb
-        import numpy as np
-
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        cg = libc.clock_gettime
-        cg.argtypes = [ctypes.c_int, ctypes.c_void_p]
-        cg.restype = ctypes.c_int
-
-        @nb.njit
-        def spin(deadline_ns, buf):  # pragma: no cover - compiled
-            while True:
-                cg(CLOCK_MONOTONIC, buf.ctypes.data)
-                now = buf[0] * 1000000000 + buf[1]
-                if now >= deadline_ns:
-                    return now
-
-        buf = np.zeros(2, dtype=np.int64)
-        spin(0, buf)
-        if abs(spin(0, buf) - time.monotonic_ns()) > 10_000_000:  # not the same clock: do not use it
-            return None
-        _spin = (spin, buf)
-    except Exception:
-        _spin = None
-    return _spin
-
-
 def realtime_setup(priority: int | None = 50, cpu: int | None = -1, timer_slack_ns: int = 1000) -> dict[str, Any]:
     """Apply what the OS allows; returns {"sched": ..., "cpu": ..., "timer_slack_ns": ...}.
 
@@ -102,18 +64,20 @@ class Wake:
 
 
 class DeadlineClock:
-    """Absolute deadlines t0 + k T (time.monotonic_ns)."""
+    """Absolute deadlines t0 + k T (time.monotonic_ns); the waiting is compiled
+    (:func:`server._rtclock.wait`)."""
 
-    def __init__(self, rate: float, spin: float = 2e-4, late_limit: float | None = None, compiled: bool = True):
+    def __init__(self, rate: float, spin: float = 2e-4, late_limit: float | None = None):
         if not rate > 0:
             raise ValueError(f"rate must be > 0 [Hz], got {rate!r}")
         self.T = 1.0 / rate
         self.spin = min(spin, 0.5 * self.T)
         self.late_limit = 0.1 * self.T if late_limit is None else late_limit
+        self.spin_ns, self.late_limit_ns = round(self.spin * 1e9), round(self.late_limit * 1e9)
+        self.buf = np.zeros(2, dtype=np.int64)
+        _rtclock.wait(time.monotonic_ns(), -1, self.T, 0, 10**9, self.buf)  # load the compiled code
         self.t0_ns = time.monotonic_ns()
         self.k = -1
-        self._spin = compiled_spin() if compiled else None
-        self.t0_ns = time.monotonic_ns()  # after the spin's compilation
 
     def now(self) -> float:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
@@ -123,27 +87,8 @@ class DeadlineClock:
         self.k = -1
 
     def wait(self) -> Wake:
-        missed = 0
-        k = self.k + 1
-        while True:
-            deadline = k * self.T
-            remaining = deadline - self.now()
-            if remaining > self.spin:
-                time.sleep(remaining - self.spin)
-            if self._spin is not None:
-                fn, buf = self._spin
-                now = (fn(self.t0_ns + round(deadline * 1e9), buf) - self.t0_ns) * 1e-9
-            else:
-                while self.now() < deadline:
-                    pass
-                now = self.now()
-            late = now - deadline
-            if late <= self.late_limit:
-                self.k = k
-                return Wake(k, deadline, now, late, missed)
-            # too late for this deadline: skip it (and any others already past)
-            missed += 1
-            k += 1
-            while k * self.T + self.late_limit < self.now():
-                missed += 1
-                k += 1
+        k, now_ns, missed = _rtclock.wait(self.t0_ns, self.k, self.T, self.spin_ns, self.late_limit_ns, self.buf)
+        self.k = k
+        deadline = k * self.T
+        now = (now_ns - self.t0_ns) * 1e-9
+        return Wake(k, deadline, now, now - deadline, missed)

@@ -11,7 +11,10 @@ any number of readers in other processes read it without ever blocking the write
   how many (``lost``).
 
 Layout of the shared block: a header of 8 int64 [magic, version, width, capacity, count,
-closed, 0, 0] followed by capacity x width float64. Column names travel separately (the
+closed, sent, 0] followed by capacity x width float64. ``sent`` counts the commands the
+parent has queued for the worker (:meth:`Ring.note_sent`): the worker's compiled loop
+compares it with the commands it has taken to know, without a system call, when to return
+to Python for them. Column names travel separately (the
 worker's start message), so the block itself has no variable-length parts.
 """
 
@@ -24,7 +27,7 @@ import numpy as np
 
 MAGIC = 0x7E1E7E1E
 HEADER = 8
-_COUNT, _CLOSED = 4, 5
+COUNT, CLOSED, SENT = 4, 5, 6  # header slots
 
 
 class TelemetryError(RuntimeError):
@@ -68,11 +71,19 @@ class Ring:
 
     @property
     def count(self) -> int:
-        return int(self.header[_COUNT])
+        return int(self.header[COUNT])
 
     @property
     def closed(self) -> bool:
-        return bool(self.header[_CLOSED])
+        return bool(self.header[CLOSED])
+
+    def note_sent(self) -> None:
+        """One more command queued for the worker (called by its single sender, under a lock)."""
+        self.header[SENT] += 1
+
+    @property
+    def sent(self) -> int:
+        return int(self.header[SENT])
 
     def close(self) -> None:
         """Detach (and, for the owner, free) the block. Arrays obtained before stay valid
@@ -101,10 +112,14 @@ class Writer:
     def write(self, record: np.ndarray) -> None:
         self._data[self._count % self._cap] = record
         self._count += 1
-        self._header[_COUNT] = self._count  # publish after the data
+        self._header[COUNT] = self._count  # publish after the data
+
+    def sync(self) -> None:
+        """Take up the count after records were written by the compiled loop (server._fast_loop)."""
+        self._count = int(self._header[COUNT])
 
     def finish(self) -> None:
-        self._header[_CLOSED] = 1
+        self._header[CLOSED] = 1
 
 
 @dataclasses.dataclass

@@ -27,17 +27,18 @@ import gc
 import multiprocessing as mp
 import os
 import queue
+import threading
 import time
 import traceback
 from typing import Any
 
 import numpy as np
 
-from . import telemetry
+from . import _fast_loop, telemetry
 from .experiment import ExperimentSpec, probe
 
 MAX_COMMANDS_PER_TICK = 4
-COMMAND_BUDGET_S = 1.5e-4  # [s] from the wake: no more commands are taken in this tick after it
+COMMAND_BUDGET_NS = 150_000  # [ns] from the wake: no more commands are taken in this tick after it
 COMMAND_QUEUE_SIZE = 256
 COMMAND_TYPES = {"gains", "pause", "resume", "stop", "reset_fault", "heartbeat", "wall_add", "wall_update",
                  "wall_remove", "operator_target"}
@@ -80,8 +81,13 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         exp.events.clear()
         exp.last_heartbeat = 0.0
         clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
+        n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
+        fast = None
+        if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server._fast_loop)
+            fast = _fast_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
+            fast.warm_up(exp, _LoopState())
         ev_q.put(("started", {"columns": exp.names(), "kind": exp.kind, "realtime": rt, "pid": os.getpid(),
-                              "rate": spec.rate, "compiled_spin": clock._spin is not None}))
+                              "rate": spec.rate, "compiled_loop": fast is not None}))
     except BaseException as exc:  # report and leave: nothing has moved yet
         ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
         if exp is not None:
@@ -89,50 +95,55 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         return
     # The cyclic garbage collector would run inside ticks, at whatever moment allocations
     # trigger it. Freeze what exists now (modules, the experiment) and collect the young
-    # generations on a schedule instead, after the torque write: gen 0 every second, gen 1
-    # every 10 s. (Cycles that survive into gen 2 during a run are only freed at its end.)
+    # generations on a schedule instead, between ticks: gen 0 at most every second, gen 1
+    # every 10th time. (Cycles that survive into gen 2 during a run are only freed at its end.)
     gc.collect()
     gc.freeze()
     gc.disable()
-    gc_every = max(1, round(spec.rate))
     clock.restart()  # t = 0 is now: the parent has just been told the loop starts
-    n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
     T = clock.T
-    missed_total = 0
-    busy_prev = 0.0
-    prev_k = -1
-    prev_now = 0.0
+    st = _LoopState()
     reason = "duration"
+    n_gc = 0
+    next_gc = time.monotonic_ns() + 10**9
     try:
         while True:
             if os.getppid() != parent_pid:  # the parent died: stop the arm and leave at once
-                exp.zero()
-                exp.close()
-                if writer is not None:
-                    writer.finish()
-                os._exit(0)
-            w = clock.wait()
-            if n_ticks is not None and w.k >= n_ticks:  # ticks 0 .. n_ticks - 1
-                missed_total += n_ticks - 1 - prev_k  # deadlines skipped before the end
-                break
-            t0 = time.perf_counter()
-            missed_total += w.missed
-            if w.missed > spec.miss_run_limit:
-                exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})")
-            dt = (w.k - prev_k) * T if prev_k >= 0 else 0.0
-            rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, missed_total, w.missed))
-            rec[4] = (time.perf_counter() - t0) * 1e6  # compute: wake to torque written
-            rec[10] = busy_prev
-            writer.write(rec)
+                _parent_gone(exp, writer)
+            w = None
+            if fast is not None and exp.fast_ready((clock.k + 1) * T):
+                why = fast.run(exp, st)
+                if why == _fast_loop.R_PARENT:
+                    _parent_gone(exp, writer)
+                if why == _fast_loop.R_END:
+                    break
+                t0 = st.wake_ns
+                w = st.wake
+                writer.sync()
+                if why == _fast_loop.R_STATUS:  # the tick ran: latch its fault, then record it
+                    exp.fast_status(st.status)
+                    exp.rec[7] = exp.fault_code
+                    writer.write(exp.rec)
+                elif why == _fast_loop.R_HANDOVER:
+                    _python_tick(exp, writer, spec, st, w, t0, T)
+            else:
+                w = clock.wait()
+                if n_ticks is not None and w.k >= n_ticks:  # ticks 0 .. n_ticks - 1
+                    st.missed_total += n_ticks - 1 - st.prev_k  # deadlines skipped before the end
+                    break
+                t0 = time.monotonic_ns()
+                st.missed_total += w.missed
+                _python_tick(exp, writer, spec, st, w, t0, T)
             # between this tick and the next: the commands, all applied before the next tick,
             # within a time budget so that a flood cannot take the loop's time
             for _ in range(MAX_COMMANDS_PER_TICK):
-                if time.perf_counter() - t0 > COMMAND_BUDGET_S:
+                if time.monotonic_ns() - t0 > COMMAND_BUDGET_NS:
                     break
                 try:
                     cmd = cmd_q.get_nowait()
                 except queue.Empty:
                     break
+                st.taken += 1
                 try:
                     exp.command(cmd, w.now)
                 except Exception as exc:
@@ -140,10 +151,12 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
             for ev in exp.events:
                 ev_q.put(ev)
             exp.events.clear()
-            prev_k, prev_now = w.k, w.now
-            if w.k % gc_every == 0:
-                gc.collect(1 if w.k % (10 * gc_every) == 0 else 0)
-            busy_prev = (time.perf_counter() - t0) * 1e6
+            st.prev_now = w.now
+            if time.monotonic_ns() > next_gc:
+                n_gc += 1
+                gc.collect(1 if n_gc % 10 == 0 else 0)
+                next_gc = time.monotonic_ns() + 10**9
+            st.busy_prev = (time.monotonic_ns() - t0) * 1e-3
             if exp.stop_requested:
                 reason = "stopped"
                 break
@@ -159,9 +172,47 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         exp.zero()
         exp.close()
         if writer is not None:
+            writer.sync()
             writer.finish()
-        ev_q.put(("finished", {"reason": reason, "ticks": writer._count if writer else 0, "missed": missed_total,
-                               "faults": dict(exp.faults), "t_end": prev_k * T, "wall_end": prev_now}))
+        ev_q.put(("finished", {"reason": reason, "ticks": writer._count if writer else 0, "missed": st.missed_total,
+                               "faults": dict(exp.faults), "t_end": st.prev_k * T, "wall_end": st.prev_now}))
+
+
+class _LoopState:
+    """The worker loop's own state, shared with the compiled loop (server._fast_loop)."""
+
+    def __init__(self) -> None:
+        self.prev_k = -1  # the last executed tick
+        self.missed_total = 0
+        self.busy_prev = 0.0  # [us] the previous tick's whole time
+        self.taken = 0  # commands taken off the queue
+        self.prev_now = 0.0
+        self.wake: Any = None
+        self.wake_ns = 0
+        self.status = 0
+
+
+def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: _LoopState, w: Any, t0: int, T: float) -> None:
+    """One tick in Python (every experiment; for the compiled tick's experiments, the ticks it
+    hands over): the missed-ticks fault, the tick, its timing columns, the record."""
+    if w.missed > spec.miss_run_limit:
+        exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})")
+    dt = (w.k - st.prev_k) * T if st.prev_k >= 0 else 0.0
+    rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, st.missed_total, w.missed))
+    rec[4] = (time.monotonic_ns() - t0) * 1e-3  # compute: wake to torque written
+    rec[10] = st.busy_prev
+    writer.write(rec)
+    st.prev_k = w.k
+
+
+def _parent_gone(exp: Any, writer: telemetry.Writer | None) -> None:
+    """The parent died: stop the arm and leave at once."""
+    exp.zero()
+    exp.close()
+    if writer is not None:
+        writer.sync()
+        writer.finish()
+    os._exit(0)
 
 
 class WorkerHandle:
@@ -183,6 +234,7 @@ class WorkerHandle:
         self.info: dict[str, Any] = {}
         self.finished: dict[str, Any] | None = None
         self._events: list[tuple[str, Any]] = []
+        self._send_lock = threading.Lock()
 
     @property
     def columns(self) -> list[str]:
@@ -258,10 +310,12 @@ class WorkerHandle:
 
     def send(self, cmd: dict[str, Any]) -> None:
         self.validate(cmd)
-        try:
-            self.cmd_q.put_nowait(cmd)
-        except queue.Full:
-            raise CommandQueueFull(f"the worker's command queue is full ({COMMAND_QUEUE_SIZE} commands); retry later") from None
+        with self._send_lock:
+            try:
+                self.cmd_q.put_nowait(cmd)
+            except queue.Full:
+                raise CommandQueueFull(f"the worker's command queue is full ({COMMAND_QUEUE_SIZE} commands); retry later") from None
+            self.ring.note_sent()  # the compiled loop returns to Python for it
 
     def reader(self, start: int | None = 0) -> telemetry.Reader:
         return telemetry.Reader(self.ring, start)
@@ -292,10 +346,12 @@ class WorkerHandle:
 
     def stop(self, timeout: float = 5.0) -> None:
         if self.proc.is_alive():
-            try:
-                self.cmd_q.put({"type": "stop"}, timeout=1.0)
-            except queue.Full:
-                pass
+            with self._send_lock:
+                try:
+                    self.cmd_q.put({"type": "stop"}, timeout=1.0)
+                    self.ring.note_sent()
+                except queue.Full:
+                    pass
             self.proc.join(timeout)
         if self.proc.is_alive():
             self.kill()

@@ -152,6 +152,7 @@ def _col(data, cols, name):
 
 def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 1.5, "out": str(tmp_path)})
+    assert h.info["compiled_loop"]  # the whole loop compiled (server/_fast_loop.py)
     fin = h.finished
     h.close()
     assert fin["reason"] == "duration"
@@ -167,6 +168,7 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
 def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 0.8, "law_wrapper": "faulty_laws:nan_after", "out": str(tmp_path)}
     data, cols, events, h = _run(spec, commands=[(0.65, {"type": "reset_fault"})])
+    assert not h.info["compiled_loop"]  # a wrapped law: the Python tick
     h.close()
     t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
     faults = [e for e in events if e[0] == "fault"]
@@ -321,16 +323,6 @@ def test_compiled_tick_equals_the_python_tick(scenario):
     assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
 
 
-def test_compiled_tick_argument_slots():
-    import inspect
-
-    from server import _fast_tick
-
-    params = list(inspect.signature(_fast_tick.teleop_tick.py_func).parameters)
-    slots = {"t": 0, "tl": 1, "dt": 2, "span1": 14, "span2": 25, "allowed1": 50, "allowed2": 55}
-    assert {name: params[i] for name, i in slots.items()} == {k: k for k in slots}
-
-
 def test_simulated_device_at_4_khz(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0, "out": str(tmp_path)})
     fin = h.finished
@@ -344,3 +336,126 @@ def test_simulated_device_at_4_khz(tmp_path):
     live.update(data)
     assert live.stats()["ticks"] == min(4000, len(data))
     assert "Hz" in live.line()
+
+
+# -- the compiled loop (server/_fast_loop.py), in-process ---------------------------------
+
+
+class _St:
+    prev_k, missed_total, busy_prev, taken = -1, 0, 0.0, 0
+
+
+def _compiled(scenario, ticks):
+    """Run the compiled loop in this process for ``ticks`` ticks, with a gain change in the
+    middle; returns the experiment, the recorded rows and the loop."""
+    from server import _fast_loop
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario=scenario))
+    ring = telemetry.Ring.create(exp.width, 4096)
+    clock = DeadlineClock(1000.0)
+    loop = _fast_loop.CompiledLoop(clock, ring, ticks // 2, os.getppid(), 10_000)
+    st = _St()
+    loop.warm_up(exp, st)
+    clock.restart()
+    assert loop.run(exp, st) == _fast_loop.R_END
+    exp.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 0.0)
+    loop.li[_fast_loop.LI_NTICKS] = ticks
+    assert loop.run(exp, st) == _fast_loop.R_END
+    rows = ring.data[: ring.count].copy()
+    ring.close()
+    return exp, rows, loop, st
+
+
+def test_compiled_loop_equals_the_python_tick():
+    """The compiled loop's records equal TeleopExperiment's Python tick at the same ticks, with
+    a gain change in the middle: the force limit, law time, plant times and columns."""
+    from server.experiment import ExperimentSpec, build
+
+    exp, rows, _, st = _compiled("ch7-teleop-offset", 600)
+    assert exp.safe[0].force_limit is not None  # the Omni's force limit is in the comparison
+    assert len(rows) + st.missed_total == 600 - 1  # tick 300 is the first run's end: woken, not run
+    ref = build(ExperimentSpec(scenario="ch7-teleop-offset"))
+    ref.use_fast = False
+    prev = -1
+    want = []
+    for k in rows[:, 1].astype(int):
+        if prev < 300 <= k:
+            ref.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 0.0)
+        dt = (k - prev) * 1e-3 if prev >= 0 else 0.0
+        want.append(ref.tick(k, k * 1e-3, dt, (0.0, 0.0, 0, 0)).copy())
+        prev = k
+    want = np.array(want)
+    timing = [2, 3, 4, 5, 6, 10]  # wall, late, compute, missed, run, busy: the clock's own
+    keep = [j for j in range(rows.shape[1]) if j not in timing]
+    scale = np.abs(want[:, keep]).max(axis=0) + 1e-12
+    assert np.all(np.abs(rows[:, keep] - want[:, keep]) <= 1e-9 * scale)
+    assert exp.t_law == pytest.approx(ref.t_law, abs=1e-12)
+    assert exp.safe[0].force_limit.allowed == pytest.approx(ref.safe[0].force_limit.allowed, abs=1e-12)
+    assert np.all(rows[:, 4] > 0) and np.all(rows[:, 3] <= 100.0 + 1e-6)  # compute measured; wakes within 0.1 T
+
+
+def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torque():
+    from server import _fast_loop
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
+    ring = telemetry.Ring.create(exp.width, 64)
+    clock = DeadlineClock(1000.0)
+    loop = _fast_loop.CompiledLoop(clock, ring, 1000, os.getppid(), 10_000)
+    st = _St()
+    loop.warm_up(exp, st)
+    clock.restart()
+    assert exp.fast_args()[34] is exp.law._G
+    exp.law._G[0] = np.nan  # the law's K_v, poisoned in place
+    assert loop.run(exp, st) == _fast_loop.R_STATUS and st.status == 1
+    assert ring.count == 0  # not published: the worker latches the fault first
+    o = exp.offsets()["tau"]
+    assert np.all(exp.rec[o : o + exp.pair.n] == 0.0)  # zero torque from the arms' safety stage
+    assert np.all(exp.safe[0].prev == 0.0) and np.all(exp.safe[1].prev == 0.0)
+    exp.fast_status(st.status)
+    assert "law_nonfinite" in exp.faults and not exp.fast_ready(st.wake.k * 1e-3)
+    ring.close()
+
+
+def test_commands_bring_the_compiled_loop_back_to_python():
+    from server import _fast_loop
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
+    ring = telemetry.Ring.create(exp.width, 64)
+    clock = DeadlineClock(1000.0)
+    loop = _fast_loop.CompiledLoop(clock, ring, 1000, os.getppid(), 10_000)
+    st = _St()
+    loop.warm_up(exp, st)
+    clock.restart()
+    ring.note_sent()
+    assert loop.run(exp, st) == _fast_loop.R_COMMANDS
+    assert ring.count == 1 and st.prev_k == 0  # after one tick, written
+    st.taken = 1
+    exp.last_heartbeat, exp.spec.heartbeat_timeout = 0.0, 0.02
+    assert loop.run(exp, st) == _fast_loop.R_HANDOVER  # the heartbeat is lost: Python holds
+    assert st.wake.k * 1e-3 > 0.02 and ring.count == 21
+    ring.close()
+
+
+def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
+    """The compiled loop's own miss count: the worker is stopped (SIGSTOP) for 60 ms."""
+    spec = {"scenario": "ch7-teleop-offset", "duration": 3.0, "miss_run_limit": 20}
+    h = WorkerHandle(spec)
+    info = h.start()
+    assert info["compiled_loop"]
+    rec = Recorder(h.ring, info["columns"], tmp_path).start()
+    time.sleep(0.4)
+    os.kill(h.proc.pid, signal.SIGSTOP)
+    time.sleep(0.06)
+    os.kill(h.proc.pid, signal.SIGCONT)
+    h.wait(10)
+    h.events()
+    data = rec.finish(csv_name=None)
+    fin = h.finished
+    cols = info["columns"]
+    h.close()
+    assert fin["reason"] == "safe_stop" and "missed_ticks" in fin["faults"]
+    assert _col(data, cols, "miss_run").max() > 20
+    assert _col(data, cols, "t")[-1, 0] < 1.5

@@ -1,0 +1,175 @@
+"""The realtime loop in compiled code, for the compiled teleoperation tick.
+
+:func:`run` repeats, without returning to Python: the compiled clock's wait
+(:func:`server._rtclock.wait`), the compiled tick (:func:`server._fast_tick.teleop_tick`),
+the Omni force limit's update, the loop-timing columns and the telemetry write into the
+shared ring. So from the wake to the torque written, and from there to the record published,
+no interpreter runs, and between ticks the caches hold only the loop.
+
+It returns to Python (``R_*``) when Python has to act:
+
+* ``R_COMMANDS``: after a tick was written, the parent has sent commands the worker has not
+  taken (``header[telemetry.SENT]`` > taken);
+* ``R_STATUS``: a tick's law or plant output was not finite; its record is in ``rec`` but not
+  written, the caller latches the fault, sets the fault column and writes it;
+* ``R_HANDOVER``: the wake is for a tick Python must run (a heartbeat lost: the position hold;
+  too many ticks missed in a row: the fault); the wake is in ``li``/``lf``;
+* ``R_PARENT``: the parent process is gone; ``R_END``: the run's last deadline has passed.
+
+It releases the GIL: the worker's other threads (the event queue's feeder, which delivers
+"started" and the faults to the parent) run while the loop sleeps.
+
+The loop's state lives in two arrays (slots ``LI_*`` and ``LF_*``) that the caller syncs with
+the Python loop and the experiment at every entry and return (:class:`CompiledLoop`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from . import _rtclock, telemetry
+from ._fast_tick import SC_ALLOWED1, SC_ALLOWED2, SC_DT, SC_SPAN1, SC_SPAN2, SC_TL, teleop_tick
+
+R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT = range(5)
+
+# int64 state: clock origin [ns], last deadline index, last executed tick, missed total, number
+# of ticks (-1: no end), commands taken, parent pid, miss limit, wake (k, missed, time [ns]),
+# status, spin [ns], late limit [ns]
+(LI_T0, LI_K, LI_PREVK, LI_MISSED, LI_NTICKS, LI_TAKEN, LI_PARENT, LI_MISSLIMIT, LI_WK, LI_WMISSED,
+ LI_WAKE, LI_STATUS, LI_SPIN, LI_LATE) = range(14)
+# float64 state: period [s], law time [s], master and slave plant times [s], last heartbeat and
+# its timeout [s] (inf: none), previous tick's busy time [us], wake (time since t0, lateness) [s],
+# then per arm: force limit on (0/1), allowed, peak, continuous [N] and ramp [s]
+(LF_T, LF_TLAW, LF_MAT, LF_SLT, LF_HB, LF_HBTIMEOUT, LF_BUSY, LF_NOW, LF_LATE) = range(9)
+LF_FL1, LF_FL2 = 9, 14
+
+
+@nb.njit(cache=True)
+def _force_limit(lf, i, f_cmd, dt):
+    """server.safety.ForceLimit.update on the slots at i: [on, allowed, peak, continuous, ramp]."""
+    if lf[i] < 0.5:
+        return
+    peak, cont = lf[i + 2], lf[i + 3]
+    rate = (peak - cont) / lf[i + 4]
+    if f_cmd > cont:
+        lf[i + 1] = max(cont, lf[i + 1] - rate * dt)
+    else:
+        lf[i + 1] = min(peak, lf[i + 1] + rate * dt)
+
+
+@nb.njit(cache=True, nogil=True)
+def run(sc, args, rec, data, header, li, lf, buf):
+    T = lf[LF_T]
+    t0 = li[LI_T0]
+    cap = data.shape[0]
+    width = data.shape[1]
+    while True:
+        if _rtclock.parent_pid() != li[LI_PARENT]:
+            return R_PARENT
+        k, wake, missed = _rtclock.wait(t0, li[LI_K], T, li[LI_SPIN], li[LI_LATE], buf)
+        li[LI_K] = k
+        n = li[LI_NTICKS]
+        if n >= 0 and k >= n:  # ticks 0 .. n - 1
+            li[LI_MISSED] += n - 1 - li[LI_PREVK]  # deadlines skipped before the end
+            return R_END
+        li[LI_MISSED] += missed
+        t = k * T
+        now = (wake - t0) * 1e-9
+        li[LI_WK], li[LI_WMISSED], li[LI_WAKE] = k, missed, wake
+        lf[LF_NOW], lf[LF_LATE] = now, now - t
+        if missed > li[LI_MISSLIMIT] or (t - lf[LF_HB]) > lf[LF_HBTIMEOUT]:
+            return R_HANDOVER
+        prev = li[LI_PREVK]
+        dt = (k - prev) * T if prev >= 0 else 0.0
+        lf[LF_TLAW] += dt
+        sc[SC_TL], sc[SC_DT] = lf[LF_TLAW], dt
+        sc[SC_SPAN1], sc[SC_SPAN2] = t - lf[LF_MAT], t - lf[LF_SLT]
+        sc[SC_ALLOWED1] = lf[LF_FL1 + 1] if lf[LF_FL1] > 0.5 else np.inf
+        sc[SC_ALLOWED2] = lf[LF_FL2 + 1] if lf[LF_FL2] > 0.5 else np.inf
+        status, fm1, fm2 = teleop_tick(sc, *args)
+        compute = (_rtclock.now_ns(buf) - wake) * 1e-3  # wake to torque written [us]
+        lf[LF_MAT], lf[LF_SLT] = max(lf[LF_MAT], t), max(lf[LF_SLT], t)
+        _force_limit(lf, LF_FL1, fm1, dt)
+        _force_limit(lf, LF_FL2, fm2, dt)
+        rec[0], rec[1], rec[2], rec[3], rec[4] = t, k, now, (now - t) * 1e6, compute
+        rec[5], rec[6], rec[7], rec[8], rec[9], rec[10] = li[LI_MISSED], missed, 0.0, 0.0, 0.0, lf[LF_BUSY]
+        li[LI_PREVK] = k
+        if status != 0:
+            li[LI_STATUS] = status
+            return R_STATUS
+        # telemetry.Writer.write: the row, then the count. The external call between them
+        # (clock_gettime may read any memory the caller can reach) keeps the compiler from
+        # publishing the count before the row; x86 keeps the stores in order.
+        c = header[telemetry.COUNT]
+        slot = c % cap
+        for j in range(width):
+            data[slot, j] = rec[j]
+        end = _rtclock.now_ns(buf)
+        header[telemetry.COUNT] = c + 1
+        lf[LF_BUSY] = (end - wake) * 1e-3
+        if header[telemetry.SENT] != li[LI_TAKEN]:
+            return R_COMMANDS
+
+
+class CompiledLoop:
+    """The state arrays of :func:`run` and their sync with the worker's Python loop."""
+
+    def __init__(self, clock: Any, ring: telemetry.Ring, n_ticks: int | None, parent_pid: int, miss_limit: int):
+        self.clock, self.ring = clock, ring
+        self.li = np.zeros(14, dtype=np.int64)
+        self.lf = np.zeros(19)
+        self.sc = np.zeros(6)
+        self.buf = np.zeros(2, dtype=np.int64)
+        li = self.li
+        li[LI_NTICKS] = -1 if n_ticks is None else n_ticks
+        li[LI_PARENT], li[LI_MISSLIMIT] = parent_pid, miss_limit
+        li[LI_SPIN], li[LI_LATE] = clock.spin_ns, clock.late_limit_ns
+        self.lf[LF_T] = clock.T
+
+    def warm_up(self, exp: Any, state: Any) -> None:
+        """Load the compiled loop for this experiment's argument types without running a tick
+        (a parent pid that cannot match returns at once)."""
+        pid = int(self.li[LI_PARENT])
+        self.li[LI_PARENT] = -1
+        try:
+            self.run(exp, state)
+        finally:
+            self.li[LI_PARENT] = pid
+
+    def run(self, exp: Any, state: Any) -> int:
+        """Run compiled ticks from the Python loop's ``state`` (prev_k, missed_total,
+        busy_prev, taken) until Python must act; returns the reason and updates ``state``,
+        the clock, the experiment and ``state.wake`` (a server.rt.Wake, for R_HANDOVER/R_STATUS/R_COMMANDS)."""
+        from .rt import Wake
+
+        li, lf = self.li, self.lf
+        ma, sl = exp.master, exp.slave
+        f1, f2 = exp.safe[0].force_limit, exp.safe[1].force_limit
+        li[LI_T0], li[LI_K], li[LI_PREVK] = self.clock.t0_ns, self.clock.k, state.prev_k
+        li[LI_MISSED], li[LI_TAKEN] = state.missed_total, state.taken
+        lf[LF_TLAW], lf[LF_MAT], lf[LF_SLT] = exp.t_law, ma.t, sl.t
+        lf[LF_HB] = exp.last_heartbeat
+        lf[LF_HBTIMEOUT] = np.inf if exp.spec.heartbeat_timeout is None else exp.spec.heartbeat_timeout
+        lf[LF_BUSY] = state.busy_prev
+        for i, fl in ((LF_FL1, f1), (LF_FL2, f2)):
+            if fl is not None:
+                lf[i : i + 5] = (1.0, fl.allowed, fl.peak, fl.continuous, fl.ramp_s)
+            else:
+                lf[i] = 0.0
+        args = exp.fast_args()
+        reason = int(run(self.sc, args, exp.rec, self.ring.data, self.ring.header, li, lf, self.buf))
+        self.clock.k = int(li[LI_K])
+        state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])
+        exp.t_law, ma.t, sl.t = float(lf[LF_TLAW]), float(lf[LF_MAT]), float(lf[LF_SLT])
+        for i, fl in ((LF_FL1, f1), (LF_FL2, f2)):
+            if fl is not None:
+                fl.allowed = float(lf[i + 1])
+        k = int(li[LI_WK])
+        state.wake = Wake(k, k * self.clock.T, float(lf[LF_NOW]), float(lf[LF_LATE]), int(li[LI_WMISSED]))
+        state.wake_ns = int(li[LI_WAKE])
+        state.status = int(li[LI_STATUS])
+        li[LI_STATUS] = 0
+        return reason
