@@ -162,7 +162,10 @@ def pooled(runs: list[dict]) -> dict:
     comp = np.concatenate([r["compute_us"] for r in runs])
     return {"missed": missed, "missed_rate": missed / n, "wake_late_p99_us": float(np.percentile(late, 99)),
             "compute_p99_us": float(np.percentile(comp, 99)), "sent": sum(r.get("sent", 0) for r in runs),
-            "refused": sum(r.get("refused", 0) for r in runs)}
+            "refused": sum(r.get("refused", 0) for r in runs),
+            # the spread over the rounds (the host drifts): per-round missed ticks and p99 lateness
+            "rounds_missed": [int(r["missed"]) for r in runs],
+            "rounds_wake_late_p99_us": [round(float(np.percentile(r["late_us"], 99)), 1) for r in runs]}
 
 
 def main() -> None:
@@ -185,15 +188,20 @@ def main() -> None:
         for label, mode in modes:
             runs[label].append(run_worker(seg, R, mode))
     res = {k: pooled(v) for k, v in runs.items()}
-    b = res["bare loop"]
+    b, bw = res["bare loop"], res[work_label]
     print(f"{D:g} s at {R:g} Hz per condition, in {args.rounds} interleaved rounds; ch7-teleop (two simulated Omnis), "
           f"recorder on, telemetry read at 60 Hz")
-    print(f"{'':<26} {'missed':>8} {'rate':>8} {'x bare':>7} {'wake p99':>10} {'x bare':>7} {'compute p99':>12}")
+    print(f"{'':<30} {'missed':>7} {'rate':>8} {'x bare':>7} {'wake p99':>10} {'x bare':>7} {'x work':>7} {'compute p99':>12}")
+
+    def ratio(a: float, c: float) -> float:
+        return a / c if c else float("nan")
+
     for label, r in res.items():
-        mr = r["missed_rate"] / b["missed_rate"] if b["missed_rate"] else float("nan")
-        wl = r["wake_late_p99_us"] / b["wake_late_p99_us"] if b["wake_late_p99_us"] else float("nan")
-        print(f"{label:<26} {r['missed']:>8d} {100 * r['missed_rate']:>7.3f}% {mr:>7.2f} {r['wake_late_p99_us']:>8.1f}us"
-              f" {wl:>7.2f} {r['compute_p99_us']:>10.1f}us")
+        print(f"{label:<30} {r['missed']:>7d} {100 * r['missed_rate']:>7.3f}% {ratio(r['missed_rate'], b['missed_rate']):>7.2f}"
+              f" {r['wake_late_p99_us']:>8.1f}us {ratio(r['wake_late_p99_us'], b['wake_late_p99_us']):>7.2f}"
+              f" {ratio(r['wake_late_p99_us'], bw['wake_late_p99_us']):>7.2f} {r['compute_p99_us']:>10.1f}us")
+        print(f"{'':<30} rounds: missed {r['rounds_missed']}, wake p99 {r['rounds_wake_late_p99_us']} us")
+    print("x work: against the bare loop doing the fixed compiled work (a loop that computes each tick)")
     f = res["worker + command flood"]
     print(f"command flood: {f['sent']} commands taken, {f['refused']} refused (queue full)")
     print(json.dumps(res))

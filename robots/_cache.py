@@ -7,6 +7,9 @@ named by a hash of the numba version and of every source file that holds compile
 mentioning numba or njit) in robots, sim and controllers. Any change to them gives a fresh
 cache; edits to pure-Python files do not cost a recompilation.
 
+Caches of other source versions that have not been used for ``KEEP_DAYS`` are removed (each is
+tens of MB; one that is still wanted is simply compiled again).
+
 Must run before any ``@njit(cache=True)`` function is defined: ``robots/__init__.py`` imports it
 first. The base directory is ``$TELETUNE_CACHE_DIR`` or ``$XDG_CACHE_HOME/teletune``
 (default ``~/.cache/teletune``).
@@ -16,9 +19,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import time
 from pathlib import Path
 
 _PACKAGES = ("robots", "sim", "controllers", "server")
+KEEP_DAYS = 7
 
 
 def source_hash() -> str:
@@ -44,13 +50,25 @@ def configure() -> Path:
     path = Path(base) / f"numba-{source_hash()}"
     try:
         path.mkdir(parents=True, exist_ok=True)
+        os.utime(path)  # in use
     except OSError:
         return path  # unwritable: numba falls back to its own locators
+    _prune(path)
     import numba
 
     os.environ["NUMBA_CACHE_DIR"] = str(path)
     numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]
     return path
+
+
+def _prune(keep: Path) -> None:
+    cutoff = time.time() - KEEP_DAYS * 86400
+    for old in keep.parent.glob("numba-*"):
+        try:
+            if old != keep and old.is_dir() and old.stat().st_mtime < cutoff:
+                shutil.rmtree(old, ignore_errors=True)
+        except OSError:
+            pass
 
 
 CACHE_DIR = configure()

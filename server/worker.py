@@ -14,8 +14,10 @@ Parent side, :class:`WorkerHandle`:
 
 Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick runs
 ``experiment.tick`` (wake to torque written: the ``compute_us`` column), writes the telemetry
-record, then takes at most ``MAX_COMMANDS_PER_TICK`` commands within ``COMMAND_BUDGET_S`` of
-the wake; they are applied before the next tick, all at once. ``busy_us`` is the previous
+record, then takes at most ``MAX_COMMANDS_PER_TICK`` commands within ``COMMAND_BUDGET_NS`` of
+the wake; they are applied before the next tick, all at once. An experiment with a compiled
+tick runs its ticks in the compiled loop (:mod:`server._fast_loop`) instead, which comes
+back to this loop only when Python has to act (commands, a fault, a hold, the end). ``busy_us`` is the previous
 tick's whole time, commands and telemetry included. It checks every tick that its parent is
 alive: if not, it zeroes the torques and exits (well within 100 ms). More than 20 missed ticks
 in a row latch ``missed_ticks`` and stop the run safely (zero torque).
