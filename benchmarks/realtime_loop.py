@@ -172,7 +172,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=1000.0)
-    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--work-us", type=float, default=25.0,
                     help="the fixed workload of the compute floor [us, warm caches]; 25 us is the compiled tick's")
     args = ap.parse_args()

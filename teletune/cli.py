@@ -338,6 +338,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
     summary.update(_realtime_metrics(rows, cols, info["kind"]))
     summary["loop"] = loop_stats(rows, cols, rate, fin.get("missed"))
     summary["os_realtime"] = info.get("realtime")
+    summary["compiled_loop"] = info.get("compiled_loop")
     summary["faults"] = faults
     summary["stop_reason"] = fin.get("reason", "worker died")
     if died:
