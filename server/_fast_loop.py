@@ -1,8 +1,8 @@
-"""The realtime loop in compiled code, for the compiled teleoperation tick.
+"""The realtime loop in compiled code, for the compiled ticks of ``server._fast_tick``.
 
-:func:`run` repeats, without returning to Python: the compiled clock's wait
-(:func:`server._rtclock.wait`), the compiled tick (:func:`server._fast_tick.teleop_tick`),
-the Omni force limit's update, the loop-timing columns and the telemetry write into the
+:func:`run` (teleoperation) and :func:`run_arm` (one arm) repeat, without returning to
+Python: the compiled clock's wait (:func:`server._rtclock.wait`), the compiled tick
+(:func:`server._fast_tick.teleop_tick` or ``arm_tick``), the Omni force limits' update, the loop-timing columns and the telemetry write into the
 shared ring. So from the wake to the torque written, and from there to the record published,
 no interpreter runs, and between ticks the caches hold only the loop.
 
@@ -31,7 +31,16 @@ import numba as nb
 import numpy as np
 
 from . import _rtclock, telemetry
-from ._fast_tick import SC_ALLOWED1, SC_ALLOWED2, SC_DT, SC_SPAN1, SC_SPAN2, SC_TL, teleop_tick
+from ._fast_tick import (
+    SC_ALLOWED1,
+    SC_ALLOWED2,
+    SC_DT,
+    SC_SPAN1,
+    SC_SPAN2,
+    SC_TL,
+    arm_tick,
+    teleop_tick,
+)
 
 R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT = range(5)
 
@@ -60,58 +69,94 @@ def _force_limit(lf, i, f_cmd, dt):
         lf[i + 1] = min(peak, lf[i + 1] + rate * dt)
 
 
-@nb.njit(cache=True, nogil=True)
-def run(sc, args, rec, data, header, li, lf, buf):
+@nb.njit(cache=True)
+def _wake(sc, li, lf, buf):
+    """Wait for the next tick and prepare ``sc``: returns -1 to run the tick, or the R_* to return."""
     T = lf[LF_T]
     t0 = li[LI_T0]
-    cap = data.shape[0]
-    width = data.shape[1]
-    while True:
-        if _rtclock.parent_pid() != li[LI_PARENT]:
-            return R_PARENT
-        k, wake, missed = _rtclock.wait(t0, li[LI_K], T, li[LI_SPIN], li[LI_LATE], buf)
-        li[LI_K] = k
-        n = li[LI_NTICKS]
-        if n >= 0 and k >= n:  # ticks 0 .. n - 1
-            li[LI_MISSED] += n - 1 - li[LI_PREVK]  # deadlines skipped before the end
-            return R_END
-        li[LI_MISSED] += missed
-        t = k * T
-        now = (wake - t0) * 1e-9
-        li[LI_WK], li[LI_WMISSED], li[LI_WAKE] = k, missed, wake
-        lf[LF_NOW], lf[LF_LATE] = now, now - t
-        if missed > li[LI_MISSLIMIT] or (t - lf[LF_HB]) > lf[LF_HBTIMEOUT]:
-            return R_HANDOVER
-        prev = li[LI_PREVK]
-        dt = (k - prev) * T if prev >= 0 else 0.0
-        lf[LF_TLAW] += dt
-        sc[SC_TL], sc[SC_DT] = lf[LF_TLAW], dt
-        sc[SC_SPAN1], sc[SC_SPAN2] = t - lf[LF_MAT], t - lf[LF_SLT]
-        sc[SC_ALLOWED1] = lf[LF_FL1 + 1] if lf[LF_FL1] > 0.5 else np.inf
-        sc[SC_ALLOWED2] = lf[LF_FL2 + 1] if lf[LF_FL2] > 0.5 else np.inf
-        status, fm1, fm2 = teleop_tick(sc, *args)
-        compute = (_rtclock.now_ns(buf) - wake) * 1e-3  # wake to torque written [us]
-        lf[LF_MAT], lf[LF_SLT] = max(lf[LF_MAT], t), max(lf[LF_SLT], t)
+    if _rtclock.parent_pid() != li[LI_PARENT]:
+        return R_PARENT
+    k, wake, missed = _rtclock.wait(t0, li[LI_K], T, li[LI_SPIN], li[LI_LATE], buf)
+    li[LI_K] = k
+    n = li[LI_NTICKS]
+    if n >= 0 and k >= n:  # ticks 0 .. n - 1
+        li[LI_MISSED] += n - 1 - li[LI_PREVK]  # deadlines skipped before the end
+        return R_END
+    li[LI_MISSED] += missed
+    t = k * T
+    now = (wake - t0) * 1e-9
+    li[LI_WK], li[LI_WMISSED], li[LI_WAKE] = k, missed, wake
+    lf[LF_NOW], lf[LF_LATE] = now, now - t
+    if missed > li[LI_MISSLIMIT] or (t - lf[LF_HB]) > lf[LF_HBTIMEOUT]:
+        return R_HANDOVER
+    prev = li[LI_PREVK]
+    dt = (k - prev) * T if prev >= 0 else 0.0
+    lf[LF_TLAW] += dt
+    sc[SC_TL], sc[SC_DT] = lf[LF_TLAW], dt
+    sc[SC_SPAN1], sc[SC_SPAN2] = t - lf[LF_MAT], t - lf[LF_SLT]
+    sc[SC_ALLOWED1] = lf[LF_FL1 + 1] if lf[LF_FL1] > 0.5 else np.inf
+    sc[SC_ALLOWED2] = lf[LF_FL2 + 1] if lf[LF_FL2] > 0.5 else np.inf
+    return -1
+
+
+@nb.njit(cache=True)
+def _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2):
+    """After the tick: timing columns, force limits, the telemetry write; -1 to go on, or R_*."""
+    compute = (_rtclock.now_ns(buf) - li[LI_WAKE]) * 1e-3  # wake to torque written [us]
+    k = li[LI_WK]
+    t = k * lf[LF_T]
+    dt = sc[SC_DT]
+    lf[LF_MAT], lf[LF_SLT] = max(lf[LF_MAT], t), max(lf[LF_SLT], t)
+    if np.isfinite(fm1):  # nan: no update (a single arm's fault tick, as its Python tick)
         _force_limit(lf, LF_FL1, fm1, dt)
+    if np.isfinite(fm2):
         _force_limit(lf, LF_FL2, fm2, dt)
-        rec[0], rec[1], rec[2], rec[3], rec[4] = t, k, now, (now - t) * 1e6, compute
-        rec[5], rec[6], rec[7], rec[8], rec[9], rec[10] = li[LI_MISSED], missed, 0.0, 0.0, 0.0, lf[LF_BUSY]
-        li[LI_PREVK] = k
-        if status != 0:
-            li[LI_STATUS] = status
-            return R_STATUS
-        # telemetry.Writer.write: the row, then the count. The external call between them
-        # (clock_gettime may read any memory the caller can reach) keeps the compiler from
-        # publishing the count before the row; x86 keeps the stores in order.
-        c = header[telemetry.COUNT]
-        slot = c % cap
-        for j in range(width):
-            data[slot, j] = rec[j]
-        end = _rtclock.now_ns(buf)
-        header[telemetry.COUNT] = c + 1
-        lf[LF_BUSY] = (end - wake) * 1e-3
-        if header[telemetry.SENT] != li[LI_TAKEN]:
-            return R_COMMANDS
+    rec[0], rec[1], rec[2], rec[3], rec[4] = t, k, lf[LF_NOW], lf[LF_LATE] * 1e6, compute
+    rec[5], rec[6], rec[7], rec[8], rec[9], rec[10] = li[LI_MISSED], li[LI_WMISSED], 0.0, 0.0, 0.0, lf[LF_BUSY]
+    li[LI_PREVK] = k
+    if status != 0:
+        li[LI_STATUS] = status
+        return R_STATUS
+    # telemetry.Writer.write: the row, then the count. The external call between them
+    # (clock_gettime may read any memory the caller can reach) keeps the compiler from
+    # publishing the count before the row; x86 keeps the stores in order.
+    cap = data.shape[0]
+    c = header[telemetry.COUNT]
+    slot = c % cap
+    for j in range(data.shape[1]):
+        data[slot, j] = rec[j]
+    end = _rtclock.now_ns(buf)
+    header[telemetry.COUNT] = c + 1
+    lf[LF_BUSY] = (end - li[LI_WAKE]) * 1e-3
+    if header[telemetry.SENT] != li[LI_TAKEN]:
+        return R_COMMANDS
+    return -1
+
+
+@nb.njit(cache=True, nogil=True)
+def run(sc, args, rec, data, header, li, lf, buf):
+    """The loop for :func:`server._fast_tick.teleop_tick`."""
+    while True:
+        r = _wake(sc, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick(sc, *args)
+        r = _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+@nb.njit(cache=True, nogil=True)
+def run_arm(sc, args, rec, data, header, li, lf, buf):
+    """The loop for :func:`server._fast_tick.arm_tick`."""
+    while True:
+        r = _wake(sc, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick(sc, *args)
+        r = _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
 
 
 class CompiledLoop:
@@ -146,25 +191,31 @@ class CompiledLoop:
         from .rt import Wake
 
         li, lf = self.li, self.lf
-        ma, sl = exp.master, exp.slave
-        f1, f2 = exp.safe[0].force_limit, exp.safe[1].force_limit
+        devs, safes = exp.fast_parts()
+        devs = [*devs, None][:2]
+        fls = [s.force_limit for s in safes] + [None]
         li[LI_T0], li[LI_K], li[LI_PREVK] = self.clock.t0_ns, self.clock.k, state.prev_k
         li[LI_MISSED], li[LI_TAKEN] = state.missed_total, state.taken
-        lf[LF_TLAW], lf[LF_MAT], lf[LF_SLT] = exp.t_law, ma.t, sl.t
+        lf[LF_TLAW] = exp.t_law
+        lf[LF_MAT], lf[LF_SLT] = (d.t if d is not None else 0.0 for d in devs)
         lf[LF_HB] = exp.last_heartbeat
         lf[LF_HBTIMEOUT] = np.inf if exp.spec.heartbeat_timeout is None else exp.spec.heartbeat_timeout
         lf[LF_BUSY] = state.busy_prev
-        for i, fl in ((LF_FL1, f1), (LF_FL2, f2)):
+        for i, fl in ((LF_FL1, fls[0]), (LF_FL2, fls[1])):
             if fl is not None:
                 lf[i : i + 5] = (1.0, fl.allowed, fl.peak, fl.continuous, fl.ramp_s)
             else:
                 lf[i] = 0.0
         args = exp.fast_args()
-        reason = int(run(self.sc, args, exp.rec, self.ring.data, self.ring.header, li, lf, self.buf))
+        fn = run if exp.kind == "teleop" else run_arm
+        reason = int(fn(self.sc, args, exp.rec, self.ring.data, self.ring.header, li, lf, self.buf))
         self.clock.k = int(li[LI_K])
         state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])
-        exp.t_law, ma.t, sl.t = float(lf[LF_TLAW]), float(lf[LF_MAT]), float(lf[LF_SLT])
-        for i, fl in ((LF_FL1, f1), (LF_FL2, f2)):
+        exp.t_law = float(lf[LF_TLAW])
+        for d, slot in zip(devs, (LF_MAT, LF_SLT), strict=True):
+            if d is not None:
+                d.t = float(lf[slot])
+        for i, fl in ((LF_FL1, fls[0]), (LF_FL2, fls[1])):
             if fl is not None:
                 fl.allowed = float(lf[i + 1])
         k = int(li[LI_WK])

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from controllers import _laws as L
 from controllers import _teleop
 from controllers import _traj as TR
 from robots import _dispatch as D
@@ -193,3 +194,63 @@ def teleop_tick(
     if s1 != 0 or s2 != 0:
         status = 2
     return status, fm1, fm2
+
+
+@nb.njit(cache=True)
+def arm_tick(
+    sc, max_step,
+    m, P, fd, y, hold, qmin, qmax, stop, W, acc,
+    law, lm, Pl, G, cfg, S, lim, tk, R, z,
+    tmax, rate, flim, prev,
+    rec, off, info,
+):
+    """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-4,
+    ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
+    forward-Euler step, safety, torque, record. The same computation as its Python tick
+    (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
+    (0, 1 law output not finite: zero torque, state kept; 2 plant not finite), the end-effector
+    force magnitude for the force limit (nan: no update, as the Python tick on a fault) and 0."""
+    tl, dt, span, allowed = sc[SC_TL], sc[SC_DT], sc[SC_SPAN1], sc[SC_ALLOWED1]
+    n = hold.shape[0]
+    s1 = _read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law, lm, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    if status == 0:
+        for i in range(z.shape[0]):
+            z[i] += dt * zdot[i]  # the law's state, forward Euler over the tick
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _ = _safety.apply(tau_cmd.copy(), tmax, prev, rate * max(dt, 0.0), JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    # the record (offsets: q, qd, tau, tau_cmd, x, xd, z, diag)
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(ref.shape[1]):
+        rec[off[4] + r] = x[r]
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return status, fm, 0.0

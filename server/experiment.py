@@ -105,6 +105,12 @@ class _Base:
     def fast_status(self, status: int) -> None:
         pass
 
+    def fast_args(self) -> tuple[Any, ...]:
+        raise NotImplementedError
+
+    def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        return [], []
+
     def fault(self, key: str, message: str) -> None:
         if key not in self.faults:
             self.faults[key] = message
@@ -211,15 +217,97 @@ class ArmExperiment(_Base):
         self.columns += [("q", n), ("qd", n), ("tau", n), ("tau_cmd", n), ("x", m), ("xd", m), ("z", self.law.n_z)]
         self.columns += [(f"diag.{k}", w) for k, w in self.diag_cols]
         self.rec = np.zeros(self.width)
+        self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
+        self._fast = self._fast_args()
+        self._argv: tuple[Any, ...] | None = None
+        self._sc = np.zeros(6)
 
     def devices(self) -> list[Device]:
         return [self.device]
 
+    # -- the compiled tick (server._fast_tick.arm_tick) --------------------------------------
+    def _fast_args(self) -> dict[str, Any] | None:
+        """The compiled tick's fixed parts, or None where this experiment needs the Python tick
+        (the Omni, a law without a compiled kernel (Chapters 5-6, joint PD), a wrapped law,
+        a trajectory without a compiled form)."""
+        from controllers.null_space import CompiledTaskLaw
+        from controllers.trajectories import Trajectory
+
+        law, r = self.law, self.robot
+        ok = (isinstance(self.device, SimDevice) and isinstance(law, CompiledTaskLaw)
+              and type(law).compute is CompiledTaskLaw.compute and law.robot.model_id >= 0
+              and isinstance(self.traj, Trajectory) and r.model_id >= 0)
+        if not ok:
+            return None
+        names = ["q", "qd", "tau", "tau_cmd", "x", "xd", "z"]
+        off = [self.offsets()[k] for k in names] + [self.offsets()["z"] + law.n_z]
+        return {"off": np.array(off, dtype=np.int64), "info": np.full(1, -1, dtype=np.int64)}
+
+    def _fast_argv(self) -> tuple[Any, ...]:
+        f, law, d, sf = self._fast, self.law, self.device, self.safety
+        assert f is not None and isinstance(d, SimDevice)
+        d.tau = np.ascontiguousarray(d.tau, float).copy()
+        sf.prev = np.ascontiguousarray(sf.prev).copy()
+        self.z = np.ascontiguousarray(self.z, float).copy()
+        return (
+            d.max_step, self.robot.model_id, self.robot.P, d.plant._fd, d.y, d.tau, d.plant._qmin, d.plant._qmax,
+            d.plant._stop, d.W, d.energy,
+            law.law_id, law.robot.model_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
+            self.traj.kind, np.ascontiguousarray(self.traj.R, float), self.z,
+            sf.tau_max, sf.rate, sf.force_limit is not None, sf.prev,
+            self.rec, f["off"], f["info"],
+        )
+
+    @property
+    def fast_capable(self) -> bool:
+        return self._fast is not None and self.use_fast
+
+    def fast_ready(self, t: float) -> bool:
+        return self.fast_capable and not self.paused and not self.faults
+
+    def fast_args(self) -> tuple[Any, ...]:
+        if self._argv is None:
+            self._argv = self._fast_argv()
+        return self._argv
+
+    def fast_status(self, status: int) -> None:
+        if status == 1:
+            self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite torque or state")
+        elif status == 2:
+            self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
+
+    def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        return [self.device], [self.safety]
+
+    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        from . import _fast_tick as F
+
+        d, sf, sc = self.device, self.safety, self._sc
+        assert isinstance(d, SimDevice)
+        sc[F.SC_TL], sc[F.SC_DT], sc[F.SC_SPAN1], sc[F.SC_SPAN2] = self.t_law, dt, t - d.t, 0.0
+        sc[F.SC_ALLOWED1] = sf.force_limit.allowed if sf.force_limit else np.inf
+        sc[F.SC_ALLOWED2] = np.inf
+        status, fm, _ = F.arm_tick(sc, *self.fast_args())
+        d.t = max(d.t, t)
+        if sf.force_limit is not None and np.isfinite(fm):
+            sf.force_limit.update(fm, dt)
+        self.fast_status(status)
+        late, wall, missed, run = timing
+        self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
+        return self.rec
+
+    def set_gains(self, values: dict[str, Any]) -> None:
+        super().set_gains(values)
+        self._argv = None
+
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         d = self.device
-        q, qd = d.read(t)
         if not self.paused:
             self.t_law += dt
+        if self.fast_ready(t):
+            return self._fast_tick(k, t, dt, timing)
+        self._argv = None  # the Python tick may replace the arrays the compiled tick holds
+        q, qd = d.read(t)
         tl = self.t_law
         ref = self.traj(tl)
         tau_cmd = np.zeros(self.robot.n)
@@ -392,6 +480,10 @@ class TeleopExperiment(_Base):
             self._argv = self._fast_argv()
         self.hold_q = None
         return self._argv
+
+    def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        """The simulated devices and safety stages the compiled loop keeps the state of."""
+        return [self.master, self.slave], list(self.safe)
 
     def fast_status(self, status: int) -> None:
         """Latch what a compiled tick's status reports (0 nothing, 1 law, 2 plant)."""

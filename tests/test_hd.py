@@ -114,7 +114,7 @@ def test_cli_omni_without_library_is_a_clear_error_and_sim_still_works(tmp_path)
             "wake_late_p99_us", "compute_p99_us", "missed_ticks", "longest_miss_run"}
     assert keys <= set(s["loop"]) and s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 200
     assert s["e_final"] < 0.01 and s["samples"] == s["loop"]["ticks"]
-    assert s["compiled_loop"] is False  # a single arm: the Python loop
+    assert s["compiled_loop"] is False  # Chapter 5 has no compiled kernel: the Python loop
 
 
 def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):

@@ -459,3 +459,38 @@ def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
     assert fin["reason"] == "safe_stop" and "missed_ticks" in fin["faults"]
     assert _col(data, cols, "miss_run").max() > 20
     assert _col(data, cols, "t")[-1, 0] < 1.5
+
+
+@pytest.mark.parametrize("scenario", ["ch3-emk-nullspace", "ch3-adaptive-nullspace", "ch4-extended-adaptive"])
+def test_compiled_arm_tick_equals_the_python_tick(scenario):
+    """server/_fast_tick.arm_tick against ArmExperiment's Python tick, in-process, over 2000
+    ticks with a gain change in the middle (the law's state too: adaptive laws)."""
+    from server.experiment import ExperimentSpec, build
+
+    recs = []
+    for fast in (True, False):
+        exp = build(ExperimentSpec(scenario=scenario))
+        exp.use_fast = fast
+        assert exp._fast is not None
+        rows = []
+        for k in range(2000):
+            if k == 1000:
+                exp.command({"type": "gains", "values": {"alpha": 5.0}}, 1.0)
+            rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
+        recs.append(np.array(rows))
+    scale = np.abs(recs[1]).max(axis=0) + 1e-12
+    assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
+
+
+def test_compiled_loop_runs_a_single_arm(tmp_path):
+    """ch3 in the worker: the compiled loop, every tick recorded, and the law tracking."""
+    data, cols, _, h = _run({"scenario": "ch3-emk-nullspace", "duration": 1.0, "out": str(tmp_path)})
+    fin = h.finished
+    assert h.info["compiled_loop"]
+    h.close()
+    assert fin["reason"] == "duration"
+    st = loop_stats(data, cols, 1000.0, fin["missed"])
+    assert st["ticks"] + st["missed_ticks"] == 1000 and st["ticks"] == len(data)
+    x, xd = _col(data, cols, "x"), _col(data, cols, "xd")
+    e = np.linalg.norm(x - xd, axis=1)
+    assert e[-1] < 0.5 * e[:10].max() + 1e-4  # tracking: the error shrinks
