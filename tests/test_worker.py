@@ -359,9 +359,12 @@ def _compiled(scenario, ticks):
     loop.warm_up(exp, st)
     clock.restart()
     assert loop.run(exp, st) == _fast_loop.R_END
+    assert ring.count + st.missed_total == ticks // 2  # every deadline before the end run or counted
+    count1, missed1, k1 = ring.count, st.missed_total, clock.k  # k1: the deadline woken for, not run
     exp.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 0.0)
     loop.li[_fast_loop.LI_NTICKS] = ticks
     assert loop.run(exp, st) == _fast_loop.R_END
+    assert (ring.count - count1) + (st.missed_total - missed1) == ticks - 1 - k1
     rows = ring.data[: ring.count].copy()
     ring.close()
     return exp, rows, loop, st
@@ -372,9 +375,8 @@ def test_compiled_loop_equals_the_python_tick():
     a gain change in the middle: the force limit, law time, plant times and columns."""
     from server.experiment import ExperimentSpec, build
 
-    exp, rows, _, st = _compiled("ch7-teleop-offset", 600)
+    exp, rows, _, _ = _compiled("ch7-teleop-offset", 600)
     assert exp.safe[0].force_limit is not None  # the Omni's force limit is in the comparison
-    assert len(rows) + st.missed_total == 600 - 1  # tick 300 is the first run's end: woken, not run
     ref = build(ExperimentSpec(scenario="ch7-teleop-offset"))
     ref.use_fast = False
     prev = -1
@@ -431,11 +433,13 @@ def test_commands_bring_the_compiled_loop_back_to_python():
     clock.restart()
     ring.note_sent()
     assert loop.run(exp, st) == _fast_loop.R_COMMANDS
-    assert ring.count == 1 and st.prev_k == 0  # after one tick, written
+    # after one tick, written (deadlines the host made us miss before it are counted)
+    assert ring.count == 1 and st.prev_k == int(ring.data[0, 1]) == st.missed_total
     st.taken = 1
     exp.last_heartbeat, exp.spec.heartbeat_timeout = 0.0, 0.02
     assert loop.run(exp, st) == _fast_loop.R_HANDOVER  # the heartbeat is lost: Python holds
-    assert st.wake.k * 1e-3 > 0.02 and ring.count == 21
+    assert st.wake.k >= 21 and st.wake.k * 1e-3 > 0.02  # the first tick after 20 ms
+    assert ring.count + st.missed_total == st.wake.k  # every earlier deadline run or counted
     ring.close()
 
 
