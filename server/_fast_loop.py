@@ -133,6 +133,10 @@ def _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2):
     return -1
 
 
+# One loop per kernel, alike but for the tick they call: a loop that took its tick as an
+# argument would not be served from numba's cache (it compiled anew in every process).
+
+
 @nb.njit(cache=True, nogil=True)
 def run(sc, args, rec, data, header, li, lf, buf):
     """The loop for :func:`server._fast_tick.teleop_tick`."""
@@ -157,6 +161,9 @@ def run_arm(sc, args, rec, data, header, li, lf, buf):
         r = _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
+
+
+_LOOPS = {"teleop_tick": run, "arm_tick": run_arm}  # by the experiment's fast_kernel
 
 
 class CompiledLoop:
@@ -207,7 +214,7 @@ class CompiledLoop:
             else:
                 lf[i] = 0.0
         args = exp.fast_args()
-        fn = run if exp.kind == "teleop" else run_arm
+        fn = _LOOPS[exp.fast_kernel]
         reason = int(fn(self.sc, args, exp.rec, self.ring.data, self.ring.header, li, lf, self.buf))
         self.clock.k = int(li[LI_K])
         state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])

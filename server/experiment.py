@@ -93,23 +93,71 @@ class _Base:
         self.t_law = 0.0
         self.last_heartbeat = 0.0
 
-    # the compiled tick and loop (server._fast_tick, server._fast_loop): TeleopExperiment in
-    # its common case; nothing here
+    # -- the compiled tick and loop (server._fast_tick, server._fast_loop) ---------------
+    # A subclass that has a compiled tick sets ``_fast`` (its fixed parts, None where it needs
+    # the Python tick), ``fast_kernel`` (the kernel's name in server._fast_tick) and
+    # ``nonfinite_what``, and implements ``_fast_argv`` and ``fast_parts``.
+    _fast: dict[str, Any] | None = None
+    fast_kernel = ""
+    nonfinite_what = "torque"
+
+    def _init_fast(self) -> None:
+        self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
+        self._argv: tuple[Any, ...] | None = None
+        self._sc = np.zeros(6)  # the kernel's per-tick values (server._fast_tick.SC_*)
+
     @property
     def fast_capable(self) -> bool:
-        return False
+        """Whether this experiment has the compiled tick (and so the compiled loop)."""
+        return self._fast is not None and self.use_fast
 
     def fast_ready(self, t: float) -> bool:
-        return False
+        """Whether tick time t [s] can run as the compiled tick."""
+        return self.fast_capable and not self.paused and not self.faults
 
-    def fast_status(self, status: int) -> None:
-        pass
-
-    def fast_args(self) -> tuple[Any, ...]:
+    def _fast_argv(self) -> tuple[Any, ...]:
         raise NotImplementedError
 
+    def fast_args(self) -> tuple[Any, ...]:
+        """The compiled tick's arguments after ``sc``, built once and rebuilt after any change
+        that may replace an array they hold (``_argv = None``)."""
+        if self._argv is None:
+            self._argv = self._fast_argv()
+        return self._argv
+
     def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        """The simulated devices and safety stages whose state the compiled tick advances."""
         return [], []
+
+    def fast_status(self, status: int) -> None:
+        """Latch what a compiled tick's status reports (0 nothing, 1 law, 2 plant)."""
+        if status == 1:
+            self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite {self.nonfinite_what}")
+        elif status == 2:
+            self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
+
+    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        """One compiled tick called from Python (the compiled loop does the same in itself)."""
+        from . import _fast_tick as F
+
+        devs, safes = self.fast_parts()
+        sc = self._sc
+        sc[F.SC_TL], sc[F.SC_DT] = self.t_law, dt
+        sc[F.SC_SPAN1 : F.SC_SPAN2 + 1] = 0.0
+        sc[F.SC_ALLOWED1 : F.SC_ALLOWED2 + 1] = np.inf
+        for i, (d, sf) in enumerate(zip(devs, safes, strict=True)):
+            sc[F.SC_SPAN1 + i] = t - d.t
+            if sf.force_limit is not None:
+                sc[F.SC_ALLOWED1 + i] = sf.force_limit.allowed
+        status, *fms = getattr(F, self.fast_kernel)(sc, *self.fast_args())
+        for d, sf, fm in zip(devs, safes, fms, strict=False):
+            d.t = max(d.t, t)
+            if sf.force_limit is not None and np.isfinite(fm):  # nan: no update (a fault tick)
+                sf.force_limit.update(fm, dt)
+        self.fast_status(status)
+        late, wall, missed, run = timing
+        self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
+        return self.rec
 
     def fault(self, key: str, message: str) -> None:
         if key not in self.faults:
@@ -202,6 +250,8 @@ class ArmExperiment(_Base):
     """A single-arm law (Chapters 3-6, or joint PD) tracking its scenario's trajectory."""
 
     kind = "arm"
+    fast_kernel = "arm_tick"
+    nonfinite_what = "torque or state"
 
     def __init__(self, spec: ExperimentSpec, built: dict[str, Any]):
         super().__init__(spec)
@@ -217,10 +267,8 @@ class ArmExperiment(_Base):
         self.columns += [("q", n), ("qd", n), ("tau", n), ("tau_cmd", n), ("x", m), ("xd", m), ("z", self.law.n_z)]
         self.columns += [(f"diag.{k}", w) for k, w in self.diag_cols]
         self.rec = np.zeros(self.width)
-        self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
+        self._init_fast()
         self._fast = self._fast_args()
-        self._argv: tuple[Any, ...] | None = None
-        self._sc = np.zeros(6)
 
     def devices(self) -> list[Device]:
         return [self.device]
@@ -258,43 +306,8 @@ class ArmExperiment(_Base):
             self.rec, f["off"], f["info"],
         )
 
-    @property
-    def fast_capable(self) -> bool:
-        return self._fast is not None and self.use_fast
-
-    def fast_ready(self, t: float) -> bool:
-        return self.fast_capable and not self.paused and not self.faults
-
-    def fast_args(self) -> tuple[Any, ...]:
-        if self._argv is None:
-            self._argv = self._fast_argv()
-        return self._argv
-
-    def fast_status(self, status: int) -> None:
-        if status == 1:
-            self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite torque or state")
-        elif status == 2:
-            self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
-
     def fast_parts(self) -> tuple[list[Any], list[Safety]]:
         return [self.device], [self.safety]
-
-    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
-        from . import _fast_tick as F
-
-        d, sf, sc = self.device, self.safety, self._sc
-        assert isinstance(d, SimDevice)
-        sc[F.SC_TL], sc[F.SC_DT], sc[F.SC_SPAN1], sc[F.SC_SPAN2] = self.t_law, dt, t - d.t, 0.0
-        sc[F.SC_ALLOWED1] = sf.force_limit.allowed if sf.force_limit else np.inf
-        sc[F.SC_ALLOWED2] = np.inf
-        status, fm, _ = F.arm_tick(sc, *self.fast_args())
-        d.t = max(d.t, t)
-        if sf.force_limit is not None and np.isfinite(fm):
-            sf.force_limit.update(fm, dt)
-        self.fast_status(status)
-        late, wall, missed, run = timing
-        self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
-        return self.rec
 
     def set_gains(self, values: dict[str, Any]) -> None:
         super().set_gains(values)
@@ -354,6 +367,7 @@ class TeleopExperiment(_Base):
     operator (or the browser's handle, through ``operator_target``), walls, observer, channel."""
 
     kind = "teleop"
+    fast_kernel = "teleop_tick"
 
     def __init__(self, spec: ExperimentSpec, built: dict[str, Any]):
         from sim.teleop import Sites
@@ -382,7 +396,7 @@ class TeleopExperiment(_Base):
         self.w = self.obs.initial_state(np.zeros(p.n1)) if self.obs is not None else np.zeros(0)
         self.target_override: Array | None = None
         self.e_joint = np.zeros(2)
-        self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
+        self._init_fast()
         Ms = p.slave.mass(q0[p.n1 :])
         lam = float(np.linalg.eigvalsh(Ms).max())
         wn = 2 * np.pi * 2.0
@@ -396,8 +410,6 @@ class TeleopExperiment(_Base):
         self.rec = np.zeros(self.width)
         self._off = self.offsets()
         self._fast = self._fast_args()
-        self._argv: tuple[Any, ...] | None = None
-        self._sc = np.zeros(6)
 
     def _fast_args(self) -> dict[str, Any] | None:
         """The compiled tick's fixed arguments, or None when this experiment needs the Python
@@ -464,53 +476,16 @@ class TeleopExperiment(_Base):
             self.e_joint, self.rec, f["off"], f["info"],
         )
 
-    @property
-    def fast_capable(self) -> bool:
-        """Whether this experiment has the compiled tick (and so the compiled loop)."""
-        return self._fast is not None and self.use_fast
-
     def fast_ready(self, t: float) -> bool:
-        """Whether tick time t [s] can run as the compiled tick (the common case)."""
         hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
-        return self.fast_capable and not self.paused and not self.faults and not hold_now
+        return super().fast_ready(t) and not hold_now
 
     def fast_args(self) -> tuple[Any, ...]:
-        """The compiled tick's arguments after ``sc`` (see :func:`server._fast_tick.teleop_tick`)."""
-        if self._argv is None:
-            self._argv = self._fast_argv()
-        self.hold_q = None
-        return self._argv
+        self.hold_q = None  # a compiled tick ends any position hold
+        return super().fast_args()
 
     def fast_parts(self) -> tuple[list[Any], list[Safety]]:
-        """The simulated devices and safety stages the compiled loop keeps the state of."""
         return [self.master, self.slave], list(self.safe)
-
-    def fast_status(self, status: int) -> None:
-        """Latch what a compiled tick's status reports (0 nothing, 1 law, 2 plant)."""
-        if status == 1:
-            self.fault("law_nonfinite", f"t = {self.t_law:.4f} s: the law returned a non-finite torque")
-        elif status == 2:
-            self.fault("device:sim_nonfinite", "the simulated plant's state became non-finite")
-
-    def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
-        from . import _fast_tick as F
-
-        ma, sl = self.master, self.slave
-        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
-        s1, s2 = self.safe
-        sc = self._sc
-        sc[F.SC_TL], sc[F.SC_DT], sc[F.SC_SPAN1], sc[F.SC_SPAN2] = self.t_law, dt, t - ma.t, t - sl.t
-        sc[F.SC_ALLOWED1] = s1.force_limit.allowed if s1.force_limit else np.inf
-        sc[F.SC_ALLOWED2] = s2.force_limit.allowed if s2.force_limit else np.inf
-        status, fm1, fm2 = F.teleop_tick(sc, *self.fast_args())
-        ma.t, sl.t = max(ma.t, t), max(sl.t, t)
-        for s_, fm in ((s1, fm1), (s2, fm2)):
-            if s_.force_limit is not None:
-                s_.force_limit.update(fm, dt)
-        self.fast_status(status)
-        late, wall, missed, run = timing
-        self.rec[:10] = (t, k, wall, late * 1e6, 0.0, missed, run, self.fault_code, 0.0, 0.0)
-        return self.rec
 
     def devices(self) -> list[Device]:
         return [self.master, self.slave]

@@ -345,19 +345,28 @@ class _St:
     prev_k, missed_total, busy_prev, taken = -1, 0, 0.0, 0
 
 
-def _compiled(scenario, ticks):
-    """Run the compiled loop in this process for ``ticks`` ticks, with a gain change in the
-    middle; returns the experiment, the recorded rows and the loop."""
+def _loop(scenario, n_ticks, capacity):
+    """An experiment, a ring, a clock and the compiled loop in this process, warmed up and
+    with the clock just restarted: (experiment, ring, clock, loop, loop state)."""
     from server import _fast_loop
     from server.experiment import ExperimentSpec, build
 
     exp = build(ExperimentSpec(scenario=scenario))
-    ring = telemetry.Ring.create(exp.width, 4096)
+    ring = telemetry.Ring.create(exp.width, capacity)
     clock = DeadlineClock(1000.0)
-    loop = _fast_loop.CompiledLoop(clock, ring, ticks // 2, os.getppid(), 10_000)
+    loop = _fast_loop.CompiledLoop(clock, ring, n_ticks, os.getppid(), 10_000)
     st = _St()
     loop.warm_up(exp, st)
     clock.restart()
+    return exp, ring, clock, loop, st
+
+
+def _compiled(scenario, ticks):
+    """Run the compiled loop in this process for ``ticks`` ticks, with a gain change in the
+    middle; returns the experiment, the recorded rows and the loop."""
+    from server import _fast_loop
+
+    exp, ring, clock, loop, st = _loop(scenario, ticks // 2, 4096)
     assert loop.run(exp, st) == _fast_loop.R_END
     assert ring.count + st.missed_total == ticks // 2  # every deadline before the end run or counted
     count1, missed1, k1 = ring.count, st.missed_total, clock.k  # k1: the deadline woken for, not run
@@ -399,15 +408,8 @@ def test_compiled_loop_equals_the_python_tick():
 
 def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torque():
     from server import _fast_loop
-    from server.experiment import ExperimentSpec, build
 
-    exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
-    ring = telemetry.Ring.create(exp.width, 64)
-    clock = DeadlineClock(1000.0)
-    loop = _fast_loop.CompiledLoop(clock, ring, 1000, os.getppid(), 10_000)
-    st = _St()
-    loop.warm_up(exp, st)
-    clock.restart()
+    exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
     assert exp.fast_args()[34] is exp.law._G
     exp.law._G[0] = np.nan  # the law's K_v, poisoned in place
     assert loop.run(exp, st) == _fast_loop.R_STATUS and st.status == 1
@@ -422,15 +424,8 @@ def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torqu
 
 def test_commands_bring_the_compiled_loop_back_to_python():
     from server import _fast_loop
-    from server.experiment import ExperimentSpec, build
 
-    exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
-    ring = telemetry.Ring.create(exp.width, 64)
-    clock = DeadlineClock(1000.0)
-    loop = _fast_loop.CompiledLoop(clock, ring, 1000, os.getppid(), 10_000)
-    st = _St()
-    loop.warm_up(exp, st)
-    clock.restart()
+    exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
     ring.note_sent()
     assert loop.run(exp, st) == _fast_loop.R_COMMANDS
     # after one tick, written (deadlines the host made us miss before it are counted)
