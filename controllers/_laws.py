@@ -416,9 +416,11 @@ def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     """Chapter 4 law (4.14)-(4.15).
 
     G = [alpha (n), K_r (n), Gamma (p), eps, phi (p)]; cfg = [adaptive, p].
-    diag = [e (n), r (n), smallest pivot of J̄, singular flag].
+    diag = [x_d - x (m), y_s (n - m), r (n), smallest pivot of J̄, singular flag] (the last n - m
+    entries of e of (4.8) are -y_s).
     """
     n = q.shape[0]
+    m = ref.shape[1]
     adaptive, p = cfg[0], cfg[1]
     alpha = G[:n]
     Kr = G[n : 2 * n]
@@ -441,7 +443,9 @@ def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     tau, zdot = _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p)  # (4.13)
     tau += Kr * r + mtv(Jb, e)  # (4.14)
     diag = np.empty(2 * n + 2)
-    diag[:n] = e
+    diag[:m] = e[:m]
+    for i in range(m, n):
+        diag[i] = -e[i]  # y_s
     diag[n : 2 * n] = r
     diag[2 * n] = piv
     diag[2 * n + 1] = 1.0 if piv <= eps else 0.0

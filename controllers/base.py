@@ -230,6 +230,50 @@ class Law(ABC):
         return f"<{type(self).__name__} {self.name!r} on {self.robot.name!r}>"
 
 
+#: sixth-order central difference: offsets (in steps) and weights of f'(0) ~ sum w_j f(j h) / h
+_FD6_OFFSETS = np.array([-3.0, -2.0, -1.0, 1.0, 2.0, 3.0])
+_FD6_WEIGHTS = np.array([-1.0, 9.0, -45.0, 45.0, -9.0, 1.0]) / 60.0
+
+
+def rate_along(fn: Any, q: Array, qd: Array, ref: Array, step: float = 2e-3, rtol: float = 1e-13,
+               halvings: int = 8) -> Array:
+    """d/dt of ``fn(q, x_d, xdot_d)`` along the motion: theta moving at thetadot and the
+    reference along its derivatives, by sixth-order central differences with step control.
+
+    ``fn`` may depend on theta [rad], x_d and xdot_d (rows 0 and 1 of ``ref``); the path is
+    s -> (q + s qd, x_d + s xdot_d, xdot_d + s xddot_d), whose derivative at s = 0 is the total
+    time derivative. The first step [s] moves theta by at most ``step`` rad. The step is then
+    halved while the estimate changes (truncation error O(h^6): each halving divides it by 64)
+    and until the change is below ``rtol`` relative, or stops improving (rounding, which grows
+    as 1/h, has taken over). The result is the finest estimate that still improved; on smooth
+    functions of order one it is good to about 1e-11. Used by the laws' NumPy references for
+    r_a-dot of (3.8) and d/dt J-bar^-1 (...) of (4.13), instead of the kernels' complex step.
+    """
+    q, qd = np.asarray(q, float), np.asarray(qd, float)
+    r = np.asarray(ref, float)
+
+    def diff(h: float) -> Array:
+        acc = np.zeros(0)
+        for s, w in zip(_FD6_OFFSETS * h, _FD6_WEIGHTS, strict=True):
+            v = w * np.asarray(fn(q + s * qd, r[0] + s * r[1], r[1] + s * r[2]), float)
+            acc = v if acc.size == 0 else acc + v
+        return acc / h
+
+    h = step / max(1.0, float(np.abs(qd).max(initial=0.0)))
+    best = diff(h)
+    change = np.inf
+    for _ in range(halvings):
+        h *= 0.5
+        finer = diff(h)
+        c = float(np.abs(finer - best).max(initial=0.0))
+        if c >= change:  # no longer improving: rounding dominates
+            break
+        best, change = finer, c
+        if c <= rtol * max(1.0, float(np.abs(finer).max(initial=0.0))):
+            break
+    return best
+
+
 def require_non_redundant(law_name: str, robot: Robot) -> None:
     """The laws with a square Jacobian (Chapters 5-6) need n = m."""
     if robot.n != robot.m:

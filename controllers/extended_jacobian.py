@@ -6,22 +6,29 @@ tau = Y phi_hat + K_r r + J̄^T e (4.14), phi_hat_dot = Gamma Y^T r (4.15). Y is
 of (4.13) with the exact d/dt J̄^-1(...) (complex step, controllers._laws). A singular J̄ (smallest
 elimination pivot <= eps) is reported as ``singular = 1`` and the law falls back to r_a = 0
 (damping, tau = Y phi_hat - K_r thetadot + J̄^T e) for that evaluation: no division by zero.
-``adaptive=False`` uses the law robot's phi (exact model).
+``adaptive=False`` uses the law robot's phi (exact model). The diagnostic ``ys`` is y_s itself
+(the sub-task values, targets subtracted); ``e`` is the task part x_d - x of (4.8).
+
+:meth:`reference_compute` is the law in plain NumPy (see ``controllers.null_space``): J-bar^-1 by
+LAPACK's LU with partial pivoting (its smallest pivot is the singularity measure, as in the
+kernel), the time derivative by a sixth-order central difference.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from robots import Robot
 
 from . import _laws as L
-from .base import GainSpec
+from .base import Array, GainSpec, rate_along
 from .null_space import CompiledTaskLaw
-from .subtasks import Subtask
+from .subtasks import Subtask, evaluate_reference
 
 
 class ExtendedJacobianLaw(CompiledTaskLaw):
@@ -58,3 +65,30 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
     def diag_layout(self) -> list[tuple[str, int]]:
         k = self.robot.n - self.robot.m
         return [("e", self.robot.m), ("ys", k), ("r", self.robot.n), ("pivot", 1), ("singular", 1)]
+
+    def _reference_ra(self, q: Array, xd: Array, xd_dot: Array) -> tuple[Array, dict[str, Any]]:
+        """J-bar^-1 (x-bar-dot_d + alpha e) of (4.10) [rad/s] and its parts, in NumPy."""
+        rob, k = self.robot, self.robot.n - self.robot.m
+        ys, Js = evaluate_reference(self.subtasks, rob, q)
+        Jb = np.vstack([rob.jacobian(q), Js])  # (4.6)
+        e = np.concatenate([xd - rob.fk(q), -ys])  # (4.8) with x-bar_d = [x_d; 0] (4.7): targets inside y_s
+        u = np.concatenate([xd_dot, np.zeros(k)]) + self.gains["alpha"] * e
+        with warnings.catch_warnings():  # an exactly singular J-bar: its zero pivot is reported below
+            warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+            lu = scipy.linalg.lu_factor(Jb, check_finite=False)
+            pivot = float(np.abs(np.diag(lu[0])).min())
+            ra = scipy.linalg.lu_solve(lu, u) if pivot > self.gains["eps"] else np.zeros(rob.n)
+        return ra, {"e_bar": e, "ys": ys, "J_bar": Jb, "pivot": pivot}
+
+    def reference_terms(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> dict[str, Any]:
+        q, qd, ref, z = (np.asarray(a, float) for a in (q, qd, ref, z))
+        ra, parts = self._reference_ra(q, ref[0], ref[1])
+        singular = not parts["pivot"] > self.gains["eps"]
+        # a singular J-bar: r_a = 0 and its derivative 0 (pure damping) for this evaluation
+        ra_dot = np.zeros(self.robot.n) if singular else rate_along(
+            lambda qq, a, b: self._reference_ra(qq, a, b)[0], q, qd, ref)
+        r = ra - qd  # (4.10)
+        y_phi, zdot = self._reference_model_term(q, qd, ra, ra_dot, r, z)
+        tau = y_phi + self.gains["Kr"] * r + parts["J_bar"].T @ parts["e_bar"]  # (4.14)
+        return {**parts, "tau": tau, "zdot": zdot, "e": parts["e_bar"][: self.robot.m], "r": r, "ra": ra,
+                "ra_dot": ra_dot, "Y_phi": y_phi, "singular": float(singular)}

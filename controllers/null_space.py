@@ -13,7 +13,16 @@ no null-space control (h = 0).
 
 Y = Y(theta, thetadot, r_a, r_a_dot) is the regressor of (3.8) with the exact r_a_dot (complex
 step, see controllers._laws). Singularity condition (3.16): where ||J_s (I - J+J)|| <= eps the
-law sets h = 0 for that evaluation and reports ``singular = 1`` (no division by zero).
+law sets h = 0 for that evaluation and reports ``singular = 1`` (no division by zero). The
+``- y_s J_s^T`` term of (3.9) stays.
+
+The law runs as a compiled kernel (``controllers._laws``). :meth:`CompiledTaskLaw.reference_compute`
+is the same law written again in plain NumPy from the equations, through the robot's public
+interface (f, J, M, C, G, the regressor), the sub-tasks' NumPy ``reference`` and a sixth-order
+central difference for r_a-dot (:func:`controllers.base.rate_along`) instead of the complex
+step. It is the kernel's reference (the tests compare them at random states) and runs when
+``compiled`` is set to False. With friction that is not regressed (``regress_friction`` False),
+the exact-model Y phi has no F_d term: the law does not know that friction.
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ import numpy as np
 from robots import Robot
 
 from . import _laws as L
-from .base import Array, GainSpec, Law, LawOutput
+from .base import Array, GainSpec, Law, LawOutput, rate_along
 from .subtasks import Subtask, limits_array, pack
 
 
@@ -40,6 +49,8 @@ class CompiledTaskLaw(Law):
     ref_order = 2
 
     adaptive: bool = False
+    #: False: :meth:`compute` evaluates :meth:`reference_compute` (plain NumPy) instead of the kernel
+    compiled: bool = True
 
     def __init__(
         self,
@@ -85,6 +96,8 @@ class CompiledTaskLaw(Law):
         return new
 
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        if not self.compiled:
+            return self.reference_compute(t, q, qd, ref, z)
         tau, zdot, diag = L.law_eval(
             self.law_id, self.robot.model_id, self.robot.P, float(t),
             np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
@@ -108,6 +121,32 @@ class CompiledTaskLaw(Law):
     @property
     def n_diag(self) -> int:
         return sum(s for _, s in self.diag_layout())
+
+    # -- the plain NumPy reference ---------------------------------------------------------
+    def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+        """The law in plain NumPy from the thesis's equations (the compiled kernel's reference;
+        see the module docstring). Same outputs and diagnostics as :meth:`compute`."""
+        terms = self.reference_terms(t, q, qd, ref, z)
+        return LawOutput(terms["tau"], terms["zdot"], {name: terms[name] for name, _ in self.diag_layout()})
+
+    def reference_terms(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> dict[str, Any]:
+        """Every term of the NumPy reference by name: tau, zdot, the diagnostics, and r_a,
+        r_a_dot [rad/s, rad/s^2], Y_phi [N m] and the Jacobians."""
+        raise NotImplementedError
+
+    def _reference_model_term(self, q: Array, qd: Array, ra: Array, ra_dot: Array, r: Array,
+                              z: Array) -> tuple[Array, Array]:
+        """Y(theta, thetadot, r_a, r_a_dot) phi of (3.8)/(4.13) [N m] and the update
+        Gamma Y^T r of (3.28)/(4.15). Exact model: M r_a_dot + C r_a + G (+ F_d thetadot when
+        friction is regressed), from the law robot's M, C, G. Adaptive: Y phi_hat, phi_hat = z."""
+        rob = self.robot
+        if self.adaptive:
+            Y = rob.regressor(q, qd, ra, ra_dot)
+            return Y @ z, self.gains["Gamma"] * (Y.T @ r)  # (3.27)/(4.14) and (3.28)/(4.15)
+        y_phi = rob.mass(q) @ ra_dot + rob.coriolis(q, qd) @ ra + rob.gravity(q)  # (3.8)/(4.13)
+        if rob.regress_friction:
+            y_phi = y_phi + rob.friction(qd)
+        return y_phi, np.zeros(0)
 
 
 class NullSpaceLaw(CompiledTaskLaw):
@@ -151,3 +190,38 @@ class NullSpaceLaw(CompiledTaskLaw):
 
     def diag_layout(self) -> list[tuple[str, int]]:
         return [("e", self.robot.m), ("ys", 1), ("r", self.robot.n), ("js_null_sq", 1), ("singular", 1)]
+
+    def _reference_ra(self, q: Array, xd: Array, xd_dot: Array, h_on: bool = True) -> tuple[Array, dict[str, Any]]:
+        """r_a of (3.5) [rad/s] and its parts, in NumPy; ``h_on`` False: h = 0."""
+        rob, g = self.robot, self.gains
+        J = rob.jacobian(q)
+        e = xd - rob.fk(q)  # (3.1)
+        u = xd_dot + g["alpha"] * e  # xdot_d + alpha e
+        Jp = J.T @ np.linalg.inv(J @ J.T)  # J+ = J^T (J J^T)^-1
+        N = np.eye(rob.n) - Jp @ J  # I_n - J+ J (symmetric)
+        ys, Js = self.subtasks[0].reference(rob, q) if self.subtasks else (0.0, np.zeros(rob.n))
+        w = N @ Js  # (I_n - J+ J) J_s^T = (J_s (I_n - J+ J))^T
+        den = float(w @ w)  # ||J_s (I_n - J+ J)||^2
+        h = np.zeros(rob.n)
+        if self.null_space == "3.15" and h_on:
+            h = -w / den * (g["ks"] * ys + Js @ Jp @ u)  # (3.15)
+        elif self.null_space == "3.17":
+            h = -g["ks"] * w * ys  # (3.17)
+        ra = Jp @ u + N @ h  # (3.5)
+        return ra, {"e": e, "ys": ys, "Js": Js, "J": J, "js_null_sq": den, "h": h}
+
+    def reference_terms(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> dict[str, Any]:
+        q, qd, ref, z = (np.asarray(a, float) for a in (q, qd, ref, z))
+        eps = self.gains["eps"]
+        _, parts = self._reference_ra(q, ref[0], ref[1])
+        singular = self.null_space == "3.15" and not parts["js_null_sq"] > eps * eps  # (3.16) fails
+        h_on = not singular  # where (3.16) fails: h = 0 for this evaluation (and along its derivative)
+        ra, parts = self._reference_ra(q, ref[0], ref[1], h_on)
+        ra_dot = rate_along(lambda qq, a, b: self._reference_ra(qq, a, b, h_on)[0], q, qd, ref)
+        r = ra - qd  # (3.6)
+        y_phi, zdot = self._reference_model_term(q, qd, ra, ra_dot, r, z)
+        tau = y_phi + self.gains["Kr"] * r + parts["J"].T @ parts["e"]  # (3.9)/(3.10)/(3.27)
+        if self.torque == "3.9" and self.null_space != "none":
+            tau = tau - parts["ys"] * parts["Js"]  # - y_s J_s^T of (3.9)
+        return {**parts, "tau": tau, "zdot": zdot, "r": r, "ra": ra, "ra_dot": ra_dot, "Y_phi": y_phi,
+                "singular": float(singular)}

@@ -2,6 +2,11 @@
 
 Each sub-task packs into one row for the compiled laws (see controllers._laws); the Jacobians
 are analytic. ``evaluate(subtasks, robot, q)`` returns (y_s, J_s) with shapes (k,), (k, n).
+
+Each sub-task also has ``reference(robot, q) -> (y_s, J_s)``: the same function and its
+Jacobian written again in plain NumPy from its definition, through the robot's public
+interface. It is the compiled ``subtask_eval``'s reference (tests compare the two) and what
+the laws' NumPy references (``reference_compute``) use.
 """
 
 from __future__ import annotations
@@ -25,6 +30,10 @@ class Subtask:
     def row(self, robot: Robot) -> np.ndarray:
         raise NotImplementedError
 
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        """(y_s [unit of the sub-task], J_s = dy_s/dtheta, shape (n,)) at q, in plain NumPy."""
+        raise NotImplementedError
+
     def _joint(self, robot: Robot, field: str, j: int) -> int:
         if not isinstance(j, int) or not 0 <= j < robot.n:
             raise SubtaskError(f"{type(self).__name__}.{field} = {j!r}: allowed joint indices 0..{robot.n - 1} ({', '.join(robot.joint_names)})")
@@ -41,6 +50,11 @@ class JointTarget(Subtask):
     def row(self, robot: Robot) -> np.ndarray:
         return _row(L.JOINT_TARGET, [self._joint(robot, "joint", self.joint)], self.target)
 
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        Js = np.zeros(robot.n)
+        Js[self.joint] = 1.0
+        return float(q[self.joint] - self.target), Js  # (3.39)
+
 
 @dataclasses.dataclass(frozen=True)
 class LaserTracer(Subtask):
@@ -54,6 +68,12 @@ class LaserTracer(Subtask):
         if robot.n != 3 or robot.m != 2 or len(robot.phi_kin) != 3:
             raise SubtaskError(f"LaserTracer (4.28) is defined for a planar 3-link arm, not {robot.name!r}")
         return _row(L.TRACER, list(robot.phi_kin), self.target)
+
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        l1, l2, l3 = robot.phi_kin
+        s2, s23 = np.sin(q[1]), np.sin(q[1] + q[2])
+        y = 0.5 * l1 + l2 * np.cos(q[1]) + l3 * np.cos(q[1] + q[2]) - self.target  # (4.28)
+        return float(y), np.array([0.0, -l2 * s2 - l3 * s23, -l3 * s23])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +89,12 @@ class JointEqualisation(Subtask):
         if a == b:
             raise SubtaskError("JointEqualisation needs two different joints")
         return _row(L.JOINT_EQUALISATION, [a, b], self.target)
+
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        d = q[self.a] - q[self.b]
+        Js = np.zeros(robot.n)
+        Js[self.a], Js[self.b] = 2.0 * d, -2.0 * d
+        return float(d * d - self.target), Js
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +113,16 @@ class JointLimitAvoidance(Subtask):
             raise SubtaskError(f"JointLimitAvoidance.count = {self.count!r}: allowed 1..{robot.n - j0}")
         return _row(L.JOINT_LIMITS, [j0, cnt], self.target)
 
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        cnt = self.count or robot.n - self.first
+        sel = slice(self.first, self.first + cnt)
+        mid = 0.5 * (robot.limits.q_min + robot.limits.q_max)[sel]
+        half = 0.5 * (robot.limits.q_max - robot.limits.q_min)[sel]
+        u = (np.asarray(q)[sel] - mid) / half
+        Js = np.zeros(robot.n)
+        Js[sel] = 2.0 * u / (half * cnt)
+        return float(np.mean(u * u) - self.target), Js
+
 
 @dataclasses.dataclass(frozen=True)
 class Manipulability(Subtask):
@@ -101,6 +137,20 @@ class Manipulability(Subtask):
         if robot.m > 3:
             raise SubtaskError(f"Manipulability supports m <= 3 task coordinates, got {robot.m}")
         return _row(L.MANIPULABILITY, [], self.target)
+
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        """w = sqrt(det A), A = J J^T; dw/dtheta_k = w/2 tr(A^-1 dA/dtheta_k) with
+        dA/dtheta_k = dJ_k J^T + J dJ_k^T and dJ_k = dJ/dtheta_k, the robot's exact dJ/dt
+        along the unit rate e_k."""
+        J = robot.jacobian(q)
+        A = J @ J.T
+        w = float(np.sqrt(np.linalg.det(A)))
+        Ai = np.linalg.inv(A)
+        Js = np.empty(robot.n)
+        for k, e_k in enumerate(np.eye(robot.n)):
+            dJ = robot.jacobian_dot(q, e_k)
+            Js[k] = 0.5 * w * np.trace(Ai @ (dJ @ J.T + J @ dJ.T))
+        return w - self.target, Js
 
 
 def _row(kind: int, params: Sequence[float], target: float) -> np.ndarray:
@@ -126,3 +176,10 @@ def limits_array(robot: Robot) -> np.ndarray:
 def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(y_s (k,), J_s (k, n)) at q."""
     return L.subtask_eval(pack(subtasks, robot), np.ascontiguousarray(q, float), limits_array(robot), robot.model_id, robot.P)
+
+
+def evaluate_reference(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(y_s (k,), J_s (k, n)) at q from the plain NumPy ``Subtask.reference`` (k = len(subtasks))."""
+    q = np.asarray(q, float)
+    rows = [s.reference(robot, q) for s in subtasks]
+    return np.array([y for y, _ in rows]), np.array([j for _, j in rows]).reshape(len(rows), robot.n)

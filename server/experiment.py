@@ -282,7 +282,7 @@ class ArmExperiment(_Base):
         from controllers.trajectories import Trajectory
 
         law, r = self.law, self.robot
-        ok = (isinstance(self.device, SimDevice) and isinstance(law, CompiledTaskLaw)
+        ok = (isinstance(self.device, SimDevice) and isinstance(law, CompiledTaskLaw) and law.compiled
               and type(law).compute is CompiledTaskLaw.compute and law.robot.model_id >= 0
               and isinstance(self.traj, Trajectory) and r.model_id >= 0)
         if not ok:

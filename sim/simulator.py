@@ -341,6 +341,7 @@ def _compiled_ok(robot: Robot, law: Law, reference: Any, opts: SimOptions, tau_e
     return (
         fast
         and isinstance(law, CompiledTaskLaw)
+        and law.compiled
         and isinstance(reference, Trajectory)
         and robot.model_id >= 0
         and law.robot.model_id == robot.model_id

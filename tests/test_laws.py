@@ -8,7 +8,15 @@ from controllers import GainError
 from controllers import _laws as L
 from controllers.extended_jacobian import ExtendedJacobianLaw
 from controllers.null_space import NullSpaceLaw
-from controllers.subtasks import JointTarget, LaserTracer
+from controllers.subtasks import (
+    JointEqualisation,
+    JointLimitAvoidance,
+    JointTarget,
+    LaserTracer,
+    Manipulability,
+    evaluate,
+    evaluate_reference,
+)
 from controllers.trajectories import thesis_3_40, thesis_4_27
 from robots import get_robot
 from robots._kernels import H_CS
@@ -18,96 +26,210 @@ from teletune.scenario import load
 RRR = get_robot("planar_rrr")
 
 
-def _ra_exact_and_fd(ra_fn, q, qd, traj, t):
-    """Complex-step r_a_dot against a Richardson central difference along the motion."""
-    ref = traj(t)
-    c = ra_fn(q + 1j * H_CS * qd, ref[0] + 1j * H_CS * ref[1], ref[1] + 1j * H_CS * ref[2])
-    exact = c.imag / H_CS
-
-    def ra(h):
-        rr = traj(t + h)
-        return ra_fn(q + h * qd + 0j, rr[0] + 0j, rr[1] + 0j).real
-
-    def d(h):
-        return (ra(h) - ra(-h)) / (2 * h)
-
-    fd = (4 * d(1e-4) - d(2e-4)) / 3
-    return c.real, exact, fd
+def _states(count, seed, margin=0.3):
+    """Configurations inside the RRR arm's limits, random rates and times, seeded."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        yield (rng.uniform(RRR.limits.q_min + margin, RRR.limits.q_max - margin), rng.standard_normal(3),
+               rng.uniform(0.0, 10.0), rng)
 
 
-@pytest.mark.parametrize("mode", [1, 2])
-def test_ch3_ra_dot_exact(mode):
-    """dr_a/dt of (3.8) by complex step equals the derivative along (qd, t) to 1e-8 relative."""
-    S = np.array([JointTarget(0, 0.5).row(RRR)])
-    lim = np.vstack([RRR.limits.q_min, RRR.limits.q_max])
-    alpha = np.array([2.0, 2.0])
-    rng = np.random.default_rng(0)
-    for _ in range(10):
-        q = rng.uniform([-1, 0.5, 0.5], [1, 2, 2])
-        qd = rng.standard_normal(3)
-        fn = lambda qq, xd, xdd: L.ch3_ra(RRR.model_id, RRR.P, qq, xd, xdd, alpha, 2.0, mode, S, lim, 1e-9)[0]  # noqa: E731
-        ra, exact, fd = _ra_exact_and_fd(fn, q, qd, thesis_3_40(), 3.0)
-        assert np.abs(exact - fd).max() <= 1e-8 * max(1.0, np.abs(exact).max())
-        # and the real part is r_a itself
-        assert np.allclose(ra, fn(q + 0j, thesis_3_40()(3.0)[0] + 0j, thesis_3_40()(3.0)[1] + 0j).real, atol=1e-15)
+SUBTASKS = [JointTarget(0, 0.5), JointEqualisation(1, 2, 0.1), JointLimitAvoidance(), Manipulability(0.01), LaserTracer()]
 
 
-def test_ch4_ra_dot_exact():
-    S = np.array([LaserTracer().row(RRR)])
-    lim = np.vstack([RRR.limits.q_min, RRR.limits.q_max])
-    alpha = np.array([3.0, 2.0, 1.0])
-    rng = np.random.default_rng(1)
-    for _ in range(10):
-        q = rng.uniform([-1, 0.5, 0.5], [1, 2, 2])
-        qd = rng.standard_normal(3)
-        fn = lambda qq, xd, xdd: L.ch4_ra(RRR.model_id, RRR.P, qq, xd, xdd, alpha, S, lim)[0]  # noqa: E731
-        _, exact, fd = _ra_exact_and_fd(fn, q, qd, thesis_4_27(), 2.0)
-        assert np.abs(exact - fd).max() <= 1e-8 * max(1.0, np.abs(exact).max())
+@pytest.mark.parametrize("sub", SUBTASKS, ids=lambda s: type(s).__name__)
+def test_subtask_kernel_equals_its_numpy_reference_and_js_is_dys_dtheta(sub):
+    """subtask_eval (compiled) against Subtask.reference (NumPy), and J_s of the reference
+    against central differences of its y_s (3.13)."""
+    for q, *_ in _states(20, seed=2):
+        y, Js = evaluate([sub], RRR, q)
+        y_ref, Js_ref = evaluate_reference([sub], RRR, q)
+        assert y[0] == pytest.approx(y_ref[0], rel=1e-12, abs=1e-15)
+        assert np.allclose(Js, Js_ref, rtol=1e-11, atol=1e-14)
+        h = 1e-6
+        fd = [(sub.reference(RRR, q + h * e)[0] - sub.reference(RRR, q - h * e)[0]) / (2 * h) for e in np.eye(3)]
+        assert np.allclose(Js_ref[0], fd, rtol=1e-7, atol=1e-9)
+
+
+def _compare(law, traj, seed, count=12):
+    """The compiled law against its NumPy reference at random states: torque, state derivative
+    and every diagnostic, to 1e-10 relative (about 1e-11 is seen)."""
+    for q, qd, t, rng in _states(count, seed):
+        ref = traj(t)
+        z = law.initial_state() * (1.0 + 0.2 * rng.standard_normal(law.n_z)) if law.n_z else np.zeros(0)
+        a = law.compute(t, q, qd, ref, z)
+        b = law.reference_compute(t, q, qd, ref, z)
+        assert np.abs(a.tau - b.tau).max() <= 1e-10 * np.abs(b.tau).max()
+        if law.n_z:
+            assert np.abs(a.zdot - b.zdot).max() <= 1e-9 * np.abs(b.zdot).max()
+        assert set(a.diag) == set(b.diag)
+        for key in b.diag:
+            assert np.allclose(a.diag[key], b.diag[key], rtol=1e-10, atol=1e-13), key
+
+
+@pytest.mark.parametrize("null_space,torque", [("3.15", "3.9"), ("3.15", "3.10"), ("3.17", "3.9"), ("none", "3.9")])
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_ch3_kernel_equals_the_numpy_reference(null_space, torque, adaptive):
+    """ch3_eval against NullSpaceLaw.reference_compute, written from (3.1)-(3.9), (3.15)/(3.17)
+    and (3.27)-(3.28) with r_a-dot by finite differences, for every sub-task kind."""
+    for i, sub in enumerate(SUBTASKS):
+        law = NullSpaceLaw(RRR, {"alpha": [2.0, 3.0], "Kr": [3.0, 2.0, 1.0], "ks": 2.0}, [sub],
+                           adaptive=adaptive, null_space=null_space, torque=torque)
+        _compare(law, thesis_3_40(), seed=10 + i)
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_ch4_kernel_equals_the_numpy_reference(adaptive):
+    """ch4_eval against ExtendedJacobianLaw.reference_compute ((4.4)-(4.15)), with the thesis's
+    experiment gains, for every sub-task kind."""
+    for i, sub in enumerate(SUBTASKS):
+        law = ExtendedJacobianLaw(RRR, {"alpha": [108.0, 99.0, 90.0], "Kr": [54.0, 49.5, 45.0]}, [sub], adaptive=adaptive)
+        _compare(law, thesis_4_27(), seed=20 + i)
+
+
+def _kernel_ra_dot(fn, q, qd, ref):
+    """The kernel's r_a and exact r_a-dot: one complex-step evaluation, as ch3_eval/ch4_eval do."""
+    c = fn(q + 1j * H_CS * qd, ref[0] + 1j * H_CS * ref[1], ref[1] + 1j * H_CS * ref[2])
+    return c.real, c.imag / H_CS
+
+
+def test_ch3_and_ch4_ra_dot_equal_finite_differences_of_the_numpy_r_a():
+    """The kernels' complex-step r_a-dot of (3.8) and d/dt J-bar^-1(...) of (4.13) against
+    sixth-order differences of the independently written NumPy r_a (1e-9 relative)."""
+    ch3 = NullSpaceLaw(RRR, {"alpha": 2.0, "ks": 2.0}, [JointTarget(0, 0.5)])
+    ch4 = ExtendedJacobianLaw(RRR, {"alpha": [3.0, 2.0, 1.0]}, [LaserTracer()])
+    for q, qd, t, _ in _states(10, seed=1):
+        for law, traj, fn in (
+            (ch3, thesis_3_40(), lambda qq, a, b: L.ch3_ra(RRR.model_id, RRR.P, qq, a, b, ch3.gains["alpha"], 2.0, 1,
+                                                           ch3.S, ch3.lim, 1e-6)[0]),
+            (ch4, thesis_4_27(), lambda qq, a, b: L.ch4_ra(RRR.model_id, RRR.P, qq, a, b, ch4.gains["alpha"],
+                                                           ch4.S, ch4.lim)[0]),
+        ):
+            ref = traj(t)
+            ra, ra_dot = _kernel_ra_dot(fn, q, qd, ref)
+            terms = law.reference_terms(t, q, qd, ref, law.initial_state())
+            assert np.allclose(ra, terms["ra"], rtol=1e-12, atol=1e-14)
+            assert np.abs(ra_dot - terms["ra_dot"]).max() <= 1e-9 * max(1.0, np.abs(ra_dot).max())
+
+
+def test_ch3_closed_loop_is_3_4_3_11_and_3_18():
+    """With the kernel's torque on the exact model, the closed loop obeys the thesis's error
+    dynamics at random states: e-dot = -alpha e + J r (3.4), y_s-dot = -k_s y_s - J_s r (3.18),
+    and M r-dot = -C r - K_r r - J^T e + y_s J_s^T (3.11), where r-dot = r_a-dot - theta-ddot
+    (r_a-dot from the NumPy reference, theta-ddot from the plant's forward dynamics)."""
+    alpha, Kr, ks = np.array([2.0, 3.0]), np.array([3.0, 2.0, 1.0]), 2.0
+    law = NullSpaceLaw(RRR, {"alpha": alpha, "Kr": Kr, "ks": ks}, [JointTarget(0, 0.5)])
+    for q, qd, t, _ in _states(10, seed=3):
+        ref = thesis_3_40()(t)
+        out = law.compute(t, q, qd, ref, np.zeros(0))
+        e, r, ys = out.diag["e"], out.diag["r"], out.diag["ys"]
+        J, Js = RRR.jacobian(q), np.array([1.0, 0.0, 0.0])
+        e_dot = ref[1] - J @ qd  # (3.2)
+        assert np.allclose(e_dot, -alpha * e + J @ r, rtol=1e-12, atol=1e-13)  # (3.4)
+        assert Js @ qd == pytest.approx(-ks * ys - Js @ r, rel=1e-11, abs=1e-13)  # (3.18)
+        M, C = RRR.mass(q), RRR.coriolis(q, qd)
+        qdd = RRR.forward_dynamics(q, qd, out.tau)
+        r_dot = law.reference_terms(t, q, qd, ref, np.zeros(0))["ra_dot"] - qdd
+        residual = M @ r_dot + C @ r + Kr * r + J.T @ e - ys * Js  # (3.11)
+        assert np.abs(residual).max() <= 1e-9 * np.abs(out.tau).max()
+
+
+def test_ch4_closed_loop_is_4_11_and_4_17():
+    """Exact model, thesis gains: e-dot = -alpha e + J-bar r (4.11) and, with phi-tilde = 0,
+    M r-dot = -C r - K_r r - J-bar^T e (4.17), at random states."""
+    alpha, Kr = np.array([108.0, 99.0, 90.0]), np.array([54.0, 49.5, 45.0])
+    law = ExtendedJacobianLaw(RRR, {"alpha": alpha, "Kr": Kr}, [LaserTracer()], adaptive=False)
+    for q, qd, t, _ in _states(10, seed=4):
+        ref = thesis_4_27()(t)
+        out = law.compute(t, q, qd, ref, np.zeros(0))
+        ys, Js = LaserTracer().reference(RRR, q)
+        Jb = np.vstack([RRR.jacobian(q), Js])
+        e = np.concatenate([out.diag["e"], -np.atleast_1d(out.diag["ys"])])
+        assert out.diag["ys"] == pytest.approx(ys, rel=1e-12)  # the diagnostic is y_s itself
+        e_dot = np.concatenate([ref[1], [0.0]]) - Jb @ qd  # (4.9)
+        r = out.diag["r"]
+        assert np.allclose(e_dot, -alpha * e + Jb @ r, rtol=1e-11, atol=1e-11)  # (4.11)
+        qdd = RRR.forward_dynamics(q, qd, out.tau)
+        r_dot = law.reference_terms(t, q, qd, ref, np.zeros(0))["ra_dot"] - qdd
+        residual = RRR.mass(q) @ r_dot + RRR.coriolis(q, qd) @ r + Kr * r + Jb.T @ e  # (4.17)
+        assert np.abs(residual).max() <= 1e-9 * np.abs(out.tau).max()
 
 
 def test_ch3_torque_is_the_thesis_formula():
-    """tau = Y phi + K_r r + J^T e - y_s J_s^T (3.9), recomputed from the robot interface."""
+    """tau = Y phi + K_r r + J^T e - y_s J_s^T (3.9), every term built by hand here from the
+    robot interface, r_a-dot by a Richardson difference of this r_a; to 1e-7 relative."""
     law = NullSpaceLaw(RRR, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)])
     q, qd = np.array([0.1, 1.4, 1.6]), np.array([0.2, -0.1, 0.05])
-    ref = thesis_3_40()(2.0)
-    out = law.compute(2.0, q, qd, ref, np.zeros(0))
-    J = RRR.jacobian(q)
-    Jp = J.T @ np.linalg.inv(J @ J.T)
-    N = np.eye(3) - Jp @ J
-    e = ref[0] - RRR.fk(q)
-    u = ref[1] + 2.0 * e
-    Js = np.array([1.0, 0, 0])
-    ys = q[0] - 0.5
-    w = Js @ N
-    h = -N @ Js / (w @ w) * (2.0 * ys + Js @ Jp @ u)  # (3.15)
-    ra = Jp @ u + N @ h
-    r = ra - qd
-    # r_a_dot from the law's own exact derivative is checked elsewhere; here the parts that do not need it
+    traj = thesis_3_40()
+
+    def r_a(qq, t):
+        ref = traj(t)
+        J = RRR.jacobian(qq)
+        Jp = J.T @ np.linalg.inv(J @ J.T)
+        N = np.eye(3) - Jp @ J
+        e = ref[0] - RRR.fk(qq)
+        u = ref[1] + 2.0 * e
+        Js = np.array([1.0, 0, 0])
+        ys = qq[0] - 0.5
+        w = Js @ N
+        h = -N @ Js / (w @ w) * (2.0 * ys + Js @ Jp @ u)  # (3.15)
+        return Jp @ u + N @ h, e, ys, Js, J  # (3.5)
+
+    def d(h):
+        return (r_a(q + h * qd, 2.0 + h)[0] - r_a(q - h * qd, 2.0 - h)[0]) / (2 * h)
+
+    ra, e, ys, Js, J = r_a(q, 2.0)
+    ra_dot = (4 * d(1e-4) - d(2e-4)) / 3
+    r = ra - qd  # (3.6)
+    Y_phi = RRR.mass(q) @ ra_dot + RRR.coriolis(q, qd) @ ra + RRR.gravity(q)  # (3.8)
+    tau = Y_phi + 3.0 * r + J.T @ e - ys * Js  # (3.9)
+    out = law.compute(2.0, q, qd, traj(2.0), np.zeros(0))
     assert np.allclose(out.diag["r"], r, atol=1e-13)
     assert np.allclose(out.diag["e"], e, atol=1e-15)
-    Y_part = out.tau - (3.0 * r + J.T @ e - ys * Js)
-    # Y phi = M ra_dot + C ra: M^-1 (Y phi - C ra) is the implied ra_dot, which must be finite and modest
-    ra_dot = np.linalg.solve(RRR.mass(q), Y_part - RRR.coriolis(q, qd) @ ra)
-    assert np.all(np.isfinite(ra_dot)) and np.abs(ra_dot).max() < 100
+    assert np.abs(out.tau - tau).max() <= 1e-7 * np.abs(tau).max()
+    assert np.abs(Y_phi).max() > 1e-3 * np.abs(tau).max()  # the model term is not negligible here
 
 
-def test_ch3_singularity_guard():
-    """(3.16) fails at theta3 = 0 for y_s = theta1 - 0.5 (J_s lies in the row space of J)."""
+def test_ch3_singularity_guard_drops_h_and_keeps_the_rest_of_3_9():
+    """(3.16) fails at theta3 = 0 for y_s = theta1 - 0.5 (J_s lies in the row space of J).
+    There the torque is the h = 0 torque: (3.9) with r_a = J+ (xdot_d + alpha e), the
+    - y_s J_s^T term kept."""
     law = NullSpaceLaw(RRR, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)])
-    out = law.compute(0.0, np.array([0.3, 1.0, 0.0]), np.zeros(3), thesis_3_40()(0.0), np.zeros(0))
-    assert out.diag["singular"] == 1.0
-    assert out.diag["js_null_sq"] < 1e-20
-    assert np.all(np.isfinite(out.tau))
-    ok = law.compute(0.0, np.array([0.3, 1.0, 0.5]), np.zeros(3), thesis_3_40()(0.0), np.zeros(0))
+    q, qd, ref = np.array([0.3, 1.0, 0.0]), np.array([0.1, -0.2, 0.3]), thesis_3_40()(0.7)
+    out = law.compute(0.7, q, qd, ref, np.zeros(0))
+    assert out.diag["singular"] == 1.0 and out.diag["js_null_sq"] < 1e-20
+    terms = law.reference_terms(0.7, q, qd, ref, np.zeros(0))
+    assert np.all(terms["h"] == 0.0)
+    J = RRR.jacobian(q)
+    Jp = J.T @ np.linalg.inv(J @ J.T)
+    assert np.allclose(terms["ra"], Jp @ (ref[1] + 2.0 * out.diag["e"]), rtol=1e-12)  # h = 0 in (3.5)
+    assert np.abs(out.tau - terms["tau"]).max() <= 1e-10 * np.abs(terms["tau"]).max()
+    h0 = terms["Y_phi"] + 3.0 * terms["r"] + J.T @ terms["e"] - terms["ys"] * terms["Js"]  # (3.9), h = 0
+    assert np.allclose(out.tau, h0, rtol=1e-10, atol=1e-14)
+    # a little away from it the guard is off and h changes the torque
+    q2 = q + np.array([0.0, 0.0, 0.3])
+    ok = law.compute(0.7, q2, qd, ref, np.zeros(0))
     assert ok.diag["singular"] == 0.0
+    assert np.abs(law.reference_terms(0.7, q2, qd, ref, np.zeros(0))["h"]).max() > 1e-3
 
 
-def test_ch4_singular_extended_jacobian_guard():
-    """Stretched arm (theta2 = theta3 = 0): J, hence J-bar, is singular."""
-    law = ExtendedJacobianLaw(RRR, {}, [LaserTracer()])
-    out = law.compute(0.0, np.array([0.2, 0.0, 0.0]), np.array([0.1, 0, 0]), thesis_4_27()(0.0), law.initial_state())
-    assert out.diag["singular"] == 1.0
-    assert np.all(np.isfinite(out.tau)) and np.all(np.isfinite(out.zdot))
+def test_ch4_singular_extended_jacobian_falls_back_to_damping():
+    """Stretched arm (theta2 = theta3 = 0): J, hence J-bar, is singular. The law reports it and
+    uses r_a = 0: r = -theta-dot and tau = Y phi(theta, theta-dot, 0, 0) - K_r theta-dot + J-bar^T e."""
+    law = ExtendedJacobianLaw(RRR, {"Kr": [3.0, 2.0, 1.0]}, [LaserTracer()], adaptive=False)
+    q, qd = np.array([0.2, 0.0, 0.0]), np.array([0.1, -0.2, 0.3])
+    ref = thesis_4_27()(0.0)
+    out = law.compute(0.0, q, qd, ref, np.zeros(0))
+    assert out.diag["singular"] == 1.0 and out.diag["pivot"] < 1e-12
+    assert np.array_equal(out.diag["r"], -qd)
+    ys, Js = LaserTracer().reference(RRR, q)
+    Jb = np.vstack([RRR.jacobian(q), Js])
+    e = np.concatenate([ref[0] - RRR.fk(q), [-ys]])
+    want = RRR.coriolis(q, qd) @ np.zeros(3) + RRR.gravity(q) - np.array([3.0, 2.0, 1.0]) * qd + Jb.T @ e
+    assert np.allclose(out.tau, want, rtol=1e-12, atol=1e-15)
+    adaptive = ExtendedJacobianLaw(RRR, {}, [LaserTracer()])
+    out = adaptive.compute(0.0, q, qd, ref, adaptive.initial_state())
+    assert np.array_equal(out.diag["r"], -qd) and np.all(np.isfinite(out.zdot))
 
 
 def test_gain_validation_names_gain_value_and_range():
@@ -137,13 +259,19 @@ def test_gain_schema_pydantic_rejects_non_finite():
             model(**bad)
 
 
-def test_compiled_and_python_paths_agree():
+def test_compiled_loop_and_law_equal_the_python_loop_with_the_numpy_law():
+    """The compiled closed loop (sim._fast with ch3_eval) against the Python loop running the
+    NumPy reference law, adaptive with null-space control, 0.5 s of ODE3: checks the loop and
+    the law together."""
     law = NullSpaceLaw(RRR, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)], adaptive=True,
                        phi_hat0=[20e-3, 2e-3, 40e-3, 20e-3, 1e-3, 10e-3, 1e-3])
+    numpy_law = law.with_gains({})
+    numpy_law.compiled = False
     a = simulate(RRR, law, [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40())
-    b = simulate(RRR, law, [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40(), fast=False)
+    b = simulate(RRR, numpy_law, [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40(), fast=False)
     assert a.info["engine"] == "compiled" and b.info["engine"] == "python"
-    assert np.allclose(a.q, b.q, atol=1e-13) and np.allclose(a.z, b.z, atol=1e-13)
+    assert np.abs(a.q - b.q).max() <= 1e-11 and np.abs(a.z - b.z).max() <= 1e-11 * np.abs(a.z).max()
+    assert np.abs(a.tau - b.tau).max() <= 1e-9 * np.abs(a.tau).max()
 
 
 # -- the thesis's claims along the scenarios ---------------------------------------------------
@@ -167,43 +295,75 @@ def _lyapunov(b, res, phi_true=None, gamma=None, with_ys=True):
     return V
 
 
-@pytest.mark.parametrize("sid", ["ch3-emk", "ch3-emk-nullspace", "ch3-adaptive", "ch3-adaptive-nullspace"])
+# Bounds on the end of each 60 s Section 3.4 run, from what the code achieves (seen, in the
+# comments) with a margin of about 10x: e(60) [m], |theta1 - 0.5| [rad], max |phi_hat - phi|,
+# V(60)/V(0) of (3.19)/(3.32).
+SECTION_3_4 = {
+    "ch3-emk": {"e": 1e-13, "V": 1e-18},  # 6e-15; V 1.2e-19
+    "ch3-emk-nullspace": {"e": 1e-13, "theta1": 1e-13, "V": 1e-21},  # 5e-15, 1.4e-15; 1.4e-22
+    "ch3-adaptive": {"e": 5e-7, "est": 0.033, "V": 0.15},  # 4.8e-8, 3.3e-3; 0.015
+    "ch3-adaptive-nullspace": {"e": 2e-5, "theta1": 7e-5, "est": 0.6, "V": 0.22},  # 1.9e-6, 7.2e-6, 0.059; 0.022
+}
+
+
+@pytest.mark.parametrize("sid", list(SECTION_3_4))
 def test_ch3_scenarios_reproduce_section_3_4(sid):
+    bound = SECTION_3_4[sid]
     b, res = _run(sid)
     e = np.linalg.norm(res.diag["e"], axis=1)
-    assert e[0] > 0.01  # starts off the trajectory
-    assert e[-1] < 1e-5  # the task error goes to zero
-    if "nullspace" in sid:
-        assert abs(res.q[-1, 0] - 0.5) < 1e-4  # theta1 -> 0.5 rad (3.39)
+    assert e[0] == pytest.approx(0.01784, abs=1e-5)  # starts off the trajectory
+    assert e[-1] < bound["e"]  # the task error goes to zero
+    if "theta1" in bound:
+        assert abs(res.q[-1, 0] - 0.5) < bound["theta1"]  # theta1 -> 0.5 rad (3.39)
     else:
-        assert abs(res.q[-1, 0] - 0.5) > 0.05
+        assert abs(res.q[-1, 0] - 0.5) > 0.4  # no null-space control: theta1 goes elsewhere (0.95 away)
     if b["law"].adaptive:
-        assert np.abs(res.z).max() < 1.0  # estimates bounded
+        assert np.abs(res.z - b["robot"].phi).max() < bound["est"]  # estimates bounded (not convergent)
     # Lyapunov functions non-increasing: (3.19) exact model, (3.32) adaptive
     with_ys = "nullspace" in sid
     if b["law"].adaptive:
         V = _lyapunov(b, res, b["robot"].phi, b["law"].gains["Gamma"], with_ys)
     else:
         V = _lyapunov(b, res, with_ys=with_ys)
-    assert np.diff(V).max() <= 1e-9 * V[0]
-    assert V[-1] < 1e-3 * V[0] if not b["law"].adaptive else V[-1] < V[0]
+    assert np.diff(V).max() <= 1e-10 * V[0]
+    assert V[-1] < bound["V"] * V[0]
+
+
+def test_ch3_3_17_with_3_10_tracks_but_leaves_the_subtask_error():
+    """The earlier pairing of Tatlicioglu et al., torque (3.10) with null-space controller
+    (3.17): the task error still vanishes ((3.11) without the y_s term), but y_s does not, since
+    (3.17) does not cancel J_s J+ (xdot_d + alpha e) in (3.14). (3.15) removes it: compare
+    ch3-emk-nullspace, y_s(60) = 1e-15."""
+    _, res = _run("ch3-emk-nullspace", 'law.null_space="3.17"', 'law.torque="3.10"')
+    e = np.linalg.norm(res.diag["e"], axis=1)
+    ys = np.abs(res.diag["ys"])
+    assert e[-1] < 1e-13  # 6.7e-15 seen
+    assert ys[0] == pytest.approx(0.5, abs=1e-12)
+    assert ys[-1] < 0.15  # reduced (0.015 seen) ...
+    for a in (30.0, 40.0, 50.0):  # ... but it keeps swinging with the trajectory (rms 0.006-0.018 per 10 s seen)
+        window = ys[(res.t >= a) & (res.t < a + 10.0)]
+        assert np.sqrt(np.mean(window**2)) > 1e-3
+    assert res.diag["singular"].max() == 0.0
 
 
 def test_ch4_scenario_reproduces_section_4_5():
-    _, res = _run("ch4-extended-adaptive")
+    b, res = _run("ch4-extended-adaptive")
     e = np.linalg.norm(res.diag["e"], axis=1)
-    assert e[-1] < 1e-6 and abs(res.diag["ys"][-1]) < 1e-6  # task error and y_s -> 0
-    assert abs(res.diag["ys"][0]) > 0.04
+    ys = res.diag["ys"]
+    assert ys[0] == pytest.approx(LaserTracer().reference(RRR, b["q0"])[0], rel=1e-12)  # y_s itself, -0.0465
+    assert abs(ys[0]) > 0.04
+    assert e[-1] < 1e-7 and abs(ys[-1]) < 1e-7  # task error and y_s -> 0 (8e-9, 6e-9 seen)
     assert np.abs(res.tau).max() <= 0.3 + 1e-15  # saturated at the arm's limit
-    assert np.abs(res.z).max() < 1.0
+    assert np.abs(res.tau).max() >= 0.3 - 1e-15  # ... and the limit is reached
+    assert np.abs(res.z - b["law"].phi_hat0).max() < 0.85  # estimates bounded (0.085 seen)
 
 
 def test_ch4_lyapunov_unsaturated():
     """(4.19) non-increasing along the thesis gains without saturation (RK4 at 20 us)."""
     b, res = _run("ch4-extended-adaptive", "options.saturate=false", "duration=0.2")
     V = _lyapunov(b, res, b["robot"].phi, b["law"].gains["Gamma"], with_ys=False)
-    assert np.diff(V).max() <= 1e-7 * V[0]
-    assert V[-1] < 0.5 * V[0]
+    assert np.diff(V).max() <= 1e-12 * V[0]  # 2.9e-17 seen
+    assert V[-1] < 0.15 * V[0]  # 0.084 seen: the adaptation term decays slowly
 
 
 def test_ch3_drives_manipulability_to_its_target():
@@ -218,8 +378,8 @@ def test_ch3_drives_manipulability_to_its_target():
     law = NullSpaceLaw(RRR, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [Manipulability(1.02 * w0)])
     res = simulate(RRR, law, q0, duration=10.0, reference=Sines(list(RRR.fk(q0)), []))
     assert abs(res.diag["ys"][0]) == pytest.approx(0.02 * w0, rel=1e-9)
-    assert abs(res.diag["ys"][-1]) < 1e-9
-    assert np.linalg.norm(res.diag["e"][-1]) < 1e-9
+    assert abs(res.diag["ys"][-1]) < 2e-11  # 1.7e-12 seen
+    assert np.linalg.norm(res.diag["e"][-1]) < 2e-12  # 1.4e-13 seen
     assert res.diag["singular"].max() == 0.0
 
 
@@ -233,8 +393,9 @@ def test_ch3_with_regressed_friction(adaptive):
                        phi_hat0=np.concatenate([RRR.phi, np.zeros(3)]) if adaptive else None)
     assert law.robot.p == 10
     res = simulate(plant, law, [0, 1.5, 1.5], duration=20.0, reference=thesis_3_40())
-    assert np.linalg.norm(res.diag["e"][-1]) < 1e-5
-    assert abs(res.q[-1, 0] - 0.5) < 1e-4
+    # seen: exact model e = 1.4e-15, theta1 2.7e-14; adaptive e = 4.7e-6, theta1 1.7e-5
+    assert np.linalg.norm(res.diag["e"][-1]) < (5e-5 if adaptive else 1e-13)
+    assert abs(res.q[-1, 0] - 0.5) < (2e-4 if adaptive else 3e-13)
     if not adaptive:
         # with the exact model the closed loop is (3.11): V1 of (3.19) decreases monotonically
         r, e, ys = res.diag["r"], res.diag["e"], res.diag["ys"]

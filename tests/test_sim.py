@@ -155,6 +155,28 @@ def test_continuous_law_state_is_integrated():
     assert np.allclose(res.z[-1], np.sin(2.0), atol=1e-7)  # ODE3 error ~ h^3
 
 
+@pytest.mark.parametrize("fast", [True, False])
+def test_sampled_mode_advances_the_law_state_by_forward_euler(fast):
+    """Sampled mode: z_{k+1} = z_k + T zdot_k with zdot_k the law's output at sample k (the
+    realtime loop does the same). An adaptive Chapter 3 law at 4 kHz, both engines."""
+    from controllers.null_space import NullSpaceLaw
+    from controllers.subtasks import JointTarget
+    from controllers.trajectories import thesis_3_40
+
+    r = get_robot("planar_rrr")
+    law = NullSpaceLaw(r, {"alpha": 2.0, "Kr": 0.5, "ks": 2.0, "Gamma": 50.0}, [JointTarget(0, 0.5)], adaptive=True,
+                       phi_hat0=0.8 * r.phi)
+    T, traj = 2.5e-4, thesis_3_40()
+    res = simulate(r, law, [0.0, 1.5, 1.5], duration=0.05, dt=T / 5, mode="sampled", rate=1 / T, reference=traj,
+                   options=SimOptions(method="rk4"), fast=fast)
+    assert res.info["engine"] == ("compiled" if fast else "python")
+    assert len(res.t) == 201 and np.allclose(np.diff(res.t), T, rtol=1e-12)
+    zdot = np.array([law.compute(t, q, qd, traj(t), z).zdot for t, q, qd, z in zip(res.t, res.q, res.qd, res.z, strict=True)])
+    assert np.abs(res.z[-1] - res.z[0]).max() > 1e-3 * np.abs(res.z[0]).max()  # the estimates did move
+    step = res.z[1:] - res.z[:-1]
+    assert np.allclose(step, T * zdot[:-1], rtol=1e-9, atol=1e-15)
+
+
 # -- options -------------------------------------------------------------------------------------
 def test_seeded_noise_reproducible_and_distinct():
     r = get_robot("planar_rrr")
