@@ -27,8 +27,9 @@ _PACKAGES = ("robots", "sim", "controllers", "server")
 KEEP_DAYS = 7
 
 
-def source_hash() -> str:
-    root = Path(__file__).resolve().parent.parent
+def source_hash(root: Path | None = None) -> str:
+    """The cache key of the checkout at ``root`` (default: this one)."""
+    root = Path(__file__).resolve().parent.parent if root is None else Path(root)
     h = hashlib.sha1()
     import numba
 

@@ -229,7 +229,7 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
 
     setup, law = built["setup"], built["law"]
     zoh0 = law.zoh_number(built["q0"], setup.rate)
-    if zoh0 > ZOH_WARN and not args.json:
+    if zoh0 > ZOH_WARN:  # on stderr, with or without --json
         print(f"warning: lambda_max(Mbar_E^-1 K_v) T = {zoh0:.3g} > {ZOH_WARN} at {setup.rate:g} Hz at the start: "
               f"the sampled loop is near or beyond what a zero-order hold can hold; expect divergence. "
               f"Lower K_v or raise the rate.", file=sys.stderr)
@@ -421,7 +421,7 @@ def _cmd_delay(args: argparse.Namespace) -> int:
             res, err = exc.result, str(exc)
         runs.append((f"delay {d * 1e3:g} ms", res))
         rows.append({"delay_s": d, "bounded": err is None and bool(np.all(np.isfinite(res.q))), "error": err,
-                     **(metrics(res) if len(res.t) else {})})
+                     **(metrics(res) if len(res.t) else {}), "channel": res.info.get("channel")})
     bar.close()
     out = Path(args.out or f"out/{sc.id}-delay")
     fig = delay_figure(runs, out, sc.id)

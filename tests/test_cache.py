@@ -1,13 +1,67 @@
-"""robots/_cache.py: the numba cache directory keyed on the sources, and its pruning."""
+"""robots/_cache.py: the numba cache directory keyed on the sources, its override and pruning."""
 
 import os
+import shutil
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 from robots import _cache
 
+ROOT = Path(__file__).resolve().parent.parent
 
-def test_cache_dir_is_keyed_on_the_sources_and_old_caches_are_pruned(tmp_path):
-    assert _cache.CACHE_DIR.name == f"numba-{_cache.source_hash()}"
+
+def test_the_hash_follows_compiled_sources_only(tmp_path):
+    """On a copy of the tree: editing a file with compiled code changes the key, editing a
+    pure-Python file (or one outside the compiled packages) does not."""
+    for pkg in (*_cache._PACKAGES, "teletune"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    base = _cache.source_hash(tmp_path)
+    assert base == _cache.source_hash(ROOT)  # the copy hashes like the checkout
+    assert _cache.CACHE_DIR.name == f"numba-{base}" or "TELETUNE_CACHE_DIR" in os.environ
+
+    def edited(rel: str) -> str:
+        path = tmp_path / rel
+        original = path.read_bytes()
+        path.write_bytes(original + b"\n# an edit\n")
+        try:
+            return _cache.source_hash(tmp_path)
+        finally:
+            path.write_bytes(original)
+
+    for compiled in ("controllers/_laws.py", "robots/_gen_rrr.py", "sim/_plant.py", "server/_fast_tick.py"):
+        assert edited(compiled) != base, compiled
+    for pure in ("controllers/null_space.py", "sim/simulator.py", "server/worker.py", "teletune/cli.py"):
+        assert edited(pure) == base, pure
+    assert _cache.source_hash(tmp_path) == base  # restored
+
+
+def test_teletune_cache_dir_overrides_where_numba_caches(tmp_path):
+    """TELETUNE_CACHE_DIR: numba's cache goes to $TELETUNE_CACHE_DIR/numba-<hash>, and a compiled
+    function defined afterwards writes its cache files there. (robots/_cache.py is loaded on
+    its own: importing ``robots`` with an empty cache would compile every kernel first.)"""
+    (tmp_path / "mods").mkdir()
+    (tmp_path / "mods" / "tiny.py").write_text("import numba\n\n@numba.njit(cache=True)\ndef f(x):\n    return x + 1.0\n")
+    code = (
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('tt_cache', {str(ROOT / 'robots' / '_cache.py')!r})\n"
+        "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m)\n"
+        "import numba\n"
+        "print(m.CACHE_DIR); print(numba.config.CACHE_DIR)\n"
+        f"sys.path.insert(0, {str(tmp_path / 'mods')!r})\n"
+        "import tiny; assert tiny.f(1.0) == 2.0\n"
+    )
+    env = dict(os.environ, TELETUNE_CACHE_DIR=str(tmp_path / "cache"))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    cache_dir, numba_dir = p.stdout.split()
+    assert cache_dir == numba_dir == str(tmp_path / "cache" / f"numba-{_cache.source_hash()}")
+    written = [f.name for f in Path(cache_dir).rglob("*") if f.suffix in (".nbi", ".nbc")]
+    assert any(name.startswith("tiny.f") for name in written), written
+
+
+def test_old_caches_are_pruned(tmp_path):
     keep = tmp_path / "numba-current"
     old, recent, other = tmp_path / "numba-old", tmp_path / "numba-recent", tmp_path / "notes-old"
     for d in (keep, old, recent, other):

@@ -116,7 +116,8 @@ times = [0.0, 2.0]
     p = teletune("run", str(f), "--out", str(tmp_path / "out"), "--json")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])
-    assert s["scenario"] == "my-move" and s["e_final"] < 1e-3 and s["ys_final"] < 0.05
+    # seen: e_final 5.5e-7 m, ys_final 2.6e-5 rad
+    assert s["scenario"] == "my-move" and s["e_final"] < 5e-6 and s["ys_final"] < 3e-4
 
 
 def test_run_teleop_json_keys_and_figures(tmp_path):
@@ -154,4 +155,99 @@ def test_delay_study_figure(tmp_path):
     assert [r["delay_s"] for r in s["runs"]] == [0.0, 0.05]
     assert all(r["bounded"] for r in s["runs"])
     assert s["runs"][1]["xE_final"] > 10 * s["runs"][0]["xE_final"]  # delay leaves a residual
+    assert (tmp_path / "delay.png").stat().st_size > 5000
+
+
+def test_robots_lists_every_robot_with_its_dimensions():
+    p = teletune("robots", "--json")
+    assert p.returncode == 0, p.stderr
+    rows = {r["name"]: r for r in json.loads(p.stdout)}
+    assert set(rows) == {"omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf", "urdf:PATH"}
+    dims = {name: (r["n"], r["m"]) for name, r in rows.items() if "n" in r}
+    assert dims["omni"] == (3, 3) and dims["omni_2d"] == (2, 2) and dims["planar_rrr"] == (3, 2)
+    assert dims["planar_rrr_urdf"] == (3, 2) and dims["omni_urdf"] == (3, 3)
+    assert rows["planar_rrr"]["q_min"] == pytest.approx([-3.141592653589793, -2.8, -2.8]) and len(rows["omni"]["phi"]) == 10
+    plain = teletune("robots")
+    assert plain.returncode == 0, plain.stderr
+    lines = {line.split()[0]: line for line in plain.stdout.splitlines() if line.strip()}
+    assert set(lines) == set(rows) and "n=3 m=2" in lines["planar_rrr"]
+
+
+def _columns_of(csv_path):
+    with open(csv_path) as fh:
+        return fh.readline().strip().split(",")
+
+
+def test_realtime_run_writes_summary_telemetry_and_stop_reason(tmp_path):
+    """teletune run --realtime: the JSON summary is also summary.json; telemetry.f64 holds every
+    recorded row (raw float64, the CSV's columns); the stop reason and what realtime means the
+    OS granted are reported; the summary's errors are those of the recorded rows."""
+    import numpy as np
+
+    p = teletune("run", "ch3-emk-nullspace", "--realtime", "--duration", "0.5", "--miss-limit", "500",
+                 "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert json.loads((tmp_path / "summary.json").read_text()) == s
+    assert s["stop_reason"] == "duration" and s["faults"] == [] and s["compiled_loop"] is True
+    assert s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 500 and s["samples"] == s["loop"]["ticks"]
+    osr = s["os_realtime"]
+    assert set(osr) == {"sched", "cpu", "timer_slack_ns"}
+    assert osr["sched"] == "other" or osr["sched"].startswith("fifo:")
+    assert osr["cpu"] is None or isinstance(osr["cpu"], int)
+    cols = _columns_of(tmp_path / "timeseries.csv")
+    raw = np.fromfile(tmp_path / "telemetry.f64", dtype=np.float64).reshape(-1, len(cols))
+    assert raw.shape[0] == s["samples"]
+    csv_rows = np.loadtxt(tmp_path / "timeseries.csv", delimiter=",", skiprows=1)
+    assert np.array_equal(csv_rows, raw)  # repr() of float64: the CSV loses nothing
+    ticks = raw[:, cols.index("tick")]
+    assert np.all(np.diff(ticks) >= 1) and ticks[-1] <= 499
+    e = [cols.index(f"diag.e.{j}") for j in range(2)]
+    assert s["e_final"] == pytest.approx(float(np.linalg.norm(raw[-1, e])), rel=1e-12)
+    assert set(s["files"]) == {str(tmp_path / "timeseries.csv"), str(tmp_path / "telemetry.f64")}
+
+
+def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path):
+    """Ctrl-C (SIGINT) stops the worker: stop_reason "stopped", the samples so far written."""
+    import os
+    import signal
+    import time
+
+    import numpy as np
+
+    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "run", "ch3-emk-nullspace", "--realtime",
+                             "--duration", "60", "--miss-limit", "500", "--out", str(tmp_path), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        raw = tmp_path / "telemetry.f64"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not raw.exists() or raw.stat().st_size < 200 * 8 * 40):
+            time.sleep(0.05)  # the recorder has written a few hundred rows: the loop runs
+        os.kill(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["stop_reason"] == "stopped"
+    assert 100 < s["samples"] < 60000 and s["sim_time_s"] < 59.0
+    cols = _columns_of(tmp_path / "timeseries.csv")
+    assert np.fromfile(raw, dtype=np.float64).size == s["samples"] * len(cols)
+
+
+def test_delay_study_with_jitter_and_loss_reports_each_channel(tmp_path):
+    p = teletune("delay", "ch7-teleop-offset", "--delays", "0.01,0.03", "--jitter", "0.004", "--loss", "0.2",
+                 "--duration", "3", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["jitter_s"] == 0.004 and s["loss"] == 0.2
+    assert json.loads((tmp_path / "summary.json").read_text()) == s
+    for run, delay in zip(s["runs"], (0.01, 0.03), strict=True):
+        assert run["bounded"] and run["delay_s"] == delay
+        for side in ("to_slave", "to_master"):
+            ch = run["channel"][side]  # one packet per 1 ms sample, t = 0 and t = 3 s included
+            assert (ch["delay_s"], ch["jitter_s"], ch["loss"]) == (delay, 0.004, 0.2)
+            assert ch["sent"] == 3001 and ch["lost"] / ch["sent"] == pytest.approx(0.2, abs=0.03)
+            assert delay <= ch["max_age_s"] < delay + 0.004 + 0.05  # at least the delay; loss adds holds
+            assert ch["discarded"] > 0  # jitter reorders packets; the overtaken ones are dropped
     assert (tmp_path / "delay.png").stat().st_size > 5000

@@ -2,13 +2,15 @@
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from robots import JointLimitError, UnknownRobotError, available_robots, get_robot
 from robots.omni import Omni
 from robots.planar_rrr import P_THESIS, PlanarRRR, lumped_from_physical, physical_parameters
 from robots.urdf_gen import GENERATORS
 
-from .conftest import random_states
+from .conftest import ALL, make, random_states
 
 
 def fd_jacobian(f, q, h=1e-6):
@@ -22,14 +24,37 @@ def test_mass_symmetric_positive_definite(robot):
         assert np.linalg.eigvalsh(M).min() > 1e-6
 
 
-def test_property4_skew(robot):
-    """Mdot - 2C skew-symmetric to 1e-9 (2.37); Mdot from central differences of M."""
-    for q, qd, *_ in random_states(robot, 20, seed=1):
+# Properties over states that hypothesis draws within the joint limits (edges included), with
+# a fixed derandomized search: the same examples every run.
+PROPERTY = settings(max_examples=40, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+ROBOTS = {name: make(name) for name in ALL}
+
+
+def states(robot):
+    """(q inside the limits [rad], qd [rad/s], v, a), each of shape (n,)."""
+    q = st.tuples(*[st.floats(float(lo), float(hi), allow_nan=False)
+                    for lo, hi in zip(robot.limits.q_min, robot.limits.q_max, strict=True)])
+    vec = st.tuples(*[st.floats(-5.0, 5.0, allow_nan=False)] * robot.n)
+    return st.tuples(q, vec, vec, vec).map(lambda s: tuple(np.array(x, float) for x in s))
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_property4_skew(name):
+    """Mdot - 2C skew-symmetric (2.37); Mdot from central differences of M."""
+    robot = ROBOTS[name]
+
+    @PROPERTY
+    @given(states(robot))
+    def check(s):
+        q, qd, _, _ = s
         h = 1e-6
         Mdot = (robot.mass(q + h * qd) - robot.mass(q - h * qd)) / (2 * h)
         S = Mdot - 2 * robot.coriolis(q, qd)
         scale = max(1.0, np.abs(Mdot).max())
         assert np.abs(S + S.T).max() < 1e-9 * scale
+
+    check()
 
 
 def test_property7_switching(robot):
@@ -38,16 +63,33 @@ def test_property7_switching(robot):
         assert np.allclose(robot.coriolis(q, a) @ b, robot.coriolis(q, b) @ a, atol=1e-13)
 
 
-def test_dynamic_regressor_identity(robot):
-    """Y(q, qd, v, a) phi = M a + C(q, qd) v + G + F_d qd (2.38), (3.8)."""
+@pytest.mark.parametrize("name", ALL)
+def test_dynamic_regressor_identity(name):
+    """Y(q, qd, v, a) phi = M a + C(q, qd) v + G + F_d qd (2.38), (3.8), with friction."""
+    robot = ROBOTS[name]
     r = robot if robot.kernels is None else robot.with_friction(np.linspace(0.01, 0.03, robot.n))
-    for q, qd, v, a in random_states(r, 20, seed=3):
+
+    @PROPERTY
+    @given(states(r))
+    def check(s):
+        q, qd, v, a = s
         Y = r.regressor(q, qd, v, a)
         assert Y.shape == (r.n, r.p)
         rhs = r.mass(q) @ a + r.coriolis(q, qd) @ v + r.gravity(q) + r.friction(qd)
-        assert np.allclose(Y @ r.phi, rhs, rtol=1e-12, atol=1e-14)
-        # and it is a real regressor: a different phi gives a different torque
-        assert np.abs(Y @ (1.1 * r.phi) - rhs).max() > 1e-6 * np.abs(rhs).max()
+        scale = np.abs(Y).max() * np.abs(r.phi).max()
+        assert np.abs(Y @ r.phi - rhs).max() <= 1e-12 * scale + 1e-14
+        # linear in the parameters (Property 5): the same Y gives the torque of an arm with other ones
+        if other is not None:
+            rhs2 = other.mass(q) @ a + other.coriolis(q, qd) @ v + other.gravity(q) + other.friction(qd)
+            assert np.abs(Y @ other.phi - rhs2).max() <= 1e-12 * np.abs(Y).max() * np.abs(other.phi).max() + 1e-14
+
+    rng = np.random.default_rng(12)
+    other = None if r.kernels is None else r.replace(phi_dyn=r.phi_dyn * rng.uniform(0.5, 1.5, len(r.phi_dyn)),
+                                                     fd=r.fd * 2.0)
+    check()
+    if other is not None:  # the other arm is really another arm
+        q, _, _, a = next(random_states(r, 1, seed=3))
+        assert np.abs(other.mass(q) @ a - r.mass(q) @ a).max() > 1e-2 * np.abs(r.mass(q) @ a).max()
 
 
 def test_velocity_regressor_identity(builtin):
@@ -60,9 +102,17 @@ def test_velocity_regressor_identity(builtin):
         assert np.allclose(W @ other, r.jacobian(q, phi_kin=other) @ qd, atol=1e-15)
 
 
-def test_jacobian_against_finite_differences(robot):
-    for q, *_ in random_states(robot, 20, seed=5):
+@pytest.mark.parametrize("name", ALL)
+def test_jacobian_against_finite_differences(name):
+    robot = ROBOTS[name]
+
+    @PROPERTY
+    @given(states(robot))
+    def check(s):
+        q = s[0]
         assert np.allclose(robot.jacobian(q), fd_jacobian(robot.fk, q), atol=1e-9)
+
+    check()
 
 
 def test_jacobian_dot_exact(robot):
@@ -75,10 +125,20 @@ def test_jacobian_dot_exact(robot):
         assert np.abs(Jd - ref).max() <= 1e-8 * max(1.0, np.abs(ref).max()) + 1e-12
 
 
+GRAVITY_FREE = {"planar_rrr", "planar_rrr_urdf"}  # the RRR arm moves in a horizontal plane (2.54)
+
+
 def test_gravity_is_gradient_of_potential(robot):
+    """G = dU/dq. Arms under gravity: G is of order 0.1-1 N m and matches the gradient of U to
+    1e-7 relative; the planar RRR arm has G = 0 and a constant U."""
     for q, *_ in random_states(robot, 10, seed=7):
+        G = robot.gravity(q)
         g_fd = fd_jacobian(lambda x: np.array([robot.potential(x)]), q)[0]
-        assert np.allclose(robot.gravity(q), g_fd, atol=1e-8)
+        if robot.name in GRAVITY_FREE:
+            assert np.all(G == 0.0) and np.all(g_fd == 0.0)
+        else:
+            assert np.abs(G).max() > 1e-3  # a real gravity torque, not 0 = 0
+            assert np.abs(G - g_fd).max() <= 1e-7 * np.abs(G).max()
 
 
 def test_omni_limits_keep_mass_positive_definite():

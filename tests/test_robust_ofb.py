@@ -88,7 +88,7 @@ def _run(sid):
 def test_ch5_scenario_tracks():
     _, res = _run("ch5-robust")
     e = np.linalg.norm(res.diag["e"], axis=1)
-    assert e[-1] < 1e-4 and e[-1] < 0.05 * e.max()  # e -> 0 (5.20)
+    assert e[-1] < 1e-4 and e[-1] < 0.05 * e.max()  # e -> 0 (5.20): 1.2e-5 of an e_max of 1.4e-3 seen
     phi = res.z[:, 6:8]
     assert phi.min() >= 0.05 - 1e-3 and phi.max() <= 0.25 + 1e-3  # projection bounds kept
     assert np.all(np.isfinite(res.tau)) and np.abs(res.tau).max() < 0.9
@@ -97,10 +97,11 @@ def test_ch5_scenario_tracks():
 def test_ch6_scenario_error_bounded_and_small():
     _, res = _run("ch6-ofb")
     e = np.linalg.norm(res.diag["e"], axis=1)
-    assert e.max() < 1e-3  # bounded and small (Theorem 6.2.1)
-    assert e[len(e) // 2 :].max() < 1e-4
+    # seen: e_max 1.6e-5, 5.3e-7 over the second half, observer error 1.4e-11 after the first tenth
+    assert e.max() < 2e-4  # bounded and small (Theorem 6.2.1)
+    assert e[len(e) // 2 :].max() < 5e-6
     err_obs = np.linalg.norm(res.diag["e"] - res.diag["e_hat"], axis=1)
-    assert err_obs[len(e) // 10 :].max() < 1e-5  # the observer follows e
+    assert err_obs[len(e) // 10 :].max() < 2e-10  # the observer follows e
     assert np.abs(res.tau).max() <= 0.4 + 1e-12
     assert np.all(res.diag["D"] == 1.0)  # D of (6.3) is I along the whole path
 
@@ -112,8 +113,10 @@ def test_ch6_with_gravity_bounded_near_G_over_2K():
     G = np.abs(r.gravity(res.q[-1]))
     # steady state of (6.7) with D = I: K r = G with r = e_dot + 2 e ~ 2 e, so e ~ G / (2K)
     predicted = np.linalg.norm(G / (2 * np.array([4.0, 3.0])))
-    assert e.max() < 0.03  # bounded
-    assert e[-1] == pytest.approx(predicted, rel=0.5)  # ... at the gravity-induced offset
+    assert e.max() < 0.03  # bounded (0.023 seen)
+    # ... at the gravity-induced offset: the estimate neglects e-dot and the motion of G along
+    # the path; 0.17 % off is seen
+    assert e[-1] == pytest.approx(predicted, rel=0.01)
 
 
 def test_output_feedback_needs_square_arm():

@@ -74,7 +74,6 @@ def test_compiled_element_forces_equal_the_wall_classes():
         w.armed = True
     W = env.pack()
     rng = np.random.default_rng(4)
-    x0 = r.fk(np.array([0.0, 1.5, 1.5]))
     hits = 0
     for _ in range(200):
         q = np.array([0.0, 1.5, 1.5]) + rng.normal(size=3) * 0.05
@@ -83,8 +82,10 @@ def test_compiled_element_forces_equal_the_wall_classes():
         tau_py = env.joint_torque(0.0, q, qd)
         assert np.allclose(tau_c, tau_py, rtol=1e-12, atol=1e-15)
         hits += bool(np.any(f != 0))
-    assert hits > 20  # the states do reach the walls
-    assert np.linalg.norm(x0) > 0
+    assert 20 < hits < 200  # the states reach the walls (176 of 200), and some leave them
+    # at rest at q0 the end-effector is 1 cm into the floor and clear of the box: 80 N/m x 1 cm up
+    _, f0, _ = _plant.elements_torque(r.model_id, r.P, np.array([0.0, 1.5, 1.5]), np.zeros(3), W.copy(), 0)
+    assert np.allclose(f0, [[0.0, 0.8], [0.0, 0.0]], rtol=1e-12, atol=1e-15)
 
 
 def test_python_and_compiled_plant_with_elements_agree():
@@ -220,7 +221,8 @@ def test_ch8_redundant_slave_pushed_into_the_wall():
     # the observer's estimate of the human's torque (8.24) follows the coupling's in the hold phase
     hold = res.t > 15.0
     est, true = res.diag["tau_f_hat"][hold], res.diag["tau_op"][hold]
-    assert np.abs(est - true).max() < 0.3 * np.abs(true).max() + 2e-4
+    assert np.abs(true).max() > 1e-4  # the human does push (2.8e-4 N m)
+    assert np.abs(est - true).max() < 0.05 * np.abs(true).max()  # 1.7 % seen
 
 
 def test_ch8_at_100_hz_with_the_thesis_kv_diverges_and_with_the_scenario_kv_holds():
@@ -229,10 +231,12 @@ def test_ch8_at_100_hz_with_the_thesis_kv_diverges_and_with_the_scenario_kv_hold
     assert b["law"].zoh_number(b["q0"], 100.0) < 1.5
     sc = load("ch8-teleop-redundant-100hz").with_overrides(["gains.Kv=[15, 10]"])
     bt = sc.build()
-    assert bt["law"].zoh_number(bt["q0"], 100.0) > 1.5  # the warning fires
+    assert bt["law"].zoh_number(bt["q0"], 100.0) > 1.5  # beyond the warning threshold (the CLI's warning: below)
     with pytest.raises(SimulationError) as info:
         simulate_teleop(bt["setup"], bt["q0"], duration=bt["duration"])
-    assert 5.0 < info.value.t < 20.0 and len(info.value.result.t) > 500  # samples kept
+    assert 9.0 < info.value.t < 11.0  # "about 10 s": 10.07 s seen
+    kept = info.value.result.t
+    assert len(kept) == int(info.value.t * 100) + 1 and kept[-1] <= info.value.t  # every sample before it is kept
 
 
 def test_virtual_fixture_on_the_master():
@@ -257,3 +261,25 @@ def test_section_7_4_forces_are_the_thesis_sinusoids():
     f2 = SinusoidalForces.section_7_4_slave()(t, None, None)
     s, c = np.sin(2 * np.pi * t), np.cos(2 * np.pi * t)
     assert np.allclose(f1, 1e-3 * np.array([s, c, s])) and np.allclose(f2, 1e-3 * np.array([c, s, c]))
+
+
+def test_cli_warns_about_the_thesis_kv_at_100_hz(tmp_path):
+    """teletune run warns on stderr (also with --json) when lambda_max(Mbar_E^-1 K_v) T > 1.5
+    at the start, and prints the value; the scenario's own K_v gives no warning."""
+    import subprocess
+    import sys
+
+    def run(*sets):
+        args = [sys.executable, "-m", "teletune.cli", "run", "ch8-teleop-redundant-100hz", "--duration", "1",
+                "--out", str(tmp_path), "--json", *[a for s in sets for a in ("--set", s)]]
+        return subprocess.run(args, capture_output=True, text=True, timeout=300)
+
+    p = run("gains.Kv=[15, 10]")
+    assert p.returncode == 0, p.stderr
+    assert "warning: lambda_max(Mbar_E^-1 K_v) T = " in p.stderr
+    value = float(p.stderr.split("K_v) T = ")[1].split()[0])
+    bt = load("ch8-teleop-redundant-100hz").with_overrides(["gains.Kv=[15, 10]"]).build()
+    assert value == pytest.approx(bt["law"].zoh_number(bt["q0"], 100.0), abs=0.005)  # printed to 3 digits
+    assert value > 1.5
+    quiet = run()
+    assert quiet.returncode == 0 and "warning" not in quiet.stderr, quiet.stderr
