@@ -17,7 +17,8 @@ latched the devices get zero torque and the loop keeps running.
 Heartbeat (teleoperation with ``heartbeat_timeout``): when the operator's heartbeat is older
 than the timeout, the slave holds the position it had at that moment with a joint PD plus
 gravity compensation (a real position hold, not the last torque), and the master gets zero
-torque. A new heartbeat resumes teleoperation (bumpless through the rate limit).
+torque at once, not ramped down. A new heartbeat resumes teleoperation (bumpless through the
+rate limit).
 """
 
 from __future__ import annotations
@@ -509,6 +510,8 @@ class TeleopExperiment(_Base):
 
             self.env = Environment(self.pair.slave)
         typ, name = cmd["type"], str(cmd.get("name"))
+        if isinstance(self.slave, SimDevice):
+            self.env.unpack_armed(self.slave.W)  # the plant's arming of the walls as they are, before the change
         try:
             if typ == "wall_add":
                 spec = dict(cmd.get("wall", {}))
@@ -521,7 +524,6 @@ class TeleopExperiment(_Base):
         except (WallError, TypeError) as exc:
             raise ValueError(str(exc)) from None
         if isinstance(self.slave, SimDevice):
-            self.env.unpack_armed(self.slave.W) if typ == "wall_remove" else None
             self.slave.W = self.env.pack()
         self._argv = None
 
@@ -570,6 +572,8 @@ class TeleopExperiment(_Base):
                 self.fault(f"device:{f}", f"device fault {f}")
         if self.faults or self.paused:
             tau = np.concatenate([self.safe[0].zero(), self.safe[1].zero()])
+        elif hold:  # the master goes limp at once (stopping is never rate-limited); the slave holds
+            tau = np.concatenate([self.safe[0].zero(), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
         else:
             tau = np.concatenate([self.safe[0].apply(tau_cmd[:n1], q1, dt), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
         if isinstance(self.master, SimDevice) and st.operator:

@@ -206,11 +206,20 @@ class HDDevice:
         with self._lock:
             self.faults.clear()
 
-    def close(self) -> None:
-        """Zero the torque, unschedule the callback, stop the scheduler, release the device."""
+    def close(self, settle_s: float = 0.01) -> None:
+        """Zero the torque and let the servo loop commit it, then stop the scheduler, unschedule
+        the callback and release the device. A frame that began before the zero was set may
+        still send the old torque, so close waits for two more frames (at most ``settle_s``):
+        stopping the scheduler at once could leave the last non-zero torque as the device's
+        final command."""
         if self._sched is None:
             return
+        import time
+
         self.set_torque(np.zeros(3))
+        c0, t_end = self.callbacks, time.monotonic() + settle_s
+        while self.callbacks < c0 + 2 and time.monotonic() < t_end:
+            time.sleep(2e-4)
         self.lib.hdStopScheduler()
         self.lib.hdUnschedule(self._sched)
         self.lib.hdDisableDevice(self.handle)

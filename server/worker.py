@@ -136,20 +136,7 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                 t0 = time.monotonic_ns()
                 st.missed_total += w.missed
                 _python_tick(exp, writer, spec, st, w, t0, T)
-            # between this tick and the next: the commands, all applied before the next tick,
-            # within a time budget so that a flood cannot take the loop's time
-            for _ in range(MAX_COMMANDS_PER_TICK):
-                if time.monotonic_ns() - t0 > COMMAND_BUDGET_NS:
-                    break
-                try:
-                    cmd = cmd_q.get_nowait()
-                except queue.Empty:
-                    break
-                st.taken += 1
-                try:
-                    exp.command(cmd, w.now)
-                except Exception as exc:
-                    ev_q.put(("command_error", {"command": cmd, "message": str(exc)}))
+            st.taken += take_commands(exp, cmd_q, ev_q, t0, w.now)
             for ev in exp.events:
                 ev_q.put(ev)
             exp.events.clear()
@@ -178,6 +165,28 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
             writer.finish()
         ev_q.put(("finished", {"reason": reason, "ticks": writer._count if writer else 0, "missed": st.missed_total,
                                "faults": dict(exp.faults), "t_end": st.prev_k * T, "wall_end": st.prev_now}))
+
+
+def take_commands(exp: Any, cmd_q: Any, ev_q: Any, t0_ns: int, now: float, clock_ns: Any = time.monotonic_ns) -> int:
+    """Between a tick and the next: take at most ``MAX_COMMANDS_PER_TICK`` commands off the
+    queue, and none once ``COMMAND_BUDGET_NS`` have passed since the wake ``t0_ns`` (so that a
+    flood cannot take the loop's time), and apply each to the experiment at time ``now`` [s]:
+    all are in effect at the next tick. A command the experiment refuses is reported as a
+    ``command_error`` event and changes nothing. Returns the number taken."""
+    taken = 0
+    for _ in range(MAX_COMMANDS_PER_TICK):
+        if clock_ns() - t0_ns > COMMAND_BUDGET_NS:
+            break
+        try:
+            cmd = cmd_q.get_nowait()
+        except queue.Empty:
+            break
+        taken += 1
+        try:
+            exp.command(cmd, now)
+        except Exception as exc:
+            ev_q.put(("command_error", {"command": cmd, "message": str(exc)}))
+    return taken
 
 
 class _LoopState:

@@ -149,6 +149,10 @@ class Box(Wall):
         return r
 
 
+#: the wall fields whose change keeps a wall's arming (see :meth:`Environment.update`)
+RETUNE_FIELDS = frozenset({"stiffness", "damping"})
+
+
 class Environment:
     """The walls around one arm; ``joint_torque`` is the tau_ext of the simulator (8.26)."""
 
@@ -163,9 +167,12 @@ class Environment:
         self.walls[name] = wall
 
     def update(self, name: str, **fields: Any) -> Wall:
-        """Move, resize or retune a wall (e.g. ``point=``, ``half=``, ``stiffness=``). It disarms
-        until the end-effector is next outside it, so a wall moved onto the end-effector gives
-        no force step either."""
+        """Move, resize or retune a wall (e.g. ``point=``, ``half=``, ``stiffness=``).
+
+        Moving, resizing or enabling it disarms it until the end-effector is next outside, so a
+        wall moved onto the end-effector gives no force step. Retuning only its stiffness or
+        damping keeps its arming: a wall in contact stays in contact and its force changes to
+        the new K_s p + K_d p_dot (a step of the size the user asked for)."""
         old = self.walls.get(name)
         if old is None:
             raise WallError(f"no wall named {name!r}; walls: {', '.join(self.walls) or 'none'}")
@@ -175,6 +182,7 @@ class Environment:
             raise WallError(f"unknown wall fields {sorted(unknown)}; allowed: {', '.join(kw)}")
         kw.update(fields)
         new = type(old)(**kw)  # validated like a new wall; the old one stays on error
+        new.armed = old.armed and set(fields) <= RETUNE_FIELDS
         self.walls[name] = new
         return new
 
@@ -194,7 +202,11 @@ class Environment:
         return np.ascontiguousarray(np.array(rows).reshape(len(rows), _plant.ELEM_COLS))
 
     def unpack_armed(self, W: Array) -> None:
-        for w, r in zip(self.walls.values(), W, strict=False):
+        """Carry the plant's arming (column 2 of the rows :meth:`pack` gave) back to the walls;
+        ``W`` must be the rows of the walls as they are now."""
+        if W.shape[0] != len(self.walls):
+            raise WallError(f"{W.shape[0]} element rows for {len(self.walls)} walls")
+        for w, r in zip(self.walls.values(), W, strict=True):
             w.armed = bool(r[2] > 0.5)
 
     def task_force(self, q: Array, qd: Array) -> Array:

@@ -272,7 +272,7 @@ class Sites:
         st, law, n1 = self.setup, self.setup.law, self.setup.pair.n1
         if st.to_slave.ideal and st.to_master.ideal:  # the thesis's centralised controller
             out = law.compute(t, np.concatenate((q1, q2)), np.concatenate((d1, d2)),
-                              np.concatenate((tf1, tf2)), np.zeros(0))
+                              np.concatenate((tf1, tf2))[None], np.zeros(0))  # ref: one row (1, n)
             return out.tau, out, 0.0, 0.0, tf2
         st.to_slave.send(t, (q1, d1, tf1))
         st.to_master.send(t, (q2, d2, tf2))
@@ -281,10 +281,6 @@ class Sites:
         pk, age_m = st.to_master.receive(t)
         rq2, rd2, rtf2 = pk if pk is not None else self.init_slave
         age_s, age_m = min(age_s, t), min(age_m, t)
-        if st.to_slave.ideal and st.to_master.ideal:
-            out = law.compute(t, np.concatenate([q1, q2]), np.concatenate([d1, d2]),
-                              np.concatenate([tf1, tf2])[None], np.zeros(0))
-            return np.asarray(out.tau, float), out, age_s, age_m, tf2
         out_m = law.compute(t, np.concatenate([q1, rq2]), np.concatenate([d1, rd2]),
                             np.concatenate([tf1, rtf2])[None], np.zeros(0))
         out_s = law.compute(t, np.concatenate([rq1, q2]), np.concatenate([rd1, d2]),

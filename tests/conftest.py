@@ -1,3 +1,7 @@
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -28,3 +32,14 @@ def random_states(robot, count, seed=0, margin=0.05):
     lo, hi = robot.limits.q_min + margin, robot.limits.q_max - margin
     for _ in range(count):
         yield rng.uniform(lo, hi), rng.standard_normal(robot.n), rng.standard_normal(robot.n), rng.standard_normal(robot.n)
+
+
+@pytest.fixture(scope="session")
+def fake_lib(tmp_path_factory):
+    """tests/data/fake_libhd.c built with gcc: a stand-in libHD (the Omni cannot be attached here)."""
+    if shutil.which("gcc") is None:
+        pytest.fail("gcc is needed to build the stand-in libHD (make test installs it)")
+    out = tmp_path_factory.mktemp("hd") / "libHD.so"
+    src = Path(__file__).parent / "data" / "fake_libhd.c"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-Wall", "-Werror", "-o", str(out), str(src), "-lpthread"], check=True)
+    return str(out)

@@ -48,6 +48,21 @@ class NaNAfter(_Wrap):
         return out
 
 
+T_RECOVER = 0.5  # [s] of law time
+
+
+class NaNBetween(_Wrap):
+    """A non-finite torque for T_FAULT <= t < T_RECOVER, then the law's own torque again."""
+
+    def compute(self, t, q, qd, ref, z):
+        out = self.inner.compute(t, q, qd, ref, z)
+        if T_FAULT <= t < T_RECOVER:
+            tau = np.array(out.tau, float)
+            tau[0] = np.nan
+            return LawOutput(tau, out.zdot, out.diag)
+        return out
+
+
 class RaiseAfter(_Wrap):
     def compute(self, t, q, qd, ref, z):
         if t >= T_FAULT:
@@ -72,4 +87,4 @@ class DieAfter(_Wrap):
         return self.inner.compute(t, q, qd, ref, z)
 
 
-nan_after, raise_after, stall_once, die_after = NaNAfter, RaiseAfter, StallOnce, DieAfter
+nan_after, nan_between, raise_after, stall_once, die_after = NaNAfter, NaNBetween, RaiseAfter, StallOnce, DieAfter

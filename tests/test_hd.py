@@ -6,27 +6,14 @@ layer (signatures, handles, error codes, the scheduler callback) is exercised fo
 
 import ctypes
 import json
-import shutil
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from server import hd
-
-SRC = Path(__file__).parent / "data" / "fake_libhd.c"
-
-
-@pytest.fixture(scope="session")
-def fake_lib(tmp_path_factory):
-    if shutil.which("gcc") is None:
-        pytest.fail("gcc is needed to build the stand-in libHD (make test installs it)")
-    out = tmp_path_factory.mktemp("hd") / "libHD.so"
-    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", str(out), str(SRC), "-lpthread"], check=True)
-    return str(out)
 
 
 def test_missing_library_says_what_to_install(monkeypatch, tmp_path):
@@ -58,34 +45,53 @@ def test_import_does_not_load_the_library(fake_lib):
     assert fake_lib in p2.stdout  # and load() does find it through the variable
 
 
-def test_device_round_trip_errors_and_unschedule(fake_lib):
+def _until(cond, timeout=5.0, what="the condition"):
+    """Poll ``cond`` until it holds (no fixed sleeps: the servo thread runs at its own pace)."""
+    t_end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"{what} did not happen within {timeout} s")
+        time.sleep(1e-3)
+
+
+def test_device_round_trip_errors_and_unschedule(fake_lib, tmp_path, monkeypatch):
+    log = tmp_path / "hd.log"
+    monkeypatch.setenv("FAKE_HD_LOG", str(log))  # read by the stand-in when its scheduler stops
     lib = hd.load(fake_lib)
     raw = ctypes.CDLL(fake_lib)  # the same library: the test hooks
     raw.fake_active_callbacks.restype = ctypes.c_int
+    raw.fake_frames.restype = ctypes.c_int
     dev = hd.HDDevice(lib)
+    buf = (ctypes.c_double * 3)()
+
+    def sent():
+        raw.fake_last_torque(buf)
+        return list(buf)
+
     try:
         assert raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 1 and raw.fake_enabled(hd.HD_MAX_FORCE_CLAMPING) == 1
-        time.sleep(0.05)
+        _until(lambda: dev.callbacks > 10, what="ten servo callbacks")
         q, _ = dev.state()
-        assert np.allclose(q, [0.1, 0.2, 0.3], atol=1e-9)  # the fake's joint angles
-        assert raw.fake_active_callbacks() == 1 and dev.callbacks > 10
+        assert np.allclose(q, [0.1, 0.2, 0.3], atol=1e-9)  # the fake's joint angles (at rest)
+        assert raw.fake_active_callbacks() == 1
         dev.set_torque(np.array([0.01, -0.02, 0.0]))  # N m
-        time.sleep(0.05)
-        buf = (ctypes.c_double * 3)()
-        raw.fake_last_torque(buf)
-        assert np.allclose(list(buf), [10.0, -20.0, 0.0])  # written in mN m
+        _until(lambda: sent() == [10.0, -20.0, 0.0], what="the torque reaching the device")  # written in mN m
+        f0 = raw.fake_frames()
+        _until(lambda: raw.fake_frames() > f0 + 20, what="twenty more frames")
         q1, qd1 = dev.state()
         assert qd1[0] > 0 and qd1[1] < 0 and q1[0] > 0.1  # the simulated joints move with the torque
         raw.fake_push_error(0x0302)
         raw.fake_push_error(0x1234)  # a code the binding does not know: named, no KeyError
-        time.sleep(0.05)
+        _until(lambda: len(dev.latched()) == 2, what="two latched errors")
         assert dev.latched() == ["HD_COMM_ERROR", "HD_UNKNOWN_0x1234"]
-        raw.fake_last_torque(buf)
-        assert list(buf) == [0.0, 0.0, 0.0]  # a latched fault zeroes the torque
+        _until(lambda: sent() == [0.0, 0.0, 0.0], what="the zero torque of a latched fault")
         dev.clear_faults()
+        _until(lambda: sent() == [10.0, -20.0, 0.0], what="the torque after the faults are cleared")
     finally:
         dev.close()
     assert raw.fake_active_callbacks() == 0 and raw.fake_scheduler_running() == 0
+    last = [float(v) for v in log.read_text().split()]
+    assert last[:3] == [0.0, 0.0, 0.0] and last[3] == 20.0  # close() had a frame commit zero before stopping
 
 
 def test_failed_init_is_caught_by_the_right_invalid_handle(fake_lib):

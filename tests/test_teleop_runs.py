@@ -283,3 +283,20 @@ def test_cli_warns_about_the_thesis_kv_at_100_hz(tmp_path):
     assert value > 1.5
     quiet = run()
     assert quiet.returncode == 0 and "warning" not in quiet.stderr, quiet.stderr
+
+
+def test_teleoperation_of_a_urdf_slave_runs_the_numpy_law_like_its_closed_form():
+    """A URDF slave (pinocchio) has no compiled kernel: the law runs reference_compute, the
+    reference given as one row like the kernel's. Its coordination matches the closed-form RRR
+    arm that the URDF models (their mass matrices differ by ~0.6 %)."""
+    q0 = np.array([0.55, 0.43, 0.0, 1.57, 1.57])
+    runs = {}
+    for slave in ("planar_rrr_urdf", "planar_rrr"):
+        pair = PairRobot(get_robot("omni_2d"), get_robot(slave))
+        xm, xs = pair.master.fk(q0[:2]), pair.slave.fk(q0[2:])
+        law = PassiveDecompositionLaw(pair, mapping=TaskMapping.coordinating(xm + np.array([0.01, 0.0]), xs))
+        assert law.compiled == (slave == "planar_rrr")
+        runs[slave] = simulate_teleop(Teleop(pair, law), q0, duration=0.5).diag["xE_norm"]
+    urdf, closed = runs["planar_rrr_urdf"], runs["planar_rrr"]
+    assert urdf[0] == pytest.approx(0.01, rel=1e-9) and urdf[-1] < 0.5 * urdf[0]  # coordinating
+    assert np.abs(urdf - closed).max() < 1e-4 * urdf[0]  # 8e-6 seen

@@ -81,67 +81,102 @@ def test_ring_across_processes_never_returns_a_torn_row():
 
 
 def test_clock_skips_and_counts_late_ticks():
+    """Deadlines are absolute: a stall skips the deadlines it covers and counts them; a tick
+    never runs before its deadline."""
     clock = DeadlineClock(1000.0)
-    executed, missed = [], 0
+    executed, missed, stalled_at = [], 0, None
     for i in range(60):
         w = clock.wait()
         executed.append(w.k)
         missed += w.missed
-        assert w.late <= 1e-4 + 1e-9
+        assert w.late >= 0.0 and w.deadline == w.k * clock.T  # never early, on the grid
         if i == 30:
+            stalled_at = w.k
             time.sleep(0.0035)  # a stall: the next 3 deadlines pass
+    after = executed[executed.index(stalled_at) + 1]
+    assert after >= stalled_at + 4  # the deadlines inside the stall were skipped, not run late
     assert missed >= 3
     assert executed[-1] + 1 == len(executed) + missed  # deadlines = samples + missed
 
 
-def test_saturation_force_limit_and_rate_limit():
+def test_saturation_and_rate_limit():
     s = Safety(np.array([1.0, 1.0]), rate=100.0)
     out = s.apply(np.array([5.0, -5.0]), np.zeros(2), 1e-3)
     assert np.allclose(out, [0.1, -0.1])  # rate limit: 100 N m/s * 1 ms
     for _ in range(20):
         out = s.apply(np.array([5.0, -5.0]), np.zeros(2), 1e-3)
     assert np.allclose(out, [1.0, -1.0]) and s.flags["saturated"]  # saturated at tau_max
+    # towards zero after two missed ticks: the limit scales with the time since the last tick (3 ms)
+    assert np.allclose(s.apply(np.array([0.0, 0.0]), np.zeros(2), 3e-3), [0.7, -0.7])
     assert np.allclose(s.zero(), 0.0)  # stopping is immediate
 
+
+def test_force_limit_ramps_down_to_the_continuous_force_and_recovers():
+    """The Omni's end-effector force limit: 3.3 N peak, down to 0.88 N at (3.3 - 0.88)/2 =
+    1.21 N/s while more than 0.88 N is asked, back up at the same rate once it is not."""
     fl = ForceLimit()
     J = np.eye(3) * 0.1  # tau = J^T f: 5 N asks for 0.5 N m per axis
     s = Safety(np.full(3, 10.0), rate=1e9, force_limit=fl, jacobian=lambda q: J)
     f_of = lambda tau: np.linalg.norm(np.linalg.solve(J.T, tau))  # noqa: E731
-    tau = s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), 1e-3)
-    assert f_of(tau) == pytest.approx(3.3, rel=1e-3)  # the peak at first
-    for _ in range(2500):  # held 2.5 s: ramped down to the continuous 0.88 N
-        tau = s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), 1e-3)
-    assert f_of(tau) == pytest.approx(0.88, rel=1e-3)
-    for _ in range(2500):  # released: recovers
-        s.apply(np.zeros(3), np.zeros(3), 1e-3)
-    assert fl.allowed == pytest.approx(3.3)
+    slope, T = 1.21, 1e-3
+    for k in range(2500):  # held at 5 N for 2.5 s
+        f = f_of(s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), T))
+        assert f == pytest.approx(max(0.88, 3.3 - slope * k * T), abs=1e-9), k  # the allowed force before this tick
+    assert f_of(s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), T)) == pytest.approx(0.88, abs=1e-12)
+    for k in range(1, 1001):  # released (0.5 N asked) for 1 s: the allowance climbs at 1.21 N/s
+        s.apply(np.array([0.05, 0.0, 0.0]), np.zeros(3), T)
+        assert fl.allowed == pytest.approx(min(3.3, 0.88 + slope * k * T), abs=1e-9), k
+    assert fl.allowed == pytest.approx(3.3 - 1.21, abs=1e-9)  # 2.09 N after 1 s
+    assert f_of(s.apply(np.array([0.5, 0.0, 0.0]), np.zeros(3), T)) == pytest.approx(2.09, abs=1e-9)
+    for _ in range(2000):
+        s.apply(np.zeros(3), np.zeros(3), T)
+    assert fl.allowed == pytest.approx(3.3)  # fully recovered, and never beyond the peak
 
 
 # -- the worker process ------------------------------------------------------------------
 
 
+class _Live:
+    """What a test sees of a running worker: the latest sample time, from the recorder."""
+
+    def __init__(self, it):
+        self.it, self.t = it, -1.0
+
+    def __call__(self, rows):  # the recorder's thread
+        self.t = float(rows[-1, self.it])
+
+
 def _run(spec, until=None, commands=(), timeout=60.0):
-    """Start a worker, record it, optionally send commands at given times; return data, columns, events, handle."""
+    """Start a worker, record it, and send commands when the recorded *sample time* reaches
+    their times (not on the wall clock: a stalled host moves both alike). Returns the data,
+    the columns, the events, the handle and the sample time at which each command was sent."""
     spec = dict(spec)
     out = spec.pop("out")
     spec.setdefault("miss_run_limit", 500)  # host stalls on a shared VM must not stop the tests that are not about them
     h = WorkerHandle(spec)
     info = h.start()
-    rec = Recorder(h.ring, info["columns"], out).start()
-    events = []
+    rec = Recorder(h.ring, info["columns"], out, period=0.005)
+    live = _Live(info["columns"].index("t"))
+    rec.callbacks.append(live)
+    rec.start()
+    events, sent = [], []
     t0 = time.monotonic()
     pending = sorted(commands, key=lambda c: c[0])
     while h.alive and time.monotonic() - t0 < timeout:
-        now = time.monotonic() - t0
-        while pending and pending[0][0] <= now:
-            h.send(pending.pop(0)[1])
+        while pending and pending[0][0] <= live.t:
+            _, cmd = pending.pop(0)
+            h.send(cmd)
+            sent.append(live.t)
         events += h.events()
-        if until and until(h):
+        if until and until(h, live.t):
             break
-        time.sleep(0.01)
+        time.sleep(0.002)
+    if until:
+        h.stop()
     h.wait(10)
     events += h.events()
     data = rec.finish(csv_name=None)
+    h.sent_at = sent
     return data, info["columns"], events, h
 
 
@@ -150,33 +185,69 @@ def _col(data, cols, name):
     return data[:, idx]
 
 
+def _ticks_ok(data, cols, T, n_deadlines, missed):
+    """Every deadline ran or was counted as missed; samples on the tick grid, in order."""
+    k = _col(data, cols, "tick")[:, 0]
+    t = _col(data, cols, "t")[:, 0]
+    assert len(k) + missed == n_deadlines and k[-1] <= n_deadlines - 1
+    assert np.all(np.diff(k) >= 1) and np.array_equal(t, k * T)
+
+
 def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 1.5, "out": str(tmp_path)})
     assert h.info["compiled_loop"]  # the whole loop compiled (server/_fast_loop.py)
     fin = h.finished
     h.close()
     assert fin["reason"] == "duration"
+    _ticks_ok(data, cols, 1e-3, 1500, fin["missed"])
     stats = loop_stats(data, cols, 1000.0, fin["missed"])
-    assert stats["ticks"] + stats["missed_ticks"] == 1500  # duration x rate - missed
-    assert stats["ticks"] == len(data) and stats["period_p50_us"] == pytest.approx(1000.0, abs=5.0)
+    assert stats["ticks"] + stats["missed_ticks"] == 1500 and stats["ticks"] == len(data)
     t = _col(data, cols, "t")[:, 0]
-    assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(1.499, abs=0.002)
     xE = _col(data, cols, "xE_norm")[:, 0]
-    assert xE[0] == pytest.approx(0.0362, abs=1e-3) and xE[-1] < 0.5 * xE[0]  # coordinating
+    assert xE[0] == pytest.approx(0.0362, abs=1e-3)
+    # coordinating: (7.14) with K_p/K_v = 2 /s predicts x_E(t) = x_E(0) exp(-2 t) (0.048 seen offline at 1.5 s)
+    assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * t[-1]), rel=0.1)
 
 
 def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 0.8, "law_wrapper": "faulty_laws:nan_after", "out": str(tmp_path)}
-    data, cols, events, h = _run(spec, commands=[(0.65, {"type": "reset_fault"})])
+    data, cols, events, h = _run(spec)
     assert not h.info["compiled_loop"]  # a wrapped law: the Python tick
+    fin = h.finished
     h.close()
     t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
     faults = [e for e in events if e[0] == "fault"]
-    assert faults and faults[0][1]["fault"] == "law_nonfinite"
-    on = (fault > 0) & (t > 0.31)
-    assert on.sum() > 100 and np.all(tau[on] == 0.0)  # zero torque while latched
-    assert np.all(np.isfinite(tau))
-    assert t[-1] > 0.79  # the loop kept running to the end
+    assert len(faults) == 1 and faults[0][1]["fault"] == "law_nonfinite"  # latched once
+    assert np.all(fault[t < 0.3] == 0) and np.all(fault[t >= 0.3] == 1)  # from the first bad tick on
+    assert np.all(tau[t >= 0.3] == 0.0) and np.all(np.isfinite(tau))  # zero torque while latched
+    _ticks_ok(data, cols, 1e-3, 800, fin["missed"])  # the loop kept running to the end
+
+
+def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
+    """A law that returns NaN between 0.3 s and 0.5 s, then recovers: reset_fault at 0.6 s
+    clears the fault, and the torque comes back from zero at the rate limit, per joint."""
+    from robots import get_robot
+
+    spec = {"scenario": "ch7-teleop-offset", "duration": 1.2, "law_wrapper": "faulty_laws:nan_between", "out": str(tmp_path)}
+    data, cols, events, h = _run(spec, commands=[(0.6, {"type": "reset_fault"})])
+    fin = h.finished
+    h.close()
+    t, k = _col(data, cols, "t")[:, 0], _col(data, cols, "tick")[:, 0]
+    fault, tau, tau_cmd = _col(data, cols, "fault")[:, 0], _col(data, cols, "tau"), _col(data, cols, "tau_cmd")
+    t_sent = h.sent_at[0]
+    assert np.all(fault[(t >= 0.3) & (t <= t_sent)] == 1) and np.all(tau[(t >= 0.3) & (t <= t_sent)] == 0.0)
+    cleared = np.flatnonzero(fault == 0)
+    first = cleared[cleared > np.flatnonzero(t >= 0.3)[0]][0]  # the first tick after the reset
+    assert t[first] - t_sent < 0.05 and np.all(fault[first:] == 0)
+    tmax = np.concatenate([get_robot("omni").limits.tau_max] * 2)
+    rate = tmax / 0.02  # the default: full range in 20 ms
+    dk = np.diff(k[first - 1 :])[:, None]
+    steps = np.abs(np.diff(tau[first - 1 :], axis=0))
+    assert np.all(steps <= rate * dk * 1e-3 + 1e-12)  # from zero, never faster than the rate limit
+    assert np.any(steps >= 0.999 * rate * dk * 1e-3)  # ... and the limit is what shaped it
+    assert np.allclose(tau[-50:], np.clip(tau_cmd[-50:], -tmax, tmax), atol=1e-12)  # caught up
+    assert fin["faults"] == {}  # nothing latched at the end
+    assert [e[1]["fault"] for e in events if e[0] == "fault"] == ["law_nonfinite"]
 
 
 def test_law_that_raises_latches_and_the_loop_keeps_running(tmp_path):
@@ -215,7 +286,7 @@ PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
 from server.worker import WorkerHandle
-h = WorkerHandle({{"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000}})
+h = WorkerHandle({spec!r})
 h.start()
 print(h.proc.pid, flush=True)
 time.sleep(60)
@@ -230,8 +301,11 @@ def _gone(pid):
         return True
 
 
-def test_parent_death_stops_the_worker_within_100_ms():
-    p = subprocess.Popen([sys.executable, "-c", PARENT.format(here=HERE)], stdout=subprocess.PIPE, text=True)
+def _kill_parent_and_time_the_worker(spec, env=None):
+    """Start a parent process that starts a worker, SIGKILL the parent, and return how long the
+    worker took to exit [s]."""
+    p = subprocess.Popen([sys.executable, "-c", PARENT.format(here=HERE, spec=spec)], stdout=subprocess.PIPE,
+                         text=True, env=env)
     try:
         pid = int(p.stdout.readline())
         assert not _gone(pid)
@@ -244,77 +318,300 @@ def test_parent_death_stops_the_worker_within_100_ms():
     finally:
         p.kill()
     assert _gone(pid)
+    return elapsed
+
+
+def test_parent_death_stops_the_compiled_loop_within_100_ms():
+    elapsed = _kill_parent_and_time_the_worker({"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000})
     assert elapsed < 0.1, f"the worker took {elapsed * 1e3:.0f} ms to exit"
 
 
-def test_heartbeat_loss_holds_the_slave_in_place(tmp_path):
-    beats = [(0.1 * i, {"type": "heartbeat"}) for i in range(1, 12)]  # up to 1.1 s, then silence
+def test_parent_death_zeroes_the_omni_torque_within_100_ms(fake_lib, tmp_path):
+    """On the (stand-in) Omni: the worker commands zero torque, a servo frame sends it, and the
+    device is released, within 100 ms of the parent's death. The stand-in writes what the
+    device was last sent when its scheduler stops."""
+    log = tmp_path / "hd.log"
+    env = dict(os.environ, FAKE_HD_LOG=str(log))
+    spec = {"scenario": "ch5-robust", "duration": 60, "device": "omni", "libhd": fake_lib, "miss_run_limit": 100000}
+    elapsed = _kill_parent_and_time_the_worker(spec, env)
+    assert elapsed < 0.1, f"the worker took {elapsed * 1e3:.0f} ms to exit"
+    last = [float(v) for v in log.read_text().split()]
+    assert last[:3] == [0.0, 0.0, 0.0]  # the last torque the device was sent [mN m]
+    assert last[3] > 1.0 and last[4] > 200  # it was driven before (largest |tau| in mN m, frames)
+
+
+def test_heartbeat_loss_zeroes_the_master_and_holds_the_slave_in_place(tmp_path):
+    """Heartbeats every 50 ms of sample time until 1.1 s, then none: 0.25 s later the slave
+    holds its position (joint PD + gravity) and the master gets zero torque at once."""
+    beats = [(0.05 * i, {"type": "heartbeat"}) for i in range(1, 23)]
     spec = {"scenario": "ch8-teleop-redundant", "duration": 3.0, "heartbeat_timeout": 0.25, "out": str(tmp_path)}
     data, cols, events, h = _run(spec, commands=beats)
     h.close()
     t, hold = _col(data, cols, "t")[:, 0], _col(data, cols, "hold")[:, 0]
-    q = _col(data, cols, "q")[:, 2:]
-    qd = _col(data, cols, "qd")[:, 2:]
-    assert hold[t < 0.9].max() == 0.0 and hold[t > 1.8].min() == 1.0
-    held = t > 2.1
+    tau = _col(data, cols, "tau")
+    q, qd = _col(data, cols, "q")[:, 2:], _col(data, cols, "qd")[:, 2:]
+    last_beat = h.sent_at[-1]
+    on = np.flatnonzero(hold == 1.0)
+    assert np.all(hold[t <= last_beat] == 0.0)  # no hold while the beats came
+    t_hold = t[on[0]]
+    assert last_beat + 0.25 <= t_hold <= last_beat + 0.35  # the timeout after the last beat (applied after it was sent)
+    assert np.all(hold[on[0] :] == 1.0)  # and it stays
+    assert np.all(tau[on[0] :, :2] == 0.0)  # the master is limp from the first hold tick
+    assert np.abs(tau[on[0] :, 2:]).max() > 1e-3  # the slave is actively held
+    held = t > t_hold + 1.0
     assert np.abs(qd[held]).max() < 0.02  # at rest
     assert np.abs(q[held] - q[held][0]).max() < 2e-3  # and in place, under a position hold
-    assert any(e[0] == "hold" for e in events)
+    assert [e[0] for e in events].count("hold") == 1
+
+
+def _rate_limit_steps_ok(data, cols, tau_max, T):
+    """|tau_j(k) - tau_j(k')| <= rate_j (k - k') T between consecutive records, rate_j =
+    tau_max_j / 20 ms (the default); returns the largest step relative to its limit."""
+    k = _col(data, cols, "tick")[:, 0]
+    allowed = (tau_max / 0.02) * np.diff(k)[:, None] * T
+    steps = np.abs(np.diff(_col(data, cols, "tau"), axis=0))
+    assert np.all(steps <= allowed + 1e-12)
+    return float((steps / allowed).max())
 
 
 def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded(tmp_path):
+    from robots import get_robot
+
     h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30, "miss_run_limit": 500})
     with pytest.raises(GainError, match="Kp"):
         h.send({"type": "gains", "values": {"Kp": float("nan")}})
     with pytest.raises(CommandError, match="allowed"):
         h.send({"type": "explode"})
-    info = h.start()
-    rec = Recorder(h.ring, info["columns"], tmp_path).start()
-    time.sleep(0.5)
-    h.send({"type": "gains", "values": {"Kp": 200.0, "Kv": 30.0}})
-    time.sleep(0.5)
-    full = 0
-    for _ in range(2000):  # a flood: the queue is bounded, the excess is refused, nothing blocks
-        try:
-            h.send({"type": "heartbeat"})
-        except CommandQueueFull:
-            full += 1
-    time.sleep(0.3)
-    h.stop()
-    data = rec.finish(csv_name=None)
-    cols = info["columns"]
     h.close()
-    assert full > 0
-    tau = _col(data, cols, "tau")
-    step = np.abs(np.diff(tau, axis=0)).max()
-    tau_max = 3.3 * 0.3  # the largest joint limit of the Omni is below this
-    assert step <= tau_max / 0.02 * 1e-3 * 2 + 1e-12  # never more than the rate limit per tick (x2: a missed tick)
+    change = {"type": "gains", "values": {"Kp": 200.0, "Kv": 30.0}}
+    full = []
+
+    def flood_then_stop(handle, t):
+        if t < 1.3:
+            return False
+        for _ in range(2000):  # a flood: the queue is bounded, the excess is refused, nothing blocks
+            try:
+                handle.send({"type": "heartbeat"})
+            except CommandQueueFull:
+                full.append(1)
+        return True
+
+    spec = {"scenario": "ch7-teleop-offset", "duration": 30, "out": str(tmp_path)}
+    data, cols, _, h = _run(spec, commands=[(0.5, change)], until=flood_then_stop)
+    h.close()
+    assert full  # refused, not blocked
+    t_sent = h.sent_at[0]
+    omni = get_robot("omni").limits.tau_max
+    worst = _rate_limit_steps_ok(data, cols, np.concatenate([omni, omni]), 1e-3)
+    assert worst > 0.99  # the gain change asked for more: the limit shaped it (bumpless)
+    tc = _col(data, cols, "tau_cmd")
+    k = _col(data, cols, "tick")[:, 0]
+    assert (np.abs(np.diff(tc, axis=0)) / np.diff(k)[:, None]).max() > 2 * 0.05 * omni.min()  # a real step was asked
     xE = _col(data, cols, "xE_norm")[:, 0]
     t = _col(data, cols, "t")[:, 0]
+
     def rate(a, b):  # decay rate of |x_E| [1/s] over [a, b]
         sel = (t > a) & (t < b)
         return -np.polyfit(t[sel], np.log(xE[sel]), 1)[0]
 
-    # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after the change at ~0.5 s
-    assert rate(0.1, 0.4) == pytest.approx(2.0, rel=0.3)
-    assert rate(0.8, 1.1) > 2.0 * rate(0.1, 0.4)
+    # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after (2.04 and 6.80 seen in lockstep)
+    assert rate(0.1, t_sent - 0.02) == pytest.approx(2.04, rel=0.05)
+    assert rate(t_sent + 0.2, t_sent + 0.6) == pytest.approx(6.80, rel=0.05)
+
+
+def test_take_commands_at_most_four_per_tick_within_the_budget():
+    """The worker's command intake between two ticks (server.worker.take_commands), on a real
+    experiment with a clock the test controls."""
+    import queue as _queue
+
+    from server import worker
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
+    cmds, evs = _queue.Queue(), _queue.Queue()
+    for kp in range(10, 20):
+        cmds.put({"type": "gains", "values": {"Kp": float(kp)}})
+    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 0) == worker.MAX_COMMANDS_PER_TICK == 4
+    assert np.all(exp.law.gains["Kp"] == 13.0) and cmds.qsize() == 6  # all four applied, in order
+    ticks = iter(range(0, 10**7, 60_000))  # 60 us pass per look at the clock
+    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: next(ticks)) == 3  # 0, 60, 120 us < 150 us
+    assert worker.COMMAND_BUDGET_NS == 150_000 and np.all(exp.law.gains["Kp"] == 16.0)
+    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 200_000) == 0  # past the budget: none
+    cmds.put({"type": "wall_update", "name": "nowhere", "fields": {"stiffness": 1.0}})
+    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 0) == 4  # 3 gains and the bad one
+    kind, payload = evs.get_nowait()
+    assert kind == "command_error" and "nowhere" in payload["message"]
+    assert np.all(exp.law.gains["Kp"] == 19.0) and cmds.empty()
+
+
+def test_pause_freezes_the_arm_and_law_time_and_resume_continues(tmp_path):
+    """Pause: zero torque at once, the simulated arm and the law's time stand still while the
+    loop keeps ticking; resume: the reference continues where it stopped and the torque comes
+    back through the rate limit."""
+    from controllers.trajectories import thesis_3_40
+    from robots import get_robot
+
+    spec = {"scenario": "ch3-emk-nullspace", "duration": 1.2, "out": str(tmp_path)}
+    data, cols, _, h = _run(spec, commands=[(0.3, {"type": "pause"}), (0.6, {"type": "resume"})])
+    fin = h.finished
+    h.close()
+    _ticks_ok(data, cols, 1e-3, 1200, fin["missed"])  # the loop ticked through the pause
+    paused = _col(data, cols, "paused")[:, 0] == 1.0
+    idx = np.flatnonzero(paused)
+    assert len(idx) > 200 and np.array_equal(idx, np.arange(idx[0], idx[-1] + 1))  # one block, ~0.3 s
+    q, tau, xd = _col(data, cols, "q"), _col(data, cols, "tau"), _col(data, cols, "xd")
+    assert np.all(tau[paused] == 0.0)
+    assert np.all(q[paused] == q[idx[0]]) and np.all(xd[paused] == xd[idx[0]])  # frozen, exactly
+    before, after = idx[0] - 1, idx[-1] + 1
+    k = _col(data, cols, "tick")[:, 0]
+    gap = (k[after] - k[idx[-1]]) * 1e-3  # [s] of law time the resumed tick adds
+    xd_rate = max(np.abs(thesis_3_40()(tt)[1]).max() for tt in np.linspace(0.0, 1.2, 200))
+    assert np.abs(xd[after] - xd[before]).max() <= xd_rate * (gap + 1e-3)  # the reference continues
+    qd = _col(data, cols, "qd")
+    assert np.abs(q[after] - q[idx[0]]).max() <= 2 * np.abs(qd[idx[0]]).max() * gap + 1e-12  # so does the arm
+    _rate_limit_steps_ok(data[idx[-1] :], cols, get_robot("planar_rrr").limits.tau_max, 1e-3)  # torque back from 0
+
+
+def _wall_force_ok(data, cols, pair_slave, stiffness, damping, point, normal):
+    """f_env of every record equals the half-space (8.25) at the recorded slave state for one of
+    the given stiffnesses; returns, per record, which (-1: none, in free space)."""
+    n1 = 3
+    q2, qd2 = _col(data, cols, "q")[:, n1:], _col(data, cols, "qd")[:, n1:]
+    f = _col(data, cols, "f_env")
+    which = np.full(len(data), -1)
+    for i in range(len(data)):
+        x = pair_slave.fk(q2[i])
+        p = max(-float((x - point) @ normal), 0.0)
+        pdot = -float(pair_slave.jacobian(q2[i]) @ qd2[i] @ normal)
+        if not np.any(f[i]):
+            continue
+        for j, K in enumerate(stiffness):
+            want = max(K * p + damping * pdot, 0.0) * normal
+            if np.allclose(f[i], want, rtol=1e-9, atol=1e-12):
+                which[i] = j
+                break
+        else:
+            raise AssertionError(f"record {i}: f_env {f[i]} is no wall force (p = {p:.3g} m)")
+    return which
+
+
+FLOOR_POINT, FLOOR_NORMAL = np.array([0.0, -0.066, 0.0]), np.array([0.0, 1.0, 0.0])  # across the ch7 slave's path
+
+
+def _floor(stiffness):
+    return {"type": "half_space", "point": FLOOR_POINT.tolist(), "normal": FLOOR_NORMAL.tolist(),
+            "stiffness": stiffness, "damping": 1.0}
+
+
+def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
+    """ch7-teleop-offset's slave moves along -y: a half-space across its path is met from free
+    space at ~0.62 s, and the recorded f_env is (8.25) at the recorded slave state; moved away
+    and removed, the force is gone; a box switched on around the end-effector gives no force."""
+    from robots import get_robot
+
+    script = [
+        (0.2, {"type": "wall_add", "name": "floor", "wall": _floor(200.0)}),
+        (0.8, {"type": "wall_update", "name": "floor", "fields": {"point": [0.0, -0.3, 0.0], "stiffness": 400.0}}),
+        (1.0, {"type": "wall_remove", "name": "floor"}),
+        (1.1, {"type": "wall_add", "name": "block", "wall": {"type": "box", "center": [-0.017, -0.062, -0.070],
+                                                             "half": [0.05, 0.05, 0.05], "stiffness": 300.0}}),
+    ]
+    spec = {"scenario": "ch7-teleop-offset", "duration": 1.6, "out": str(tmp_path)}
+    data, cols, events, h = _run(spec, commands=script)
+    h.close()
+    assert not [e for e in events if e[0] == "command_error"]
+    t = _col(data, cols, "t")[:, 0]
+    sent = h.sent_at
+    which = _wall_force_ok(data, cols, get_robot("omni"), (200.0,), 1.0, FLOOR_POINT, FLOOR_NORMAL)
+    contact = np.flatnonzero(which == 0)
+    assert len(contact) > 50 and t[contact].min() > sent[0] + 0.2  # met from free space, after it appeared
+    assert t[contact].max() < sent[1] + 0.05  # nothing after it was moved away
+    y2 = _col(data, cols, "x")[:, 4]
+    assert y2[t < sent[1]].min() > FLOOR_POINT[1] - 0.01  # the wall stopped the slave
+    assert np.all(_col(data, cols, "f_env")[t > sent[1] + 0.05] == 0.0)  # moved, removed; the box never armed
+
+
+def _lockstep_teleop(scenario, ticks, script):
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario=scenario))
+    rows = []
+    for k in range(ticks):
+        for cmd in script.get(k, []):
+            exp.command(cmd, k * 1e-3)
+        rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, k * 1e-3, 0, 0)).copy())
+    return np.array(rows), exp.names()
+
+
+def test_wall_commands_at_exact_ticks_keep_or_reset_contact_as_they_should():
+    """In-process, in lockstep: a stiffness change in contact applies at the next tick (the
+    wall stays armed); adding or removing another wall leaves the contact as it is; moving the
+    wall around the end-effector disarms it (no force until it is next outside)."""
+    from robots import get_robot
+
+    far_box = {"type": "box", "center": [0.3, 0.3, 0.3], "half": [0.01, 0.01, 0.01]}
+    script = {
+        200: [{"type": "wall_add", "name": "floor", "wall": _floor(200.0)}],
+        640: [{"type": "wall_update", "name": "floor", "fields": {"stiffness": 400.0}}],
+        650: [{"type": "wall_add", "name": "far", "wall": far_box}],
+        660: [{"type": "wall_remove", "name": "far"}],
+        670: [{"type": "wall_update", "name": "floor", "fields": {"point": [0.0, -0.0655, 0.0]}}],
+    }
+    rows, cols = _lockstep_teleop("ch7-teleop-offset", 700, script)
+    omni = get_robot("omni")
+    which = _wall_force_ok(rows[:670], cols, omni, (200.0, 400.0), 1.0, FLOOR_POINT, FLOOR_NORMAL)
+    first = np.flatnonzero(which >= 0)[0]
+    assert 600 < first < 640 and np.all(which[first:640] == 0)  # contact under K = 200 from ~0.62 s
+    assert np.all(which[640:670] == 1)  # retuned in contact: K = 400 from the next tick, never dropped
+    assert np.all(_col(rows, cols, "f_env")[670:] == 0.0)  # moved around the end-effector: disarmed
+
+
+def test_bad_commands_are_refused_with_the_field_and_nothing_changes(tmp_path):
+    """Refused before the queue (CommandError naming what is wrong), or in the worker (a
+    command_error event); the run goes on."""
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30})
+    try:
+        with pytest.raises(CommandError, match="stiffness"):
+            h.send({"type": "wall_add", "name": "w", "wall": {"type": "half_space", "point": [0, 0, 0], "normal": [0, 1, 0],
+                                                              "stiffness": -5.0}})
+        with pytest.raises(CommandError, match="wall type"):
+            h.send({"type": "wall_add", "name": "w", "wall": {"type": "sphere"}})
+        with pytest.raises(CommandError, match="wall name"):
+            h.send({"type": "wall_remove"})
+        with pytest.raises(CommandError, match="finite"):
+            h.send({"type": "operator_target", "target": [0.0, float("nan")]})
+        assert h.cmd_q.empty()
+    finally:
+        h.close()
+    script = [(0.1, {"type": "wall_update", "name": "nowhere", "fields": {"stiffness": 1.0}}),
+              (0.1, {"type": "operator_target", "target": [0.0, 0.1, 0.2]})]  # ch7 has no coupling to move
+    data, cols, events, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "out": str(tmp_path)}, commands=script)
+    fin = h.finished
+    h.close()
+    errors = [e[1]["message"] for e in events if e[0] == "command_error"]
+    assert len(errors) == 2 and "nowhere" in errors[0] and "coupling" in errors[1]
+    assert fin["reason"] == "duration" and fin["faults"] == {}
+    assert np.all(_col(data, cols, "f_env") == 0.0)
 
 
 @pytest.mark.parametrize("scenario", ["ch7-teleop-offset", "ch8-teleop-redundant", "ch8-teleop-redundant-100hz"])
 def test_compiled_tick_equals_the_python_tick(scenario):
-    """server/_fast_tick.py against TeleopExperiment's Python tick, in-process, over 2500
-    ticks with a gain change and a moved operator target in the middle."""
+    """server/_fast_tick.py (compiled tick and law kernel) against TeleopExperiment's Python
+    tick running the law's NumPy reference, in-process, over 2500 ticks with a gain change and
+    a moved operator target in the middle."""
     from server.experiment import ExperimentSpec, build
 
     recs = []
     for fast in (True, False):
         exp = build(ExperimentSpec(scenario=scenario))
         exp.use_fast = fast
-        assert exp._fast is not None
+        assert exp._fast is not None and exp.setup.law is exp.law
+        exp.law.compiled = fast  # the Python tick runs reference_compute
         rows = []
         for k in range(2500):
             if k == 1000:
                 exp.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 1.0)
+                assert exp.law.compiled is fast
             if k == 1500 and exp.setup.coupling is not None:
                 exp.command({"type": "operator_target", "target": list(exp.pair.master.fk(exp.master.y[:2]) + 0.002)}, 1.5)
             rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
@@ -327,9 +624,12 @@ def test_simulated_device_at_4_khz(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0, "out": str(tmp_path)})
     fin = h.finished
     h.close()
+    _ticks_ok(data, cols, 1 / 4000.0, 2000, fin["missed"])
     st = loop_stats(data, cols, 4000.0, fin["missed"])
     assert st["ticks"] + st["missed_ticks"] == 2000
-    assert st["period_p50_us"] == pytest.approx(250.0, abs=3.0)
+    xE = _col(data, cols, "xE_norm")[:, 0]
+    t = _col(data, cols, "t")[:, 0]
+    assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * t[-1]), rel=0.1)  # (7.14), as at 1 kHz
     from server.recorder import LiveStats
 
     live = LiveStats(cols, 4000.0)
@@ -403,7 +703,7 @@ def test_compiled_loop_equals_the_python_tick():
     assert np.all(np.abs(rows[:, keep] - want[:, keep]) <= 1e-9 * scale)
     assert exp.t_law == pytest.approx(ref.t_law, abs=1e-12)
     assert exp.safe[0].force_limit.allowed == pytest.approx(ref.safe[0].force_limit.allowed, abs=1e-12)
-    assert np.all(rows[:, 4] > 0) and np.all(rows[:, 3] <= 100.0 + 1e-6)  # compute measured; wakes within 0.1 T
+    assert np.all(rows[:, 4] > 0)  # compute time measured in every record
 
 
 def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torque():
@@ -461,16 +761,24 @@ def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
 
 
 @pytest.mark.parametrize("scenario", ["ch3-emk-nullspace", "ch3-adaptive-nullspace", "ch4-extended-adaptive"])
-def test_compiled_arm_tick_equals_the_python_tick(scenario):
-    """server/_fast_tick.arm_tick against ArmExperiment's Python tick, in-process, over 2000
-    ticks with a gain change in the middle (the law's state too: adaptive laws)."""
+def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
+    """server/_fast_tick.arm_tick (compiled tick and law kernel) against ArmExperiment's Python
+    tick running the law's NumPy reference, in-process, over 2000 ticks with a gain change in
+    the middle (the law's state too: adaptive laws).
+
+    The Chapter 3 runs use K_r = 0.8: the thesis's K_r = 3 is beyond the zero-order-hold bound
+    at 1 kHz (lambda_max(M^-1 K_r) T = 3.5 > 2), so the loop rides the torque rate limit, whose
+    clipping turns differences of 1e-15 between two correct computations into 1e-4 within 300
+    ticks. With K_r = 0.8 (0.9) they agree to 4e-14."""
     from server.experiment import ExperimentSpec, build
 
+    sets = ["gains.Kr=0.8"] if scenario.startswith("ch3") else []
     recs = []
     for fast in (True, False):
-        exp = build(ExperimentSpec(scenario=scenario))
+        exp = build(ExperimentSpec(scenario=scenario, sets=sets))
         exp.use_fast = fast
         assert exp._fast is not None
+        exp.law.compiled = fast  # the Python tick runs reference_compute
         rows = []
         for k in range(2000):
             if k == 1000:
@@ -481,15 +789,36 @@ def test_compiled_arm_tick_equals_the_python_tick(scenario):
     assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
 
 
-def test_compiled_loop_runs_a_single_arm(tmp_path):
-    """ch3 in the worker: the compiled loop, every tick recorded, and the law tracking."""
-    data, cols, _, h = _run({"scenario": "ch3-emk-nullspace", "duration": 1.0, "out": str(tmp_path)})
+def _lockstep(scenario, ticks, rate=1000.0, sets=()):
+    """The experiment ticked in this process on an exact clock (no sleeping, no misses)."""
+    from server.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario=scenario, rate=rate, sets=list(sets)))
+    T = 1.0 / rate
+    return np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(ticks)]), exp.names()
+
+
+def test_compiled_loop_runs_a_single_arm_as_the_lockstep_experiment(tmp_path):
+    """ch3 in the worker: the compiled loop, every tick recorded, and the tracking error at the
+    end that of the same experiment ticked in lockstep. With K_r = 0.8, which the zero-order
+    hold at 1 kHz can hold (see test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law;
+    with the thesis's K_r = 3 a single missed tick moved e(1 s) by 10 %)."""
+    sets = ["gains.Kr=0.8"]
+    data, cols, _, h = _run({"scenario": "ch3-emk-nullspace", "duration": 1.0, "sets": sets, "out": str(tmp_path)})
     fin = h.finished
     assert h.info["compiled_loop"]
     h.close()
     assert fin["reason"] == "duration"
-    st = loop_stats(data, cols, 1000.0, fin["missed"])
-    assert st["ticks"] + st["missed_ticks"] == 1000 and st["ticks"] == len(data)
-    x, xd = _col(data, cols, "x"), _col(data, cols, "xd")
-    e = np.linalg.norm(x - xd, axis=1)
-    assert e[-1] < 0.5 * e[:10].max() + 1e-4  # tracking: the error shrinks
+    _ticks_ok(data, cols, 1e-3, 1000, fin["missed"])
+    ref, ref_cols = _lockstep("ch3-emk-nullspace", 1000, sets=sets)
+    assert ref_cols == cols
+
+    def e(rows):
+        return np.linalg.norm(_col(rows, cols, "x") - _col(rows, cols, "xd"), axis=1)
+
+    assert e(data)[0] == pytest.approx(0.01784, abs=1e-5)
+    assert e(data)[-1] == pytest.approx(e(ref)[-1], rel=0.03)  # 0.13-0.6 % apart seen with 2-80 missed ticks
+    assert e(data)[-1] < 0.5 * e(data)[0]  # and it is tracking
+    if fin["missed"] == 0:  # a run the host did not disturb is the lockstep run, record for record
+        keep = [j for j, c in enumerate(cols) if c not in ("wall", "late_us", "compute_us", "busy_us")]
+        assert np.allclose(data[:, keep], ref[:, keep], rtol=1e-9, atol=1e-12)

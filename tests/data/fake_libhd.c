@@ -3,6 +3,7 @@
  * scheduler thread calling the registered callbacks every millisecond. Test hooks (fake_*)
  * inject errors and read what the binding did. Built by tests/test_hd.py with gcc. */
 #include <pthread.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <unistd.h>
@@ -62,7 +63,20 @@ static void *loop(void *arg) {
     return 0;
 }
 void hdStartScheduler(void) { if (!running) { running = 1; pthread_create(&thr, 0, loop, 0); } }
-void hdStopScheduler(void) { if (running) { running = 0; pthread_join(thr, 0); } }
+static double committed_mNm[3] = {0, 0, 0}, max_abs_mNm = 0;
+void hdStopScheduler(void) {
+    if (running) { running = 0; pthread_join(thr, 0); }
+    /* FAKE_HD_LOG=PATH: what the device was last sent by a frame, the largest torque it was
+       ever sent, and the frame count, written when the scheduler stops */
+    const char *log = getenv("FAKE_HD_LOG");
+    if (log) {
+        FILE *fh = fopen(log, "w");
+        if (fh) {
+            fprintf(fh, "%.17g %.17g %.17g %.17g %d\n", committed_mNm[0], committed_mNm[1], committed_mNm[2], max_abs_mNm, frames);
+            fclose(fh);
+        }
+    }
+}
 unsigned long hdScheduleAsynchronous(HDSchedulerCallback cb, void *data, unsigned short prio) {
     (void)prio;
     for (int i = 0; i < MAXCB; i++) if (!cbs[i]) { cbs[i] = cb; cbdata[i] = data; ncb_active++; return (unsigned long)(i + 1); }
@@ -76,6 +90,11 @@ void hdEndFrame(HHD h) {
     if (!in_frame) fake_push_error(0x0401);
     in_frame = 0;
     pthread_mutex_lock(&mu);
+    for (int i = 0; i < 3; i++) { /* the frame commits the torque */
+        committed_mNm[i] = torque_mNm[i];
+        if (torque_mNm[i] > max_abs_mNm) max_abs_mNm = torque_mNm[i];
+        if (-torque_mNm[i] > max_abs_mNm) max_abs_mNm = -torque_mNm[i];
+    }
     for (int i = 0; i < 3; i++) { /* 1 ms of the simulated joints */
         double acc = (torque_mNm[i] * 1e-3 - 0.01 * qd[i]) / 1e-3;
         qd[i] += 1e-3 * acc;
