@@ -29,6 +29,7 @@ import gc
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -66,6 +67,9 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
     from .experiment import build
     from .rt import DeadlineClock, realtime_setup
 
+    # A terminal's Ctrl-C reaches the whole process group; the parent decides how the run
+    # stops (a stop command, or its death), so the loop itself ignores SIGINT.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     spec = ExperimentSpec.model_validate_json(spec_json)
     exp = None
     writer = None

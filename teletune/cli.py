@@ -15,8 +15,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -315,16 +318,16 @@ def _run_realtime(args: argparse.Namespace) -> int:
     rec.start()
     faults: list[dict] = []
     t0 = time.perf_counter()
-    try:
-        while handle.alive:
+    with _stop_on_signals() as stop_asked:  # Ctrl-C / SIGTERM: a clean stop, samples kept
+        while handle.alive and not stop_asked.is_set():
             for kind, payload in handle.events():
                 if kind in ("fault", "command_error", "hold") and not args.json:
                     print(f"\n{kind}: {payload}", file=sys.stderr)
                 if kind == "fault":
                     faults.append(payload)
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        handle.stop()
+            stop_asked.wait(0.05)
+        if stop_asked.is_set():
+            handle.stop()
     for kind, payload in handle.events():
         if kind == "fault":
             faults.append(payload)
@@ -354,6 +357,29 @@ def _run_realtime(args: argparse.Namespace) -> int:
         print(f"{sc.id} (realtime): {lp['ticks']} ticks at {lp['rate_hz']:.1f} Hz, missed {lp['missed_ticks']}, "
               f"wake late p99 {lp['wake_late_p99_us']:.1f} us, compute p99 {lp['compute_p99_us']:.1f} us; files in {out}/")
     return 1 if died or summary["stop_reason"] == "safe_stop" or summary["stop_reason"].startswith("error") else 0
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """SIGINT and SIGTERM set the yielded event instead of raising KeyboardInterrupt wherever
+    the main thread happens to be (in the middle of reading an event off the worker's pipe, a
+    KeyboardInterrupt leaves the pipe mid-message and the next read hangs). A second signal
+    gets the previous handler back: Ctrl-C twice interrupts as usual."""
+    asked = threading.Event()
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: Any) -> None:
+        asked.set()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+    for sig in previous:
+        signal.signal(sig, handler)
+    try:
+        yield asked
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def _realtime_metrics(rows: np.ndarray, cols: list[str], kind: str) -> dict[str, Any]:

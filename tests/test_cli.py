@@ -207,8 +207,10 @@ def test_realtime_run_writes_summary_telemetry_and_stop_reason(tmp_path):
     assert set(s["files"]) == {str(tmp_path / "timeseries.csv"), str(tmp_path / "telemetry.f64")}
 
 
-def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path):
-    """Ctrl-C (SIGINT) stops the worker: stop_reason "stopped", the samples so far written."""
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path, how):
+    """Ctrl-C in a terminal (SIGINT to the whole process group, the worker included) or
+    SIGTERM to the command: stop_reason "stopped", the samples so far written."""
     import os
     import signal
     import time
@@ -217,16 +219,20 @@ def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path):
 
     proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "run", "ch3-emk-nullspace", "--realtime",
                              "--duration", "60", "--miss-limit", "500", "--out", str(tmp_path), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         raw = tmp_path / "telemetry.f64"
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and (not raw.exists() or raw.stat().st_size < 200 * 8 * 40):
             time.sleep(0.05)  # the recorder has written a few hundred rows: the loop runs
-        os.kill(proc.pid, signal.SIGINT)
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)  # its own session: the group is the command and its worker
+        else:
+            os.kill(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     finally:
-        proc.kill()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, err[-2000:]
     s = json.loads(out.strip().splitlines()[-1])
     assert s["stop_reason"] == "stopped"
