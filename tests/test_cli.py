@@ -218,13 +218,15 @@ def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path, how):
     import numpy as np
 
     proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "run", "ch3-emk-nullspace", "--realtime",
-                             "--duration", "60", "--miss-limit", "500", "--out", str(tmp_path), "--json"],
+                             "--duration", "60", "--miss-limit", "100000", "--out", str(tmp_path), "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         raw = tmp_path / "telemetry.f64"
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not raw.exists() or raw.stat().st_size < 200 * 8 * 40):
+        while (proc.poll() is None and time.monotonic() < deadline
+               and (not raw.exists() or raw.stat().st_size < 200 * 8 * 40)):
             time.sleep(0.05)  # the recorder has written a few hundred rows: the loop runs
+        assert proc.poll() is None, proc.communicate()  # still running when the signal comes
         if how == "ctrl-c":
             os.killpg(proc.pid, signal.SIGINT)  # its own session: the group is the command and its worker
         else:
@@ -233,7 +235,7 @@ def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path, how):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 0, (err[-2000:], out[-2000:])
     s = json.loads(out.strip().splitlines()[-1])
     assert s["stop_reason"] == "stopped"
     assert 100 < s["samples"] < 60000 and s["sim_time_s"] < 59.0
