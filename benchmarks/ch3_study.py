@@ -16,15 +16,15 @@ import time
 
 
 def run(duration: float, repeats: int) -> float:
+    import scenarios
     from sim import simulate
-    from teletune.scenario import load
 
-    b = load("ch3-emk-nullspace").with_overrides([f"duration={duration}"]).build()
-    simulate(b["robot"], b["law"], b["q0"], b["qd0"], **dict(b["kwargs"], duration=0.01))  # warm-up
+    b = scenarios.build(scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), [f"duration={duration}"]))
+    simulate(b.robot, b.law, b.q0, b.qd0, **dict(b.sim_kwargs(), duration=0.01))  # warm-up
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = simulate(b["robot"], b["law"], b["q0"], b["qd0"], **b["kwargs"])
+        res = simulate(b.robot, b.law, b.q0, b.qd0, **b.sim_kwargs())
         best = min(best, time.perf_counter() - t0)
     assert res.t[-1] == duration
     return best

@@ -109,7 +109,7 @@ def run_worker(duration: float, rate: float, mode: str) -> dict:
 
     h = WorkerHandle({"scenario": "ch7-teleop", "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop"})
     info = h.start()
-    cols = info["columns"]
+    cols = info.columns
     rec = Recorder(h.ring, cols, tempfile.mkdtemp(prefix="teletune-bench-")).start()
     stop = threading.Event()
     reader = h.reader(None)
@@ -126,7 +126,7 @@ def run_worker(duration: float, rate: float, mode: str) -> dict:
             nonlocal sent, refused
             while not stop.is_set():
                 try:
-                    h.send({"type": "heartbeat"})
+                    h.send({"type": "resume"})  # changes nothing: each one brings the compiled loop back to Python
                     sent += 1
                 except CommandQueueFull:
                     refused += 1
@@ -148,7 +148,7 @@ def run_worker(duration: float, rate: float, mode: str) -> dict:
         p.join(10)
     h.events()
     data = rec.finish(csv_name=None)
-    st = loop_stats(data, cols, rate, (h.finished or {}).get("missed"))
+    st = loop_stats(data, cols, rate, h.finished.missed if h.finished else None)
     h.close()
     out = {"n": round(duration * rate), "missed": st["missed_ticks"], "late_us": data[:, cols.index("late_us")],
            "compute_us": data[:, cols.index("compute_us")], "sent": sent, "refused": refused}

@@ -20,6 +20,12 @@ Gains: each law declares its gains as a tuple of :class:`GainSpec` (name, unit, 
 size). That one declaration drives validation (:meth:`GainSchema.validate`), the pydantic model
 used by the REST API (:meth:`GainSchema.model`) and, later, the dashboard's sliders
 (:meth:`GainSchema.describe`).
+
+Options: each law declares its other settings (adaptive or not, the null-space variant, the
+projector, ...) as a frozen pydantic model, ``Law.Options``, beside its gains.
+:meth:`Law.from_options` builds the law from (robot, gains, options, sub-tasks); the registry
+``controllers.LAWS`` maps each law's name to its class, and the scenario models are built from
+it (``scenarios``).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pydantic
@@ -180,11 +186,27 @@ class LawOutput:
     diag: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
+#: the configuration of every option model: frozen, unknown keys rejected (with their path)
+OPTIONS_CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+
+class NoOptions(pydantic.BaseModel):
+    """The options of a law that has none."""
+
+    model_config = OPTIONS_CONFIG
+
+
 class Law(ABC):
     """Base class of the control laws (see module docstring)."""
 
     #: registry name, e.g. "ch3-null-space"
     name: str = "law"
+    #: the law's options (besides gains), a frozen pydantic model; see :meth:`from_options`
+    Options: ClassVar[type[pydantic.BaseModel]] = NoOptions
+    #: how many sub-tasks the law takes: (least, most)
+    subtask_count: ClassVar[tuple[int, int]] = (0, 0)
+    #: one line for listings (GET /api/controllers, teletune)
+    summary: ClassVar[str] = ""
     #: gain declarations
     gain_specs: tuple[GainSpec, ...] = ()
     #: the reference this law needs: "task" (d = m) or "joint" (d = n)
@@ -196,6 +218,38 @@ class Law(ABC):
         self.robot = robot
         self.schema = GainSchema(self.name, self.gain_specs, robot)
         self.gains = self.schema.validate(gains)
+
+    @classmethod
+    def from_options(cls, robot: Any, gains: Mapping[str, Any] | None, options: pydantic.BaseModel | None = None,
+                     subtasks: Sequence[Any] = (), **context: Any) -> Law:
+        """The law on ``robot`` with ``gains``, ``options`` (an instance of :attr:`Options`;
+        default: its defaults) and ``subtasks``. ``context`` carries what a scenario builds
+        around the law (the teleoperation laws take ``mapping``). Errors name what is wrong."""
+        opts = cls.Options() if options is None else options
+        if not isinstance(opts, cls.Options):
+            raise TypeError(f"{cls.name}: options must be {cls.Options.__name__}, got {type(opts).__name__}")
+        lo, hi = cls.subtask_count
+        if not lo <= len(subtasks) <= hi:
+            allowed = "no sub-tasks" if hi == 0 else f"{lo} to {hi} sub-tasks" if lo != hi else f"{lo} sub-task(s)"
+            raise ValueError(f"law {cls.name!r} takes {allowed}, got {len(subtasks)}")
+        return cls._from_options(robot, gains, opts, tuple(subtasks), context)
+
+    @classmethod
+    def _from_options(cls, robot: Any, gains: Mapping[str, Any] | None, opts: pydantic.BaseModel,
+                      subtasks: tuple[Any, ...], context: dict[str, Any]) -> Law:
+        return cls(robot, gains, **opts.model_dump())  # type: ignore[call-arg]
+
+    @classmethod
+    def describe(cls, robot: Robot | None = None) -> dict[str, Any]:
+        """JSON-ready: name, summary, reference, options schema and (with a robot, which fixes
+        the gain sizes) the gain schema."""
+        out: dict[str, Any] = {
+            "name": cls.name, "summary": cls.summary, "ref_space": cls.ref_space, "ref_order": cls.ref_order,
+            "subtasks": list(cls.subtask_count), "options": cls.Options.model_json_schema(),
+        }
+        if robot is not None:
+            out["gains"] = GainSchema(cls.name, cls.gain_specs, robot).describe()
+        return out
 
     # -- the pure computation ------------------------------------------------------------------
     @abstractmethod

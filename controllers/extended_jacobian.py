@@ -21,18 +21,31 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import pydantic
 import scipy.linalg
+from pydantic import FiniteFloat
 
 from robots import Robot
 
 from . import _laws as L
-from .base import Array, GainSpec, rate_along
+from .base import OPTIONS_CONFIG, Array, GainSpec, rate_along
 from .null_space import CompiledTaskLaw
 from .subtasks import Subtask, evaluate_reference
 
 
+class ExtendedJacobianOptions(pydantic.BaseModel):
+    """Options of :class:`ExtendedJacobianLaw`."""
+
+    model_config = OPTIONS_CONFIG
+    adaptive: bool = pydantic.Field(True, description="estimate phi by (4.15); else the exact model")
+    phi_hat0: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="initial estimate of phi (default: the robot's phi)")
+
+
 class ExtendedJacobianLaw(CompiledTaskLaw):
     name = "ch4-extended-jacobian"
+    summary = "Chapter 4: pseudo-inverse-free adaptive control with n - m sub-tasks (extended Jacobian)"
+    Options = ExtendedJacobianOptions
+    subtask_count = (1, 16)
     law_id = L.CH4
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 2.0, "n", "extended error gain, diagonal of alpha", "(4.10)"),

@@ -13,14 +13,24 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+import pydantic
 
 from robots import Robot
 
-from .base import Array, GainSpec, Law, LawOutput
+from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput
+
+
+class JointPDOptions(pydantic.BaseModel):
+    """Options of :class:`JointPD`."""
+
+    model_config = OPTIONS_CONFIG
+    gravity_compensation: bool = pydantic.Field(True, description="add G(theta)")
 
 
 class JointPD(Law):
     name = "joint-pd"
+    summary = "joint-space PD with gravity compensation (not a thesis law: the loop's test law)"
+    Options = JointPDOptions
     ref_space = "joint"
     ref_order = 1
     gain_specs = (
@@ -45,6 +55,7 @@ class ZeroTorque(Law):
     """tau = 0: the unforced plant."""
 
     name = "zero"
+    summary = "zero torque: the unforced plant"
     ref_space = "joint"
     ref_order = 0
 

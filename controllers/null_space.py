@@ -28,14 +28,16 @@ the exact-model Y phi has no F_d term: the law does not know that friction.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import pydantic
+from pydantic import FiniteFloat
 
 from robots import Robot
 
 from . import _laws as L
-from .base import Array, GainSpec, Law, LawOutput, rate_along
+from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, rate_along
 from .subtasks import Subtask, limits_array, pack
 
 
@@ -88,6 +90,11 @@ class CompiledTaskLaw(Law):
 
     def _pack(self) -> None:
         raise NotImplementedError
+
+    @classmethod
+    def _from_options(cls, robot: Any, gains: Mapping[str, Any] | None, opts: pydantic.BaseModel,
+                      subtasks: tuple[Any, ...], context: dict[str, Any]) -> Law:
+        return cls(robot, gains, subtasks, **opts.model_dump())  # type: ignore[call-arg]
 
     def with_gains(self, updates: Mapping[str, Any]) -> Law:
         new = super().with_gains(updates)
@@ -149,10 +156,23 @@ class CompiledTaskLaw(Law):
         return y_phi, np.zeros(0)
 
 
+class NullSpaceOptions(pydantic.BaseModel):
+    """Options of :class:`NullSpaceLaw`."""
+
+    model_config = OPTIONS_CONFIG
+    adaptive: bool = pydantic.Field(False, description="estimate phi by (3.28) (adaptive law (3.27)); else the exact model (3.9)")
+    null_space: Literal["3.15", "3.17", "none"] = pydantic.Field("3.15", description="null-space controller h: (3.15), (3.17) or h = 0")
+    torque: Literal["3.9", "3.10"] = pydantic.Field("3.9", description="(3.9) with -y_s J_s^T, or the earlier (3.10)")
+    phi_hat0: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="initial estimate of phi (default: the robot's phi)")
+
+
 class NullSpaceLaw(CompiledTaskLaw):
     """Chapter 3 laws, exact-model (3.9) or adaptive (3.27)-(3.28); see module docstring."""
 
     name = "ch3-null-space"
+    summary = "Chapter 3: task-space tracking with null-space control of one sub-task, exact model or adaptive"
+    Options = NullSpaceOptions
+    subtask_count = (0, 1)
     law_id = L.CH3
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 2.0, "m", "task error gain, diagonal of alpha", "(3.3)"),

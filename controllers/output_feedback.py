@@ -57,6 +57,7 @@ class OutputFeedbackLaw(Law):
     name = "ch6-output-feedback"
     ref_space = "task"
     ref_order = 1
+    summary = "Chapter 6: robust output feedback (position only) with a high-gain observer"
     gain_specs = (
         GainSpec("K", "N m s/m", 0.0, 1000.0, 3.0, "n", "control gain, diagonal of K", "(6.7)"),
         GainSpec("alpha1", "", 0.0, 1000.0, 10.0, "n", "observer gain, diagonal of alpha_1", "(6.9)"),

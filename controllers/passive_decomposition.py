@@ -59,14 +59,15 @@ Chapter 8 will supply an estimate where no sensor exists.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import pydantic
 
 from robots.pair import PairRobot
 
 from . import _teleop
-from .base import Array, GainSchema, GainSpec, Law, LawOutput
+from .base import OPTIONS_CONFIG, Array, GainSchema, GainSpec, Law, LawOutput
 from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
 
 _EMPTY = np.zeros(0)
@@ -121,8 +122,21 @@ def _inv_dot(A_inv: np.ndarray, A_dot: np.ndarray) -> np.ndarray:
     return -A_inv @ A_dot @ A_inv
 
 
+class PassiveDecompositionOptions(pydantic.BaseModel):
+    """Options of :class:`PassiveDecompositionLaw` (the sub-task g and the task mapping come
+    from the scenario: :meth:`Law.from_options` takes them as a sub-task and ``mapping=``)."""
+
+    model_config = OPTIONS_CONFIG
+    projector: Literal["thesis", "dynamic"] = pydantic.Field(
+        "thesis", description="null-space projector of (8.19): the thesis's I - J2+ J2, or dynamically consistent")
+    gravity_compensation: bool = pydantic.Field(True, description="add each arm's G(theta) ((2.44) has none)")
+
+
 class PassiveDecompositionLaw(Law):
     name = "ch7-passive-decomposition"
+    summary = "Chapters 7-8: passive-decomposition bilateral teleoperation, similar arms or a redundant slave"
+    Options = PassiveDecompositionOptions
+    subtask_count = (0, 1)
     ref_space = "forces"
     ref_order = 0
     gain_specs = (
@@ -237,6 +251,12 @@ class PassiveDecompositionLaw(Law):
         xdot = S @ qd  # (7.5)
         return {"S": S, "S_dot": Sd, "S_inv": Si, "M_bar": Mbar, "C_bar": Cbar, "xdot_L": xdot[:k], "xdot_E": xdot[k:],
                 "J2": J[1], "J2_pinv": Ji[1], "M2": M[1]}
+
+    @classmethod
+    def _from_options(cls, robot: Any, gains: Mapping[str, Any] | None, opts: pydantic.BaseModel,
+                      subtasks: tuple[Any, ...], context: dict[str, Any]) -> Law:
+        return cls(robot, gains, subtask=subtasks[0] if subtasks else None, mapping=context.get("mapping"),
+                   **opts.model_dump())
 
     def zoh_number(self, q: Array, rate: float) -> float:
         """lambda_max(Mbar_E^-1 K_v) T at q [-]: the shape damper's step in a zero-order-hold

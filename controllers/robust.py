@@ -31,14 +31,27 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import pydantic
+from pydantic import FiniteFloat
 
 from robots import Robot
 
-from .base import Array, GainSpec, Law, LawOutput, require_non_redundant
+from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, require_non_redundant
+
+
+class RobustOptions(pydantic.BaseModel):
+    """Options of :class:`RobustLaw`: the link-length estimate's start and projection box [m]."""
+
+    model_config = OPTIONS_CONFIG
+    phi_j0: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="initial link-length estimate (default: nominal)")
+    phi_j_min: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="projection lower bounds (5.18) (default: 0.5 x nominal)")
+    phi_j_max: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="projection upper bounds (5.18) (default: 1.5 x nominal)")
 
 
 class RobustLaw(Law):
     name = "ch5-robust"
+    summary = "Chapter 5: continuous robust law with an uncertain Jacobian (link lengths estimated, projected)"
+    Options = RobustOptions
     ref_space = "task"
     ref_order = 1
     gain_specs = (

@@ -12,9 +12,12 @@ the laws' NumPy references (``reference_compute``) use.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from collections.abc import Sequence
+from typing import Any, ClassVar, Literal
 
 import numpy as np
+import pydantic
 
 from robots import Robot
 
@@ -27,6 +30,9 @@ class SubtaskError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Subtask:
+    #: the sub-task's name in scenario files and the registry ``SUBTASKS``
+    key: ClassVar[str] = ""
+
     def row(self, robot: Robot) -> np.ndarray:
         raise NotImplementedError
 
@@ -43,6 +49,8 @@ class Subtask:
 @dataclasses.dataclass(frozen=True)
 class JointTarget(Subtask):
     """y_s = theta_j - target (3.39): drives joint j to ``target`` [rad]."""
+
+    key = "joint_target"
 
     joint: int = 0
     target: float = 0.5
@@ -62,6 +70,8 @@ class LaserTracer(Subtask):
 
     Defined for the planar RRR arm; the link lengths default to the robot's."""
 
+    key = "laser_tracer"
+
     target: float = 0.0
 
     def row(self, robot: Robot) -> np.ndarray:
@@ -79,6 +89,8 @@ class LaserTracer(Subtask):
 @dataclasses.dataclass(frozen=True)
 class JointEqualisation(Subtask):
     """g = (theta_a - theta_b)^2 - target [rad^2] (Section 8.4 uses theta2, theta3 of the RRR arm)."""
+
+    key = "joint_equalisation"
 
     a: int = 1
     b: int = 2
@@ -101,6 +113,8 @@ class JointEqualisation(Subtask):
 class JointLimitAvoidance(Subtask):
     """y = mean over joints j0..j0+count-1 of ((theta_i - mid_i) / half_range_i)^2 - target:
     zero at the centre of the range, 1 at the limits."""
+
+    key = "joint_limits"
 
     first: int = 0
     count: int = 0  # 0: all joints from ``first``
@@ -128,6 +142,8 @@ class JointLimitAvoidance(Subtask):
 class Manipulability(Subtask):
     """y = sqrt(det(J J^T)) - target [m^m]: drives Yoshikawa's manipulability to ``target``
     (the laws drive y_s to zero, so choose the value to hold, e.g. above the current one)."""
+
+    key = "manipulability"
 
     target: float = 0.0
 
@@ -183,3 +199,35 @@ def evaluate_reference(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray)
     q = np.asarray(q, float)
     rows = [s.reference(robot, q) for s in subtasks]
     return np.array([y for y, _ in rows]), np.array([j for _, j in rows]).reshape(len(rows), robot.n)
+
+
+SUBTASKS: dict[str, type[Subtask]] = {c.key: c for c in (JointTarget, LaserTracer, JointEqualisation,
+                                                          JointLimitAvoidance, Manipulability)}
+
+
+def spec_model(cls: type[Subtask]) -> type[pydantic.BaseModel]:
+    """A frozen pydantic model of ``cls`` for scenario files and REST bodies: ``type`` (its key)
+    and the dataclass's own fields (floats finite, unknown keys rejected); ``.build()`` gives
+    the sub-task. Made from the dataclass, so the fields are declared once."""
+    hints = typing.get_type_hints(cls)
+    fields: dict[str, Any] = {"type": (Literal[cls.key], cls.key)}  # type: ignore[valid-type]
+    for f in dataclasses.fields(cls):
+        typ = pydantic.FiniteFloat if hints[f.name] is float else hints[f.name]
+        fields[f.name] = (typ, f.default)
+
+    def build(self: pydantic.BaseModel) -> Subtask:
+        try:
+            return cls(**self.model_dump(exclude={"type"}))
+        except SubtaskError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise SubtaskError(f"{cls.key}: {exc}") from None
+
+    model = pydantic.create_model(  # type: ignore[call-overload]
+        f"{cls.__name__}Spec", __config__=pydantic.ConfigDict(extra="forbid", frozen=True), **fields)
+    setattr(model, "build", build)  # noqa: B010
+    model.__doc__ = cls.__doc__
+    return model  # type: ignore[no-any-return]
+
+
+SUBTASK_SPECS: dict[str, type[pydantic.BaseModel]] = {key: spec_model(c) for key, c in SUBTASKS.items()}

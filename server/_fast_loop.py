@@ -54,6 +54,10 @@ R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT = range(5)
 # then per arm: force limit on (0/1), allowed, peak, continuous [N] and ramp [s]
 (LF_T, LF_TLAW, LF_MAT, LF_SLT, LF_HB, LF_HBTIMEOUT, LF_BUSY, LF_NOW, LF_LATE) = range(9)
 LF_FL1, LF_FL2 = 9, 14
+#: the loop's columns in the order of ``hcol``, the offsets the caller takes from the
+#: experiment's layout (server.telemetry.HEADER_NAMES)
+(HC_T, HC_TICK, HC_WALL, HC_LATE, HC_COMPUTE, HC_MISSED, HC_RUN, HC_FAULT, HC_PAUSED, HC_HOLD,
+ HC_BUSY) = range(len(telemetry.HEADER_NAMES))
 
 
 @nb.njit(cache=True)
@@ -70,7 +74,7 @@ def _force_limit(lf, i, f_cmd, dt):
 
 
 @nb.njit(cache=True)
-def _wake(sc, li, lf, buf):
+def _wake(sc, header, li, lf, buf):
     """Wait for the next tick and prepare ``sc``: returns -1 to run the tick, or the R_* to return."""
     T = lf[LF_T]
     t0 = li[LI_T0]
@@ -87,6 +91,9 @@ def _wake(sc, li, lf, buf):
     now = (wake - t0) * 1e-9
     li[LI_WK], li[LI_WMISSED], li[LI_WAKE] = k, missed, wake
     lf[LF_NOW], lf[LF_LATE] = now, now - t
+    hb = header[telemetry.HEARTBEAT]  # the parent's last heartbeat [ns], 0: none yet
+    if hb > 0:
+        lf[LF_HB] = max(lf[LF_HB], (hb - t0) * 1e-9)
     if missed > li[LI_MISSLIMIT] or (t - lf[LF_HB]) > lf[LF_HBTIMEOUT]:
         return R_HANDOVER
     prev = li[LI_PREVK]
@@ -100,7 +107,7 @@ def _wake(sc, li, lf, buf):
 
 
 @nb.njit(cache=True)
-def _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2):
+def _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2):
     """After the tick: timing columns, force limits, the telemetry write; -1 to go on, or R_*."""
     compute = (_rtclock.now_ns(buf) - li[LI_WAKE]) * 1e-3  # wake to torque written [us]
     k = li[LI_WK]
@@ -111,8 +118,10 @@ def _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2):
         _force_limit(lf, LF_FL1, fm1, dt)
     if np.isfinite(fm2):
         _force_limit(lf, LF_FL2, fm2, dt)
-    rec[0], rec[1], rec[2], rec[3], rec[4] = t, k, lf[LF_NOW], lf[LF_LATE] * 1e6, compute
-    rec[5], rec[6], rec[7], rec[8], rec[9], rec[10] = li[LI_MISSED], li[LI_WMISSED], 0.0, 0.0, 0.0, lf[LF_BUSY]
+    # the loop's columns, at the offsets the experiment's layout gives (HC_*)
+    rec[hcol[HC_T]], rec[hcol[HC_TICK]], rec[hcol[HC_WALL]], rec[hcol[HC_LATE]] = t, k, lf[LF_NOW], lf[LF_LATE] * 1e6
+    rec[hcol[HC_COMPUTE]], rec[hcol[HC_MISSED]], rec[hcol[HC_RUN]] = compute, li[LI_MISSED], li[LI_WMISSED]
+    rec[hcol[HC_FAULT]], rec[hcol[HC_PAUSED]], rec[hcol[HC_HOLD]], rec[hcol[HC_BUSY]] = 0.0, 0.0, 0.0, lf[LF_BUSY]
     li[LI_PREVK] = k
     if status != 0:
         li[LI_STATUS] = status
@@ -138,27 +147,27 @@ def _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2):
 
 
 @nb.njit(cache=True, nogil=True)
-def run(sc, args, rec, data, header, li, lf, buf):
+def run(sc, args, rec, hcol, data, header, li, lf, buf):
     """The loop for :func:`server._fast_tick.teleop_tick`."""
     while True:
-        r = _wake(sc, li, lf, buf)
+        r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
         status, fm1, fm2 = teleop_tick(sc, *args)
-        r = _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2)
+        r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
 
 
 @nb.njit(cache=True, nogil=True)
-def run_arm(sc, args, rec, data, header, li, lf, buf):
+def run_arm(sc, args, rec, hcol, data, header, li, lf, buf):
     """The loop for :func:`server._fast_tick.arm_tick`."""
     while True:
-        r = _wake(sc, li, lf, buf)
+        r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
         status, fm1, fm2 = arm_tick(sc, *args)
-        r = _publish(sc, rec, data, header, li, lf, buf, status, fm1, fm2)
+        r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
 
@@ -215,10 +224,12 @@ class CompiledLoop:
                 lf[i] = 0.0
         args = exp.fast_args()
         fn = _LOOPS[exp.fast_kernel]
-        reason = int(fn(self.sc, args, exp.rec, self.ring.data, self.ring.header, li, lf, self.buf))
+        hcol = exp.layout.offsets(*telemetry.HEADER_NAMES)
+        reason = int(fn(self.sc, args, exp.rec, hcol, self.ring.data, self.ring.header, li, lf, self.buf))
         self.clock.k = int(li[LI_K])
         state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])
         exp.t_law = float(lf[LF_TLAW])
+        exp.last_heartbeat = float(lf[LF_HB])
         for d, slot in zip(devs, (LF_MAT, LF_SLT), strict=True):
             if d is not None:
                 d.t = float(lf[slot])

@@ -11,23 +11,106 @@ any number of readers in other processes read it without ever blocking the write
   how many (``lost``).
 
 Layout of the shared block: a header of 8 int64 [magic, version, width, capacity, count,
-closed, sent, 0] followed by capacity x width float64. ``sent`` counts the commands the
+closed, sent, heartbeat] followed by capacity x width float64. ``sent`` counts the commands the
 parent has queued for the worker (:meth:`Ring.note_sent`): the worker's compiled loop
 compares it with the commands it has taken to know, without a system call, when to return
-to Python for them. Column names travel separately (the
-worker's start message), so the block itself has no variable-length parts.
+to Python for them. ``heartbeat`` is the parent's last heartbeat, CLOCK_MONOTONIC in ns
+(:meth:`Ring.beat`): the loop reads it every tick, so heartbeats never go through the
+command queue. The column names travel separately (the worker's start message, a
+:class:`Layout`), so the block itself has no variable-length parts.
+
+:class:`Layout` names the columns: every column is read and written by name
+(``layout.slice("q")``, ``layout.index("fault")``, ``layout.offsets("q", "tau")`` for the
+compiled kernels). The first columns of every experiment are :data:`HEADER_COLUMNS`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
+from collections.abc import Iterable, Sequence
 from multiprocessing import shared_memory
+from typing import Any
 
 import numpy as np
 
 MAGIC = 0x7E1E7E1E
 HEADER = 8
-COUNT, CLOSED, SENT = 4, 5, 6  # header slots
+COUNT, CLOSED, SENT, HEARTBEAT = 4, 5, 6, 7  # header slots
+
+#: the loop's own columns, first in every experiment's record: time [s], deadline index,
+#: wake time [s], wake lateness [us], wake-to-torque time [us], missed ticks so far, missed just
+#: before, fault bits, paused, position hold, the previous tick's whole time [us]
+HEADER_COLUMNS: tuple[tuple[str, int], ...] = (
+    ("t", 1), ("tick", 1), ("wall", 1), ("late_us", 1), ("compute_us", 1), ("missed", 1), ("miss_run", 1),
+    ("fault", 1), ("paused", 1), ("hold", 1), ("busy_us", 1),
+)
+HEADER_NAMES = tuple(name for name, _ in HEADER_COLUMNS)
+#: the columns the clock decides (left out when records of two runs are compared)
+TIMING_NAMES = ("wall", "late_us", "compute_us", "missed", "miss_run", "busy_us")
+
+
+class Layout:
+    """Named columns of fixed widths: ``(name, width)`` pairs, in order.
+
+    ``names()`` gives one label per column (``q.0``, ``q.1``, ... for a block of width > 1);
+    ``slice(name)``, ``index(name)`` (a width-1 column) and ``offsets(*names)`` address them.
+    """
+
+    def __init__(self, columns: Iterable[tuple[str, int] | Sequence[Any]]):
+        self.columns: tuple[tuple[str, int], ...] = tuple((str(n), int(w)) for n, w in columns)
+        self._slices: dict[str, slice] = {}
+        i = 0
+        for name, w in self.columns:
+            if name in self._slices:
+                raise ValueError(f"telemetry column {name!r} appears twice")
+            self._slices[name], i = slice(i, i + w), i + w
+        self.width = i
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Layout) and other.columns == self.columns
+
+    def __hash__(self) -> int:
+        return hash(self.columns)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._slices
+
+    def __repr__(self) -> str:
+        return f"Layout({list(self.columns)})"
+
+    def names(self) -> list[str]:
+        out = []
+        for name, w in self.columns:
+            out += [name] if w == 1 else [f"{name}.{j}" for j in range(w)]
+        return out
+
+    def size(self, name: str) -> int:
+        sl = self.slice(name)
+        return sl.stop - sl.start
+
+    def slice(self, name: str) -> slice:
+        try:
+            return self._slices[name]
+        except KeyError:
+            raise KeyError(f"no telemetry column {name!r}; columns: {', '.join(self._slices)}") from None
+
+    def index(self, name: str) -> int:
+        sl = self.slice(name)
+        if sl.stop - sl.start != 1:
+            raise ValueError(f"telemetry column {name!r} has width {sl.stop - sl.start}: use slice()")
+        return sl.start
+
+    def offsets(self, *names: str) -> np.ndarray:
+        """The first column of each name, as int64 (for the compiled kernels)."""
+        return np.array([self.slice(n).start for n in names], dtype=np.int64)
+
+    def block(self, rows: np.ndarray, name: str) -> np.ndarray:
+        """The columns of ``name`` in recorded ``rows`` (k, width): shape (k, its width)."""
+        return rows[..., self.slice(name)]
+
+
+
 
 
 class TelemetryError(RuntimeError):
@@ -84,6 +167,15 @@ class Ring:
     @property
     def sent(self) -> int:
         return int(self.header[SENT])
+
+    def beat(self) -> None:
+        """The operator's heartbeat: now, on CLOCK_MONOTONIC [ns], for the loop to read."""
+        self.header[HEARTBEAT] = time.monotonic_ns()
+
+    def last_beat(self, t0_ns: int) -> float | None:
+        """The last heartbeat [s] since ``t0_ns`` (the loop's clock origin), or None."""
+        hb = int(self.header[HEARTBEAT])
+        return None if hb == 0 else (hb - t0_ns) * 1e-9
 
     def close(self) -> None:
         """Detach (and, for the owner, free) the block. Arrays obtained before stay valid

@@ -35,16 +35,14 @@ import time
 import traceback
 from typing import Any
 
-import numpy as np
-
 from . import _fast_loop, telemetry
-from .experiment import ExperimentSpec, probe
+from . import messages as msg
+from .experiment import probe
+from .spec import ExperimentSpec, WorkerConfig
 
 MAX_COMMANDS_PER_TICK = 4
 COMMAND_BUDGET_NS = 150_000  # [ns] from the wake: no more commands are taken in this tick after it
 COMMAND_QUEUE_SIZE = 256
-COMMAND_TYPES = {"gains", "pause", "resume", "stop", "reset_fault", "heartbeat", "wall_add", "wall_update",
-                 "wall_remove", "operator_target"}
 
 
 class WorkerError(RuntimeError):
@@ -63,7 +61,7 @@ def _ctx() -> Any:
     return mp.get_context("spawn")
 
 
-def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
+def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
     from .experiment import build
     from .rt import DeadlineClock, realtime_setup
 
@@ -71,10 +69,11 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
     # stops (a stop command, or its death), so the loop itself ignores SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     spec = ExperimentSpec.model_validate_json(spec_json)
+    config = WorkerConfig.model_validate_json(config_json)
     exp = None
     writer = None
     try:
-        exp = build(spec)
+        exp = build(spec, config)
         ring = telemetry.Ring.attach(ring_name)
         if ring.width != exp.width:
             raise WorkerError(f"telemetry ring has width {ring.width}, the experiment needs {exp.width}")
@@ -85,17 +84,16 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         for _ in range(3):
             exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
         exp.events.clear()
-        exp.last_heartbeat = 0.0
         clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
         n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
         fast = None
         if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server._fast_loop)
             fast = _fast_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
             fast.warm_up(exp, _LoopState())
-        ev_q.put(("started", {"columns": exp.names(), "kind": exp.kind, "realtime": rt, "pid": os.getpid(),
-                              "rate": spec.rate, "compiled_loop": fast is not None}))
+        ev_q.put(msg.Started(layout=exp.layout.columns, kind=exp.kind, realtime=rt, pid=os.getpid(), rate=spec.rate,
+                             compiled_loop=fast is not None))
     except BaseException as exc:  # report and leave: nothing has moved yet
-        ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
+        ev_q.put(msg.WorkerError(error=type(exc).__name__, message=str(exc), trace=traceback.format_exc()))
         if exp is not None:
             exp.close()
         return
@@ -107,6 +105,8 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
     gc.freeze()
     gc.disable()
     clock.restart()  # t = 0 is now: the parent has just been told the loop starts
+    exp.last_heartbeat = 0.0  # a run starts with a heartbeat; later ones come through the ring's header
+    fault_col = exp.layout.index("fault")
     T = clock.T
     st = _LoopState()
     reason = "duration"
@@ -128,7 +128,7 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                 writer.sync()
                 if why == _fast_loop.R_STATUS:  # the tick ran: latch its fault, then record it
                     exp.fast_status(st.status)
-                    exp.rec[7] = exp.fault_code
+                    exp.rec[fault_col] = exp.fault_code
                     writer.write(exp.rec)
                 elif why == _fast_loop.R_HANDOVER:
                     _python_tick(exp, writer, spec, st, w, t0, T)
@@ -139,8 +139,11 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                     break
                 t0 = time.monotonic_ns()
                 st.missed_total += w.missed
+                beat = ring.last_beat(clock.t0_ns)
+                if beat is not None and beat > exp.last_heartbeat:
+                    exp.last_heartbeat = beat
                 _python_tick(exp, writer, spec, st, w, t0, T)
-            st.taken += take_commands(exp, cmd_q, ev_q, t0, w.now)
+            st.taken += take_commands(exp, cmd_q, ev_q, t0, w.now, st.prev_k + 1)
             for ev in exp.events:
                 ev_q.put(ev)
             exp.events.clear()
@@ -159,7 +162,7 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
                 break
     except BaseException as exc:
         reason = f"error: {type(exc).__name__}: {exc}"
-        ev_q.put(("error", {"type": type(exc).__name__, "message": str(exc), "trace": traceback.format_exc()}))
+        ev_q.put(msg.WorkerError(error=type(exc).__name__, message=str(exc), trace=traceback.format_exc()))
     finally:
         gc.enable()
         exp.zero()
@@ -167,29 +170,39 @@ def worker_main(spec_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pi
         if writer is not None:
             writer.sync()
             writer.finish()
-        ev_q.put(("finished", {"reason": reason, "ticks": writer._count if writer else 0, "missed": st.missed_total,
-                               "faults": dict(exp.faults), "t_end": st.prev_k * T, "wall_end": st.prev_now}))
+        ev_q.put(msg.Finished(reason=reason, ticks=writer._count if writer else 0, missed=st.missed_total,
+                              faults=dict(exp.faults), t_end=st.prev_k * T, wall_end=st.prev_now))
 
 
-def take_commands(exp: Any, cmd_q: Any, ev_q: Any, t0_ns: int, now: float, clock_ns: Any = time.monotonic_ns) -> int:
+def take_commands(exp: Any, cmd_q: Any, ev_q: Any, t0_ns: int, now: float, next_tick: int,
+                  clock_ns: Any = time.monotonic_ns) -> int:
     """Between a tick and the next: take at most ``MAX_COMMANDS_PER_TICK`` commands off the
     queue, and none once ``COMMAND_BUDGET_NS`` have passed since the wake ``t0_ns`` (so that a
-    flood cannot take the loop's time), and apply each to the experiment at time ``now`` [s]:
-    all are in effect at the next tick. A command the experiment refuses is reported as a
-    ``command_error`` event and changes nothing. Returns the number taken."""
+    flood cannot take the loop's time), and apply each to the experiment at time ``now`` [s].
+    All are in effect from tick ``next_tick`` on (the next deadline; a missed one moves it
+    later), which one :class:`~server.messages.Applied` event says; a command the experiment
+    refuses gives a :class:`~server.messages.Rejected` event and changes nothing. The queue
+    holds ``(seq, command)``. Returns the number taken."""
     taken = 0
+    seqs: list[int] = []
+    kinds: list[str] = []
     for _ in range(MAX_COMMANDS_PER_TICK):
         if clock_ns() - t0_ns > COMMAND_BUDGET_NS:
             break
         try:
-            cmd = cmd_q.get_nowait()
+            seq, cmd = cmd_q.get_nowait()
         except queue.Empty:
             break
         taken += 1
         try:
             exp.command(cmd, now)
         except Exception as exc:
-            ev_q.put(("command_error", {"command": cmd, "message": str(exc)}))
+            ev_q.put(msg.Rejected(seq=seq, command=cmd.type, message=str(exc)))
+        else:
+            seqs.append(seq)
+            kinds.append(cmd.type)
+    if seqs:
+        ev_q.put(msg.Applied(tick=next_tick, seqs=tuple(seqs), commands=tuple(kinds)))
     return taken
 
 
@@ -214,8 +227,9 @@ def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: _
         exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})")
     dt = (w.k - st.prev_k) * T if st.prev_k >= 0 else 0.0
     rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, st.missed_total, w.missed))
-    rec[4] = (time.monotonic_ns() - t0) * 1e-3  # compute: wake to torque written
-    rec[10] = st.busy_prev
+    L = exp.layout
+    rec[L.index("compute_us")] = (time.monotonic_ns() - t0) * 1e-3  # compute: wake to torque written
+    rec[L.index("busy_us")] = st.busy_prev
     writer.write(rec)
     st.prev_k = w.k
 
@@ -233,11 +247,12 @@ def _parent_gone(exp: Any, writer: telemetry.Writer | None) -> None:
 class WorkerHandle:
     """Start, command and watch one worker (see module docstring)."""
 
-    def __init__(self, spec: ExperimentSpec | dict[str, Any]):
+    def __init__(self, spec: ExperimentSpec | dict[str, Any], config: WorkerConfig | None = None):
         self.spec = spec if isinstance(spec, ExperimentSpec) else ExperimentSpec.model_validate(spec)
+        self.config = config or WorkerConfig()
         # build once in the parent: validates the scenario and gives the law's schema and the
-        # telemetry width (no devices are opened here)
-        self._probe = probe(self.spec)
+        # telemetry layout (no devices are opened here)
+        self._probe = probe(self.spec, self.config)
         self.width = self._probe["width"]
         self.law = self._probe["law"]
         ctx = _ctx()
@@ -245,38 +260,44 @@ class WorkerHandle:
         self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
         self.ev_q = ctx.Queue()
         self.proc = ctx.Process(target=worker_main, name="teletune-worker", daemon=True,
-                                args=(self.spec.model_dump_json(), self.ring.name, self.cmd_q, self.ev_q, os.getpid()))
-        self.info: dict[str, Any] = {}
-        self.finished: dict[str, Any] | None = None
-        self._events: list[tuple[str, Any]] = []
+                                args=(self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
+                                      self.cmd_q, self.ev_q, os.getpid()))
+        self.info: msg.Started | None = None
+        self.finished: msg.Finished | None = None
+        self._events: list[Any] = []
         self._send_lock = threading.Lock()
+        self._seq = 0
 
     @property
     def columns(self) -> list[str]:
-        return self.info.get("columns", self._probe["columns"])
+        return self.info.columns if self.info is not None else self._probe["columns"]
 
-    def start(self, timeout: float = 180.0) -> dict[str, Any]:
+    @property
+    def layout(self) -> telemetry.Layout:
+        return self._probe["layout"]
+
+    def start(self, timeout: float = 180.0) -> msg.Started:
         self.proc.start()
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             try:
-                kind, payload = self.ev_q.get(timeout=0.2)
+                ev = self.ev_q.get(timeout=0.2)
             except queue.Empty:
                 if not self.proc.is_alive():
                     raise WorkerError(f"the worker died while starting (exit code {self.proc.exitcode})") from None
                 continue
-            if kind == "started":
-                self.info = payload
-                self._leave_cpu(payload.get("realtime", {}).get("cpu"))
-                return payload
-            if kind == "error":
+            if isinstance(ev, msg.Started):
+                self.info = ev
+                self._leave_cpu(ev.realtime.get("cpu"))
+                return ev
+            if isinstance(ev, msg.WorkerError):
                 self.proc.join(5)
-                if payload["type"] == "DeviceUnavailable":
+                if ev.error == "DeviceUnavailable":
                     from .devices import DeviceUnavailable
 
-                    raise DeviceUnavailable(payload["message"])
-                raise WorkerError(f"the worker could not start: {payload['type']}: {payload['message']}")
-            self._events.append((kind, payload))
+                    raise DeviceUnavailable(ev.message)
+                raise WorkerError(f"the worker could not start: {ev.error}: {ev.message}")
+            self._events.append(ev)
         self.kill()
         raise WorkerError(f"the worker did not start within {timeout} s")
 
@@ -294,48 +315,54 @@ class WorkerHandle:
         except OSError:
             pass
 
-    def validate(self, cmd: dict[str, Any]) -> dict[str, Any]:
-        typ = cmd.get("type")
-        if typ not in COMMAND_TYPES:
-            raise CommandError(f"command type = {typ!r}; allowed: {', '.join(sorted(COMMAND_TYPES))}")
-        if typ == "gains":
-            vals = cmd.get("values")
-            if not isinstance(vals, dict) or not vals:
-                raise CommandError("gains command needs values = {name: value, ...}")
-            self.law.schema.validate(vals, base=self.law.gains)  # GainError names gain, value, range
-            self.law = self.law.with_gains(vals)
-        if typ == "operator_target":
-            tgt = np.asarray(cmd.get("target"), float)
-            if tgt.ndim != 1 or not np.all(np.isfinite(tgt)):
-                raise CommandError(f"operator target must be finite numbers [m], got {cmd.get('target')!r}")
-        if typ in ("wall_add", "wall_update", "wall_remove") and not isinstance(cmd.get("name"), str):
-            raise CommandError(f"{typ} needs a wall name, got {cmd.get('name')!r}")
-        if typ == "wall_add":
-            from sim.environment import Box, HalfSpace, WallError
+    def validate(self, cmd: msg.Command | dict[str, Any]) -> msg.Command:
+        """The command as a :mod:`server.messages` model, checked as far as the parent can:
+        its fields, gains against the law's schema (:class:`controllers.GainError` names the
+        gain, the value and the range), a new wall's geometry. Raises :class:`CommandError`."""
+        from pydantic import ValidationError
 
-            spec = dict(cmd.get("wall", {}))
-            kind = spec.pop("type", "box")
-            if kind not in ("box", "half_space"):
-                raise CommandError(f"wall type = {kind!r}; allowed: box, half_space")
+        from sim.environment import WallError, wall_from
+
+        try:
+            command = msg.COMMAND.validate_python(cmd) if isinstance(cmd, dict) else cmd
+        except ValidationError as exc:
+            if isinstance(cmd, dict) and cmd.get("type") == "gains" and isinstance(cmd.get("values"), dict):
+                self.law.schema.validate(cmd["values"], base=self.law.gains)  # a GainError names the range too
+            raise CommandError(_command_errors(exc, cmd)) from None
+        if isinstance(command, msg.SetGains):
+            values = {k: (list(v) if isinstance(v, tuple) else v) for k, v in command.values.items()}
+            self.law.schema.validate(values, base=self.law.gains)  # GainError names gain, value, range
+            self.law = self.law.with_gains(values)
+        elif isinstance(command, msg.WallAdd):
             try:
-                (Box if kind == "box" else HalfSpace)(**spec)
-            except (WallError, TypeError) as exc:
-                raise CommandError(f"wall {cmd['name']!r}: {exc}") from None
-        return cmd
+                wall_from(command.wall)
+            except WallError as exc:
+                raise CommandError(f"wall {command.name!r}: {exc}") from None
+        return command
 
-    def send(self, cmd: dict[str, Any]) -> None:
-        self.validate(cmd)
+    def send(self, cmd: msg.Command | dict[str, Any]) -> int:
+        """Validate ``cmd`` and queue it without blocking; returns its sequence number (the
+        ``seq`` of the :class:`~server.messages.Applied` or ``Rejected`` event that follows).
+        A full queue raises :class:`CommandQueueFull` at once."""
+        command = self.validate(cmd)
         with self._send_lock:
             try:
-                self.cmd_q.put_nowait(cmd)
+                self.cmd_q.put_nowait((self._seq + 1, command))
             except queue.Full:
                 raise CommandQueueFull(f"the worker's command queue is full ({COMMAND_QUEUE_SIZE} commands); retry later") from None
+            self._seq += 1
             self.ring.note_sent()  # the compiled loop returns to Python for it
+            return self._seq
+
+    def heartbeat(self) -> None:
+        """The operator is there: a time stamp in the ring's header, read by the loop every tick."""
+        self.ring.beat()
 
     def reader(self, start: int | None = 0) -> telemetry.Reader:
         return telemetry.Reader(self.ring, start)
 
-    def events(self) -> list[tuple[str, Any]]:
+    def events(self) -> list[Any]:
+        """The worker's events since the last call (:mod:`server.messages` models)."""
         out, self._events = self._events, []
         while True:
             try:
@@ -343,8 +370,8 @@ class WorkerHandle:
             except (queue.Empty, OSError, ValueError):
                 break
             out.append(ev)
-            if ev[0] == "finished":
-                self.finished = ev[1]
+            if isinstance(ev, msg.Finished):
+                self.finished = ev
         return out
 
     @property
@@ -363,7 +390,8 @@ class WorkerHandle:
         if self.proc.is_alive():
             with self._send_lock:
                 try:
-                    self.cmd_q.put({"type": "stop"}, timeout=1.0)
+                    self._seq += 1
+                    self.cmd_q.put((self._seq, msg.Stop()), timeout=1.0)
                     self.ring.note_sent()
                 except queue.Full:
                     pass
@@ -382,3 +410,20 @@ class WorkerHandle:
             q.close()
             q.cancel_join_thread()
         self.ring.close()
+
+
+def _command_errors(exc: Any, cmd: Any) -> str:
+    """A refused command's errors: the field, the value given and what is allowed."""
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e["loc"][1:])  # after the command's tag
+        if e["type"] in ("union_tag_invalid", "union_tag_not_found") and not e["loc"]:
+            got = f" = {e['ctx']['tag']!r}" if e["type"] == "union_tag_invalid" else " missing"
+            parts.append(f"command type{got}; allowed: {', '.join(msg.COMMAND_TYPES)}")
+        elif e["type"] == "missing":
+            parts.append(f"{loc}: missing (required)")
+        elif e["type"] == "union_tag_invalid":  # a wall's type
+            parts.append(f"{loc} type = {e['ctx']['tag']!r}; allowed: {e['ctx']['expected_tags'].replace(chr(39), '')}")
+        else:
+            parts.append(f"{loc or 'command'} = {e.get('input')!r}: {e['msg']}")
+    return "; ".join(parts)

@@ -22,9 +22,11 @@ period T are passive when the device's physical damping b satisfies b > K T / 2 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import pydantic
+from pydantic import FiniteFloat
 
 from robots import Robot
 
@@ -147,6 +149,90 @@ class Box(Wall):
         r[0] = _plant.BOX
         r[5 : 5 + m], r[8 : 8 + m] = self.center, self.half
         return r
+
+
+# -- the walls as data: scenario files, worker commands and REST bodies -----------------------
+_NonNeg = Annotated[float, pydantic.Field(ge=0.0, allow_inf_nan=False)]
+_Vec = tuple[FiniteFloat, ...]
+
+
+class _WallModel(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    stiffness: _NonNeg = pydantic.Field(100.0, description="K_s of (8.25) [N/m]")
+    damping: _NonNeg = pydantic.Field(1.0, description="K_d of (8.25) [N s/m]")
+    enabled: bool = True
+
+    def build(self) -> Wall:
+        """The wall (validated again by its class: e.g. a zero normal is refused)."""
+        raise NotImplementedError
+
+
+class BoxModel(_WallModel):
+    """A box wall: ``center`` and ``half`` extents [m], or ``corner`` and signed ``size`` (the
+    extents from the corner), converted to center and half."""
+
+    type: Literal["box"] = "box"
+    center: _Vec
+    half: _Vec
+
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _from_corner(cls, data: Any) -> Any:
+        if isinstance(data, dict) and ("corner" in data or "size" in data):
+            data = dict(data)
+            try:
+                corner, size = np.asarray(data.pop("corner"), float), np.asarray(data.pop("size"), float)
+            except (KeyError, TypeError, ValueError):
+                raise ValueError("a box from a corner needs corner and size, finite vectors of one length") from None
+            if corner.shape != size.shape or corner.ndim != 1:
+                raise ValueError(f"corner and size must be vectors of one length, got {corner.tolist()} and {size.tolist()}")
+            data["center"], data["half"] = (corner + size / 2).tolist(), (np.abs(size) / 2).tolist()
+        return data
+
+    def build(self) -> Wall:
+        return Box(stiffness=self.stiffness, damping=self.damping, enabled=self.enabled, center=list(self.center),
+                   half=list(self.half))
+
+
+class HalfSpaceModel(_WallModel):
+    """A half-space wall: a ``point`` on its surface and the outward ``normal`` (into free space)."""
+
+    type: Literal["half_space"]
+    point: _Vec
+    normal: _Vec
+
+    def build(self) -> Wall:
+        return HalfSpace(stiffness=self.stiffness, damping=self.damping, enabled=self.enabled, point=list(self.point),
+                         normal=list(self.normal))
+
+
+#: a wall as data: a box (the default type) or a half-space
+WallModel = Annotated[
+    Annotated[BoxModel, pydantic.Tag("box")] | Annotated[HalfSpaceModel, pydantic.Tag("half_space")],
+    pydantic.Discriminator(lambda v: v.get("type", "box") if isinstance(v, dict) else getattr(v, "type", "box")),
+]
+WALL_ADAPTER: pydantic.TypeAdapter[Any] = pydantic.TypeAdapter(WallModel)
+
+
+def wall_from(data: Any) -> Wall:
+    """The wall a dict (or a wall model) describes; a bad one raises :class:`WallError` naming
+    the field and what is allowed."""
+    try:
+        model = data if isinstance(data, _WallModel) else WALL_ADAPTER.validate_python(data)
+    except pydantic.ValidationError as exc:
+        raise WallError(_validation_message(exc)) from None
+    return model.build()
+
+
+def _validation_message(exc: pydantic.ValidationError) -> str:
+    parts = []
+    for e in exc.errors():
+        if e["type"] == "union_tag_invalid":
+            parts.append(f"wall type = {e['ctx']['tag']!r}; allowed: box, half_space")
+            continue
+        loc = ".".join(str(p) for p in e["loc"][1:])  # after the union's tag
+        parts.append(f"{loc or 'wall'}: {e['msg']} (got {e.get('input')!r})")
+    return "; ".join(parts)
 
 
 #: the wall fields whose change keeps a wall's arming (see :meth:`Environment.update`)

@@ -70,7 +70,7 @@ class SimOptions:
 
     method: str = "ode3"
     saturate: bool = False
-    tau_max: Sequence[float] | None = None
+    tau_max: float | Sequence[float] | None = None
     stops: HardStops = dataclasses.field(default_factory=HardStops)
     quantization: float | Sequence[float] | None = None
     noise_q: float = 0.0

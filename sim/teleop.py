@@ -108,7 +108,7 @@ def _elements(env: Environment | None, coupling: VirtualCoupling | None) -> Arra
     return np.ascontiguousarray(np.array(rows, float).reshape(len(rows), _plant.ELEM_COLS))
 
 
-def _element_torque(arm: Any, q: Array, qd: Array, W: Array) -> tuple[Array, Array]:
+def element_torque(arm: Any, q: Array, qd: Array, W: Array) -> tuple[Array, Array]:
     """(J^T f (n,), f per port (2, m)) at the current state, without arming walls."""
     if W.shape[0] == 0:
         return np.zeros(arm.n), np.zeros((2, arm.m))
@@ -188,8 +188,8 @@ def simulate_teleop(
         q1, d1, q2, d2 = y1[:n1].copy(), y1[n1:].copy(), y2[:n2].copy(), y2[n2:].copy()
         # 1. measurements of the external torques
         tau_op = np.asarray(setup.operator(t, q1, d1), float) if setup.operator else zero1
-        te1, f1 = _element_torque(pair.master, q1, d1, W1)
-        te2, f2 = _element_torque(pair.slave, q2, d2, W2)
+        te1, f1 = element_torque(pair.master, q1, d1, W1)
+        te2, f2 = element_torque(pair.slave, q2, d2, W2)
         tau_sl = np.asarray(setup.slave_forces(t, q2, d2), float) if setup.slave_forces else np.zeros(n2)
         tf1 = obs.estimate(q1, d1, w) if obs is not None else tau_op + te1
         tf2 = te2 + tau_sl

@@ -27,6 +27,17 @@ from typing import Any
 import numpy as np
 
 
+def _input_errors() -> tuple[type[Exception], ...]:
+    """The errors that mean bad input (exit code 2, the message on stderr)."""
+    from pydantic import ValidationError
+
+    from controllers import GainError
+    from robots import RobotError
+    from scenarios import ScenarioError
+
+    return (GainError, ScenarioError, RobotError, ValueError, KeyError, ValidationError)
+
+
 def _cmd_robots(args: argparse.Namespace) -> int:
     from robots import available_robots, get_robot
 
@@ -113,15 +124,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from teletune.scenario import builtin_ids, load
+    import scenarios
 
     rows = []
-    for sid in builtin_ids():
-        d = load(sid).data
-        robot = d.get("robot") or f"{d.get('master')}->{d.get('slave')}"
-        rows.append({"id": sid, "title": d.get("title", ""), "thesis": d.get("thesis", ""),
-                     "robot": robot, "kind": d.get("kind", "single"), "duration": d.get("duration"), "method": d.get("method", "ode3"),
-                     "dt": d.get("dt")})
+    for sid in scenarios.available():
+        sc = scenarios.load(sid)
+        robot = sc.robot if isinstance(sc, scenarios.ArmScenario) else f"{sc.master}->{sc.slave}"
+        rows.append({"id": sid, "title": sc.title, "thesis": sc.thesis, "robot": robot, "kind": sc.kind,
+                     "duration": sc.duration, "method": sc.method, "dt": sc.dt})
     if args.json:
         print(json.dumps(rows))
     else:
@@ -154,37 +164,43 @@ def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int =
     return None
 
 
+def _load(args: argparse.Namespace, extra: list[str]) -> Any:
+    """The scenario named on the command line with its --set overrides and ``extra`` ones."""
+    import scenarios
+
+    sc = scenarios.load(args.scenario)
+    sets = list(args.set or []) + extra
+    return scenarios.with_overrides(sc, sets) if sets else sc
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    from controllers import GainError
-    from robots import RobotError
+    import scenarios
     from sim import SimulationError, simulate
     from teletune.figures import task_figures
-    from teletune.scenario import ScenarioError, load
 
     if getattr(args, "realtime", False):
         return _run_realtime(args)
     try:
-        sc = load(args.scenario)
-        sets = list(args.set or [])
+        extra = []
         if args.duration is not None:
-            sets.append(f"duration={args.duration!r}")
+            extra.append(f"duration={args.duration!r}")
         if args.mode is not None:
-            sets.append(f'mode="{args.mode}"')
+            extra.append(f'mode="{args.mode}"')
         if args.rate is not None:
-            sets.append(f"rate={args.rate!r}")
-        sc = sc.with_overrides(sets) if sets else sc
-        built = sc.build()
-    except (GainError, ScenarioError, RobotError, ValueError, KeyError) as exc:
+            extra.append(f"rate={args.rate!r}")
+        sc = _load(args, extra)
+        built = scenarios.build(sc)
+    except _input_errors() as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
-    if built.get("kind") == "teleop":
+    if isinstance(built, scenarios.TeleopSetup):
         return _run_teleop(args, sc, built)
-    robot, law, kw = built["robot"], built["law"], built["kwargs"]
+    robot, law, kw = built.robot, built.law, built.sim_kwargs()
     if kw["mode"] == "sampled":
         if kw["rate"] is None:
             print("teletune run: sampled mode needs --rate HZ", file=sys.stderr)
             return 2
-        warn = sampled_gain_warning(robot, law, built["q0"], float(kw["rate"]))
+        warn = sampled_gain_warning(robot, law, built.q0, float(kw["rate"]))
         if warn:
             print(warn, file=sys.stderr)
     bar, progress = _progress_bar(sc.id, disable=args.json)
@@ -193,7 +209,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     failed = None
     res: Any = None
     try:
-        res = simulate(robot, law, built["q0"], built["qd0"], progress=progress, **kw)
+        res = simulate(robot, law, built.q0, built.qd0, progress=progress, **kw)
     except SimulationError as exc:
         failed, res = exc, exc.result
     except ValueError as exc:
@@ -225,13 +241,13 @@ def _zoh_max(law, q_rows: np.ndarray, rate: float, samples: int = 200) -> float:
     return max(law.zoh_number(q_rows[i], rate) for i in idx)
 
 
-def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
+def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
     from sim import SimulationError
     from sim.teleop import metrics, simulate_teleop
     from teletune.figures import teleop_figures
 
-    setup, law = built["setup"], built["law"]
-    zoh0 = law.zoh_number(built["q0"], setup.rate)
+    setup, law = built.teleop, built.law
+    zoh0 = law.zoh_number(built.q0, setup.rate)
     if zoh0 > ZOH_WARN:  # on stderr, with or without --json
         print(f"warning: lambda_max(Mbar_E^-1 K_v) T = {zoh0:.3g} > {ZOH_WARN} at {setup.rate:g} Hz at the start: "
               f"the sampled loop is near or beyond what a zero-order hold can hold; expect divergence. "
@@ -241,7 +257,7 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
     failed = None
     res: Any = None
     try:
-        res = simulate_teleop(setup, built["q0"], duration=built["duration"], progress=progress)
+        res = simulate_teleop(setup, built.q0, duration=built.duration, progress=progress)
     except SimulationError as exc:
         failed, res = exc, exc.result
     finally:
@@ -266,97 +282,61 @@ def _run_teleop(args: argparse.Namespace, sc, built: dict) -> int:
 
 
 def _run_realtime(args: argparse.Namespace) -> int:
-    """``teletune run ID --realtime``: the scenario in the realtime worker, against a device."""
-    from pydantic import ValidationError
-
-    from controllers import GainError
-    from robots import RobotError
+    """``teletune run ID --realtime``: the scenario in the realtime worker, against a device,
+    through a :class:`server.session.Session`."""
+    from server import messages as msg
     from server.devices import DeviceUnavailable
-    from server.experiment import ExperimentSpec
-    from server.recorder import LiveStats, Recorder, loop_stats
-    from server.worker import WorkerError, WorkerHandle
-    from teletune.scenario import ScenarioError, load
+    from server.session import Session
+    from server.spec import ExperimentSpec, WorkerConfig
+    from server.worker import WorkerError
 
     try:
-        sc = load(args.scenario)
-        data = sc.data
-        rate = args.rate or (float(data.get("rate", 1000.0)) if sc.kind == "teleop" else 1000.0)
-        duration = args.duration if args.duration is not None else float(data.get("duration", 10.0))
-        spec = ExperimentSpec.model_validate({
-            "scenario": args.scenario, "sets": list(args.set or []), "device": args.device, "rate": rate,
-            "duration": duration, "libhd": args.libhd, "law_wrapper": args.law_wrapper,
-            "miss_run_limit": args.miss_limit,
-        })
-        handle = WorkerHandle(spec)
-    except (GainError, ScenarioError, RobotError, ValueError, KeyError, ValidationError) as exc:
+        sc = _load(args, [])
+        rate = args.rate or (sc.rate if sc.kind == "teleop" else 1000.0)
+        duration = args.duration if args.duration is not None else sc.duration
+        spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
+        session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
+                          WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
+    except _input_errors() as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out or f"out/{sc.id}-realtime")
     try:
-        info = handle.start()
+        session.start()
     except DeviceUnavailable as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
-        handle.close()
         return 2
     except WorkerError as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
-        handle.close()
         return 1
-    cols = info["columns"]
-    rec = Recorder(handle.ring, cols, out)
     bar, progress = _progress_bar(f"{sc.id} (realtime, {args.device})", disable=args.json)
-    it = cols.index("t")
-    live = LiveStats(cols, rate)
+    it = session.layout.index("t")
 
     def on_rows(rows: np.ndarray) -> None:  # the recorder's thread: progress and live loop statistics
         progress(min(1.0, float(rows[-1, it]) / duration))
-        live.update(rows)
         if not args.json:
-            bar.set_postfix_str(live.line(), refresh=False)
+            bar.set_postfix_str(session.live.line(), refresh=False)
 
-    rec.callbacks.append(on_rows)
-    rec.start()
-    faults: list[dict] = []
-    t0 = time.perf_counter()
+    session.on_rows.append(on_rows)
     with _stop_on_signals() as stop_asked:  # Ctrl-C / SIGTERM: a clean stop, samples kept
-        while handle.alive and not stop_asked.is_set():
-            for kind, payload in handle.events():
-                if kind in ("fault", "command_error", "hold") and not args.json:
-                    print(f"\n{kind}: {payload}", file=sys.stderr)
-                if kind == "fault":
-                    faults.append(payload)
+        while session.running and not stop_asked.is_set():
+            for ev in session.pump():
+                if isinstance(ev, msg.Fault | msg.Hold | msg.Rejected) and not args.json:
+                    print(f"\n{ev.type}: {ev.model_dump(exclude={'type'})}", file=sys.stderr)
             stop_asked.wait(0.05)
         if stop_asked.is_set():
-            handle.stop()
-    for kind, payload in handle.events():
-        if kind == "fault":
-            faults.append(payload)
+            session.stop()
     bar.close()
-    died = handle.finished is None
-    rows = rec.finish()
-    fin = handle.finished or {}
-    summary: dict[str, Any] = {"scenario": sc.id, "realtime": True, "device": args.device, "rate_hz": rate,
-                               "wall_time_s": time.perf_counter() - t0, "samples": len(rows),
-                               "telemetry_lost": rec.lost}
-    summary.update(_realtime_metrics(rows, cols, info["kind"]))
-    summary["loop"] = loop_stats(rows, cols, rate, fin.get("missed"))
-    summary["os_realtime"] = info.get("realtime")
-    summary["compiled_loop"] = info.get("compiled_loop")
-    summary["faults"] = faults
-    summary["stop_reason"] = fin.get("reason", "worker died")
-    if died:
-        summary["error"] = f"the worker died (exit code {handle.exitcode}); the samples up to then are kept in {out}/"
+    summary = session.finish()
+    if "error" in summary:
         print(f"teletune run: {summary['error']}", file=sys.stderr)
-    summary["files"] = [str(out / "timeseries.csv"), str(out / "telemetry.f64")]
-    handle.close()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))
     else:
         lp = summary["loop"]
         print(f"{sc.id} (realtime): {lp['ticks']} ticks at {lp['rate_hz']:.1f} Hz, missed {lp['missed_ticks']}, "
-              f"wake late p99 {lp['wake_late_p99_us']:.1f} us, compute p99 {lp['compute_p99_us']:.1f} us; files in {out}/")
-    return 1 if died or summary["stop_reason"] == "safe_stop" or summary["stop_reason"].startswith("error") else 0
+              f"wake late p99 {lp['wake_late_p99_us']:.1f} us, compute p99 {lp['compute_p99_us']:.1f} us; "
+              f"files in {session.out}/")
+    return 1 if session.failed else 0
 
 
 @contextlib.contextmanager
@@ -382,66 +362,37 @@ def _stop_on_signals():
             signal.signal(sig, h)
 
 
-def _realtime_metrics(rows: np.ndarray, cols: list[str], kind: str) -> dict[str, Any]:
-    """The run summary's error keys from the recorded columns."""
-    if len(rows) == 0:
-        return {}
-
-    def block(prefix: str) -> np.ndarray:
-        idx = [i for i, c in enumerate(cols) if c == prefix or c.startswith(prefix + ".")]
-        return rows[:, idx]
-
-    out: dict[str, Any] = {"tau_max": float(np.abs(block("tau")).max()), "sim_time_s": float(rows[-1, cols.index("t")])}
-    if kind == "teleop":
-        xn = block("xE_norm")[:, 0]
-        fe = block("f_env")
-        g = block("g")[:, 0]
-        out.update({"xE_final": float(xn[-1]), "xE_rms": float(np.sqrt(np.mean(xn**2))), "xE_max": float(xn.max()),
-                    "g_final": float(g[-1]) if np.any(g != 0) else None,
-                    "f_contact_max": float(np.linalg.norm(fe, axis=1).max()),
-                    "energy_operator": float(block("E_op")[-1, 0]), "energy_environment": float(block("E_env")[-1, 0])})
-    else:
-        e = block("diag.e")
-        if e.shape[1]:
-            en = np.linalg.norm(e, axis=1)
-            out.update({"e_final": float(en[-1]), "e_rms": float(np.sqrt(np.mean(en**2))), "e_max": float(en.max())})
-        ys = block("diag.ys")
-        out["ys_final"] = float(np.linalg.norm(ys[-1])) if ys.shape[1] else None
-    return out
-
-
 def _cmd_delay(args: argparse.Namespace) -> int:
     """The same teleoperation scenario over channels with several delays: delay.png and a table."""
-    from controllers import GainError
-    from robots import RobotError
+    import scenarios
     from sim import SimulationError
     from sim.teleop import metrics, simulate_teleop
     from teletune.figures import delay_figure
-    from teletune.scenario import ScenarioError, load
 
     try:
         delays = [float(v) for v in args.delays.split(",")]
-        sc = load(args.scenario)
+        sc = scenarios.load(args.scenario)
         if sc.kind != "teleop":
-            raise ScenarioError(f"{args.scenario} is not a teleoperation scenario (kind = teleop)")
+            raise scenarios.ScenarioError(f"{args.scenario} is not a teleoperation scenario (kind = teleop)")
         base = list(args.set or []) + ([f"duration={args.duration!r}"] if args.duration else [])
-        variants = [sc.with_overrides([*base, f"channel.delay={d!r}", f"channel.jitter={args.jitter!r}",
-                                       f"channel.loss={args.loss!r}"]) for d in delays]
-    except (GainError, ScenarioError, RobotError, ValueError, KeyError) as exc:
+        variants = [scenarios.with_overrides(sc, [*base, f"channel.delay={d!r}", f"channel.jitter={args.jitter!r}",
+                                                  f"channel.loss={args.loss!r}"]) for d in delays]
+    except _input_errors() as exc:
         print(f"teletune delay: {exc}", file=sys.stderr)
         return 2
     runs: list[tuple[str, Any]] = []
     rows = []
     bar, progress = _progress_bar(f"{sc.id} delays", disable=args.json)
     for i, (d, v) in enumerate(zip(delays, variants, strict=True)):
-        built = v.build()
+        built = scenarios.build(v)
+        assert isinstance(built, scenarios.TeleopSetup)
 
         def part(f: float, i: int = i) -> None:
             progress((i + f) / len(delays))
 
         res: Any = None
         try:
-            res = simulate_teleop(built["setup"], built["q0"], duration=built["duration"], progress=part)
+            res = simulate_teleop(built.teleop, built.q0, duration=built.duration, progress=part)
             err = None
         except SimulationError as exc:
             res, err = exc.result, str(exc)

@@ -4,6 +4,7 @@ claims along the scenario runs (convergence, Lyapunov functions, bounded estimat
 import numpy as np
 import pytest
 
+import scenarios
 from controllers import GainError
 from controllers import _laws as L
 from controllers.extended_jacobian import ExtendedJacobianLaw
@@ -21,7 +22,6 @@ from controllers.trajectories import thesis_3_40, thesis_4_27
 from robots import get_robot
 from robots._kernels import H_CS
 from sim import simulate
-from teletune.scenario import load
 
 RRR = get_robot("planar_rrr")
 
@@ -276,16 +276,16 @@ def test_compiled_loop_and_law_equal_the_python_loop_with_the_numpy_law():
 
 # -- the thesis's claims along the scenarios ---------------------------------------------------
 def _run(sid, *sets):
-    sc = load(sid).with_overrides(list(sets)) if sets else load(sid)
-    b = sc.build()
-    return b, simulate(b["robot"], b["law"], b["q0"], b["qd0"], **b["kwargs"])
+    sc = scenarios.load(sid)
+    b = scenarios.build(scenarios.with_overrides(sc, list(sets)) if sets else sc)
+    return b, simulate(b.robot, b.law, b.q0, b.qd0, **b.sim_kwargs())
 
 
 def _lyapunov(b, res, phi_true=None, gamma=None, with_ys=True):
     r = res.diag["r"]
     e = np.atleast_2d(res.diag["e"].T).T
     V = 0.5 * np.sum(e * e, axis=1)
-    V += 0.5 * np.array([ri @ b["robot"].mass(q) @ ri for ri, q in zip(r, res.q, strict=True)])
+    V += 0.5 * np.array([ri @ b.robot.mass(q) @ ri for ri, q in zip(r, res.q, strict=True)])
     if with_ys:
         ys = np.atleast_2d(res.diag["ys"].T).T
         V += 0.5 * np.sum(ys * ys, axis=1)
@@ -317,12 +317,12 @@ def test_ch3_scenarios_reproduce_section_3_4(sid):
         assert abs(res.q[-1, 0] - 0.5) < bound["theta1"]  # theta1 -> 0.5 rad (3.39)
     else:
         assert abs(res.q[-1, 0] - 0.5) > 0.4  # no null-space control: theta1 goes elsewhere (0.95 away)
-    if b["law"].adaptive:
-        assert np.abs(res.z - b["robot"].phi).max() < bound["est"]  # estimates bounded (not convergent)
+    if b.law.adaptive:
+        assert np.abs(res.z - b.robot.phi).max() < bound["est"]  # estimates bounded (not convergent)
     # Lyapunov functions non-increasing: (3.19) exact model, (3.32) adaptive
     with_ys = "nullspace" in sid
-    if b["law"].adaptive:
-        V = _lyapunov(b, res, b["robot"].phi, b["law"].gains["Gamma"], with_ys)
+    if b.law.adaptive:
+        V = _lyapunov(b, res, b.robot.phi, b.law.gains["Gamma"], with_ys)
     else:
         V = _lyapunov(b, res, with_ys=with_ys)
     assert np.diff(V).max() <= 1e-10 * V[0]
@@ -350,18 +350,18 @@ def test_ch4_scenario_reproduces_section_4_5():
     b, res = _run("ch4-extended-adaptive")
     e = np.linalg.norm(res.diag["e"], axis=1)
     ys = res.diag["ys"]
-    assert ys[0] == pytest.approx(LaserTracer().reference(RRR, b["q0"])[0], rel=1e-12)  # y_s itself, -0.0465
+    assert ys[0] == pytest.approx(LaserTracer().reference(RRR, b.q0)[0], rel=1e-12)  # y_s itself, -0.0465
     assert abs(ys[0]) > 0.04
     assert e[-1] < 1e-7 and abs(ys[-1]) < 1e-7  # task error and y_s -> 0 (8e-9, 6e-9 seen)
     assert np.abs(res.tau).max() <= 0.3 + 1e-15  # saturated at the arm's limit
     assert np.abs(res.tau).max() >= 0.3 - 1e-15  # ... and the limit is reached
-    assert np.abs(res.z - b["law"].phi_hat0).max() < 0.85  # estimates bounded (0.085 seen)
+    assert np.abs(res.z - b.law.phi_hat0).max() < 0.85  # estimates bounded (0.085 seen)
 
 
 def test_ch4_lyapunov_unsaturated():
     """(4.19) non-increasing along the thesis gains without saturation (RK4 at 20 us)."""
     b, res = _run("ch4-extended-adaptive", "options.saturate=false", "duration=0.2")
-    V = _lyapunov(b, res, b["robot"].phi, b["law"].gains["Gamma"], with_ys=False)
+    V = _lyapunov(b, res, b.robot.phi, b.law.gains["Gamma"], with_ys=False)
     assert np.diff(V).max() <= 1e-12 * V[0]  # 2.9e-17 seen
     assert V[-1] < 0.15 * V[0]  # 0.084 seen: the adaptation term decays slowly
 

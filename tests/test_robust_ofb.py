@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+import scenarios
 from controllers.output_feedback import OutputFeedbackLaw, sdu
 from controllers.robust import RobustLaw
 from controllers.trajectories import thesis_5_39
 from robots import get_robot
 from sim import simulate
-from teletune.scenario import load
 
 
 def test_sdu_decomposition():
@@ -81,8 +81,8 @@ def test_robust_rejects_bad_bounds():
 
 
 def _run(sid):
-    b = load(sid).build()
-    return b, simulate(b["robot"], b["law"], b["q0"], b["qd0"], **b["kwargs"])
+    b = scenarios.build(scenarios.load(sid))
+    return b, simulate(b.robot, b.law, b.q0, b.qd0, **b.sim_kwargs())
 
 
 def test_ch5_scenario_tracks():
@@ -109,7 +109,7 @@ def test_ch6_scenario_error_bounded_and_small():
 def test_ch6_with_gravity_bounded_near_G_over_2K():
     b, res = _run("ch6-ofb-gravity")
     e = np.linalg.norm(res.diag["e"], axis=1)
-    r = b["robot"]
+    r = b.robot
     G = np.abs(r.gravity(res.q[-1]))
     # steady state of (6.7) with D = I: K r = G with r = e_dot + 2 e ~ 2 e, so e ~ G / (2K)
     predicted = np.linalg.norm(G / (2 * np.array([4.0, 3.0])))

@@ -6,6 +6,7 @@ import itertools
 import numpy as np
 import pytest
 
+import scenarios
 from controllers.passive_decomposition import PassiveDecompositionLaw
 from robots import get_robot
 from robots.pair import PairRobot
@@ -15,7 +16,6 @@ from sim.environment import Box, Environment, HalfSpace
 from sim.operator import SinusoidalForces, TaskMapping, VirtualCoupling
 from sim.plant import HardStops, Plant
 from sim.teleop import Teleop, metrics, simulate_teleop
-from teletune.scenario import load
 
 
 def _rot(k, a):
@@ -176,11 +176,11 @@ def test_channel_bad_values_name_the_field(field, value):
 
 
 def _run(sid, sets=(), duration=None):
-    sc = load(sid)
+    sc = scenarios.load(sid)
     if sets or duration:
-        sc = sc.with_overrides([*sets, *([f"duration={duration}"] if duration else [])])
-    b = sc.build()
-    return b, simulate_teleop(b["setup"], b["q0"], duration=b["duration"])
+        sc = scenarios.with_overrides(sc, [*sets, *([f"duration={duration}"] if duration else [])])
+    b = scenarios.build(sc)
+    return b, simulate_teleop(b.teleop, b.q0, duration=b.duration)
 
 
 def test_ch7_offset_coordinates_and_is_passive():
@@ -214,7 +214,7 @@ def test_ch8_redundant_slave_pushed_into_the_wall():
     assert m["g_final"] < 1e-6  # the sub-task theta_2.2 = theta_2.3 is met (Figure 8.5)
     assert m["f_contact_max"] > 1e-3  # the slave pressed on the surface
     x2 = res.x[:, 2:]
-    wall = b["setup"].environment.walls["surface"]
+    wall = b.teleop.environment.walls["surface"]
     top = wall.center[1] + wall.half[1]
     assert x2[-1, 1] < top - 0.003  # still in contact at the end, a few mm in
     assert x2[:, 1].min() > top - 0.03  # and never deep
@@ -228,12 +228,11 @@ def test_ch8_redundant_slave_pushed_into_the_wall():
 def test_ch8_at_100_hz_with_the_thesis_kv_diverges_and_with_the_scenario_kv_holds():
     b, res = _run("ch8-teleop-redundant-100hz")
     assert metrics(res)["xE_final"] < 2e-4
-    assert b["law"].zoh_number(b["q0"], 100.0) < 1.5
-    sc = load("ch8-teleop-redundant-100hz").with_overrides(["gains.Kv=[15, 10]"])
-    bt = sc.build()
-    assert bt["law"].zoh_number(bt["q0"], 100.0) > 1.5  # beyond the warning threshold (the CLI's warning: below)
+    assert b.law.zoh_number(b.q0, 100.0) < 1.5
+    bt = scenarios.build(scenarios.with_overrides(scenarios.load("ch8-teleop-redundant-100hz"), ["gains.Kv=[15, 10]"]))
+    assert bt.law.zoh_number(bt.q0, 100.0) > 1.5  # beyond the warning threshold (the CLI's warning: below)
     with pytest.raises(SimulationError) as info:
-        simulate_teleop(bt["setup"], bt["q0"], duration=bt["duration"])
+        simulate_teleop(bt.teleop, bt.q0, duration=bt.duration)
     assert 9.0 < info.value.t < 11.0  # "about 10 s": 10.07 s seen
     kept = info.value.result.t
     assert len(kept) == int(info.value.t * 100) + 1 and kept[-1] <= info.value.t  # every sample before it is kept
@@ -278,8 +277,8 @@ def test_cli_warns_about_the_thesis_kv_at_100_hz(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "warning: lambda_max(Mbar_E^-1 K_v) T = " in p.stderr
     value = float(p.stderr.split("K_v) T = ")[1].split()[0])
-    bt = load("ch8-teleop-redundant-100hz").with_overrides(["gains.Kv=[15, 10]"]).build()
-    assert value == pytest.approx(bt["law"].zoh_number(bt["q0"], 100.0), abs=0.005)  # printed to 3 digits
+    bt = scenarios.build(scenarios.with_overrides(scenarios.load("ch8-teleop-redundant-100hz"), ["gains.Kv=[15, 10]"]))
+    assert value == pytest.approx(bt.law.zoh_number(bt.q0, 100.0), abs=0.005)  # printed to 3 digits
     assert value > 1.5
     quiet = run()
     assert quiet.returncode == 0 and "warning" not in quiet.stderr, quiet.stderr

@@ -12,10 +12,12 @@ import numpy as np
 import pytest
 
 from controllers import GainError
+from server import messages as msg
 from server import telemetry
 from server.recorder import Recorder, loop_stats
 from server.rt import DeadlineClock
 from server.safety import ForceLimit, Safety
+from server.spec import WorkerConfig
 from server.worker import CommandError, CommandQueueFull, WorkerHandle
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -152,20 +154,21 @@ def _run(spec, until=None, commands=(), timeout=60.0):
     the columns, the events, the handle and the sample time at which each command was sent."""
     spec = dict(spec)
     out = spec.pop("out")
+    config = WorkerConfig(law_wrapper=spec.pop("law_wrapper", None), libhd=spec.pop("libhd", None))  # server-side
     spec.setdefault("miss_run_limit", 500)  # host stalls on a shared VM must not stop the tests that are not about them
-    h = WorkerHandle(spec)
+    h = WorkerHandle(spec, config)
     info = h.start()
-    rec = Recorder(h.ring, info["columns"], out, period=0.005)
-    live = _Live(info["columns"].index("t"))
+    rec = Recorder(h.ring, info.columns, out, period=0.005)
+    live = _Live(info.columns.index("t"))
     rec.callbacks.append(live)
     rec.start()
-    events, sent = [], []
+    events, sent, seqs = [], [], []
     t0 = time.monotonic()
     pending = sorted(commands, key=lambda c: c[0])
     while h.alive and time.monotonic() - t0 < timeout:
         while pending and pending[0][0] <= live.t:
             _, cmd = pending.pop(0)
-            h.send(cmd)
+            seqs.append(h.heartbeat() if cmd == "heartbeat" else h.send(cmd))
             sent.append(live.t)
         events += h.events()
         if until and until(h, live.t):
@@ -176,8 +179,10 @@ def _run(spec, until=None, commands=(), timeout=60.0):
     h.wait(10)
     events += h.events()
     data = rec.finish(csv_name=None)
-    h.sent_at = sent
-    return data, info["columns"], events, h
+    h.sent_at = sent  # the sample time [s] at which each command was sent
+    ticks = {seq: ev.tick for ev in events if isinstance(ev, msg.Applied) for seq in ev.seqs}
+    h.applied_at = [ticks.get(seq) for seq in seqs]  # the tick from which each was in effect (None: never)
+    return data, info.columns, events, h
 
 
 def _col(data, cols, name):
@@ -195,12 +200,12 @@ def _ticks_ok(data, cols, T, n_deadlines, missed):
 
 def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 1.5, "out": str(tmp_path)})
-    assert h.info["compiled_loop"]  # the whole loop compiled (server/_fast_loop.py)
+    assert h.info.compiled_loop  # the whole loop compiled (server/_fast_loop.py)
     fin = h.finished
     h.close()
-    assert fin["reason"] == "duration"
-    _ticks_ok(data, cols, 1e-3, 1500, fin["missed"])
-    stats = loop_stats(data, cols, 1000.0, fin["missed"])
+    assert fin.reason == "duration"
+    _ticks_ok(data, cols, 1e-3, 1500, fin.missed)
+    stats = loop_stats(data, cols, 1000.0, fin.missed)
     assert stats["ticks"] + stats["missed_ticks"] == 1500 and stats["ticks"] == len(data)
     t = _col(data, cols, "t")[:, 0]
     xE = _col(data, cols, "xE_norm")[:, 0]
@@ -212,15 +217,15 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
 def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 0.8, "law_wrapper": "faulty_laws:nan_after", "out": str(tmp_path)}
     data, cols, events, h = _run(spec)
-    assert not h.info["compiled_loop"]  # a wrapped law: the Python tick
+    assert not h.info.compiled_loop  # a wrapped law: the Python tick
     fin = h.finished
     h.close()
     t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
-    faults = [e for e in events if e[0] == "fault"]
-    assert len(faults) == 1 and faults[0][1]["fault"] == "law_nonfinite"  # latched once
+    faults = [e for e in events if isinstance(e, msg.Fault)]
+    assert len(faults) == 1 and faults[0].fault == "law_nonfinite"  # latched once
     assert np.all(fault[t < 0.3] == 0) and np.all(fault[t >= 0.3] == 1)  # from the first bad tick on
     assert np.all(tau[t >= 0.3] == 0.0) and np.all(np.isfinite(tau))  # zero torque while latched
-    _ticks_ok(data, cols, 1e-3, 800, fin["missed"])  # the loop kept running to the end
+    _ticks_ok(data, cols, 1e-3, 800, fin.missed)  # the loop kept running to the end
 
 
 def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
@@ -234,11 +239,12 @@ def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
     h.close()
     t, k = _col(data, cols, "t")[:, 0], _col(data, cols, "tick")[:, 0]
     fault, tau, tau_cmd = _col(data, cols, "fault")[:, 0], _col(data, cols, "tau"), _col(data, cols, "tau_cmd")
-    t_sent = h.sent_at[0]
-    assert np.all(fault[(t >= 0.3) & (t <= t_sent)] == 1) and np.all(tau[(t >= 0.3) & (t <= t_sent)] == 0.0)
-    cleared = np.flatnonzero(fault == 0)
-    first = cleared[cleared > np.flatnonzero(t >= 0.3)[0]][0]  # the first tick after the reset
-    assert t_sent < t[first] < t_sent + 0.25 and np.all(fault[first:] == 0)  # cleared by the reset, and stays
+    t_sent, k_reset = h.sent_at[0], h.applied_at[0]
+    assert k_reset is not None and k_reset * 1e-3 > t_sent  # the worker applied it after it was sent
+    latched = (t >= 0.3) & (k < k_reset)
+    assert np.all(fault[latched] == 1) and np.all(tau[latched] == 0.0)
+    first = int(np.flatnonzero(k >= k_reset)[0])  # the first tick the reset is in effect
+    assert np.all(fault[first:] == 0)  # cleared from that very tick, and it stays
     tmax = np.concatenate([get_robot("omni").limits.tau_max] * 2)
     rate = tmax / 0.02  # the default: full range in 20 ms
     dk = np.diff(k[first - 1 :])[:, None]
@@ -246,16 +252,16 @@ def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
     assert np.all(steps <= rate * dk * 1e-3 + 1e-12)  # from zero, never faster than the rate limit
     assert np.any(steps >= 0.999 * rate * dk * 1e-3)  # ... and the limit is what shaped it
     assert np.allclose(tau[-50:], np.clip(tau_cmd[-50:], -tmax, tmax), atol=1e-12)  # caught up
-    assert fin["faults"] == {}  # nothing latched at the end
-    assert [e[1]["fault"] for e in events if e[0] == "fault"] == ["law_nonfinite"]
+    assert fin.faults == {}  # nothing latched at the end
+    assert [e.fault for e in events if isinstance(e, msg.Fault)] == ["law_nonfinite"]
 
 
 def test_law_that_raises_latches_and_the_loop_keeps_running(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 0.6, "law_wrapper": "faulty_laws:raise_after", "out": str(tmp_path)}
     data, cols, events, h = _run(spec)
     h.close()
-    msgs = [e[1] for e in events if e[0] == "fault"]
-    assert msgs[0]["fault"] == "law_exception" and "on purpose" in msgs[0]["message"]
+    msgs = [e for e in events if isinstance(e, msg.Fault)]
+    assert msgs[0].fault == "law_exception" and "on purpose" in msgs[0].message
     t, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "tau")
     assert np.all(tau[t > 0.31] == 0.0) and t[-1] > 0.59
 
@@ -266,7 +272,7 @@ def test_more_than_20_missed_ticks_in_a_row_is_a_safe_stop(tmp_path):
     data, cols, _, h = _run(spec)
     fin = h.finished
     h.close()
-    assert fin["reason"] == "safe_stop" and "missed_ticks" in fin["faults"]
+    assert fin.reason == "safe_stop" and "missed_ticks" in fin.faults
     assert _col(data, cols, "miss_run").max() > 20
     assert _col(data, cols, "t")[-1, 0] < 0.5  # stopped right after the stall at 0.3 s
 
@@ -285,8 +291,10 @@ def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
 PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
+from server.spec import WorkerConfig
 from server.worker import WorkerHandle
-h = WorkerHandle({spec!r})
+spec = {spec!r}
+h = WorkerHandle(spec, WorkerConfig(libhd=spec.pop("libhd", None)))
 h.start()
 print(h.proc.pid, flush=True)
 time.sleep(60)
@@ -343,7 +351,7 @@ def test_parent_death_zeroes_the_omni_torque_within_100_ms(fake_lib, tmp_path):
 def test_heartbeat_loss_zeroes_the_master_and_holds_the_slave_in_place(tmp_path):
     """Heartbeats every 50 ms of sample time until 1.1 s, then none: 0.25 s later the slave
     holds its position (joint PD + gravity) and the master gets zero torque at once."""
-    beats = [(0.05 * i, {"type": "heartbeat"}) for i in range(1, 23)]
+    beats = [(0.05 * i, "heartbeat") for i in range(1, 23)]
     spec = {"scenario": "ch8-teleop-redundant", "duration": 3.0, "heartbeat_timeout": 0.25, "out": str(tmp_path)}
     data, cols, events, h = _run(spec, commands=beats)
     h.close()
@@ -363,7 +371,7 @@ def test_heartbeat_loss_zeroes_the_master_and_holds_the_slave_in_place(tmp_path)
     held = t > t_hold + 1.0
     assert np.abs(qd[held]).max() < 0.02  # at rest
     assert np.abs(q[held] - q[held][0]).max() < 2e-3  # and in place, under a position hold
-    assert [e[0] for e in events].count("hold") == 1
+    assert sum(isinstance(e, msg.Hold) for e in events) == 1
 
 
 def _rate_limit_steps_ok(data, cols, tau_max, T):
@@ -393,7 +401,7 @@ def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded
             return False
         for _ in range(2000):  # a flood: the queue is bounded, the excess is refused, nothing blocks
             try:
-                handle.send({"type": "heartbeat"})
+                handle.send({"type": "resume"})  # changes nothing: the queue's load only
             except CommandQueueFull:
                 full.append(1)
         return True
@@ -402,7 +410,7 @@ def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded
     data, cols, _, h = _run(spec, commands=[(0.5, change)], until=flood_then_stop)
     h.close()
     assert full  # refused, not blocked
-    t_sent = h.sent_at[0]
+    t_sent = h.applied_at[0] * 1e-3  # the gains are in effect from this tick
     omni = get_robot("omni").limits.tau_max
     worst = _rate_limit_steps_ok(data, cols, np.concatenate([omni, omni]), 1e-3)
     assert worst > 0.99  # the gain change asked for more: the limit shaped it (bumpless)
@@ -416,9 +424,10 @@ def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded
         sel = (t > a) & (t < b)
         return -np.polyfit(t[sel], np.log(xE[sel]), 1)[0]
 
-    # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after (2.04 and 6.80 seen in lockstep)
+    # (7.14): x_E decays at about K_p/K_v: 2 /s before, 6.7 /s after (2.04 and 6.80 seen in
+    # lockstep over [0.1, 0.48] and [0.2, 0.6] s after the change)
     assert rate(0.1, t_sent - 0.02) == pytest.approx(2.04, rel=0.05)
-    assert rate(t_sent + 0.3, t_sent + 0.7) == pytest.approx(6.80, rel=0.05)  # landed within ~0.1 s of sending
+    assert rate(t_sent + 0.2, t_sent + 0.6) == pytest.approx(6.80, rel=0.05)
 
 
 def test_take_commands_at_most_four_per_tick_within_the_budget():
@@ -431,18 +440,26 @@ def test_take_commands_at_most_four_per_tick_within_the_budget():
 
     exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
     cmds, evs = _queue.Queue(), _queue.Queue()
-    for kp in range(10, 20):
-        cmds.put({"type": "gains", "values": {"Kp": float(kp)}})
-    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 0) == worker.MAX_COMMANDS_PER_TICK == 4
+    for seq, kp in enumerate(range(10, 20), start=1):
+        cmds.put((seq, msg.SetGains(values={"Kp": float(kp)})))
+
+    def take(clock_ns, next_tick=7):
+        return worker.take_commands(exp, cmds, evs, 0, 0.0, next_tick, clock_ns=clock_ns)
+
+    assert take(lambda: 0) == worker.MAX_COMMANDS_PER_TICK == 4
     assert np.all(exp.law.gains["Kp"] == 13.0) and cmds.qsize() == 6  # all four applied, in order
+    applied = evs.get_nowait()  # one event: all four in effect from tick 7
+    assert (applied.tick, applied.seqs, applied.commands) == (7, (1, 2, 3, 4), ("gains",) * 4)
     ticks = iter(range(0, 10**7, 60_000))  # 60 us pass per look at the clock
-    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: next(ticks)) == 3  # 0, 60, 120 us < 150 us
+    assert take(lambda: next(ticks)) == 3  # 0, 60, 120 us < 150 us
     assert worker.COMMAND_BUDGET_NS == 150_000 and np.all(exp.law.gains["Kp"] == 16.0)
-    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 200_000) == 0  # past the budget: none
-    cmds.put({"type": "wall_update", "name": "nowhere", "fields": {"stiffness": 1.0}})
-    assert worker.take_commands(exp, cmds, evs, 0, 0.0, clock_ns=lambda: 0) == 4  # 3 gains and the bad one
-    kind, payload = evs.get_nowait()
-    assert kind == "command_error" and "nowhere" in payload["message"]
+    assert take(lambda: 200_000) == 0  # past the budget: none
+    cmds.put((11, msg.WallUpdate(name="nowhere", fields=msg.WallFields(stiffness=1.0))))
+    assert take(lambda: 0) == 4  # 3 gains and the bad one
+    events = [evs.get_nowait() for _ in range(evs.qsize())]
+    assert [e.seqs for e in events if isinstance(e, msg.Applied)] == [(5, 6, 7), (8, 9, 10)]
+    rejected = [e for e in events if isinstance(e, msg.Rejected)]
+    assert len(rejected) == 1 and rejected[0].seq == 11 and "nowhere" in rejected[0].message
     assert np.all(exp.law.gains["Kp"] == 19.0) and cmds.empty()
 
 
@@ -457,7 +474,7 @@ def test_pause_freezes_the_arm_and_law_time_and_resume_continues(tmp_path):
     data, cols, _, h = _run(spec, commands=[(0.3, {"type": "pause"}), (0.6, {"type": "resume"})])
     fin = h.finished
     h.close()
-    _ticks_ok(data, cols, 1e-3, 1200, fin["missed"])  # the loop ticked through the pause
+    _ticks_ok(data, cols, 1e-3, 1200, fin.missed)  # the loop ticked through the pause
     paused = _col(data, cols, "paused")[:, 0] == 1.0
     idx = np.flatnonzero(paused)
     assert len(idx) > 200 and np.array_equal(idx, np.arange(idx[0], idx[-1] + 1))  # one block, ~0.3 s
@@ -521,16 +538,16 @@ def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 1.6, "out": str(tmp_path)}
     data, cols, events, h = _run(spec, commands=script)
     h.close()
-    assert not [e for e in events if e[0] == "command_error"]
+    assert not [e for e in events if isinstance(e, msg.Rejected)]
     t = _col(data, cols, "t")[:, 0]
-    sent = h.sent_at
+    at = [k * 1e-3 for k in h.applied_at]  # when each command was in effect [s]
     which = _wall_force_ok(data, cols, get_robot("omni"), (200.0,), 1.0, FLOOR_POINT, FLOOR_NORMAL)
     contact = np.flatnonzero(which == 0)
-    assert len(contact) > 50 and t[contact].min() > sent[0] + 0.2  # met from free space, after it appeared
-    assert t[contact].max() < sent[1] + 0.2  # nothing after it was moved away (the command lands within ~0.1 s)
+    assert len(contact) > 50 and t[contact].min() > at[0] + 0.2  # met from free space, after it appeared
+    assert t[contact].max() < at[1]  # nothing once it was moved away
     y2 = _col(data, cols, "x")[:, 4]
-    assert y2[t < sent[1]].min() > FLOOR_POINT[1] - 0.01  # the wall stopped the slave
-    assert np.all(_col(data, cols, "f_env")[t > sent[1] + 0.2] == 0.0)  # moved, removed; the box never armed
+    assert y2[t < at[1]].min() > FLOOR_POINT[1] - 0.01  # the wall stopped the slave
+    assert np.all(_col(data, cols, "f_env")[t >= at[1]] == 0.0)  # moved, removed; the box never armed
 
 
 def _lockstep_teleop(scenario, ticks, script):
@@ -570,18 +587,20 @@ def test_wall_commands_at_exact_ticks_keep_or_reset_contact_as_they_should():
 
 def test_bad_commands_are_refused_with_the_field_and_nothing_changes(tmp_path):
     """Refused before the queue (CommandError naming what is wrong), or in the worker (a
-    command_error event); the run goes on."""
+    Rejected event); the run goes on."""
     h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 30})
     try:
         with pytest.raises(CommandError, match="stiffness"):
             h.send({"type": "wall_add", "name": "w", "wall": {"type": "half_space", "point": [0, 0, 0], "normal": [0, 1, 0],
                                                               "stiffness": -5.0}})
-        with pytest.raises(CommandError, match="wall type"):
+        with pytest.raises(CommandError, match="wall type = 'sphere'; allowed: box, half_space"):
             h.send({"type": "wall_add", "name": "w", "wall": {"type": "sphere"}})
-        with pytest.raises(CommandError, match="wall name"):
+        with pytest.raises(CommandError, match="name"):
             h.send({"type": "wall_remove"})
-        with pytest.raises(CommandError, match="finite"):
+        with pytest.raises(CommandError, match=r"target\.1 = nan: .*finite"):
             h.send({"type": "operator_target", "target": [0.0, float("nan")]})
+        with pytest.raises(CommandError, match="command type = 'explode'; allowed: gains, pause"):
+            h.send({"type": "explode"})
         assert h.cmd_q.empty()
     finally:
         h.close()
@@ -590,9 +609,9 @@ def test_bad_commands_are_refused_with_the_field_and_nothing_changes(tmp_path):
     data, cols, events, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "out": str(tmp_path)}, commands=script)
     fin = h.finished
     h.close()
-    errors = [e[1]["message"] for e in events if e[0] == "command_error"]
+    errors = [e.message for e in events if isinstance(e, msg.Rejected)]
     assert len(errors) == 2 and "nowhere" in errors[0] and "coupling" in errors[1]
-    assert fin["reason"] == "duration" and fin["faults"] == {}
+    assert fin.reason == "duration" and fin.faults == {}
     assert np.all(_col(data, cols, "f_env") == 0.0)
 
 
@@ -626,8 +645,8 @@ def test_simulated_device_at_4_khz(tmp_path):
     data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0, "out": str(tmp_path)})
     fin = h.finished
     h.close()
-    _ticks_ok(data, cols, 1 / 4000.0, 2000, fin["missed"])
-    st = loop_stats(data, cols, 4000.0, fin["missed"])
+    _ticks_ok(data, cols, 1 / 4000.0, 2000, fin.missed)
+    st = loop_stats(data, cols, 4000.0, fin.missed)
     assert st["ticks"] + st["missed_ticks"] == 2000
     xE = _col(data, cols, "xE_norm")[:, 0]
     t = _col(data, cols, "t")[:, 0]
@@ -647,13 +666,14 @@ class _St:
     prev_k, missed_total, busy_prev, taken = -1, 0, 0.0, 0
 
 
-def _loop(scenario, n_ticks, capacity):
+def _loop(scenario, n_ticks, capacity, **spec):
     """An experiment, a ring, a clock and the compiled loop in this process, warmed up and
-    with the clock just restarted: (experiment, ring, clock, loop, loop state)."""
+    with the clock just restarted: (experiment, ring, clock, loop, loop state). The Omni's
+    force limit is on (off by default on a simulated Omni), so that the loops carry it."""
     from server import _fast_loop
     from server.experiment import ExperimentSpec, build
 
-    exp = build(ExperimentSpec(scenario=scenario))
+    exp = build(ExperimentSpec(scenario=scenario, force_limit=True, **spec))
     ring = telemetry.Ring.create(exp.width, capacity)
     clock = DeadlineClock(1000.0)
     loop = _fast_loop.CompiledLoop(clock, ring, n_ticks, os.getppid(), 10_000)
@@ -688,24 +708,25 @@ def test_compiled_loop_equals_the_python_tick():
 
     exp, rows, _, _ = _compiled("ch7-teleop-offset", 600)
     assert exp.safe[0].force_limit is not None  # the Omni's force limit is in the comparison
-    ref = build(ExperimentSpec(scenario="ch7-teleop-offset"))
+    ref = build(ExperimentSpec(scenario="ch7-teleop-offset", force_limit=True))
     ref.use_fast = False
     prev = -1
     want = []
-    for k in rows[:, 1].astype(int):
+    L = exp.layout
+    for k in rows[:, L.index("tick")].astype(int):
         if prev < 300 <= k:
             ref.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 0.0)
         dt = (k - prev) * 1e-3 if prev >= 0 else 0.0
         want.append(ref.tick(k, k * 1e-3, dt, (0.0, 0.0, 0, 0)).copy())
         prev = k
     want = np.array(want)
-    timing = [2, 3, 4, 5, 6, 10]  # wall, late, compute, missed, run, busy: the clock's own
+    timing = [L.index(name) for name in telemetry.TIMING_NAMES]  # the clock's own columns
     keep = [j for j in range(rows.shape[1]) if j not in timing]
     scale = np.abs(want[:, keep]).max(axis=0) + 1e-12
     assert np.all(np.abs(rows[:, keep] - want[:, keep]) <= 1e-9 * scale)
     assert exp.t_law == pytest.approx(ref.t_law, abs=1e-12)
     assert exp.safe[0].force_limit.allowed == pytest.approx(ref.safe[0].force_limit.allowed, abs=1e-12)
-    assert np.all(rows[:, 4] > 0)  # compute time measured in every record
+    assert np.all(rows[:, L.index("compute_us")] > 0)  # compute time measured in every record
 
 
 def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torque():
@@ -731,9 +752,9 @@ def test_commands_bring_the_compiled_loop_back_to_python():
     ring.note_sent()
     assert loop.run(exp, st) == _fast_loop.R_COMMANDS
     # after one tick, written (deadlines the host made us miss before it are counted)
-    assert ring.count == 1 and st.prev_k == int(ring.data[0, 1]) == st.missed_total
+    assert ring.count == 1 and st.prev_k == int(ring.data[0, exp.layout.index("tick")]) == st.missed_total
     st.taken = 1
-    exp.last_heartbeat, exp.spec.heartbeat_timeout = 0.0, 0.02
+    exp.last_heartbeat, exp.spec = 0.0, exp.spec.model_copy(update={"heartbeat_timeout": 0.02})
     assert loop.run(exp, st) == _fast_loop.R_HANDOVER  # the heartbeat is lost: Python holds
     assert st.wake.k >= 21 and st.wake.k * 1e-3 > 0.02  # the first tick after 20 ms
     assert ring.count + st.missed_total == st.wake.k  # every earlier deadline run or counted
@@ -745,8 +766,8 @@ def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 3.0, "miss_run_limit": 20}
     h = WorkerHandle(spec)
     info = h.start()
-    assert info["compiled_loop"]
-    rec = Recorder(h.ring, info["columns"], tmp_path).start()
+    assert info.compiled_loop
+    rec = Recorder(h.ring, info.columns, tmp_path).start()
     time.sleep(0.4)
     os.kill(h.proc.pid, signal.SIGSTOP)
     time.sleep(0.06)
@@ -755,9 +776,9 @@ def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
     h.events()
     data = rec.finish(csv_name=None)
     fin = h.finished
-    cols = info["columns"]
+    cols = info.columns
     h.close()
-    assert fin["reason"] == "safe_stop" and "missed_ticks" in fin["faults"]
+    assert fin.reason == "safe_stop" and "missed_ticks" in fin.faults
     assert _col(data, cols, "miss_run").max() > 20
     assert _col(data, cols, "t")[-1, 0] < 1.5
 
@@ -777,7 +798,7 @@ def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
     sets = ["gains.Kr=0.8"] if scenario.startswith("ch3") else []
     recs = []
     for fast in (True, False):
-        exp = build(ExperimentSpec(scenario=scenario, sets=sets))
+        exp = build(ExperimentSpec(scenario=scenario, overrides=sets))
         exp.use_fast = fast
         assert exp._fast is not None
         exp.law.compiled = fast  # the Python tick runs reference_compute
@@ -795,7 +816,7 @@ def _lockstep(scenario, ticks, rate=1000.0, sets=()):
     """The experiment ticked in this process on an exact clock (no sleeping, no misses)."""
     from server.experiment import ExperimentSpec, build
 
-    exp = build(ExperimentSpec(scenario=scenario, rate=rate, sets=list(sets)))
+    exp = build(ExperimentSpec(scenario=scenario, rate=rate, overrides=list(sets)))
     T = 1.0 / rate
     return np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(ticks)]), exp.names()
 
@@ -806,12 +827,12 @@ def test_compiled_loop_runs_a_single_arm_as_the_lockstep_experiment(tmp_path):
     hold at 1 kHz can hold (see test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law;
     with the thesis's K_r = 3 a single missed tick moved e(1 s) by 10 %)."""
     sets = ["gains.Kr=0.8"]
-    data, cols, _, h = _run({"scenario": "ch3-emk-nullspace", "duration": 1.0, "sets": sets, "out": str(tmp_path)})
+    data, cols, _, h = _run({"scenario": "ch3-emk-nullspace", "duration": 1.0, "overrides": sets, "out": str(tmp_path)})
     fin = h.finished
-    assert h.info["compiled_loop"]
+    assert h.info.compiled_loop
     h.close()
-    assert fin["reason"] == "duration"
-    _ticks_ok(data, cols, 1e-3, 1000, fin["missed"])
+    assert fin.reason == "duration"
+    _ticks_ok(data, cols, 1e-3, 1000, fin.missed)
     ref, ref_cols = _lockstep("ch3-emk-nullspace", 1000, sets=sets)
     assert ref_cols == cols
 
@@ -821,6 +842,6 @@ def test_compiled_loop_runs_a_single_arm_as_the_lockstep_experiment(tmp_path):
     assert e(data)[0] == pytest.approx(0.01784, abs=1e-5)
     assert e(data)[-1] == pytest.approx(e(ref)[-1], rel=0.03)  # 0.13-0.6 % apart seen with 2-80 missed ticks
     assert e(data)[-1] < 0.5 * e(data)[0]  # and it is tracking
-    if fin["missed"] == 0:  # a run the host did not disturb is the lockstep run, record for record
+    if fin.missed == 0:  # a run the host did not disturb is the lockstep run, record for record
         keep = [j for j, c in enumerate(cols) if c not in ("wall", "late_us", "compute_us", "busy_us")]
         assert np.allclose(data[:, keep], ref[:, keep], rtol=1e-9, atol=1e-12)

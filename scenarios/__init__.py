@@ -1,0 +1,176 @@
+"""Scenarios: typed study models, built into robot + law + setup. Imports robots, controllers, sim.
+
+* ``available()``: the built-in scenario ids (TOML files in ``scenarios/builtin/``);
+* ``load(ID_OR_PATH)``: a built-in scenario by id, or any TOML file of the same form, as a
+  frozen :class:`ArmScenario` or :class:`TeleopScenario` (see :mod:`scenarios.models` for every
+  key); ``parse(data)`` does the same for a dict (a REST body);
+* ``with_overrides(sc, {"gains.Kr": 5, ...})`` or ``with_overrides(sc, ["gains.Kr=5", ...])``
+  (the command line's ``--set``; values are TOML literals): a new, validated scenario;
+* ``build(sc)``: the :class:`ArmSetup` or :class:`TeleopSetup` that runs.
+
+Every error is a :class:`ScenarioError` (or a :class:`controllers.GainError` for a gain, a
+:class:`robots.RobotError` for a robot) naming the key, the value and what is allowed; nothing
+is changed by a failed override.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Iterable, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import pydantic
+
+from .build import ArmSetup, ScenarioError, TargetPath, TeleopSetup, build
+from .models import SCENARIO, ArmScenario, TeleopScenario
+
+Scenario = ArmScenario | TeleopScenario
+
+#: every tag a discriminated union puts into an error's location (left out of the messages)
+_TAGS = {"arm", "teleop"}
+
+
+def _folder() -> Path:
+    return Path(str(resources.files("scenarios") / "builtin"))
+
+
+def available() -> list[str]:
+    """The ids of the built-in scenarios."""
+    return sorted(p.stem for p in _folder().glob("*.toml"))
+
+
+def _resolve_paths(data: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """CSV paths (a csv trajectory, a recorded operator) made absolute against ``folder``."""
+    for key in ("trajectory", "operator"):
+        part = data.get(key)
+        if isinstance(part, dict) and isinstance(part.get("path"), str) and not Path(part["path"]).is_absolute():
+            data[key] = {**part, "path": str((folder / part["path"]).resolve())}
+    return data
+
+
+def load(id_or_path: str | Path) -> Scenario:
+    """A built-in scenario by id, or a TOML file by path."""
+    path = Path(id_or_path)
+    if not path.suffix:
+        path = _folder() / f"{id_or_path}.toml"
+        if not path.exists():
+            raise ScenarioError(f"unknown scenario {str(id_or_path)!r}; built-in scenarios: {', '.join(available())}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    data.setdefault("id", path.stem)
+    return parse(_resolve_paths(data, path.parent), where=str(path))
+
+
+def parse(data: Mapping[str, Any], where: str = "scenario") -> Scenario:
+    """The scenario model of ``data`` (a dict as in a TOML file or a REST body)."""
+    try:
+        return SCENARIO.validate_python(dict(data))
+    except pydantic.ValidationError as exc:
+        raise ScenarioError(f"{where}: {describe_errors(exc, data)}") from None
+
+
+def describe_errors(exc: pydantic.ValidationError, data: Mapping[str, Any] | None = None) -> str:
+    """One line per error: the key's path, what is wrong, the value given; unknown top-level
+    keys list the valid ones."""
+    kind = (data or {}).get("kind", "arm") if isinstance(data, Mapping) else "arm"
+    model = TeleopScenario if kind == "teleop" else ArmScenario
+    tags = _TAGS | _union_tags()
+    by_path: dict[str, list[Any]] = {}
+    for e in exc.errors():
+        # leave out the unions' tags and the branch names of "a number or a list" unions
+        loc = [p for p in e["loc"] if not (isinstance(p, str) and (p in tags or p in _BRANCHES or "[" in p))]
+        by_path.setdefault(".".join(str(p) for p in loc) or "scenario", []).append(e)
+    lines = []
+    for path, errs in by_path.items():
+        e = errs[0]
+        if e["type"] == "extra_forbidden":
+            valid = f"; valid keys: {', '.join(model.model_fields)}" if "." not in path else ""
+            lines.append(f"unknown key {path!r}{valid}")
+        elif e["type"] == "missing":
+            lines.append(f"{path}: missing (required)")
+        elif e["type"] == "union_tag_invalid":
+            key = "kind" if path == "scenario" else f"{path}.type"
+            lines.append(f"{key} = {e['ctx']['tag']!r}; allowed: {e['ctx']['expected_tags']}")
+        else:  # several when every branch of a union refused the value
+            allowed = " or ".join(_allowed(x["msg"]) for x in errs)
+            lines.append(f"{path} = {e.get('input')!r}; allowed: {allowed}")
+    return "; ".join(lines)
+
+
+def _allowed(msg: str) -> str:
+    """pydantic's "Input should be greater than 0" as "greater than 0"."""
+    for prefix in ("Input should be ", "Value error, "):
+        if msg.startswith(prefix):
+            return msg[len(prefix):]
+    return msg
+
+
+_BRANCHES = {"float", "int", "bool", "str", "none"}
+
+
+def _union_tags() -> set[str]:
+    from controllers import LAWS, SUBTASKS
+
+    return set(LAWS) | set(SUBTASKS) | {"thesis", "sines", "min_jerk", "csv", "coupling", "recorded", "box", "half_space"}
+
+
+def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str]) -> Scenario:
+    """A copy of ``sc`` with overrides applied: ``{"gains.Kr": 5}``, or ``["gains.Kr=5"]`` whose
+    values are TOML literals (a bare word is a string). Validated and built once; nothing
+    changes on error."""
+    items = list(sets.items()) if isinstance(sets, Mapping) else [_parse_set(s) for s in sets]
+    data = sc.model_dump(mode="json", exclude_defaults=False)
+    top = type(sc).model_fields
+    for path, value in items:
+        keys = path.strip().split(".")
+        if keys[0] not in top:
+            raise ScenarioError(f"--set {path}: unknown key {keys[0]!r}; valid keys: {', '.join(top)}"
+                                f"\nvalid gains (gains.NAME):\n{_gain_listing(sc)}")
+        node: Any = data
+        for k in keys[:-1]:
+            if isinstance(node, list):  # walls.0.stiffness: an index into an array of tables
+                if not k.isdigit() or int(k) >= len(node):
+                    raise ScenarioError(f"--set {path}: {k!r} is not an index of the {len(node)} entries")
+                node = node[int(k)]
+            else:
+                if node.get(k) is None:
+                    node[k] = {}
+                node = node[k]
+            if not isinstance(node, dict | list):
+                raise ScenarioError(f"--set {path}: {k!r} is not a table")
+        if isinstance(node, list):
+            raise ScenarioError(f"--set {path}: give a key inside one entry, e.g. {path}.0.KEY")
+        node[keys[-1]] = copy.deepcopy(value)
+    out = parse(data, where=f"{sc.id} with {', '.join(p for p, _ in items)}")
+    build(out)  # validate everything that depends on the robots now
+    return out
+
+
+def _parse_set(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise ScenarioError(f"--set {item!r}: expected path=value, e.g. gains.Kr=5")
+    path, raw = item.split("=", 1)
+    try:
+        return path, tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return path, raw.strip()  # a bare string, e.g. law.null_space=3.17
+
+
+def _gain_listing(sc: Scenario) -> str:
+    try:
+        return build(sc).law.schema.listing()
+    except Exception:  # the scenario itself does not build: nothing to list
+        return "  (unavailable: the scenario does not build)"
+
+
+__all__ = [
+    "SCENARIO", "ArmScenario", "ArmSetup", "Scenario", "ScenarioError", "TargetPath", "TeleopScenario", "TeleopSetup",
+    "available", "build", "describe_errors", "load", "parse", "with_overrides",
+]

@@ -1,0 +1,134 @@
+"""A single-arm experiment: a law of Chapters 3-6 (or joint PD) tracking its scenario's
+trajectory on a device (the simulated arm or the Omni).
+
+The common case, a simulated arm under a compiled Chapter 3-4 law, runs as one compiled tick
+(:func:`server._fast_tick.arm_tick`, tested equal to :meth:`ArmExperiment.tick` running the
+law's NumPy reference).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from scenarios import ArmSetup
+
+from .devices import Device, SimDevice, open_device
+from .experiment_base import Array, ExperimentBase, diag_sizes
+from .safety import Safety
+from .spec import ExperimentSpec, WorkerConfig
+
+
+class ArmExperiment(ExperimentBase):
+    """A single-arm law (Chapters 3-6, or joint PD) tracking its scenario's trajectory."""
+
+    kind = "arm"
+    fast_kernel = "arm_tick"
+    nonfinite_what = "torque or state"
+
+    def __init__(self, spec: ExperimentSpec, built: ArmSetup, config: WorkerConfig | None = None):
+        super().__init__(spec, config)
+        self.setup = built
+        self.robot, self.law, self.traj = built.robot, built.law, built.trajectory
+        self.device = open_device(spec.device, self.robot, built.q0, self.config.libhd)
+        self.safety = self._safety(self.robot, self.device, built.options.tau_max)
+        q, qd = self.device.read(0.0)
+        self.z = np.asarray(self.law.initial_state(q, qd, self.traj(0.0)), float)
+        out = self.law.compute(0.0, q, qd, self.traj(0.0), self.z)  # warm-up (compiles or loads)
+        self.diag_cols = diag_sizes(out.diag)
+        n, m = self.robot.n, self.robot.m
+        self.columns += [("q", n), ("qd", n), ("tau", n), ("tau_cmd", n), ("x", m), ("xd", m), ("z", self.law.n_z)]
+        self.columns += [(f"diag.{k}", w) for k, w in self.diag_cols]
+        self.rec = np.zeros(self.width)
+        self._init_fast()
+        self._fast = self._fast_args()
+
+    def devices(self) -> list[Device]:
+        return [self.device]
+
+    # -- the compiled tick (server._fast_tick.arm_tick) --------------------------------------
+    def _fast_args(self) -> dict[str, Any] | None:
+        """The compiled tick's fixed parts, or None where this experiment needs the Python tick
+        (the Omni, a law without a compiled kernel (Chapters 5-6, joint PD), a wrapped law,
+        a trajectory without a compiled form)."""
+        from controllers.null_space import CompiledTaskLaw
+        from controllers.trajectories import Trajectory
+
+        law, r = self.law, self.robot
+        ok = (isinstance(self.device, SimDevice) and isinstance(law, CompiledTaskLaw) and law.compiled
+              and type(law).compute is CompiledTaskLaw.compute and law.robot.model_id >= 0
+              and isinstance(self.traj, Trajectory) and r.model_id >= 0)
+        if not ok:
+            return None
+        names = ["q", "qd", "tau", "tau_cmd", "x", "xd", "z"]
+        off = np.append(self.layout.offsets(*names), self.layout.slice("z").stop)
+        return {"off": off, "info": np.full(1, -1, dtype=np.int64)}
+
+    def _fast_argv(self) -> tuple[Any, ...]:
+        f, law, d, sf = self._fast, self.law, self.device, self.safety
+        assert f is not None and isinstance(d, SimDevice)
+        d.tau = np.ascontiguousarray(d.tau, float).copy()
+        sf.prev = np.ascontiguousarray(sf.prev).copy()
+        self.z = np.ascontiguousarray(self.z, float).copy()
+        return (
+            d.max_step, self.robot.model_id, self.robot.P, d.plant._fd, d.y, d.tau, d.plant._qmin, d.plant._qmax,
+            d.plant._stop, d.W, d.energy,
+            law.law_id, law.robot.model_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
+            self.traj.kind, np.ascontiguousarray(self.traj.R, float), self.z,
+            sf.tau_max, sf.rate, sf.force_limit is not None, sf.prev,
+            self.rec, f["off"], f["info"],
+        )
+
+    def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        return [self.device], [self.safety]
+
+    def set_gains(self, values: dict[str, Any]) -> None:
+        super().set_gains(values)
+        self._argv = None
+
+    def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        d = self.device
+        if not self.paused:
+            self.t_law += dt
+        if self.fast_ready(t):
+            return self._fast_tick(k, t, dt, timing)
+        self._argv = None  # the Python tick may replace the arrays the compiled tick holds
+        q, qd = d.read(t)
+        tl = self.t_law
+        ref = self.traj(tl)
+        tau_cmd = np.zeros(self.robot.n)
+        diag: dict[str, Any] = {}
+        if not self.paused:
+            try:
+                out = self.law.compute(tl, q, qd, ref, self.z)
+                tau_cmd = np.asarray(out.tau, float)
+                diag = dict(out.diag)
+                if not (np.all(np.isfinite(tau_cmd)) and np.all(np.isfinite(out.zdot))):
+                    self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque or state")
+                elif not self.faults:
+                    self.z = self.z + dt * np.asarray(out.zdot, float)
+            except Exception as exc:
+                self.fault("law_exception", f"t = {tl:.4f} s: {type(exc).__name__}: {exc}")
+        for f in d.faults():
+            self.fault(f"device:{f}", f"device fault {f}")
+        if self.faults or self.paused:
+            tau = self.safety.zero()
+        else:
+            tau = self.safety.apply(tau_cmd, q, dt)
+        d.write(tau)
+        return self._record(k, t, timing, q, qd, tau, tau_cmd, ref, diag)
+
+    def _record(self, k, t, timing, q, qd, tau, tau_cmd, ref, diag) -> Array:
+        r, L = self.rec, self.layout
+        self.write_header(k, t, timing, self.paused, hold=False)
+        for name, v in (("q", q), ("qd", qd), ("tau", tau), ("tau_cmd", tau_cmd), ("x", self.robot.fk(q)),
+                        ("xd", ref[0]), ("z", self.z)):
+            sl = L.slice(name)
+            r[sl] = np.asarray(v, float)[: sl.stop - sl.start]
+        for key, w in self.diag_cols:
+            v = diag.get(key)
+            r[L.slice(f"diag.{key}")] = np.atleast_1d(np.asarray(v, float)).ravel()[:w] if v is not None else np.nan
+        return r
+
+

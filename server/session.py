@@ -1,0 +1,212 @@
+"""Sessions: one running realtime experiment each, and the manager that holds a process's sessions.
+
+A :class:`Session` owns everything of one run in the realtime worker: the
+:class:`server.worker.WorkerHandle`, the :class:`server.recorder.Recorder` writing its
+telemetry to disk, the live loop statistics, the event pump (faults, holds, applied and
+rejected commands) and, at the end, the summary (the keys of ``teletune run --realtime
+--json``, its ``loop`` statistics among them), also written as ``summary.json``. The command
+line, the REST API and the dashboard all run realtime experiments through it.
+
+:class:`SessionManager` allows one running realtime session per device at a time: a second
+start on a busy device raises :class:`DeviceBusy` naming the session that holds it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import messages as msg
+from .recorder import LiveStats, Recorder, loop_stats
+from .spec import ExperimentSpec, WorkerConfig
+from .telemetry import Layout
+from .worker import WorkerHandle
+
+
+class DeviceBusy(RuntimeError):
+    """A realtime session already runs on this device."""
+
+
+class Session:
+    """One realtime experiment: start, command, watch, stop, and its summary (see the module
+    docstring). ``on_rows`` callbacks get every block of recorded rows (the recorder's thread)."""
+
+    def __init__(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
+                 on_rows: list[Callable[[np.ndarray], None]] | None = None, name: str | None = None):
+        self.spec = spec
+        self.name = name or spec.scenario.id
+        self.out = Path(out)
+        self.handle = WorkerHandle(spec, config)
+        self.layout: Layout = self.handle.layout
+        self.live = LiveStats(self.layout.names(), spec.rate)
+        self.on_rows = list(on_rows or [])
+        self.faults: list[dict[str, str]] = []
+        self.events: list[Any] = []
+        self.recorder: Recorder | None = None
+        self.info: msg.Started | None = None
+        self.summary: dict[str, Any] | None = None
+        self.t_start = 0.0
+        self._lock = threading.Lock()
+
+    # -- running ----------------------------------------------------------------------------
+    def start(self, timeout: float = 180.0) -> msg.Started:
+        """Start the worker and the recorder; returns the worker's start message. A device that
+        cannot be opened raises :class:`server.devices.DeviceUnavailable`, a worker that fails
+        :class:`server.worker.WorkerError` (the session is then closed)."""
+        try:
+            self.info = self.handle.start(timeout)
+        except BaseException:
+            self.handle.close()
+            raise
+        self.recorder = Recorder(self.handle.ring, self.info.columns, self.out)
+        self.recorder.callbacks.append(self._rows)
+        self.t_start = time.perf_counter()
+        self.recorder.start()
+        return self.info
+
+    def _rows(self, rows: np.ndarray) -> None:
+        self.live.update(rows)
+        for cb in self.on_rows:
+            cb(rows)
+
+    @property
+    def running(self) -> bool:
+        return self.handle.alive
+
+    def send(self, cmd: msg.Command | dict[str, Any]) -> int:
+        """Validate and queue a command (see :meth:`server.worker.WorkerHandle.send`)."""
+        return self.handle.send(cmd)
+
+    def heartbeat(self) -> None:
+        self.handle.heartbeat()
+
+    def pump(self) -> list[Any]:
+        """The worker's new events (kept in ``events``; faults also in ``faults``)."""
+        new = self.handle.events()
+        with self._lock:
+            for ev in new:
+                self.events.append(ev)
+                if isinstance(ev, msg.Fault):
+                    self.faults.append({"fault": ev.fault, "message": ev.message})
+        return new
+
+    def stop(self) -> None:
+        """Ask the worker to stop (zero torque, recording closed) and wait for it."""
+        self.handle.stop()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.handle.wait(timeout)
+
+    # -- the end --------------------------------------------------------------------------
+    def finish(self, csv_name: str | None = "timeseries.csv") -> dict[str, Any]:
+        """After the worker has ended: drain the recorder, write the CSV and ``summary.json``,
+        close the worker; returns the summary. Idempotent."""
+        if self.summary is not None:
+            return self.summary
+        self.handle.wait(10)
+        self.pump()
+        rows = self.recorder.finish(csv_name) if self.recorder is not None else np.zeros((0, self.layout.width))
+        fin = self.handle.finished
+        died = fin is None
+        names = self.layout.names()
+        summary: dict[str, Any] = {
+            "scenario": self.spec.scenario.id, "realtime": True, "device": self.spec.device, "rate_hz": self.spec.rate,
+            "wall_time_s": time.perf_counter() - self.t_start, "samples": len(rows),
+            "telemetry_lost": self.recorder.lost if self.recorder is not None else 0,
+        }
+        summary.update(realtime_metrics(rows, self.layout, self.info.kind if self.info else "arm"))
+        summary["loop"] = loop_stats(rows, names, self.spec.rate, fin.missed if fin else None)
+        summary["os_realtime"] = self.info.realtime if self.info else None
+        summary["compiled_loop"] = self.info.compiled_loop if self.info else None
+        summary["faults"] = list(self.faults)
+        summary["stop_reason"] = fin.reason if fin else "worker died"
+        if died:
+            summary["error"] = (f"the worker died (exit code {self.handle.exitcode}); the samples up to then are kept "
+                                f"in {self.out}/")
+        summary["files"] = [str(self.out / csv_name)] if csv_name else []
+        summary["files"].append(str(self.out / "telemetry.f64"))
+        self.handle.close()
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        self.summary = summary
+        return summary
+
+    @property
+    def failed(self) -> bool:
+        """Whether the run ended badly: the worker died, stopped safely, or raised."""
+        s = self.summary or {}
+        reason = str(s.get("stop_reason", ""))
+        return "error" in s or reason == "safe_stop" or reason.startswith("error")
+
+
+def realtime_metrics(rows: np.ndarray, layout: Layout, kind: str) -> dict[str, Any]:
+    """The run summary's error keys from recorded rows: those of ``teletune run --json``."""
+    if len(rows) == 0:
+        return {}
+    out: dict[str, Any] = {"tau_max": float(np.abs(layout.block(rows, "tau")).max()),
+                           "sim_time_s": float(rows[-1, layout.index("t")])}
+    if kind == "teleop":
+        xn = rows[:, layout.index("xE_norm")]
+        g = rows[:, layout.index("g")]
+        out.update({"xE_final": float(xn[-1]), "xE_rms": float(np.sqrt(np.mean(xn**2))), "xE_max": float(xn.max()),
+                    "g_final": float(g[-1]) if np.any(g != 0) else None,
+                    "f_contact_max": float(np.linalg.norm(layout.block(rows, "f_env"), axis=1).max()),
+                    "energy_operator": float(rows[-1, layout.index("E_op")]),
+                    "energy_environment": float(rows[-1, layout.index("E_env")])})
+    else:
+        if "diag.e" in layout:
+            en = np.linalg.norm(layout.block(rows, "diag.e"), axis=1)
+            out.update({"e_final": float(en[-1]), "e_rms": float(np.sqrt(np.mean(en**2))), "e_max": float(en.max())})
+        out["ys_final"] = float(np.linalg.norm(layout.block(rows, "diag.ys")[-1])) if "diag.ys" in layout else None
+    return out
+
+
+class SessionManager:
+    """The sessions of one process, by id; one running realtime session per device."""
+
+    def __init__(self) -> None:
+        self.sessions: dict[str, Session] = {}
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+
+    def start(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
+              on_rows: list[Callable[[np.ndarray], None]] | None = None, sid: str | None = None) -> Session:
+        """A started session; :class:`DeviceBusy` if one already runs on ``spec.device``."""
+        with self._lock:
+            busy = [k for k, s in self.sessions.items() if s.spec.device == spec.device and s.running]
+            if busy:
+                raise DeviceBusy(f"device {spec.device!r} is in use by session {busy[0]!r}; stop it first")
+            sid = sid or f"s{next(self._ids)}"
+            session = Session(spec, out, config, on_rows, name=sid)
+            self.sessions[sid] = session
+        try:
+            session.start()
+        except BaseException:
+            with self._lock:
+                self.sessions.pop(sid, None)
+            raise
+        return session
+
+    def get(self, sid: str) -> Session:
+        try:
+            return self.sessions[sid]
+        except KeyError:
+            raise KeyError(f"no session {sid!r}; sessions: {', '.join(self.sessions) or 'none'}") from None
+
+    def stop_all(self) -> None:
+        """Stop every running session (an emergency stop, or the server's shutdown)."""
+        for s in list(self.sessions.values()):
+            if s.running:
+                s.stop()
+
+    def close(self) -> None:
+        self.stop_all()
+        for s in list(self.sessions.values()):
+            s.finish()

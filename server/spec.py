@@ -1,0 +1,78 @@
+"""What the realtime worker runs (:class:`ExperimentSpec`) and how the server runs it
+(:class:`WorkerConfig`).
+
+An :class:`ExperimentSpec` carries the resolved scenario model, not a file name: the worker
+builds exactly what the parent validated. It may be given a built-in scenario id and
+``overrides`` (``{"gains.Kr": 5}``); they are resolved when the spec is validated, never in the
+worker. A path to a file is not accepted here: a client must not make the server read
+files (the command line loads a user's file itself and passes the model).
+
+:class:`WorkerConfig` holds what only the server decides: ``law_wrapper`` imports code and
+``libhd`` loads a shared library, so neither is ever part of what a client sends.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+import scenarios
+from scenarios.models import Scenario
+
+MISS_RUN_LIMIT = 20
+
+
+class ExperimentSpec(BaseModel):
+    """One experiment in the worker (all validated; errors name the field and the value)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    scenario: Scenario
+    device: Literal["sim", "omni"] = "sim"
+    rate: float = Field(1000.0, gt=0, le=20000, allow_inf_nan=False, description="loop rate [Hz]")
+    duration: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]; None: until stopped")
+    heartbeat_timeout: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]")
+    torque_rate: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                      description="torque rate limit [N m/s]; default: full range in 20 ms")
+    force_limit: bool | None = Field(None, description="the Omni's end-effector force limit (3.3 N peak, 0.88 N "
+                                     "continuous); None: on for the real device, off for a simulated Omni")
+    realtime: bool = Field(True, description="ask for SCHED_FIFO, a CPU and a small timer slack")
+    telemetry_capacity: int = Field(1 << 16, ge=1024, le=1 << 24)
+    stop_on_missed: bool = True
+    miss_run_limit: int = Field(MISS_RUN_LIMIT, ge=1, le=100000,
+                                description="more missed ticks in a row than this: fault and safe stop")
+    compiled_loop: bool = Field(True, description="run the whole loop compiled where the experiment has a compiled "
+                                "tick (False: the Python loop around it; for comparison and debugging)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve_scenario(cls, data: Any) -> Any:
+        """A built-in id becomes its model; ``overrides`` are applied to it and dropped."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        sc, overrides = data.get("scenario"), data.pop("overrides", None)
+        if isinstance(sc, str):
+            if sc not in scenarios.available():
+                raise ValueError(f"scenario = {sc!r}: not a built-in scenario id; built-in: {', '.join(scenarios.available())}"
+                                 " (pass a user's scenario as a model)")
+            sc = scenarios.load(sc)
+        elif isinstance(sc, dict):
+            sc = scenarios.parse(sc)
+        if overrides:
+            sc = scenarios.with_overrides(sc, overrides)
+        data["scenario"] = sc
+        return data
+
+
+class WorkerConfig(BaseModel):
+    """Server-side settings of a worker: never taken from a client."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    law_wrapper: str | None = Field(None, description="MODULE:FUNCTION taking and returning the law (plugins, tests)")
+    libhd: str | None = Field(None, description="path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
+
+
+__all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "WorkerConfig"]

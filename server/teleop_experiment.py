@@ -1,0 +1,272 @@
+"""A teleoperation experiment (Chapters 7-8): master device (sim or Omni), simulated slave,
+the scenario's operator (or the browser's handle, through ``operator_target``), walls,
+observer and channel.
+
+Heartbeat (with ``heartbeat_timeout``): when the operator's heartbeat is older than the
+timeout, the slave holds the position it had at that moment with a joint PD plus gravity
+compensation (a real position hold, not the last torque), and the master gets zero torque at
+once, not ramped down. A new heartbeat resumes teleoperation (bumpless through the rate
+limit).
+
+The common case, two simulated arms over an ideal channel, runs as one compiled tick
+(:func:`server._fast_tick.teleop_tick`, tested equal to :meth:`TeleopExperiment.tick`
+running the law's NumPy reference).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from scenarios import TeleopSetup
+from sim import _plant
+from sim.environment import Environment, wall_from
+from sim.teleop import element_torque
+
+from . import messages as msg
+from .devices import Device, SimDevice, open_device
+from .experiment_base import Array, ExperimentBase
+from .safety import Safety
+from .spec import ExperimentSpec, WorkerConfig
+
+
+class TeleopExperiment(ExperimentBase):
+    """Chapters 7-8 in real time: master device (sim or omni), simulated slave, the scenario's
+    operator (or the browser's handle, through ``operator_target``), walls, observer, channel."""
+
+    kind = "teleop"
+    fast_kernel = "teleop_tick"
+
+    def __init__(self, spec: ExperimentSpec, built: TeleopSetup, config: WorkerConfig | None = None):
+        from sim.teleop import Sites
+
+        super().__init__(spec, config)
+        self.setup = st = built.teleop
+        self.pair, self.law = st.pair, st.law
+        p = self.pair
+        q0 = built.q0
+        self.env = st.environment
+        W1 = []
+        if st.fixtures is not None:
+            W1 += list(st.fixtures.pack())
+        if st.coupling is not None:
+            W1.append(st.coupling.row())
+        self.W1 = np.array(W1, float).reshape(len(W1), _plant.ELEM_COLS)
+        W2 = self.env.pack() if self.env is not None else np.zeros((0, _plant.ELEM_COLS))
+        if spec.device == "sim":
+            self.master: Device = SimDevice(p.master, q0[: p.n1], elements=self.W1, stops=st.stops)
+        else:
+            self.master = open_device(spec.device, p.master, q0[: p.n1], self.config.libhd)
+        self.slave = SimDevice(p.slave, q0[p.n1 :], elements=W2, stops=st.stops)
+        self.safe = (self._safety(p.master, self.master), self._safety(p.slave, self.slave))
+        self.sites = Sites(st, q0, np.zeros(p.n))
+        self.obs = st.observer
+        self.w = self.obs.initial_state(np.zeros(p.n1)) if self.obs is not None else np.zeros(0)
+        self.target_override: Array | None = None
+        self.e_joint = np.zeros(2)
+        self._init_fast()
+        Ms = p.slave.mass(q0[p.n1 :])
+        lam = float(np.linalg.eigvalsh(Ms).max())
+        wn = 2 * np.pi * 2.0
+        self.hold_gains = (lam * wn * wn, 2 * 0.7 * lam * wn)
+        self.hold_q: Array | None = None
+        self.sites.torque(0.0, q0[: p.n1], np.zeros(p.n1), q0[p.n1 :], np.zeros(p.n2), np.zeros(p.n1), np.zeros(p.n2))
+        k, m = p.master.m, p.slave.m
+        self.columns += [("q", p.n), ("qd", p.n), ("tau", p.n), ("tau_cmd", p.n), ("x", p.m), ("xE", k),
+                         ("xE_norm", 1), ("g", 1), ("f_env", m), ("f_op", k), ("tau_op", p.n1),
+                         ("tau_f_hat", p.n1), ("E_op", 1), ("E_env", 1)]
+        self.rec = np.zeros(self.width)
+        self._fast = self._fast_args()
+
+    def _fast_args(self) -> dict[str, Any] | None:
+        """The compiled tick's fixed arguments, or None when this experiment needs the Python
+        tick (a non-simulated master, a delayed channel, a wrapped law, other operator models)."""
+        from controllers.passive_decomposition import PassiveDecompositionLaw
+        from controllers.trajectories import Trajectory
+        from sim.operator import SinusoidalForces
+
+        st, p = self.setup, self.pair
+        ok = (isinstance(self.master, SimDevice) and isinstance(self.slave, SimDevice)
+              and st.to_slave.ideal and st.to_master.ideal
+              and type(self.law) is PassiveDecompositionLaw and self.law.compiled
+              and (st.operator is None or isinstance(st.operator, SinusoidalForces))
+              and (st.slave_forces is None or isinstance(st.slave_forces, SinusoidalForces))
+              and (st.coupling_target is None or isinstance(getattr(st.coupling_target, "traj", None), Trajectory))
+              and (self.obs is None or p.master.model_id >= 0))
+        if not ok:
+            return None
+
+        def sines(op: Any, n: int) -> tuple[bool, Array, float, Array]:
+            if op is None:
+                return False, np.zeros(n), 0.0, np.zeros(n)
+            return True, np.ascontiguousarray(op.a, float), float(op.f), np.ascontiguousarray(op.ph, float)
+
+        traj = getattr(st.coupling_target, "traj", None)
+        names = ["q", "qd", "tau", "tau_cmd", "x", "xE", "xE_norm", "g", "f_env", "f_op", "tau_op", "tau_f_hat", "E_op", "E_env"]
+        kf = np.broadcast_to(self.obs.gains["Kf"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
+        kl = np.broadcast_to(self.obs.gains["Kl"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
+        return {
+            "op": sines(st.operator, p.n1), "sl": sines(st.slave_forces, p.n2),
+            "traj": (traj.kind, np.ascontiguousarray(traj.R, float)) if traj is not None else (0, np.zeros(1)),
+            "Kf": np.ascontiguousarray(kf, float), "Kl": np.ascontiguousarray(kl, float),
+            "off": self.layout.offsets(*names), "info": np.full(1, -1, dtype=np.int64),
+        }
+
+    def _fast_argv(self) -> tuple[Any, ...]:
+        """The compiled tick's arguments after the per-tick array ``sc``. Arrays are passed once
+        and updated in place by the kernel. Rebuilt whenever an array may have been replaced
+        (a Python tick, a gain, wall or target change)."""
+        f, p, law, st = self._fast, self.pair, self.law, self.setup
+        assert f is not None
+        ma, sl = self.master, self.slave
+        assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
+        ma.tau = np.ascontiguousarray(ma.tau, float).copy()
+        sl.tau = np.ascontiguousarray(sl.tau, float).copy()
+        s1, s2 = self.safe
+        s1.prev, s2.prev = np.ascontiguousarray(s1.prev).copy(), np.ascontiguousarray(s2.prev).copy()
+        cp_traj = st.coupling is not None and st.coupling_target is not None and self.target_override is None
+        if st.coupling is not None and self.target_override is not None:
+            ma.W[-1, 5 : 5 + p.master.m] = self.target_override
+        op, so = f["op"], f["sl"]
+        return (
+            ma.max_step,
+            p.master.model_id, p.master.P, ma.plant._fd, ma.y, ma.tau, ma.plant._qmin, ma.plant._qmax, ma.plant._stop,
+            ma.W, ma.energy,
+            p.slave.model_id, p.slave.P, sl.plant._fd, sl.y, sl.tau, sl.plant._qmin, sl.plant._qmax, sl.plant._stop,
+            sl.W, sl.energy,
+            op[0], op[1], op[2], op[3], so[0], so[1], so[2], so[3],
+            cp_traj, f["traj"][0], f["traj"][1],
+            law._Amap, law._xoff, law._G, law._cfg, law._sub, law._lim2,
+            self.obs is not None, f["Kf"], f["Kl"], self.w,
+            s1.tau_max, s1.rate, s1.force_limit is not None, s1.prev,
+            s2.tau_max, s2.rate, s2.force_limit is not None, s2.prev,
+            self.e_joint, self.rec, f["off"], f["info"],
+        )
+
+    def fast_ready(self, t: float) -> bool:
+        hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        return super().fast_ready(t) and not hold_now
+
+    def fast_args(self) -> tuple[Any, ...]:
+        self.hold_q = None  # a compiled tick ends any position hold
+        return super().fast_args()
+
+    def fast_parts(self) -> tuple[list[Any], list[Safety]]:
+        return [self.master, self.slave], list(self.safe)
+
+    def devices(self) -> list[Device]:
+        return [self.master, self.slave]
+
+    def set_gains(self, values: dict[str, Any]) -> None:
+        self.law = self.setup.law = self.law.with_gains(values)  # the sites use setup.law
+        self._argv = None
+
+    def operator_target(self, target: Array) -> None:
+        m = self.pair.master.m
+        if self.setup.coupling is None:
+            raise ValueError("this scenario's operator is not a virtual coupling; no target to move")
+        if target.shape != (m,) or not np.all(np.isfinite(target)):
+            raise ValueError(f"operator target must be {m} finite numbers [m], got {target.tolist()}")
+        self.target_override = target.copy()
+        self._argv = None
+
+    def walls(self, cmd: msg.WallAdd | msg.WallUpdate | msg.WallRemove) -> None:
+        """Add, change or remove a wall around the slave (WallError, a ValueError, names what
+        is wrong; nothing changes then)."""
+        if self.env is None:
+            self.env = Environment(self.pair.slave)
+        if isinstance(self.slave, SimDevice):
+            self.env.unpack_armed(self.slave.W)  # the plant's arming of the walls as they are, before the change
+        if isinstance(cmd, msg.WallAdd):
+            self.env.add(cmd.name, wall_from(cmd.wall))
+        elif isinstance(cmd, msg.WallUpdate):
+            self.env.update(cmd.name, **cmd.fields.given())
+        else:
+            self.env.remove(cmd.name)
+        if isinstance(self.slave, SimDevice):
+            self.slave.W = self.env.pack()
+        self._argv = None
+
+    def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        p, st = self.pair, self.setup
+        n1 = p.n1
+        if not self.paused:
+            self.t_law += dt
+        tl = self.t_law
+        hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
+        if self.fast_ready(t):
+            return self._fast_tick(k, t, dt, timing)
+        self._argv = None  # the Python tick may replace the arrays the compiled tick holds
+        if st.coupling is not None and isinstance(self.master, SimDevice):
+            tgt = self.target_override if self.target_override is not None else (
+                st.coupling_target(tl) if st.coupling_target is not None else st.coupling.target)
+            self.master.W[-1, 5 : 5 + p.master.m] = tgt
+        q1, d1 = self.master.read(t)
+        q2, d2 = self.slave.read(t)
+        tau_op = np.asarray(st.operator(tl, q1, d1), float) if st.operator else np.zeros(n1)
+        tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
+        te1, f1 = element_torque(p.master, q1, d1, _elements(self.master))
+        te2, f2 = element_torque(p.slave, q2, d2, _elements(self.slave))
+        tf1 = self.obs.estimate(q1, d1, self.w) if self.obs is not None else tau_op + te1
+        tf2 = te2 if tau_sl is None else te2 + tau_sl
+        tau_cmd = np.zeros(p.n)
+        g = 0.0
+        hold = hold_now
+        if not self.paused and not hold:
+            self.hold_q = None
+            try:
+                tau_cmd, out_m, _, _, _ = self.sites.torque(tl, q1, d1, q2, d2, tf1, tf2)
+                g = float(out_m.diag.get("g", 0.0))
+                if not np.all(np.isfinite(tau_cmd)):
+                    self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque")
+            except Exception as exc:
+                self.fault("law_exception", f"t = {tl:.4f} s: {type(exc).__name__}: {exc}")
+        elif hold and not self.paused:
+            if self.hold_q is None:
+                self.hold_q = q2.copy()
+                self.events.append(msg.Hold(t=t, q=tuple(self.hold_q.tolist())))
+            kp, kd = self.hold_gains
+            tau_cmd = np.concatenate([np.zeros(n1), kp * (self.hold_q - q2) - kd * d2 + p.slave.gravity(q2)])
+        for dev in self.devices():
+            for f in dev.faults():
+                self.fault(f"device:{f}", f"device fault {f}")
+        if self.faults or self.paused:
+            tau = np.concatenate([self.safe[0].zero(), self.safe[1].zero()])
+        elif hold:  # the master goes limp at once (stopping is never rate-limited); the slave holds
+            tau = np.concatenate([self.safe[0].zero(), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
+        else:
+            tau = np.concatenate([self.safe[0].apply(tau_cmd[:n1], q1, dt), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
+        if isinstance(self.master, SimDevice) and st.operator:
+            self.master.write(tau[:n1] + tau_op)  # the modelled human's joint torque acts on the sim master
+        else:
+            self.master.write(tau[:n1])
+        self.slave.write(tau[n1:] if tau_sl is None else tau[n1:] + tau_sl)  # the modelled environment torque
+        if self.obs is not None and not self.paused:
+            self.w = self.w + dt * self.obs.derivative(q1, d1, tau[:n1], self.w)
+        # energy of the joint-torque models: tau . theta-dot over the tick
+        self.e_joint[0] += float(tau_op @ d1) * dt
+        if tau_sl is not None:
+            self.e_joint[1] += float(tau_sl @ d2) * dt
+        return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold)
+
+    def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold) -> Array:
+        p, r, L = self.pair, self.rec, self.layout
+        self.write_header(k, t, timing, self.paused, hold)
+        x1, x2 = p.master.fk(q1), p.slave.fk(q2)
+        xE = self.law.task_error(np.concatenate([q1, q2]))  # (7.15), the master mapped into the slave's frame
+        top = tau_op + (p.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
+        e_op = (self.master.energy[1] if isinstance(self.master, SimDevice) else 0.0) + self.e_joint[0]
+        e_env = (self.slave.energy[0] if isinstance(self.slave, SimDevice) else 0.0) + self.e_joint[1]
+        for name, v in (("q", (q1, q2)), ("qd", (d1, d2)), ("tau", tau), ("tau_cmd", tau_cmd), ("x", (x1, x2)),
+                        ("xE", xE), ("xE_norm", np.sqrt(xE @ xE)), ("g", g), ("f_env", f2[0]), ("f_op", f1[1]),
+                        ("tau_op", top), ("tau_f_hat", tf1), ("E_op", e_op), ("E_env", e_env)):
+            r[L.slice(name)] = np.concatenate(v) if isinstance(v, tuple) else v
+        return r
+
+
+def _elements(dev: Device) -> Array:
+    """The element rows (walls, coupling) a simulated device's plant carries; none for hardware."""
+    return dev.W if isinstance(dev, SimDevice) else np.zeros((0, _plant.ELEM_COLS))
+
+
