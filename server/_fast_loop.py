@@ -35,6 +35,8 @@ from ._fast_tick import (
     SC_ALLOWED1,
     SC_ALLOWED2,
     SC_DT,
+    SC_RATE_DT,
+    SC_SIZE,
     SC_SPAN1,
     SC_SPAN2,
     SC_TL,
@@ -99,7 +101,7 @@ def _wake(sc, header, li, lf, buf):
     prev = li[LI_PREVK]
     dt = (k - prev) * T if prev >= 0 else 0.0
     lf[LF_TLAW] += dt
-    sc[SC_TL], sc[SC_DT] = lf[LF_TLAW], dt
+    sc[SC_TL], sc[SC_DT], sc[SC_RATE_DT] = lf[LF_TLAW], dt, dt if dt > 0.0 else T
     sc[SC_SPAN1], sc[SC_SPAN2] = t - lf[LF_MAT], t - lf[LF_SLT]
     sc[SC_ALLOWED1] = lf[LF_FL1 + 1] if lf[LF_FL1] > 0.5 else np.inf
     sc[SC_ALLOWED2] = lf[LF_FL2 + 1] if lf[LF_FL2] > 0.5 else np.inf
@@ -182,7 +184,7 @@ class CompiledLoop:
         self.clock, self.ring = clock, ring
         self.li = np.zeros(14, dtype=np.int64)
         self.lf = np.zeros(19)
-        self.sc = np.zeros(6)
+        self.sc = np.zeros(SC_SIZE)
         self.buf = np.zeros(2, dtype=np.int64)
         li = self.li
         li[LI_NTICKS] = -1 if n_ticks is None else n_ticks

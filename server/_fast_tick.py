@@ -26,18 +26,51 @@ from sim import _plant
 from . import _safety
 
 #: slots of the per-tick array ``sc``, the first argument of :func:`teleop_tick`
-SC_TL, SC_DT, SC_SPAN1, SC_SPAN2, SC_ALLOWED1, SC_ALLOWED2 = range(6)
+SC_TL, SC_DT, SC_SPAN1, SC_SPAN2, SC_ALLOWED1, SC_ALLOWED2, SC_RATE_DT = range(7)
+SC_SIZE = 7
 
 
 @nb.njit(cache=True)
-def _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, info):
+def _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method, info):
+    """server.devices.SimDevice.read: the plant advanced by ``span`` [s] in equal steps of at
+    most ``max_step`` with ``method`` (0 ODE3, 1 RK4)."""
     if span <= 0.0:
         return 0
     k = max(1, int(np.ceil(span / max_step - 1e-9)))
     h = span / k
     if W.shape[0] > 0:
-        return _plant.plant_steps_elements(model, P, fd, y, tau, h, k, 1, qmin, qmax, stop, info, W, acc)
-    return _plant.plant_steps(model, P, fd, y, tau, h, k, 1, qmin, qmax, stop, info)
+        return _plant.plant_steps_elements(model, P, fd, y, tau, h, k, method, qmin, qmax, stop, info, W, acc)
+    return _plant.plant_steps(model, P, fd, y, tau, h, k, method, qmin, qmax, stop, info)
+
+
+@nb.njit(cache=True)
+def _read_world(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method, info,
+                ext_on, A, f, ph, cp, tk, R, t0, work):
+    """:meth:`server.devices.SimDevice.read` with the modelled world: in each plant step of the
+    span (the law time t0 [s] at its start) the joint sinusoids (if ``ext_on``) are added to the
+    held torque and the coupling's target (if ``cp``, the last element row) follows its
+    trajectory, both evaluated at the step's start; ``work[0]`` gains the sinusoids' work."""
+    if span <= 0.0:
+        return 0
+    if not ext_on and not cp:
+        return _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    k = max(1, int(np.ceil(span / max_step - 1e-9)))
+    h = span / k
+    n = tau.shape[0]
+    for s in range(k):
+        ts = t0 + s * h
+        if cp:
+            x = TR.traj_eval(tk, R, ts)
+            for r in range(x.shape[1]):
+                W[W.shape[0] - 1, 5 + r] = x[0, r]
+        ext = _sines(A, f, ph, ts) if ext_on else np.zeros(n)
+        q_before = y[:n].copy()
+        status = _plant.plant_steps_elements(model, P, fd, y, tau + ext, h, 1, method, qmin, qmax, stop, info, W, acc)
+        if status != 0:
+            return status
+        for i in range(n):
+            work[0] += ext[i] * (y[i] - q_before[i])  # held torque: exact work
+    return 0
 
 
 @nb.njit(cache=True)
@@ -58,30 +91,34 @@ def _elements(model, P, q, qd, W, n, m):
 
 @nb.njit(cache=True)
 def teleop_tick(
-    sc, max_step,
+    sc, max_step, method,
     m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1,
     m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2,
     op_on, opA, opf, opph, sl_on, slA, slf, slph,
     cp_traj, tk, R,
     Amap, xoff, G, cfg, Ssub, lim2,
-    obs_on, Kf, Kl, w,
+    obs_on, Kf, Kl, w, wdot,
     tmax1, rate1, flim1, prev1,
     tmax2, rate2, flim2, prev2,
-    e_joint, rec, off, info,
+    work1, work2, rec, off, info,
 ):
     # the per-tick values (SC_*): law time, dt, how far each plant must advance, the force
-    # each arm may exert now (inf: no force limit)
-    tl, dt, span1, span2, allowed1, allowed2 = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5]
+    # each arm may exert now (inf: no force limit), the time the rate limit allows for (dt, or T
+    # on the first tick, whose dt is 0)
+    tl, dt, span1, span2, allowed1, allowed2, rdt = sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6]
     n1 = hold1.shape[0]
     n2 = hold2.shape[0]
     k = Amap.shape[0]
     m2t = k  # the slave's task size equals the master's
-    if cp_traj:
+    # the plants from the previous tick's law time (tl - dt) to now, the modelled world at every step
+    s1 = _read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info,
+                     op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info,
+                     sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:  # the coupling's target now: for this tick's forces and the next span's start
         x = TR.traj_eval(tk, R, tl)
         for r in range(k):
             W1[W1.shape[0] - 1, 5 + r] = x[0, r]
-    s1 = _read(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, info)
-    s2 = _read(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, info)
     q1 = y1[:n1].copy()
     d1 = y1[n1:].copy()
     q2 = y2[:n2].copy()
@@ -91,6 +128,8 @@ def teleop_tick(
     te2, f2 = _elements(m2, P2, q2, d2, W2, n2, m2t)
     tf1 = np.empty(n1)
     if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]  # forward Euler: the previous tick's derivative over the time since it
         ef = d1 - w[:n1]
         th = (Kf + 1.0) * (ef + w[n1 : 2 * n1]) + Kl * w[2 * n1 :]  # (8.24)
         M1 = D.mass(m1, q1, P1)
@@ -120,17 +159,17 @@ def teleop_tick(
             JT1 = np.zeros((0, 0))
         if JT2.shape[0] != JT2.shape[1]:
             JT2 = np.zeros((0, 0))
-        out1, fm1, _ = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * max(dt, 0.0), JT1, allowed1)
-        out2, fm2, _ = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * max(dt, 0.0), JT2, allowed2)
+        out1, fm1, _ = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _ = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
     else:
         out1 = np.zeros(n1)
         out2 = np.zeros(n2)
-    for i in range(n1):
+    for i in range(n1):  # the modelled human and environment act in the plants' steps (_read_world)
         prev1[i] = out1[i]
-        hold1[i] = out1[i] + tau_op[i]  # the modelled human's joint torque acts on the sim master
+        hold1[i] = out1[i]
     for i in range(n2):
         prev2[i] = out2[i]
-        hold2[i] = out2[i] + tau_sl[i]
+        hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
         ef = d1 - w[:n1]
@@ -145,18 +184,10 @@ def teleop_tick(
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)  # (8.22): M^-1 (tau - C qd - G - F_d qd)
-        for i in range(n1):
-            w[i] += dt * (model[i] + th[i])
-            w[n1 + i] += dt * ef[i]
-            w[2 * n1 + i] += dt * np.tanh(ef[i])
-    s = 0.0
-    for i in range(n1):
-        s += tau_op[i] * d1[i]
-    e_joint[0] += s * dt
-    s = 0.0
-    for i in range(n2):
-        s += tau_sl[i] * d2[i]
-    e_joint[1] += s * dt
+        for i in range(n1):  # the observer's derivative, applied at the next tick (8.21)-(8.24)
+            wdot[i] = model[i] + th[i]
+            wdot[n1 + i] = ef[i]
+            wdot[2 * n1 + i] = np.tanh(ef[i])
     # the record (offsets: q, qd, tau, tau_cmd, x, xE, xE_norm, g, f_env, f_op, tau_op, tau_f_hat, E_op, E_env)
     n = n1 + n2
     for i in range(n):
@@ -189,8 +220,8 @@ def teleop_tick(
             s += J1[r, i] * f1[1, r]
         rec[off[10] + i] = s
         rec[off[11] + i] = tf1[i]
-    rec[off[12]] = acc1[1] + e_joint[0]
-    rec[off[13]] = acc2[0] + e_joint[1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
     if s1 != 0 or s2 != 0:
         status = 2
     return status, fm1, fm2
@@ -198,9 +229,9 @@ def teleop_tick(
 
 @nb.njit(cache=True)
 def arm_tick(
-    sc, max_step,
+    sc, max_step, method,
     m, P, fd, y, hold, qmin, qmax, stop, W, acc,
-    law, lm, Pl, G, cfg, S, lim, tk, R, z,
+    law, lm, Pl, G, cfg, S, lim, tk, R, z, zdot_prev,
     tmax, rate, flim, prev,
     rec, off, info,
 ):
@@ -210,9 +241,11 @@ def arm_tick(
     (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
     (0, 1 law output not finite: zero torque, state kept; 2 plant not finite), the end-effector
     force magnitude for the force limit (nan: no update, as the Python tick on a fault) and 0."""
-    tl, dt, span, allowed = sc[SC_TL], sc[SC_DT], sc[SC_SPAN1], sc[SC_ALLOWED1]
+    tl, dt, span, allowed, rdt = sc[SC_TL], sc[SC_DT], sc[SC_SPAN1], sc[SC_ALLOWED1], sc[SC_RATE_DT]
     n = hold.shape[0]
-    s1 = _read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, info)
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]  # the law's state, forward Euler: the previous derivative over the tick
+    s1 = _read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
     q = y[:n].copy()
     qd = y[n:].copy()
     ref = TR.traj_eval(tk, R, tl)
@@ -225,13 +258,13 @@ def arm_tick(
         if not np.isfinite(zdot[i]):
             status = 1
     fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0  # for the next tick (none after a fault)
     if status == 0:
-        for i in range(z.shape[0]):
-            z[i] += dt * zdot[i]  # the law's state, forward Euler over the tick
         JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
         if JT.shape[0] != JT.shape[1]:
             JT = np.zeros((0, 0))
-        out, fm, _ = _safety.apply(tau_cmd.copy(), tmax, prev, rate * max(dt, 0.0), JT, allowed)
+        out, fm, _ = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
     else:
         out = np.zeros(n)
     for i in range(n):

@@ -31,10 +31,13 @@ class ArmExperiment(ExperimentBase):
         super().__init__(spec, config)
         self.setup = built
         self.robot, self.law, self.traj = built.robot, built.law, built.trajectory
-        self.device = open_device(spec.device, self.robot, built.q0, self.config.libhd)
+        sc = built.scenario  # a simulated arm integrates like the scenario (method, step, stops)
+        self.device = open_device(spec.device, self.robot, built.q0, self.config.libhd, max_step=sc.dt, method=sc.method,
+                                  stops=built.options.stops)
         self.safety = self._safety(self.robot, self.device, built.options.tau_max)
         q, qd = self.device.read(0.0)
         self.z = np.asarray(self.law.initial_state(q, qd, self.traj(0.0)), float)
+        self.zdot = np.zeros_like(self.z)  # the last tick's dz/dt, applied at the next tick (forward Euler)
         out = self.law.compute(0.0, q, qd, self.traj(0.0), self.z)  # warm-up (compiles or loads)
         self.diag_cols = diag_sizes(out.diag)
         n, m = self.robot.n, self.robot.m
@@ -71,11 +74,12 @@ class ArmExperiment(ExperimentBase):
         d.tau = np.ascontiguousarray(d.tau, float).copy()
         sf.prev = np.ascontiguousarray(sf.prev).copy()
         self.z = np.ascontiguousarray(self.z, float).copy()
+        self.zdot = np.ascontiguousarray(self.zdot, float).copy()
         return (
-            d.max_step, self.robot.model_id, self.robot.P, d.plant._fd, d.y, d.tau, d.plant._qmin, d.plant._qmax,
+            d.max_step, d.method, self.robot.model_id, self.robot.P, d.plant._fd, d.y, d.tau, d.plant._qmin, d.plant._qmax,
             d.plant._stop, d.W, d.energy,
             law.law_id, law.robot.model_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
-            self.traj.kind, np.ascontiguousarray(self.traj.R, float), self.z,
+            self.traj.kind, np.ascontiguousarray(self.traj.R, float), self.z, self.zdot,
             sf.tau_max, sf.rate, sf.force_limit is not None, sf.prev,
             self.rec, f["off"], f["info"],
         )
@@ -88,12 +92,17 @@ class ArmExperiment(ExperimentBase):
         self._argv = None
 
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
+        """See :meth:`ExperimentBase.tick`. The law's state advances by forward Euler over law
+        time: z(t_k) = z(t_{k-1}) + (t_k - t_{k-1}) zdot(t_{k-1}), applied before the law is
+        evaluated at t_k (as the offline sampled simulator does; paused time does not count)."""
         d = self.device
-        if not self.paused:
-            self.t_law += dt
+        dtl = 0.0 if self.paused else dt
+        self.t_law += dtl
         if self.fast_ready(t):
             return self._fast_tick(k, t, dt, timing)
         self._argv = None  # the Python tick may replace the arrays the compiled tick holds
+        self.z = self.z + dtl * self.zdot
+        self.zdot = np.zeros_like(self.z)
         q, qd = d.read(t)
         tl = self.t_law
         ref = self.traj(tl)
@@ -107,7 +116,7 @@ class ArmExperiment(ExperimentBase):
                 if not (np.all(np.isfinite(tau_cmd)) and np.all(np.isfinite(out.zdot))):
                     self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque or state")
                 elif not self.faults:
-                    self.z = self.z + dt * np.asarray(out.zdot, float)
+                    self.zdot = np.asarray(out.zdot, float)
             except Exception as exc:
                 self.fault("law_exception", f"t = {tl:.4f} s: {type(exc).__name__}: {exc}")
         for f in d.faults():
@@ -115,7 +124,7 @@ class ArmExperiment(ExperimentBase):
         if self.faults or self.paused:
             tau = self.safety.zero()
         else:
-            tau = self.safety.apply(tau_cmd, q, dt)
+            tau = self.safety.apply(tau_cmd, q, dt, self.rate_dt(dt))
         d.write(tau)
         return self._record(k, t, timing, q, qd, tau, tau_cmd, ref, diag)
 

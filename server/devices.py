@@ -3,7 +3,8 @@
 A device holds the torque it was last given (zero-order hold) and reports its joint state:
 
 * :class:`SimDevice`: any built-in robot. ``read(t)`` integrates the compiled plant from the
-  previous read to t [s] with the held torque (RK4, steps of at most ``max_step``), with
+  previous read to t [s] with the held torque (the scenario's method, ODE3 or RK4, in equal
+  steps of at most ``max_step``, the scenario's dt: as the offline sampled simulator), with
   walls and the operator's coupling acting at every solver stage (``sim._plant``), so the
   simulation runs in real time, driven by the loop's deadlines.
 * :class:`OmniDevice`: the Omni through :mod:`server.hd`. It needs libHD; without it,
@@ -12,10 +13,13 @@ A device holds the torque it was last given (zero-order hold) and reports its jo
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from robots import Robot
 from sim import HardStops, Plant
+from sim.integrators import METHOD_ID, check_method
 
 Array = np.ndarray
 
@@ -31,7 +35,9 @@ class Device:
         self.robot = robot
         self.tau = np.zeros(robot.n)
 
-    def read(self, t: float) -> tuple[Array, Array]:
+    def read(self, t: float, t_law: float | None = None) -> tuple[Array, Array]:
+        """(q [rad], qd [rad/s]) at time t [s]; ``t_law``: the law time at the span's start (a
+        simulated device's modelled world uses it)."""
         raise NotImplementedError
 
     def write(self, tau: Array) -> None:
@@ -51,7 +57,7 @@ class SimDevice(Device):
     name = "sim"
 
     def __init__(self, robot: Robot, q0: Array, qd0: Array | None = None, max_step: float = 1e-3,
-                 elements: Array | None = None, stops: HardStops | None = None):
+                 elements: Array | None = None, stops: HardStops | None = None, method: str = "rk4"):
         super().__init__(robot)
         if robot.model_id < 0:
             raise DeviceUnavailable(f"the simulated device needs a closed-form robot, not {robot.name!r}")
@@ -59,8 +65,15 @@ class SimDevice(Device):
         self.y = np.concatenate([robot.check_within_limits(q0), np.zeros(robot.n) if qd0 is None else np.asarray(qd0, float)])
         self.t = 0.0
         self.max_step = float(max_step)
+        self.method = METHOD_ID[check_method(method)]  # the scenario's integrator (0 ODE3, 1 RK4)
         self.W = np.zeros((0, 12)) if elements is None else np.ascontiguousarray(elements, float)
         self.energy = np.zeros(2)  # [environment, operator] port energies [J]
+        # the simulated world around the arm, evaluated at the start of every plant step (as the
+        # offline simulator does): a modelled joint torque (t_law, q, qd) -> (n,) [N m] added to
+        # the held one, and the virtual coupling's target t_law -> (m,) [m] (the last element row)
+        self.external: Any = None
+        self.coupling_target: Any = None
+        self.work = np.zeros(1)  # [J] the work of ``external``: its held torque . delta-theta, per step
         self.frozen = False
         self._faults: list[str] = []
         self._info = np.full(1, -1, dtype=np.int64)
@@ -85,26 +98,52 @@ class SimDevice(Device):
     def write(self, tau: Array) -> None:
         self.tau = np.ascontiguousarray(tau, dtype=float)
 
-    def read(self, t: float) -> tuple[Array, Array]:
+    def read(self, t: float, t_law: float | None = None) -> tuple[Array, Array]:
+        """The arm at time t [s], integrated from the previous read with the held torque;
+        ``t_law`` [s] is the law time at the start of the span (for ``external`` and
+        ``coupling_target``; default: t of the previous read)."""
         from sim import _plant
 
         n = self.robot.n
         span = t - self.t
-        if span > 0 and not self.frozen:
+        if span > 0 and not self.frozen and (self.external is not None or self.coupling_target is not None):
+            self._read_world(span, self.t if t_law is None else t_law)
+        elif span > 0 and not self.frozen:
             k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
             h = span / k
             pl, r = self.plant, self.robot
             # the compiled plant directly (Plant.steps* add ~10 us of checks per call)
             if self.W.shape[0]:
-                status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, 1,
+                status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, self.method,
                                                      pl._qmin, pl._qmax, pl._stop, self._info, self.W, self.energy)
             else:
-                status = _plant.plant_steps(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, 1,
+                status = _plant.plant_steps(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, self.method,
                                             pl._qmin, pl._qmax, pl._stop, self._info)
             if status:
                 self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
         self.t = max(self.t, t)
         return self.y[:n].copy(), self.y[n:].copy()
+
+    def _read_world(self, span: float, t0: float) -> None:
+        """``read`` step by step, the modelled world evaluated at each step's start."""
+        from sim import _plant
+
+        n, pl, r = self.robot.n, self.plant, self.robot
+        k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
+        h = span / k
+        m = r.m
+        for s in range(k):
+            ts = t0 + s * h
+            if self.coupling_target is not None:
+                self.W[-1, 5 : 5 + m] = self.coupling_target(ts)
+            ext = np.zeros(n) if self.external is None else np.asarray(self.external(ts, self.y[:n], self.y[n:]), float)
+            q_before = self.y[:n].copy()
+            status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau + ext, h, 1, self.method,
+                                                 pl._qmin, pl._qmax, pl._stop, self._info, self.W, self.energy)
+            if status:
+                self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
+                return
+            self.work[0] += float(ext @ (self.y[:n] - q_before))  # held torque: exact work
 
     def faults(self) -> list[str]:
         return list(self._faults)
@@ -130,7 +169,7 @@ class OmniDevice(Device):
         except hd.HDError as exc:
             raise DeviceUnavailable(f"omni: {exc}") from None
 
-    def read(self, t: float) -> tuple[Array, Array]:
+    def read(self, t: float, t_law: float | None = None) -> tuple[Array, Array]:
         return self.dev.state()
 
     def write(self, tau: Array) -> None:
@@ -150,7 +189,9 @@ class OmniDevice(Device):
 DEVICES = ("sim", "omni")
 
 
-def open_device(name: str, robot: Robot, q0: Array, libhd: str | None = None, **sim_options) -> Device:
+def open_device(name: str, robot: Robot, q0: Array, libhd: str | None = None, **sim_options: Any) -> Device:
+    """The device ``name`` for ``robot``: ``sim`` (``sim_options`` go to :class:`SimDevice`) or
+    ``omni`` (the Omni through libHD at ``libhd``)."""
     if name == "sim":
         return SimDevice(robot, q0, **sim_options)
     if name == "omni":

@@ -73,7 +73,9 @@ class ExperimentBase:
     def _init_fast(self) -> None:
         self.use_fast = True  # the compiled tick where it applies (False: always the Python tick)
         self._argv: tuple[Any, ...] | None = None
-        self._sc = np.zeros(6)  # the kernel's per-tick values (server._fast_tick.SC_*)
+        from . import _fast_tick as F
+
+        self._sc = np.zeros(F.SC_SIZE)  # the kernel's per-tick values (server._fast_tick.SC_*)
 
     @property
     def fast_capable(self) -> bool:
@@ -111,7 +113,7 @@ class ExperimentBase:
 
         devs, safes = self.fast_parts()
         sc = self._sc
-        sc[F.SC_TL], sc[F.SC_DT] = self.t_law, dt
+        sc[F.SC_TL], sc[F.SC_DT], sc[F.SC_RATE_DT] = self.t_law, dt, self.rate_dt(dt)
         sc[F.SC_SPAN1 : F.SC_SPAN2 + 1] = 0.0
         sc[F.SC_ALLOWED1 : F.SC_ALLOWED2 + 1] = np.inf
         for i, (d, sf) in enumerate(zip(devs, safes, strict=True)):
@@ -138,6 +140,22 @@ class ExperimentBase:
     @cached_property
     def _hcol(self) -> dict[str, int]:
         return {name: self.layout.index(name) for name, _ in HEADER_COLUMNS}
+
+    def after_warm_up(self) -> None:
+        """Undo what warm-up ticks at t = 0 with dt = 0 leave behind: they move no plant and no
+        law state, but the first tick's rate limit allows one period of change, so the held
+        torques and the rate limiters start again from zero; their events are dropped."""
+        for sf in self.fast_parts()[1]:
+            sf.zero()
+        self.zero()
+        self.events.clear()
+        self._argv = None
+
+    def rate_dt(self, dt: float) -> float:
+        """The time the torque rate limit allows for at a tick dt [s] after the previous one:
+        dt, and one period on the first tick (dt = 0), so the torque ramps from the very first
+        tick at the limit's slope instead of staying zero for a tick."""
+        return dt if dt > 0.0 else 1.0 / self.spec.rate
 
     def fault(self, key: str, message: str) -> None:
         if key not in self.faults:

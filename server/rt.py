@@ -82,8 +82,10 @@ class DeadlineClock:
     def now(self) -> float:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
 
-    def restart(self) -> None:
-        self.t0_ns = time.monotonic_ns()
+    def restart(self, lead: float | None = None) -> None:
+        """Start the deadlines again: tick 0 is due ``lead`` [s] from now (default one period),
+        so the caller's set-up before its first wait cannot make tick 0 late."""
+        self.t0_ns = time.monotonic_ns() + round((self.T if lead is None else lead) * 1e9)
         self.k = -1
 
     def wait(self) -> Wake:

@@ -59,8 +59,9 @@ class Safety:
         _safety.apply(np.zeros(n), self.tau_max, self.prev, self.rate, np.eye(n), 1.0)
         _safety.apply(np.zeros(n), self.tau_max, self.prev, self.rate, np.zeros((0, 0)), 1.0)
 
-    def apply(self, tau: Array, q: Array, dt: float) -> Array:
-        """The torque to send [N m] for the law's ``tau`` at joints q after ``dt`` [s]."""
+    def apply(self, tau: Array, q: Array, dt: float, rate_dt: float | None = None) -> Array:
+        """The torque to send [N m] for the law's ``tau`` at joints q after ``dt`` [s]; the
+        rate limit allows ``rate x rate_dt`` (default dt) of change."""
         from . import _safety
 
         tau = np.ascontiguousarray(tau, float)
@@ -71,7 +72,8 @@ class Safety:
             allowed = self.force_limit.allowed
         else:
             JT, allowed = np.zeros((0, 0)), np.inf
-        out, fmag, flags = _safety.apply(tau, self.tau_max, self.prev, self.rate * max(dt, 0.0), JT, allowed)
+        step_dt = dt if rate_dt is None else rate_dt
+        out, fmag, flags = _safety.apply(tau, self.tau_max, self.prev, self.rate * max(step_dt, 0.0), JT, allowed)
         if self.force_limit is not None:
             self.force_limit.update(fmag, dt)
         self.flags = {"saturated": bool(flags[0]), "force_limited": bool(flags[1]), "rate_limited": bool(flags[2])}

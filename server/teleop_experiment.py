@@ -54,17 +54,24 @@ class TeleopExperiment(ExperimentBase):
             W1.append(st.coupling.row())
         self.W1 = np.array(W1, float).reshape(len(W1), _plant.ELEM_COLS)
         W2 = self.env.pack() if self.env is not None else np.zeros((0, _plant.ELEM_COLS))
+        sim: dict[str, Any] = {"max_step": st.dt, "method": st.method, "stops": st.stops}  # integrate like the scenario
         if spec.device == "sim":
-            self.master: Device = SimDevice(p.master, q0[: p.n1], elements=self.W1, stops=st.stops)
+            self.master: Device = SimDevice(p.master, q0[: p.n1], elements=self.W1, **sim)
         else:
             self.master = open_device(spec.device, p.master, q0[: p.n1], self.config.libhd)
-        self.slave = SimDevice(p.slave, q0[p.n1 :], elements=W2, stops=st.stops)
+        self.slave = SimDevice(p.slave, q0[p.n1 :], elements=W2, **sim)
+        # the modelled world acts in the simulated arms' own plant steps
+        if isinstance(self.master, SimDevice):
+            self.master.external = st.operator
+            if st.coupling is not None:
+                self.master.coupling_target = self._coupling_target
+        self.slave.external = st.slave_forces
         self.safe = (self._safety(p.master, self.master), self._safety(p.slave, self.slave))
         self.sites = Sites(st, q0, np.zeros(p.n))
         self.obs = st.observer
         self.w = self.obs.initial_state(np.zeros(p.n1)) if self.obs is not None else np.zeros(0)
+        self.wdot = np.zeros_like(self.w)  # the observer's last derivative, applied at the next tick
         self.target_override: Array | None = None
-        self.e_joint = np.zeros(2)
         self._init_fast()
         Ms = p.slave.mass(q0[p.n1 :])
         lam = float(np.linalg.eigvalsh(Ms).max())
@@ -129,8 +136,10 @@ class TeleopExperiment(ExperimentBase):
         if st.coupling is not None and self.target_override is not None:
             ma.W[-1, 5 : 5 + p.master.m] = self.target_override
         op, so = f["op"], f["sl"]
+        self.w = np.ascontiguousarray(self.w, float).copy()
+        self.wdot = np.ascontiguousarray(self.wdot, float).copy()
         return (
-            ma.max_step,
+            ma.max_step, ma.method,
             p.master.model_id, p.master.P, ma.plant._fd, ma.y, ma.tau, ma.plant._qmin, ma.plant._qmax, ma.plant._stop,
             ma.W, ma.energy,
             p.slave.model_id, p.slave.P, sl.plant._fd, sl.y, sl.tau, sl.plant._qmin, sl.plant._qmax, sl.plant._stop,
@@ -138,10 +147,10 @@ class TeleopExperiment(ExperimentBase):
             op[0], op[1], op[2], op[3], so[0], so[1], so[2], so[3],
             cp_traj, f["traj"][0], f["traj"][1],
             law._Amap, law._xoff, law._G, law._cfg, law._sub, law._lim2,
-            self.obs is not None, f["Kf"], f["Kl"], self.w,
+            self.obs is not None, f["Kf"], f["Kl"], self.w, self.wdot,
             s1.tau_max, s1.rate, s1.force_limit is not None, s1.prev,
             s2.tau_max, s2.rate, s2.force_limit is not None, s2.prev,
-            self.e_joint, self.rec, f["off"], f["info"],
+            ma.work, sl.work, self.rec, f["off"], f["info"],
         )
 
     def fast_ready(self, t: float) -> bool:
@@ -161,6 +170,17 @@ class TeleopExperiment(ExperimentBase):
     def set_gains(self, values: dict[str, Any]) -> None:
         self.law = self.setup.law = self.law.with_gains(values)  # the sites use setup.law
         self._argv = None
+
+    def _coupling_target(self, t_law: float) -> Array:
+        """The virtual coupling's set point at law time t_law [s]: the browser's target when one
+        was set, else the scenario's path or its fixed target."""
+        st = self.setup
+        if self.target_override is not None:
+            return self.target_override
+        if st.coupling_target is not None:
+            return np.asarray(st.coupling_target(t_law), float)
+        assert st.coupling is not None
+        return np.asarray(st.coupling.target, float)
 
     def operator_target(self, target: Array) -> None:
         m = self.pair.master.m
@@ -191,19 +211,19 @@ class TeleopExperiment(ExperimentBase):
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         p, st = self.pair, self.setup
         n1 = p.n1
-        if not self.paused:
-            self.t_law += dt
+        dtl = 0.0 if self.paused else dt
+        self.t_law += dtl
         tl = self.t_law
         hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
         if self.fast_ready(t):
             return self._fast_tick(k, t, dt, timing)
         self._argv = None  # the Python tick may replace the arrays the compiled tick holds
+        self.w = self.w + dtl * self.wdot  # the observer's state: forward Euler, the previous derivative over the tick
+        # the plants over the span since the previous tick, the modelled world at every step
+        q1, d1 = self.master.read(t, tl - dtl)
+        q2, d2 = self.slave.read(t, tl - dtl)
         if st.coupling is not None and isinstance(self.master, SimDevice):
-            tgt = self.target_override if self.target_override is not None else (
-                st.coupling_target(tl) if st.coupling_target is not None else st.coupling.target)
-            self.master.W[-1, 5 : 5 + p.master.m] = tgt
-        q1, d1 = self.master.read(t)
-        q2, d2 = self.slave.read(t)
+            self.master.W[-1, 5 : 5 + p.master.m] = self._coupling_target(tl)  # for this tick's forces
         tau_op = np.asarray(st.operator(tl, q1, d1), float) if st.operator else np.zeros(n1)
         tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
         te1, f1 = element_torque(p.master, q1, d1, _elements(self.master))
@@ -234,20 +254,14 @@ class TeleopExperiment(ExperimentBase):
         if self.faults or self.paused:
             tau = np.concatenate([self.safe[0].zero(), self.safe[1].zero()])
         elif hold:  # the master goes limp at once (stopping is never rate-limited); the slave holds
-            tau = np.concatenate([self.safe[0].zero(), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
+            tau = np.concatenate([self.safe[0].zero(), self.safe[1].apply(tau_cmd[n1:], q2, dt, self.rate_dt(dt))])
         else:
-            tau = np.concatenate([self.safe[0].apply(tau_cmd[:n1], q1, dt), self.safe[1].apply(tau_cmd[n1:], q2, dt)])
-        if isinstance(self.master, SimDevice) and st.operator:
-            self.master.write(tau[:n1] + tau_op)  # the modelled human's joint torque acts on the sim master
-        else:
-            self.master.write(tau[:n1])
-        self.slave.write(tau[n1:] if tau_sl is None else tau[n1:] + tau_sl)  # the modelled environment torque
+            rdt = self.rate_dt(dt)
+            tau = np.concatenate([self.safe[0].apply(tau_cmd[:n1], q1, dt, rdt), self.safe[1].apply(tau_cmd[n1:], q2, dt, rdt)])
+        self.master.write(tau[:n1])  # a simulated arm adds the modelled human's or environment's torque itself
+        self.slave.write(tau[n1:])
         if self.obs is not None and not self.paused:
-            self.w = self.w + dt * self.obs.derivative(q1, d1, tau[:n1], self.w)
-        # energy of the joint-torque models: tau . theta-dot over the tick
-        self.e_joint[0] += float(tau_op @ d1) * dt
-        if tau_sl is not None:
-            self.e_joint[1] += float(tau_sl @ d2) * dt
+            self.wdot = self.obs.derivative(q1, d1, tau[:n1], self.w)
         return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold)
 
     def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold) -> Array:
@@ -256,8 +270,8 @@ class TeleopExperiment(ExperimentBase):
         x1, x2 = p.master.fk(q1), p.slave.fk(q2)
         xE = self.law.task_error(np.concatenate([q1, q2]))  # (7.15), the master mapped into the slave's frame
         top = tau_op + (p.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
-        e_op = (self.master.energy[1] if isinstance(self.master, SimDevice) else 0.0) + self.e_joint[0]
-        e_env = (self.slave.energy[0] if isinstance(self.slave, SimDevice) else 0.0) + self.e_joint[1]
+        e_op = float(self.master.energy[1] + self.master.work[0]) if isinstance(self.master, SimDevice) else 0.0
+        e_env = float(self.slave.energy[0] + self.slave.work[0]) if isinstance(self.slave, SimDevice) else 0.0
         for name, v in (("q", (q1, q2)), ("qd", (d1, d2)), ("tau", tau), ("tau_cmd", tau_cmd), ("x", (x1, x2)),
                         ("xE", xE), ("xE_norm", np.sqrt(xE @ xE)), ("g", g), ("f_env", f2[0]), ("f_op", f1[1]),
                         ("tau_op", top), ("tau_f_hat", tf1), ("E_op", e_op), ("E_env", e_env)):

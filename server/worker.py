@@ -83,7 +83,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
         # the law's state or the rate limit) but loads every compiled function it touches
         for _ in range(3):
             exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
-        exp.events.clear()
+        exp.after_warm_up()
         clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
         n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
         fast = None
@@ -104,7 +104,9 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
     gc.collect()
     gc.freeze()
     gc.disable()
-    clock.restart()  # t = 0 is now: the parent has just been told the loop starts
+    # t = 0 a little ahead (the parent has just been told the loop starts): the first tick is
+    # then on time instead of missed (it was, by the set-up below, and the arm got 1 ms of zero torque)
+    clock.restart(lead=max(clock.T, 0.005))
     exp.last_heartbeat = 0.0  # a run starts with a heartbeat; later ones come through the ring's header
     fault_col = exp.layout.index("fault")
     T = clock.T

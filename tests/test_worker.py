@@ -205,6 +205,7 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     h.close()
     assert fin.reason == "duration"
     _ticks_ok(data, cols, 1e-3, 1500, fin.missed)
+    assert _col(data, cols, "tick")[0, 0] == 0  # the first deadline lies 5 ms ahead of the clock's start: on time
     stats = loop_stats(data, cols, 1000.0, fin.missed)
     assert stats["ticks"] + stats["missed_ticks"] == 1500 and stats["ticks"] == len(data)
     t = _col(data, cols, "t")[:, 0]
@@ -514,7 +515,7 @@ def _wall_force_ok(data, cols, pair_slave, stiffness, damping, point, normal):
     return which
 
 
-FLOOR_POINT, FLOOR_NORMAL = np.array([0.0, -0.066, 0.0]), np.array([0.0, 1.0, 0.0])  # across the ch7 slave's path
+FLOOR_POINT, FLOOR_NORMAL = np.array([0.0, -0.060, 0.0]), np.array([0.0, 1.0, 0.0])  # across the ch7 slave's path
 
 
 def _floor(stiffness):
@@ -524,7 +525,7 @@ def _floor(stiffness):
 
 def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
     """ch7-teleop-offset's slave moves along -y: a half-space across its path is met from free
-    space at ~0.62 s, and the recorded f_env is (8.25) at the recorded slave state; moved away
+    space at ~0.61 s, and the recorded f_env is (8.25) at the recorded slave state; moved away
     and removed, the force is gone; a box switched on around the end-effector gives no force."""
     from robots import get_robot
 
@@ -580,7 +581,7 @@ def test_wall_commands_at_exact_ticks_keep_or_reset_contact_as_they_should():
     omni = get_robot("omni")
     which = _wall_force_ok(rows[:670], cols, omni, (200.0, 400.0), 1.0, FLOOR_POINT, FLOOR_NORMAL)
     first = np.flatnonzero(which >= 0)[0]
-    assert 600 < first < 640 and np.all(which[first:640] == 0)  # contact under K = 200 from ~0.62 s
+    assert 600 < first < 640 and np.all(which[first:640] == 0)  # contact under K = 200 from ~0.61 s
     assert np.all(which[640:670] == 1)  # retuned in contact: K = 400 from the next tick, never dropped
     assert np.all(_col(rows, cols, "f_env")[670:] == 0.0)  # moved around the end-effector: disarmed
 
@@ -733,7 +734,7 @@ def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torqu
     from server import _fast_loop
 
     exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
-    assert exp.fast_args()[34] is exp.law._G
+    assert any(a is exp.law._G for a in exp.fast_args())  # the kernel holds the law's gains array
     exp.law._G[0] = np.nan  # the law's K_v, poisoned in place
     assert loop.run(exp, st) == _fast_loop.R_STATUS and st.status == 1
     assert ring.count == 0  # not published: the worker latches the fault first

@@ -1,0 +1,110 @@
+"""The realtime loop's experiment on simulated devices, ticked in lockstep by a clock that never
+misses (no sleeping), against the offline sampled simulator at the same rate: for every
+built-in scenario the two are one computation, to 1e-9.
+
+To compare like with like the offline run saturates the torque (the worker's safety always
+does) and the worker's rate limit is set out of reach (the offline simulator has none); the
+Omni's force-limit model is off on simulated devices by default. Everything else is the
+worker's own: its plant integration (the scenario's method and step), the forward-Euler step
+of the law's and the observer's states, the modelled operator and environment evaluated in
+every plant step, the compiled ticks.
+"""
+
+import numpy as np
+import pytest
+
+import scenarios
+from server.experiment import ExperimentSpec, build
+from sim import simulate
+from sim.teleop import simulate_teleop
+
+# per scenario: the rate [Hz], the duration [s] and overrides. Chapter 4's thesis gains are far
+# beyond what a 1 kHz zero-order hold holds (model-notes): the loop rides the 0.3 N m
+# saturation, whose clip turns 1e-15 differences into 1e-4 within 350 ticks, so the loops are
+# compared with gains that 1 kHz holds (lambda_max(M^-1 K_r) T = 0.6).
+CASES = {
+    "ch3-adaptive": (1000.0, 2.0, {}),
+    "ch3-adaptive-nullspace": (1000.0, 2.0, {}),
+    "ch3-emk": (1000.0, 2.0, {}),
+    "ch3-emk-nullspace": (1000.0, 2.0, {}),
+    "ch4-extended-adaptive": (1000.0, 2.0, {"dt": 1e-4, "gains.alpha": 5.0, "gains.Kr": 0.5}),
+    "ch5-robust": (1000.0, 3.0, {}),
+    "ch6-ofb": (1000.0, 3.0, {}),
+    "ch6-ofb-gravity": (1000.0, 3.0, {}),
+    "ch7-teleop": (None, 3.0, {}),
+    "ch7-teleop-offset": (None, 3.0, {}),
+    # at 6.85 s ch8's master crosses a kinematic singularity (cond(J_1) goes up to 3e3 and back):
+    # the law inverts J_1 there, and two correct computations part by 5e-8; so the 1 kHz run is
+    # compared up to it, and the 100 Hz run, which agrees to 2e-12 through it, into the wall
+    "ch8-teleop-redundant": (None, 6.8, {}),
+    "ch8-teleop-redundant-100hz": (None, 12.0, {}),
+}
+
+
+def test_every_built_in_scenario_has_a_case():
+    assert sorted(CASES) == scenarios.available()
+
+
+def _lockstep(sc, rate, n):
+    exp = build(ExperimentSpec(scenario=sc, rate=rate, torque_rate=1e12))
+    T = 1.0 / rate
+    rows = np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(n)])
+    return exp, rows
+
+
+def _close(a, b, name):
+    a, b = np.asarray(a, float).reshape(len(b), -1), np.asarray(b, float).reshape(len(b), -1)
+    scale = np.maximum(np.abs(b).max(axis=0), 1e-6)  # a floor [SI] for signals that stay ~0 (x_E of ch7-teleop)
+    worst = float((np.abs(a - b) / scale).max()) if a.size else 0.0
+    assert worst <= 1e-9, f"{name}: {worst:.2e} relative"
+
+
+@pytest.mark.parametrize("sid", list(CASES))
+def test_the_realtime_loop_in_lockstep_is_the_offline_sampled_run(sid):
+    rate, duration, sets = CASES[sid]
+    sc = scenarios.with_overrides(scenarios.load(sid), {"options.saturate": True, "duration": duration, **sets})
+    built = scenarios.build(sc)
+    if isinstance(built, scenarios.TeleopSetup):
+        rate = sc.rate
+        off = simulate_teleop(built.teleop, built.q0, duration=duration)
+        exp, rows = _lockstep(sc, rate, len(off.t))
+        pairs = [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("tau_cmd", off.tau_cmd), ("x", off.x),
+                 ("xE", off.diag["xE"]), ("f_env", off.diag["f_env"]), ("E_op", off.diag["E_op"]),
+                 ("E_env", off.diag["E_env"])]
+        if "tau_f_hat" in off.diag:
+            pairs.append(("tau_f_hat", off.diag["tau_f_hat"]))
+    else:
+        kw = built.sim_kwargs()
+        kw.update(mode="sampled", rate=rate, duration=duration)
+        off = simulate(built.robot, built.law, built.q0, built.qd0, **kw)
+        exp, rows = _lockstep(sc, rate, len(off.t))
+        pairs = [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("tau_cmd", off.tau_cmd), ("z", off.z),
+                 ("xd", off.ref)]
+    assert len(rows) == round(duration * rate) + 1
+    for name, ref in pairs:
+        _close(exp.layout.block(rows, name), ref, name)
+    if sid == "ch8-teleop-redundant-100hz":
+        assert np.abs(off.diag["f_env"]).max() > 1e-3  # the comparison includes the contact (from 7.5 s)
+
+
+def test_ch5_converges_in_the_worker_with_missed_ticks():
+    """ch5-robust with 1 tick in 100 missed (runs of 1-5, seeded): the arm still tracks, |e| <
+    1e-3 at 10 s (issue 11: it ended at 0.11 m before, with the Omni's force-limit model on
+    the simulated arm starving its gravity compensation)."""
+    exp = build(ExperimentSpec(scenario="ch5-robust"))
+    rng = np.random.default_rng(5)
+    T, k, prev, missed, rows = 1e-3, 0, -1, 0, []
+    while k < 10_000:
+        dt = (k - prev) * T if prev >= 0 else 0.0
+        rows.append(exp.tick(k, k * T, dt, (0.0, k * T, missed, 0)).copy())
+        prev = k
+        if rng.random() < 0.01:
+            skip = int(rng.integers(1, 6))
+            k += 1 + skip
+            missed += skip
+        else:
+            k += 1
+    rows = np.array(rows)
+    e = np.linalg.norm(exp.layout.block(rows, "diag.e"), axis=1)
+    assert missed > 150  # about 1 % of 10 000 deadlines, in runs of up to 5
+    assert e[-1] < 1e-3 and e.max() < 0.01
