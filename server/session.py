@@ -43,6 +43,7 @@ class Session:
         self.spec = spec
         self.name = name or spec.scenario.id
         self.out = Path(out)
+        self._check_space()
         self.handle = WorkerHandle(spec, config)
         self.layout: Layout = self.handle.layout
         self.live = LiveStats(self.layout.names(), spec.rate)
@@ -54,6 +55,27 @@ class Session:
         self.summary: dict[str, Any] | None = None
         self.t_start = 0.0
         self._lock = threading.Lock()
+
+    def _check_space(self) -> None:
+        """Refuse up front a run whose recording would not fit: the raw telemetry and its CSV on
+        the disk (about 4 x 8 bytes per value), and the rows in memory when the CSV is written.
+        A run without a duration is not checked (it is stopped by hand)."""
+        import shutil
+
+        from sim.simulator import check_recording
+
+        if self.spec.duration is None:
+            return
+        from .experiment import probe
+
+        width = probe(self.spec)["width"]
+        rows = int(self.spec.duration * self.spec.rate) + 1
+        check_recording(rows, width, f"duration = {self.spec.duration!r} s at {self.spec.rate:g} Hz")
+        self.out.mkdir(parents=True, exist_ok=True)
+        need, free = 4 * 8 * rows * width, shutil.disk_usage(self.out).free
+        if need > free:
+            raise ValueError(f"duration = {self.spec.duration!r} s: the recording would take about "
+                             f"{need / 2**30:.3g} GiB, and {self.out} has {free / 2**30:.3g} GiB free; shorten the run")
 
     # -- running ----------------------------------------------------------------------------
     def start(self, timeout: float = 180.0) -> msg.Started:

@@ -65,9 +65,11 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
     from .experiment import build
     from .rt import DeadlineClock, realtime_setup
 
-    # A terminal's Ctrl-C reaches the whole process group; the parent decides how the run
-    # stops (a stop command, or its death), so the loop itself ignores SIGINT.
+    # A terminal's Ctrl-C, and the SIGTERM of timeout or a service manager, reach the whole
+    # process group; the parent decides how the run stops (a stop command, or its death: then
+    # the loop zeroes the torque and leaves), so the loop itself ignores both.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     spec = ExperimentSpec.model_validate_json(spec_json)
     config = WorkerConfig.model_validate_json(config_json)
     exp = None

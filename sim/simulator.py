@@ -102,6 +102,28 @@ def steps_for(duration: float, step: float, what: str = "dt", of: str = "duratio
     return k
 
 
+def memory_limit() -> int:
+    """The bytes a run's recording may take: half of this machine's memory (4 GiB if unknown)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")) // 2
+    except (ValueError, OSError, AttributeError):
+        return 4 << 30
+
+
+def check_recording(samples: int, width: int, what: str) -> None:
+    """Refuse up front a run whose recording (samples x width float64) would not fit in memory,
+    naming the estimate and the way out, rather than fail with a MemoryError part way."""
+    need = 8 * samples * max(width, 1)
+    if need > memory_limit():
+        raise ValueError(
+            f"{what}: the run would record {samples:.3g} samples ({need / 2**30:.3g} GiB, more than the "
+            f"{memory_limit() / 2**30:.3g} GiB allowed); shorten the duration, or keep fewer samples "
+            f"(options.record_every)"
+        )
+
+
 class _Measurement:
     """Encoder quantisation and seeded Gaussian noise on the measured state."""
 
@@ -196,6 +218,8 @@ def simulate(
         T = steps_for(1.0 / rate if rate > 0 else -1.0, dt, "dt", "the sample period 1/rate")
         sub = T
         nsamples = steps_for(duration, sub * dt, "the sample period 1/rate", "duration")
+    kept = (nsamples if mode == "sampled" else nsteps) // opts.record_every + 1
+    check_recording(kept, 8 * n + 4 * robot.m + law.n_z + 16, f"duration = {duration!r} s")
     tau_max = np.broadcast_to(
         np.asarray(robot.limits.tau_max if opts.tau_max is None else opts.tau_max, float), (n,)
     )

@@ -46,7 +46,7 @@ from .environment import Environment
 from .operator import VirtualCoupling
 from .plant import HardStops, Plant
 from .result import SimResult
-from .simulator import SimulationError, steps_for
+from .simulator import SimulationError, check_recording, steps_for
 
 Array = np.ndarray
 JointForce = Callable[[float, Array, Array], Array]
@@ -144,6 +144,7 @@ def simulate_teleop(
     qd0a = pair.check_q(np.zeros(n) if qd0 is None else qd0, "qd0")
     nsamples = steps_for(duration, 1.0 / setup.rate if setup.rate > 0 else -1.0, "the sample period 1/rate", "duration")
     nsub = steps_for(1.0 / setup.rate, setup.dt, "dt", "the sample period 1/rate")
+    check_recording(nsamples + 1, 10 * n + 8 * pair.m + 24, f"duration = {duration!r} s")
     T, dt = 1.0 / setup.rate, setup.dt
     plants = (Plant(pair.master, setup.stops), Plant(pair.slave, setup.stops))
     y1 = np.concatenate([q0a[:n1], qd0a[:n1]])

@@ -173,6 +173,27 @@ def _load(args: argparse.Namespace, extra: list[str]) -> Any:
     return scenarios.with_overrides(sc, sets) if sets else sc
 
 
+def _sampled_defaults(sc: Any) -> Any:
+    """A sampled single-arm run needs a rate, and a plant step that divides its period: 1 kHz
+    when none is given, and the largest step <= the scenario's dt that divides 1/rate (each
+    said on stderr)."""
+    import scenarios
+
+    if sc.kind == "teleop" or sc.mode != "sampled":
+        return sc
+    if sc.rate is None:
+        print("note: sampled mode without a rate: 1000 Hz (--rate HZ to choose)", file=sys.stderr)
+        sc = scenarios.with_overrides(sc, {"rate": 1000.0})
+    T = 1.0 / sc.rate
+    steps = T / sc.dt
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
+        dt = T / float(np.ceil(steps - 1e-9))
+        print(f"note: dt = {sc.dt:g} s does not divide the sample period 1/rate = {T:g} s; using dt = {dt:.6g} s "
+              f"(--set dt=... to choose)", file=sys.stderr)
+        sc = scenarios.with_overrides(sc, {"dt": dt})
+    return sc
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import scenarios
     from sim import SimulationError, simulate
@@ -189,6 +210,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.rate is not None:
             extra.append(f"rate={args.rate!r}")
         sc = _load(args, extra)
+        sc = _sampled_defaults(sc)
         built = scenarios.build(sc)
     except _input_errors() as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
@@ -197,9 +219,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _run_teleop(args, sc, built)
     robot, law, kw = built.robot, built.law, built.sim_kwargs()
     if kw["mode"] == "sampled":
-        if kw["rate"] is None:
-            print("teletune run: sampled mode needs --rate HZ", file=sys.stderr)
-            return 2
         warn = sampled_gain_warning(robot, law, built.q0, float(kw["rate"]))
         if warn:
             print(warn, file=sys.stderr)
@@ -213,10 +232,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except SimulationError as exc:
         failed, res = exc, exc.result
     except ValueError as exc:
+        bar.leave = False  # a refused run leaves no bar behind
         bar.close()
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
-    bar.close()
+    finally:
+        bar.close()  # always: a bar left open leaves its line without a newline
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
     files = _write_outputs(res, out, lambda: task_figures(res, out, sc.id, law))
@@ -260,6 +281,11 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
         res = simulate_teleop(setup, built.q0, duration=built.duration, progress=progress)
     except SimulationError as exc:
         failed, res = exc, exc.result
+    except ValueError as exc:
+        bar.leave = False  # a refused run leaves no bar behind
+        bar.close()
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return 2
     finally:
         bar.close()
     wall = time.perf_counter() - t0

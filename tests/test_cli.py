@@ -59,6 +59,27 @@ def test_unknown_scenario_lists_builtins():
     assert p.returncode == 2 and "ch3-emk-nullspace" in p.stderr
 
 
+def test_sampled_mode_defaults_its_rate_and_derives_a_dividing_step(tmp_path):
+    p = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--duration", "0.1", "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    assert "sampled mode without a rate: 1000 Hz" in p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1])["steps"] == 100
+    p = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--rate", "4000", "--duration", "0.1",
+                 "--out", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    assert "dt = 0.001 s does not divide the sample period 1/rate = 0.00025 s; using dt = 0.00025 s" in p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1])["steps"] == 400
+
+
+@pytest.mark.parametrize("extra", [[], ["--realtime"]])
+def test_a_run_too_long_to_record_is_refused_up_front(tmp_path, extra):
+    p = teletune("run", "ch3-emk-nullspace", "--duration", "1e12", "--out", str(tmp_path), *extra)
+    assert p.returncode == 2
+    assert "would record 1e+15 samples" in p.stderr and "shorten the duration" in p.stderr
+    assert "Traceback" not in p.stderr and p.stderr.endswith("\n")  # the prompt starts on a line of its own
+    assert not (tmp_path / "timeseries.csv").exists()
+
+
 def test_sampled_mode_warns_about_gains(tmp_path):
     """model-notes: K_r = 3 at 1 kHz is beyond what the zero-order-hold loop holds (~3.5 > 2)."""
     p = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--rate", "1000", "--duration", "0.05",
@@ -207,10 +228,11 @@ def test_realtime_run_writes_summary_telemetry_and_stop_reason(tmp_path):
     assert set(s["files"]) == {str(tmp_path / "timeseries.csv"), str(tmp_path / "telemetry.f64")}
 
 
-@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm", "sigterm-group"])
 def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path, how):
-    """Ctrl-C in a terminal (SIGINT to the whole process group, the worker included) or
-    SIGTERM to the command: stop_reason "stopped", the samples so far written."""
+    """Ctrl-C in a terminal (SIGINT to the whole process group, the worker included), SIGTERM
+    to the command, or to its group (as timeout and service managers send it): stop_reason
+    "stopped", the samples so far written."""
     import os
     import signal
     import time
@@ -229,6 +251,8 @@ def test_realtime_run_stopped_with_ctrl_c_keeps_its_samples(tmp_path, how):
         assert proc.poll() is None, proc.communicate()  # still running when the signal comes
         if how == "ctrl-c":
             os.killpg(proc.pid, signal.SIGINT)  # its own session: the group is the command and its worker
+        elif how == "sigterm-group":
+            os.killpg(proc.pid, signal.SIGTERM)
         else:
             os.kill(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
