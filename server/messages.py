@@ -103,6 +103,13 @@ COMMAND_TYPES = ("gains", "pause", "resume", "stop", "reset_fault", "wall_add", 
 
 
 # -- events -------------------------------------------------------------------------------------
+class Warm(_Message):
+    """A warm worker is ready: everything imported and the compiled code loaded (``seconds``)."""
+
+    type: Literal["warm"] = "warm"
+    seconds: float
+
+
 class Started(_Message):
     type: Literal["started"] = "started"
     layout: tuple[tuple[str, int], ...] = Field(description="the telemetry columns: (name, width)")
@@ -167,11 +174,11 @@ class Finished(_Message):
     wall_end: float
 
 
-Event = Annotated[Started | Applied | Rejected | Fault | Hold | WorkerError | Finished, Field(discriminator="type")]
+Event = Annotated[Warm | Started | Applied | Rejected | Fault | Hold | WorkerError | Finished, Field(discriminator="type")]
 
 
 __all__ = [
     "COMMAND", "COMMAND_TYPES", "Applied", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
     "Rejected", "ResetFault", "Resume", "SetGains", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
-    "WallUpdate", "WorkerError",
+    "WallUpdate", "Warm", "WorkerError",
 ]

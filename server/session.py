@@ -27,7 +27,7 @@ from . import messages as msg
 from .recorder import LiveStats, Recorder, loop_stats
 from .spec import ExperimentSpec, WorkerConfig
 from .telemetry import Layout
-from .worker import WorkerHandle
+from .worker import WarmWorker, WorkerHandle
 
 
 class DeviceBusy(RuntimeError):
@@ -39,12 +39,13 @@ class Session:
     docstring). ``on_rows`` callbacks get every block of recorded rows (the recorder's thread)."""
 
     def __init__(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
-                 on_rows: list[Callable[[np.ndarray], None]] | None = None, name: str | None = None):
+                 on_rows: list[Callable[[np.ndarray], None]] | None = None, name: str | None = None,
+                 warm: WarmWorker | None = None):
         self.spec = spec
         self.name = name or spec.scenario.id
         self.out = Path(out)
         self._check_space()
-        self.handle = WorkerHandle(spec, config)
+        self.handle = WorkerHandle(spec, config, warm=warm)
         self.layout: Layout = self.handle.layout
         self.live = LiveStats(self.layout.names(), spec.rate)
         self.on_rows = list(on_rows or [])
@@ -191,12 +192,16 @@ def realtime_metrics(rows: np.ndarray, layout: Layout, kind: str) -> dict[str, A
 
 
 class SessionManager:
-    """The sessions of one process, by id; one running realtime session per device."""
+    """The sessions of one process, by id; one running realtime session per device. With
+    ``warm``, a :class:`server.worker.WarmWorker` is kept ready, so a start does not wait for a
+    new process to import and load the compiled code (the next one is spawned at once)."""
 
-    def __init__(self) -> None:
+    def __init__(self, warm: bool = False) -> None:
         self.sessions: dict[str, Session] = {}
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
+        self.warm = warm
+        self._warm: WarmWorker | None = WarmWorker() if warm else None
 
     def start(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
               on_rows: list[Callable[[np.ndarray], None]] | None = None, sid: str | None = None) -> Session:
@@ -206,7 +211,8 @@ class SessionManager:
             if busy:
                 raise DeviceBusy(f"device {spec.device!r} is in use by session {busy[0]!r}; stop it first")
             sid = sid or f"s{next(self._ids)}"
-            session = Session(spec, out, config, on_rows, name=sid)
+            warm, self._warm = self._warm, None
+            session = Session(spec, out, config, on_rows, name=sid, warm=warm)
             self.sessions[sid] = session
         try:
             session.start()
@@ -214,6 +220,9 @@ class SessionManager:
             with self._lock:
                 self.sessions.pop(sid, None)
             raise
+        finally:
+            if self.warm:  # the next one warms up while this session runs (off the loop's CPU)
+                self._warm = WarmWorker()
         return session
 
     def get(self, sid: str) -> Session:
@@ -232,3 +241,6 @@ class SessionManager:
         self.stop_all()
         for s in list(self.sessions.values()):
             s.finish()
+        if self._warm is not None:
+            self._warm.close()
+            self._warm = None

@@ -224,6 +224,99 @@ class _LoopState:
         self.status = 0
 
 
+# -- a worker spawned ahead ---------------------------------------------------------------------
+#: the experiments a warm worker builds and ticks to load the compiled code (one of each kernel
+#: family: a compiled Chapter 3-4 arm, teleoperation with and without a redundant slave)
+WARM_SCENARIOS = ("ch3-emk-nullspace", "ch7-teleop-offset", "ch8-teleop-redundant")
+
+
+def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
+    """A worker spawned ahead (:class:`WarmWorker`): import everything, load the compiled code
+    of the loop and the ticks, report :class:`~server.messages.Warm`, then wait for the start
+    message ``("start", spec_json, config_json, ring_name)`` and run :func:`worker_main`. It
+    leaves when its parent does."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    t0 = time.perf_counter()
+    try:
+        _load_compiled_code()
+    except BaseException as exc:  # a worker that cannot warm up still runs cold
+        ev_q.put(msg.WorkerError(error=type(exc).__name__, message=f"warm-up: {exc}", trace=traceback.format_exc()))
+    ev_q.put(msg.Warm(seconds=time.perf_counter() - t0))
+    while True:
+        try:
+            item = cmd_q.get(timeout=0.2)
+        except queue.Empty:
+            if os.getppid() != parent_pid:
+                return
+            continue
+        if isinstance(item, tuple) and item and item[0] == "start":
+            _, spec_json, config_json, ring_name = item
+            worker_main(spec_json, config_json, ring_name, cmd_q, ev_q, parent_pid)
+            return
+
+
+def _load_compiled_code() -> None:
+    """Build and tick (at t = 0, dt = 0: nothing moves) one experiment of each kernel family,
+    and load their compiled loops, so that numba's cached code is in this process."""
+    from .experiment import build
+    from .rt import DeadlineClock
+
+    for sid in WARM_SCENARIOS:
+        exp = build(ExperimentSpec(scenario=sid))
+        for _ in range(2):
+            exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
+        if exp.fast_capable:
+            ring = telemetry.Ring.create(exp.width, 1024)
+            try:
+                _fast_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
+            finally:
+                ring.close()
+        exp.close()
+
+
+class WarmWorker:
+    """A worker process started ahead of its experiment (see :func:`warm_main`); give it to a
+    :class:`WorkerHandle` to run a spec without the start-up of a new process."""
+
+    def __init__(self) -> None:
+        ctx = _ctx()
+        self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
+        self.ev_q = ctx.Queue()
+        self.proc = ctx.Process(target=warm_main, name="teletune-worker", daemon=True,
+                                args=(self.cmd_q, self.ev_q, os.getpid()))
+        self.proc.start()
+        self.warm_s: float | None = None
+        self.used = False
+
+    def ready(self, timeout: float = 0.0) -> bool:
+        """Whether it has finished warming up (waits up to ``timeout`` [s])."""
+        t_end = time.monotonic() + timeout
+        while self.warm_s is None:
+            try:
+                ev = self.ev_q.get(timeout=max(0.0, t_end - time.monotonic()) or 0.001)
+            except queue.Empty:
+                if time.monotonic() >= t_end:
+                    return False
+                continue
+            if isinstance(ev, msg.Warm):
+                self.warm_s = ev.seconds
+        return True
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    def close(self) -> None:
+        """Stop an unused warm worker."""
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(5)
+        for q in (self.cmd_q, self.ev_q):
+            q.close()
+            q.cancel_join_thread()
+
+
 def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: _LoopState, w: Any, t0: int, T: float) -> None:
     """One tick in Python (every experiment; for the compiled tick's experiments, the ticks it
     hands over): the missed-ticks fault, the tick, its timing columns, the record."""
@@ -251,7 +344,8 @@ def _parent_gone(exp: Any, writer: telemetry.Writer | None) -> None:
 class WorkerHandle:
     """Start, command and watch one worker (see module docstring)."""
 
-    def __init__(self, spec: ExperimentSpec | dict[str, Any], config: WorkerConfig | None = None):
+    def __init__(self, spec: ExperimentSpec | dict[str, Any], config: WorkerConfig | None = None,
+                 warm: WarmWorker | None = None):
         self.spec = spec if isinstance(spec, ExperimentSpec) else ExperimentSpec.model_validate(spec)
         self.config = config or WorkerConfig()
         # build once in the parent: validates the scenario and gives the law's schema and the
@@ -259,13 +353,18 @@ class WorkerHandle:
         self._probe = probe(self.spec, self.config)
         self.width = self._probe["width"]
         self.law = self._probe["law"]
-        ctx = _ctx()
         self.ring = telemetry.Ring.create(self.width, self.spec.telemetry_capacity)
-        self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
-        self.ev_q = ctx.Queue()
-        self.proc = ctx.Process(target=worker_main, name="teletune-worker", daemon=True,
-                                args=(self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
-                                      self.cmd_q, self.ev_q, os.getpid()))
+        self.warm = warm if warm is not None and warm.alive and not warm.used else None
+        if self.warm is not None:  # a process spawned ahead: its queues, and the spec when started
+            self.warm.used = True
+            self.cmd_q, self.ev_q, self.proc = self.warm.cmd_q, self.warm.ev_q, self.warm.proc
+        else:
+            ctx = _ctx()
+            self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
+            self.ev_q = ctx.Queue()
+            self.proc = ctx.Process(target=worker_main, name="teletune-worker", daemon=True,
+                                    args=(self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
+                                          self.cmd_q, self.ev_q, os.getpid()))
         self.info: msg.Started | None = None
         self.finished: msg.Finished | None = None
         self._events: list[Any] = []
@@ -281,7 +380,10 @@ class WorkerHandle:
         return self._probe["layout"]
 
     def start(self, timeout: float = 180.0) -> msg.Started:
-        self.proc.start()
+        if self.warm is not None:
+            self.cmd_q.put(("start", self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name))
+        else:
+            self.proc.start()
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             try:
@@ -294,6 +396,10 @@ class WorkerHandle:
                 self.info = ev
                 self._leave_cpu(ev.realtime.get("cpu"))
                 return ev
+            if isinstance(ev, msg.Warm):
+                continue
+            if isinstance(ev, msg.WorkerError) and ev.message.startswith("warm-up:"):
+                continue  # the warm-up failed; the run itself goes on, cold
             if isinstance(ev, msg.WorkerError):
                 self.proc.join(5)
                 if ev.error == "DeviceUnavailable":

@@ -112,3 +112,42 @@ def test_one_realtime_session_per_device(tmp_path):
     finally:
         manager.close()
     assert first.summary["stop_reason"] == "stopped" and second.summary["stop_reason"] == "duration"
+
+
+def test_a_warm_worker_runs_the_spec_it_is_given(tmp_path):
+    """A worker spawned ahead (server.worker.WarmWorker) imports and loads the compiled code
+    first, then runs whatever spec it gets, like a new one; it serves one run only."""
+    from server.worker import WarmWorker, WorkerHandle
+
+    warm = WarmWorker()
+    try:
+        assert warm.ready(timeout=120) and warm.warm_s > 0
+        spec = ExperimentSpec(scenario="ch7-teleop-offset", duration=0.3, miss_run_limit=500)
+        s = Session(spec, tmp_path / "warm", warm=warm)
+        assert s.handle.proc is warm.proc  # no new process
+        s.start()
+        while s.running:
+            s.pump()
+            time.sleep(0.01)
+        summary = s.finish()
+        assert summary["stop_reason"] == "duration" and summary["compiled_loop"] is True
+        assert summary["loop"]["ticks"] + summary["loop"]["missed_ticks"] == 300
+        again = WorkerHandle(spec, warm=warm)  # used: the next handle spawns its own process
+        assert again.warm is None and again.proc is not warm.proc
+        again.close()
+    finally:
+        warm.close()
+
+
+def test_the_session_manager_keeps_a_warm_worker_ready(tmp_path):
+    manager = SessionManager(warm=True)
+    try:
+        first_warm = manager._warm
+        assert first_warm is not None and first_warm.ready(timeout=120)
+        s = manager.start(ExperimentSpec(scenario="ch3-emk-nullspace", duration=0.2, miss_run_limit=500), tmp_path)
+        assert s.handle.warm is first_warm  # started on the one spawned ahead
+        assert manager._warm is not None and manager._warm is not first_warm  # and the next one is coming
+        assert s.wait(30)
+    finally:
+        manager.close()
+    assert s.summary["stop_reason"] == "duration" and manager._warm is None
