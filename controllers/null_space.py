@@ -102,6 +102,12 @@ class CompiledTaskLaw(Law):
         new._pack()
         return new
 
+    def kernel_params(self) -> tuple[Any, ...]:
+        """(law id, the law robot's model id and packed parameters, packed gains G, configuration,
+        sub-task rows S, joint limits): what ``controllers._laws.law_eval`` takes besides the
+        state, as compiled loops pass it."""
+        return self.law_id, self.robot.model_id, self.robot.P, self.G, self.cfg, self.S, self.lim
+
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         if not self.compiled:
             return self.reference_compute(t, q, qd, ref, z)

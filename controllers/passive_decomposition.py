@@ -284,6 +284,11 @@ class PassiveDecompositionLaw(Law):
         x = pair.fk(q)
         return self._xoff + self._Amap @ x[: self.k] - x[self.k :]
 
+    def kernel_params(self) -> tuple[Array, ...]:
+        """(mapping A, offset, packed gains, configuration, the slave's sub-task rows, its joint
+        limits): what ``controllers._teleop.pd_eval`` takes besides the arms and the state."""
+        return self._Amap, self._xoff, self._G, self._cfg, self._sub, self._lim2
+
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         if not self.compiled:
             return self.reference_compute(t, q, qd, ref, z)

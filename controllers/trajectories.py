@@ -28,6 +28,10 @@ class Trajectory:
     def __call__(self, t: float) -> np.ndarray:
         return _traj.traj_eval(self.kind, self.R, float(t))
 
+    def kernel_params(self) -> tuple[int, np.ndarray]:
+        """(kind, packed coefficients R) for compiled code (``controllers._traj.traj_eval``)."""
+        return self.kind, np.ascontiguousarray(self.R, float)
+
     def __repr__(self) -> str:
         return f"<{type(self).__name__} m={self.m} {self.description}>"
 

@@ -90,18 +90,27 @@ def _elements(model, P, q, qd, W, n, m):
 
 
 @nb.njit(cache=True)
-def teleop_tick(
-    sc, max_step, method,
-    m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1,
-    m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2,
-    op_on, opA, opf, opph, sl_on, slA, slf, slph,
-    cp_traj, tk, R,
-    Amap, xoff, G, cfg, Ssub, lim2,
-    obs_on, Kf, Kl, w, wdot,
-    tmax1, rate1, flim1, prev1,
-    tmax2, rate2, flim2, prev2,
-    work1, work2, rec, off, info,
-):
+def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
+    """The structures, each built by its owner:
+
+    * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.devices.SimDevice.kernel_state`):
+      (model, P, fd, y, held torque, q_min, q_max, stops, elements W, port energies, work,
+      max step, method);
+    * ``world``: the modelled operator and environment (``TeleopExperiment``): (operator on, A,
+      f, phase, slave forces on, A, f, phase, coupling target on, trajectory kind, R);
+    * ``law``: :meth:`controllers.passive_decomposition.PassiveDecompositionLaw.kernel_params`;
+    * ``obs``: the force observer (on, K_f, K_l, state w, its last derivative);
+    * ``safe1``, ``safe2``: :meth:`server.safety.Safety.kernel_state` (tau_max, rate, force limit on, previous torque);
+    * ``out``: (the record, its offsets, the plant's info).
+    """
+    m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _, _ = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
     # the per-tick values (SC_*): law time, dt, how far each plant must advance, the force
     # each arm may exert now (inf: no force limit), the time the rate limit allows for (dt, or T
     # on the first tick, whose dt is 0)
@@ -228,19 +237,24 @@ def teleop_tick(
 
 
 @nb.njit(cache=True)
-def arm_tick(
-    sc, max_step, method,
-    m, P, fd, y, hold, qmin, qmax, stop, W, acc,
-    law, lm, Pl, G, cfg, S, lim, tk, R, z, zdot_prev,
-    tmax, rate, flim, prev,
-    rec, off, info,
-):
+def arm_tick(sc, dev, lawp, traj, state, safe, out):
     """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-4,
     ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
     forward-Euler step, safety, torque, record. The same computation as its Python tick
     (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
     (0, 1 law output not finite: zero torque, state kept; 2 plant not finite), the end-effector
-    force magnitude for the force limit (nan: no update, as the Python tick on a fault) and 0."""
+    force magnitude for the force limit (nan: no update, as the Python tick on a fault) and 0.
+
+    ``dev``, ``safe``, ``out`` as for :func:`teleop_tick`; ``lawp``:
+    :meth:`controllers.null_space.CompiledTaskLaw.kernel_params`; ``traj``:
+    :meth:`controllers.trajectories.Trajectory.kernel_params`; ``state``: the law's state z and
+    its last derivative."""
+    m, P, fd, y, hold, qmin, qmax, stop, W, acc, _, max_step, method = dev
+    law, lm, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
     tl, dt, span, allowed, rdt = sc[SC_TL], sc[SC_DT], sc[SC_SPAN1], sc[SC_ALLOWED1], sc[SC_RATE_DT]
     n = hold.shape[0]
     for i in range(z.shape[0]):

@@ -69,20 +69,13 @@ class ArmExperiment(ExperimentBase):
         return {"off": off, "info": np.full(1, -1, dtype=np.int64)}
 
     def _fast_argv(self) -> tuple[Any, ...]:
-        f, law, d, sf = self._fast, self.law, self.device, self.safety
+        """:func:`server._fast_tick.arm_tick`'s structures after ``sc``, each from its owner."""
+        f, d = self._fast, self.device
         assert f is not None and isinstance(d, SimDevice)
-        d.tau = np.ascontiguousarray(d.tau, float).copy()
-        sf.prev = np.ascontiguousarray(sf.prev).copy()
         self.z = np.ascontiguousarray(self.z, float).copy()
         self.zdot = np.ascontiguousarray(self.zdot, float).copy()
-        return (
-            d.max_step, d.method, self.robot.model_id, self.robot.P, d.plant._fd, d.y, d.tau, d.plant._qmin, d.plant._qmax,
-            d.plant._stop, d.W, d.energy,
-            law.law_id, law.robot.model_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
-            self.traj.kind, np.ascontiguousarray(self.traj.R, float), self.z, self.zdot,
-            sf.tau_max, sf.rate, sf.force_limit is not None, sf.prev,
-            self.rec, f["off"], f["info"],
-        )
+        return (d.kernel_state(), self.law.kernel_params(), self.traj.kernel_params(), (self.z, self.zdot),
+                self.safety.kernel_state(), (self.rec, f["off"], f["info"]))
 
     def fast_parts(self) -> tuple[list[Any], list[Safety]]:
         return [self.device], [self.safety]

@@ -98,6 +98,17 @@ class SimDevice(Device):
     def write(self, tau: Array) -> None:
         self.tau = np.ascontiguousarray(tau, dtype=float)
 
+    def kernel_state(self) -> tuple[Any, ...]:
+        """Everything the compiled ticks advance or read of this arm, arrays shared (updated in
+        place): (model id, P, F_d, state y = [q, qd], the held torque, q_min, q_max, stops,
+        element rows W, port energies, work of the modelled torque, max step [s], method id).
+        The held torque is made a fresh contiguous array first."""
+        r = self.robot
+        self.tau = np.ascontiguousarray(self.tau, float).copy()
+        fd, qmin, qmax, stop = self.plant.kernel_params()
+        return (r.model_id, r.P, fd, self.y, self.tau, qmin, qmax, stop, self.W, self.energy, self.work,
+                self.max_step, self.method)
+
     def read(self, t: float, t_law: float | None = None) -> tuple[Array, Array]:
         """The arm at time t [s], integrated from the previous read with the held torque;
         ``t_law`` [s] is the law time at the start of the span (for ``external`` and

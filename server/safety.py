@@ -80,6 +80,12 @@ class Safety:
         self.prev = out
         return out
 
+    def kernel_state(self) -> tuple[Array, Array, bool, Array]:
+        """(tau_max, rate, force limit on, the previous torque) for the compiled ticks; the
+        previous torque is made a fresh contiguous array that the kernel updates in place."""
+        self.prev = np.ascontiguousarray(self.prev, float).copy()
+        return self.tau_max, self.rate, self.force_limit is not None, self.prev
+
     def zero(self) -> Array:
         """Immediate zero torque (faults, stop); the rate limit restarts from zero."""
         self.prev = np.zeros_like(self.tau_max)

@@ -115,7 +115,7 @@ class TeleopExperiment(ExperimentBase):
         kl = np.broadcast_to(self.obs.gains["Kl"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
         return {
             "op": sines(st.operator, p.n1), "sl": sines(st.slave_forces, p.n2),
-            "traj": (traj.kind, np.ascontiguousarray(traj.R, float)) if traj is not None else (0, np.zeros(1)),
+            "traj": traj.kernel_params() if traj is not None else (0, np.zeros(1)),
             "Kf": np.ascontiguousarray(kf, float), "Kl": np.ascontiguousarray(kl, float),
             "off": self.layout.offsets(*names), "info": np.full(1, -1, dtype=np.int64),
         }
@@ -124,34 +124,21 @@ class TeleopExperiment(ExperimentBase):
         """The compiled tick's arguments after the per-tick array ``sc``. Arrays are passed once
         and updated in place by the kernel. Rebuilt whenever an array may have been replaced
         (a Python tick, a gain, wall or target change)."""
-        f, p, law, st = self._fast, self.pair, self.law, self.setup
+        f, p, st = self._fast, self.pair, self.setup
         assert f is not None
         ma, sl = self.master, self.slave
         assert isinstance(ma, SimDevice) and isinstance(sl, SimDevice)
-        ma.tau = np.ascontiguousarray(ma.tau, float).copy()
-        sl.tau = np.ascontiguousarray(sl.tau, float).copy()
-        s1, s2 = self.safe
-        s1.prev, s2.prev = np.ascontiguousarray(s1.prev).copy(), np.ascontiguousarray(s2.prev).copy()
         cp_traj = st.coupling is not None and st.coupling_target is not None and self.target_override is None
         if st.coupling is not None and self.target_override is not None:
             ma.W[-1, 5 : 5 + p.master.m] = self.target_override
         op, so = f["op"], f["sl"]
         self.w = np.ascontiguousarray(self.w, float).copy()
         self.wdot = np.ascontiguousarray(self.wdot, float).copy()
-        return (
-            ma.max_step, ma.method,
-            p.master.model_id, p.master.P, ma.plant._fd, ma.y, ma.tau, ma.plant._qmin, ma.plant._qmax, ma.plant._stop,
-            ma.W, ma.energy,
-            p.slave.model_id, p.slave.P, sl.plant._fd, sl.y, sl.tau, sl.plant._qmin, sl.plant._qmax, sl.plant._stop,
-            sl.W, sl.energy,
-            op[0], op[1], op[2], op[3], so[0], so[1], so[2], so[3],
-            cp_traj, f["traj"][0], f["traj"][1],
-            law._Amap, law._xoff, law._G, law._cfg, law._sub, law._lim2,
-            self.obs is not None, f["Kf"], f["Kl"], self.w, self.wdot,
-            s1.tau_max, s1.rate, s1.force_limit is not None, s1.prev,
-            s2.tau_max, s2.rate, s2.force_limit is not None, s2.prev,
-            ma.work, sl.work, self.rec, f["off"], f["info"],
-        )
+        world = (*op, *so, cp_traj, f["traj"][0], f["traj"][1])
+        observer = (self.obs is not None, f["Kf"], f["Kl"], self.w, self.wdot)
+        s1, s2 = self.safe
+        return (ma.kernel_state(), sl.kernel_state(), world, self.law.kernel_params(), observer,
+                s1.kernel_state(), s2.kernel_state(), (self.rec, f["off"], f["info"]))
 
     def fast_ready(self, t: float) -> bool:
         hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout

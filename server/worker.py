@@ -258,7 +258,7 @@ def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
 
 def _load_compiled_code() -> None:
     """Build and tick (at t = 0, dt = 0: nothing moves) one experiment of each kernel family,
-    and load their compiled loops, so that numba's cached code is in this process."""
+    and load their compiled loops, so that the cached compiled code is loaded in this process."""
     from .experiment import build
     from .rt import DeadlineClock
 

@@ -59,6 +59,11 @@ class Plant:
         self._fd = np.ascontiguousarray(robot.fd, float)
         self.compiled = robot.model_id >= 0
 
+    def kernel_params(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(F_d (n,), q_min (n,), q_max (n,), the stops' (k, b, delta)): what the compiled plant
+        step takes besides the robot and the state."""
+        return self._fd, self._qmin, self._qmax, self._stop
+
     def stop_torque(self, q: Array, qd: Array) -> Array:
         k, b, delta = self._stop
         t = np.zeros_like(q)

@@ -734,7 +734,7 @@ def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torqu
     from server import _fast_loop
 
     exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
-    assert any(a is exp.law._G for a in exp.fast_args())  # the kernel holds the law's gains array
+    assert exp.fast_args()[3] == exp.law.kernel_params() and exp.law.kernel_params()[2] is exp.law._G  # shared
     exp.law._G[0] = np.nan  # the law's K_v, poisoned in place
     assert loop.run(exp, st) == _fast_loop.R_STATUS and st.status == 1
     assert ring.count == 0  # not published: the worker latches the fault first
