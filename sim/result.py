@@ -130,3 +130,26 @@ class _Recorder:
             joint_names=tuple(self.robot.joint_names), task_names=tuple(self.robot.task_names),
             state_names=tuple(self.law.state_names()),
         )
+
+
+def run_summary(scenario: str, res: SimResult, wall: float, law: Any = None) -> dict[str, Any]:
+    """A single-arm run's summary, the keys of ``teletune run --json``: the task error's final,
+    rms and largest norm [m], the sub-task's final norm (None without sub-tasks), the largest
+    torque [N m], the steps, the simulated and wall times [s] and the engine."""
+    e = np.atleast_2d(res.diag["e"].T).T if "e" in res.diag else np.zeros((len(res.t), 1))
+    en = np.linalg.norm(e, axis=1)
+    ys = res.diag.get("ys") if getattr(law, "subtasks", ()) else None
+    ys_final = None if ys is None else float(np.linalg.norm(np.atleast_1d(ys[-1])))
+    dt = float(res.info.get("dt", 0.0))
+    return {
+        "scenario": scenario,
+        "e_final": float(en[-1]),
+        "e_rms": float(np.sqrt(np.mean(en**2))),
+        "e_max": float(en.max()),
+        "ys_final": ys_final,
+        "tau_max": float(np.abs(res.tau).max()),
+        "steps": round(res.t[-1] / dt) if dt else len(res.t) - 1,
+        "sim_time_s": float(res.t[-1]),
+        "wall_time_s": wall,
+        "engine": res.info.get("engine"),
+    }

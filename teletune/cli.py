@@ -197,6 +197,7 @@ def _sampled_defaults(sc: Any) -> Any:
 def _cmd_run(args: argparse.Namespace) -> int:
     import scenarios
     from sim import SimulationError, simulate
+    from sim.result import run_summary
     from teletune.figures import task_figures
 
     if getattr(args, "realtime", False):
@@ -241,7 +242,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
     files = _write_outputs(res, out, lambda: task_figures(res, out, sc.id, law))
-    summary = summarize(sc.id, res, wall, law)
+    summary = run_summary(sc.id, res, wall, law)
     summary["files"] = [str(f) for f in files]
     if hasattr(law, "gain_conditions"):  # Ch5: (5.21)-(5.23) where they can be evaluated
         summary["gain_conditions"] = law.gain_conditions()
@@ -457,27 +458,6 @@ def _write_outputs(res: Any, out: Path, figures: Any) -> list[Path]:
     if res is None or not len(res.t):
         return []
     return [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat"), *figures()]
-
-
-def summarize(scenario: str, res, wall: float, law=None) -> dict:
-    """The run's summary: errors, sub-task, torque, steps, times (the --json keys)."""
-    e = np.atleast_2d(res.diag["e"].T).T if "e" in res.diag else np.zeros((len(res.t), 1))
-    en = np.linalg.norm(e, axis=1)
-    ys = res.diag.get("ys") if getattr(law, "subtasks", ()) else None
-    ys_final = None if ys is None else float(np.linalg.norm(np.atleast_1d(ys[-1])))
-    dt = float(res.info.get("dt", 0.0))
-    return {
-        "scenario": scenario,
-        "e_final": float(en[-1]),
-        "e_rms": float(np.sqrt(np.mean(en**2))),
-        "e_max": float(en.max()),
-        "ys_final": ys_final,
-        "tau_max": float(np.abs(res.tau).max()),
-        "steps": round(res.t[-1] / dt) if dt else len(res.t) - 1,
-        "sim_time_s": float(res.t[-1]),
-        "wall_time_s": wall,
-        "engine": res.info.get("engine"),
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
