@@ -42,6 +42,23 @@ class _Model(pydantic.BaseModel):
     model_config = CONFIG
 
 
+class _ScenarioMethods:
+    """``sc.with_overrides({...})`` and ``sc.build()``: the package's functions as methods."""
+
+    def with_overrides(self, sets: Any) -> Any:
+        """A validated copy with ``{"gains.Kr": 5}`` or ``["gains.Kr=5"]`` applied (see
+        :func:`scenarios.with_overrides`)."""
+        from . import with_overrides
+
+        return with_overrides(self, sets)  # type: ignore[arg-type]
+
+    def build(self) -> Any:
+        """The typed setup that runs (see :func:`scenarios.build`)."""
+        from .build import build
+
+        return build(self)  # type: ignore[arg-type]
+
+
 def _tagged(models: list[type[pydantic.BaseModel]], key: str = "type", default: str | None = None) -> Any:
     """A union of ``models`` told apart by their ``key`` literal (``default`` when absent)."""
     tags = [typing.get_args(m.model_fields[key].annotation)[0] for m in models]
@@ -124,7 +141,7 @@ class ArmOptions(_Model):
     record_every: Annotated[int, Field(ge=1)] = 1
 
 
-class ArmScenario(_Model):
+class ArmScenario(_ScenarioMethods, _Model):
     """One arm under a law of Chapters 3-6 (or joint PD): see the module docstring."""
 
     kind: Literal["arm"] = "arm"
@@ -237,7 +254,7 @@ class TeleopOptions(_Model):
     hard_stops: bool = True
 
 
-class TeleopScenario(_Model):
+class TeleopScenario(_ScenarioMethods, _Model):
     """Master and slave under the passive-decomposition law: see the module docstring."""
 
     kind: Literal["teleop"]

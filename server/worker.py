@@ -368,6 +368,8 @@ class WorkerHandle:
         self.info: msg.Started | None = None
         self.finished: msg.Finished | None = None
         self._events: list[Any] = []
+        self._events_lock = threading.Lock()
+        self._drainer: threading.Thread | None = None
         self._send_lock = threading.Lock()
         self._seq = 0
 
@@ -395,6 +397,8 @@ class WorkerHandle:
             if isinstance(ev, msg.Started):
                 self.info = ev
                 self._leave_cpu(ev.realtime.get("cpu"))
+                self._drainer = threading.Thread(target=self._drain, name="teletune-events", daemon=True)
+                self._drainer.start()
                 return ev
             if isinstance(ev, msg.Warm):
                 continue
@@ -471,17 +475,40 @@ class WorkerHandle:
     def reader(self, start: int | None = 0) -> telemetry.Reader:
         return telemetry.Reader(self.ring, start)
 
-    def events(self) -> list[Any]:
-        """The worker's events since the last call (:mod:`server.messages` models)."""
-        out, self._events = self._events, []
+    def _drain(self) -> None:
+        """Read the worker's events as they come (a thread of the handle's own): a worker whose
+        caller reads no events still never blocks on a full pipe, at exit included."""
         while True:
             try:
-                ev = self.ev_q.get_nowait()
-            except (queue.Empty, OSError, ValueError):
-                break
-            out.append(ev)
-            if isinstance(ev, msg.Finished):
-                self.finished = ev
+                ev = self.ev_q.get(timeout=0.05)
+            except queue.Empty:
+                if not self.proc.is_alive():
+                    try:  # what arrived just before the end
+                        ev = self.ev_q.get(timeout=0.05)
+                    except (queue.Empty, OSError, ValueError, EOFError):
+                        return
+                else:
+                    continue
+            except (OSError, ValueError, EOFError):  # the queue was closed
+                return
+            with self._events_lock:
+                self._events.append(ev)
+                if isinstance(ev, msg.Finished):
+                    self.finished = ev
+
+    def events(self) -> list[Any]:
+        """The worker's events since the last call (:mod:`server.messages` models)."""
+        if self._drainer is None:  # not started (or failed to): read what is there
+            while True:
+                try:
+                    ev = self.ev_q.get_nowait()
+                except (queue.Empty, OSError, ValueError):
+                    break
+                self._events.append(ev)
+                if isinstance(ev, msg.Finished):
+                    self.finished = ev
+        with self._events_lock:
+            out, self._events = self._events, []
         return out
 
     @property
@@ -493,7 +520,10 @@ class WorkerHandle:
         return self.proc.exitcode
 
     def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the worker to end and its last events to be read; whether it has ended."""
         self.proc.join(timeout)
+        if self._drainer is not None and not self.proc.is_alive():
+            self._drainer.join(2.0)
         return not self.proc.is_alive()
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -516,6 +546,8 @@ class WorkerHandle:
 
     def close(self) -> None:
         self.stop()
+        if self._drainer is not None:
+            self._drainer.join(2.0)
         for q in (self.cmd_q, self.ev_q):
             q.close()
             q.cancel_join_thread()

@@ -87,8 +87,9 @@ def test_errors_from_the_robots_and_the_gain_schema_name_them_too():
 def test_overrides_as_a_dict_or_as_set_strings_give_the_same_scenario():
     sc = scenarios.load("ch8-teleop-redundant")
     a = scenarios.with_overrides(sc, {"gains.Kv": [12.0, 8.0], "walls.0.stiffness": 0.2, "channel.delay": 0.01})
-    b = scenarios.with_overrides(sc, ["gains.Kv=[12, 8]", "walls.0.stiffness=0.2", "channel.delay=0.01"])
+    b = sc.with_overrides(["gains.Kv=[12, 8]", "walls.0.stiffness=0.2", "channel.delay=0.01"])  # the method
     assert a == b and a != sc
+    assert isinstance(a.build(), TeleopSetup)
     assert a.gains["Kv"] == (12.0, 8.0) and a.walls[0].stiffness == 0.2
     built = scenarios.build(a)
     assert built.teleop.to_slave.delay == 0.01 and built.teleop.environment.walls["surface"].stiffness == 0.2

@@ -846,3 +846,24 @@ def test_compiled_loop_runs_a_single_arm_as_the_lockstep_experiment(tmp_path):
     if fin.missed == 0:  # a run the host did not disturb is the lockstep run, record for record
         keep = [j for j, c in enumerate(cols) if c not in ("wall", "late_us", "compute_us", "busy_us")]
         assert np.allclose(data[:, keep], ref[:, keep], rtol=1e-9, atol=1e-12)
+
+
+def test_a_flooded_worker_whose_events_nobody_reads_still_ends(tmp_path):
+    """Every tick of a command flood gives an Applied event; the handle reads the worker's
+    events in a thread of its own, so the worker never blocks on a full pipe (it could not exit
+    before), and no event is lost."""
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 0.6, "miss_run_limit": 500})
+    h.start()
+    sent, t_end = [], time.monotonic() + 30
+    while h.alive and time.monotonic() < t_end:
+        try:
+            sent.append(h.send({"type": "resume"}))
+        except CommandQueueFull:
+            time.sleep(1e-4)
+    assert h.wait(10), "the worker did not end"
+    events = h.events()
+    h.close()
+    assert isinstance(events[-1], msg.Finished) and events[-1].reason == "duration"
+    applied = [s for e in events if isinstance(e, msg.Applied) for s in e.seqs]
+    assert len(sent) > 1000 and len(applied) > 500  # the pipe would have filled (64 KB) many times over
+    assert applied == sorted(applied) and set(applied) <= set(sent)  # in order, none made up
