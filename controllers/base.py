@@ -207,6 +207,9 @@ class Law(ABC):
     subtask_count: ClassVar[tuple[int, int]] = (0, 0)
     #: one line for listings (GET /api/controllers, teletune)
     summary: ClassVar[str] = ""
+    #: the law's stability conditions, as the thesis states them: (equation, text) pairs
+    #: (published by GET /api/controllers and shown beside the sliders)
+    conditions: ClassVar[tuple[tuple[str, str], ...]] = ()
     #: gain declarations
     gain_specs: tuple[GainSpec, ...] = ()
     #: the reference this law needs: "task" (d = m) or "joint" (d = n)

@@ -29,6 +29,9 @@ class JointPDOptions(pydantic.BaseModel):
 
 class JointPD(Law):
     name = "joint-pd"
+    conditions = (
+        ('PD', 'K_p, K_d positive; the sampled loop needs lambda_max(M^-1 K_d) T < 2'),
+    )
     summary = "joint-space PD with gravity compensation (not a thesis law: the loop's test law)"
     Options = JointPDOptions
     ref_space = "joint"

@@ -176,6 +176,11 @@ class NullSpaceLaw(CompiledTaskLaw):
     """Chapter 3 laws, exact-model (3.9) or adaptive (3.27)-(3.28); see module docstring."""
 
     name = "ch3-null-space"
+    conditions = (
+        ('(3.16)', '||J_s (I_n - J^+ J)|| > eps along the motion: the null-space term (3.14) is defined'),
+        ('Theorem 3.3.1', 'K_r, alpha and k_s positive: exponential task-space and sub-task tracking where (3.16) holds'),
+        ('sampled loop', 'lambda_max(M^-1 K_r) T < 2 at the loop period T (a zero-order hold; model-notes.md)'),
+    )
     summary = "Chapter 3: task-space tracking with null-space control of one sub-task, exact model or adaptive"
     Options = NullSpaceOptions
     subtask_count = (0, 1)

@@ -55,6 +55,10 @@ def sdu(A: Array) -> tuple[Array, Array, Array]:
 
 class OutputFeedbackLaw(Law):
     name = "ch6-output-feedback"
+    conditions = (
+        ('Theorem 6.2.1', 'K, alpha_1, alpha_2 positive and epsilon small: uniformly ultimately bounded tracking'),
+        ('sampled loop', 'epsilon well above the loop period: the observer poles ~ alpha/epsilon must stay below the Nyquist rate'),
+    )
     ref_space = "task"
     ref_order = 1
     summary = "Chapter 6: robust output feedback (position only) with a high-gain observer"

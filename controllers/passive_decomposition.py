@@ -134,6 +134,11 @@ class PassiveDecompositionOptions(pydantic.BaseModel):
 
 class PassiveDecompositionLaw(Law):
     name = "ch7-passive-decomposition"
+    conditions = (
+        ('(7.13)', 'K_v, K_p positive definite: the shape system is passive and x_E goes to zero'),
+        ('Colgate', 'a virtual wall of stiffness K renders passively at period T only with damping b > K T / 2'),
+        ('sampled loop', 'lambda_max(Mbar_E^-1 K_v) T < 2 (a zero-order hold)'),
+    )
     summary = "Chapters 7-8: passive-decomposition bilateral teleoperation, similar arms or a redundant slave"
     Options = PassiveDecompositionOptions
     subtask_count = (0, 1)

@@ -50,6 +50,12 @@ class RobustOptions(pydantic.BaseModel):
 
 class RobustLaw(Law):
     name = "ch5-robust"
+    conditions = (
+        ('(5.21)', 'beta_i >= |Q_di(t)| + |dQ_di/dt(t)| / Gamma_i for all t'),
+        ('(5.22)', 'lambda_min(alpha) > xi_J / 2, xi_J >= ||J-hat(theta)||_inf'),
+        ('(5.23)', 'lambda_min(Gamma) > xi_J / 2'),
+        ('Theorem 5.4.1', 'the entries of K large compared with the initial conditions'),
+    )
     summary = "Chapter 5: continuous robust law with an uncertain Jacobian (link lengths estimated, projected)"
     Options = RobustOptions
     ref_space = "task"

@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
-# Debian packages the test suite needs: chromium (headless browser tests) and gcc (the stand-in
-# libHD the Omni-backend tests compile). Installs what is missing; fails loudly if it cannot.
+# Debian packages the test suite needs: chromium (headless browser tests), gcc (the stand-in
+# libHD the Omni-backend tests compile) and postgresql (the store's tests start a PostgreSQL 15
+# server of their own with initdb and pg_ctl; the package's own cluster is not used). Installs
+# what is missing; fails loudly if it cannot.
 set -euo pipefail
 need=()
 command -v chromium >/dev/null 2>&1 || need+=(chromium)
 command -v gcc >/dev/null 2>&1 || need+=(gcc)
+if ! command -v initdb >/dev/null 2>&1 && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
+  need+=(postgresql)
+fi
 if [ ${#need[@]} -eq 0 ]; then
-  echo "test system packages present: chromium, gcc"
+  echo "test system packages present: chromium, gcc, postgresql"
   exit 0
 fi
 SUDO=""

@@ -25,8 +25,18 @@ from .telemetry import Reader, Ring
 
 
 class Recorder:
-    def __init__(self, ring: Ring, columns: list[str], folder: str | Path, period: float = 0.05):
+    """Reads the ring every ``period`` s into ``telemetry.f64`` and, given an ``mcap`` sink
+    (:class:`server.recording.McapSink`), into the experiment's MCAP recording, whose chunk is
+    closed and handed to the OS at every pass. A write to the MCAP file that fails (a full
+    disk) stops the recording with ``error`` set; reading the ring, the live statistics and the
+    control loop go on."""
+
+    def __init__(self, ring: Ring, columns: list[str], folder: str | Path, period: float = 0.05,
+                 mcap: Any = None):
         self.reader = Reader(ring, 0)
+        self.mcap = mcap
+        self.error: str | None = None
+        self.raw_ok = True
         self.columns = columns
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -36,6 +46,7 @@ class Recorder:
         self.rows = 0
         self.lost = 0
         self._stop = threading.Event()
+        self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="teletune-recorder", daemon=True)
         self.callbacks: list[Any] = []
 
@@ -49,23 +60,72 @@ class Recorder:
             self.lost += b.lost
             if len(b.rows) == 0:
                 return
-            b.rows.tofile(self.fh)
+            if self.raw_ok:
+                try:
+                    b.rows.tofile(self.fh)
+                except OSError as exc:
+                    self.raw_ok = False
+                    self._fail(exc)
             self.rows += len(b.rows)
+            if self.mcap is not None and self.error is None:
+                try:
+                    self.mcap.write(b.rows)
+                except OSError as exc:
+                    self._fail(exc)
             for cb in self.callbacks:
                 cb(b.rows)
 
+    def _fail(self, exc: OSError) -> None:
+        if self.error is None:
+            self.error = f"the recording stopped at {self.rows} rows: {exc.strerror or exc}; control went on"
+        if self.mcap is not None:
+            self.mcap.abandon()
+
+    def event(self, ev: dict[str, Any]) -> None:
+        """Record a worker event in the MCAP file (the events channel)."""
+        if self.mcap is not None and self.error is None:
+            with self._lock:
+                try:
+                    self.mcap.event(ev)
+                except OSError as exc:
+                    self._fail(exc)
+
+    def _flush(self) -> None:
+        if self.raw_ok:
+            try:
+                self.fh.flush()
+            except OSError as exc:
+                self.raw_ok = False
+                self._fail(exc)
+        if self.mcap is not None and self.error is None:
+            try:
+                self.mcap.flush()
+            except OSError as exc:
+                self._fail(exc)
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            self._drain()
-            self.fh.flush()
+            with self._lock:
+                self._drain()
+                self._flush()
             time.sleep(self.period)
-        self._drain()
+        with self._lock:
+            self._drain()
+            self._flush()
 
     def finish(self, csv_name: str | None = "timeseries.csv") -> np.ndarray:
         self._stop.set()
         self._thread.join()
-        self.fh.close()
-        data = np.fromfile(self.path, dtype=np.float64).reshape(-1, len(self.columns))
+        try:
+            self.fh.close()
+        except OSError as exc:
+            self._fail(exc)
+        if self.mcap is not None and self.error is None:
+            try:
+                self.mcap.close()
+            except OSError as exc:
+                self._fail(exc)
+        data = self.rows_on_disk()
         if csv_name:
             with (self.folder / csv_name).open("w", newline="") as fh:
                 w = csv.writer(fh)
@@ -73,6 +133,16 @@ class Recorder:
                 for row in data:
                     w.writerow([repr(float(v)) for v in row])
         return data
+
+
+    def rows_on_disk(self) -> np.ndarray:
+        """The raw rows, memory-mapped (the pages stay the OS's, so a long run's rows do not
+        have to fit in memory)."""
+        width = len(self.columns)
+        n = self.path.stat().st_size // (8 * width) if self.path.exists() else 0
+        if n == 0:
+            return np.zeros((0, width))
+        return np.memmap(self.path, dtype=np.float64, mode="r", shape=(n, width))
 
 
 def loop_stats(data: np.ndarray, columns: list[str], rate: float, missed: int | None = None) -> dict[str, Any]:

@@ -40,10 +40,14 @@ class Session:
 
     def __init__(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
                  on_rows: list[Callable[[np.ndarray], None]] | None = None, name: str | None = None,
-                 warm: WarmWorker | None = None):
+                 warm: WarmWorker | None = None, mcap: bool = False, csv: bool = True,
+                 meta: dict[str, Any] | None = None):
         self.spec = spec
         self.name = name or spec.scenario.id
         self.out = Path(out)
+        self.mcap = mcap
+        self.csv = csv
+        self.meta = dict(meta or {})
         self._check_space()
         self.handle = WorkerHandle(spec, config, warm=warm)
         self.layout: Layout = self.handle.layout
@@ -55,15 +59,20 @@ class Session:
         self.info: msg.Started | None = None
         self.summary: dict[str, Any] | None = None
         self.t_start = 0.0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
 
     def _check_space(self) -> None:
-        """Refuse up front a run whose recording would not fit: the raw telemetry and its CSV on
-        the disk (about 4 x 8 bytes per value), and the rows in memory when the CSV is written.
-        A run without a duration is not checked (it is stopped by hand)."""
+        """Refuse up front a run whose recording would not fit on the disk: the raw telemetry
+        (8 bytes per value), its CSV (about 24) and its MCAP file (at most
+        :data:`server.recording.BYTES_PER_VALUE`), as this session writes them. The command
+        line's CSV also needs its rows in memory. A run without a duration is not checked (it
+        is stopped by hand)."""
         import shutil
 
         from sim.simulator import check_recording
+
+        from .recording import BYTES_PER_VALUE
 
         if self.spec.duration is None:
             return
@@ -71,9 +80,11 @@ class Session:
 
         width = probe(self.spec)["width"]
         rows = int(self.spec.duration * self.spec.rate) + 1
-        check_recording(rows, width, f"duration = {self.spec.duration!r} s at {self.spec.rate:g} Hz")
+        if self.csv:
+            check_recording(rows, width, f"duration = {self.spec.duration!r} s at {self.spec.rate:g} Hz")
         self.out.mkdir(parents=True, exist_ok=True)
-        need, free = 4 * 8 * rows * width, shutil.disk_usage(self.out).free
+        per_value = 8 + (24 if self.csv else 0) + (BYTES_PER_VALUE if self.mcap else 0)
+        need, free = per_value * rows * width, shutil.disk_usage(self.out).free
         if need > free:
             raise ValueError(f"duration = {self.spec.duration!r} s: the recording would take about "
                              f"{need / 2**30:.3g} GiB, and {self.out} has {free / 2**30:.3g} GiB free; shorten the run")
@@ -88,7 +99,19 @@ class Session:
         except BaseException:
             self.handle.close()
             raise
-        self.recorder = Recorder(self.handle.ring, self.info.columns, self.out)
+        sink = None
+        if self.mcap:
+            from .recording import McapSink
+
+            meta = {"scenario": self.spec.scenario.id, "device": self.spec.device, "rate_hz": self.spec.rate,
+                    **self.meta}
+            try:
+                sink = McapSink(self.out / "recording.mcap", self.layout, time.time_ns(), meta)
+            except BaseException:
+                self.handle.stop()
+                self.handle.close()
+                raise
+        self.recorder = Recorder(self.handle.ring, self.info.columns, self.out, mcap=sink)
         self.recorder.callbacks.append(self._rows)
         self.t_start = time.perf_counter()
         self.recorder.start()
@@ -118,7 +141,29 @@ class Session:
                 self.events.append(ev)
                 if isinstance(ev, msg.Fault):
                     self.faults.append({"fault": ev.fault, "message": ev.message})
+                if self.recorder is not None:
+                    self.recorder.event(ev.model_dump(mode="json"))
+            if new:
+                self._changed.notify_all()
         return new
+
+    def wait_event(self, match: Callable[[Any], bool], timeout: float) -> Any:
+        """The first event (from now on, or already kept) that ``match`` accepts, or None after
+        ``timeout`` s. Events are pumped here too, so it works with or without a pump thread."""
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while True:
+            with self._lock:
+                for ev in self.events[seen:]:
+                    if match(ev):
+                        return ev
+                seen = len(self.events)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            if not self.pump():
+                with self._changed:
+                    self._changed.wait(min(left, 0.002))
 
     def stop(self) -> None:
         """Ask the worker to stop (zero torque, recording closed) and wait for it."""
@@ -129,10 +174,13 @@ class Session:
 
     # -- the end --------------------------------------------------------------------------
     def finish(self, csv_name: str | None = "timeseries.csv") -> dict[str, Any]:
-        """After the worker has ended: drain the recorder, write the CSV and ``summary.json``,
-        close the worker; returns the summary. Idempotent."""
+        """After the worker has ended: drain the recorder, write the CSV (unless the session
+        was made with ``csv=False``) and ``summary.json``, close the worker; returns the
+        summary. Idempotent."""
         if self.summary is not None:
             return self.summary
+        if not self.csv:
+            csv_name = None
         self.handle.wait(10)
         self.pump()
         rows = self.recorder.finish(csv_name) if self.recorder is not None else np.zeros((0, self.layout.width))
@@ -155,6 +203,9 @@ class Session:
                                 f"in {self.out}/")
         summary["files"] = [str(self.out / csv_name)] if csv_name else []
         summary["files"].append(str(self.out / "telemetry.f64"))
+        if self.mcap:
+            summary["files"].append(str(self.out / "recording.mcap"))
+        summary["recording_error"] = self.recorder.error if self.recorder is not None else None
         self.handle.close()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -204,15 +255,24 @@ class SessionManager:
         self._warm: WarmWorker | None = WarmWorker() if warm else None
 
     def start(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
-              on_rows: list[Callable[[np.ndarray], None]] | None = None, sid: str | None = None) -> Session:
-        """A started session; :class:`DeviceBusy` if one already runs on ``spec.device``."""
+              on_rows: list[Callable[[np.ndarray], None]] | None = None, sid: str | None = None,
+              **options: Any) -> Session:
+        """A started session; :class:`DeviceBusy` if one already runs on ``spec.device``.
+        ``options`` go to :class:`Session` (``mcap``, ``csv``, ``meta``)."""
         with self._lock:
             busy = [k for k, s in self.sessions.items() if s.spec.device == spec.device and s.running]
             if busy:
                 raise DeviceBusy(f"device {spec.device!r} is in use by session {busy[0]!r}; stop it first")
             sid = sid or f"s{next(self._ids)}"
             warm, self._warm = self._warm, None
-            session = Session(spec, out, config, on_rows, name=sid, warm=warm)
+            try:
+                session = Session(spec, out, config, on_rows, name=sid, warm=warm, **options)
+            except BaseException:
+                if warm is not None:
+                    warm.close()
+                if self.warm:
+                    self._warm = WarmWorker()
+                raise
             self.sessions[sid] = session
         try:
             session.start()

@@ -196,8 +196,8 @@ def _sampled_defaults(sc: Any) -> Any:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     import scenarios
+    from scenarios.run import arm_summary
     from sim import SimulationError, simulate
-    from sim.result import run_summary
     from teletune.figures import task_figures
 
     if getattr(args, "realtime", False):
@@ -242,14 +242,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
     files = _write_outputs(res, out, lambda: task_figures(res, out, sc.id, law))
-    summary = run_summary(sc.id, res, wall, law)
+    summary = arm_summary(sc, res, wall, law)
     summary["files"] = [str(f) for f in files]
-    if hasattr(law, "gain_conditions"):  # Ch5: (5.21)-(5.23) where they can be evaluated
-        summary["gain_conditions"] = law.gain_conditions()
-        for eq in ("5.22", "5.23"):
-            c = summary["gain_conditions"][eq]
-            if not c["holds"] and not args.json:
-                print(f"note: gain condition ({eq}) does not hold: {c}", file=sys.stderr)
+    for eq in ("5.22", "5.23"):
+        c = summary.get("gain_conditions", {}).get(eq)
+        if c is not None and not c["holds"] and not args.json:
+            print(f"note: gain condition ({eq}) does not hold: {c}", file=sys.stderr)
     return _report(args, summary, out, failed,
                    f"{sc.id}: e_final {summary['e_final']:.3g} m, e_max {summary['e_max']:.3g} m, "
                    f"tau_max {summary['tau_max']:.3g} N m, {summary['steps']} steps in {summary['wall_time_s']:.2f} s")
@@ -258,14 +256,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 ZOH_WARN = 1.5
 
 
-def _zoh_max(law, q_rows: np.ndarray, rate: float, samples: int = 200) -> float:
-    idx = np.unique(np.linspace(0, len(q_rows) - 1, min(samples, len(q_rows))).astype(int))
-    return max(law.zoh_number(q_rows[i], rate) for i in idx)
-
-
 def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
+    from scenarios.run import teleop_summary
     from sim import SimulationError
-    from sim.teleop import metrics, simulate_teleop
+    from sim.teleop import simulate_teleop
     from teletune.figures import teleop_figures
 
     setup, law = built.teleop, built.law
@@ -292,14 +286,8 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
     files = _write_outputs(res, out, lambda: teleop_figures(res, out, sc.id, setup))
-    summary: dict[str, Any] = {
-        "scenario": sc.id, **metrics(res),
-        "tau_max": float(np.abs(res.tau).max()),
-        "steps": round(res.t[-1] * setup.rate), "sim_time_s": float(res.t[-1]), "wall_time_s": wall,
-        "engine": res.info.get("engine"), "rate_hz": setup.rate,
-        "zoh_number_max": _zoh_max(law, res.q, setup.rate),
-        "channel": res.info.get("channel"), "files": [str(f) for f in files],
-    }
+    summary = teleop_summary(sc, res, wall, built)
+    summary["files"] = [str(f) for f in files]
     g = summary["g_final"]
     return _report(args, summary, out, failed,
                    f"{sc.id}: |x_E| final {summary['xE_final']:.3g} m, rms {summary['xE_rms']:.3g} m, "
@@ -500,8 +488,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/ID-delay)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_delay)
+    p = sub.add_parser("serve", help="the REST API, the store and the realtime worker, on the simulator by default")
+    p.add_argument("--host", default="127.0.0.1", help="the address to bind (default 127.0.0.1; off loopback a token "
+                   "is required)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--viser-port", type=int, default=8080, help="the 3D dashboard's port (loopback only)")
+    p.add_argument("--data-dir", help="recordings and the SQLite store (default: the per-user data directory)")
+    p.add_argument("--db", help="the store's URL, e.g. postgresql://user@host/db (default: SQLite in the data directory)")
+    p.add_argument("--token", help="the bearer token clients must send (default $TELETUNE_TOKEN; generated off loopback)")
+    p.add_argument("--cors", action="append", metavar="ORIGIN", help="allow this browser origin (repeatable)")
+    p.add_argument("--no-warm", action="store_true", help="do not keep a worker process ready")
+    p.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
     return int(args.func(args))
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from server.serve import serve
+
+    if not 0 < args.port < 65536:
+        print(f"teletune serve: --port {args.port}: allowed: 1-65535", file=sys.stderr)
+        return 2
+    try:
+        return serve(args.host, args.port, args.data_dir, args.db, args.token, warm=not args.no_warm, cors=args.cors)
+    except ValueError as exc:
+        print(f"teletune serve: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -43,3 +43,74 @@ def fake_lib(tmp_path_factory):
     src = Path(__file__).parent / "data" / "fake_libhd.c"
     subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-Wall", "-Werror", "-o", str(out), str(src), "-lpthread"], check=True)
     return str(out)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pg_bin(name: str) -> str:
+    found = shutil.which(name)
+    if found:
+        return found
+    for cand in sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}"), reverse=True):
+        return str(cand)
+    pytest.fail(f"PostgreSQL's {name} is not installed (make test installs Debian's postgresql)")
+
+
+@pytest.fixture(scope="session")
+def postgres_url(tmp_path_factory):
+    """A real PostgreSQL server of the tests' own: initdb and pg_ctl on a free loopback port,
+    as an unprivileged user (postgres refuses to run as root), removed afterwards."""
+    import os
+    import time
+
+    base = tmp_path_factory.mktemp("pg")
+    data, sock = base / "data", base / "sock"
+    sock.mkdir()
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # run the server as the package's postgres user, or nobody
+        import pwd
+
+        user = "postgres"
+        try:
+            pwd.getpwnam(user)
+        except KeyError:
+            user = "nobody"
+        os.chmod(base, 0o777)
+        os.chmod(sock, 0o777)
+        for p in base.parents:
+            if str(p) in ("/", "/tmp"):
+                break
+            os.chmod(p, os.stat(p).st_mode | 0o711)
+        prefix = ["runuser", "-u", user, "--"]
+    port = free_port()
+    subprocess.run([*prefix, _pg_bin("initdb"), "-D", str(data), "-U", "teletune", "-A", "trust", "--no-sync", "-E", "UTF8"],
+                   check=True, capture_output=True)
+    opts = f"-p {port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off"
+    subprocess.run([*prefix, _pg_bin("pg_ctl"), "-D", str(data), "-o", opts, "-l", str(base / "log"), "-w", "start"],
+                   check=True, capture_output=True)
+    try:
+        url = f"postgresql://teletune@127.0.0.1:{port}/postgres"
+        deadline = time.monotonic() + 30
+        import sqlalchemy as sa
+
+        from server.store import engine_for
+
+        while True:
+            try:
+                with engine_for(url).connect() as c:
+                    c.execute(sa.text("select 1"))
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        yield url
+    finally:
+        subprocess.run([*prefix, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)

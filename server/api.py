@@ -1,0 +1,315 @@
+"""The REST API (FastAPI): validates, stores and forwards typed commands through
+:class:`server.lab.Lab`. It never computes control. OpenAPI at ``/docs``.
+
+Routes (names kept stable for scripts): ``/api/health``, ``/api/robots``, ``/api/controllers``,
+``/api/scenarios[/{id}]``, ``/api/experiments[/{id}[/start|pause|resume|stop|reset_fault|gains|
+walls|operator|data]]``, ``/api/estop``.
+
+Security: :func:`create_app` takes the names the server is bound to and checks every request's
+``Host`` header against them (DNS rebinding); bodies over 1 MB get 413; with a ``token``, every
+route except ``/api/health`` needs ``Authorization: Bearer TOKEN``; CORS only for the origins
+given. Errors are JSON ``{"detail": {"message": ..., ...}}``; a 422 names the field, the value
+given and what is allowed, and a rejected request changes nothing.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hmac
+from collections.abc import Sequence
+from typing import Any
+
+from fastapi import Body, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, StreamingResponse
+
+import scenarios
+
+from . import recording
+from .lab import EXPERIMENT_ID, ExperimentRequest, Lab, LabError, OperatorRequest
+from .store import STATUSES
+
+MAX_BODY = 1 << 20
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("teletune")
+    except Exception:
+        return "unknown"
+
+
+def _error(status: int, message: str, **detail: Any) -> JSONResponse:
+    return JSONResponse({"detail": {"message": message, **detail}}, status_code=status)
+
+
+def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
+    lines, errors = [], []
+    for e in exc.errors():
+        loc = [str(p) for p in e.get("loc", ()) if p not in ("body",)]
+        path = ".".join(loc) or "body"
+        allowed = e.get("msg", "")
+        for prefix in ("Input should be ", "Value error, "):
+            if allowed.startswith(prefix):
+                allowed = allowed[len(prefix):]
+        value = e.get("input")
+        if e.get("type") == "extra_forbidden":
+            lines.append(f"{path}: unknown field")
+        elif e.get("type") == "missing":
+            lines.append(f"{path}: missing (required)")
+        else:
+            lines.append(f"{path} = {value!r}: allowed: {allowed}")
+        errors.append({"loc": loc, "type": e.get("type"), "msg": e.get("msg"), "input": _safe(value)})
+    return "; ".join(lines), errors
+
+
+def _safe(v: Any) -> Any:
+    try:
+        import json
+
+        json.dumps(v, allow_nan=False)
+        return v
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), token: str | None = None,
+               cors_origins: Sequence[str] = (), viser_url: str | None = None) -> FastAPI:
+    """The app over ``lab``. ``hosts``: the names clients may reach it by (the Host header);
+    ``token``: required as a bearer token on every route but health when set."""
+    app = FastAPI(title="teletune", version=_version(),
+                  description="Teleoperation and live controller tuning of robot arms (thesis laws of Ch3-Ch8).")
+    app.state.lab = lab
+    allowed_hosts = {h.lower() for h in hosts}
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next: Any) -> Any:
+        host = (request.headers.get("host") or "").lower()
+        name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
+        if name not in allowed_hosts:
+            return _error(421, f"Host {host!r} is not a name this server is bound to; allowed: {sorted(allowed_hosts)}")
+        size = request.headers.get("content-length")
+        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
+            return _error(413, f"the body is {size} bytes; the limit is {MAX_BODY} bytes")
+        if token is not None and request.url.path != "/api/health" and request.url.path.startswith("/api"):
+            got = request.headers.get("authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Bearer {token}".encode()):
+                return _error(401, "this server needs 'Authorization: Bearer TOKEN' (printed when it started)")
+        if request.method in ("POST", "PUT", "PATCH") and size is None:
+            body = await request.body()
+            if len(body) > MAX_BODY:
+                return _error(413, f"the body is {len(body)} bytes; the limit is {MAX_BODY} bytes")
+        return await call_next(request)
+
+    if cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["*"],
+                           allow_headers=["*"])
+
+    @app.exception_handler(LabError)
+    async def lab_error(request: Request, exc: LabError) -> JSONResponse:
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        message, errors = _validation_message(exc)
+        return _error(422, message, errors=errors)
+
+    def _eid(eid: str) -> str:
+        import re
+
+        if not re.fullmatch(EXPERIMENT_ID[1:-1], eid):
+            raise _NotFoundId(eid)
+        return eid
+
+    class _NotFoundId(LabError):
+        status = 404
+
+        def __init__(self, eid: str):
+            super().__init__(f"experiment id {eid!r} is not an id of this server (12 hex digits); GET /api/experiments "
+                             "lists them")
+
+    # -- reference -------------------------------------------------------------------------
+    @app.get("/api/health")
+    def health() -> dict[str, Any]:
+        return {"status": "ok", "version": _version(), "viser_url": viser_url, "devices": ["sim", "omni"],
+                "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
+
+    @app.get("/api/robots")
+    def robots() -> list[dict[str, Any]]:
+        from robots import available_robots, get_robot
+
+        rows: list[dict[str, Any]] = []
+        for name in available_robots():
+            if name == "urdf:PATH":
+                rows.append({"name": name, "description": "a URDF file in the server's data directory, through pinocchio"})
+            else:
+                rows.append(get_robot(name).describe())
+        return rows
+
+    @app.get("/api/controllers")
+    def controllers(robot: str | None = None) -> list[dict[str, Any]]:
+        """Every law: its gains (JSON Schema; sizes resolved for ``robot`` when given), its
+        stability conditions and its options."""
+        from controllers import LAWS, GainSchema
+        from robots import RobotError, available_robots, get_robot
+
+        bot = None
+        if robot is not None:
+            if robot not in available_robots() or robot.startswith("urdf:"):
+                raise LabError(f"robot = {robot!r}: allowed: {', '.join(r for r in available_robots() if r != 'urdf:PATH')}")
+            try:
+                bot = get_robot(robot)
+            except RobotError as exc:
+                raise LabError(str(exc)) from None
+        out = []
+        for name, cls in LAWS.items():
+            specs = cls.gain_specs
+            props = {}
+            for s in specs:
+                num = {"type": "number", "minimum": s.lo, "maximum": s.hi}
+                size = s.size
+                if bot is not None:
+                    try:
+                        size = GainSchema(name, (s,), bot).sizes[s.name]
+                    except (ValueError, KeyError):
+                        size = s.size
+                props[s.name] = {
+                    "description": s.description, "x-unit": s.unit, "x-equation": s.equation, "x-size": size,
+                    "x-log-scale": s.log_scale, "default": list(s.default) if isinstance(s.default, list | tuple) else s.default,
+                    "anyOf": [num, {"type": "array", "items": num, **({"minItems": size, "maxItems": size}
+                                                                       if isinstance(size, int) else {})}],
+                }
+            out.append({
+                "name": name, "summary": cls.summary,
+                "gains": {"type": "object", "additionalProperties": False, "properties": props},
+                "conditions": [{"equation": eq, "text": text} for eq, text in cls.conditions],
+                "options": cls.Options.model_json_schema(),
+                "subtasks": list(cls.subtask_count),
+            })
+        return out
+
+    # -- scenarios ---------------------------------------------------------------------------
+    @app.get("/api/scenarios")
+    def list_scenarios() -> list[dict[str, Any]]:
+        rows = []
+        for sid in scenarios.available():
+            sc = scenarios.load(sid)
+            rows.append(_scenario_row(sc, "built-in"))
+        for sid in lab.store.scenario_ids():
+            body = lab.store.get_scenario(sid)
+            try:
+                rows.append(_scenario_row(scenarios.parse(body or {}), "stored"))
+            except scenarios.ScenarioError:
+                continue
+        return rows
+
+    @app.get("/api/scenarios/{sid}")
+    def get_scenario(sid: str) -> dict[str, Any]:
+        return lab.scenario(sid).model_dump(mode="json")
+
+    @app.post("/api/scenarios", status_code=201)
+    def post_scenario(body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+        sc = lab.add_scenario(body)
+        return sc.model_dump(mode="json")
+
+    # -- experiments -------------------------------------------------------------------------
+    @app.post("/api/experiments", status_code=201)
+    def create(req: ExperimentRequest) -> dict[str, Any]:
+        return lab.create(req)
+
+    @app.get("/api/experiments")
+    def list_experiments(status: list[str] | None = Query(None, description=f"any of {', '.join(STATUSES)}"),  # noqa: B008
+                         scenario: str | None = None, since: dt.datetime | None = None,
+                         until: dt.datetime | None = None, limit: int = Query(50, ge=1, le=1000),
+                         offset: int = Query(0, ge=0)) -> dict[str, Any]:
+        for s in status or []:
+            if s not in STATUSES:
+                raise LabError(f"status = {s!r}: allowed: {', '.join(STATUSES)}")
+        since = since.replace(tzinfo=dt.UTC) if since is not None and since.tzinfo is None else since
+        until = until.replace(tzinfo=dt.UTC) if until is not None and until.tzinfo is None else until
+        return lab.page(status, scenario, since, until, limit, offset)
+
+    @app.get("/api/experiments/{eid}")
+    def get_experiment(eid: str) -> dict[str, Any]:
+        return lab.describe(_eid(eid))
+
+    @app.delete("/api/experiments/{eid}", status_code=204)
+    def delete_experiment(eid: str) -> None:
+        lab.delete(_eid(eid))
+
+    @app.post("/api/experiments/{eid}/start")
+    def start(eid: str) -> dict[str, Any]:
+        return lab.start(_eid(eid))
+
+    @app.post("/api/experiments/{eid}/pause")
+    def pause(eid: str) -> dict[str, Any]:
+        return lab.pause(_eid(eid))
+
+    @app.post("/api/experiments/{eid}/resume")
+    def resume(eid: str) -> dict[str, Any]:
+        return lab.resume(_eid(eid))
+
+    @app.post("/api/experiments/{eid}/stop")
+    def stop(eid: str) -> dict[str, Any]:
+        return lab.stop(_eid(eid))
+
+    @app.post("/api/experiments/{eid}/reset_fault")
+    def reset_fault(eid: str) -> dict[str, Any]:
+        return lab.reset_fault(_eid(eid))
+
+    @app.post("/api/estop")
+    def estop() -> dict[str, Any]:
+        return {"stopped": lab.estop()}
+
+    @app.patch("/api/experiments/{eid}/gains")
+    def gains(eid: str, body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+        if not body:
+            raise LabError("the body names no gain; give e.g. {\"ks\": 3.5}")
+        return lab.set_gains(_eid(eid), body)
+
+    @app.get("/api/experiments/{eid}/walls")
+    def get_walls(eid: str) -> dict[str, Any]:
+        return lab.walls(_eid(eid))
+
+    @app.put("/api/experiments/{eid}/walls")
+    def put_walls(eid: str, body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+        walls = body.get("walls")
+        if not isinstance(walls, dict) or set(body) != {"walls"}:
+            raise LabError('the body must be {"walls": {NAME: WALL, ...}}')
+        return lab.put_walls(_eid(eid), walls)
+
+    @app.post("/api/experiments/{eid}/operator")
+    def operator(eid: str, req: OperatorRequest) -> dict[str, Any]:
+        return lab.operator(_eid(eid), req.target)
+
+    @app.get("/api/experiments/{eid}/data")
+    def data(eid: str, format: str = "mcap", signals: str | None = None,
+             t0: float | None = None, t1: float | None = None) -> StreamingResponse:
+        import math
+
+        for name, v in (("t0", t0), ("t1", t1)):
+            if v is not None and not math.isfinite(v):
+                raise LabError(f"{name} = {v!r}: allowed: a finite time [s]")
+        if format not in recording.FORMATS:
+            raise LabError(f"format = {format!r}: allowed: {', '.join(recording.FORMATS)}")
+        sig = [s for s in (signals or "").split(",") if s] or None
+        stream = lab.data(_eid(eid), format, sig, t0, t1)
+        ext = {"parquet": "parquet", "mat": "mat", "csv": "csv", "json": "json", "mcap": "mcap"}[format]
+        return StreamingResponse(stream, media_type=recording.MEDIA_TYPES[format],
+                                 headers={"Content-Disposition": f'attachment; filename="{eid}.{ext}"'})
+
+    return app
+
+
+def _scenario_row(sc: Any, source: str) -> dict[str, Any]:
+    robot = sc.robot if sc.kind == "arm" else f"{sc.master}->{sc.slave}"
+    law = sc.law.type if hasattr(sc.law, "type") else str(sc.law)
+    return {"id": sc.id, "title": sc.title, "thesis": sc.thesis, "kind": sc.kind, "robot": robot, "law": law,
+            "duration": sc.duration, "source": source}
+
+
+__all__ = ["MAX_BODY", "create_app"]

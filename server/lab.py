@@ -1,0 +1,613 @@
+"""The server's experiments: what the REST API (and the dashboard) call. It validates, stores
+and forwards typed commands; it never computes control.
+
+:class:`Lab` holds the :class:`server.store.Store`, the data directory (one folder per
+experiment: ``recording.mcap``, ``summary.json``), the realtime
+:class:`server.session.SessionManager` and the simulate-mode processes
+(:class:`server.offline.OfflineRun`). A monitor thread pumps the running experiments every
+50 ms: events, progress, the end, and writes what it learns to the store.
+
+Errors are typed so the API can answer with the right status: :class:`BadRequest` (422),
+:class:`NotFound` (404), :class:`Conflict` (409), :class:`Busy` (429), :class:`Unavailable` (503).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import pydantic
+from pydantic import ConfigDict, Field
+
+import scenarios
+from controllers import GainError
+
+from . import messages as msg
+from . import recording
+from .devices import DeviceUnavailable
+from .offline import OfflineRun
+from .session import DeviceBusy, Session, SessionManager
+from .spec import ExperimentSpec, WorkerConfig
+from .store import ACTIVE, FINAL, INTERRUPTED, ExperimentRow, Store, utcnow
+from .store import NotFound as StoreNotFound
+from .worker import CommandError, CommandQueueFull
+
+EXPERIMENT_ID = r"^[0-9a-f]{12}$"
+
+
+class LabError(Exception):
+    status = 400
+
+    def __init__(self, message: str, **detail: Any):
+        super().__init__(message)
+        self.detail = {"message": message, **detail}
+
+
+class BadRequest(LabError):
+    status = 422
+
+
+class NotFound(LabError):
+    status = 404
+
+
+class Conflict(LabError):
+    status = 409
+
+
+class Busy(LabError):
+    status = 429
+
+
+class Unavailable(LabError):
+    status = 503
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class ExperimentRequest(pydantic.BaseModel):
+    """``POST /api/experiments``: what to run and how."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    scenario: str | dict[str, Any] = Field(description="a scenario id (built-in or stored) or a full scenario model")
+    overrides: dict[str, Any] = Field(default_factory=dict, description='{"gains.Kr": 5, ...}: the --set logic')
+    mode: Literal["simulate", "realtime"] = "simulate"
+    duration_s: Annotated[float, Field(gt=0, le=7 * 86400, allow_inf_nan=False)] | None = Field(
+        None, description="[s]; default: the scenario's (realtime: until stopped when the scenario has none)")
+    device: Literal["sim", "omni"] = "sim"
+    rate_hz: Annotated[float, Field(gt=0, le=20000, allow_inf_nan=False)] | None = Field(
+        None, description="[Hz]; realtime: the loop rate (default 1000); simulate: the sampled law's rate")
+
+
+class OperatorRequest(pydantic.BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    target: tuple[Finite, ...] = Field(min_length=1, description="the coupling's set point [m], the master's task frame")
+
+
+@dataclasses.dataclass
+class Live:
+    """A running experiment's parts in this process."""
+
+    kind: str
+    schema: Any
+    gains: dict[str, Any]
+    walls: dict[str, dict[str, Any]]
+    session: Session | None = None
+    offline: OfflineRun | None = None
+    paused: bool = False
+    stop_asked: bool = False
+    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.floating | np.integer):
+        return v.item()
+    return v
+
+
+def _wall_dict(wall: Any) -> dict[str, Any]:
+    d: dict[str, Any] = {"type": "half_space" if hasattr(wall, "normal") else "box", "stiffness": float(wall.stiffness),
+         "damping": float(wall.damping), "enabled": bool(wall.enabled)}
+    for k in ("center", "half", "point", "normal"):
+        if hasattr(wall, k):
+            d[k] = [float(x) for x in np.asarray(getattr(wall, k), float)]
+    return d
+
+
+class Lab:
+    """See the module docstring."""
+
+    def __init__(self, data_dir: str | Path, db_url: str | None = None, warm: bool = False,
+                 config: WorkerConfig | None = None, owner: str | None = None, monitor_period: float = 0.05):
+        import socket
+
+        self.data_dir = Path(data_dir).resolve()
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        (self.data_dir / "experiments").mkdir(exist_ok=True)
+        self.db_url = db_url or f"sqlite:///{self.data_dir / 'teletune.db'}"
+        self.store = Store(self.db_url, owner=owner or f"{socket.gethostname()}:{self.data_dir}")
+        self.recovered = self.store.recover()
+        self.sessions = SessionManager(warm=warm)
+        self.config = config
+        self.live: dict[str, Live] = {}
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self.monitor_period = monitor_period
+        self._monitor = threading.Thread(target=self._watch, name="teletune-lab", daemon=True)
+        self._monitor.start()
+
+    # -- scenarios ---------------------------------------------------------------------------
+    def scenario(self, ref: str | Mapping[str, Any]) -> scenarios.Scenario:
+        """A built-in or stored scenario by id, or a full model; its files must lie in the
+        data directory."""
+        if isinstance(ref, str):
+            if ref in scenarios.available():
+                return scenarios.load(ref)
+            body = self.store.get_scenario(ref)
+            if body is None:
+                raise NotFound(f"no scenario {ref!r}", built_in=scenarios.available(), stored=self.store.scenario_ids())
+            sc = scenarios.parse(body)
+        else:
+            try:
+                sc = scenarios.parse(ref, where="scenario")
+            except scenarios.ScenarioError as exc:
+                raise BadRequest(str(exc)) from None
+        self.check_files(sc)
+        return sc
+
+    def check_files(self, sc: Any) -> None:
+        """Refuse a scenario that names a file outside the data directory (a URDF, a CSV
+        trajectory or a recorded operator): a client must not make the server read files."""
+        paths: list[tuple[str, str]] = []
+        for key in ("robot", "master", "slave"):
+            name = getattr(sc, key, None)
+            if isinstance(name, str) and name.startswith("urdf:"):
+                paths.append((key, name[len("urdf:"):]))
+        for key in ("trajectory", "operator"):
+            part = getattr(sc, key, None)
+            if part is not None and isinstance(getattr(part, "path", None), str):
+                paths.append((f"{key}.path", part.path))
+        for key, p in paths:
+            full = (self.data_dir / p).resolve() if not Path(p).is_absolute() else Path(p).resolve()
+            if not full.is_relative_to(self.data_dir):
+                raise BadRequest(f"{key} = {p!r}: a scenario sent to the server may name only the built-in robots "
+                                 f"and files inside the data directory {self.data_dir}")
+
+    def add_scenario(self, body: Mapping[str, Any]) -> scenarios.Scenario:
+        try:
+            sc = scenarios.parse(body, where="scenario")
+        except scenarios.ScenarioError as exc:
+            raise BadRequest(str(exc)) from None
+        if sc.id in scenarios.available():
+            raise Conflict(f"id = {sc.id!r} is a built-in scenario's; choose another id")
+        self.check_files(sc)
+        try:
+            scenarios.build(sc)
+        except Exception as exc:
+            raise BadRequest(str(exc)) from None
+        self.store.put_scenario(sc.id, sc.kind, sc.model_dump(mode="json"))
+        return sc
+
+    # -- experiments -------------------------------------------------------------------------
+    def folder(self, eid: str) -> Path:
+        return self.data_dir / "experiments" / eid
+
+    def create(self, req: ExperimentRequest) -> dict[str, Any]:
+        """Validate and store a new experiment (status ``created``); nothing runs yet."""
+        sc = self.scenario(req.scenario)
+        overrides = dict(req.overrides)
+        if req.mode == "simulate":
+            if req.duration_s is not None:
+                overrides["duration"] = req.duration_s
+            if req.rate_hz is not None:
+                overrides["rate"] = req.rate_hz
+                if sc.kind == "arm":
+                    overrides.setdefault("mode", "sampled")
+            if req.device != "sim":
+                raise BadRequest(f"device = {req.device!r}: a simulate run uses the simulator; use mode = realtime "
+                                 "for the Omni")
+        try:
+            if overrides:
+                sc = scenarios.with_overrides(sc, overrides)
+            built = scenarios.build(sc)
+        except (scenarios.ScenarioError, GainError, ValueError, KeyError) as exc:
+            raise BadRequest(str(exc).strip("'\"")) from None
+        self.check_files(sc)
+        law = built.law
+        rate = float(req.rate_hz or 1000.0) if req.mode == "realtime" else float(getattr(sc, "rate", None) or 0.0)
+        duration = req.duration_s if req.mode == "realtime" else float(sc.duration)
+        if req.mode == "realtime":
+            try:
+                ExperimentSpec(scenario=sc, device=req.device, rate=rate, duration=duration)
+            except pydantic.ValidationError as exc:
+                raise BadRequest(scenarios.describe_errors(exc)) from None
+        self._check_disk(sc, rate or 1.0 / float(sc.dt), float(duration or 0.0), built)
+        walls = {}
+        teleop = getattr(built, "teleop", None)
+        env = getattr(teleop, "environment", None)
+        if env is not None:
+            walls = {name: _wall_dict(w) for name, w in env.walls.items()}
+        eid = uuid.uuid4().hex[:12]
+        row = ExperimentRow(
+            id=eid, scenario_id=sc.id, kind=sc.kind, mode=req.mode, device=req.device, rate_hz=rate,
+            duration_s=duration, status="created", progress=0.0, created_at=utcnow(),
+            request={"scenario": sc.model_dump(mode="json"), "overrides": req.overrides, "mode": req.mode,
+                     "device": req.device, "rate_hz": req.rate_hz, "duration_s": req.duration_s},
+            gains=_jsonable(dict(law.gains)), metrics={}, loop={}, faults=[], recording=None, recording_bytes=0)
+        self.store.add(row)
+        with self._lock:
+            self.live[eid] = Live(sc.kind, law.schema, _jsonable(dict(law.gains)), walls)
+        return self.describe(eid)
+
+    def _check_disk(self, sc: Any, rate: float, duration: float, built: Any) -> None:
+        if duration <= 0:
+            return
+        robot = getattr(built, "robot", None)
+        n = robot.n if robot is not None else 6
+        width = 40 + 8 * n  # an upper bound on the recorded values per sample
+        need = int(duration * rate + 1) * width * recording.BYTES_PER_VALUE
+        free = shutil.disk_usage(self.data_dir).free
+        if need > free:
+            raise BadRequest(f"duration_s = {duration!r}: the recording would take about {need / 2**30:.3g} GiB and "
+                             f"{self.data_dir} has {free / 2**30:.3g} GiB free; shorten the run", estimate_bytes=need,
+                             free_bytes=free)
+
+    def _row(self, eid: str) -> ExperimentRow:
+        try:
+            return self.store.get(eid)
+        except StoreNotFound as exc:
+            raise NotFound(str(exc)) from None
+
+    def _live(self, eid: str, row: ExperimentRow | None = None) -> Live:
+        with self._lock:
+            lv = self.live.get(eid)
+        if lv is None:
+            row = row or self._row(eid)
+            sc = scenarios.parse(row.request["scenario"])
+            built = scenarios.build(sc)
+            lv = Live(sc.kind, built.law.schema, dict(row.gains), {})
+            with self._lock:
+                self.live.setdefault(eid, lv)
+        return lv
+
+    def describe(self, eid: str) -> dict[str, Any]:
+        """``GET /api/experiments/{id}``."""
+        row = self._row(eid)
+        d = row.to_dict()
+        d.pop("owner", None)
+        req = d.pop("request")
+        d["overrides"] = req.get("overrides", {})
+        with self._lock:
+            lv = self.live.get(eid)
+        if lv is not None and lv.session is not None and row.status in ACTIVE:
+            d["loop"] = lv.session.live.stats()
+            d["faults"] = list(lv.session.faults)
+            d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
+            d["gains"] = _jsonable(lv.gains)
+        if lv is not None and lv.offline is not None and row.status in ACTIVE:
+            d["progress"] = lv.offline.progress
+        d["links"] = {"data": f"/api/experiments/{eid}/data?format=mcap"}
+        return d
+
+    def start(self, eid: str) -> dict[str, Any]:
+        row = self._row(eid)
+        if row.status != "created":
+            raise Conflict(f"experiment {eid} is {row.status}; only a created experiment starts")
+        lv = self._live(eid, row)
+        req = row.request
+        out = self.folder(eid)
+        out.mkdir(parents=True, exist_ok=True)
+        if row.mode == "realtime":
+            try:
+                spec = ExperimentSpec(scenario=req["scenario"], device=row.device, rate=row.rate_hz,
+                                      duration=row.duration_s)
+                session = self.sessions.start(spec, out, self.config, sid=eid, mcap=True, csv=False,
+                                              meta={"id": eid})
+            except DeviceBusy as exc:
+                raise Conflict(str(exc)) from None
+            except DeviceUnavailable as exc:
+                raise Unavailable(str(exc)) from None
+            except ValueError as exc:
+                raise BadRequest(str(exc)) from None
+            lv.session = session
+        else:
+            run = OfflineRun(req["scenario"], out, time.time_ns(), {"id": eid, "scenario": row.scenario_id})
+            lv.offline = run.start()
+        self.store.update(eid, status="running", started_at=utcnow(), recording=str(out / "recording.mcap"))
+        return self.describe(eid)
+
+    def pause(self, eid: str) -> dict[str, Any]:
+        return self._pause(eid, True)
+
+    def resume(self, eid: str) -> dict[str, Any]:
+        return self._pause(eid, False)
+
+    def _pause(self, eid: str, pause: bool) -> dict[str, Any]:
+        row = self._row(eid)
+        want, have = ("running", "paused") if pause else ("paused", "running")
+        if row.status != want:
+            raise Conflict(f"experiment {eid} is {row.status}; {'pause' if pause else 'resume'} needs it {want}")
+        lv = self._live(eid, row)
+        if lv.session is not None:
+            self._send(lv, msg.Pause() if pause else msg.Resume(), wait=True)
+        elif lv.offline is not None:
+            (lv.offline.pause if pause else lv.offline.resume)()
+        lv.paused = pause
+        self.store.update(eid, status=have)
+        return self.describe(eid)
+
+    def stop(self, eid: str) -> dict[str, Any]:
+        row = self._row(eid)
+        if row.status not in ACTIVE:
+            raise Conflict(f"experiment {eid} is {row.status}; only a running or paused experiment stops")
+        lv = self._live(eid, row)
+        lv.stop_asked = True
+        if lv.session is not None:
+            lv.session.stop()
+        elif lv.offline is not None:
+            lv.offline.stop()
+        self._poll(eid, lv, final=True)
+        return self.describe(eid)
+
+    def estop(self) -> list[str]:
+        """Stop every realtime experiment at once (the e-stop); returns their ids."""
+        with self._lock:
+            items = [(eid, lv) for eid, lv in self.live.items() if lv.session is not None and lv.session.running]
+        for _eid, lv in items:
+            lv.stop_asked = True
+            lv.session.stop()  # type: ignore[union-attr]
+        for eid, lv in items:
+            self._poll(eid, lv, final=True)
+        return [eid for eid, _ in items]
+
+    def delete(self, eid: str) -> None:
+        row = self._row(eid)
+        if row.status in ACTIVE:
+            raise Conflict(f"experiment {eid} is {row.status}; stop it before deleting it")
+        self.store.delete(eid)
+        with self._lock:
+            self.live.pop(eid, None)
+        shutil.rmtree(self.folder(eid), ignore_errors=True)
+
+    def page(self, status: list[str] | None = None, scenario: str | None = None, since: dt.datetime | None = None,
+             until: dt.datetime | None = None, limit: int = 50, offset: int = 0) -> dict[str, Any]:
+        rows, total = self.store.page(status, scenario, since, until, limit, offset)
+        items = []
+        for r in rows:
+            d = r.to_dict()
+            for k in ("owner", "request", "loop", "gains"):
+                d.pop(k, None)
+            items.append(d)
+        return {"items": items, "total": total, "limit": limit, "offset": offset}
+
+    # -- live commands -----------------------------------------------------------------------
+    def _running_session(self, eid: str, what: str) -> tuple[Live, Session]:
+        row = self._row(eid)
+        lv = self._live(eid, row)
+        if row.status not in ACTIVE or lv.session is None:
+            if row.mode == "simulate":
+                raise Conflict(f"experiment {eid} is a simulate run; {what} applies to a running realtime experiment "
+                               "(a simulate run's settings are fixed at creation: use overrides)")
+            raise Conflict(f"experiment {eid} is {row.status}; {what} applies to a running or paused experiment")
+        return lv, lv.session
+
+    def _send(self, lv: Live, cmd: msg.Command, wait: bool = True, timeout: float = 2.0) -> Any:
+        assert lv.session is not None
+        try:
+            seq = lv.session.send(cmd)
+        except CommandQueueFull as exc:
+            raise Busy(str(exc)) from None
+        except (CommandError, GainError, ValueError) as exc:
+            raise BadRequest(str(exc)) from None
+        if not wait:
+            return seq
+        ev = lv.session.wait_event(
+            lambda e: (isinstance(e, msg.Applied) and seq in e.seqs) or (isinstance(e, msg.Rejected) and e.seq == seq)
+            or isinstance(e, msg.Finished), timeout)
+        if isinstance(ev, msg.Rejected):
+            raise BadRequest(ev.message)
+        if ev is None or isinstance(ev, msg.Finished):
+            raise Conflict(f"the worker did not apply the command within {timeout:g} s (it ended, or is stopping)")
+        return ev
+
+    def set_gains(self, eid: str, values: Mapping[str, Any]) -> dict[str, Any]:
+        """Validate against the law's schema, apply in the worker (bumpless), and return the
+        gains in force once the worker has applied them."""
+        lv, _ = self._running_session(eid, "a gain change")
+        try:
+            lv.schema.model.model_validate(dict(values))
+            lv.schema.validate(values, base=lv.gains)
+        except pydantic.ValidationError as exc:
+            raise BadRequest(_gain_errors(exc, lv.schema), errors=exc.errors(include_url=False, include_context=False)) from None
+        except GainError as exc:
+            raise BadRequest(str(exc)) from None
+        clean = {k: (tuple(v) if isinstance(v, list | tuple) else v) for k, v in values.items()}
+        with lv.lock:
+            ev = self._send(lv, msg.SetGains(values=clean))
+            new = lv.schema.validate(values, base=lv.gains)
+            lv.gains = _jsonable(new)
+            self.store.update(eid, gains=lv.gains)
+        return {"gains": lv.gains, "applied_tick": ev.tick}
+
+    def walls(self, eid: str) -> dict[str, Any]:
+        row = self._row(eid)
+        lv = self._live(eid, row)
+        return {"walls": lv.walls}
+
+    def put_walls(self, eid: str, walls: Mapping[str, Any]) -> dict[str, Any]:
+        lv, _ = self._running_session(eid, "a wall change")
+        if lv.kind != "teleop":
+            raise Conflict(f"experiment {eid} is a single-arm run; walls apply to a teleoperation experiment")
+        from sim.environment import WALL_ADAPTER
+
+        try:
+            models = {str(k): WALL_ADAPTER.validate_python(v) for k, v in walls.items()}
+            for k in models:
+                msg.WallRemove(name=k)  # validates the name
+        except pydantic.ValidationError as exc:
+            raise BadRequest(scenarios.describe_errors(exc)) from None
+        with lv.lock:
+            old = dict(lv.walls)
+            for name in old:
+                if name not in models:
+                    self._send(lv, msg.WallRemove(name=name))
+                    lv.walls.pop(name, None)
+            for name, model in models.items():
+                d = model.model_dump(mode="json")
+                if name not in old:
+                    self._send(lv, msg.WallAdd(name=name, wall=model))
+                elif old[name] != d:
+                    if old[name]["type"] == d["type"]:
+                        fields = {k: v for k, v in d.items() if k != "type" and old[name].get(k) != v}
+                        self._send(lv, msg.WallUpdate(name=name, fields=msg.WallFields(**fields)))
+                    else:
+                        self._send(lv, msg.WallRemove(name=name))
+                        self._send(lv, msg.WallAdd(name=name, wall=model))
+                lv.walls[name] = d
+        return {"walls": lv.walls}
+
+    def operator(self, eid: str, target: tuple[float, ...]) -> dict[str, Any]:
+        lv, _ = self._running_session(eid, "an operator target")
+        ev = self._send(lv, msg.OperatorTarget(target=target))
+        return {"target": list(target), "applied_tick": ev.tick}
+
+    def reset_fault(self, eid: str) -> dict[str, Any]:
+        lv, _ = self._running_session(eid, "a fault reset")
+        self._send(lv, msg.ResetFault())
+        return self.describe(eid)
+
+    # -- data --------------------------------------------------------------------------------
+    def data(self, eid: str, fmt: str, signals: list[str] | None, t0: float | None,
+             t1: float | None) -> Iterator[bytes]:
+        self._row(eid)
+        path = self.folder(eid) / "recording.mcap"
+        if not path.exists() or recording.file_size(path) == 0:
+            raise NotFound(f"experiment {eid} has no recording yet")
+        try:
+            rec = recording.info(path)
+            recording.select(rec.layout, signals)
+            return recording.export(path, fmt, signals, t0, t1)
+        except KeyError as exc:
+            raise BadRequest(str(exc).strip("'\"")) from None
+        except ValueError as exc:
+            raise BadRequest(str(exc)) from None
+
+    # -- the monitor -------------------------------------------------------------------------
+    def _watch(self) -> None:
+        while not self._stop.wait(self.monitor_period):
+            with self._lock:
+                items = [(eid, lv) for eid, lv in self.live.items() if lv.session is not None or lv.offline is not None]
+            for eid, lv in items:
+                try:
+                    self._poll(eid, lv)
+                except Exception:  # the monitor must go on; the next poll retries
+                    import traceback
+
+                    traceback.print_exc()
+
+    def _poll(self, eid: str, lv: Live, final: bool = False) -> None:
+        with lv.lock:
+            if lv.session is not None:
+                s = lv.session
+                s.pump()
+                if s.running and not final:
+                    if s.spec.duration:
+                        self.store.update(eid, progress=self._progress_of(s))
+                    return
+                s.wait(10)
+                summary = s.finish()
+                status, reason = "finished", None
+                if s.failed:
+                    status = "failed"
+                    reason = summary.get("error") or f"stopped: {summary.get('stop_reason')}"
+                    if s.faults:
+                        reason += "; faults: " + ", ".join(f["fault"] for f in s.faults)
+                elif lv.stop_asked or summary.get("stop_reason") == "stopped":
+                    status, reason = "stopped", "stopped by request"
+                metrics = {k: v for k, v in summary.items() if k not in ("loop", "faults", "files", "os_realtime")}
+                self.store.update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
+                                  loop=_jsonable(summary.get("loop", {})), faults=list(s.faults),
+                                  progress=1.0 if status == "finished" else self._progress_of(s),
+                                  recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"),
+                                  recording_error=summary.get("recording_error"))
+                (self.folder(eid) / "telemetry.f64").unlink(missing_ok=True)  # the MCAP file is the record
+                lv.session = None
+                self.sessions.sessions.pop(eid, None)
+            elif lv.offline is not None:
+                run = lv.offline
+                if run.alive and not final:
+                    if not lv.paused:
+                        self.store.update(eid, progress=run.progress)
+                    return
+                run.proc.join(5)
+                if lv.stop_asked:
+                    status, reason, summary = "stopped", "stopped by request (a simulate run keeps no partial " \
+                        "recording)", {}
+                else:
+                    summary = run.summary()
+                    status = "failed" if "error" in summary else "finished"
+                    reason = summary.get("error")
+                metrics = {k: v for k, v in summary.items() if k not in ("trace", "files")}
+                self.store.update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
+                                  progress=run.progress,
+                                  recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"))
+                lv.offline = None
+
+    @staticmethod
+    def _progress_of(s: Session) -> float:
+        if not s.spec.duration or not len(s.live.buf):
+            return 0.0
+        return float(min(1.0, s.live.buf[-1, 0] / s.spec.duration))
+
+    def close(self) -> None:
+        """Stop every running experiment (recordings closed, the store updated) and the monitor."""
+        with self._lock:
+            items = list(self.live.items())
+        for eid, lv in items:
+            if lv.session is not None or lv.offline is not None:
+                lv.stop_asked = True
+                try:
+                    if lv.session is not None:
+                        lv.session.stop()
+                    elif lv.offline is not None:
+                        lv.offline.stop()
+                    self._poll(eid, lv, final=True)
+                except Exception:
+                    self.store.update(eid, status="failed", reason=INTERRUPTED, ended_at=utcnow())
+        self._stop.set()
+        self._monitor.join(2)
+        self.sessions.close()
+        self.store.close()
+
+
+def _gain_errors(exc: pydantic.ValidationError, schema: Any) -> str:
+    out = []
+    for e in exc.errors():
+        name = str(e["loc"][0]) if e["loc"] else "gains"
+        spec = schema.by_name.get(name)
+        allowed = schema.allowed(spec) if spec is not None else "valid gains: " + ", ".join(schema.names())
+        if e["type"] == "extra_forbidden":
+            out.append(f"gain {name!r} is not a gain of {schema.law}; valid gains: {', '.join(schema.names())}")
+        else:
+            out.append(f"gain {name!r} = {e.get('input')!r} is not allowed; {allowed}")
+    return "; ".join(dict.fromkeys(out))
+
+
+__all__ = ["EXPERIMENT_ID", "FINAL", "BadRequest", "Busy", "Conflict", "ExperimentRequest", "Lab", "LabError",
+           "NotFound", "OperatorRequest", "Unavailable"]

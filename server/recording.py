@@ -1,0 +1,396 @@
+"""Recordings: one MCAP file per experiment, and the exports made from it (CSV, MAT, Parquet,
+JSON, or an MCAP window), streamed in blocks so that memory stays bounded.
+
+The file
+--------
+* One channel ``/telemetry``: one message per recorded tick, a JSON object with one key per
+  telemetry block (``t``, ``q``, ``tau``, ``diag.e``, ...): a number, or an array of numbers for
+  a block wider than one. Its schema is a JSON Schema (encoding ``jsonschema``), which
+  Foxglove, PlotJuggler and the ROS 2 tools decode without a plug-in. A non-finite value is
+  written as ``null`` (JSON has no NaN) and read back as NaN.
+* One channel ``/events``: the worker's events (faults, applied and rejected commands, the
+  end), JSON.
+* A metadata record ``teletune`` at the start: the layout (block names and widths), the
+  experiment id and the scenario, so that a file cut short still says what it holds.
+* ``log_time`` is the experiment's start (UTC, ns) plus the sample's time ``t``.
+
+Chunks are zstd-compressed and closed at every :meth:`McapSink.flush`, which the recorder
+calls every 50 ms: a file cut short (the server killed) stays readable up to its last complete
+chunk, so at most the last 100 ms are lost. Why JSON and not protobuf: ``benchmarks/recording.py``
+(README, "Recordings").
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import struct
+import tempfile
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from .telemetry import Layout
+
+TOPIC, EVENTS = "/telemetry", "/events"
+FORMATS = ("mcap", "csv", "mat", "parquet", "json")
+MEDIA_TYPES = {"mcap": "application/octet-stream", "csv": "text/csv", "mat": "application/x-matlab-data",
+               "parquet": "application/vnd.apache.parquet", "json": "application/json"}
+#: what one recorded tick takes in the file, per value, at the most (zstd-compressed JSON;
+#: 13 bytes for random doubles, the worst case, fewer for real telemetry): for refusing up front
+#: a run whose recording would not fit
+BYTES_PER_VALUE = 16
+
+
+def _schema(layout: Layout) -> dict[str, Any]:
+    props: dict[str, Any] = {}
+    for name, w in layout.columns:
+        num = {"type": ["number", "null"]}
+        props[name] = num if w == 1 else {"type": "array", "items": num, "minItems": w, "maxItems": w}
+    return {"title": "teletune.Telemetry", "type": "object", "properties": props, "required": list(props)}
+
+
+class McapSink:
+    """Writes telemetry rows (``write``) and events (``event``) to an MCAP file."""
+
+    def __init__(self, path: str | Path, layout: Layout, start_ns: int, meta: dict[str, Any] | None = None):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.layout = layout
+        self.start_ns = int(start_ns)
+        self.fh: IO[bytes] = self.path.open("wb")
+        self.w = Writer(self.fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        self.w.start(profile="", library="teletune")
+        meta = dict(meta or {})
+        meta["start_ns"] = self.start_ns
+        meta["layout"] = [[n, w] for n, w in layout.columns]
+        self.w.add_metadata("teletune", {k: json.dumps(v) for k, v in meta.items()})
+        sid = self.w.register_schema("teletune.Telemetry", "jsonschema", json.dumps(_schema(layout)).encode())
+        self.ch = self.w.register_channel(TOPIC, "json", sid)
+        eid = self.w.register_schema("teletune.Event", "jsonschema", json.dumps({"type": "object"}).encode())
+        self.ev = self.w.register_channel(EVENTS, "json", eid)
+        self.seq = 0
+        self.rows = 0
+        self._blocks = [(name, layout.slice(name)) for name, _ in layout.columns]
+        self._t = layout.index("t")
+        self._last_ns = self.start_ns
+        self.closed = False
+
+    def write(self, rows: np.ndarray) -> None:
+        """Append rows (k, width) of the layout."""
+        finite = bool(np.isfinite(rows).all())
+        data = rows.tolist()
+        for row, vals in zip(rows, data, strict=True):
+            if not finite and not np.isfinite(row).all():
+                vals = [v if math.isfinite(v) else None for v in vals]
+            obj = {name: (vals[sl.start] if sl.stop - sl.start == 1 else vals[sl]) for name, sl in self._blocks}
+            t = vals[self._t]
+            ns = self.start_ns + round(t * 1e9) if t is not None else self._last_ns
+            self._last_ns = ns
+            self.w.add_message(self.ch, log_time=ns, data=json.dumps(obj, separators=(",", ":")).encode(),
+                               publish_time=ns, sequence=self.seq)
+            self.seq += 1
+        self.rows += len(rows)
+
+    def event(self, ev: dict[str, Any], t_ns: int | None = None) -> None:
+        ns = self._last_ns if t_ns is None else int(t_ns)
+        self.w.add_message(self.ev, log_time=ns, data=json.dumps(ev, default=str).encode(), publish_time=ns,
+                           sequence=self.seq)
+        self.seq += 1
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand it to the OS (a SIGKILL loses nothing flushed)."""
+        self.w.flush()
+
+    def close(self) -> None:
+        """Write the summary and index, and close the file."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self.w.finish()
+        finally:
+            self.fh.close()
+
+    def abandon(self) -> None:
+        """Close the file without writing more (the disk is full): what was flushed stays readable."""
+        self.closed = True
+        try:
+            self.fh.close()
+        except OSError:
+            pass
+
+
+# -- reading ------------------------------------------------------------------------------------
+@dataclass
+class RecordingInfo:
+    layout: Layout
+    meta: dict[str, Any]
+
+
+def _records(path: str | Path) -> Iterator[Any]:
+    """The file's records in order; a file cut short ends at its last complete record."""
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as fh:
+        it = StreamReader(fh, record_size_limit=1 << 30).records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except (McapError, struct.error, EOFError, ValueError):
+                return  # a truncated chunk or record: the file ends here
+            yield rec
+
+
+def info(path: str | Path) -> RecordingInfo:
+    from mcap.records import Metadata
+
+    for rec in _records(path):
+        if isinstance(rec, Metadata) and rec.name == "teletune":
+            meta = {k: json.loads(v) for k, v in rec.metadata.items()}
+            return RecordingInfo(Layout(meta["layout"]), meta)
+    raise ValueError(f"{path}: not a teletune recording (no 'teletune' metadata record)")
+
+
+def select(layout: Layout, signals: Sequence[str] | None) -> list[int]:
+    """The flat column indices of ``signals`` (block names such as ``q``, or single columns such
+    as ``q.1``); ``t`` is always first. Unknown names raise ``KeyError`` listing the valid ones."""
+    names = layout.names()
+    if not signals:
+        return list(range(len(names)))
+    cols = [names.index("t")]
+    for s in signals:
+        if s in layout:
+            cols += list(range(layout.slice(s).start, layout.slice(s).stop))
+        elif s in names:
+            cols.append(names.index(s))
+        else:
+            raise KeyError(f"signals: {s!r} is not a recorded signal; signals: {', '.join(n for n, _ in layout.columns)}")
+    return list(dict.fromkeys(cols))
+
+
+def blocks(path: str | Path, cols: Sequence[int] | None = None, t0: float | None = None, t1: float | None = None,
+           size: int = 4096) -> Iterator[np.ndarray]:
+    """The recorded rows as float64 blocks of at most ``size`` rows, columns ``cols`` (default
+    all), with t0 <= t <= t1; memory stays bounded by ``size``."""
+    from mcap.records import Channel, Message, Metadata
+
+    layout: Layout | None = None
+    channel: int | None = None
+    buf: list[list[float]] = []
+    order: list[tuple[str, int]] = []
+    for rec in _records(path):
+        if isinstance(rec, Metadata) and rec.name == "teletune":
+            layout = Layout(json.loads(rec.metadata["layout"]))
+            order = list(layout.columns)
+        elif isinstance(rec, Channel) and rec.topic == TOPIC:
+            channel = rec.id
+        elif isinstance(rec, Message) and rec.channel_id == channel and layout is not None:
+            obj = json.loads(rec.data)
+            row: list[float] = []
+            for name, w in order:
+                v = obj[name]
+                if w == 1:
+                    row.append(math.nan if v is None else v)
+                else:
+                    row += [math.nan if x is None else x for x in v]
+            t = row[0] if order[0][0] == "t" else obj["t"]
+            if (t0 is not None and t < t0) or (t1 is not None and t > t1):
+                continue
+            buf.append(row)
+            if len(buf) >= size:
+                a = np.array(buf, dtype=np.float64)
+                yield a if cols is None else a[:, list(cols)]
+                buf = []
+    if buf:
+        a = np.array(buf, dtype=np.float64)
+        yield a if cols is None else a[:, list(cols)]
+
+
+def read_all(path: str | Path, cols: Sequence[int] | None = None) -> np.ndarray:
+    """Every row at once (tests and small files)."""
+    parts = list(blocks(path, cols))
+    width = len(cols) if cols is not None else info(path).layout.width
+    return np.vstack(parts) if parts else np.zeros((0, width))
+
+
+# -- exports ------------------------------------------------------------------------------------
+class _Spool(io.RawIOBase):
+    """A write-only file whose bytes are taken out as they come (to stream a writer's output)."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+        self.pos = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b: Any) -> int:
+        self.buf += bytes(b)
+        self.pos += len(b)
+        return len(b)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def take(self) -> bytes:
+        out, self.buf = bytes(self.buf), bytearray()
+        return out
+
+
+def mat_name(name: str) -> str:
+    """A MATLAB variable name: ``q.0`` -> ``q_0``, ``diag.e.1`` -> ``diag_e_1``."""
+    out = "".join(c if c.isalnum() or c == "_" else "_" for c in name)
+    return out if out[:1].isalpha() else "v_" + out
+
+
+def export(path: str | Path, fmt: str, signals: Sequence[str] | None = None, t0: float | None = None,
+           t1: float | None = None) -> Iterator[bytes]:
+    """The recording (or a window of it) in ``fmt``, as a stream of byte blocks."""
+    if fmt not in FORMATS:
+        raise ValueError(f"format = {fmt!r}; allowed: {', '.join(FORMATS)}")
+    rec = info(path)
+    cols = select(rec.layout, signals)
+    names = [rec.layout.names()[i] for i in cols]
+    whole = not signals and t0 is None and t1 is None
+    if fmt == "mcap":
+        return _export_mcap(path, rec, cols, t0, t1, whole)
+    if fmt == "csv":
+        return _export_csv(path, names, cols, t0, t1)
+    if fmt == "json":
+        return _export_json(path, names, cols, t0, t1)
+    if fmt == "parquet":
+        return _export_parquet(path, names, cols, t0, t1)
+    return _export_mat(path, names, cols, t0, t1)
+
+
+def _export_mcap(path: str | Path, rec: RecordingInfo, cols: list[int], t0: float | None, t1: float | None,
+                 whole: bool) -> Iterator[bytes]:
+    if whole:  # the file as it is
+        with open(path, "rb") as fh:
+            while chunk := fh.read(1 << 20):
+                yield chunk
+        return
+    # a window or a subset of signals: a new file with the selected blocks
+    keep = [(n, w) for n, w in rec.layout.columns
+            if all(i in cols for i in range(rec.layout.slice(n).start, rec.layout.slice(n).stop))]
+    sub = Layout(keep)
+    idx = [i for n, _ in keep for i in range(rec.layout.slice(n).start, rec.layout.slice(n).stop)]
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "window.mcap"
+        sink = McapSink(out, sub, int(rec.meta.get("start_ns", 0)), {k: v for k, v in rec.meta.items() if k != "layout"})
+        for b in blocks(path, idx, t0, t1):
+            sink.write(b)
+        sink.close()
+        with open(out, "rb") as fh:
+            while chunk := fh.read(1 << 20):
+                yield chunk
+
+
+def _export_csv(path: str | Path, names: list[str], cols: list[int], t0: float | None,
+                t1: float | None) -> Iterator[bytes]:
+    s = io.StringIO()
+    w = csv.writer(s, lineterminator="\n")
+    w.writerow(names)
+    yield s.getvalue().encode()
+    for b in blocks(path, cols, t0, t1):
+        s = io.StringIO()
+        w = csv.writer(s, lineterminator="\n")
+        for row in b.tolist():
+            w.writerow([repr(v) for v in row])
+        yield s.getvalue().encode()
+
+
+def _export_json(path: str | Path, names: list[str], cols: list[int], t0: float | None,
+                 t1: float | None) -> Iterator[bytes]:
+    yield (json.dumps({"columns": names})[:-1] + ', "rows": [').encode()
+    first = True
+    for b in blocks(path, cols, t0, t1):
+        rows = [[v if math.isfinite(v) else None for v in r] for r in b.tolist()]
+        text = ",".join(json.dumps(r) for r in rows)
+        yield (text if first else "," + text).encode()
+        first = False
+    yield b"]}"
+
+
+def _export_parquet(path: str | Path, names: list[str], cols: list[int], t0: float | None,
+                    t1: float | None) -> Iterator[bytes]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = pa.schema([(n, pa.float64()) for n in names])
+    spool = _Spool()
+    writer = pq.ParquetWriter(spool, schema, compression="zstd")
+    for b in blocks(path, cols, t0, t1, size=65536):
+        writer.write_table(pa.Table.from_arrays([pa.array(b[:, j]) for j in range(b.shape[1])], schema=schema))
+        yield spool.take()
+    writer.close()
+    yield spool.take()
+
+
+def _export_mat(path: str | Path, names: list[str], cols: list[int], t0: float | None,
+                t1: float | None) -> Iterator[bytes]:
+    """MAT v5, one (N, 1) double variable per column. The rows are spooled to a temporary file
+    and each column is then written from a memory map, so memory stays bounded."""
+    with tempfile.TemporaryFile() as tmp:
+        n = 0
+        for b in blocks(path, cols, t0, t1, size=65536):
+            tmp.write(np.ascontiguousarray(b, dtype="<f8").tobytes())
+            n += len(b)
+        tmp.flush()
+        header = b"MATLAB 5.0 MAT-file, Platform: teletune, Created by teletune from an MCAP recording"
+        yield header.ljust(116, b" ") + b"\x00" * 8 + struct.pack("<H", 0x0100) + b"IM"
+        k = len(cols)
+        mm = np.memmap(tmp, dtype="<f8", mode="r", shape=(n, k)) if n else np.zeros((0, k))
+        for j, name in enumerate(names):
+            yield from _mat_variable(mat_name(name), mm, j, n)
+        del mm
+
+
+def _pad8(b: bytes) -> bytes:
+    return b + b"\x00" * (-len(b) % 8)
+
+
+def _mat_variable(name: str, mm: Any, j: int, n: int) -> Iterator[bytes]:
+    mi_int8, mi_int32, mi_uint32, mi_double, mi_matrix, mx_double = 1, 5, 6, 9, 14, 6
+    nm = name.encode()[:63]
+    flags = struct.pack("<II", mi_uint32, 8) + struct.pack("<II", mx_double, 0)
+    dims = struct.pack("<II", mi_int32, 8) + struct.pack("<ii", n, 1)
+    aname = struct.pack("<II", mi_int8, len(nm)) + _pad8(nm)
+    real = struct.pack("<II", mi_double, 8 * n)
+    body = len(flags) + len(dims) + len(aname) + len(real) + 8 * n
+    yield struct.pack("<II", mi_matrix, body) + flags + dims + aname + real
+    step = 1 << 16
+    for i in range(0, n, step):
+        yield np.ascontiguousarray(mm[i:i + step, j], dtype="<f8").tobytes()
+
+
+def file_size(path: str | Path) -> int:
+    try:
+        return os.path.getsize(path)
+    except OSError:
+        return 0
+
+
+def write_rows(path: str | Path, layout: Layout, rows: Iterable[np.ndarray], start_ns: int,
+               meta: dict[str, Any] | None = None) -> int:
+    """A whole recording from blocks of rows (the offline simulator's result); returns its size."""
+    sink = McapSink(path, layout, start_ns, meta)
+    for b in rows:
+        sink.write(b)
+    sink.close()
+    return file_size(path)
+
+
+__all__ = ["BYTES_PER_VALUE", "EVENTS", "FORMATS", "MEDIA_TYPES", "TOPIC", "McapSink", "RecordingInfo", "blocks",
+           "export", "file_size", "info", "mat_name", "read_all", "select", "write_rows"]
