@@ -19,17 +19,21 @@ import hmac
 from collections.abc import Sequence
 from typing import Any
 
-from fastapi import Body, FastAPI, Query, Request
+from fastapi import Body, FastAPI, Header, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, StreamingResponse
 
 import scenarios
 
 from . import recording
-from .lab import EXPERIMENT_ID, ExperimentRequest, Lab, LabError, OperatorRequest
+from .lab import ANONYMOUS, EXPERIMENT_ID, ExperimentRequest, Lab, LabError, OperatorRequest
 from .store import STATUSES
 
 MAX_BODY = 1 << 20
+#: the most samples per second a telemetry stream sends
+MAX_STREAM_HZ = 100.0
+CLIENT = Header(ANONYMOUS, alias="X-Teletune-Client", max_length=128,
+                description="who sends the command: the operator lease is held by one client at a time")
 
 
 def _version() -> str:
@@ -65,6 +69,19 @@ def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str
     return "; ".join(lines), errors
 
 
+def _clean(v: Any) -> Any:
+    """JSON-safe: a non-finite float (which JSON cannot carry) becomes its repr."""
+    import math
+
+    if isinstance(v, float) and not math.isfinite(v):
+        return repr(v)
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
 def _safe(v: Any) -> Any:
     try:
         import json
@@ -86,6 +103,9 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
 
     @app.middleware("http")
     async def guard(request: Request, call_next: Any) -> Any:
+        import time
+
+        request.state.received = time.monotonic()
         host = (request.headers.get("host") or "").lower()
         name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
         if name not in allowed_hosts:
@@ -111,7 +131,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
 
     @app.exception_handler(LabError)
     async def lab_error(request: Request, exc: LabError) -> JSONResponse:
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status)
+        return JSONResponse({"detail": _clean(exc.detail)}, status_code=exc.status)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -246,45 +266,54 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         return lab.start(_eid(eid))
 
     @app.post("/api/experiments/{eid}/pause")
-    def pause(eid: str) -> dict[str, Any]:
-        return lab.pause(_eid(eid))
+    def pause(eid: str, client: str = CLIENT) -> dict[str, Any]:
+        return lab.pause(_eid(eid), client)
 
     @app.post("/api/experiments/{eid}/resume")
-    def resume(eid: str) -> dict[str, Any]:
-        return lab.resume(_eid(eid))
+    def resume(eid: str, client: str = CLIENT) -> dict[str, Any]:
+        return lab.resume(_eid(eid), client)
+
+    @app.post("/api/experiments/{eid}/lease/release")
+    def release(eid: str, client: str = CLIENT) -> dict[str, Any]:
+        return lab.release(_eid(eid), client)
 
     @app.post("/api/experiments/{eid}/stop")
     def stop(eid: str) -> dict[str, Any]:
         return lab.stop(_eid(eid))
 
     @app.post("/api/experiments/{eid}/reset_fault")
-    def reset_fault(eid: str) -> dict[str, Any]:
-        return lab.reset_fault(_eid(eid))
+    def reset_fault(eid: str, client: str = CLIENT) -> dict[str, Any]:
+        return lab.reset_fault(_eid(eid), client)
 
     @app.post("/api/estop")
     def estop() -> dict[str, Any]:
         return {"stopped": lab.estop()}
 
     @app.patch("/api/experiments/{eid}/gains")
-    def gains(eid: str, body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+    def gains(request: Request, eid: str, body: dict[str, Any] = Body(...),  # noqa: B008
+              client: str = CLIENT) -> dict[str, Any]:
+        """Change gains live: validated against the law's gain schema, applied by the worker
+        (bumpless, through its torque rate limit). 200 with the gains in force, the tick from
+        which they apply and ``received_s`` (CLOCK_MONOTONIC, the clock of the recording's
+        ``wall`` column) for latency measurements."""
         if not body:
             raise LabError("the body names no gain; give e.g. {\"ks\": 3.5}")
-        return lab.set_gains(_eid(eid), body)
+        return {**lab.set_gains(_eid(eid), body, client), "received_s": request.state.received}
 
     @app.get("/api/experiments/{eid}/walls")
     def get_walls(eid: str) -> dict[str, Any]:
         return lab.walls(_eid(eid))
 
     @app.put("/api/experiments/{eid}/walls")
-    def put_walls(eid: str, body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
+    def put_walls(eid: str, body: dict[str, Any] = Body(...), client: str = CLIENT) -> dict[str, Any]:  # noqa: B008
         walls = body.get("walls")
         if not isinstance(walls, dict) or set(body) != {"walls"}:
             raise LabError('the body must be {"walls": {NAME: WALL, ...}}')
-        return lab.put_walls(_eid(eid), walls)
+        return lab.put_walls(_eid(eid), walls, client)
 
     @app.post("/api/experiments/{eid}/operator")
-    def operator(eid: str, req: OperatorRequest) -> dict[str, Any]:
-        return lab.operator(_eid(eid), req.target)
+    def operator(eid: str, req: OperatorRequest, client: str = CLIENT) -> dict[str, Any]:
+        return lab.operator(_eid(eid), req.target, client)
 
     @app.get("/api/experiments/{eid}/data")
     def data(eid: str, format: str = "mcap", signals: str | None = None,
@@ -301,6 +330,58 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         ext = {"parquet": "parquet", "mat": "mat", "csv": "csv", "json": "json", "mcap": "mcap"}[format]
         return StreamingResponse(stream, media_type=recording.MEDIA_TYPES[format],
                                  headers={"Content-Disposition": f'attachment; filename="{eid}.{ext}"'})
+
+    origins = {o.rstrip("/").lower() for o in cors_origins}
+
+    @app.websocket("/api/experiments/{eid}/stream")
+    async def stream(ws: WebSocket, eid: str, rate: float = 30.0, token_q: str | None = Query(None, alias="token")) -> None:
+        """Live telemetry for scripts: the newest sample at ``rate`` Hz (at most 100), as JSON
+        ``{"status": ..., "sample": {name: value}}``; a slow client misses samples instead of
+        holding anything up. Ends with the experiment's final status. A browser's ``Origin``
+        must be this server's own or one given with ``--cors``."""
+        import asyncio
+        import math
+        import re
+
+        async def reject(reason: str) -> None:
+            # accepted, then closed with 1008 and the reason: a rejected handshake would say only 403
+            await ws.accept()
+            await ws.close(code=1008, reason=reason[:120])
+
+        origin = (ws.headers.get("origin") or "").rstrip("/").lower()
+        if origin:
+            host = origin.split("://", 1)[-1]
+            name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
+            if origin not in origins and name not in allowed_hosts:
+                return await reject(f"origin {origin!r} is not allowed")
+        if (ws.headers.get("host") or "").lower().rsplit(":", 1)[0] not in allowed_hosts:
+            return await reject("Host is not a name this server is bound to")
+        if token is not None:
+            got = ws.headers.get("authorization", "")
+            if not (hmac.compare_digest(got.encode(), f"Bearer {token}".encode())
+                    or (token_q is not None and hmac.compare_digest(token_q.encode(), token.encode()))):
+                return await reject("this server needs a bearer token")
+        if not re.fullmatch(EXPERIMENT_ID[1:-1], eid):
+            return await reject(f"experiment id {eid!r} is not an id of this server")
+        if not (math.isfinite(rate) and 0 < rate <= MAX_STREAM_HZ):
+            return await reject(f"rate = {rate!r}: allowed: 0 < rate <= {MAX_STREAM_HZ:g} Hz")
+        try:
+            lab.latest(eid)
+        except LabError as exc:
+            return await reject(str(exc)[:120])
+        await ws.accept()
+        period = 1.0 / rate
+        try:
+            while True:
+                status, sample = await asyncio.to_thread(lab.latest, eid)
+                if status not in ("created", "running", "paused"):
+                    await ws.send_json({"status": status, "sample": None})
+                    await ws.close()
+                    return
+                await ws.send_json({"status": status, "sample": sample})
+                await asyncio.sleep(period)
+        except WebSocketDisconnect:
+            return
 
     return app
 

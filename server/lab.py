@@ -20,6 +20,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -41,6 +42,11 @@ from .store import NotFound as StoreNotFound
 from .worker import CommandError, CommandQueueFull
 
 EXPERIMENT_ID = r"^[0-9a-f]{12}$"
+#: how long the operator lease outlives its holder's last command [s]
+LEASE_S = 10.0
+#: commands of one experiment that may wait for the worker at once; more get 429 at once
+MAX_INFLIGHT = 8
+ANONYMOUS = "anonymous"
 
 
 class LabError(Exception):
@@ -107,6 +113,9 @@ class Live:
     paused: bool = False
     stop_asked: bool = False
     lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+    #: the operator lease: (client id, its expiry on time.monotonic())
+    lease: tuple[str, float] | None = None
+    inflight: int = 0
 
 
 def _jsonable(v: Any) -> Any:
@@ -302,6 +311,10 @@ class Lab:
             d["gains"] = _jsonable(lv.gains)
         if lv is not None and lv.offline is not None and row.status in ACTIVE:
             d["progress"] = lv.offline.progress
+        lease = lv.lease if lv is not None else None
+        now = time.monotonic()
+        d["lease"] = ({"holder": lease[0], "expires_in_s": round(lease[1] - now, 3)}
+                      if lease is not None and lease[1] > now and row.status in ACTIVE else None)
         d["links"] = {"data": f"/api/experiments/{eid}/data?format=mcap"}
         return d
 
@@ -332,20 +345,22 @@ class Lab:
         self.store.update(eid, status="running", started_at=utcnow(), recording=str(out / "recording.mcap"))
         return self.describe(eid)
 
-    def pause(self, eid: str) -> dict[str, Any]:
-        return self._pause(eid, True)
+    def pause(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
+        return self._pause(eid, True, client)
 
-    def resume(self, eid: str) -> dict[str, Any]:
-        return self._pause(eid, False)
+    def resume(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
+        return self._pause(eid, False, client)
 
-    def _pause(self, eid: str, pause: bool) -> dict[str, Any]:
+    def _pause(self, eid: str, pause: bool, client: str) -> dict[str, Any]:
         row = self._row(eid)
         want, have = ("running", "paused") if pause else ("paused", "running")
         if row.status != want:
             raise Conflict(f"experiment {eid} is {row.status}; {'pause' if pause else 'resume'} needs it {want}")
         lv = self._live(eid, row)
         if lv.session is not None:
-            self._send(lv, msg.Pause() if pause else msg.Resume(), wait=True)
+            self._claim(eid, lv, client)
+            with self._slot(lv):
+                self._send(lv, msg.Pause() if pause else msg.Resume(), wait=True)
         elif lv.offline is not None:
             (lv.offline.pause if pause else lv.offline.resume)()
         lv.paused = pause
@@ -397,7 +412,28 @@ class Lab:
         return {"items": items, "total": total, "limit": limit, "offset": offset}
 
     # -- live commands -----------------------------------------------------------------------
-    def _running_session(self, eid: str, what: str) -> tuple[Live, Session]:
+    def _claim(self, eid: str, lv: Live, client: str) -> None:
+        """Take or renew the operator lease for ``client``; another holder's gives 409."""
+        now = time.monotonic()
+        with self._lock:
+            if lv.lease is not None and lv.lease[0] != client and lv.lease[1] > now:
+                left = lv.lease[1] - now
+                raise Conflict(f"experiment {eid} is operated by client {lv.lease[0]!r}; its lease ends {left:.1f} s "
+                               f"after its last command, or when it is released", holder=lv.lease[0],
+                               expires_in_s=round(left, 3))
+            lv.lease = (client, now + LEASE_S)
+
+    def release(self, eid: str, client: str) -> dict[str, Any]:
+        """Give the operator lease back (only its holder can)."""
+        lv = self._live(eid)
+        with self._lock:
+            if lv.lease is not None and lv.lease[0] != client and lv.lease[1] > time.monotonic():
+                raise Conflict(f"experiment {eid}'s lease is held by client {lv.lease[0]!r}, not {client!r}",
+                               holder=lv.lease[0])
+            lv.lease = None
+        return {"lease": None}
+
+    def _running_session(self, eid: str, what: str, client: str | None = None) -> tuple[Live, Session]:
         row = self._row(eid)
         lv = self._live(eid, row)
         if row.status not in ACTIVE or lv.session is None:
@@ -405,10 +441,29 @@ class Lab:
                 raise Conflict(f"experiment {eid} is a simulate run; {what} applies to a running realtime experiment "
                                "(a simulate run's settings are fixed at creation: use overrides)")
             raise Conflict(f"experiment {eid} is {row.status}; {what} applies to a running or paused experiment")
+        if client is not None:
+            self._claim(eid, lv, client)
         return lv, lv.session
 
+    @contextmanager
+    def _slot(self, lv: Live) -> Iterator[None]:
+        """One of the :data:`MAX_INFLIGHT` places of an experiment's commands: a request beyond
+        them gets 429 at once instead of queueing, so a flood never slows the loop."""
+        with self._lock:
+            if lv.inflight >= MAX_INFLIGHT:
+                raise Busy(f"{lv.inflight} commands of this experiment are waiting for the worker (at most "
+                           f"{MAX_INFLIGHT}); retry later", retry_after_s=0.05)
+            lv.inflight += 1
+        try:
+            with lv.lock:
+                yield
+        finally:
+            with self._lock:
+                lv.inflight -= 1
+
     def _send(self, lv: Live, cmd: msg.Command, wait: bool = True, timeout: float = 2.0) -> Any:
-        assert lv.session is not None
+        if lv.session is None:
+            raise Conflict("the experiment has ended")
         try:
             seq = lv.session.send(cmd)
         except CommandQueueFull as exc:
@@ -426,7 +481,22 @@ class Lab:
             raise Conflict(f"the worker did not apply the command within {timeout:g} s (it ended, or is stopping)")
         return ev
 
-    def set_gains(self, eid: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    def latest(self, eid: str) -> tuple[str, dict[str, Any] | None]:
+        """The status and the newest telemetry sample (by name) of an experiment, for streams."""
+        with self._lock:
+            lv = self.live.get(eid)
+        s = lv.session if lv is not None else None
+        if s is None or not len(s.live.buf):
+            return self._row(eid).status, None
+        row = np.array(s.live.buf[-1])
+        out: dict[str, Any] = {}
+        for name, w in s.layout.columns:
+            v = row[s.layout.slice(name)]
+            vals = [float(x) if np.isfinite(x) else None for x in v]
+            out[name] = vals[0] if w == 1 else vals
+        return ("paused" if lv is not None and lv.paused else "running"), out
+
+    def set_gains(self, eid: str, values: Mapping[str, Any], client: str = ANONYMOUS) -> dict[str, Any]:
         """Validate against the law's schema, apply in the worker (bumpless), and return the
         gains in force once the worker has applied them."""
         lv, _ = self._running_session(eid, "a gain change")
@@ -437,8 +507,9 @@ class Lab:
             raise BadRequest(_gain_errors(exc, lv.schema), errors=exc.errors(include_url=False, include_context=False)) from None
         except GainError as exc:
             raise BadRequest(str(exc)) from None
+        self._claim(eid, lv, client)
         clean = {k: (tuple(v) if isinstance(v, list | tuple) else v) for k, v in values.items()}
-        with lv.lock:
+        with self._slot(lv):
             ev = self._send(lv, msg.SetGains(values=clean))
             new = lv.schema.validate(values, base=lv.gains)
             lv.gains = _jsonable(new)
@@ -450,7 +521,7 @@ class Lab:
         lv = self._live(eid, row)
         return {"walls": lv.walls}
 
-    def put_walls(self, eid: str, walls: Mapping[str, Any]) -> dict[str, Any]:
+    def put_walls(self, eid: str, walls: Mapping[str, Any], client: str = ANONYMOUS) -> dict[str, Any]:
         lv, _ = self._running_session(eid, "a wall change")
         if lv.kind != "teleop":
             raise Conflict(f"experiment {eid} is a single-arm run; walls apply to a teleoperation experiment")
@@ -462,7 +533,8 @@ class Lab:
                 msg.WallRemove(name=k)  # validates the name
         except pydantic.ValidationError as exc:
             raise BadRequest(scenarios.describe_errors(exc)) from None
-        with lv.lock:
+        self._claim(eid, lv, client)
+        with self._slot(lv):
             old = dict(lv.walls)
             for name in old:
                 if name not in models:
@@ -482,14 +554,16 @@ class Lab:
                 lv.walls[name] = d
         return {"walls": lv.walls}
 
-    def operator(self, eid: str, target: tuple[float, ...]) -> dict[str, Any]:
-        lv, _ = self._running_session(eid, "an operator target")
-        ev = self._send(lv, msg.OperatorTarget(target=target))
+    def operator(self, eid: str, target: tuple[float, ...], client: str = ANONYMOUS) -> dict[str, Any]:
+        lv, _ = self._running_session(eid, "an operator target", client)
+        with self._slot(lv):
+            ev = self._send(lv, msg.OperatorTarget(target=target))
         return {"target": list(target), "applied_tick": ev.tick}
 
-    def reset_fault(self, eid: str) -> dict[str, Any]:
-        lv, _ = self._running_session(eid, "a fault reset")
-        self._send(lv, msg.ResetFault())
+    def reset_fault(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
+        lv, _ = self._running_session(eid, "a fault reset", client)
+        with self._slot(lv):
+            self._send(lv, msg.ResetFault())
         return self.describe(eid)
 
     # -- data --------------------------------------------------------------------------------
@@ -609,5 +683,19 @@ def _gain_errors(exc: pydantic.ValidationError, schema: Any) -> str:
     return "; ".join(dict.fromkeys(out))
 
 
-__all__ = ["EXPERIMENT_ID", "FINAL", "BadRequest", "Busy", "Conflict", "ExperimentRequest", "Lab", "LabError",
-           "NotFound", "OperatorRequest", "Unavailable"]
+__all__ = [
+    "ANONYMOUS",
+    "EXPERIMENT_ID",
+    "FINAL",
+    "LEASE_S",
+    "MAX_INFLIGHT",
+    "BadRequest",
+    "Busy",
+    "Conflict",
+    "ExperimentRequest",
+    "Lab",
+    "LabError",
+    "NotFound",
+    "OperatorRequest",
+    "Unavailable",
+]

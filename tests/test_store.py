@@ -57,7 +57,7 @@ def test_rows_round_trip_with_json_and_utc_times(url):
     assert (got.status, got.metrics["e_final"], got.progress) == ("running", 1.5e-9, 0.25)
     with pytest.raises(AttributeError, match="no column 'bogus'"):
         store.update("a" * 12, bogus=1)
-    with pytest.raises(NotFound, match="no experiment 'b+'; the store has 1"):
+    with pytest.raises(NotFound, match=r"no experiment 'b+'; the store has 1"):
         store.get("b" * 12)
     store.delete("a" * 12)
     with pytest.raises(NotFound):
@@ -124,5 +124,5 @@ def test_sqlite_is_a_real_file_in_wal_mode(tmp_path):
 
 
 def test_a_bad_url_is_named():
-    with pytest.raises(ValueError, match="'mysql://x': .*sqlite:///PATH or postgresql://"):
+    with pytest.raises(ValueError, match=r"'mysql://x': .*sqlite:///PATH or postgresql://"):
         engine_for("mysql://x")

@@ -1,0 +1,412 @@
+"""The REST API on a real uvicorn server (``teletune serve`` in a process of its own, a free
+loopback port, a real SQLite file in its data directory), through plain httpx."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.conftest import free_port
+
+
+class Server:
+    def __init__(self, data_dir: Path, *extra: str):
+        self.port = free_port()
+        self.data_dir = data_dir
+        self.url = f"http://127.0.0.1:{self.port}"
+        cmd = [sys.executable, "-m", "teletune.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
+               "--no-warm", *extra]
+        self.log = open(data_dir.parent / f"serve-{self.port}.log", "w")
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(self.url + "/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"teletune serve did not come up: {self.output()}")
+            time.sleep(0.2)
+        self.client = httpx.Client(base_url=self.url, timeout=60)
+
+    def output(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return (self.data_dir.parent / f"serve-{self.port}.log").read_text()
+
+    def stop(self) -> None:
+        self.client.close()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+        self.log.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("serve") / "data")
+    yield s
+    s.stop()
+
+
+def wait_status(c, eid, done=("finished", "stopped", "failed"), timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        d = c.get(f"/api/experiments/{eid}").json()
+        if d["status"] in done:
+            return d
+        assert time.monotonic() < deadline, f"experiment {eid} still {d['status']} after {timeout} s"
+        time.sleep(0.1)
+
+
+def test_reference_routes(server):
+    c = server.client
+    h = c.get("/api/health").json()
+    assert h["status"] == "ok" and h["store"] == "sqlite" and "sim" in h["devices"]
+    assert (server.data_dir / "teletune.db").exists()
+    names = {r["name"] for r in c.get("/api/robots").json()}
+    assert {"omni", "planar_rrr", "urdf:PATH"} <= names
+    laws = {law["name"]: law for law in c.get("/api/controllers", params={"robot": "planar_rrr"}).json()}
+    ks = laws["ch3-null-space"]["gains"]["properties"]["ks"]
+    assert ks["x-size"] == 1 and ks["anyOf"][0]["minimum"] == 0.0 and ks["x-equation"] == "(3.15)"
+    assert laws["ch3-null-space"]["gains"]["properties"]["Kr"]["x-size"] == 3  # n of planar_rrr
+    assert any(cond["equation"] == "(3.16)" for cond in laws["ch3-null-space"]["conditions"])
+    assert {cond["equation"] for cond in laws["ch5-robust"]["conditions"]} >= {"(5.21)", "(5.22)", "(5.23)"}
+    ids = {s["id"] for s in c.get("/api/scenarios").json()}
+    assert "ch3-emk-nullspace" in ids and "ch7-teleop" in ids
+    full = c.get("/api/scenarios/ch3-emk-nullspace").json()
+    assert full["law"]["type"] == "ch3-null-space"
+    assert c.get("/openapi.json").json()["paths"]["/api/experiments/{eid}/gains"]["patch"]
+
+
+def test_user_scenarios_are_validated_and_stored(server):
+    c = server.client
+    body = c.get("/api/scenarios/ch3-emk").json()
+    body["id"] = "my-ch3"
+    body["duration"] = 0.5
+    r = c.post("/api/scenarios", json=body)
+    assert r.status_code == 201, r.text
+    assert c.get("/api/scenarios/my-ch3").json()["duration"] == 0.5
+    assert any(s["id"] == "my-ch3" and s["source"] == "stored" for s in c.get("/api/scenarios").json())
+    bad = dict(body, id="bad", bogus=1)
+    r = c.post("/api/scenarios", json=bad)
+    assert r.status_code == 422 and "unknown key 'bogus'" in r.json()["detail"]["message"]
+    r = c.post("/api/scenarios", json=dict(body, id="ch3-emk"))
+    assert r.status_code == 409
+    r = c.post("/api/scenarios", json=dict(body, id="evil", robot="urdf:/etc/passwd"))
+    assert r.status_code == 422 and "only the built-in robots and files inside the data directory" in r.text
+    assert c.get("/api/scenarios/evil").status_code == 404
+
+
+def test_a_simulate_experiment_from_creation_to_its_downloads(server, tmp_path):
+    import pyarrow.parquet as pq
+    import scipy.io
+
+    c = server.client
+    r = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "duration_s": 1.5,
+                                         "overrides": {"gains.ks": 3.0}})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    assert r.json()["status"] == "created" and r.json()["gains"]["ks"] == 3.0
+    assert c.post(f"/api/experiments/{eid}/start").json()["status"] == "running"
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 409  # only a created one starts
+    d = wait_status(c, eid)
+    assert d["status"] == "finished", d
+    assert d["progress"] == 1.0 and d["recording_bytes"] > 0
+    m = d["metrics"]
+    assert m["sim_time_s"] == pytest.approx(1.5, abs=1e-9) and m["e_final"] < 1e-2
+
+    csv = c.get(f"/api/experiments/{eid}/data", params={"format": "csv", "signals": "diag.e,tau"})
+    assert csv.status_code == 200 and csv.headers["content-type"].startswith("text/csv")
+    lines = csv.text.splitlines()
+    head = lines[0].split(",")
+    assert head[:3] == ["t", "diag.e.0", "diag.e.1"]
+    rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    e_cols = [i for i, h in enumerate(head) if h.startswith("diag.e.")]
+    tau_cols = [i for i, h in enumerate(head) if h.startswith("tau.")]
+    en = np.linalg.norm(rows[:, e_cols], axis=1)
+    assert en[-1] == pytest.approx(m["e_final"], rel=1e-12)
+    assert en.max() == pytest.approx(m["e_max"], rel=1e-12)
+    assert np.abs(rows[:, tau_cols]).max() == pytest.approx(m["tau_max"], rel=1e-12)
+
+    mat = tmp_path / "x.mat"
+    mat.write_bytes(c.get(f"/api/experiments/{eid}/data", params={"format": "mat"}).content)
+    mm = scipy.io.loadmat(mat)
+    assert mm["t"][-1, 0] == pytest.approx(1.5) and np.array_equal(mm["diag_e_0"][:, 0], rows[:, e_cols[0]])
+    import io
+
+    table = pq.read_table(io.BytesIO(c.get(f"/api/experiments/{eid}/data", params={"format": "parquet"}).content))
+    assert np.array_equal(table.column("diag.e.1").to_numpy(), rows[:, e_cols[1]])
+    mcap = tmp_path / "x.mcap"
+    mcap.write_bytes(c.get(f"/api/experiments/{eid}/data", params={"format": "mcap"}).content)
+    from server import recording
+
+    assert np.array_equal(recording.read_all(mcap)[:, recording.info(mcap).layout.slice("diag.e")], rows[:, e_cols])
+    win = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "q", "t0": 0.5, "t1": 0.502}).json()
+    assert [r[0] for r in win["rows"]] == pytest.approx([0.5, 0.501, 0.502])
+
+    page = c.get("/api/experiments", params={"status": "finished", "scenario": "ch3-emk-nullspace"}).json()
+    assert eid in [i["id"] for i in page["items"]]
+    assert c.delete(f"/api/experiments/{eid}").status_code == 204
+    assert c.get(f"/api/experiments/{eid}").status_code == 404
+    assert not (server.data_dir / "experiments" / eid).exists()
+
+
+def test_bad_input_is_refused_naming_field_value_and_range_and_changes_nothing(server):
+    c = server.client
+    before = c.get("/api/experiments").json()["total"]
+    raw = {"content-type": "application/json"}
+    cases = [
+        ('{"scenario": "ch3-emk", "duration_s": NaN}', "duration_s = nan"),
+        ('{"scenario": "ch3-emk", "duration_s": Infinity}', "duration_s = inf"),
+        ('{"scenario": "ch3-emk", "duration_s": -1}', "duration_s = -1: allowed: greater than 0"),
+        ('{"scenario": "ch3-emk", "rate_hz": 1e9}', "rate_hz = 1000000000.0: allowed: less than or equal to 20000"),
+        ('{"scenario": "ch3-emk", "mode": "fast"}', "mode = 'fast'"),
+        ('{"scenario": "ch3-emk", "bogus": 1}', "bogus: unknown field"),
+        ('{"scenario": "ch3-emk", "overrides": {"gains.Kr": NaN}}', "gains.Kr = nan"),
+        ('{"scenario": "ch3-emk", "overrides": {"gains.Kr": -5}}', "gain 'Kr' = -5.0 is not allowed; allowed: a number or a list of 3 numbers, each finite in [0, 1000] N m s/rad"),
+    ]
+    for body, message in cases:
+        r = c.post("/api/experiments", content=body, headers=raw)
+        assert r.status_code == 422, (body, r.text)
+        assert message in r.json()["detail"]["message"], (body, r.json())
+    r = c.post("/api/experiments", json={"scenario": "no-such"})
+    assert r.status_code == 404 and "ch3-emk" in r.json()["detail"]["built_in"]
+    assert c.get("/api/experiments/nothex").status_code == 404
+    assert c.get("/api/experiments/0123456789ab").status_code == 404
+    assert c.get("/api/experiments", params={"status": "lost"}).status_code == 400
+    r = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 6 * 86400})
+    assert r.status_code == 422 and "GiB" in r.json()["detail"]["message"] and r.json()["detail"]["estimate_bytes"] > 0
+    big = json.dumps({"scenario": "ch3-emk", "overrides": {"notes": "x" * (1 << 20)}})
+    assert c.post("/api/experiments", content=big, headers=raw).status_code == 413
+    assert c.get("/api/experiments").json()["total"] == before  # a rejected request changes nothing
+
+
+def test_the_host_header_is_checked_against_dns_rebinding(server):
+    r = httpx.get(server.url + "/api/health", headers={"Host": "evil.example:80"})
+    assert r.status_code == 421 and "not a name this server is bound to" in r.text
+    assert httpx.get(server.url + "/api/health", headers={"Host": f"localhost:{server.port}"}).status_code == 200
+
+
+def test_a_realtime_experiment_tuned_live(server):
+    """A gain PATCH on a running experiment: validated, applied by the worker from a given
+    tick, and seen in the recorded torque at that tick as (3.9) says. K_r = 0.5 and 1.0 keep
+    lambda_max(M^-1 K_r) T below 2 at 1 kHz (the thesis's 3 does not: model-notes.md)."""
+    c = server.client
+    r = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "mode": "realtime", "duration_s": 3.0,
+                                         "overrides": {"gains.Kr": 0.5}})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    assert c.patch(f"/api/experiments/{eid}/gains", json={"Kr": 5}).status_code == 409  # not running yet
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    other = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 1.0}).json()["id"]
+    busy = c.post(f"/api/experiments/{other}/start")
+    assert busy.status_code == 409 and "in use" in busy.json()["detail"]["message"]
+    time.sleep(1.0)
+    bad = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": [1, 2]})
+    assert bad.status_code == 422 and "a number or a list of 3 numbers" in bad.json()["detail"]["message"]
+    bad = c.patch(f"/api/experiments/{eid}/gains", content='{"ks": NaN}', headers={"content-type": "application/json"})
+    assert bad.status_code == 422 and "'ks'" in bad.json()["detail"]["message"]
+    bad = c.patch(f"/api/experiments/{eid}/gains", json={"kz": 1})
+    assert bad.status_code == 422 and "valid gains: alpha, Kr, ks" in bad.json()["detail"]["message"]
+    r = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": [1.0, 1.0, 1.0]})
+    assert r.status_code == 200, r.text
+    assert r.json()["gains"]["Kr"] == [1.0, 1.0, 1.0] and r.json()["gains"]["ks"] == 2.0
+    tick = r.json()["applied_tick"]
+    assert c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"] == [1.0, 1.0, 1.0]
+    assert c.post(f"/api/experiments/{eid}/pause").json()["status"] == "paused"
+    assert c.post(f"/api/experiments/{eid}/resume").json()["status"] == "running"
+    d = wait_status(c, eid)
+    assert d["status"] == "finished", d
+    assert d["loop"]["ticks"] > 2500 and d["faults"] == [] and d["recording_error"] is None
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
+    cols = data["columns"]
+    a = np.array(data["rows"], dtype=float)
+    k = int(np.searchsorted(a[:, cols.index("tick")], tick))
+    assert a[k, cols.index("tick")] == tick
+    tau = a[:, [i for i, n in enumerate(cols) if n.startswith("tau.")]]
+    rr = a[:, [i for i, n in enumerate(cols) if n.startswith("diag.r.")]]
+    # (3.9) tau = Y phi + K_r r + J^T e - y_s J_s^T: a step of K_r by 0.5 steps tau by 0.5 r at tick
+    # k, on top of the smooth change of the other terms (their second difference). (The step
+    # stays below the rate limit of 0.015 N m per tick, which would spread a larger one.)
+    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2])
+    smooth = np.abs(np.diff(tau[k - 60:k], n=2, axis=0)).max()
+    assert np.abs(rr[k]).max() > 40 * smooth  # the step is visible
+    assert np.abs(tau[k] - tau[k - 1]).max() < 0.014
+    np.testing.assert_allclose(step, 0.5 * rr[k], atol=3 * smooth)
+    assert c.get(f"/api/experiments/{other}").json()["status"] == "created"
+
+
+def test_estop_stops_every_realtime_experiment(server):
+    c = server.client
+    eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime"}).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    time.sleep(0.5)
+    r = c.post("/api/estop")
+    assert r.status_code == 200 and eid in r.json()["stopped"]
+    d = c.get(f"/api/experiments/{eid}").json()
+    assert d["status"] == "stopped" and d["metrics"]["samples"] > 100
+
+
+def test_a_token_guards_every_route_but_health(tmp_path):
+    s = Server(tmp_path / "data", "--token", "s3cret")
+    try:
+        assert httpx.get(s.url + "/api/health").status_code == 200
+        r = httpx.get(s.url + "/api/experiments")
+        assert r.status_code == 401 and "Authorization: Bearer" in r.text
+        assert httpx.get(s.url + "/api/experiments", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert httpx.get(s.url + "/api/experiments", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    finally:
+        s.stop()
+
+
+def test_a_server_killed_while_recording_leaves_a_readable_recording_and_is_marked_failed_on_restart(tmp_path):
+    from server import recording
+
+    data = tmp_path / "data"
+    s = Server(data)
+    c = s.client
+    eid = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "mode": "realtime", "duration_s": 60}).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    time.sleep(2.0)
+    killed_ns = time.time_ns()
+    os.kill(s.proc.pid, signal.SIGKILL)
+    s.proc.wait(10)
+    s.client.close()
+    s.log.close()
+    path = data / "experiments" / eid / "recording.mcap"
+    rows = recording.read_all(path)
+    meta = recording.info(path).meta
+    last_ns = meta["start_ns"] + rows[-1, 0] * 1e9
+    assert len(rows) > 1500
+    # at most the last 100 ms lost (the recorder closes a chunk every 50 ms); 20 ms more for
+    # the recording's clock, taken when the worker had started
+    assert killed_ns - last_ns < 120e6, (killed_ns - last_ns) / 1e6
+    s2 = Server(data)
+    try:
+        d = s2.client.get(f"/api/experiments/{eid}").json()
+        assert d["status"] == "failed" and d["reason"] == "server stopped while running"
+        assert "marked 1 experiment(s)" in s2.output()
+    finally:
+        s2.stop()
+
+
+def test_one_operator_lease_per_experiment(server):
+    c = server.client
+    eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 30,
+                                           "overrides": {"gains.Kr": 0.5}}).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    try:
+        a, b = {"X-Teletune-Client": "alice"}, {"X-Teletune-Client": "bob"}
+        assert c.patch(f"/api/experiments/{eid}/gains", json={"Kr": 0.6}, headers=a).status_code == 200
+        assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == "alice"
+        r = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": 0.7}, headers=b)
+        assert r.status_code == 409 and r.json()["detail"]["holder"] == "alice"
+        assert c.post(f"/api/experiments/{eid}/pause", headers=b).status_code == 409
+        assert c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"] == [0.6, 0.6, 0.6]  # nothing changed
+        assert c.post(f"/api/experiments/{eid}/lease/release", headers=b).status_code == 409  # not bob's to give
+        assert c.post(f"/api/experiments/{eid}/lease/release", headers=a).status_code == 200
+        assert c.patch(f"/api/experiments/{eid}/gains", json={"Kr": 0.7}, headers=b).status_code == 200
+        assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == "bob"
+    finally:
+        assert c.post(f"/api/experiments/{eid}/stop").json()["status"] == "stopped"  # anyone may stop
+
+
+def test_a_command_flood_gets_429_and_the_loop_goes_on(server):
+    from concurrent.futures import ThreadPoolExecutor
+
+    c = server.client
+    eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 30,
+                                           "overrides": {"gains.Kr": 0.5}}).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    time.sleep(0.3)
+
+    def patch(i):
+        with httpx.Client(base_url=server.url, timeout=30) as cl:
+            return cl.patch(f"/api/experiments/{eid}/gains", json={"ks": 1.0 + (i % 7) * 0.1}).status_code
+
+    with ThreadPoolExecutor(48) as pool:
+        codes = list(pool.map(patch, range(240)))
+    assert set(codes) <= {200, 429} and codes.count(429) > 0 and codes.count(200) > 0, sorted(set(codes))
+    d = c.post(f"/api/experiments/{eid}/stop").json()
+    assert d["status"] == "stopped" and d["faults"] == []
+    assert d["loop"]["longest_miss_run"] < 20  # no safe stop: the flood never held the loop up
+
+
+def test_a_websocket_streams_the_newest_samples(server):
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    c = server.client
+    eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 1.5,
+                                           "overrides": {"gains.Kr": 0.5}}).json()["id"]
+    ws_url = server.url.replace("http", "ws") + f"/api/experiments/{eid}/stream"
+    for bad in ("?rate=1000", "?rate=nan", "?rate=0"):
+        with connect(ws_url + bad) as ws, pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1008 and "rate" in info.value.rcvd.reason
+    with connect(ws_url, additional_headers={"Origin": "http://evil.example"}) as ws, pytest.raises(ConnectionClosed) as info:
+        ws.recv(timeout=10)
+    assert info.value.rcvd.code == 1008 and "origin" in info.value.rcvd.reason
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    frames = []
+    with connect(ws_url + "?rate=50", additional_headers={"Origin": server.url}) as ws:
+        while True:
+            frame = json.loads(ws.recv(timeout=30))
+            frames.append(frame)
+            if frame["status"] not in ("running", "paused", "created"):
+                break
+    samples = [f["sample"] for f in frames if f["sample"] is not None]
+    assert frames[-1]["status"] == "finished"
+    ts = [smp["t"] for smp in samples]
+    assert len(samples) > 20 and all(b >= a for a, b in zip(ts, ts[1:], strict=False))
+    assert len(samples[0]["q"]) == 3 and "diag.e" in samples[0]
+    # at 50 Hz over a 1.5 s run: about 75 frames, never the loop's 1500 samples
+    assert len(samples) < 150
+
+
+def test_sigterm_stops_running_experiments_and_closes_their_recordings(tmp_path):
+    from mcap.reader import make_reader
+
+    data = tmp_path / "data"
+    s = Server(data)
+    eid = s.client.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime"}).json()["id"]
+    assert s.client.post(f"/api/experiments/{eid}/start").status_code == 200
+    time.sleep(1.0)
+    s.stop()  # SIGTERM
+    assert s.proc.returncode == 0, s.output()
+    assert "running experiments were stopped" in s.output()
+    with open(data / "experiments" / eid / "recording.mcap", "rb") as fh:
+        summary = make_reader(fh).get_summary()  # finished: summary and index written
+    assert summary is not None and summary.statistics.message_count > 500
+    s2 = Server(data)
+    try:
+        d = s2.client.get(f"/api/experiments/{eid}").json()
+        tele = next(ch.id for ch in summary.channels.values() if ch.topic == "/telemetry")
+        assert d["status"] == "stopped" and d["metrics"]["samples"] == summary.statistics.channel_message_counts[tele]
+    finally:
+        s2.stop()
+
+
+def test_the_gain_sweep_example(server):
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "examples" / "gain_sweep.py"), "--url", server.url, "--values",
+                          "1,4", "--duration", "1.0", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out.stdout)
+    assert [r["ks"] for r in rows] == [1.0, 4.0] and all(r["status"] == "finished" for r in rows)
+    for r in rows:  # the table's numbers are the server's
+        assert server.client.get(f"/api/experiments/{r['id']}").json()["metrics"]["ys_final"] == r["ys_final"]
+    assert rows[0]["ys_final"] != rows[1]["ys_final"]

@@ -1,0 +1,150 @@
+"""MCAP recordings and their exports: exact round trips, windows, files cut short, a full disk."""
+
+import io
+import json
+import os
+
+import numpy as np
+import pytest
+
+from server import recording
+from server.telemetry import Layout
+
+LAYOUT = Layout([("t", 1), ("q", 3), ("tau", 3), ("diag.e", 2)])
+START = 1_765_000_000_000_000_000
+
+
+def rows(n=5000, seed=0):
+    rng = np.random.default_rng(seed)
+    r = rng.standard_normal((n, LAYOUT.width)) * np.logspace(-12, 3, LAYOUT.width)
+    r[:, 0] = np.arange(n) * 1e-3
+    return r
+
+
+@pytest.fixture
+def rec(tmp_path):
+    data = rows()
+    data[7, 2] = np.nan
+    data[8, 3] = np.inf
+    path = tmp_path / "recording.mcap"
+    recording.write_rows(path, LAYOUT, [data[i:i + 700] for i in range(0, len(data), 700)], START, {"id": "abc"})
+    return path, data
+
+
+def test_round_trip_is_exact_and_nonfinite_values_come_back_as_nan(rec):
+    path, data = rec
+    back = recording.read_all(path)
+    expect = data.copy()
+    expect[8, 3] = np.nan  # JSON has no infinity: written as null, read as NaN
+    assert back.shape == data.shape
+    assert np.array_equal(back, expect, equal_nan=True)
+    meta = recording.info(path).meta
+    assert meta["id"] == "abc" and meta["start_ns"] == START and recording.info(path).layout == LAYOUT
+
+
+def test_the_file_opens_with_the_mcap_librarys_own_indexed_reader(rec):
+    from mcap.reader import make_reader
+
+    path, data = rec
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == len(data)
+        schema, channel, message = next(reader.iter_messages(topics=["/telemetry"]))
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        obj = json.loads(message.data)
+        assert message.log_time == START and obj["q"] == data[0, 1:4].tolist()
+        assert json.loads(schema.data)["properties"]["q"]["minItems"] == 3
+
+
+def test_exports_agree_with_the_recording(rec, tmp_path):
+    import pyarrow.parquet as pq
+    import scipy.io
+
+    path, data = rec
+    expect = data.copy()
+    expect[8, 3] = np.nan
+    w = (data[:, 0] >= 0.5) & (data[:, 0] <= 1.25)
+
+    csv = b"".join(recording.export(path, "csv", ["tau"], 0.5, 1.25)).decode().splitlines()
+    assert csv[0] == "t,tau.0,tau.1,tau.2"
+    got = np.array([[float(v) for v in line.split(",")] for line in csv[1:]])
+    assert np.array_equal(got, expect[w][:, [0, 4, 5, 6]])
+
+    (tmp_path / "x.mat").write_bytes(b"".join(recording.export(path, "mat", ["q", "diag.e.1"])))
+    m = scipy.io.loadmat(tmp_path / "x.mat")
+    assert sorted(k for k in m if not k.startswith("__")) == ["diag_e_1", "q_0", "q_1", "q_2", "t"]
+    assert np.array_equal(m["q_1"][:, 0], expect[:, 2], equal_nan=True)
+    assert np.array_equal(m["diag_e_1"][:, 0], expect[:, 8])
+
+    table = pq.read_table(io.BytesIO(b"".join(recording.export(path, "parquet"))))
+    assert table.column_names == LAYOUT.names()
+    assert np.array_equal(table.column("tau.2").to_numpy(), expect[:, 6])
+
+    j = json.loads(b"".join(recording.export(path, "json", ["q.0"], None, 0.002)))
+    assert j == {"columns": ["t", "q.0"], "rows": [[0.0, data[0, 1]], [0.001, data[1, 1]], [0.002, data[2, 1]]]}
+
+    window = tmp_path / "w.mcap"
+    window.write_bytes(b"".join(recording.export(path, "mcap", ["q"], 1.0, 1.01)))
+    assert recording.info(window).layout == Layout([("t", 1), ("q", 3)])
+    assert np.array_equal(recording.read_all(window), expect[1000:1011, :4])
+    whole = b"".join(recording.export(path, "mcap"))
+    assert whole == path.read_bytes()
+
+
+def test_bad_export_requests_name_what_is_allowed(rec):
+    path, _ = rec
+    with pytest.raises(KeyError, match=r"'x' is not a recorded signal; signals: t, q, tau, diag\.e"):
+        list(recording.export(path, "csv", ["x"]))
+    with pytest.raises(ValueError, match="format = 'xls'; allowed: mcap, csv, mat, parquet, json"):
+        list(recording.export(path, "xls"))
+
+
+def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(tmp_path):
+    data = rows(3000)
+    path = tmp_path / "cut.mcap"
+    sink = recording.McapSink(path, LAYOUT, START)
+    for i in range(0, 3000, 100):  # 100 rows, then a flush: as the recorder does every 50 ms
+        sink.write(data[i:i + 100])
+        sink.flush()
+    sink.close()
+    full = path.read_bytes()
+    for frac in (0.33, 0.5, 0.67, 0.9):
+        cut = int(len(full) * frac)
+        (tmp_path / "part.mcap").write_bytes(full[:cut])
+        back = recording.read_all(tmp_path / "part.mcap")
+        assert len(back) % 100 == 0  # whole chunks only, never a torn row
+        assert 3000 * frac - 300 <= len(back) < 3000  # the chunk being cut is lost, not the ones before
+        assert np.array_equal(back, data[:len(back)])
+    (tmp_path / "part.mcap").write_bytes(full[:len(full) - 10])  # only the summary is lost
+    assert len(recording.read_all(tmp_path / "part.mcap")) == 3000
+
+
+def test_a_full_disk_stops_the_recording_with_an_error_and_reading_goes_on(tmp_path):
+    """/dev/full fails every write with ENOSPC, as a full disk does."""
+    from server.recorder import Recorder
+    from server.telemetry import Ring, Writer
+
+    ring = Ring.create(LAYOUT.width, 4096)
+    try:
+        os.symlink("/dev/full", tmp_path / "recording.mcap")
+        sink = recording.McapSink(tmp_path / "recording.mcap", LAYOUT, START)
+        rec = Recorder(ring, LAYOUT.names(), tmp_path, period=0.01, mcap=sink)
+        seen = []
+        rec.callbacks.append(lambda r: seen.append(len(r)))
+        rec.start()
+        data = rows(500)
+        writer = Writer(ring)
+        for r in data:
+            writer.write(r)
+        import time
+
+        deadline = time.monotonic() + 10
+        while sum(seen) < 500 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        out = rec.finish(csv_name=None)
+        assert rec.error is not None and "No space left on device" in rec.error and "control went on" in rec.error
+        assert sum(seen) == 500 and len(out) == 500  # the rows kept coming after the error
+        assert np.array_equal(np.asarray(out), data)
+    finally:
+        ring.close()
