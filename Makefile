@@ -28,7 +28,7 @@ test: install system-test-deps
 	$(PY) -m pytest
 
 lint: install
-	$(VENV)/bin/ruff check robots controllers sim scenarios server teletune tests benchmarks
+	$(VENV)/bin/ruff check robots controllers sim scenarios server teletune tests benchmarks examples
 	$(VENV)/bin/mypy
 
 bench: install

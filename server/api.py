@@ -37,12 +37,18 @@ CLIENT = Header(ANONYMOUS, alias="X-Teletune-Client", max_length=128,
 
 
 def _version() -> str:
-    try:
-        from importlib.metadata import version
+    global _VERSION
+    if _VERSION is None:  # importlib.metadata reads the installed files: once
+        try:
+            from importlib.metadata import version
 
-        return version("teletune")
-    except Exception:
-        return "unknown"
+            _VERSION = version("teletune")
+        except Exception:
+            _VERSION = "unknown"
+    return _VERSION
+
+
+_VERSION: str | None = None
 
 
 def _error(status: int, message: str, **detail: Any) -> JSONResponse:
@@ -92,6 +98,56 @@ def _safe(v: Any) -> Any:
         return repr(v)
 
 
+class _Guard:
+    """Pure ASGI middleware (cheaper than Starlette's BaseHTTPMiddleware on every request):
+    the receipt time, the Host check, the body limit and the bearer token. Websockets are
+    checked in their route, where the close reason can be given."""
+
+    def __init__(self, app: Any, allowed_hosts: set[str], token: str | None):
+        self.app, self.allowed_hosts, self.token = app, allowed_hosts, token
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        import time
+
+        scope.setdefault("state", {})["received"] = time.monotonic()
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        host = headers.get("host", "").lower()
+        name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
+        if name not in self.allowed_hosts:
+            return await _error(421, f"Host {host!r} is not a name this server is bound to; allowed: "
+                                f"{sorted(self.allowed_hosts)}")(scope, receive, send)
+        size = headers.get("content-length")
+        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
+            return await _error(413, f"the body is {size} bytes; the limit is {MAX_BODY} bytes")(scope, receive, send)
+        path = scope.get("path", "")
+        if self.token is not None and path != "/api/health" and path.startswith("/api"):
+            got = headers.get("authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Bearer {self.token}".encode()):
+                return await _error(401, "this server needs 'Authorization: Bearer TOKEN' (printed when it started)")(
+                    scope, receive, send)
+        if size is None and scope.get("method") in ("POST", "PUT", "PATCH"):  # chunked: read it here, bounded
+            body, more = b"", True
+            while more:
+                message = await receive()
+                body += message.get("body", b"")
+                more = message.get("more_body", False)
+                if len(body) > MAX_BODY:
+                    return await _error(413, f"the body is over {MAX_BODY} bytes, the limit")(scope, receive, send)
+            sent = False
+
+            async def replay() -> Any:
+                nonlocal sent
+                if not sent:
+                    sent = True
+                    return {"type": "http.request", "body": body, "more_body": False}
+                return await receive()
+
+            return await self.app(scope, replay, send)
+        return await self.app(scope, receive, send)
+
+
 def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), token: str | None = None,
                cors_origins: Sequence[str] = (), viser_url: str | None = None) -> FastAPI:
     """The app over ``lab``. ``hosts``: the names clients may reach it by (the Host header);
@@ -101,27 +157,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     app.state.lab = lab
     allowed_hosts = {h.lower() for h in hosts}
 
-    @app.middleware("http")
-    async def guard(request: Request, call_next: Any) -> Any:
-        import time
-
-        request.state.received = time.monotonic()
-        host = (request.headers.get("host") or "").lower()
-        name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
-        if name not in allowed_hosts:
-            return _error(421, f"Host {host!r} is not a name this server is bound to; allowed: {sorted(allowed_hosts)}")
-        size = request.headers.get("content-length")
-        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
-            return _error(413, f"the body is {size} bytes; the limit is {MAX_BODY} bytes")
-        if token is not None and request.url.path != "/api/health" and request.url.path.startswith("/api"):
-            got = request.headers.get("authorization", "")
-            if not hmac.compare_digest(got.encode(), f"Bearer {token}".encode()):
-                return _error(401, "this server needs 'Authorization: Bearer TOKEN' (printed when it started)")
-        if request.method in ("POST", "PUT", "PATCH") and size is None:
-            body = await request.body()
-            if len(body) > MAX_BODY:
-                return _error(413, f"the body is {len(body)} bytes; the limit is {MAX_BODY} bytes")
-        return await call_next(request)
+    app.add_middleware(_Guard, allowed_hosts=allowed_hosts, token=token)
 
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
@@ -154,7 +190,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
 
     # -- reference -------------------------------------------------------------------------
     @app.get("/api/health")
-    def health() -> dict[str, Any]:
+    async def health() -> dict[str, Any]:
         return {"status": "ok", "version": _version(), "viser_url": viser_url, "devices": ["sim", "omni"],
                 "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
 

@@ -116,6 +116,10 @@ class Live:
     #: the operator lease: (client id, its expiry on time.monotonic())
     lease: tuple[str, float] | None = None
     inflight: int = 0
+    #: the experiment's row as last written by this lab (the only writer of its rows), so a
+    #: status GET of a running experiment needs no query
+    row: dict[str, Any] | None = None
+    progress_written: float = 0.0
 
 
 def _jsonable(v: Any) -> Any:
@@ -277,6 +281,13 @@ class Lab:
                              f"{self.data_dir} has {free / 2**30:.3g} GiB free; shorten the run", estimate_bytes=need,
                              free_bytes=free)
 
+    def _update(self, eid: str, **fields: Any) -> None:
+        row = self.store.update(eid, **fields)
+        with self._lock:
+            lv = self.live.get(eid)
+            if lv is not None:
+                lv.row = row.to_dict()
+
     def _row(self, eid: str) -> ExperimentRow:
         try:
             return self.store.get(eid)
@@ -297,14 +308,16 @@ class Lab:
 
     def describe(self, eid: str) -> dict[str, Any]:
         """``GET /api/experiments/{id}``."""
-        row = self._row(eid)
-        d = row.to_dict()
+        with self._lock:
+            lv = self.live.get(eid)
+            cached = dict(lv.row) if lv is not None and lv.row is not None else None
+        d = cached if cached is not None and cached["status"] in ACTIVE else self._row(eid).to_dict()
+        row = _Status(d["status"])
         d.pop("owner", None)
         req = d.pop("request")
         d["overrides"] = req.get("overrides", {})
-        with self._lock:
-            lv = self.live.get(eid)
         if lv is not None and lv.session is not None and row.status in ACTIVE:
+            d["progress"] = self._progress_of(lv.session)
             d["loop"] = lv.session.live.stats()
             d["faults"] = list(lv.session.faults)
             d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
@@ -342,7 +355,7 @@ class Lab:
         else:
             run = OfflineRun(req["scenario"], out, time.time_ns(), {"id": eid, "scenario": row.scenario_id})
             lv.offline = run.start()
-        self.store.update(eid, status="running", started_at=utcnow(), recording=str(out / "recording.mcap"))
+        self._update(eid, status="running", started_at=utcnow(), recording=str(out / "recording.mcap"))
         return self.describe(eid)
 
     def pause(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
@@ -364,7 +377,7 @@ class Lab:
         elif lv.offline is not None:
             (lv.offline.pause if pause else lv.offline.resume)()
         lv.paused = pause
-        self.store.update(eid, status=have)
+        self._update(eid, status=have)
         return self.describe(eid)
 
     def stop(self, eid: str) -> dict[str, Any]:
@@ -477,8 +490,10 @@ class Lab:
             or isinstance(e, msg.Finished), timeout)
         if isinstance(ev, msg.Rejected):
             raise BadRequest(ev.message)
-        if ev is None or isinstance(ev, msg.Finished):
-            raise Conflict(f"the worker did not apply the command within {timeout:g} s (it ended, or is stopping)")
+        if isinstance(ev, msg.Finished):
+            raise Conflict(f"the experiment ended ({ev.reason}) before the worker applied the command")
+        if ev is None:
+            raise Conflict(f"the worker did not apply the command within {timeout:g} s (it is stopping)")
         return ev
 
     def latest(self, eid: str) -> tuple[str, dict[str, Any] | None]:
@@ -513,8 +528,10 @@ class Lab:
             ev = self._send(lv, msg.SetGains(values=clean))
             new = lv.schema.validate(values, base=lv.gains)
             lv.gains = _jsonable(new)
-            self.store.update(eid, gains=lv.gains)
-        return {"gains": lv.gains, "applied_tick": ev.tick}
+            self._update(eid, gains=lv.gains)
+        s = lv.session
+        t0 = s.clock_t0_ns if s is not None else None
+        return {"gains": lv.gains, "applied_tick": ev.tick, "clock_t0_s": None if t0 is None else t0 * 1e-9}
 
     def walls(self, eid: str) -> dict[str, Any]:
         row = self._row(eid)
@@ -601,8 +618,10 @@ class Lab:
                 s = lv.session
                 s.pump()
                 if s.running and not final:
-                    if s.spec.duration:
-                        self.store.update(eid, progress=self._progress_of(s))
+                    now = time.monotonic()
+                    if s.spec.duration and now - lv.progress_written > 1.0:  # the store's copy, once a second
+                        lv.progress_written = now
+                        self._update(eid, progress=self._progress_of(s))
                     return
                 s.wait(10)
                 summary = s.finish()
@@ -615,7 +634,7 @@ class Lab:
                 elif lv.stop_asked or summary.get("stop_reason") == "stopped":
                     status, reason = "stopped", "stopped by request"
                 metrics = {k: v for k, v in summary.items() if k not in ("loop", "faults", "files", "os_realtime")}
-                self.store.update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
+                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
                                   loop=_jsonable(summary.get("loop", {})), faults=list(s.faults),
                                   progress=1.0 if status == "finished" else self._progress_of(s),
                                   recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"),
@@ -626,8 +645,10 @@ class Lab:
             elif lv.offline is not None:
                 run = lv.offline
                 if run.alive and not final:
-                    if not lv.paused:
-                        self.store.update(eid, progress=run.progress)
+                    now = time.monotonic()
+                    if not lv.paused and now - lv.progress_written > 1.0:
+                        lv.progress_written = now
+                        self._update(eid, progress=run.progress)
                     return
                 run.proc.join(5)
                 if lv.stop_asked:
@@ -638,7 +659,7 @@ class Lab:
                     status = "failed" if "error" in summary else "finished"
                     reason = summary.get("error")
                 metrics = {k: v for k, v in summary.items() if k not in ("trace", "files")}
-                self.store.update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
+                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
                                   progress=run.progress,
                                   recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"))
                 lv.offline = None
@@ -663,11 +684,16 @@ class Lab:
                         lv.offline.stop()
                     self._poll(eid, lv, final=True)
                 except Exception:
-                    self.store.update(eid, status="failed", reason=INTERRUPTED, ended_at=utcnow())
+                    self._update(eid, status="failed", reason=INTERRUPTED, ended_at=utcnow())
         self._stop.set()
         self._monitor.join(2)
         self.sessions.close()
         self.store.close()
+
+
+@dataclasses.dataclass
+class _Status:
+    status: str
 
 
 def _gain_errors(exc: pydantic.ValidationError, schema: Any) -> str:

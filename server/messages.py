@@ -12,7 +12,7 @@ Commands (parent to worker, through the bounded command queue; also the REST bod
 The operator's heartbeat is not a command: it is a time stamp the parent writes into the
 telemetry ring's header (:meth:`server.telemetry.Ring.beat`), which the loop reads every tick.
 
-Events (worker to parent): :class:`Started`, :class:`Applied` (a command in effect from a
+Events (worker to parent): :class:`Started`, :class:`Clock` (the loop's time origin), :class:`Applied` (a command in effect from a
 given tick), :class:`Rejected` (a command the worker refused), :class:`Fault`, :class:`Hold`,
 :class:`WorkerError` (it could not start, or the loop raised) and :class:`Finished`.
 """
@@ -126,6 +126,14 @@ class Started(_Message):
         return Layout(self.layout).names()
 
 
+class Clock(_Message):
+    """The loop's time origin: its recorded ``wall`` column is seconds since ``t0_ns``
+    (CLOCK_MONOTONIC, the clock of ``time.monotonic_ns``). Sent once, as the loop starts."""
+
+    type: Literal["clock"] = "clock"
+    t0_ns: int
+
+
 class Applied(_Message):
     """Commands in effect from tick ``tick`` on: their ``seqs`` (the handle's numbers) and
     types, in the order they were applied (one event per tick, however many were taken)."""
@@ -174,11 +182,11 @@ class Finished(_Message):
     wall_end: float
 
 
-Event = Annotated[Warm | Started | Applied | Rejected | Fault | Hold | WorkerError | Finished, Field(discriminator="type")]
+Event = Annotated[Warm | Started | Clock | Applied | Rejected | Fault | Hold | WorkerError | Finished, Field(discriminator="type")]
 
 
 __all__ = [
-    "COMMAND", "COMMAND_TYPES", "Applied", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
+    "COMMAND", "COMMAND_TYPES", "Applied", "Clock", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
     "Rejected", "ResetFault", "Resume", "SetGains", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
     "WallUpdate", "Warm", "WorkerError",
 ]

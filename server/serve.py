@@ -62,6 +62,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     from .api import create_app
     from .lab import Lab
 
+    # the API's threads wait for the interpreter behind the recorder's and the monitor's: a
+    # shorter switch interval than the default 5 ms keeps a status GET's latency to about 1 ms
+    sys.setswitchinterval(5e-4)
     folder = Path(data_dir) if data_dir else default_data_dir()
     token, generated = resolve_token(host, token)
     lab = Lab(folder, db, warm=warm)

@@ -59,6 +59,8 @@ class Session:
         self.info: msg.Started | None = None
         self.summary: dict[str, Any] | None = None
         self.t_start = 0.0
+        #: the loop's time origin (CLOCK_MONOTONIC ns): ``wall`` is seconds since it
+        self.clock_t0_ns: int | None = None
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
 
@@ -141,6 +143,8 @@ class Session:
                 self.events.append(ev)
                 if isinstance(ev, msg.Fault):
                     self.faults.append({"fault": ev.fault, "message": ev.message})
+                if isinstance(ev, msg.Clock):
+                    self.clock_t0_ns = ev.t0_ns
                 if self.recorder is not None:
                     self.recorder.event(ev.model_dump(mode="json"))
             if new:

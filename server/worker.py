@@ -109,6 +109,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
     # t = 0 a little ahead (the parent has just been told the loop starts): the first tick is
     # then on time instead of missed (it was, by the set-up below, and the arm got 1 ms of zero torque)
     clock.restart(lead=max(clock.T, 0.005))
+    ev_q.put(msg.Clock(t0_ns=clock.t0_ns))
     exp.last_heartbeat = 0.0  # a run starts with a heartbeat; later ones come through the ring's header
     fault_col = exp.layout.index("fault")
     T = clock.T

@@ -371,7 +371,7 @@ def test_a_websocket_streams_the_newest_samples(server):
     samples = [f["sample"] for f in frames if f["sample"] is not None]
     assert frames[-1]["status"] == "finished"
     ts = [smp["t"] for smp in samples]
-    assert len(samples) > 20 and all(b >= a for a, b in zip(ts, ts[1:], strict=False))
+    assert len(samples) > 20 and bool(np.all(np.diff(ts) >= 0))
     assert len(samples[0]["q"]) == 3 and "diag.e" in samples[0]
     # at 50 Hz over a 1.5 s run: about 75 frames, never the loop's 1500 samples
     assert len(samples) < 150
@@ -410,3 +410,20 @@ def test_the_gain_sweep_example(server):
     for r in rows:  # the table's numbers are the server's
         assert server.client.get(f"/api/experiments/{r['id']}").json()["metrics"]["ys_final"] == r["ys_final"]
     assert rows[0]["ys_final"] != rows[1]["ys_final"]
+
+
+def test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error(tmp_path):
+    """schemathesis generates requests from /openapi.json (its coverage and fuzzing phases,
+    seeded) and checks that none gets a 5xx."""
+    import shutil
+
+    s = Server(tmp_path / "data")
+    try:
+        st = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
+        assert st, "schemathesis is a test dependency (pip install -e .[test])"
+        out = subprocess.run([st, "run", s.url + "/openapi.json", "--checks", "not_a_server_error", "-n", "25",
+                              "--seed", "1", "--no-color"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+        assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+        assert " passed" in out.stdout and "failed" not in out.stdout.split("Test cases:")[-1], out.stdout[-2000:]
+    finally:
+        s.stop()

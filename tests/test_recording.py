@@ -31,15 +31,23 @@ def rec(tmp_path):
     return path, data
 
 
-def test_round_trip_is_exact_and_nonfinite_values_come_back_as_nan(rec):
+def test_round_trip_is_exact_nan_and_infinity_included(rec):
     path, data = rec
     back = recording.read_all(path)
-    expect = data.copy()
-    expect[8, 3] = np.nan  # JSON has no infinity: written as null, read as NaN
     assert back.shape == data.shape
-    assert np.array_equal(back, expect, equal_nan=True)
+    assert np.array_equal(back, data, equal_nan=True) and back[8, 3] == np.inf
     meta = recording.info(path).meta
     assert meta["id"] == "abc" and meta["start_ns"] == START and recording.info(path).layout == LAYOUT
+
+
+def test_the_json_encoding_round_trips_with_nonfinite_values_as_nan(tmp_path):
+    data = rows(300)
+    data[7, 2], data[8, 3] = np.nan, np.inf
+    path = tmp_path / "j.mcap"
+    recording.write_rows(path, LAYOUT, [data], START, encoding="json")
+    expect = data.copy()
+    expect[8, 3] = np.nan  # JSON has no infinity: written as null, read as NaN
+    assert np.array_equal(recording.read_all(path), expect, equal_nan=True)
 
 
 def test_the_file_opens_with_the_mcap_librarys_own_indexed_reader(rec):
@@ -50,11 +58,23 @@ def test_the_file_opens_with_the_mcap_librarys_own_indexed_reader(rec):
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == len(data)
-        schema, channel, message = next(reader.iter_messages(topics=["/telemetry"]))
-        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
-        obj = json.loads(message.data)
-        assert message.log_time == START and obj["q"] == data[0, 1:4].tolist()
-        assert json.loads(schema.data)["properties"]["q"]["minItems"] == 3
+        msgs = list(reader.iter_messages(topics=["/telemetry"]))
+    schema, channel, message = msgs[9]
+    assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf" and schema.name == "teletune.Telemetry"
+    assert message.log_time == START + 9_000_000
+    # decoded by the protobuf library from the schema in the file, as Foxglove and PlotJuggler do
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("teletune.Telemetry"))
+    m = cls.FromString(message.data)
+    assert m.t == data[9, 0] and list(m.q) == data[9, 1:4].tolist()
+    assert list(m.diag_e) == data[9, 7:9].tolist() and list(m.tau) == data[9, 4:7].tolist()
+    # and what the library writes for those values, we write
+    assert cls(t=m.t, q=m.q, tau=m.tau, diag_e=m.diag_e).SerializeToString() == message.data
 
 
 def test_exports_agree_with_the_recording(rec, tmp_path):
