@@ -58,6 +58,7 @@ def run_once(url: str, scenario: str, seconds: float, load: bool, overrides: dic
     gets: list[float] = []
     patches: list[tuple[float, int]] = []
     refused = [0]
+    errors = [0]
     frames = [0]
     threads = []
     if load:
@@ -67,7 +68,11 @@ def run_once(url: str, scenario: str, seconds: float, load: bool, overrides: dic
 
         def get() -> None:
             t0 = time.perf_counter()
-            gc.get(f"/api/experiments/{eid}")
+            try:
+                gc.get(f"/api/experiments/{eid}")
+            except httpx.HTTPError:  # counted and reported: a connection the server reset
+                errors[0] += 1
+                return
             gets.append(time.perf_counter() - t0)
 
         def patch() -> None:
@@ -111,7 +116,7 @@ def run_once(url: str, scenario: str, seconds: float, load: bool, overrides: dic
     c.delete(f"/api/experiments/{eid}")
     c.close()
     return {"loop": d["loop"], "ticks": d["loop"]["ticks"], "gets": gets, "patch_latency": lat,
-            "refused": refused[0], "frames": frames[0], "status": d["status"]}
+            "refused": refused[0], "errors": errors[0], "frames": frames[0], "status": d["status"]}
 
 
 def main() -> int:
@@ -142,8 +147,9 @@ def main() -> int:
         for r in range(args.rounds):
             for name in (("no clients", "load") if r % 2 == 0 else ("load", "no clients")):
                 out[name].append(run_once(url, args.scenario, args.seconds, name == "load", overrides))
-                print(f"round {r + 1}/{args.rounds} {name}: missed {out[name][-1]['loop']['missed_ticks']}, "
-                      f"late p99 {out[name][-1]['loop']['wake_late_p99_us']:.1f} us", file=sys.stderr)
+                x = out[name][-1]
+                print(f"round {r + 1}/{args.rounds} {name}: {x['status']}, {x['ticks']} ticks, missed "
+                      f"{x['loop']['missed_ticks']}, late p99 {x['loop']['wake_late_p99_us']:.1f} us", file=sys.stderr)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(60)
@@ -159,7 +165,8 @@ def main() -> int:
                 "get_p99_ms": float(np.percentile(gets, 99)) if len(gets) else None, "gets": len(gets),
                 "patch_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
                 "patch_p95_ms": float(np.percentile(lat, 95)) if len(lat) else None, "patches": len(lat),
-                "refused": sum(x["refused"] for x in runs), "frames": sum(x["frames"] for x in runs)}
+                "refused": sum(x["refused"] for x in runs), "errors": sum(x["errors"] for x in runs),
+                "frames": sum(x["frames"] for x in runs)}
 
     base, load = pooled(out["no clients"]), pooled(out["load"])
     print(f"{args.rounds} rounds of {args.seconds:g} s per condition, {args.scenario}, realtime over REST")
@@ -167,7 +174,7 @@ def main() -> int:
     for name, p in (("no clients", base), ("load", load)):
         print(f"{name:<12} {p['missed']:>8} {100 * p['missed_rate']:>7.3f}% {p['missed_rate'] / max(base['missed_rate'], 1e-12):>7.2f} "
               f"{p['wake_late_p99_us']:>26.1f}us {p['wake_late_p99_us'] / max(base['wake_late_p99_us'], 1e-9):>7.2f}")
-    print(f"load: {load['gets']} GETs, p99 {load['get_p99_ms']:.2f} ms; {load['patches']} PATCHes applied "
+    print(f"load: {load['gets']} GETs, p99 {load['get_p99_ms']:.2f} ms ({load['errors']} reset); {load['patches']} PATCHes applied "
           f"({load['refused']} refused), receipt to first tick p50 {load['patch_p50_ms']:.2f} ms, p95 "
           f"{load['patch_p95_ms']:.2f} ms; {load['frames']} websocket frames")
     if args.json:
