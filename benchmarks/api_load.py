@@ -116,7 +116,8 @@ def run_once(url: str, scenario: str, seconds: float, load: bool, overrides: dic
     c.delete(f"/api/experiments/{eid}")
     c.close()
     return {"loop": d["loop"], "ticks": d["loop"]["ticks"], "gets": gets, "patch_latency": lat,
-            "refused": refused[0], "errors": errors[0], "frames": frames[0], "status": d["status"]}
+            "refused": refused[0], "errors": errors[0], "frames": frames[0], "status": d["status"],
+            "reason": d["reason"]}
 
 
 def main() -> int:
@@ -149,7 +150,8 @@ def main() -> int:
                 out[name].append(run_once(url, args.scenario, args.seconds, name == "load", overrides))
                 x = out[name][-1]
                 print(f"round {r + 1}/{args.rounds} {name}: {x['status']}, {x['ticks']} ticks, missed "
-                      f"{x['loop']['missed_ticks']}, late p99 {x['loop']['wake_late_p99_us']:.1f} us", file=sys.stderr)
+                      f"{x['loop']['missed_ticks']}, late p99 {x['loop']['wake_late_p99_us']:.1f} us"
+                      + (f" ({x['reason']})" if x["reason"] else ""), file=sys.stderr)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(60)

@@ -152,7 +152,10 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                cors_origins: Sequence[str] = (), viser_url: str | None = None) -> FastAPI:
     """The app over ``lab``. ``hosts``: the names clients may reach it by (the Host header);
     ``token``: required as a bearer token on every route but health when set."""
-    app = FastAPI(title="teletune", version=_version(),
+    # FastAPI's OpenTelemetry hooks off, whatever the environment says: nothing here may send
+    # traffic beyond loopback (FASTAPI_OTEL_AUTO_CONFIGURE would add OTLP exporters)
+    off = {"tracing": False, "metrics": False, "logs": False, "operation_spans": False, "auto_configure": False}
+    app = FastAPI(title="teletune", version=_version(), telemetry=off,  # type: ignore[arg-type]
                   description="Teleoperation and live controller tuning of robot arms (thesis laws of Ch3-Ch8).")
     app.state.lab = lab
     allowed_hosts = {h.lower() for h in hosts}
@@ -290,8 +293,13 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         return lab.page(status, scenario, since, until, limit, offset)
 
     @app.get("/api/experiments/{eid}")
-    def get_experiment(eid: str) -> dict[str, Any]:
-        return lab.describe(_eid(eid))
+    async def get_experiment(eid: str) -> dict[str, Any]:
+        # a running experiment is described from memory, on the event loop; the others need
+        # the store, in the thread pool
+        from starlette.concurrency import run_in_threadpool
+
+        d = lab.describe_live(_eid(eid))
+        return d if d is not None else await run_in_threadpool(lab.describe, eid)
 
     @app.delete("/api/experiments/{eid}", status_code=204)
     def delete_experiment(eid: str) -> None:

@@ -306,6 +306,14 @@ class Lab:
                 self.live.setdefault(eid, lv)
         return lv
 
+    def describe_live(self, eid: str) -> dict[str, Any] | None:
+        """:meth:`describe` of a running or paused experiment, from memory (no query); None for
+        the others."""
+        with self._lock:
+            lv = self.live.get(eid)
+            ok = lv is not None and lv.row is not None and lv.row["status"] in ACTIVE
+        return self.describe(eid) if ok else None
+
     def describe(self, eid: str) -> dict[str, Any]:
         """``GET /api/experiments/{id}``."""
         with self._lock:
