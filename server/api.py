@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hmac
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,10 +27,19 @@ from fastapi.responses import JSONResponse, StreamingResponse
 import scenarios
 
 from . import recording
-from .lab import ANONYMOUS, EXPERIMENT_ID, ExperimentRequest, Lab, LabError, OperatorRequest
+from .lab import (
+    ANONYMOUS,
+    EXPERIMENT_ID,
+    ExperimentRequest,
+    Lab,
+    LabError,
+    NotFound,
+    OperatorRequest,
+)
 from .store import STATUSES
 
 MAX_BODY = 1 << 20
+_ID = re.compile(EXPERIMENT_ID)
 #: the most samples per second a telemetry stream sends
 MAX_STREAM_HZ = 100.0
 CLIENT = Header(ANONYMOUS, alias="X-Teletune-Client", max_length=128,
@@ -71,12 +81,13 @@ def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str
             lines.append(f"{path}: missing (required)")
         else:
             lines.append(f"{path} = {value!r}: allowed: {allowed}")
-        errors.append({"loc": loc, "type": e.get("type"), "msg": e.get("msg"), "input": _safe(value)})
+        errors.append({"loc": loc, "type": e.get("type"), "msg": e.get("msg"), "input": _clean(value)})
     return "; ".join(lines), errors
 
 
 def _clean(v: Any) -> Any:
-    """JSON-safe: a non-finite float (which JSON cannot carry) becomes its repr."""
+    """JSON-safe: a non-finite float (which JSON cannot carry) or any other value JSON has no
+    type for (bytes, an object) becomes its repr."""
     import math
 
     if isinstance(v, float) and not math.isfinite(v):
@@ -85,17 +96,7 @@ def _clean(v: Any) -> Any:
         return {str(k): _clean(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
         return [_clean(x) for x in v]
-    return v
-
-
-def _safe(v: Any) -> Any:
-    try:
-        import json
-
-        json.dumps(v, allow_nan=False)
-        return v
-    except (TypeError, ValueError):
-        return repr(v)
+    return v if v is None or isinstance(v, str | int | float | bool) else repr(v)
 
 
 class _Guard:
@@ -178,18 +179,10 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         return _error(422, message, errors=errors)
 
     def _eid(eid: str) -> str:
-        import re
-
-        if not re.fullmatch(EXPERIMENT_ID[1:-1], eid):
-            raise _NotFoundId(eid)
+        if not _ID.fullmatch(eid):
+            raise NotFound(f"experiment id {eid!r} is not an id of this server (12 hex digits); GET /api/experiments "
+                           "lists them")
         return eid
-
-    class _NotFoundId(LabError):
-        status = 404
-
-        def __init__(self, eid: str):
-            super().__init__(f"experiment id {eid!r} is not an id of this server (12 hex digits); GET /api/experiments "
-                             "lists them")
 
     # -- reference -------------------------------------------------------------------------
     @app.get("/api/health")
@@ -385,7 +378,6 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         must be this server's own or one given with ``--cors``."""
         import asyncio
         import math
-        import re
 
         async def reject(reason: str) -> None:
             # accepted, then closed with 1008 and the reason: a rejected handshake would say only 403
@@ -405,7 +397,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
             if not (hmac.compare_digest(got.encode(), f"Bearer {token}".encode())
                     or (token_q is not None and hmac.compare_digest(token_q.encode(), token.encode()))):
                 return await reject("this server needs a bearer token")
-        if not re.fullmatch(EXPERIMENT_ID[1:-1], eid):
+        if not _ID.fullmatch(eid):
             return await reject(f"experiment id {eid!r} is not an id of this server")
         if not (math.isfinite(rate) and 0 < rate <= MAX_STREAM_HZ):
             return await reject(f"rate = {rate!r}: allowed: 0 < rate <= {MAX_STREAM_HZ:g} Hz")

@@ -250,7 +250,7 @@ class Lab:
                 ExperimentSpec(scenario=sc, device=req.device, rate=rate, duration=duration)
             except pydantic.ValidationError as exc:
                 raise BadRequest(scenarios.describe_errors(exc)) from None
-        self._check_disk(sc, rate or 1.0 / float(sc.dt), float(duration or 0.0), built)
+        self._check_disk(rate or 1.0 / float(sc.dt), float(duration or 0.0), built)
         walls = {}
         teleop = getattr(built, "teleop", None)
         env = getattr(teleop, "environment", None)
@@ -268,7 +268,7 @@ class Lab:
             self.live[eid] = Live(sc.kind, law.schema, _jsonable(dict(law.gains)), walls)
         return self.describe(eid)
 
-    def _check_disk(self, sc: Any, rate: float, duration: float, built: Any) -> None:
+    def _check_disk(self, rate: float, duration: float, built: Any) -> None:
         if duration <= 0:
             return
         robot = getattr(built, "robot", None)
@@ -320,22 +320,22 @@ class Lab:
             lv = self.live.get(eid)
             cached = dict(lv.row) if lv is not None and lv.row is not None else None
         d = cached if cached is not None and cached["status"] in ACTIVE else self._row(eid).to_dict()
-        row = _Status(d["status"])
+        active = d["status"] in ACTIVE
         d.pop("owner", None)
         req = d.pop("request")
         d["overrides"] = req.get("overrides", {})
-        if lv is not None and lv.session is not None and row.status in ACTIVE:
+        if lv is not None and lv.session is not None and active:
             d["progress"] = self._progress_of(lv.session)
             d["loop"] = lv.session.live.stats()
             d["faults"] = list(lv.session.faults)
             d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
             d["gains"] = _jsonable(lv.gains)
-        if lv is not None and lv.offline is not None and row.status in ACTIVE:
+        if lv is not None and lv.offline is not None and active:
             d["progress"] = lv.offline.progress
         lease = lv.lease if lv is not None else None
         now = time.monotonic()
         d["lease"] = ({"holder": lease[0], "expires_in_s": round(lease[1] - now, 3)}
-                      if lease is not None and lease[1] > now and row.status in ACTIVE else None)
+                      if lease is not None and lease[1] > now and active else None)
         d["links"] = {"data": f"/api/experiments/{eid}/data?format=mcap"}
         return d
 
@@ -381,7 +381,7 @@ class Lab:
         if lv.session is not None:
             self._claim(eid, lv, client)
             with self._slot(lv):
-                self._send(lv, msg.Pause() if pause else msg.Resume(), wait=True)
+                self._send(lv, msg.Pause() if pause else msg.Resume())
         elif lv.offline is not None:
             (lv.offline.pause if pause else lv.offline.resume)()
         lv.paused = pause
@@ -482,7 +482,8 @@ class Lab:
             with self._lock:
                 lv.inflight -= 1
 
-    def _send(self, lv: Live, cmd: msg.Command, wait: bool = True, timeout: float = 2.0) -> Any:
+    def _send(self, lv: Live, cmd: msg.Command, timeout: float = 2.0) -> Any:
+        """Queue ``cmd`` and wait for the worker's answer: the Applied event, or an error."""
         if lv.session is None:
             raise Conflict("the experiment has ended")
         try:
@@ -491,8 +492,6 @@ class Lab:
             raise Busy(str(exc)) from None
         except (CommandError, GainError, ValueError) as exc:
             raise BadRequest(str(exc)) from None
-        if not wait:
-            return seq
         ev = lv.session.wait_event(
             lambda e: (isinstance(e, msg.Applied) and seq in e.seqs) or (isinstance(e, msg.Rejected) and e.seq == seq)
             or isinstance(e, msg.Finished), timeout)
@@ -697,11 +696,6 @@ class Lab:
         self._monitor.join(2)
         self.sessions.close()
         self.store.close()
-
-
-@dataclasses.dataclass
-class _Status:
-    status: str
 
 
 def _gain_errors(exc: pydantic.ValidationError, schema: Any) -> str:

@@ -61,70 +61,53 @@ class Recorder:
             if len(b.rows) == 0:
                 return
             if self.raw_ok:
-                try:
-                    b.rows.tofile(self.fh)
-                except OSError as exc:
-                    self.raw_ok = False
-                    self._fail(exc)
+                self.raw_ok = self._guard(b.rows.tofile, self.fh)
             self.rows += len(b.rows)
             if self.mcap is not None and self.error is None:
-                try:
-                    self.mcap.write(b.rows)
-                except OSError as exc:
-                    self._fail(exc)
+                self._guard(self.mcap.write, b.rows)
             for cb in self.callbacks:
                 cb(b.rows)
 
-    def _fail(self, exc: OSError) -> None:
-        if self.error is None:
-            self.error = f"the recording stopped at {self.rows} rows: {exc.strerror or exc}; control went on"
-        if self.mcap is not None:
-            self.mcap.abandon()
+    def _guard(self, op: Any, *args: Any) -> bool:
+        """Run a write; one that fails (a full disk) stops the recording with ``error`` set."""
+        try:
+            op(*args)
+            return True
+        except OSError as exc:
+            if self.error is None:
+                self.error = f"the recording stopped at {self.rows} rows: {exc.strerror or exc}; control went on"
+            if self.mcap is not None:
+                self.mcap.abandon()
+            return False
 
     def event(self, ev: dict[str, Any]) -> None:
         """Record a worker event in the MCAP file (the events channel)."""
         if self.mcap is not None and self.error is None:
             with self._lock:
-                try:
-                    self.mcap.event(ev)
-                except OSError as exc:
-                    self._fail(exc)
+                self._guard(self.mcap.event, ev)
 
     def _flush(self) -> None:
         if self.raw_ok:
-            try:
-                self.fh.flush()
-            except OSError as exc:
-                self.raw_ok = False
-                self._fail(exc)
+            self.raw_ok = self._guard(self.fh.flush)
         if self.mcap is not None and self.error is None:
-            try:
-                self.mcap.flush()
-            except OSError as exc:
-                self._fail(exc)
+            self._guard(self.mcap.flush)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
+            stopping = self._stop.is_set()  # one more pass after the stop: what came last
             with self._lock:
                 self._drain()
                 self._flush()
+            if stopping:
+                return
             time.sleep(self.period)
-        with self._lock:
-            self._drain()
-            self._flush()
 
     def finish(self, csv_name: str | None = "timeseries.csv") -> np.ndarray:
         self._stop.set()
         self._thread.join()
-        try:
-            self.fh.close()
-        except OSError as exc:
-            self._fail(exc)
+        self._guard(self.fh.close)
         if self.mcap is not None and self.error is None:
-            try:
-                self.mcap.close()
-            except OSError as exc:
-                self._fail(exc)
+            self._guard(self.mcap.close)
         data = self.rows_on_disk()
         if csv_name:
             with (self.folder / csv_name).open("w", newline="") as fh:

@@ -32,7 +32,7 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def host_names(host: str, port: int) -> list[str]:
+def host_names(host: str) -> list[str]:
     """The names a client may use in its Host header for a server bound to ``host``."""
     import socket
 
@@ -71,7 +71,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     if lab.recovered:
         print(f"teletune serve: marked {len(lab.recovered)} experiment(s) left running by a stopped server as failed: "
               f"{', '.join(lab.recovered)}", file=sys.stderr)
-    app = create_app(lab, hosts=host_names(host, port), token=token, cors_origins=cors or ())
+    app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or ())
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off")
     server = uvicorn.Server(config)
     shown = f"[{host}]" if ":" in host else host
