@@ -234,18 +234,23 @@ def test_a_realtime_experiment_tuned_live(server):
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
     cols = data["columns"]
     a = np.array(data["rows"], dtype=float)
-    k = int(np.searchsorted(a[:, cols.index("tick")], tick))
-    assert a[k, cols.index("tick")] == tick
+    ticks = a[:, cols.index("tick")]
+    # the first recorded tick that uses the new gain: the applied one, or a later one when the
+    # loop missed (skipped) that deadline
+    k = int(np.searchsorted(ticks, tick))
+    assert ticks[k] >= tick and ticks[k - 1] < tick
     tau = a[:, [i for i, n in enumerate(cols) if n.startswith("tau.")]]
     rr = a[:, [i for i, n in enumerate(cols) if n.startswith("diag.r.")]]
     # (3.9) tau = Y phi + K_r r + J^T e - y_s J_s^T: a step of K_r by 0.5 steps tau by 0.5 r at tick
-    # k, on top of the smooth change of the other terms (their second difference). (The step
-    # stays below the rate limit of 0.015 N m per tick, which would spread a larger one.)
-    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2])
+    # k, on top of the smooth change of the other terms (extrapolated over the ticks between the
+    # rows, which a missed deadline makes two). (The step stays below the rate limit of 0.015
+    # N m per tick, which would spread a larger one.)
+    g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]
+    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2]) * g1 / g0
     smooth = np.abs(np.diff(tau[k - 60:k], n=2, axis=0)).max()
     assert np.abs(rr[k]).max() > 40 * smooth  # the step is visible
     assert np.abs(tau[k] - tau[k - 1]).max() < 0.014
-    np.testing.assert_allclose(step, 0.5 * rr[k], atol=3 * smooth)
+    np.testing.assert_allclose(step, 0.5 * rr[k], atol=3 * smooth * max(g1, g0) ** 2)
     assert c.get(f"/api/experiments/{other}").json()["status"] == "created"
 
 
