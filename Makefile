@@ -13,11 +13,10 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-# Installs everything and starts the dashboard on the built-in simulator. Until the dashboard
-# exists it runs the thesis study of Section 3.4 (exact-model law with null-space control) and
-# writes its time series and figures to out/ch3-emk-nullspace/.
+# Installs everything and starts the dashboard on the built-in simulator (`teletune serve`): it
+# prints the landing page's URL (http://127.0.0.1:8000/) and the 3D view's (http://127.0.0.1:8080).
 run: install
-	$(VENV)/bin/teletune run ch3-emk-nullspace
+	$(VENV)/bin/teletune serve
 
 # Test-only system packages (Debian): chromium for the browser tests, gcc for the stand-in libHD.
 system-test-deps:

@@ -22,7 +22,7 @@ from typing import Any
 
 from fastapi import Body, FastAPI, Header, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 
 import scenarios
 
@@ -30,6 +30,7 @@ from . import recording
 from .lab import (
     ANONYMOUS,
     EXPERIMENT_ID,
+    Conflict,
     ExperimentRequest,
     Lab,
     LabError,
@@ -150,9 +151,12 @@ class _Guard:
 
 
 def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), token: str | None = None,
-               cors_origins: Sequence[str] = (), viser_url: str | None = None) -> FastAPI:
+               cors_origins: Sequence[str] = (), viser_url: str | None = None, dashboard: Any = None) -> FastAPI:
     """The app over ``lab``. ``hosts``: the names clients may reach it by (the Host header);
-    ``token``: required as a bearer token on every route but health when set."""
+    ``token``: required as a bearer token on every route but health when set; ``dashboard``:
+    the :class:`server.dashboard.Dashboard` beside it, if any (its URL and frame statistics)."""
+    if dashboard is not None and viser_url is None:
+        viser_url = dashboard.url
     # FastAPI's OpenTelemetry hooks off, whatever the environment says: nothing here may send
     # traffic beyond loopback (FASTAPI_OTEL_AUTO_CONFIGURE would add OTLP exporters)
     off = {"tracing": False, "metrics": False, "logs": False, "operation_spans": False, "auto_configure": False}
@@ -189,6 +193,19 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     async def health() -> dict[str, Any]:
         return {"status": "ok", "version": _version(), "viser_url": viser_url, "devices": ["sim", "omni"],
                 "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
+
+    @app.get("/api/dashboard")
+    def dashboard_stats() -> dict[str, Any]:
+        """The 3D dashboard's URL, connected clients and telemetry-to-scene latency."""
+        if dashboard is None:
+            raise NotFound("this server runs without the 3D dashboard (started with --no-dashboard)")
+        return dict(dashboard.stats())
+
+    @app.get("/", include_in_schema=False)
+    def landing() -> HTMLResponse:
+        from importlib import resources
+
+        return HTMLResponse((resources.files("web") / "index.html").read_text(encoding="utf-8"))
 
     @app.get("/api/robots")
     def robots() -> list[dict[str, Any]]:
@@ -369,6 +386,28 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                                  headers={"Content-Disposition": f'attachment; filename="{eid}.{ext}"'})
 
     origins = {o.rstrip("/").lower() for o in cors_origins}
+
+    @app.get("/api/experiments/{eid}/figure.png", response_class=Response)
+    def figure(eid: str) -> Response:
+        """A summary figure of a finished experiment (task or coordination error, torques,
+        missed ticks), drawn from its recording once and kept beside it."""
+        d = lab.describe(_eid(eid))
+        if d["status"] in ("created", "running", "paused"):
+            raise Conflict(f"experiment {eid} is {d['status']}; its figure is drawn once it has ended")
+        folder = lab.folder(eid)
+        png = folder / "summary.png"
+        if not png.exists():
+            from .figure import summary_png
+
+            rec = folder / "recording.mcap"
+            if not rec.exists() or recording.file_size(rec) == 0:
+                raise NotFound(f"experiment {eid} has no recording")
+            try:
+                summary_png(rec, png.with_suffix(".tmp.png"), f"{d['scenario_id']} ({eid}, {d['status']})")
+            except ValueError as exc:
+                raise NotFound(str(exc)) from None
+            png.with_suffix(".tmp.png").replace(png)
+        return Response(png.read_bytes(), media_type="image/png")
 
     @app.websocket("/api/experiments/{eid}/stream")
     async def stream(ws: WebSocket, eid: str, rate: float = 30.0, token_q: str | None = Query(None, alias="token")) -> None:

@@ -56,7 +56,10 @@ def resolve_token(host: str, token: str | None) -> tuple[str | None, bool]:
 
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None, db: str | None = None,
           token: str | None = None, warm: bool = True, cors: list[str] | None = None,
-          ready: Any = None) -> int:
+          ready: Any = None, viser_port: int | None = 8080) -> int:
+    """Run until Ctrl-C or SIGTERM. ``viser_port`` None: no 3D dashboard. The dashboard (viser)
+    has no authentication of its own, so it is always bound to loopback (127.0.0.1), whatever
+    ``host`` is; reach it remotely through an SSH tunnel."""
     import uvicorn
 
     from .api import create_app
@@ -71,10 +74,23 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     if lab.recovered:
         print(f"teletune serve: marked {len(lab.recovered)} experiment(s) left running by a stopped server as failed: "
               f"{', '.join(lab.recovered)}", file=sys.stderr)
-    app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or ())
+    dash = None
+    shown = f"[{host}]" if ":" in host else host
+    if viser_port is not None:
+        from .dashboard import Dashboard
+
+        api_host = "127.0.0.1" if host in ("0.0.0.0", "::") else shown
+        try:
+            dash = Dashboard(lab, "127.0.0.1", viser_port, api_url=f"http://{api_host}:{port}")
+        except OSError as exc:
+            lab.close()
+            raise ValueError(f"--viser-port {viser_port}: cannot listen there ({exc.strerror or exc}); choose another "
+                             "port") from None
+    app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or (), dashboard=dash)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off")
     server = uvicorn.Server(config)
-    shown = f"[{host}]" if ":" in host else host
+    print(f"teletune serve: dashboard on http://{shown}:{port}/ (3D view: "
+          f"{dash.url if dash is not None else 'off'})", flush=True)
     print(f"teletune serve: API on http://{shown}:{port}/api (docs: http://{shown}:{port}/docs); "
           f"data in {folder}; store {lab.store.engine.dialect.name}", flush=True)
     if generated:
@@ -91,6 +107,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     try:
         server.run()
     finally:
+        if dash is not None:
+            dash.close()
         lab.close()
         print("teletune serve: stopped; running experiments were stopped and their recordings closed", flush=True)
     return 0

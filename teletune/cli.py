@@ -492,7 +492,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host", default="127.0.0.1", help="the address to bind (default 127.0.0.1; off loopback a token "
                    "is required)")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--viser-port", type=int, default=8080, help="the 3D dashboard's port (loopback only)")
+    p.add_argument("--viser-port", type=int, default=8080, help="the 3D dashboard's port (always bound to 127.0.0.1)")
+    p.add_argument("--no-dashboard", action="store_true", help="serve the REST API only, no 3D dashboard")
     p.add_argument("--data-dir", help="recordings and the SQLite store (default: the per-user data directory)")
     p.add_argument("--db", help="the store's URL, e.g. postgresql://user@host/db (default: SQLite in the data directory)")
     p.add_argument("--token", help="the bearer token clients must send (default $TELETUNE_TOKEN; generated off loopback)")
@@ -509,8 +510,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if not 0 < args.port < 65536:
         print(f"teletune serve: --port {args.port}: allowed: 1-65535", file=sys.stderr)
         return 2
+    if not args.no_dashboard and not 0 < args.viser_port < 65536:
+        print(f"teletune serve: --viser-port {args.viser_port}: allowed: 1-65535", file=sys.stderr)
+        return 2
     try:
-        return serve(args.host, args.port, args.data_dir, args.db, args.token, warm=not args.no_warm, cors=args.cors)
+        return serve(args.host, args.port, args.data_dir, args.db, args.token, warm=not args.no_warm, cors=args.cors,
+                     viser_port=None if args.no_dashboard else args.viser_port)
     except ValueError as exc:
         print(f"teletune serve: {exc}", file=sys.stderr)
         return 2

@@ -21,8 +21,10 @@ class Server:
         self.port = free_port()
         self.data_dir = data_dir
         self.url = f"http://127.0.0.1:{self.port}"
+        self.viser_port = None if "--no-dashboard" in extra else free_port()
+        dash = [] if self.viser_port is None else ["--viser-port", str(self.viser_port)]
         cmd = [sys.executable, "-m", "teletune.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
-               "--no-warm", *extra]
+               "--no-warm", *dash, *extra]
         self.log = open(data_dir.parent / f"serve-{self.port}.log", "w")
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + 120
@@ -216,7 +218,8 @@ def test_a_realtime_experiment_tuned_live(server):
     assert busy.status_code == 409 and "in use" in busy.json()["detail"]["message"]
     time.sleep(1.0)
     bad = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": [1, 2]})
-    assert bad.status_code == 422 and "a number or a list of 3 numbers" in bad.json()["detail"]["message"]
+    assert bad.status_code == 422 and "a number or a list of 3 numbers" in bad.json()["detail"]["message"], \
+        (bad.text, c.get(f"/api/experiments/{eid}").json())
     bad = c.patch(f"/api/experiments/{eid}/gains", content='{"ks": NaN}', headers={"content-type": "application/json"})
     assert bad.status_code == 422 and "'ks'" in bad.json()["detail"]["message"]
     bad = c.patch(f"/api/experiments/{eid}/gains", json={"kz": 1})

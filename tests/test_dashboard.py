@@ -1,0 +1,404 @@
+"""The viser dashboard in real headless Chromium (Debian's, driven by Playwright), against a real
+``teletune serve`` on free ports with a realtime worker on the simulated device.
+
+The page is found as ../shared/browser-testing.md says: a slider by its label's ``for``
+attribute, buttons by role and name. Server state persists between pages, so every test
+starts its own experiment and stops everything at its end.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.test_api import Server, wait_status
+
+playwright = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+        "--disable-sync", "--no-first-run", "--disable-quic"]
+VIEW = {"width": 1400, "height": 900}
+#: ch8's operator (a virtual coupling) holding the master where it starts, for the page to move
+HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("dash") / "data")
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.fail("chromium is missing: `make test` installs it (scripts/install-test-system-packages.sh)")
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(autouse=True)
+def _clean(server):
+    yield
+    server.client.post("/api/estop")
+
+
+def open_page(browser, server):
+    page = browser.new_page(viewport=VIEW)
+    page.goto(server.client.get("/api/health").json()["viser_url"])
+    page.get_by_role("button", name="Start").wait_for(timeout=30000)
+    close = page.locator(".mantine-Notification-closeButton")
+    try:
+        close.first.click(timeout=1500)
+    except playwright.Error:
+        pass
+    return page
+
+
+def views(server):
+    return server.client.get("/api/dashboard").json()["views"]
+
+
+def my_view(server, before: set[str]):
+    """The dashboard's description of the page opened after ``before`` was taken."""
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        new = [v for v in views(server) if v["client"] not in before]
+        if new:
+            return new[0]["client"]
+        time.sleep(0.1)
+    raise AssertionError("the page did not connect to the dashboard")
+
+
+def view_of(server, name):
+    return next(v for v in views(server) if v["client"] == name)
+
+
+def wait_for(cond, timeout=15.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def slider(page, label_start: str):
+    """The thumb and the number box of the slider whose label starts with ``label_start``."""
+    lab = page.locator("label").filter(has_text=re.compile("^" + re.escape(label_start) + r"(\s|$)")).first
+    uuid = lab.get_attribute("for")
+    root = page.locator(f'[id="{uuid}"]')
+    return root.locator("[role=slider]"), root.locator("xpath=..").locator("input.mantine-NumberInput-input")
+
+
+def start_rest(server, scenario, **kw):
+    c = server.client
+    r = c.post("/api/experiments", json={"scenario": scenario, "mode": "realtime", **kw})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    return eid
+
+
+def project(cam, p, size=(VIEW["width"], VIEW["height"])):
+    """Pixel coordinates of the scene point ``p`` for a perspective camera (vertical fov)."""
+    pos, at, up = (np.array(cam[k], float) for k in ("position", "look_at", "up"))
+    f = at - pos
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = np.asarray(p, float) - pos
+    x, y, z = d @ r, d @ u, d @ f
+    t = np.tan(cam["fov"] / 2)
+    w, h = size
+    return (w / 2 * (1 + x / (z * t * w / h)), h / 2 * (1 - y / (z * t)))
+
+
+def drag(page, a, b, steps=15):
+    page.mouse.move(*a)
+    page.mouse.down()
+    for i in range(1, steps + 1):
+        page.mouse.move(a[0] + (b[0] - a[0]) * i / steps, a[1] + (b[1] - a[1]) * i / steps)
+        time.sleep(0.02)
+    page.mouse.up()
+
+
+def canvas_png(page):
+    return page.locator("canvas").first.screenshot()
+
+
+def pixels(png: bytes) -> np.ndarray:
+    import io
+
+    import matplotlib.image as mpimg
+
+    return mpimg.imread(io.BytesIO(png), format="png")
+
+
+def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=30.0, overrides={"gains.Kr": 0.5})
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], what="the live view")
+    page.get_by_text(eid).wait_for(timeout=10000)
+    time.sleep(2.0)  # software WebGL compiles its shaders once (browser-testing.md)
+    a = pixels(canvas_png(page))
+    time.sleep(1.0)
+    b = pixels(canvas_png(page))
+    assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank: the grid and the arm
+    changed = np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1
+    assert changed.mean() > 1e-4, "the 3D view did not change while the arm moved"
+    out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
+    if out:
+        page.screenshot(path=str(Path(out) / "dashboard.png"))
+    page.close()
+
+
+def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
+    """Kr[1] typed into the slider's box (0.5 -> 1): the REST experiment shows it, and the
+    recorded torque of joint 1 steps by dKr r_1 at the tick the worker applied it from ((3.9):
+    tau = ... + K_r r), on top of the smooth change of the other terms."""
+    c = server.client
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)  # first: the slider must move while r is far from 0
+    name = my_view(server, before)
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=20.0, overrides={"gains.Kr": 0.5})
+    page.get_by_text(eid).wait_for(timeout=10000)
+    thumb, box = slider(page, "Kr[1]")
+    thumb.wait_for(timeout=10000)
+    assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.5)
+    box.fill("1")
+    box.press("Enter")
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"] == [1.0, 0.5, 0.5],
+             what="the gain in the REST experiment")
+    tick = wait_for(lambda: view_of(server, name)["gains_applied_tick"], what="the applied tick")
+    time.sleep(0.3)
+    c.post(f"/api/experiments/{eid}/stop")
+    assert wait_status(c, eid)["status"] == "stopped"
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
+    cols = data["columns"]
+    a = np.array(data["rows"], dtype=float)
+    ticks = a[:, cols.index("tick")]
+    tau = a[:, cols.index("tau.0")]
+    r1 = a[:, cols.index("diag.r.0")]
+    k = int(np.searchsorted(ticks, tick))  # the first recorded tick at or after the applied one
+    assert ticks[k] >= tick and ticks[k - 1] < tick
+    # the step over the smooth change, extrapolated across ticks a missed deadline skipped
+    g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]
+    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2]) * g1 / g0
+    smooth = np.abs(np.diff(tau[k - 60:k], n=2)).max()
+    assert abs(r1[k]) * 0.5 > 40 * smooth  # the step is visible
+    assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
+    np.testing.assert_allclose(step, 0.5 * r1[k], atol=3 * smooth * max(g1, g0) ** 2)
+    page.close()
+
+
+def test_start_stop_and_estop_from_the_page(server, browser):
+    c = server.client
+    page = open_page(browser, server)
+    before = {d["id"] for d in c.get("/api/experiments").json()["items"]}
+    page.get_by_role("button", name="Start").click()
+    eid = wait_for(lambda: next((d["id"] for d in c.get("/api/experiments").json()["items"]
+                                 if d["id"] not in before and d["status"] == "running"), None), what="a started run")
+    assert c.get(f"/api/experiments/{eid}").json()["scenario_id"] == "ch8-teleop-redundant"
+    time.sleep(0.5)
+    page.get_by_role("button", name="Stop", exact=True).click()
+    assert wait_status(c, eid)["status"] == "stopped"
+    page.get_by_role("button", name="Start").click()
+    eid2 = wait_for(lambda: next((d["id"] for d in c.get("/api/experiments").json()["items"]
+                                  if d["id"] not in before | {eid} and d["status"] == "running"), None),
+                    what="a second run")
+    page.get_by_role("button", name="EMERGENCY STOP").click()
+    assert wait_status(c, eid2)["status"] == "stopped"
+    page.close()
+
+
+def _gizmo_drag(page, server, name, p_scene, axis, dist):
+    """Drag a transform gizmo at ``p_scene`` by its ``axis`` arrow over ``dist`` [m]."""
+    cam = view_of(server, name)["camera"]
+    e = np.zeros(3)
+    e[axis] = 1.0
+    grab = np.asarray(p_scene) + 0.08 * e  # on the arrow (it points along +axis)
+    a = project(cam, grab)
+    b = project(cam, grab + dist * e)
+    drag(page, a, b)
+
+
+def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
+    """A wall added in the page (a box 10 cm below the slave) and dragged 3 cm up by its gizmo
+    shows in GET /walls; the operator handle then pulls the slave down into it: the slave stops
+    on the wall's top, pressed in by the penetration the contact force and the wall's stiffness
+    imply (f = K d at rest, K = 100 N/m), a few millimetres."""
+    c = server.client
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    wait_for(lambda: view_of(server, name)["operator"], what="the live view")
+    time.sleep(1.0)
+    page.get_by_role("button", name="Add wall").click()
+    try:
+        w0 = wait_for(lambda: c.get(f"/api/experiments/{eid}/walls").json()["walls"].get("wall1"), what="wall1")
+    except AssertionError:
+        raise AssertionError(f"no wall1; the page says {page.locator('.mantine-Notification-root').all_inner_texts()}; "
+                             f"the server: {server.output()[-1500:]}; views {views(server)}") from None
+    assert w0["type"] == "box" and w0["stiffness"] == 100.0
+    xs0 = np.array(view_of(server, name)["x"][2:])
+    top0 = np.array(w0["center"]) + np.array([0.0, w0["half"][1]])
+    np.testing.assert_allclose(top0, xs0 + np.array([0.0, -0.1]), atol=0.01)  # 10 cm below the slave
+    time.sleep(1.0)
+    _gizmo_drag(page, server, name, view_of(server, name)["walls"]["wall1"], 2, 0.03)  # up: the slave's task y
+    w1 = wait_for(lambda: (lambda w: w if w["center"][1] - w0["center"][1] > 0.01 else None)(
+        c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]), what="the wall to move up")
+    assert abs(w1["center"][0] - w0["center"][0]) < 2e-3  # along one axis only
+    time.sleep(0.5)
+    w1 = c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
+    top = w1["center"][1] + w1["half"][1]
+    _gizmo_drag(page, server, name, view_of(server, name)["operator"], 2, -0.12)  # the master down 12 cm
+    time.sleep(6.0)
+    x = np.array(view_of(server, name)["x"])
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x,f_env",
+                                                         "t0": view_of(server, name)["t"] - 0.2}).json()
+    row = dict(zip(data["columns"], data["rows"][-1], strict=True))
+    f_y = row["f_env.1"]
+    pen = top - x[3]
+    print(f"wall top {top:.4f} m, slave y {x[3]:.4f} m, penetration {pen * 1e3:.2f} mm, f_env {f_y:.4f} N")
+    assert x[3] < xs0[1] - 0.04  # the slave came down to the wall
+    assert -1e-3 < pen < 0.01  # and stopped on its top
+    assert f_y > 0.02  # the contact force pushes it back out
+    np.testing.assert_allclose(pen, f_y / w1["stiffness"], atol=1e-3)
+    page.close()
+
+
+def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, browser):
+    """Dragging the handle sets the virtual coupling's target: the master settles at it (within
+    the coupling's compliance) and the slave follows through the mapping (x_E -> 0)."""
+    c = server.client
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    wait_for(lambda: view_of(server, name)["operator"], what="the operator handle")
+    time.sleep(1.5)
+    x0 = np.array(view_of(server, name)["x"])
+    p = view_of(server, name)["operator"]
+    _gizmo_drag(page, server, name, p, 2, -0.03)  # down in the scene: the master's task Y
+    target = np.array(wait_for(lambda: view_of(server, name)["operator_target"], what="an operator target"))
+    assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == name
+    dist = []
+    for _ in range(8):
+        time.sleep(1.0)
+        v = view_of(server, name)
+        dist.append(float(np.linalg.norm(np.array(v["x"][:2]) - target)))
+    x1 = np.array(v["x"])
+    print("distance of the master to the target [m] each second:", np.round(dist, 4))
+    assert np.linalg.norm(x1[:2] - x0[:2]) > 0.01  # the master moved
+    # and settles at the dragged target through the soft coupling (2 N/m, 1 N s/m): measured
+    # within 0.7 mm of it from 1 s after the drag on
+    assert max(dist[-4:]) < 5e-3
+    assert np.linalg.norm(x1[2:] - x0[2:]) > 0.01  # the slave moved too
+    row = c.get(f"/api/experiments/{eid}").json()
+    assert row["status"] == "running"
+    # the slave follows: the coordination error stays small
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "xE_norm", "t0": v["t"] - 0.5}).json()
+    assert max(r[-1] for r in data["rows"]) < 0.01
+    # closing the lease holder's page: the lease goes, the loop runs on, the slave holds
+    page.close()
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["lease"] is None, what="the lease released")
+    xs = []
+    for _ in range(2):
+        time.sleep(1.0)
+        d = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x", "t0": 0}).json()
+        xs.append(np.array(d["rows"][-1][-2:]))
+    assert c.get(f"/api/experiments/{eid}").json()["status"] == "running"
+    assert np.linalg.norm(xs[1] - xs[0]) < 2e-3
+
+
+def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser):
+    c = server.client
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=30.0, overrides={"gains.Kr": 0.5})
+    before = {v["client"] for v in views(server)}
+    p1 = open_page(browser, server)
+    n1 = my_view(server, before)
+    before.add(n1)
+    p2 = open_page(browser, server)
+    n2 = my_view(server, before)
+    _, box = slider(p1, "ks")
+    box.fill("2.5")
+    box.press("Enter")
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["ks"] == 2.5, what="the first page's gain")
+    assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == n1
+    wait_for(lambda: view_of(server, n2)["read_only"], what="the second page read-only")
+    thumb2, _ = slider(p2, "ks")
+    wait_for(lambda: thumb2.get_attribute("aria-disabled") == "true", what="the disabled slider")
+    p2.get_by_text(f"lease: {n1}").wait_for(timeout=5000)
+    assert not view_of(server, n1)["read_only"]
+    # the REST API refuses the second client too, and nothing changes
+    r = c.patch(f"/api/experiments/{eid}/gains", json={"ks": 3.0}, headers={"X-Teletune-Client": n2})
+    assert r.status_code == 409 and n1 in r.json()["detail"]["message"]
+    assert c.get(f"/api/experiments/{eid}").json()["gains"]["ks"] == 2.5
+    p1.close()
+    wait_for(lambda: not view_of(server, n2)["read_only"], what="the second page writable once the lease is released")
+    p2.close()
+
+
+def test_replay_shows_the_recorded_pose_at_the_chosen_time(server, browser):
+    c = server.client
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=2.0, overrides={"gains.Kr": 0.5})
+    assert wait_status(c, eid)["status"] == "finished"
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    page.get_by_text("Replay").first.click()
+    page.get_by_role("button", name="Refresh list").click()
+    time.sleep(0.5)
+    uuid = page.locator("label").filter(has_text=re.compile("^Finished experiment$")).first.get_attribute("for")
+    page.locator(f'[id="{uuid}"]').click()
+    page.get_by_role("option", name=re.compile(eid)).click()
+    page.get_by_role("button", name="Load").click()
+    wait_for(lambda: view_of(server, name)["mode"] == "replay", what="replay mode")
+    _, box = slider(page, "time [s]")
+    box.fill("1.25")
+    box.press("Enter")
+    v = wait_for(lambda: (lambda v: v if v["t"] is not None and abs(v["t"] - 1.25) < 2e-3 else None)(view_of(server, name)),
+                 what="the replay cursor at 1.25 s")
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "t,q"}).json()
+    a = np.array(data["rows"], dtype=float)
+    i = int(np.searchsorted(a[:, 0], v["t"], side="right") - 1)
+    np.testing.assert_allclose(v["q"], a[i, 1:4], atol=1e-12)
+    page.close()
+
+
+def test_the_landing_page_lists_experiments_with_figures_and_links(server, browser):
+    c = server.client
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=1.0, overrides={"gains.Kr": 0.5})
+    assert wait_status(c, eid)["status"] == "finished"
+    page = browser.new_page(viewport=VIEW)
+    page.goto(server.url + "/")
+    row = page.locator(f'tr[data-id="{eid}"]')
+    row.wait_for(timeout=15000)
+    assert "finished" in row.inner_text() and "e_final" in row.inner_text()
+    img = row.locator("img.fig")
+    wait_for(lambda: page.evaluate("(i) => i.complete && i.naturalWidth", img.element_handle()), what="the figure")
+    assert page.evaluate("(i) => i.naturalWidth", img.element_handle()) > 300
+    href = page.locator("#viser").get_attribute("href")
+    assert href == c.get("/api/health").json()["viser_url"]
+    assert page.locator('a[href="/docs"]').count() == 1
+    csv = c.get(row.locator("a", has_text="csv").get_attribute("href"))
+    assert csv.status_code == 200 and csv.text.startswith("t,")
+    # a running experiment has no figure yet, and says so
+    eid2 = start_rest(server, "ch3-emk-nullspace", duration_s=30.0)
+    r = c.get(f"/api/experiments/{eid2}/figure.png")
+    assert r.status_code == 409 and "once it has ended" in r.json()["detail"]["message"]
+    page.close()
