@@ -195,11 +195,13 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                 "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
 
     @app.get("/api/dashboard")
-    def dashboard_stats() -> dict[str, Any]:
-        """The 3D dashboard's URL, connected clients and telemetry-to-scene latency."""
+    def dashboard_stats(since_s: float | None = Query(None, description="only frames sent since this CLOCK_MONOTONIC "
+                                                                         "time [s]")) -> dict[str, Any]:
+        """The 3D dashboard's URL, connected clients (what each shows) and the telemetry-to-scene
+        latency of its frames."""
         if dashboard is None:
             raise NotFound("this server runs without the 3D dashboard (started with --no-dashboard)")
-        return dict(dashboard.stats())
+        return _clean(dict(dashboard.stats(since_s)))
 
     @app.get("/", include_in_schema=False)
     def landing() -> HTMLResponse:

@@ -49,7 +49,9 @@ from .views import ArmView, Overlay, wall_box, wall_center
 WINDOW_S = 5.0
 #: the fastest a client's gain, wall or operator commands go to the worker [s]
 COMMAND_PERIOD_S = 0.02
-PLOT_POINTS = 400
+PLOT_POINTS = 250
+#: the most of the time the frame loop may be busy
+DUTY = 0.35
 #: a wall added in the page: a box of this half size [m], stiffness [N/m] and damping [N s/m],
 #: its top 10 cm below the slave's end-effector (move it with its gizmo)
 NEW_WALL = {"half": 0.05, "stiffness": 100.0, "damping": 1.0}
@@ -221,10 +223,12 @@ class Dashboard:
         self.clients: dict[int, ClientView] = {}
         self.feeds: dict[str, Feed] = {}
         self.scenes: dict[str, Scene] = {}
+        self._geo: dict[tuple[int, float, bool], dict[str, np.ndarray]] = {}
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        #: telemetry-to-scene latency of the frames sent [s]: newest tick's time to the send
-        self.latency: collections.deque[float] = collections.deque(maxlen=5000)
+        #: (send time, telemetry-to-scene latency) of the frames sent [s], CLOCK_MONOTONIC: from the
+        #: wake of the newest tick drawn to the frame's hand-over to viser
+        self.latency: collections.deque[tuple[float, float]] = collections.deque(maxlen=20000)
         self.frames = 0
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -277,14 +281,43 @@ class Dashboard:
             ids = [eid for eid, lv in self.lab.live.items() if lv.session is not None]
         return ids[-1] if ids else None
 
+    def geometry(self, sc: Scene, row: np.ndarray, overlay: bool) -> dict[str, np.ndarray]:
+        """The scene points of every arm of ``sc`` at telemetry ``row``, computed once per tick
+        for all the clients that draw it."""
+        key = (id(sc), float(row[sc.layout.index("t")]), overlay)
+        with self._lock:
+            hit = self._geo.get(key)
+        if hit is not None:
+            return hit
+        q = sc.block(row, "q")
+        out = {}
+        for name, view in sc.views.items():
+            if name == "arm":
+                out[name] = view.points(q)
+            elif name == "master":
+                ov = sc.overlay
+                out[name] = ov.points(q[: sc.n1]) if overlay and ov is not None else view.points(q[: sc.n1])
+            else:
+                out[name] = view.points(q[sc.n1:])
+        with self._lock:
+            if len(self._geo) > 64:
+                self._geo.clear()
+            self._geo[key] = out
+        return out
+
     def _run(self) -> None:
+        """The frame loop: at most ``fps`` a second, and never busier than :data:`DUTY` of the
+        time (the frames of several browsers must leave the interpreter to viser's sender, the
+        API and the recorder): with many clients, each gets fewer frames, never late ones."""
         period = 1.0 / self.fps
-        k = 0
         next_t = time.monotonic()
+        last_plot = last_slow = 0.0
         while not self._stop.is_set():
-            k += 1
-            plots = k % max(1, round(self.fps / self.plot_hz)) == 0
-            slow = k % max(1, round(self.fps / 4)) == 0
+            t0 = time.monotonic()
+            plots = t0 - last_plot >= 1.0 / self.plot_hz
+            slow = t0 - last_slow >= 0.25
+            last_plot = t0 if plots else last_plot
+            last_slow = t0 if slow else last_slow
             with self._lock:
                 clients = list(self.clients.values())
                 for eid in [e for e in self.feeds if e not in self.lab.live or self.lab.live[e].session is None]:
@@ -296,15 +329,14 @@ class Dashboard:
                     import traceback
 
                     traceback.print_exc()
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < 0:
-                next_t = time.monotonic()
-            else:
-                self._stop.wait(delay)
+            now = time.monotonic()
+            next_t = max(next_t + period, now + (now - t0) * (1.0 / DUTY - 1.0))
+            self._stop.wait(max(0.0, next_t - now))
 
-    def stats(self) -> dict[str, Any]:
-        lat = np.array(self.latency) * 1e3
+    def stats(self, since_s: float | None = None) -> dict[str, Any]:
+        """Clients, frames and the telemetry-to-scene latency [ms] of the frames sent since
+        ``since_s`` (CLOCK_MONOTONIC [s]; default all kept)."""
+        lat = np.array([lt for t, lt in list(self.latency) if since_s is None or t >= since_s]) * 1e3
         with self._lock:
             views = [cv.describe() for cv in self.clients.values()]
         return {"url": self.url, "clients": len(self.clients), "frames": self.frames, "views": views,
@@ -337,8 +369,10 @@ class ClientView:
         self.gain_handles: list[tuple[str, int, bool, Any]] = []
         self.wall_handles: dict[str, dict[str, Any]] = {}
         self.scene_handles: dict[str, Any] = {}
-        self.plots: dict[str, Any] = {}
+        self.plots: dict[str, tuple[Any, Callable[[np.ndarray], list[np.ndarray]]]] = {}
+        #: the end-effector's and the desired point's paths over the last 300 frames (scene, [m])
         self.trace: collections.deque[np.ndarray] = collections.deque(maxlen=300)
+        self.desired_trace: collections.deque[np.ndarray] = collections.deque(maxlen=300)
         self._suppress = False
         self.shown: tuple[float, list[float], list[float]] | None = None
         self.last_target: list[float] | None = None
@@ -346,6 +380,9 @@ class ClientView:
         self._operator_moved_at = 0.0
         #: the tick from which the worker applied this client's last gain change
         self.last_applied_tick: int | None = None
+        self.last_applied_s: float | None = None
+        #: when the slider's update reached this server (CLOCK_MONOTONIC [s])
+        self.last_received_s: float | None = None
         self._build_panel()
         client.scene.add_grid("/grid", width=1.0, height=1.0, cell_size=0.05, section_size=0.25, plane="xy",
                               position=(0.0, 0.0, -0.3))
@@ -472,6 +509,7 @@ class ClientView:
         self.eid = eid
         self.scene = None
         self.trace.clear()
+        self.desired_trace.clear()
         if eid is not None:
             feed = self.dash.feed(eid)
             if feed is None:
@@ -515,6 +553,8 @@ class ClientView:
             self.scene_handles["trace"] = cs.add_line_segments("/trace/ee", np.zeros((1, 2, 3)), (20, 160, 80),
                                                                thickness=0.005)
             if sc.kind == "arm":
+                self.scene_handles["desired_path"] = cs.add_line_segments(
+                    "/trace/desired_path", np.zeros((1, 2, 3)), (220, 60, 60), thickness=0.003)
                 self.scene_handles["desired"] = cs.add_point_cloud("/trace/desired", np.zeros((1, 3)), (220, 30, 30),
                                                                    point_size=0.015, point_shape="diamond")
             else:
@@ -574,9 +614,15 @@ class ClientView:
         vals = [(10 ** h.value if log else h.value) for n, _i, log, h in self.gain_handles if n == name]
         value: Any = vals[0] if len(vals) == 1 else vals
         eid = self.eid
+        received = time.monotonic()
+
         def send() -> None:
             r = self.lab.set_gains(eid, {name: value}, client=self.name)
             self.last_applied_tick = r["applied_tick"]
+            self.last_received_s = received
+            rate = self.scene.rate if self.scene is not None else 1000.0
+            if r.get("clock_t0_s") is not None:  # the applied tick's deadline on CLOCK_MONOTONIC [s]
+                self.last_applied_s = r["clock_t0_s"] + r["applied_tick"] / rate
 
         self.throttle.submit(f"gain:{name}", send)
 
@@ -780,26 +826,19 @@ class ClientView:
     def _plots(self, sc: Scene | None) -> None:
         from viser import uplot
 
-        for h in self.plots.values():
+        for h, _fn in self.plots.values():
             h.remove()
         self.plots.clear()
         if sc is None:
             return
-        L = sc.layout
-        want = (["diag.e", "tau", "diag.ys"] if sc.kind == "arm" else ["xE", "f_env", "f_op", "E_op", "tau"])
-        want += ["missed"]
         with self.plots_folder:
-            for name in want:
-                if name not in L:
-                    continue
-                w = L.size(name)
+            for title, labels, fn in plot_specs(sc):
                 series = [uplot.Series(label="t [s]")] + [
-                    uplot.Series(label=f"{name}[{i + 1}]" if w > 1 else name, stroke=_PALETTE[i % len(_PALETTE)], width=1.5)
-                    for i in range(w)]
-                data = tuple([np.zeros(2)] * (w + 1))
-                self.plots[name] = self.client.gui.add_uplot(
-                    data, tuple(series), title=name, aspect=2.0,
-                    scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)})
+                    uplot.Series(label=lab, stroke=_PALETTE[i % len(_PALETTE)], width=1.5) for i, lab in enumerate(labels)]
+                data = tuple([np.zeros(2)] * (len(labels) + 1))
+                h = self.client.gui.add_uplot(data, tuple(series), title=title, aspect=2.0,
+                                              scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)})
+                self.plots[title] = (h, fn)
 
     # -- frames ----------------------------------------------------------------------------
     def frame(self, plots: bool, slow: bool) -> None:
@@ -829,11 +868,14 @@ class ClientView:
             feed = self.dash.feed(self.eid) if self.eid else None
             if feed is None:
                 return
-            win = feed.window()
             t0_ns = feed.clock_t0_ns()
             newest = feed.newest()
-            if newest is not None:
-                win = np.vstack([win, newest[None]]) if len(win) else newest[None]
+            if plots or slow:  # the window (a copy of seconds of rows) only when it is drawn
+                win = feed.window()
+                if newest is not None:
+                    win = np.vstack([win, newest[None]]) if len(win) else newest[None]
+            else:
+                win = newest[None] if newest is not None else np.zeros((0, feed.layout.width))
         if not len(win):
             return
         row = win[-1]
@@ -844,23 +886,20 @@ class ClientView:
             if plots:
                 self._draw_plots(sc, win)
         if t0_ns is not None:
-            self.dash.latency.append(time.monotonic() - (t0_ns * 1e-9 + row[sc.layout.index("wall")]))
+            now = time.monotonic()
+            self.dash.latency.append((now, now - (t0_ns * 1e-9 + row[sc.layout.index("wall")])))
         self.dash.frames += 1
         if slow:
             self._status(sc, win)
 
     def _draw(self, sc: Scene, row: np.ndarray) -> None:
-        q = sc.block(row, "q")
         x = sc.block(row, "x")
         ov = sc.overlay if self.overlay_cb.value else None
         tip = None
-        for name, view in sc.views.items():
-            if name == "arm":
-                pts = view.points(q)
-            elif name == "master":
-                pts = ov.points(q[: sc.n1]) if ov is not None else view.points(q[: sc.n1])
-            else:
-                pts = view.points(q[sc.n1:])
+        geo = self.dash.geometry(sc, row, ov is not None)
+        for name in sc.views:
+            pts = geo[name]
+            if name == "slave":
                 tip = pts[-1]
             h = self.scene_handles.get(f"{name}/links")
             if h is not None and len(pts) > 1:
@@ -875,7 +914,12 @@ class ClientView:
                 self.scene_handles["trace"].points = np.stack([tr[:-1], tr[1:]], axis=1).astype(np.float32)
         if sc.kind == "arm" and "diag.e" in sc.layout:
             xd = x + sc.block(row, "diag.e")
-            self.scene_handles["desired"].points = sc.views["arm"].task_to_scene(xd)[None].astype(np.float32)
+            pd = sc.views["arm"].task_to_scene(xd)
+            self.scene_handles["desired"].points = pd[None].astype(np.float32)
+            self.desired_trace.append(pd)
+            if len(self.desired_trace) > 1:
+                tr = np.array(self.desired_trace)
+                self.scene_handles["desired_path"].points = np.stack([tr[:-1], tr[1:]], axis=1).astype(np.float32)
         elif sc.kind == "teleop":
             m = sc.m
             slave, master = sc.views["slave"], sc.views["master"]
@@ -895,16 +939,13 @@ class ClientView:
                 g.position = tuple(xm_scene)
 
     def _draw_plots(self, sc: Scene, win: np.ndarray) -> None:
-        if len(win) < 2:
+        if len(win) < 3:
             return
         step = max(1, len(win) // PLOT_POINTS)
         w = win[::step]
         t = w[:, sc.layout.index("t")]
-        for name, h in self.plots.items():
-            block = sc.layout.block(w, name)
-            if block.ndim == 1:
-                block = block[:, None]
-            h.data = (t, *[np.nan_to_num(block[:, i]) for i in range(block.shape[1])])
+        for h, fn in self.plots.values():
+            h.data = (t, *[np.nan_to_num(v) for v in fn(w)])
 
     def _status(self, sc: Scene | None, win: np.ndarray | None) -> None:
         eid = self.replay.eid if self.replay is not None else self.eid
@@ -959,7 +1000,7 @@ class ClientView:
         lv = self.lab.live.get(self.eid) if self.eid else None
         if lv is None:
             return
-        items = conditions(sc, lv.gains, row)
+        items = conditions(sc, lv.gains, row, lv.walls)
         html = "".join(
             f'<div style="color:{"#1a7f37" if ok else "#cf222e"};font-size:0.85em;margin:2px 0">'
             f'{"✓" if ok else "⚠"} <b>{eq}</b> {text}</div>' for eq, ok, text in items)
@@ -973,7 +1014,8 @@ class ClientView:
         return {"client": self.name, "experiment": self.replay.eid if self.replay is not None else self.eid,
                 "mode": "replay" if self.replay is not None else "live", "t": t, "q": q, "x": x,
                 "operator_target": self.last_target, "gains_applied_tick": self.last_applied_tick,
-                "read_only": self.read_only,
+                "gains_applied_monotonic_s": self.last_applied_s, "gains_received_monotonic_s": self.last_received_s,
+                "read_only": self.read_only, "sliders": [h.label for _n, _i, _l, h in self.gain_handles],
                 "camera": {"position": [float(v) for v in cam.position], "look_at": [float(v) for v in cam.look_at],
                            "up": [float(v) for v in cam.up_direction], "fov": float(cam.fov)},
                 "operator": None if self.scene_handles.get("operator") is None else
@@ -989,6 +1031,54 @@ class ClientView:
                 pass
 
 
+def plot_specs(sc: Scene) -> list[tuple[str, list[str], Callable[[np.ndarray], list[np.ndarray]]]]:
+    """The plots of an experiment: (title, series labels, rows -> one array per series)."""
+    L = sc.layout
+    specs: list[tuple[str, list[str], Callable[[np.ndarray], list[np.ndarray]]]] = []
+
+    def signal(title: str, name: str, unit: str) -> None:
+        if name in L:
+            w = L.size(name)
+            def fn(rows: np.ndarray, name: str = name) -> list[np.ndarray]:
+                return list(L.block(rows, name).reshape(len(rows), -1).T)
+
+            specs.append((f"{title} [{unit}]" if unit else title, [f"{name}[{i + 1}]" if w > 1 else name for i in range(w)],
+                          fn))
+
+    if sc.kind == "arm":
+        signal("task error e", "diag.e", "m")
+        signal("torque", "tau", "N m")
+        signal("sub-task y_s", "diag.ys", "")
+    else:
+        signal("coordination error x_E", "xE", "m")
+        signal("contact force (slave)", "f_env", "N")
+        signal("operator force (master)", "f_op", "N")
+        if "E_op" in L and "E_env" in L:
+            def energies(rows: np.ndarray) -> list[np.ndarray]:
+                return [rows[:, L.index("E_op")], rows[:, L.index("E_env")]]
+
+            specs.append(("port energies [J]", ["E_op", "E_env"], energies))
+        signal("torque", "tau", "N m")
+
+    def rate(rows: np.ndarray) -> list[np.ndarray]:
+        """Executed ticks per second between the plotted rows (the deadlines passed less the
+        ones missed, over the wall time)."""
+        wall, tick, missed = (rows[:, L.index(k)] for k in ("wall", "tick", "missed"))
+        r = np.full(len(rows), np.nan)
+        dw = np.diff(wall)
+        done = np.diff(tick) - np.diff(missed)
+        r[1:] = np.where(dw > 0, done / np.where(dw > 0, dw, 1.0), np.nan)
+        r[0] = r[1]
+        return [r]
+
+    def misses(rows: np.ndarray) -> list[np.ndarray]:
+        return [rows[:, L.index("missed")]]
+
+    specs.append(("loop rate [Hz]", ["executed ticks/s"], rate))
+    specs.append(("missed ticks (so far)", ["missed"], misses))
+    return specs
+
+
 _PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
 
 
@@ -1001,15 +1091,21 @@ def _device_damping(sc: Scene) -> float:
     return float(fd[fd > 0].min())
 
 
-def conditions(sc: Scene, gains: dict[str, Any], row: np.ndarray) -> list[tuple[str, bool, str]]:
+def conditions(sc: Scene, gains: dict[str, Any], row: np.ndarray,
+               walls: dict[str, dict[str, Any]] | None = None) -> list[tuple[str, bool, str]]:
     """The live stability checks of the watched experiment at its newest sample ``row``:
     (equation, holds, text). For single-arm laws: the sampled-loop bound
     lambda_max(M(q)^-1 K) T < 2 on the joint damping gain K (K_r, K_d or K; model-notes.md),
-    (3.16) from the recorded ||J_s (I - J^+ J)||^2, and (5.22)-(5.23) with the law's xi."""
+    (3.16) from the recorded ||J_s (I - J^+ J)||^2, and (5.22)-(5.23) with the law's xi. For
+    teleoperation: each wall's Colgate-Schenkel bound b > K T/2 + |B| (b the slave's damping)."""
     out: list[tuple[str, bool, str]] = []
     L = sc.layout
     T = 1.0 / sc.rate
     if sc.kind != "arm":
+        b = _device_damping(sc)
+        for name, w in (walls or {}).items():
+            need = w["stiffness"] * T / 2 + abs(w["damping"])
+            out.append(("Colgate", b > need, f"wall {name}: b = {b:.3g} N s/m, must be > K T/2 + |B| = {need:.3g}"))
         return out
     q = row[L.slice("q")]
     specs = {s.name: s for s in type(sc.law).gain_specs}

@@ -22,7 +22,10 @@ playwright = pytest.importorskip("playwright.sync_api")
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-        "--disable-sync", "--no-first-run", "--disable-quic"]
+        "--disable-sync", "--no-first-run", "--disable-quic",
+        # several pages at once: Chromium would otherwise stop rendering the ones behind the front one
+        "--disable-renderer-backgrounding", "--disable-backgrounding-occluded-windows",
+        "--disable-background-timer-throttling"]
 VIEW = {"width": 1400, "height": 900}
 #: ch8's operator (a virtual coupling) holding the master where it starts, for the page to move
 HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
@@ -146,13 +149,14 @@ def pixels(png: bytes) -> np.ndarray:
 
 
 def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
-    eid = start_rest(server, "ch3-emk-nullspace", duration_s=30.0, overrides={"gains.Kr": 0.5})
+    # ch8: the scripted operator moves the master, and the slave follows it along the wall
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=30.0)
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
     wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], what="the live view")
     page.get_by_text(eid).wait_for(timeout=10000)
-    time.sleep(2.0)  # software WebGL compiles its shaders once (browser-testing.md)
+    time.sleep(3.0)  # software WebGL compiles its shaders once (browser-testing.md)
     a = pixels(canvas_png(page))
     time.sleep(1.0)
     b = pixels(canvas_png(page))
@@ -161,6 +165,9 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     assert changed.mean() > 1e-4, "the 3D view did not change while the arm moved"
     out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
     if out:
+        for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
+            b_.click()
+        time.sleep(0.5)
         page.screenshot(path=str(Path(out) / "dashboard.png"))
     page.close()
 
@@ -195,16 +202,19 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     k = int(np.searchsorted(ticks, tick))  # the first recorded tick at or after the applied one
     assert ticks[k] >= tick and ticks[k - 1] < tick
     # the step over the smooth change, extrapolated across ticks a missed deadline skipped
-    g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]
-    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2]) * g1 / g0
-    smooth = np.abs(np.diff(tau[k - 60:k], n=2)).max()
+    g = np.diff(ticks)
+    d2 = np.zeros_like(tau)
+    d2[2:] = (tau[2:] - tau[1:-1]) - (tau[1:-1] - tau[:-2]) * g[1:] / g[:-1]
+    g1, g0 = g[k - 1], g[k - 2]
+    step = d2[k]
+    smooth = np.abs(d2[k - 60:k]).max()  # the same gap-aware difference on the rows before
     assert abs(r1[k]) * 0.5 > 40 * smooth  # the step is visible
     assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
     np.testing.assert_allclose(step, 0.5 * r1[k], atol=3 * smooth * max(g1, g0) ** 2)
     page.close()
 
 
-def test_start_stop_and_estop_from_the_page(server, browser):
+def test_start_pause_resume_stop_and_estop_from_the_page(server, browser):
     c = server.client
     page = open_page(browser, server)
     before = {d["id"] for d in c.get("/api/experiments").json()["items"]}
@@ -213,6 +223,10 @@ def test_start_stop_and_estop_from_the_page(server, browser):
                                  if d["id"] not in before and d["status"] == "running"), None), what="a started run")
     assert c.get(f"/api/experiments/{eid}").json()["scenario_id"] == "ch8-teleop-redundant"
     time.sleep(0.5)
+    page.get_by_role("button", name="Pause").click()
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["status"] == "paused", what="paused")
+    page.get_by_role("button", name="Resume").click()
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["status"] == "running", what="running again")
     page.get_by_role("button", name="Stop", exact=True).click()
     assert wait_status(c, eid)["status"] == "stopped"
     page.get_by_role("button", name="Start").click()
@@ -224,15 +238,24 @@ def test_start_stop_and_estop_from_the_page(server, browser):
     page.close()
 
 
-def _gizmo_drag(page, server, name, p_scene, axis, dist):
-    """Drag a transform gizmo at ``p_scene`` by its ``axis`` arrow over ``dist`` [m]."""
-    cam = view_of(server, name)["camera"]
+def _gizmo_drag(page, server, name, where, axis, dist, moved):
+    """Drag a transform gizmo by its ``axis`` arrow over ``dist`` [m]; ``where()`` gives its
+    scene position, ``moved()`` tells when the server has seen the drag. The arrow is found by
+    projecting it onto the screen from the browser's camera; a grab that misses it by a pixel
+    (the camera's last report lags, the handle follows the arm) is tried again a little
+    further along the arrow, at most three times."""
     e = np.zeros(3)
     e[axis] = 1.0
-    grab = np.asarray(p_scene) + 0.08 * e  # on the arrow (it points along +axis)
-    a = project(cam, grab)
-    b = project(cam, grab + dist * e)
-    drag(page, a, b)
+    for along in (0.08, 0.06, 0.1):
+        cam = view_of(server, name)["camera"]
+        grab = np.asarray(where()) + along * e  # on the arrow (it points along +axis)
+        drag(page, project(cam, grab), project(cam, grab + dist * e))
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            if moved():
+                return
+            time.sleep(0.1)
+    raise AssertionError("three drags of the gizmo did not reach the server")
 
 
 def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
@@ -258,14 +281,18 @@ def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
     top0 = np.array(w0["center"]) + np.array([0.0, w0["half"][1]])
     np.testing.assert_allclose(top0, xs0 + np.array([0.0, -0.1]), atol=0.01)  # 10 cm below the slave
     time.sleep(1.0)
-    _gizmo_drag(page, server, name, view_of(server, name)["walls"]["wall1"], 2, 0.03)  # up: the slave's task y
-    w1 = wait_for(lambda: (lambda w: w if w["center"][1] - w0["center"][1] > 0.01 else None)(
-        c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]), what="the wall to move up")
+    def wall1():
+        return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
+
+    _gizmo_drag(page, server, name, lambda: view_of(server, name)["walls"]["wall1"], 2, 0.03,  # up: the task's y
+                lambda: wall1()["center"][1] - w0["center"][1] > 0.01)
+    w1 = wall1()
     assert abs(w1["center"][0] - w0["center"][0]) < 2e-3  # along one axis only
     time.sleep(0.5)
     w1 = c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
     top = w1["center"][1] + w1["half"][1]
-    _gizmo_drag(page, server, name, view_of(server, name)["operator"], 2, -0.12)  # the master down 12 cm
+    _gizmo_drag(page, server, name, lambda: view_of(server, name)["operator"], 2, -0.12,  # the master down 12 cm
+                lambda: view_of(server, name)["operator_target"] is not None)
     time.sleep(6.0)
     x = np.array(view_of(server, name)["x"])
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x,f_env",
@@ -292,9 +319,10 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
     wait_for(lambda: view_of(server, name)["operator"], what="the operator handle")
     time.sleep(1.5)
     x0 = np.array(view_of(server, name)["x"])
-    p = view_of(server, name)["operator"]
-    _gizmo_drag(page, server, name, p, 2, -0.03)  # down in the scene: the master's task Y
-    target = np.array(wait_for(lambda: view_of(server, name)["operator_target"], what="an operator target"))
+    _gizmo_drag(page, server, name, lambda: view_of(server, name)["operator"], 2, -0.03,  # down: the task's Z
+                lambda: view_of(server, name)["operator_target"] is not None)
+    time.sleep(0.5)
+    target = np.array(view_of(server, name)["operator_target"])
     assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == name
     dist = []
     for _ in range(8):

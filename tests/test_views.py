@@ -149,3 +149,12 @@ def test_the_live_conditions_compute_what_they_say():
     xi = sc5.law.gain_conditions()["xi_J_hat"]
     got = {eq: ok for eq, ok, _ in conditions(sc5, {"alpha": [xi, xi], "Gamma": [0.1 * xi, xi]}, np.r_[0.0, rob.q0])}
     assert got["(5.22)"] is True and got["(5.23)"] is False
+
+    tel = scenarios.load("ch8-teleop-redundant")
+    sc8 = Scene.of(tel.model_dump(mode="json"), Layout([("t", 1), ("q", 5)]), 1000.0)
+    b = float(np.min(sc8.robot.slave.fd[sc8.robot.slave.fd > 0])) if np.any(sc8.robot.slave.fd > 0) else 0.0
+    soft = {"type": "box", "stiffness": 0.1, "damping": 0.0}
+    hard = {"type": "box", "stiffness": 1e6, "damping": 0.0}
+    got = conditions(sc8, {}, np.zeros(6), {"soft": soft, "hard": hard})
+    assert [ok for _, ok, _ in got] == [b > 0.1 * 5e-4, b > 500.0]
+    assert "wall hard" in got[1][2] and "500" in got[1][2]
