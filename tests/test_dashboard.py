@@ -96,9 +96,12 @@ def wait_for(cond, timeout=15.0, what="condition"):
 
 
 def slider(page, label_start: str):
-    """The thumb and the number box of the slider whose label starts with ``label_start``."""
+    """The thumb and the number box of the slider whose label starts with ``label_start``
+    (the page brought to the front first: with two pages open, the one behind is slow to
+    apply updates on this 2-core machine's software rendering)."""
+    page.bring_to_front()
     lab = page.locator("label").filter(has_text=re.compile("^" + re.escape(label_start) + r"(\s|$)")).first
-    uuid = lab.get_attribute("for")
+    uuid = lab.get_attribute("for", timeout=60000)
     root = page.locator(f'[id="{uuid}"]')
     return root.locator("[role=slider]"), root.locator("xpath=..").locator("input.mantine-NumberInput-input")
 
@@ -362,6 +365,7 @@ def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser
     before.add(n1)
     p2 = open_page(browser, server)
     n2 = my_view(server, before)
+    wait_for(lambda: any(x.startswith("ks") for x in view_of(server, n1)["sliders"]), what="the first page's sliders")
     _, box = slider(p1, "ks")
     box.fill("2.5")
     box.press("Enter")
