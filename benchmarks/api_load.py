@@ -130,8 +130,9 @@ def main() -> int:
     folder = Path(tempfile.mkdtemp(prefix="teletune-bench-"))
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "serve", "--port", str(port), "--data-dir",
-                             str(folder / "data")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "serve", "--port", str(port), "--viser-port",
+                             str(free_port()), "--data-dir", str(folder / "data")], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
         while True:

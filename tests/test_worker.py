@@ -852,7 +852,9 @@ def test_a_flooded_worker_whose_events_nobody_reads_still_ends(tmp_path):
     """Every tick of a command flood gives an Applied event; the handle reads the worker's
     events in a thread of its own, so the worker never blocks on a full pipe (it could not exit
     before), and no event is lost."""
-    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 0.6, "miss_run_limit": 500})
+    # 2 s of flood: some 3000 commands here (0.6 s gave 956 in one clean-clone run, too close
+    # to the 1000 that the assert below needs)
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 2.0, "miss_run_limit": 500})
     h.start()
     sent, t_end = [], time.monotonic() + 30
     while h.alive and time.monotonic() < t_end:
@@ -865,5 +867,5 @@ def test_a_flooded_worker_whose_events_nobody_reads_still_ends(tmp_path):
     h.close()
     assert isinstance(events[-1], msg.Finished) and events[-1].reason == "duration"
     applied = [s for e in events if isinstance(e, msg.Applied) for s in e.seqs]
-    assert len(sent) > 1000 and len(applied) > 500  # the pipe would have filled (64 KB) many times over
+    assert len(sent) > 1000 and len(applied) > 500, (len(sent), len(applied))  # the pipe would have filled (64 KB) many times over
     assert applied == sorted(applied) and set(applied) <= set(sent)  # in order, none made up
