@@ -162,9 +162,12 @@ class ClientView:
             self._error(exc)
 
     def _lab_call(self, fn: Callable[..., Any]) -> Any:
-        if self.eid is None:
+        """``fn`` (pause, resume, reset_fault) on the experiment shown, or else the one running
+        (the frame thread may not have switched the view to a just-started run yet)."""
+        eid = self.eid or self.dash.active()
+        if eid is None:
             raise LabError("no running experiment")
-        return fn(self.eid, client=self.name)
+        return fn(eid, client=self.name)
 
     def _estop(self) -> None:
         stopped = self.lab.estop()

@@ -95,8 +95,11 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
           f"data in {folder}; store {lab.store.engine.dialect.name}", flush=True)
     if generated:
         print(f"teletune serve: bound off loopback; clients need 'Authorization: Bearer {token}'", flush=True)
+    import faulthandler
     import signal
 
+    # `kill -USR1 PID` prints every thread's stack to stderr (support: a stuck thread names itself)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     # uvicorn catches SIGINT/SIGTERM for its graceful shutdown and raises the signal again once
     # it has stopped, with the handler it found: with these, that second delivery does nothing
     # and the experiments are stopped below (with the default handler the process would die

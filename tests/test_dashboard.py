@@ -34,7 +34,9 @@ HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("dash") / "data")
+    _SERVERS[:] = [s]
     yield s
+    _SERVERS.clear()
     s.stop()
 
 
@@ -85,6 +87,10 @@ def view_of(server, name):
     return next(v for v in views(server) if v["client"] == name)
 
 
+#: the server under test, for the thread dump of a timed-out wait
+_SERVERS: list = []
+
+
 def wait_for(cond, timeout=15.0, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -92,7 +98,14 @@ def wait_for(cond, timeout=15.0, what="condition"):
         if v:
             return v
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    dump = ""
+    if _SERVERS and _SERVERS[0].proc.poll() is None:  # every thread's stack (faulthandler, SIGUSR1)
+        import signal
+
+        _SERVERS[0].proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        dump = _SERVERS[0].output()[-6000:]
+    raise AssertionError(f"timed out waiting for {what}; the server's threads: {dump}")
 
 
 def slider(page, label_start: str):
