@@ -41,6 +41,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_serve(folder: Path) -> tuple[subprocess.Popen, str]:
+    """``teletune serve`` (its dashboard on a free port too) in a process of its own on a free
+    loopback port, with its data in ``folder``; returns the process and its URL once healthy."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "serve", "--port", str(port), "--viser-port",
+                             str(free_port()), "--data-dir", str(folder / "data")], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            if httpx.get(url + "/api/health", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise SystemExit("teletune serve did not start")
+        time.sleep(0.2)
+
+
 def pace(rate: float, stop: threading.Event, fn) -> None:
     period, nxt = 1.0 / rate, time.monotonic()
     while not stop.is_set():
@@ -128,22 +149,8 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="teletune-bench-"))
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "serve", "--port", str(port), "--viser-port",
-                             str(free_port()), "--data-dir", str(folder / "data")], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc, url = start_serve(folder)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(url + "/api/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("teletune serve did not start")
-            time.sleep(0.2)
         overrides = {} if "teleop" in args.scenario else {"gains.Kr": 0.5}
         out: dict[str, list[dict]] = {"no clients": [], "load": []}
         for r in range(args.rounds):

@@ -29,7 +29,6 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,7 +38,7 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from api_load import free_port
+from api_load import start_serve
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
@@ -124,24 +123,10 @@ def main() -> int:
     from playwright.sync_api import sync_playwright
 
     folder = Path(tempfile.mkdtemp(prefix="teletune-bench-"))
-    port, vport = free_port(), free_port()
-    url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "serve", "--port", str(port), "--viser-port",
-                             str(vport), "--data-dir", str(folder / "data")], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc, url = start_serve(folder)
     conditions = {"no browsers": 0, "1 browser": 1, "3 browsers": 3}
     out: dict[str, list[dict]] = {name: [] for name in conditions}
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(url + "/api/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("teletune serve did not start")
-            time.sleep(0.2)
         c = httpx.Client(base_url=url, timeout=30)
         viser_url = c.get("/api/health").json()["viser_url"]
         with sync_playwright() as pw:

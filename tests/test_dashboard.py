@@ -274,18 +274,25 @@ def _gizmo_drag(page, server, name, where, axis, dist, moved):
     raise AssertionError("three drags of the gizmo did not reach the server")
 
 
+def held_teleop_page(server, browser):
+    """A 60 s ch8 run with its operator held at the start, shown in a new page with its
+    operator handle: (experiment id, page, the page's client name)."""
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    wait_for(lambda: view_of(server, name)["operator"], what="the live view with its operator handle")
+    time.sleep(1.5)
+    return eid, page, name
+
+
 def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
     """A wall added in the page (a box 10 cm below the slave) and dragged 3 cm up by its gizmo
     shows in GET /walls; the operator handle then pulls the slave down into it: the slave stops
     on the wall's top, pressed in by the penetration the contact force and the wall's stiffness
     imply (f = K d at rest, K = 100 N/m), a few millimetres."""
     c = server.client
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
-    before = {v["client"] for v in views(server)}
-    page = open_page(browser, server)
-    name = my_view(server, before)
-    wait_for(lambda: view_of(server, name)["operator"], what="the live view")
-    time.sleep(1.0)
+    eid, page, name = held_teleop_page(server, browser)
     page.get_by_role("button", name="Add wall").click()
     try:
         w0 = wait_for(lambda: c.get(f"/api/experiments/{eid}/walls").json()["walls"].get("wall1"), what="wall1")
@@ -328,12 +335,7 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
     """Dragging the handle sets the virtual coupling's target: the master settles at it (within
     the coupling's compliance) and the slave follows through the mapping (x_E -> 0)."""
     c = server.client
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
-    before = {v["client"] for v in views(server)}
-    page = open_page(browser, server)
-    name = my_view(server, before)
-    wait_for(lambda: view_of(server, name)["operator"], what="the operator handle")
-    time.sleep(1.5)
+    eid, page, name = held_teleop_page(server, browser)
     x0 = np.array(view_of(server, name)["x"])
     _gizmo_drag(page, server, name, lambda: view_of(server, name)["operator"], 2, -0.03,  # down: the task's Z
                 lambda: view_of(server, name)["operator_target"] is not None)
