@@ -651,6 +651,9 @@ class ClientView:
         faults = d.get("faults") or []
         if faults:
             lines.append("faults: " + ", ".join(f["fault"] for f in faults))
+        stalls = (d.get("loop") or {}).get("stalls") or []
+        if stalls:
+            lines.append(f"stalls: {len(stalls)} (longest {max(x['missed'] for x in stalls)} ticks; the simulator went on)")
         lease = d.get("lease")
         holder = lease["holder"] if lease else None
         if holder is not None:

@@ -9,7 +9,8 @@ kinds; :func:`server.experiment.build` makes one from an :class:`server.spec.Exp
 
 Faults latch until a ``reset_fault`` command: a non-finite torque (``law_nonfinite``), a law
 that raises (``law_exception``), a device error (its name, e.g. ``HD_COMM_ERROR``), more than
-20 missed ticks in a row (``missed_ticks``, which also stops the run). While a fault is
+20 missed ticks in a row (``missed_ticks``, which also stops the run; on the simulator by
+default a stall is reported instead, see :attr:`server.spec.ExperimentSpec.stops_on_missed`). While a fault is
 latched the devices get zero torque and the loop keeps running.
 
 Every record starts with the loop's own columns (:data:`server.telemetry.HEADER_COLUMNS`);

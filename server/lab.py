@@ -326,7 +326,7 @@ class Lab:
         d["overrides"] = req.get("overrides", {})
         if lv is not None and lv.session is not None and active:
             d["progress"] = self._progress_of(lv.session)
-            d["loop"] = lv.session.live.stats()
+            d["loop"] = dict(lv.session.live.stats(), stalls=list(lv.session.stalls))
             d["faults"] = list(lv.session.faults)
             d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
             d["gains"] = _jsonable(lv.gains)

@@ -159,6 +159,16 @@ class Fault(_Message):
     message: str
 
 
+class Stall(_Message):
+    """More ticks missed in a row than the limit, on a run that goes on (the simulator's
+    default, :attr:`server.spec.ExperimentSpec.stops_on_missed`): reported, not latched."""
+
+    type: Literal["stall"] = "stall"
+    t: float = Field(description="the deadline of the first tick after the stall [s]")
+    missed: int = Field(description="ticks missed in a row")
+    message: str
+
+
 class Hold(_Message):
     type: Literal["hold"] = "hold"
     t: float
@@ -182,11 +192,11 @@ class Finished(_Message):
     wall_end: float
 
 
-Event = Annotated[Warm | Started | Clock | Applied | Rejected | Fault | Hold | WorkerError | Finished, Field(discriminator="type")]
+Event = Annotated[Warm | Started | Clock | Applied | Rejected | Fault | Stall | Hold | WorkerError | Finished, Field(discriminator="type")]
 
 
 __all__ = [
     "COMMAND", "COMMAND_TYPES", "Applied", "Clock", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
-    "Rejected", "ResetFault", "Resume", "SetGains", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
+    "Rejected", "ResetFault", "Resume", "SetGains", "Stall", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
     "WallUpdate", "Warm", "WorkerError",
 ]

@@ -29,6 +29,8 @@ from .spec import ExperimentSpec, WorkerConfig
 from .telemetry import Layout
 from .worker import WarmWorker, WorkerHandle
 
+#: how many stalls a session keeps (the newest)
+STALLS_KEPT = 100
 
 class DeviceBusy(RuntimeError):
     """A realtime session already runs on this device."""
@@ -54,6 +56,9 @@ class Session:
         self.live = LiveStats(self.layout.names(), spec.rate)
         self.on_rows = list(on_rows or [])
         self.faults: list[dict[str, str]] = []
+        #: the stalls the run went on after (the simulator's missed-tick runs), the newest
+        #: :data:`STALLS_KEPT`, newest last
+        self.stalls: list[dict[str, Any]] = []
         self.events: list[Any] = []
         self.recorder: Recorder | None = None
         self.info: msg.Started | None = None
@@ -143,6 +148,9 @@ class Session:
                 self.events.append(ev)
                 if isinstance(ev, msg.Fault):
                     self.faults.append({"fault": ev.fault, "message": ev.message})
+                if isinstance(ev, msg.Stall):
+                    self.stalls.append({"t": ev.t, "missed": ev.missed, "message": ev.message})
+                    del self.stalls[:-STALLS_KEPT]
                 if isinstance(ev, msg.Clock):
                     self.clock_t0_ns = ev.t0_ns
                 if self.recorder is not None:
@@ -198,6 +206,7 @@ class Session:
         }
         summary.update(realtime_metrics(rows, self.layout, self.info.kind if self.info else "arm"))
         summary["loop"] = loop_stats(rows, names, self.spec.rate, fin.missed if fin else None)
+        summary["loop"]["stalls"] = list(self.stalls)
         summary["os_realtime"] = self.info.realtime if self.info else None
         summary["compiled_loop"] = self.info.compiled_loop if self.info else None
         summary["faults"] = list(self.faults)

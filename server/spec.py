@@ -39,11 +39,21 @@ class ExperimentSpec(BaseModel):
                                      "continuous); None: on for the real device, off for a simulated Omni")
     realtime: bool = Field(True, description="ask for SCHED_FIFO, a CPU and a small timer slack")
     telemetry_capacity: int = Field(1 << 16, ge=1024, le=1 << 24)
-    stop_on_missed: bool = True
+    stop_on_missed: bool | None = Field(None, description="more missed ticks in a row than miss_run_limit: a fault "
+                                        "and a safe stop (True), or a reported stall and the run goes on (False); "
+                                        "None: stop on the Omni, go on on the simulator")
     miss_run_limit: int = Field(MISS_RUN_LIMIT, ge=1, le=100000,
                                 description="more missed ticks in a row than this: fault and safe stop")
     compiled_loop: bool = Field(True, description="run the whole loop compiled where the experiment has a compiled "
                                 "tick (False: the Python loop around it; for comparison and debugging)")
+
+    @property
+    def stops_on_missed(self) -> bool:
+        """Whether a run of missed ticks over the limit stops the run. On the Omni it must: the
+        device's torque was held for the whole stall. On the simulator nothing physical is at
+        risk (the plant integrates the stall's span with the held torque), so by default the
+        stall is reported (a :class:`server.messages.Stall` event) and the session goes on."""
+        return self.device != "sim" if self.stop_on_missed is None else self.stop_on_missed
 
     @model_validator(mode="before")
     @classmethod

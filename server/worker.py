@@ -20,7 +20,9 @@ tick runs its ticks in the compiled loop (:mod:`server._fast_loop`) instead, whi
 back to this loop only when Python has to act (commands, a fault, a hold, the end). ``busy_us`` is the previous
 tick's whole time, commands and telemetry included. It checks every tick that its parent is
 alive: if not, it zeroes the torques and exits (well within 100 ms). More than 20 missed ticks
-in a row latch ``missed_ticks`` and stop the run safely (zero torque).
+in a row latch ``missed_ticks`` and stop the run safely (zero torque) on the Omni; on the
+simulator they are reported as a :class:`server.messages.Stall` and the run goes on
+(:attr:`server.spec.ExperimentSpec.stops_on_missed`).
 """
 
 from __future__ import annotations
@@ -161,7 +163,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
             if exp.stop_requested:
                 reason = "stopped"
                 break
-            if "missed_ticks" in exp.faults and spec.stop_on_missed:
+            if "missed_ticks" in exp.faults and spec.stops_on_missed:
                 exp.zero()
                 reason = "safe_stop"
                 break
@@ -322,7 +324,11 @@ def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: _
     """One tick in Python (every experiment; for the compiled tick's experiments, the ticks it
     hands over): the missed-ticks fault, the tick, its timing columns, the record."""
     if w.missed > spec.miss_run_limit:
-        exp.fault("missed_ticks", f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})")
+        text = f"{w.missed} ticks missed in a row at t = {w.deadline:.4f} s (limit {spec.miss_run_limit})"
+        if spec.stops_on_missed:
+            exp.fault("missed_ticks", text)
+        else:
+            exp.events.append(msg.Stall(t=w.deadline, missed=w.missed, message=text + "; the simulator goes on"))
     dt = (w.k - st.prev_k) * T if st.prev_k >= 0 else 0.0
     rec = exp.tick(w.k, w.k * T, dt, (w.late, w.now, st.missed_total, w.missed))
     L = exp.layout

@@ -474,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--libhd", help="with --device omni: path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
     p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION", help="with --realtime: wrap the law (plugins, tests)")
     p.add_argument("--miss-limit", type=int, default=20,
-                   help="with --realtime: safe stop after more missed ticks in a row than this (default 20)")
+                   help="with --realtime: more missed ticks in a row than this (default 20) are a safe stop "
+                   "on the Omni and a reported stall on the simulator")
     p.add_argument("--out", help="output folder (default out/ID)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)

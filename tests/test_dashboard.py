@@ -105,7 +105,21 @@ def wait_for(cond, timeout=15.0, what="condition"):
         _SERVERS[0].proc.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         dump = _SERVERS[0].output()[-6000:]
-    raise AssertionError(f"timed out waiting for {what}; the server's threads: {dump}")
+    raise AssertionError(f"timed out waiting for {what}; the newest experiments: {newest_runs()}; "
+                         f"the server's threads: {dump}")
+
+
+def newest_runs(n=3):
+    """Status, reason, faults and stalls of the newest experiments (for failure messages)."""
+    if not _SERVERS:
+        return []
+    rows = _SERVERS[0].client.get("/api/experiments", params={"limit": n}).json()["items"]
+    out = []
+    for r in rows:
+        d = _SERVERS[0].client.get(f"/api/experiments/{r['id']}").json()
+        out.append({k: d.get(k) for k in ("id", "scenario_id", "status", "reason", "faults")} |
+                   {"stalls": (d.get("loop") or {}).get("stalls")})
+    return out
 
 
 def slider(page, label_start: str):
@@ -178,7 +192,7 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     b = pixels(canvas_png(page))
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank: the grid and the arm
     changed = np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1
-    assert changed.mean() > 1e-4, "the 3D view did not change while the arm moved"
+    assert changed.mean() > 1e-4, f"the 3D view did not change while the arm moved: {newest_runs()}"
     out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
     if out:
         for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
@@ -341,7 +355,7 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
                 lambda: view_of(server, name)["operator_target"] is not None)
     time.sleep(0.5)
     target = np.array(view_of(server, name)["operator_target"])
-    assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == name
+    assert (c.get(f"/api/experiments/{eid}").json()["lease"] or {}).get("holder") == name, newest_runs()
     dist = []
     for _ in range(8):
         time.sleep(1.0)
@@ -355,7 +369,7 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
     assert max(dist[-4:]) < 5e-3
     assert np.linalg.norm(x1[2:] - x0[2:]) > 0.01  # the slave moved too
     row = c.get(f"/api/experiments/{eid}").json()
-    assert row["status"] == "running"
+    assert row["status"] == "running", newest_runs()
     # the slave follows: the coordination error stays small
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "xE_norm", "t0": v["t"] - 0.5}).json()
     assert max(r[-1] for r in data["rows"]) < 0.01
@@ -367,7 +381,7 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
         time.sleep(1.0)
         d = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x", "t0": 0}).json()
         xs.append(np.array(d["rows"][-1][-2:]))
-    assert c.get(f"/api/experiments/{eid}").json()["status"] == "running"
+    assert c.get(f"/api/experiments/{eid}").json()["status"] == "running", newest_runs()
     assert np.linalg.norm(xs[1] - xs[0]) < 2e-3
 
 
@@ -385,7 +399,7 @@ def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser
     box.fill("2.5")
     box.press("Enter")
     wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["ks"] == 2.5, what="the first page's gain")
-    assert c.get(f"/api/experiments/{eid}").json()["lease"]["holder"] == n1
+    assert (c.get(f"/api/experiments/{eid}").json()["lease"] or {}).get("holder") == n1, newest_runs()
     wait_for(lambda: view_of(server, n2)["read_only"], what="the second page read-only")
     thumb2, _ = slider(p2, "ks")
     wait_for(lambda: thumb2.get_attribute("aria-disabled") == "true", what="the disabled slider")

@@ -17,7 +17,7 @@ from server import telemetry
 from server.recorder import Recorder, loop_stats
 from server.rt import DeadlineClock
 from server.safety import ForceLimit, Safety
-from server.spec import WorkerConfig
+from server.spec import ExperimentSpec, WorkerConfig
 from server.worker import CommandError, CommandQueueFull, WorkerHandle
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -268,14 +268,33 @@ def test_law_that_raises_latches_and_the_loop_keeps_running(tmp_path):
 
 
 def test_more_than_20_missed_ticks_in_a_row_is_a_safe_stop(tmp_path):
+    """``stop_on_missed`` (the Omni's default; asked for here on the simulator)."""
     spec = {"scenario": "ch7-teleop-offset", "duration": 2.0, "law_wrapper": "faulty_laws:stall_once", "out": str(tmp_path),
-            "miss_run_limit": 20}
+            "miss_run_limit": 20, "stop_on_missed": True}
     data, cols, _, h = _run(spec)
     fin = h.finished
     h.close()
     assert fin.reason == "safe_stop" and "missed_ticks" in fin.faults
     assert _col(data, cols, "miss_run").max() > 20
     assert _col(data, cols, "t")[-1, 0] < 0.5  # stopped right after the stall at 0.3 s
+
+
+def test_on_the_simulator_a_stall_is_reported_and_the_run_goes_on(tmp_path):
+    """The simulator's default: the same stall gives a Stall event, no fault, and the run
+    reaches its end with the torque still applied after it."""
+    spec = {"scenario": "ch7-teleop-offset", "duration": 1.0, "law_wrapper": "faulty_laws:stall_once", "out": str(tmp_path),
+            "miss_run_limit": 20}
+    assert ExperimentSpec.model_validate({k: v for k, v in spec.items() if k in ("scenario", "duration")}).stops_on_missed is False
+    assert ExperimentSpec.model_validate({"scenario": "ch5-robust", "device": "omni"}).stops_on_missed is True
+    data, cols, events, h = _run(spec)
+    fin = h.finished
+    h.close()
+    stalls = [e for e in events if isinstance(e, msg.Stall)]
+    assert fin.reason == "duration" and fin.faults == {}, fin
+    assert len(stalls) == 1 and stalls[0].missed > 20 and 0.3 < stalls[0].t < 0.45, stalls
+    t = _col(data, cols, "t")[:, 0]
+    assert t[-1] == pytest.approx(0.999, abs=1.5e-3)
+    assert np.abs(_col(data, cols, "tau")[t > 0.5]).max() > 0  # no zero-torque latch after the stall
 
 
 def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
@@ -292,7 +311,7 @@ def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
 PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
-from server.spec import WorkerConfig
+from server.spec import ExperimentSpec, WorkerConfig
 from server.worker import WorkerHandle
 spec = {spec!r}
 h = WorkerHandle(spec, WorkerConfig(libhd=spec.pop("libhd", None)))
@@ -764,7 +783,7 @@ def test_commands_bring_the_compiled_loop_back_to_python():
 
 def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
     """The compiled loop's own miss count: the worker is stopped (SIGSTOP) for 60 ms."""
-    spec = {"scenario": "ch7-teleop-offset", "duration": 3.0, "miss_run_limit": 20}
+    spec = {"scenario": "ch7-teleop-offset", "duration": 3.0, "miss_run_limit": 20, "stop_on_missed": True}
     h = WorkerHandle(spec)
     info = h.start()
     assert info.compiled_loop
