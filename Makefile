@@ -11,7 +11,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -e '.[test]'
 	touch $@
 
-install: $(VENV)/.installed
+# Every kernel compiled into the cache (teletune precompile), again after an edit of their sources
+KERNEL_SOURCES := $(wildcard robots/*.py controllers/*.py sim/*.py server/*.py)
+$(VENV)/.compiled: $(VENV)/.installed $(KERNEL_SOURCES)
+	$(VENV)/bin/teletune precompile
+	touch $@
+
+install: $(VENV)/.installed $(VENV)/.compiled
 
 # Installs everything and starts the dashboard on the built-in simulator (`teletune serve`): it
 # prints the landing page's URL (http://127.0.0.1:8000/) and the 3D view's (http://127.0.0.1:8080).

@@ -24,7 +24,10 @@ Reported: missed-tick rate, p99 wake lateness, p99 compute, each against the bar
 Targets (issue 5): missed ticks and p99 wake lateness within 1.5x of the bare loop's,
 p99 compute < 200 us, and 3. and 4. changing neither.
 
-Run: .venv/bin/python benchmarks/realtime_loop.py [--duration 60]
+With ``--every-scenario SECONDS``: each built-in scenario instead, the compiled loop against the
+Python loop around the same experiment, compute p99 (target < 200 us for every one, issue 14).
+
+Run: .venv/bin/python benchmarks/realtime_loop.py [--duration 60] [--every-scenario 5]
 """
 
 from __future__ import annotations
@@ -103,11 +106,12 @@ def heavy_reader(ring_name: str, stop: mp.Event) -> None:
     ring.close()
 
 
-def run_worker(duration: float, rate: float, mode: str) -> dict:
+def run_worker(duration: float, rate: float, mode: str, scenario: str = "ch7-teleop") -> dict:
     from server.recorder import Recorder, loop_stats
     from server.worker import CommandQueueFull, WorkerHandle
 
-    h = WorkerHandle({"scenario": "ch7-teleop", "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop"})
+    h = WorkerHandle({"scenario": scenario, "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop",
+                      "miss_run_limit": 100000})
     info = h.start()
     cols = info.columns
     rec = Recorder(h.ring, cols, tempfile.mkdtemp(prefix="teletune-bench-")).start()
@@ -151,8 +155,37 @@ def run_worker(duration: float, rate: float, mode: str) -> dict:
     st = loop_stats(data, cols, rate, h.finished.missed if h.finished else None)
     h.close()
     out = {"n": round(duration * rate), "missed": st["missed_ticks"], "late_us": data[:, cols.index("late_us")],
-           "compute_us": data[:, cols.index("compute_us")], "sent": sent, "refused": refused}
+           "compute_us": data[:, cols.index("compute_us")], "sent": sent, "refused": refused,
+           "compiled_loop": bool(info.compiled_loop), "kind": info.kind}
+    if info.kind == "arm":  # the task error at the end [m]
+        x, xd = (data[-1, [j for j, c in enumerate(cols) if c.startswith(k + ".") or c == k]] for k in ("x", "xd"))
+        out["error_final"] = float(np.linalg.norm(x - xd)) if x.shape == xd.shape else None
+    else:
+        out["error_final"] = float(data[-1, cols.index("xE_norm")])
     return out
+
+
+def every_scenario(duration: float, rate: float) -> None:
+    """Each built-in scenario on the sim device for ``duration`` s: the compiled loop against the
+    Python loop around the same experiment (``compiled_loop`` off), compute p99 and its ratio."""
+    import scenarios
+
+    print(f"every built-in scenario, {duration:g} s at {rate:g} Hz on the sim device: compute p99 [us], "
+          f"the compiled loop against the Python loop in the same run")
+    print(f"{'scenario':<30} {'compiled':>8} {'compiled p99':>13} {'Python p99':>11} {'ratio':>6} {'missed':>7} "
+          f"{'error end':>10}")
+    rows = {}
+    for sid in scenarios.available():
+        a = run_worker(duration, rate, "plain", sid)
+        b = run_worker(duration, rate, "python_loop", sid)
+        pa, pb = float(np.percentile(a["compute_us"], 99)), float(np.percentile(b["compute_us"], 99))
+        rows[sid] = {"compiled_loop": a["compiled_loop"], "compute_p99_us": pa, "python_compute_p99_us": pb,
+                     "missed": a["missed"], "error_final": a["error_final"]}
+        err = "n/a" if a["error_final"] is None else f"{a['error_final']:.1e}"
+        print(f"{sid:<30} {a['compiled_loop']!s:>8} {pa:>11.1f}us {pb:>9.1f}us {pb / pa:>6.1f} {a['missed']:>7d} {err:>10}")
+    worst = max(r["compute_p99_us"] for r in rows.values())
+    print(f"target compute p99 < 200 us for every scenario: {'met' if worst < 200 else 'NOT met'} (worst {worst:.1f} us)")
+    print(json.dumps(rows))
 
 
 def pooled(runs: list[dict]) -> dict:
@@ -175,7 +208,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--work-us", type=float, default=25.0,
                     help="the fixed workload of the compute floor [us, warm caches]; 25 us is the compiled tick's")
+    ap.add_argument("--every-scenario", type=float, metavar="SECONDS",
+                    help="instead: each built-in scenario for this long, compiled against the Python loop")
     args = ap.parse_args()
+    if args.every_scenario:
+        every_scenario(args.every_scenario, args.rate)
+        return
     D, R = args.duration, args.rate
     seg = D / args.rounds
     modes = (("worker", "plain"), ("worker + heavy reader", "heavy_reader"), ("worker + command flood", "flood"),

@@ -1,6 +1,6 @@
-"""Compiled cores of the task-space laws of Chapters 3 and 4, and the sub-task functions.
+"""Compiled cores of the single-arm laws (Chapters 3-6 and joint PD), and the sub-task functions.
 
-Exact time derivatives by complex step. The auxiliary signal r_a of (3.5) and
+Chapters 3-4: exact time derivatives by complex step. The auxiliary signal r_a of (3.5) and
 J̄^-1 (x̄̇_d + alpha e) of (4.10) depend only on theta and t. With q_c = q + i h qd and the
 reference advanced along its derivatives (x_d + i h ẋ_d, ẋ_d + i h ẍ_d), one evaluation in
 complex arithmetic gives r_a (real part) and dr_a/dt (imaginary part / h) exactly to rounding:
@@ -452,12 +452,138 @@ def ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
     return tau, zdot, diag
 
 
-CH3, CH4 = 1, 2
+# --------------------------------------------------------------------------------------------
+# Chapter 5: continuous robust control with an uncertain Jacobian
+# --------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def ch5_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """Chapter 5 law (5.14)-(5.18) (see controllers.robust).
+
+    G = [alpha (n), K (n), Gamma (n), beta (n), Gamma_j (pk), phi_j_min (pk), phi_j_max (pk)];
+    cfg = [pk, index of the link lengths in P]. z = [int r (n), Pi (n), phi_j_hat (pk), r(0) (n)].
+    diag = [e (n), r (n), phi_j_hat (pk)]. A singular J-hat gives a non-finite torque."""
+    n = q.shape[0]
+    pk, k0 = cfg[0], cfg[1]
+    alpha = G[:n]
+    K = G[n : 2 * n]
+    Gam = G[2 * n : 3 * n]
+    beta = G[3 * n : 4 * n]
+    Gj = G[4 * n : 4 * n + pk]
+    lo = G[4 * n + pk : 4 * n + 2 * pk]
+    hi = G[4 * n + 2 * pk : 4 * n + 3 * pk]
+    x = D.fk(model, q, P)
+    e = ref[0] - x  # (5.1)
+    Ph = P.copy()
+    for j in range(pk):
+        Ph[k0 + j] = z[2 * n + j]
+    Jh = D.jac(model, q, Ph)  # J-hat: J at the estimated link lengths (5.4)
+    u = ref[1] + alpha * e
+    sol, _ = solve_general(Jh, u)
+    r = sol - qd  # (5.3)
+    tau = np.empty(n)
+    zdot = np.zeros(3 * n + pk)
+    for i in range(n):
+        tau[i] = (K[i] + 1.0) * (r[i] - z[2 * n + pk + i] + Gam[i] * z[i]) + z[n + i]  # (5.14)
+        zdot[i] = r[i]
+        zdot[n + i] = beta[i] * np.sign(r[i])  # (5.15)
+    W = D.vel_regressor(model, q, qd, P)
+    mu = Gj * mtv(W, e)  # (5.17)
+    for j in range(pk):
+        ph = z[2 * n + j]
+        blocked = (ph <= lo[j] and mu[j] < 0.0) or (ph >= hi[j] and mu[j] > 0.0)
+        zdot[2 * n + j] = 0.0 if blocked else mu[j]  # proj{mu}, (5.18)
+    diag = np.empty(2 * n + pk)
+    diag[:n] = e
+    diag[n : 2 * n] = r
+    diag[2 * n :] = z[2 * n : 2 * n + pk]
+    return tau, zdot, diag
+
+
+# --------------------------------------------------------------------------------------------
+# Chapter 6: robust output feedback with a high-gain observer
+# --------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def sdu_signs(A):
+    """D of the SDU decomposition A = S D U (6.3): the signs of the pivots of A's LDU
+    factorisation without pivoting (controllers.output_feedback.sdu). A zero leading principal
+    minor gives NaN (the decomposition does not exist)."""
+    n = A.shape[0]
+    U = A.copy()
+    d = np.empty(n)
+    for j in range(n):
+        piv = U[j, j]
+        if abs(piv) < 1e-300:
+            d[:] = np.nan
+            return d
+        d[j] = 1.0 if piv > 0.0 else -1.0
+        for i in range(j + 1, n):
+            f = U[i, j] / piv
+            for c in range(j, n):
+                U[i, c] -= f * U[j, c]
+    return d
+
+
+@nb.njit(cache=True)
+def ch6_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """Chapter 6 law (6.5)-(6.9) (see controllers.output_feedback): position only, qd unused.
+
+    G = [K (n), alpha_1 (n), alpha_2 (n), epsilon, tau_sat]; z = [e_hat (n), r_hat (n)].
+    diag = [e (n), e_hat (n), r_hat (n), D (n)]."""
+    n = q.shape[0]
+    K = G[:n]
+    a1 = G[n : 2 * n]
+    a2 = G[2 * n : 3 * n]
+    eps, sat = G[3 * n], G[3 * n + 1]
+    x = D.fk(model, q, P)
+    J = D.jac(model, q, P)
+    M = D.mass(model, q, P)
+    At = solve_sym(M, np.ascontiguousarray(J.T))  # M^-1 J^T = (J M^-1)^T, M symmetric
+    d = sdu_signs(np.ascontiguousarray(At.T))  # (6.3)
+    tau = np.empty(n)
+    zdot = np.empty(2 * n)
+    diag = np.empty(4 * n)
+    for i in range(n):
+        e = ref[0, i] - x[i]  # (6.5)
+        eh, rh = z[i], z[n + i]
+        tau[i] = d[i] * min(max(K[i] * rh, -sat), sat)  # (6.7), tau_ff = 0
+        de = e - eh
+        zdot[i] = rh - 2.0 * eh + a1[i] / eps * de  # (6.9)
+        zdot[n + i] = a2[i] / (eps * eps) * de  # (6.8)
+        diag[i], diag[n + i], diag[2 * n + i], diag[3 * n + i] = e, eh, rh, d[i]
+    return tau, zdot, diag
+
+
+# --------------------------------------------------------------------------------------------
+# Joint PD with gravity compensation (the loop's test law)
+# --------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def pd_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
+    """tau = G(theta) + K_p e + K_d e-dot (controllers.joint_pd). G = [K_p (n), K_d (n)];
+    cfg = [gravity compensation]. diag = [e (n)]."""
+    n = q.shape[0]
+    tau = np.empty(n)
+    diag = np.empty(n)
+    for i in range(n):
+        e = ref[0, i] - q[i]
+        tau[i] = G[i] * e + G[n + i] * (ref[1, i] - qd[i])
+        diag[i] = e
+    if cfg[0] == 1:
+        tau += D.gravity(model, q, P)
+    return tau, np.zeros(0), diag
+
+
+CH3, CH4, CH5, CH6, PD = 1, 2, 3, 4, 5
 
 
 @nb.njit(cache=True)
 def law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim):
-    """Dispatch on the law id (CH3, CH4): (tau, zdot, diag)."""
+    """Dispatch on the law id (CH3, CH4, CH5, CH6, PD): (tau, zdot, diag)."""
     if law == CH3:
         return ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
-    return ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+    if law == CH4:
+        return ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+    if law == CH5:
+        return ch5_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+    if law == CH6:
+        return ch6_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+    return pd_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)

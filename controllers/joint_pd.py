@@ -17,7 +17,9 @@ import pydantic
 
 from robots import Robot
 
+from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput
+from .kernel import KernelLaw
 
 
 class JointPDOptions(pydantic.BaseModel):
@@ -27,7 +29,10 @@ class JointPDOptions(pydantic.BaseModel):
     gravity_compensation: bool = pydantic.Field(True, description="add G(theta)")
 
 
-class JointPD(Law):
+class JointPD(KernelLaw):
+    """Joint PD: the compiled kernel ``controllers._laws.pd_eval`` on closed-form robots, and
+    :meth:`reference_compute` in NumPy (which runs on URDF robots)."""
+
     name = "joint-pd"
     conditions = (
         ('PD', 'K_p, K_d positive; the sampled loop needs lambda_max(M^-1 K_d) T < 2'),
@@ -36,6 +41,7 @@ class JointPD(Law):
     Options = JointPDOptions
     ref_space = "joint"
     ref_order = 1
+    law_id = L.PD
     gain_specs = (
         GainSpec("Kp", "N m/rad", 0.0, 1000.0, 1.0, "n", "proportional gain, diagonal of K_p"),
         GainSpec("Kd", "N m s/rad", 0.0, 100.0, 0.05, "n", "derivative gain, diagonal of K_d"),
@@ -44,8 +50,16 @@ class JointPD(Law):
     def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None, gravity_compensation: bool = True):
         super().__init__(robot, gains)
         self.gravity_compensation = bool(gravity_compensation)
+        self._init_kernel()
 
-    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+    def _pack(self) -> None:
+        self.G = np.concatenate([np.ravel(self.gains["Kp"]), np.ravel(self.gains["Kd"])])
+        self.cfg = np.array([int(self.gravity_compensation)], dtype=np.int64)
+
+    def diag_layout(self) -> list[tuple[str, int]]:
+        return [("e_joint", self.robot.n)]
+
+    def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         e = ref[0] - q
         ed = ref[1] - qd
         tau = self.gains["Kp"] * e + self.gains["Kd"] * ed

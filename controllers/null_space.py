@@ -38,21 +38,17 @@ from robots import Robot
 
 from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, rate_along
+from .kernel import KernelLaw
 from .subtasks import Subtask, limits_array, pack
 
 
-class CompiledTaskLaw(Law):
-    """A task-space law whose computation is a compiled kernel of controllers._laws."""
+class CompiledTaskLaw(KernelLaw):
+    """A task-space law of Chapters 3-4 whose computation is a compiled kernel of controllers._laws."""
 
-    law_id: int = 0
-    G: np.ndarray  # packed gains for the kernel (set by _pack)
-    cfg: np.ndarray  # packed integer configuration
     ref_space = "task"
     ref_order = 2
 
     adaptive: bool = False
-    #: False: :meth:`compute` evaluates :meth:`reference_compute` (plain NumPy) instead of the kernel
-    compiled: bool = True
 
     def __init__(
         self,
@@ -88,52 +84,10 @@ class CompiledTaskLaw(Law):
     def state_names(self) -> list[str]:
         return [f"{n}_hat" for n in self.robot.phi_names] if self.adaptive else []
 
-    def _pack(self) -> None:
-        raise NotImplementedError
-
     @classmethod
     def _from_options(cls, robot: Any, gains: Mapping[str, Any] | None, opts: pydantic.BaseModel,
                       subtasks: tuple[Any, ...], context: dict[str, Any]) -> Law:
         return cls(robot, gains, subtasks, **opts.model_dump())  # type: ignore[call-arg]
-
-    def with_gains(self, updates: Mapping[str, Any]) -> Law:
-        new = super().with_gains(updates)
-        assert isinstance(new, CompiledTaskLaw)
-        new._pack()
-        return new
-
-    def kernel_params(self) -> tuple[Any, ...]:
-        """(law id, the law robot's model id and packed parameters, packed gains G, configuration,
-        sub-task rows S, joint limits): what ``controllers._laws.law_eval`` takes besides the
-        state, as compiled loops pass it."""
-        return self.law_id, self.robot.model_id, self.robot.P, self.G, self.cfg, self.S, self.lim
-
-    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
-        if not self.compiled:
-            return self.reference_compute(t, q, qd, ref, z)
-        tau, zdot, diag = L.law_eval(
-            self.law_id, self.robot.model_id, self.robot.P, float(t),
-            np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
-            np.ascontiguousarray(ref[:3], float), np.ascontiguousarray(z, float),
-            self.G, self.cfg, self.S, self.lim,
-        )
-        return LawOutput(tau, zdot, self.split_diag(diag))
-
-    def split_diag(self, diag: Array) -> dict[str, Any]:
-        """Named diagnostics from the kernel's flat array (also used on recorded arrays)."""
-        out: dict[str, Any] = {}
-        i = 0
-        for name, size in self.diag_layout():
-            out[name] = diag[..., i : i + size] if size > 1 else diag[..., i]
-            i += size
-        return out
-
-    def diag_layout(self) -> list[tuple[str, int]]:
-        raise NotImplementedError
-
-    @property
-    def n_diag(self) -> int:
-        return sum(s for _, s in self.diag_layout())
 
     # -- the plain NumPy reference ---------------------------------------------------------
     def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:

@@ -15,6 +15,11 @@ robot's model at the measured configuration (:func:`sdu`); the thesis assumes it
 Omni 2-DOF it is I along the Section 6.3 path but flips sign where det J changes sign inside the
 joint range (where the law's sign convention then changes: tests check the study stays clear). Sat clips each entry to
 +-tau_sat. tau_ff = 0 (the thesis uses no feed-forward term). Law state z = [e_hat (n), r_hat (n)].
+
+The law runs as the compiled kernel ``controllers._laws.ch6_eval`` (D from the pivots' signs of
+J M^-1 with M^-1 J^T by LDL^T); :meth:`OutputFeedbackLaw.reference_compute` is the same law in
+NumPy (:func:`sdu` in full). Where the decomposition does not exist (a zero leading minor) the
+reference raises and the kernel returns a non-finite torque: both are faults in the loop.
 """
 
 from __future__ import annotations
@@ -26,7 +31,9 @@ import numpy as np
 
 from robots import Robot
 
-from .base import Array, GainSpec, Law, LawOutput, require_non_redundant
+from . import _laws as L
+from .base import Array, GainSpec, LawOutput, require_non_redundant
+from .kernel import KernelLaw
 
 
 def sdu(A: Array) -> tuple[Array, Array, Array]:
@@ -53,7 +60,10 @@ def sdu(A: Array) -> tuple[Array, Array, Array]:
     return S, D, Up
 
 
-class OutputFeedbackLaw(Law):
+class OutputFeedbackLaw(KernelLaw):
+    """Chapter 6 law (6.5)-(6.9): the compiled kernel ``controllers._laws.ch6_eval``, and
+    :meth:`reference_compute` in NumPy (see the module docstring)."""
+
     name = "ch6-output-feedback"
     conditions = (
         ('Theorem 6.2.1', 'K, alpha_1, alpha_2 positive and epsilon small: uniformly ultimately bounded tracking'),
@@ -61,6 +71,7 @@ class OutputFeedbackLaw(Law):
     )
     ref_space = "task"
     ref_order = 1
+    law_id = L.CH6
     summary = "Chapter 6: robust output feedback (position only) with a high-gain observer"
     gain_specs = (
         GainSpec("K", "N m s/m", 0.0, 1000.0, 3.0, "n", "control gain, diagonal of K", "(6.7)"),
@@ -73,6 +84,16 @@ class OutputFeedbackLaw(Law):
     def __init__(self, robot: Robot, gains: Mapping[str, Any] | None = None):
         require_non_redundant(self.name, robot)
         super().__init__(robot, gains)
+        self._init_kernel()
+
+    def _pack(self) -> None:
+        g = self.gains
+        self.G = np.concatenate([g["K"], g["alpha1"], g["alpha2"], [g["epsilon"], g["tau_sat"]]])
+        self.cfg = np.zeros(1, dtype=np.int64)
+
+    def diag_layout(self) -> list[tuple[str, int]]:
+        n = self.robot.n
+        return [("e", n), ("e_hat", n), ("r_hat", n), ("D", n)]
 
     @property
     def n_z(self) -> int:
@@ -88,7 +109,7 @@ class OutputFeedbackLaw(Law):
             z[: self.robot.n] = ref0[0] - self.robot.fk(np.asarray(q0, float))
         return z
 
-    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+    def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         n, g = self.robot.n, self.gains
         e_hat, r_hat = z[:n], z[n:]
         e = ref[0] - self.robot.fk(q)  # (6.5), from the measured position only

@@ -11,6 +11,9 @@ For a non-redundant arm (n = m), with the link lengths phi_j uncertain:
 
     \\dot{\\hat\\phi}_j = \\mathrm{proj}\\{\\Gamma_j W_j^T e\\} \\;(5.16)-(5.18)
 
+The law runs as the compiled kernel ``controllers._laws.ch5_eval``; :meth:`RobustLaw.reference_compute`
+is the same law in NumPy (its reference in the tests).
+
 The projection stops an estimate at its bound when the update would push it out (with a
 fixed-step integrator an estimate can cross a bound by at most one step's update).
 
@@ -36,7 +39,9 @@ from pydantic import FiniteFloat
 
 from robots import Robot
 
-from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, require_non_redundant
+from . import _laws as L
+from .base import OPTIONS_CONFIG, Array, GainSpec, LawOutput, require_non_redundant
+from .kernel import KernelLaw
 
 
 class RobustOptions(pydantic.BaseModel):
@@ -48,7 +53,10 @@ class RobustOptions(pydantic.BaseModel):
     phi_j_max: tuple[FiniteFloat, ...] | None = pydantic.Field(None, description="projection upper bounds (5.18) (default: 1.5 x nominal)")
 
 
-class RobustLaw(Law):
+class RobustLaw(KernelLaw):
+    """Chapter 5 law (5.14)-(5.18): the compiled kernel ``controllers._laws.ch5_eval``, and
+    :meth:`reference_compute` in NumPy (see the module docstring)."""
+
     name = "ch5-robust"
     conditions = (
         ('(5.21)', 'beta_i >= |Q_di(t)| + |dQ_di/dt(t)| / Gamma_i for all t'),
@@ -60,6 +68,7 @@ class RobustLaw(Law):
     Options = RobustOptions
     ref_space = "task"
     ref_order = 1
+    law_id = L.CH5
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 10.0, "n", "task error gain, diagonal of alpha", "(5.3)"),
         GainSpec("K", "N m s/rad", 0.0, 100.0, 0.05, "n", "feedback gain, diagonal of K", "(5.14)"),
@@ -91,6 +100,16 @@ class RobustLaw(Law):
                 f"projection bounds must satisfy phi_j_min <= phi_j0 <= phi_j_max, got "
                 f"{self.lo.tolist()} <= {self.phi_j0.tolist()} <= {self.hi.tolist()}"
             )
+        self._init_kernel()
+
+    def _pack(self) -> None:
+        g = self.gains
+        self.G = np.concatenate([g["alpha"], g["K"], g["Gamma"], g["beta"], g["Gamma_j"], self.lo, self.hi])
+        self.cfg = np.array([self.pk, len(self.robot.phi_dyn_names)], dtype=np.int64)
+
+    def diag_layout(self) -> list[tuple[str, int]]:
+        n = self.robot.n
+        return [("e", n), ("r", n), ("phi_j_hat", self.pk)]
 
     def _vec(self, name: str, v: Any) -> Array:
         a = np.asarray(v, float)
@@ -122,7 +141,7 @@ class RobustLaw(Law):
             z[2 * n + self.pk :] = r0
         return z
 
-    def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
+    def reference_compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         n, pk, g = self.robot.n, self.pk, self.gains
         ir, Pi, phi_j, r0 = z[:n], z[n : 2 * n], z[2 * n : 2 * n + pk], z[2 * n + pk :]
         r, e = self._r(q, qd, ref, phi_j)

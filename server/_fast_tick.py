@@ -238,15 +238,15 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
 
 @nb.njit(cache=True)
 def arm_tick(sc, dev, lawp, traj, state, safe, out):
-    """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-4,
-    ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
+    """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and
+    joint PD, ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
     forward-Euler step, safety, torque, record. The same computation as its Python tick
     (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
     (0, 1 law output not finite: zero torque, state kept; 2 plant not finite), the end-effector
     force magnitude for the force limit (nan: no update, as the Python tick on a fault) and 0.
 
     ``dev``, ``safe``, ``out`` as for :func:`teleop_tick`; ``lawp``:
-    :meth:`controllers.null_space.CompiledTaskLaw.kernel_params`; ``traj``:
+    :meth:`controllers.kernel.KernelLaw.kernel_params`; ``traj``:
     :meth:`controllers.trajectories.Trajectory.kernel_params`; ``state``: the law's state z and
     its last derivative."""
     m, P, fd, y, hold, qmin, qmax, stop, W, acc, _, max_step, method = dev
@@ -291,8 +291,9 @@ def arm_tick(sc, dev, lawp, traj, state, safe, out):
         rec[off[2] + i] = out[i]
         rec[off[3] + i] = tau_cmd[i]
     x = D.fk(m, q, P)
-    for r in range(ref.shape[1]):
+    for r in range(x.shape[0]):
         rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):  # a joint-space reference: its first m entries
         rec[off[5] + r] = ref[0, r]
     for i in range(z.shape[0]):
         rec[off[6] + i] = z[i]

@@ -1,7 +1,7 @@
 """A single-arm experiment: a law of Chapters 3-6 (or joint PD) tracking its scenario's
 trajectory on a device (the simulated arm or the Omni).
 
-The common case, a simulated arm under a compiled Chapter 3-4 law, runs as one compiled tick
+The common case, a simulated arm under a compiled law (Chapters 3-6, joint PD), runs as one compiled tick
 (:func:`server._fast_tick.arm_tick`, tested equal to :meth:`ArmExperiment.tick` running the
 law's NumPy reference).
 """
@@ -53,14 +53,13 @@ class ArmExperiment(ExperimentBase):
     # -- the compiled tick (server._fast_tick.arm_tick) --------------------------------------
     def _fast_args(self) -> dict[str, Any] | None:
         """The compiled tick's fixed parts, or None where this experiment needs the Python tick
-        (the Omni, a law without a compiled kernel (Chapters 5-6, joint PD), a wrapped law,
+        (the Omni, a law without a compiled kernel (a URDF robot, the zero law), a wrapped law,
         a trajectory without a compiled form)."""
-        from controllers.null_space import CompiledTaskLaw
+        from controllers.kernel import KernelLaw
         from controllers.trajectories import Trajectory
 
         law, r = self.law, self.robot
-        ok = (isinstance(self.device, SimDevice) and isinstance(law, CompiledTaskLaw) and law.compiled
-              and type(law).compute is CompiledTaskLaw.compute and law.robot.model_id >= 0
+        ok = (isinstance(self.device, SimDevice) and isinstance(law, KernelLaw) and law.kernel_ready
               and isinstance(self.traj, Trajectory) and r.model_id >= 0)
         if not ok:
             return None

@@ -259,13 +259,15 @@ def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
             return
 
 
-def _load_compiled_code() -> None:
-    """Build and tick (at t = 0, dt = 0: nothing moves) one experiment of each kernel family,
-    and load their compiled loops, so that the cached compiled code is loaded in this process."""
+def _load_compiled_code(scenario_ids: tuple[str, ...] = WARM_SCENARIOS) -> None:
+    """Build and tick (at t = 0, dt = 0: nothing moves) one experiment of each kernel family
+    (or of each of ``scenario_ids``), and load their compiled loops, so that the cached compiled
+    code is loaded in this process (compiled first, if the cache does not have it:
+    ``teletune precompile`` passes every built-in scenario)."""
     from .experiment import build
     from .rt import DeadlineClock
 
-    for sid in WARM_SCENARIOS:
+    for sid in scenario_ids:
         exp = build(ExperimentSpec(scenario=sid))
         for _ in range(2):
             exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))

@@ -68,7 +68,7 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
     Z = np.empty((nrec, nz))
     DG = np.empty((nrec, ndiag))
     REF = np.empty((nrec, m))
-    X = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))  # the task space (m may be the joints' n)
     y = y0.copy()
     K = np.empty((s, 2 * n + nz))
     k = 0

@@ -359,13 +359,13 @@ def simulate(
 
 
 def _compiled_ok(robot: Robot, law: Law, reference: Any, opts: SimOptions, tau_ext: Any, fast: bool) -> bool:
-    from controllers.null_space import CompiledTaskLaw
+    from controllers.kernel import KernelLaw
     from controllers.trajectories import Trajectory
 
     return (
         fast
-        and isinstance(law, CompiledTaskLaw)
-        and law.compiled
+        and isinstance(law, KernelLaw)
+        and law.kernel_ready
         and isinstance(reference, Trajectory)
         and robot.model_id >= 0
         and law.robot.model_id == robot.model_id

@@ -489,6 +489,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/ID-delay)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_delay)
+    p = sub.add_parser("precompile", help="compile and cache every kernel (make install runs it; later runs start at once)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_precompile)
     p = sub.add_parser("serve", help="the REST API, the store and the realtime worker, on the simulator by default")
     p.add_argument("--host", default="127.0.0.1", help="the address to bind (default 127.0.0.1; off loopback a token "
                    "is required)")
@@ -503,6 +506,36 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
     return int(args.func(args))
+
+
+def _cmd_precompile(args: argparse.Namespace) -> int:
+    """Every kernel a built-in scenario uses, compiled into the cache (robots._cache): each
+    scenario offline for a few steps in its own mode and sampled at 1 kHz, and built as a
+    realtime experiment with its compiled loop loaded (nothing is written; nothing moves)."""
+    from tqdm import tqdm
+
+    import scenarios
+    from robots._cache import CACHE_DIR
+    from scenarios.run import run
+    from server.worker import _load_compiled_code
+
+    t0 = time.perf_counter()
+    ids = scenarios.available()
+    with tqdm(total=2 * len(ids), desc="compiling kernels", unit="step", file=sys.stderr, disable=args.json) as bar:
+        for sid in ids:
+            sc = scenarios.load(sid)
+            modes = sorted({sc.mode, "sampled"}) if isinstance(sc, scenarios.ArmScenario) else [None]
+            for mode in modes:
+                over: dict[str, Any] = {"duration": 0.01}
+                if mode is not None:
+                    over.update({"mode": mode, "rate": 1000.0} if mode == "sampled" else {"mode": mode})
+                run(scenarios.with_overrides(sc, over))
+            bar.update(1)
+            _load_compiled_code((sid,))
+            bar.update(1)
+    out = {"cache": str(CACHE_DIR), "scenarios": len(ids), "seconds": round(time.perf_counter() - t0, 2)}
+    print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s)")
+    return 0
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

@@ -358,6 +358,24 @@ def test_ch4_scenario_reproduces_section_4_5():
     assert np.abs(res.z - b.law.phi_hat0).max() < 0.85  # estimates bounded (0.085 seen)
 
 
+def test_ch4_1khz_gains_hold_the_zero_order_hold_and_converge():
+    """ch4-extended-adaptive-1khz: what its notes derive. lambda_max(M^-1 K_r) T < 1 over the
+    joint range (0.97 claimed), the slowest velocity mode five times faster than alpha, and the
+    sampled 1 kHz run's task and sub-task errors below 1e-7 after 10 s, torque saturated."""
+    b, res = _run("ch4-extended-adaptive-1khz")
+    assert b.scenario.mode == "sampled" and b.scenario.rate == 1000.0
+    Kr = np.diag(b.law.gains["Kr"])
+    rng = np.random.default_rng(7)
+    lam = np.array([np.linalg.eigvals(np.linalg.solve(RRR.mass(q), Kr)).real
+                    for q in rng.uniform(RRR.limits.q_min, RRR.limits.q_max, (3000, 3))])
+    assert 0.9 < lam.max() * 1e-3 < 1.0  # the stated margin of 2 to the bound lambda_max T < 2
+    assert lam.min() > 5 * b.law.gains["alpha"].max()  # the velocity loop faster than the task loop
+    e = np.linalg.norm(res.diag["e"], axis=1)
+    assert abs(res.diag["ys"][0]) > 0.04  # the sub-task starts 0.047 away (the task on its path)
+    assert e[-1] < 1e-7 and abs(res.diag["ys"][-1]) < 1e-7  # 4e-8, 4e-8 seen
+    assert np.abs(res.tau).max() == pytest.approx(0.3, abs=1e-15)  # saturated at the arm's limit
+
+
 def test_ch4_lyapunov_unsaturated():
     """(4.19) non-increasing along the thesis gains without saturation (RK4 at 20 us)."""
     b, res = _run("ch4-extended-adaptive", "options.saturate=false", "duration=0.2")

@@ -28,6 +28,7 @@ CASES = {
     "ch3-emk": (1000.0, 2.0, {}),
     "ch3-emk-nullspace": (1000.0, 2.0, {}),
     "ch4-extended-adaptive": (1000.0, 2.0, {"dt": 1e-4, "gains.alpha": 5.0, "gains.Kr": 0.5}),
+    "ch4-extended-adaptive-1khz": (1000.0, 2.0, {}),  # its own gains: 1 kHz holds them
     "ch5-robust": (1000.0, 3.0, {}),
     "ch6-ofb": (1000.0, 3.0, {}),
     "ch6-ofb-gravity": (1000.0, 3.0, {}),

@@ -19,7 +19,7 @@ ALL = scenarios.available()
 def test_the_built_in_scenarios_are_the_thesis_studies():
     assert ALL == sorted([
         "ch3-adaptive", "ch3-adaptive-nullspace", "ch3-emk", "ch3-emk-nullspace", "ch4-extended-adaptive",
-        "ch5-robust", "ch6-ofb", "ch6-ofb-gravity", "ch7-teleop", "ch7-teleop-offset", "ch8-teleop-redundant",
+        "ch4-extended-adaptive-1khz", "ch5-robust", "ch6-ofb", "ch6-ofb-gravity", "ch7-teleop", "ch7-teleop-offset", "ch8-teleop-redundant",
         "ch8-teleop-redundant-100hz",
     ])
 

@@ -803,7 +803,16 @@ def test_a_stalled_compiled_loop_is_a_safe_stop(tmp_path):
     assert _col(data, cols, "t")[-1, 0] < 1.5
 
 
-@pytest.mark.parametrize("scenario", ["ch3-emk-nullspace", "ch3-adaptive-nullspace", "ch4-extended-adaptive"])
+#: a joint-PD study on the Omni (no built-in scenario uses joint PD): a model, not a file
+PD_SCENARIO = {"id": "pd-omni", "robot": "omni", "q0": [0.0, 0.5, 0.4], "duration": 5.0,
+               "law": {"type": "joint-pd"}, "gains": {"Kp": 1.0, "Kd": 0.05},
+               "trajectory": {"type": "sines", "constants": [0.0, 0.5, 0.4], "terms": [[0, 0.2, 2.0, 0.0, 0.0]]}}
+#: a gain each arm law has, changed in the middle of the comparisons
+NEW_GAIN = {"ch5-robust": {"alpha": 5.0}, "ch6-ofb": {"K": 2.0}, "pd-omni": {"Kp": 2.0}}
+
+
+@pytest.mark.parametrize("scenario", ["ch3-emk-nullspace", "ch3-adaptive-nullspace", "ch4-extended-adaptive",
+                                      "ch5-robust", "ch6-ofb", "pd-omni"])
 def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
     """server/_fast_tick.arm_tick (compiled tick and law kernel) against ArmExperiment's Python
     tick running the law's NumPy reference, in-process, over 2000 ticks with a gain change in
@@ -816,16 +825,17 @@ def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
     from server.experiment import ExperimentSpec, build
 
     sets = ["gains.Kr=0.8"] if scenario.startswith("ch3") else []
+    sc = PD_SCENARIO if scenario == "pd-omni" else scenario
     recs = []
     for fast in (True, False):
-        exp = build(ExperimentSpec(scenario=scenario, overrides=sets))
+        exp = build(ExperimentSpec(scenario=sc, overrides=sets))
         exp.use_fast = fast
         assert exp._fast is not None
         exp.law.compiled = fast  # the Python tick runs reference_compute
         rows = []
         for k in range(2000):
             if k == 1000:
-                exp.command({"type": "gains", "values": {"alpha": 5.0}}, 1.0)
+                exp.command({"type": "gains", "values": NEW_GAIN.get(scenario, {"alpha": 5.0})}, 1.0)
             rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
         recs.append(np.array(rows))
     scale = np.abs(recs[1]).max(axis=0) + 1e-12
@@ -839,6 +849,29 @@ def _lockstep(scenario, ticks, rate=1000.0, sets=()):
     exp = build(ExperimentSpec(scenario=scenario, rate=rate, overrides=list(sets)))
     T = 1.0 / rate
     return np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(ticks)]), exp.names()
+
+
+@pytest.mark.parametrize("scenario", ["ch5-robust", "ch6-ofb", "pd-omni"])
+def test_chapter_5_6_and_joint_pd_run_in_the_compiled_loop_as_in_lockstep(tmp_path, scenario):
+    """Each further arm law family in the worker: the compiled loop is chosen, every tick is
+    recorded, and the arm ends where the lockstep experiment does (within 3 % of its motion
+    when the host made the loop miss ticks; record for record when it did not)."""
+    sc = PD_SCENARIO if scenario == "pd-omni" else scenario
+    data, cols, _, h = _run({"scenario": sc, "duration": 1.0, "out": str(tmp_path)})
+    fin = h.finished
+    assert h.info.compiled_loop
+    h.close()
+    assert fin.reason == "duration" and not fin.faults, fin
+    _ticks_ok(data, cols, 1e-3, 1000, fin.missed)
+    ref, ref_cols = _lockstep(sc, 1000)
+    assert ref_cols == cols
+    q, q_ref = _col(data, cols, "q"), _col(ref, cols, "q")
+    span = np.abs(q_ref - q_ref[0]).max()
+    assert span > 1e-3  # the arm moved
+    assert np.abs(q[-1] - q_ref[-1]).max() <= 0.03 * span, (fin.missed, q[-1], q_ref[-1])
+    if fin.missed == 0:
+        keep = [j for j, c in enumerate(cols) if c not in ("wall", "late_us", "compute_us", "busy_us")]
+        assert np.allclose(data[:, keep], ref[:, keep], rtol=1e-9, atol=1e-12)
 
 
 def test_compiled_loop_runs_a_single_arm_as_the_lockstep_experiment(tmp_path):
