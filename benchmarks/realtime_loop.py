@@ -165,7 +165,7 @@ def run_worker(duration: float, rate: float, mode: str, scenario: str = "ch7-tel
     return out
 
 
-def every_scenario(duration: float, rate: float) -> None:
+def every_scenario(duration: float, rate: float, only: list[str] | None = None) -> None:
     """Each built-in scenario on the sim device for ``duration`` s: the compiled loop against the
     Python loop around the same experiment (``compiled_loop`` off), compute p99 and its ratio."""
     import scenarios
@@ -175,7 +175,7 @@ def every_scenario(duration: float, rate: float) -> None:
     print(f"{'scenario':<30} {'compiled':>8} {'compiled p99':>13} {'Python p99':>11} {'ratio':>6} {'missed':>7} "
           f"{'error end':>10}")
     rows = {}
-    for sid in scenarios.available():
+    for sid in only or scenarios.available():
         a = run_worker(duration, rate, "plain", sid)
         b = run_worker(duration, rate, "python_loop", sid)
         pa, pb = float(np.percentile(a["compute_us"], 99)), float(np.percentile(b["compute_us"], 99))
@@ -210,9 +210,10 @@ def main() -> None:
                     help="the fixed workload of the compute floor [us, warm caches]; 25 us is the compiled tick's")
     ap.add_argument("--every-scenario", type=float, metavar="SECONDS",
                     help="instead: each built-in scenario for this long, compiled against the Python loop")
+    ap.add_argument("--scenarios", help="with --every-scenario: only these (comma-separated ids)")
     args = ap.parse_args()
     if args.every_scenario:
-        every_scenario(args.every_scenario, args.rate)
+        every_scenario(args.every_scenario, args.rate, args.scenarios.split(",") if args.scenarios else None)
         return
     D, R = args.duration, args.rate
     seg = D / args.rounds
