@@ -211,7 +211,10 @@ class TeleopExperiment(ExperimentBase):
         q2, d2 = self.slave.read(t, tl - dtl)
         if st.coupling is not None and isinstance(self.master, SimDevice):
             self.master.W[-1, 5 : 5 + p.master.m] = self._coupling_target(tl)  # for this tick's forces
-        tau_op = np.asarray(st.operator(tl, q1, d1), float) if st.operator else np.zeros(n1)
+        # the modelled operator acts on a simulated master only: on a real device the human's
+        # torque is not measured, so the law must not be told the model's (zero, or the observer's estimate)
+        tau_op = (np.asarray(st.operator(tl, q1, d1), float) if st.operator and isinstance(self.master, SimDevice)
+                  else np.zeros(n1))
         tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
         te1, f1 = element_torque(p.master, q1, d1, _elements(self.master))
         te2, f2 = element_torque(p.slave, q2, d2, _elements(self.slave))

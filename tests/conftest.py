@@ -41,7 +41,7 @@ def fake_lib(tmp_path_factory):
         pytest.fail("gcc is needed to build the stand-in libHD (make test installs it)")
     out = tmp_path_factory.mktemp("hd") / "libHD.so"
     src = Path(__file__).parent / "data" / "fake_libhd.c"
-    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-Wall", "-Werror", "-o", str(out), str(src), "-lpthread"], check=True)
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-Wall", "-Werror", "-o", str(out), str(src), "-lpthread", "-lm"], check=True)
     return str(out)
 
 

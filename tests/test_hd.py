@@ -120,7 +120,7 @@ def test_cli_omni_without_library_is_a_clear_error_and_sim_still_works(tmp_path)
             "wake_late_p99_us", "compute_p99_us", "missed_ticks", "longest_miss_run"}
     assert keys <= set(s["loop"]) and s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 200
     assert s["e_final"] < 0.01 and s["samples"] == s["loop"]["ticks"]
-    assert s["compiled_loop"] is False  # Chapter 5 has no compiled kernel: the Python loop
+    assert s["compiled_loop"] is True  # Chapter 5 has a compiled kernel: the compiled loop
 
 
 def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):
@@ -130,3 +130,71 @@ def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):
     s = json.loads(p.stdout.strip().splitlines()[-1])
     assert [f["fault"] for f in s["faults"]] == ["device:HD_COMM_ERROR"]
     assert s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 1000
+
+
+def _teleop_on_the_omni(fake_lib, out, wall=None, seconds=4.0):
+    """ch7-teleop-offset with the master on the stand-in Omni (held by FAKE_HD_HAND) and
+    optionally a wall given to the worker right after the start; the recorded rows."""
+    from server import messages as msg
+    from server.recorder import Recorder
+    from server.spec import WorkerConfig
+    from server.worker import WorkerHandle
+
+    # the Omni's force limit off: it would clip the gravity compensation and the reflected force
+    # together at 0.88 N (tested in tests/test_worker.py)
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": seconds, "device": "omni", "miss_run_limit": 100000,
+                      "force_limit": False},
+                     WorkerConfig(libhd=fake_lib))
+    info = h.start()
+    rec = Recorder(h.ring, info.columns, out).start()
+    if wall is not None:
+        h.send(msg.WallAdd(name="w", wall=wall))
+    h.wait(seconds + 30)
+    h.events()
+    data = rec.finish(csv_name=None)
+    fin = h.finished
+    h.close()
+    assert fin is not None and fin.reason == "duration" and not fin.faults, fin
+    return data, info.columns
+
+
+def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, monkeypatch):
+    """Chapter 7 with the master on the (stand-in) Omni, held by a hand (a 0.5 N m/rad spring at
+    its first pose, FAKE_HD_HAND), and a wall across the slave's way to it. The slave stops on
+    the wall, and the torque the Omni is sent carries the wall's force: at rest tau_L = 0
+    (7.16), so the law's task forces on the two arms are equal and opposite (7.10), and the
+    master is pushed with the force the wall puts on the slave (the hand holds it)."""
+    from robots import get_robot
+
+    monkeypatch.setenv("FAKE_HD_HAND", "0.5")
+    omni = get_robot("omni")
+
+    def col(rows, cols, name):
+        return rows[:, [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]]
+
+    free, cols = _teleop_on_the_omni(fake_lib, tmp_path / "free")
+    x = col(free, cols, "x")
+    xm, xs = x[0, :3], x[0, 3:]
+    d0 = np.linalg.norm(xs - xm)
+    assert d0 > 0.02  # the slave starts away from the master (7.5 cm: the stand-in's start pose)
+    assert col(free, cols, "xE_norm")[-1, 0] < 0.1 * d0, d0  # and without the wall it reaches it
+    normal = (xs - xm) / d0  # free space on the slave's side, the wall half-way
+    K = 200.0
+    wall = {"type": "half_space", "point": list(xm + 0.5 * d0 * normal), "normal": list(normal),
+            "stiffness": K, "damping": 2.0}
+    walled, cols2 = _teleop_on_the_omni(fake_lib, tmp_path / "wall", wall)
+    assert cols2 == cols
+    end = slice(-200, None)  # the last 0.2 s, at rest
+    f = col(walled, cols, "f_env")[end].mean(axis=0)
+    assert np.linalg.norm(f) > 0.02 and f @ normal > 0.9 * np.linalg.norm(f), (f, normal)  # the wall pushes the slave back
+    depth = -(col(walled, cols, "x")[end, 3:].mean(axis=0) - np.array(wall["point"])) @ normal
+    assert depth == pytest.approx(np.linalg.norm(f) / K, rel=0.1), (depth, f)  # in by what its stiffness implies
+    tau_m = col(walled, cols, "tau")[end, :3].mean(axis=0)  # what the Omni was sent [N m]
+    qm = col(walled, cols, "q")[-1, :3]
+    # the master's task-space force from the law [N], its gravity compensation taken out (the
+    # stand-in has no gravity: the hand holds that part)
+    F_m = np.linalg.solve(omni.jacobian(qm).T, tau_m - omni.gravity(qm))
+    assert np.linalg.norm(F_m - f) < 0.3 * np.linalg.norm(f), (F_m, f)  # 12 % seen
+    # the scenario's modelled operator (sinusoidal forces) acts on a simulated master only: the
+    # law is not told of a human torque the real device does not get (it was, before)
+    assert np.all(col(walled, cols, "tau_op") == 0.0)

@@ -2,6 +2,7 @@
  * simulates a 3-joint device (joint inertia 1e-3 kg m^2, damping 0.01 N m s/rad), with a
  * scheduler thread calling the registered callbacks every millisecond. Test hooks (fake_*)
  * inject errors and read what the binding did. Built by tests/test_hd.py with gcc. */
+#include <math.h>
 #include <pthread.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -95,8 +96,16 @@ void hdEndFrame(HHD h) {
         if (torque_mNm[i] > max_abs_mNm) max_abs_mNm = torque_mNm[i];
         if (-torque_mNm[i] > max_abs_mNm) max_abs_mNm = -torque_mNm[i];
     }
+    /* FAKE_HD_HAND=K [N m/rad]: a hand holding the stylus where it was at the first frame,
+       a spring K with critical damping on each joint (what a user's grip does) */
+    static double grip[3];
+    static int gripped = 0;
+    const char *hand = getenv("FAKE_HD_HAND");
+    double k_hand = hand ? atof(hand) : 0.0;
+    if (k_hand > 0 && !gripped) { memcpy(grip, q, sizeof q); gripped = 1; }
     for (int i = 0; i < 3; i++) { /* 1 ms of the simulated joints */
-        double acc = (torque_mNm[i] * 1e-3 - 0.01 * qd[i]) / 1e-3;
+        double t_hand = k_hand > 0 ? -k_hand * (q[i] - grip[i]) - 2.0 * sqrt(k_hand * 1e-3) * qd[i] : 0.0;
+        double acc = (torque_mNm[i] * 1e-3 + t_hand - 0.01 * qd[i]) / 1e-3;
         qd[i] += 1e-3 * acc;
         q[i] += 1e-3 * qd[i];
     }
