@@ -489,6 +489,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/ID-delay)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_delay)
+    p = sub.add_parser("batch", help="run a batch of offline experiments (a sweep over a scenario) on local processes")
+    p.add_argument("file", help="the batch spec, TOML or JSON (scenarios.batch.BatchSpec)")
+    p.add_argument("--workers", type=int, help="worker processes (default: the CPU count)")
+    p.add_argument("--out", help="output folder (default out/NAME)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_batch)
     p = sub.add_parser("precompile", help="compile and cache every kernel (make install runs it; later runs start at once)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_precompile)
@@ -506,6 +512,37 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
     return int(args.func(args))
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    """Expand the batch (refused up front, naming the run, path and value, if any run is bad),
+    run it with a progress bar, write results.{json,csv,parquet}."""
+    from tqdm import tqdm
+
+    from scenarios import ScenarioError
+    from scenarios.batch import load_batch
+    from server.batches import run_batch, write_results
+
+    if args.workers is not None and args.workers < 1:
+        print(f"teletune batch: --workers {args.workers}: allowed: 1 or more", file=sys.stderr)
+        return 2
+    try:
+        spec = load_batch(args.file)
+        total = len(spec.runs())
+    except ScenarioError as exc:
+        print(f"teletune batch: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"out/{spec.name}")
+    with tqdm(total=total, desc=f"batch {spec.name}", unit="run", file=sys.stderr, disable=args.json) as bar:
+        def progress(done: int, n: int) -> None:
+            bar.update(done - bar.n)
+
+        rows = run_batch(spec, args.workers, progress)
+    files = write_results(rows, out)
+    failed = sum(r["status"] == "failed" for r in rows)
+    summary = {"name": spec.name, "runs": len(rows), "failed": failed, "files": [str(f) for f in files]}
+    print(json.dumps(summary) if args.json else f"{len(rows)} runs, {failed} failed; results in {out}/")
+    return 0
 
 
 def _cmd_precompile(args: argparse.Namespace) -> int:

@@ -1,0 +1,93 @@
+"""Batches (scenarios.batch, server.batches, teletune batch): expansion, seeded samples, failed
+runs recorded, bad specs refused, and each row the result of running its scenario alone."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import scenarios
+from scenarios import ScenarioError
+from scenarios.batch import BatchSpec
+from scenarios.run import run
+from server.batches import run_batch, write_results
+
+SHORT = {"duration": 0.3}
+
+
+def test_a_grid_expands_to_every_combination_in_order():
+    spec = BatchSpec(scenario="ch3-emk", sweep={"type": "grid", "params": {"gains.Kr": [1.0, 2.0, 3.0], "gains.alpha": [1.0, 4.0]}})
+    runs = spec.runs()
+    assert runs == [{"gains.Kr": a, "gains.alpha": b} for a in (1.0, 2.0, 3.0) for b in (1.0, 4.0)]
+
+
+def test_random_samples_are_seeded_and_within_their_distributions():
+    sweep = {"type": "random", "samples": 200, "seed": 3,
+             "params": {"gains.Kr": {"dist": "log_uniform", "low": 0.1, "high": 10.0},
+                        "gains.alpha": {"dist": "uniform", "low": 1.0, "high": 2.0},
+                        "gains.ks": {"dist": "normal", "mean": 2.0, "std": 0.1}}}
+    a = BatchSpec(scenario="ch3-emk-nullspace", sweep=sweep).runs()
+    assert a == BatchSpec(scenario="ch3-emk-nullspace", sweep=sweep).runs()  # the same spec, the same runs
+    b = BatchSpec(scenario="ch3-emk-nullspace", sweep=dict(sweep, seed=4)).runs()
+    assert a != b
+    kr = np.array([r["gains.Kr"] for r in a])
+    assert kr.min() >= 0.1 and kr.max() <= 10.0
+    assert np.mean(np.log10(kr)) == pytest.approx(0.0, abs=0.15)  # uniform in log10 over [-1, 1]: mean 0
+    ks = np.array([r["gains.ks"] for r in a])
+    assert ks.mean() == pytest.approx(2.0, abs=0.03) and ks.std() == pytest.approx(0.1, rel=0.2)
+
+
+def test_bad_specs_are_refused_naming_the_run_path_and_value():
+    with pytest.raises(ScenarioError, match=r"run 1 .*gains.Kr"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "list", "runs": [{"gains.Kr": 1.0}, {"gains.Kr": -5.0}]}).runs()
+    with pytest.raises(ScenarioError, match="unknown key 'bogus'"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "list", "runs": [{"bogus": 1}]}).runs()
+    with pytest.raises(ValueError, match="needs low <= high"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "random", "samples": 2, "params": {"gains.Kr": {"dist": "uniform", "low": 2, "high": 1}}})
+    with pytest.raises(ValueError, match="finite"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "grid", "params": {"gains.Kr": [float("nan")]}})
+
+
+def test_every_row_is_its_scenario_run_alone_and_a_failed_run_is_recorded(tmp_path):
+    """A list of four runs on two processes: three that converge and one whose K_r the 1 kHz
+    sampled loop cannot hold (lambda_max(M^-1 K_r) T >> 2): it fails with its reason and the
+    batch goes on. Each finished row's metrics equal those of its scenario run alone."""
+    runs = [{**SHORT, "gains.Kr": 0.5}, {**SHORT, "gains.Kr": 0.8}, {**SHORT, "mode": "sampled", "rate": 1000.0, "gains.Kr": 50.0},
+            {**SHORT, "gains.alpha": 4.0}]
+    spec = BatchSpec(name="t", scenario="ch3-emk-nullspace", sweep={"type": "list", "runs": runs},
+                     metrics=("e_final", "ys_final", "tau_max"))
+    seen = []
+    rows = run_batch(spec, workers=2, progress=lambda d, n: seen.append((d, n)))
+    assert [r["index"] for r in rows] == [0, 1, 2, 3] and seen[-1] == (4, 4)
+    assert [r["status"] for r in rows] == ["finished", "finished", "failed", "finished"]
+    assert "not finite" in rows[2]["reason"]  # the loop's own words: "law torque is not finite"
+    base = scenarios.load("ch3-emk-nullspace")
+    for r in (rows[0], rows[1], rows[3]):
+        alone = run(scenarios.with_overrides(base, runs[r["index"]])).summary
+        assert r["reason"] is None
+        for k in spec.metrics:
+            assert r[k] == alone[k]  # the same computation, bit for bit
+    files = write_results(rows, tmp_path)
+    assert json.loads(files[0].read_text()) == rows
+    assert files[1].read_text().count("\n") == 5  # header and four rows
+    t = pq.read_table(files[2]).to_pylist()
+    assert [x["status"] for x in t] == [r["status"] for r in rows] and t[1]["e_final"] == rows[1]["e_final"]
+
+
+def test_the_command_line_runs_a_toml_batch_with_a_progress_bar(tmp_path):
+    f = tmp_path / "sweep.toml"
+    f.write_text('name = "kr"\nscenario = "ch3-emk"\nmetrics = ["e_final"]\n'
+                 '[sweep]\ntype = "grid"\n[sweep.params]\n"gains.Kr" = [0.5, 1.0]\nduration = [0.2]\n')
+    p = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(f), "--workers", "2", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "2 runs, 0 failed" in p.stdout and "batch kr" in p.stderr and "2/2" in p.stderr  # the bar
+    rows = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert [r["gains.Kr"] for r in rows] == [0.5, 1.0] and all(r["e_final"] < 0.1 for r in rows)
+    f.write_text('scenario = "ch3-emk"\n[sweep]\ntype = "grid"\n[sweep.params]\n"gains.Kr" = [-1.0]\n')
+    p = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(f), "--out", str(tmp_path / "o2")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2 and "run 0" in p.stderr and "gains.Kr" in p.stderr and not (tmp_path / "o2").exists()
