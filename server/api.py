@@ -25,11 +25,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 
 import scenarios
+from scenarios import ScenarioError
+from scenarios.batch import BatchSpec
 
 from . import recording
+from . import store as _store
 from .lab import (
     ANONYMOUS,
     EXPERIMENT_ID,
+    BadRequest,
     Conflict,
     ExperimentRequest,
     Lab,
@@ -388,6 +392,58 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                                  headers={"Content-Disposition": f'attachment; filename="{eid}.{ext}"'})
 
     origins = {o.rstrip("/").lower() for o in cors_origins}
+
+    # -- batches ---------------------------------------------------------------------------
+
+    def _batch(fn: Any, *args: Any) -> Any:
+        try:
+            return fn(*args)
+        except _store.NotFound as exc:
+            raise NotFound(str(exc)) from None
+
+    @app.post("/api/batches", status_code=201)
+    def create_batch(spec: BatchSpec) -> dict[str, Any]:
+        """Validate every run of the batch (a bad one is refused, naming the run, the path and
+        the value; nothing is stored), store it and start it on the local process pool."""
+        try:
+            return lab.batches.submit(spec)
+        except ScenarioError as exc:
+            raise BadRequest(str(exc)) from None
+
+    @app.get("/api/batches")
+    def list_batches(limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0)) -> dict[str, Any]:
+        rows, total = lab.store.batches(limit, offset)
+        return {"items": [lab.batches.describe(r.id, results=False) for r in rows], "total": total,
+                "limit": limit, "offset": offset}
+
+    @app.get("/api/batches/{bid}")
+    def get_batch(bid: str) -> dict[str, Any]:
+        """Status, done/total, failed, ETA and the results so far."""
+        return _batch(lab.batches.describe, bid)
+
+    @app.post("/api/batches/{bid}/cancel")
+    def cancel_batch(bid: str) -> dict[str, Any]:
+        return _batch(lab.batches.cancel, bid)
+
+    @app.get("/api/batches/{bid}/results", response_class=Response)
+    def batch_results(bid: str, format: str = Query("json", description="csv, parquet or json")) -> Response:
+        """One row per run finished so far: its parameters, status, reason and metrics."""
+        if format not in ("csv", "parquet", "json"):
+            raise BadRequest(f"format = {format!r}: allowed: csv, parquet, json")
+        rows = _batch(lambda: [r.row() for r in lab.store.runs(lab.store.batch(bid).id)])
+        if format == "json":
+            return JSONResponse(rows)
+        import tempfile
+        from pathlib import Path
+
+        from .batches import write_results
+
+        with tempfile.TemporaryDirectory() as tmp:
+            paths = write_results(rows, Path(tmp))
+            body = (paths[1] if format == "csv" else paths[2]).read_bytes()
+        media = "text/csv" if format == "csv" else "application/vnd.apache.parquet"
+        return Response(body, media_type=media,
+                        headers={"Content-Disposition": f'attachment; filename="{bid}.{format}"'})
 
     @app.get("/api/experiments/{eid}/figure.png", response_class=Response)
     def figure(eid: str) -> Response:

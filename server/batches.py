@@ -6,8 +6,10 @@ simulation diverges or stops on a non-finite state, or it raises) is recorded as
 its reason, and the batch goes on. Rows come back as each run finishes (``on_row``, e.g. to
 store them); :func:`write_results` writes the table as CSV, JSON and Parquet.
 
-Not yet here (issue 15): the REST routes and the store, resuming after a restart, Dask
-distributed, stop rules, metric expressions over the recorded signals, plant-parameter sweeps
+:class:`BatchManager` is the server's side: batches stored (``batches``, ``batch_runs``), run
+on threads, cancelled, and resumed after a restart without re-running stored runs.
+
+Not yet here (issue 15): Dask distributed, stop rules, metric expressions over the recorded signals, plant-parameter sweeps
 with the law on its nominal model, and the summary figures.
 """
 
@@ -16,8 +18,9 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing as mp
+import threading
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -40,33 +43,154 @@ def run_one(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str,
     bad = [k for k, v in values.items() if isinstance(v, float) and not math.isfinite(v)]
     if reason is None and bad:
         reason = f"non-finite metrics: {', '.join(bad)}"
+    values = {k: None if k in bad else v for k, v in values.items()}  # JSON (and PostgreSQL) have no NaN
     return {"status": "failed" if reason else "finished", "reason": reason, "metrics": values}
 
 
 def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[int, int], None] | None = None,
-              on_row: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
-    """Every run of ``spec`` on ``workers`` processes (default: the CPU count); the rows in run
-    order: ``index``, the run's parameters by path, ``status``, ``reason``, the metrics."""
+              on_row: Callable[[dict[str, Any]], None] | None = None, skip: set[int] | frozenset[int] = frozenset(),
+              stop: threading.Event | None = None) -> list[dict[str, Any]]:
+    """Every run of ``spec`` but those in ``skip`` on ``workers`` processes (default: the CPU
+    count); the rows in run order: ``index``, the run's parameters by path, ``status``,
+    ``reason``, the metrics. ``stop`` set: no further run starts, the pool's processes are
+    ended and the rows so far are returned."""
     runs = spec.runs()
     base = spec.base().model_dump(mode="json")
     rows: list[dict[str, Any] | None] = [None] * len(runs)
-    done = 0
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        futures = {ex.submit(run_one, base, r, spec.metrics): i for i, r in enumerate(runs)}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                res = fut.result()
-            except Exception as exc:  # the worker process died
-                res = {"status": "failed", "reason": f"worker: {type(exc).__name__}: {exc}", "metrics": {}}
-            row = {"index": i, **runs[i], "status": res["status"], "reason": res["reason"], **res["metrics"]}
-            rows[i] = row
-            done += 1
-            if on_row is not None:
-                on_row(row)
-            if progress is not None:
-                progress(done, len(runs))
+    todo = [i for i in range(len(runs)) if i not in skip]
+    done = len(runs) - len(todo)
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
+        futures = {ex.submit(run_one, base, runs[i], spec.metrics): i for i in todo}
+        pending = set(futures)
+        while pending:
+            if stop is not None and stop.is_set():
+                break
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for fut in sorted(finished, key=lambda f: futures[f]):
+                i = futures[fut]
+                try:
+                    res = fut.result()
+                except Exception as exc:  # the worker process died
+                    res = {"status": "failed", "reason": f"worker: {type(exc).__name__}: {exc}", "metrics": {}}
+                row = {"index": i, **runs[i], "status": res["status"], "reason": res["reason"], **res["metrics"]}
+                rows[i] = row
+                done += 1
+                if on_row is not None:
+                    on_row(row)
+                if progress is not None:
+                    progress(done, len(runs))
+    finally:
+        procs = list(getattr(ex, "_processes", {}).values())  # to end the runs under way on a stop
+        ex.shutdown(wait=False, cancel_futures=True)
+        if stop is not None and stop.is_set():
+            for pr in procs:
+                pr.terminate()
     return [r for r in rows if r is not None]
+
+
+class BatchManager:
+    """The server's batches: each runs on a thread of its own over a local process pool, its
+    rows stored as each run finishes (:meth:`server.store.Store.put_run`). On start it resumes
+    this owner's batches a stopped server left running, without re-running stored runs."""
+
+    def __init__(self, store: Any, workers: int | None = None):
+        import os
+
+        self.store = store
+        self.workers = workers or max(1, (os.cpu_count() or 2) - 1)  # a core for the server and the loop
+        self._threads: dict[str, tuple[threading.Thread, threading.Event, threading.Event]] = {}
+        self._lock = threading.Lock()
+        self.resumed = self.store.interrupted_batches()
+        for bid in self.resumed:
+            self._start(bid)
+
+    def submit(self, spec: BatchSpec) -> dict[str, Any]:
+        """Store a validated batch and start it; its description."""
+        import secrets
+
+        from .store import BatchRow, utcnow
+
+        total = len(spec.runs())  # validates every run first: nothing is stored for a bad batch
+        bid = "b" + utcnow().strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
+        self.store.add_batch(BatchRow(id=bid, name=spec.name, status="running", spec=spec.model_dump(mode="json"),
+                                      total=total, created_at=utcnow(), started_at=utcnow()))
+        self._start(bid)
+        return self.describe(bid, results=False)
+
+    def _start(self, bid: str) -> None:
+        stop, cancel = threading.Event(), threading.Event()
+        t = threading.Thread(target=self._run, args=(bid, stop, cancel), name=f"batch-{bid}", daemon=True)
+        with self._lock:
+            self._threads[bid] = (t, stop, cancel)
+        t.start()
+
+    def _run(self, bid: str, stop: threading.Event, cancel: threading.Event) -> None:
+        from .store import utcnow
+
+        row = self.store.batch(bid)
+        spec = BatchSpec.model_validate(row.spec)
+        skip = {r.index for r in self.store.runs(bid)}
+
+        def store_row(r: dict[str, Any]) -> None:
+            params = {k: v for k, v in r.items() if k in spec_params}
+            metrics = {k: v for k, v in r.items() if k not in spec_params and k not in ("index", "status", "reason")}
+            self.store.put_run(bid, r["index"], r["status"], r["reason"], params, metrics)
+
+        spec_params = set().union(*(set(r) for r in spec.runs()))
+        try:
+            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop)
+        except Exception as exc:
+            self.store.update_batch(bid, status="failed", reason=f"{type(exc).__name__}: {exc}", ended_at=utcnow())
+            return
+        if cancel.is_set():
+            self.store.update_batch(bid, status="cancelled", reason="cancelled by request", ended_at=utcnow())
+        elif not stop.is_set():
+            self.store.update_batch(bid, status="finished", ended_at=utcnow())
+        # stopped with the server: left "running", the next server resumes it
+
+    def cancel(self, bid: str) -> dict[str, Any]:
+        row = self.store.batch(bid)
+        with self._lock:
+            entry = self._threads.get(bid)
+        if row.status != "running" or entry is None:
+            from .lab import Conflict
+
+            raise Conflict(f"batch {bid!r} is {row.status}: only a running batch can be cancelled")
+        t, stop, cancel = entry
+        cancel.set()
+        stop.set()
+        t.join(30)
+        return self.describe(bid, results=False)
+
+    def describe(self, bid: str, results: bool = True) -> dict[str, Any]:
+        """Status, done/total, failed, ETA [s] and (``results``) the rows so far."""
+        from .store import utcnow
+
+        row = self.store.batch(bid)
+        done, failed = self.store.run_counts(bid)
+        d = row.to_dict()
+        d.pop("owner", None)
+        d.update(done=done, failed=failed)
+        eta = None
+        if row.status == "running" and row.started_at is not None and done:
+            elapsed = (utcnow() - row.started_at).total_seconds()
+            eta = round(elapsed / done * (row.total - done), 1)
+        d["eta_s"] = eta
+        d["progress"] = done / row.total if row.total else 1.0
+        if results:
+            d["results"] = [r.row() for r in self.store.runs(bid)]
+        d["links"] = {f: f"/api/batches/{bid}/results?format={f}" for f in ("csv", "parquet", "json")}
+        return d
+
+    def close(self) -> None:
+        """The server stops: runs under way end, the batches stay "running" to be resumed."""
+        with self._lock:
+            entries = list(self._threads.values())
+        for _, stop, _ in entries:
+            stop.set()
+        for t, _, _ in entries:
+            t.join(10)
 
 
 def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
@@ -88,4 +212,4 @@ def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     return paths
 
 
-__all__ = ["run_batch", "run_one", "write_results"]
+__all__ = ["BatchManager", "run_batch", "run_one", "write_results"]

@@ -156,6 +156,10 @@ class Lab:
         self.db_url = db_url or f"sqlite:///{self.data_dir / 'teletune.db'}"
         self.store = Store(self.db_url, owner=owner or f"{socket.gethostname()}:{self.data_dir}")
         self.recovered = self.store.recover()
+        from .batches import BatchManager
+
+        #: offline batches on a local process pool (resumes the interrupted ones now)
+        self.batches = BatchManager(self.store)
         self.sessions = SessionManager(warm=warm)
         self.config = config
         self.live: dict[str, Live] = {}
@@ -678,7 +682,9 @@ class Lab:
         return float(min(1.0, s.live.buf[-1, 0] / s.spec.duration))
 
     def close(self) -> None:
-        """Stop every running experiment (recordings closed, the store updated) and the monitor."""
+        """Stop every running experiment (recordings closed, the store updated) and the monitor;
+        running batches stop where they are (resumed by the next server)."""
+        self.batches.close()
         with self._lock:
             items = list(self.live.items())
         for eid, lv in items:

@@ -11,7 +11,9 @@ database to the newest version when it opens it, so an old file keeps working.
 
 Tables: ``experiments`` (one row per experiment: what was asked, its status and reason, its
 progress, the gains in force, the metrics and loop statistics, the faults, the recording's
-file and size) and ``scenarios`` (the users' scenarios, as validated models).
+file and size), ``scenarios`` (the users' scenarios, as validated models), ``batches`` (one
+per batch: its spec, status and size) and ``batch_runs`` (each finished run of a batch, stored
+as it finishes: its parameters, status, reason and metrics).
 
 Every server has an ``owner`` tag (its host and data directory). On open,
 :meth:`Store.recover` marks that owner's experiments left ``running`` or ``paused`` by a
@@ -107,6 +109,46 @@ class ScenarioRow(Base):
     kind: Mapped[str] = mapped_column(String(16))
     body: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+
+
+class BatchRow(Base):
+    __tablename__ = "batches"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(512), index=True)
+    name: Mapped[str] = mapped_column(String(64))
+    #: created -> running -> finished | cancelled | failed (running also while interrupted:
+    #: the next server of the same owner resumes it)
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    spec: Mapped[dict[str, Any]] = mapped_column(JSON)
+    total: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, index=True)
+    started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {c.name: getattr(self, c.name) for c in self.__table__.columns}
+        for k in ("created_at", "started_at", "ended_at"):
+            out[k] = out[k].isoformat() if out[k] is not None else None
+        return out
+
+
+class BatchRunRow(Base):
+    __tablename__ = "batch_runs"
+
+    batch_id: Mapped[str] = mapped_column(String(32), sa.ForeignKey("batches.id", ondelete="CASCADE"), primary_key=True)
+    index: Mapped[int] = mapped_column(Integer, primary_key=True)
+    status: Mapped[str] = mapped_column(String(16))
+    reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
+    finished_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+
+    def row(self) -> dict[str, Any]:
+        """The results-table row: index, parameters, status, reason, metrics, finished_at."""
+        return {"index": self.index, **self.params, "status": self.status, "reason": self.reason, **self.metrics,
+                "finished_at": self.finished_at.isoformat()}
 
 
 class NotFound(KeyError):
@@ -235,6 +277,64 @@ class Store:
             for row in rows:
                 row.status, row.reason, row.ended_at = "failed", INTERRUPTED, utcnow()
             return [r.id for r in rows]
+
+    # -- batches ---------------------------------------------------------------------------
+    def add_batch(self, row: BatchRow) -> BatchRow:
+        row.owner = self.owner
+        with self._tx() as s:
+            s.add(row)
+        return row
+
+    def batch(self, bid: str) -> BatchRow:
+        with self._tx() as s:
+            row = s.get(BatchRow, bid)
+            if row is None:
+                n = s.scalar(sa.select(sa.func.count()).select_from(BatchRow)) or 0
+                raise NotFound(f"no batch {bid!r}; the store has {n} batch(es): GET /api/batches lists them")
+            return row
+
+    def update_batch(self, bid: str, **fields: Any) -> BatchRow:
+        with self._tx() as s:
+            row = s.get(BatchRow, bid)
+            if row is None:
+                raise NotFound(f"no batch {bid!r}")
+            for k, v in fields.items():
+                setattr(row, k, v)
+            return row
+
+    def batches(self, limit: int = 50, offset: int = 0) -> tuple[list[BatchRow], int]:
+        with self._tx() as s:
+            total = s.scalar(sa.select(sa.func.count()).select_from(BatchRow)) or 0
+            rows = s.scalars(sa.select(BatchRow).order_by(BatchRow.created_at.desc(), BatchRow.id.desc())
+                             .limit(limit).offset(offset)).all()
+            return list(rows), int(total)
+
+    def put_run(self, bid: str, index: int, status: str, reason: str | None, params: dict[str, Any],
+                metrics: dict[str, Any]) -> None:
+        """One finished run, stored at once (a run already stored is kept: it is not re-run)."""
+        with self._tx() as s:
+            if s.get(BatchRunRow, (bid, index)) is None:
+                s.add(BatchRunRow(batch_id=bid, index=index, status=status, reason=reason, params=params,
+                                  metrics=metrics, finished_at=utcnow()))
+
+    def runs(self, bid: str) -> list[BatchRunRow]:
+        with self._tx() as s:
+            return list(s.scalars(sa.select(BatchRunRow).where(BatchRunRow.batch_id == bid)
+                                  .order_by(BatchRunRow.index)).all())
+
+    def run_counts(self, bid: str) -> tuple[int, int]:
+        """(runs done, of which failed)."""
+        with self._tx() as s:
+            done = s.scalar(sa.select(sa.func.count()).where(BatchRunRow.batch_id == bid)) or 0
+            failed = s.scalar(sa.select(sa.func.count()).where(BatchRunRow.batch_id == bid,
+                                                               BatchRunRow.status == "failed")) or 0
+            return int(done), int(failed)
+
+    def interrupted_batches(self) -> list[str]:
+        """This owner's batches a stopped server left running (to resume)."""
+        with self._tx() as s:
+            return list(s.scalars(sa.select(BatchRow.id).where(BatchRow.owner == self.owner,
+                                                               BatchRow.status == "running")).all())
 
     # -- user scenarios ----------------------------------------------------------------------
     def put_scenario(self, sid: str, kind: str, body: dict[str, Any]) -> None:

@@ -91,3 +91,88 @@ def test_the_command_line_runs_a_toml_batch_with_a_progress_bar(tmp_path):
     p = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(f), "--out", str(tmp_path / "o2")],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 2 and "run 0" in p.stderr and "gains.Kr" in p.stderr and not (tmp_path / "o2").exists()
+
+
+def _wait(client, bid, cond, timeout=240.0):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        d = client.get(f"/api/batches/{bid}").json()
+        if cond(d):
+            return d
+        time.sleep(0.2)
+    raise AssertionError(f"batch {bid} never got there: {d}")
+
+
+def test_batches_over_rest_results_in_every_format_and_errors(tmp_path):
+    import io
+
+    import pyarrow.csv as pacsv
+
+    from tests.test_api import Server
+
+    s = Server(tmp_path / "data", "--no-dashboard")
+    try:
+        c = s.client
+        spec = {"name": "kr", "scenario": "ch3-emk", "metrics": ["e_final", "tau_max"],
+                "sweep": {"type": "grid", "params": {"gains.Kr": [0.5, 1.0], "duration": [0.2, 0.4]}}}
+        r = c.post("/api/batches", json=spec)
+        assert r.status_code == 201, r.text
+        bid = r.json()["id"]
+        assert r.json()["total"] == 4
+        d = _wait(c, bid, lambda d: d["status"] != "running")
+        assert d["status"] == "finished" and d["done"] == 4 and d["failed"] == 0 and d["progress"] == 1.0
+        rows = d["results"]
+        assert [(x["gains.Kr"], x["duration"]) for x in rows] == [(0.5, 0.2), (0.5, 0.4), (1.0, 0.2), (1.0, 0.4)]
+        alone = run(scenarios.with_overrides(scenarios.load("ch3-emk"), {"gains.Kr": 1.0, "duration": 0.4})).summary
+        assert rows[3]["e_final"] == alone["e_final"]
+        assert c.get(f"/api/batches/{bid}/results?format=json").json() == rows
+        csv = pacsv.read_csv(io.BytesIO(c.get(f"/api/batches/{bid}/results?format=csv").content)).to_pylist()
+        assert [x["e_final"] for x in csv] == pytest.approx([x["e_final"] for x in rows], rel=1e-12)
+        pqt = pq.read_table(io.BytesIO(c.get(f"/api/batches/{bid}/results?format=parquet").content)).to_pylist()
+        assert [x["index"] for x in pqt] == [0, 1, 2, 3]
+        assert any(b["id"] == bid for b in c.get("/api/batches").json()["items"])
+        # errors: a bad run, a bad format, an unknown batch, cancelling a finished one
+        bad = dict(spec, sweep={"type": "list", "runs": [{"gains.Kr": 1.0}, {"gains.Kr": "fast"}]})
+        r = c.post("/api/batches", json=bad)
+        assert r.status_code == 422 and "run 1" in r.text and "Kr" in r.text, r.text
+        assert c.get(f"/api/batches/{bid}/results?format=xls").status_code == 422
+        assert c.get("/api/batches/nope").status_code == 404
+        r = c.post(f"/api/batches/{bid}/cancel")
+        assert r.status_code == 409 and "finished" in r.text
+        assert c.get("/api/batches").json()["total"] == 1  # the refused batch was not stored
+    finally:
+        s.stop()
+
+
+def test_an_interrupted_batch_resumes_after_a_restart_without_re_running_finished_runs(tmp_path):
+    """The server is killed (SIGKILL) with a batch half done; the next server on the same data
+    directory resumes it: every run once, the ones stored before the kill untouched."""
+    import os
+    import signal
+
+    from tests.test_api import Server
+
+    spec = {"name": "long", "scenario": "ch3-emk-nullspace", "metrics": ["e_final"],
+            "sweep": {"type": "grid", "params": {"gains.Kr": [0.5 + 0.1 * i for i in range(10)], "duration": [60.0]}}}
+    s = Server(tmp_path / "data", "--no-dashboard")
+    try:
+        bid = s.client.post("/api/batches", json=spec).json()["id"]
+        before = _wait(s.client, bid, lambda d: d["done"] >= 2)
+        assert before["status"] == "running" and before["done"] < 10
+        os.killpg(s.proc.pid, signal.SIGKILL)
+        s.proc.wait(10)
+    finally:
+        s.stop()
+    kept = {r["index"]: r["finished_at"] for r in before["results"]}
+    s2 = Server(tmp_path / "data", "--no-dashboard")
+    try:
+        d = _wait(s2.client, bid, lambda d: d["status"] != "running")
+        assert d["status"] == "finished" and d["done"] == 10 and d["failed"] == 0
+        assert [r["index"] for r in d["results"]] == list(range(10))
+        for r in d["results"]:
+            if r["index"] in kept:
+                assert r["finished_at"] == kept[r["index"]]  # stored before the kill, not run again
+    finally:
+        s2.stop()

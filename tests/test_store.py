@@ -36,12 +36,12 @@ def test_the_schema_is_migrated_to_the_models_with_nothing_left_over(url):
     from alembic.migration import MigrationContext
 
     store = Store(url)
-    assert store.version == "0001"
+    assert store.version == "0002"
     with store.engine.connect() as c:
         assert compare_metadata(MigrationContext.configure(c, opts={"compare_type": True}), Base.metadata) == []
     store.close()
     again = Store(url)  # opening an up-to-date database again changes nothing
-    assert again.version == "0001"
+    assert again.version == "0002"
     again.close()
 
 
@@ -126,3 +126,24 @@ def test_sqlite_is_a_real_file_in_wal_mode(tmp_path):
 def test_a_bad_url_is_named():
     with pytest.raises(ValueError, match=r"'mysql://x': .*sqlite:///PATH or postgresql://"):
         engine_for("mysql://x")
+
+
+def test_batch_runs_are_stored_once_each_and_interrupted_batches_are_found(url):
+    from server.store import BatchRow
+
+    store = Store(url, owner="me")
+    store.add_batch(BatchRow(id="b1", name="kr", status="running", spec={"x": 1}, total=3, created_at=utcnow()))
+    store.put_run("b1", 1, "finished", None, {"gains.Kr": 2.0}, {"e_final": 1e-9})
+    store.put_run("b1", 0, "failed", "diverged", {"gains.Kr": 50.0}, {"e_final": None})
+    store.put_run("b1", 1, "failed", "again", {"gains.Kr": 2.0}, {})  # a run already stored is kept
+    assert store.run_counts("b1") == (2, 1)
+    rows = [r.row() for r in store.runs("b1")]
+    assert [(r["index"], r["status"], r["gains.Kr"], r["e_final"]) for r in rows] == [
+        (0, "failed", 50.0, None), (1, "finished", 2.0, 1e-9)]
+    assert store.interrupted_batches() == ["b1"]
+    assert Store(url, owner="someone else").interrupted_batches() == []  # another server's batch is left alone
+    store.update_batch("b1", status="finished")
+    assert store.interrupted_batches() == [] and store.batch("b1").status == "finished"
+    with pytest.raises(NotFound, match="no batch 'b2'"):
+        store.batch("b2")
+    store.close()
