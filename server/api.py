@@ -396,10 +396,14 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     # -- batches ---------------------------------------------------------------------------
 
     def _batch(fn: Any, *args: Any) -> Any:
+        from .batches import NotRunning
+
         try:
             return fn(*args)
         except _store.NotFound as exc:
             raise NotFound(str(exc)) from None
+        except NotRunning as exc:
+            raise Conflict(str(exc)) from None
 
     @app.post("/api/batches", status_code=201)
     def create_batch(spec: BatchSpec) -> dict[str, Any]:

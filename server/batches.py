@@ -89,6 +89,10 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
     return [r for r in rows if r is not None]
 
 
+class NotRunning(Exception):
+    """A command for a running batch given to one that is not (the API answers 409)."""
+
+
 class BatchManager:
     """The server's batches: each runs on a thread of its own over a local process pool, its
     rows stored as each run finishes (:meth:`server.store.Store.put_run`). On start it resumes
@@ -154,9 +158,7 @@ class BatchManager:
         with self._lock:
             entry = self._threads.get(bid)
         if row.status != "running" or entry is None:
-            from .lab import Conflict
-
-            raise Conflict(f"batch {bid!r} is {row.status}: only a running batch can be cancelled")
+            raise NotRunning(f"batch {bid!r} is {row.status}: only a running batch can be cancelled")
         t, stop, cancel = entry
         cancel.set()
         stop.set()
@@ -212,4 +214,4 @@ def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     return paths
 
 
-__all__ = ["BatchManager", "run_batch", "run_one", "write_results"]
+__all__ = ["BatchManager", "NotRunning", "run_batch", "run_one", "write_results"]
