@@ -28,6 +28,8 @@ from . import ScenarioError, load, parse, with_overrides
 from .models import ArmScenario, TeleopScenario
 
 _CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
+#: the most runs a batch may have (each is validated when the batch is expanded: ~5 ms each)
+MAX_RUNS = 10000
 Value = FiniteFloat | int | str | bool | tuple[FiniteFloat, ...]
 
 
@@ -84,7 +86,7 @@ class RandomSamples(pydantic.BaseModel):
 
     model_config = _CONFIG
     type: Literal["random"] = "random"
-    samples: int = Field(ge=1, le=100000)
+    samples: int = Field(ge=1, le=MAX_RUNS)
     seed: int = 0
     params: dict[str, Distribution] = Field(min_length=1)
 
@@ -94,7 +96,7 @@ class RunList(pydantic.BaseModel):
 
     model_config = _CONFIG
     type: Literal["list"] = "list"
-    runs: tuple[dict[str, Value], ...] = Field(min_length=1)
+    runs: tuple[dict[str, Value], ...] = Field(min_length=1, max_length=MAX_RUNS)
 
 
 Sweep = Annotated[Grid | RandomSamples | RunList, Field(discriminator="type")]
@@ -120,6 +122,9 @@ class BatchSpec(pydantic.BaseModel):
         sw = self.sweep
         out: list[dict[str, Any]]
         if isinstance(sw, Grid):
+            n = int(np.prod([len(v) for v in sw.params.values()]))
+            if n > MAX_RUNS:
+                raise ScenarioError(f"sweep.params: the grid has {n} runs; allowed: at most {MAX_RUNS} per batch")
             keys = list(sw.params)
             out = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*sw.params.values())]
         elif isinstance(sw, RandomSamples):
@@ -155,4 +160,4 @@ def load_batch(path: str) -> BatchSpec:
             f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']} (got {e.get('input')!r})" for e in exc.errors())) from None
 
 
-__all__ = ["BatchSpec", "Distribution", "Grid", "RandomSamples", "RunList", "load_batch"]
+__all__ = ["MAX_RUNS", "BatchSpec", "Distribution", "Grid", "RandomSamples", "RunList", "load_batch"]

@@ -49,6 +49,10 @@ def test_bad_specs_are_refused_naming_the_run_path_and_value():
         BatchSpec(scenario="ch3-emk", sweep={"type": "random", "samples": 2, "params": {"gains.Kr": {"dist": "uniform", "low": 2, "high": 1}}})
     with pytest.raises(ValueError, match="finite"):
         BatchSpec(scenario="ch3-emk", sweep={"type": "grid", "params": {"gains.Kr": [float("nan")]}})
+    with pytest.raises(ScenarioError, match="the grid has 1000000 runs; allowed: at most 10000"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "grid", "params": {"gains.Kr": [1.0] * 1000, "gains.alpha": [1.0] * 1000}}).runs()
+    with pytest.raises(ValueError, match="less than or equal to 10000"):
+        BatchSpec(scenario="ch3-emk", sweep={"type": "random", "samples": 10001, "params": {"gains.Kr": {"dist": "normal", "mean": 1, "std": 0}}})
 
 
 def test_every_row_is_its_scenario_run_alone_and_a_failed_run_is_recorded(tmp_path):
