@@ -429,6 +429,23 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     def cancel_batch(bid: str) -> dict[str, Any]:
         return _batch(lab.batches.cancel, bid)
 
+    @app.get("/api/batches/{bid}/figures/{metric}.png", response_class=Response)
+    def batch_figure(bid: str, metric: str) -> Response:
+        """A summary figure of one metric over the runs so far: against the swept parameter, a
+        heat map for a 2-D grid, a histogram for random samples (redrawn until the batch ends)."""
+        from .batches import figures
+
+        row = _batch(lab.store.batch, bid)
+        rows = [r.row() for r in lab.store.runs(bid)]
+        folder = lab.data_dir / "batches" / bid / "figures"
+        png = folder / f"{metric}.png"
+        if row.status == "running" or not png.exists():
+            drawn = figures(BatchSpec.model_validate(row.spec), rows, folder)
+            if png not in drawn:
+                raise NotFound(f"batch {bid} has no figure of {metric!r}; it has: "
+                               f"{', '.join(p.stem for p in drawn) or 'none yet'}")
+        return Response(png.read_bytes(), media_type="image/png")
+
     @app.get("/api/batches/{bid}/results", response_class=Response)
     def batch_results(bid: str, format: str = Query("json", description="csv, parquet or json")) -> Response:
         """One row per run finished so far: its parameters, status, reason and metrics."""

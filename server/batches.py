@@ -183,6 +183,11 @@ class BatchManager:
         if results:
             d["results"] = [r.row() for r in self.store.runs(bid)]
         d["links"] = {f: f"/api/batches/{bid}/results?format={f}" for f in ("csv", "parquet", "json")}
+        spec = BatchSpec.model_validate(row.spec)
+        names = list(spec.metrics)
+        if not names and done:  # every summary key: those of the first stored run
+            names = list(self.store.runs(bid)[0].metrics)
+        d["figures"] = {m: f"/api/batches/{bid}/figures/{m}.png" for m in names}
         return d
 
     def close(self) -> None:
@@ -193,6 +198,26 @@ class BatchManager:
             stop.set()
         for t, _, _ in entries:
             t.join(10)
+
+
+def columns(spec: BatchSpec, rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
+    """(the swept parameters, the metrics) of a batch's results table."""
+    params: list[str] = []
+    for r in spec.runs():
+        params += [k for k in r if k not in params]
+    fixed = {"index", "status", "reason", "finished_at", *params}
+    metrics = list(spec.metrics)
+    for r in rows:
+        metrics += [k for k in r if k not in fixed and k not in metrics]
+    return params, metrics
+
+
+def figures(spec: BatchSpec, rows: list[dict[str, Any]], folder: Path) -> list[Path]:
+    """The batch's summary figures (:func:`server.figure.batch_pngs`), one PNG per metric."""
+    from .figure import batch_pngs
+
+    params, metrics = columns(spec, rows)
+    return batch_pngs(rows, params, metrics, folder, spec.name, spec.sweep.type)
 
 
 def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
@@ -214,4 +239,4 @@ def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     return paths
 
 
-__all__ = ["BatchManager", "NotRunning", "run_batch", "run_one", "write_results"]
+__all__ = ["BatchManager", "NotRunning", "columns", "figures", "run_batch", "run_one", "write_results"]

@@ -516,12 +516,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _cmd_batch(args: argparse.Namespace) -> int:
     """Expand the batch (refused up front, naming the run, path and value, if any run is bad),
-    run it with a progress bar, write results.{json,csv,parquet}."""
+    run it with a progress bar, write results.{json,csv,parquet} and figures/METRIC.png."""
     from tqdm import tqdm
 
     from scenarios import ScenarioError
     from scenarios.batch import load_batch
-    from server.batches import run_batch, write_results
+    from server.batches import figures, run_batch, write_results
 
     if args.workers is not None and args.workers < 1:
         print(f"teletune batch: --workers {args.workers}: allowed: 1 or more", file=sys.stderr)
@@ -538,7 +538,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
         rows = run_batch(spec, args.workers, progress)
-    files = write_results(rows, out)
+    files = write_results(rows, out) + figures(spec, rows, out / "figures")
     failed = sum(r["status"] == "failed" for r in rows)
     summary = {"name": spec.name, "runs": len(rows), "failed": failed, "files": [str(f) for f in files]}
     print(json.dumps(summary) if args.json else f"{len(rows)} runs, {failed} failed; results in {out}/")

@@ -91,6 +91,7 @@ def test_the_command_line_runs_a_toml_batch_with_a_progress_bar(tmp_path):
     assert "2 runs, 0 failed" in p.stdout and "batch kr" in p.stderr and "2/2" in p.stderr  # the bar
     rows = json.loads((tmp_path / "o" / "results.json").read_text())
     assert [r["gains.Kr"] for r in rows] == [0.5, 1.0] and all(r["e_final"] < 0.1 for r in rows)
+    assert (tmp_path / "o" / "figures" / "e_final.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     f.write_text('scenario = "ch3-emk"\n[sweep]\ntype = "grid"\n[sweep.params]\n"gains.Kr" = [-1.0]\n')
     p = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(f), "--out", str(tmp_path / "o2")],
                        capture_output=True, text=True, timeout=600)
@@ -137,6 +138,11 @@ def test_batches_over_rest_results_in_every_format_and_errors(tmp_path):
         pqt = pq.read_table(io.BytesIO(c.get(f"/api/batches/{bid}/results?format=parquet").content)).to_pylist()
         assert [x["index"] for x in pqt] == [0, 1, 2, 3]
         assert any(b["id"] == bid for b in c.get("/api/batches").json()["items"])
+        assert list(d["figures"]) == ["e_final", "tau_max"]
+        png = c.get(d["figures"]["e_final"])  # a heat map: the grid is over two parameters
+        assert png.status_code == 200 and png.headers["content-type"] == "image/png" and png.content[:4] == b"\x89PNG"
+        r = c.get(f"/api/batches/{bid}/figures/bogus.png")
+        assert r.status_code == 404 and "e_final" in r.text
         # errors: a bad run, a bad format, an unknown batch, cancelling a finished one
         bad = dict(spec, sweep={"type": "list", "runs": [{"gains.Kr": 1.0}, {"gains.Kr": "fast"}]})
         r = c.post("/api/batches", json=bad)
@@ -180,3 +186,25 @@ def test_an_interrupted_batch_resumes_after_a_restart_without_re_running_finishe
                 assert r["finished_at"] == kept[r["index"]]  # stored before the kill, not run again
     finally:
         s2.stop()
+
+
+@pytest.mark.parametrize("kind", ["grid1", "grid2", "random", "list"])
+def test_batch_figures_are_drawn_for_each_sweep_shape(tmp_path, kind):
+    """One PNG per metric: against the parameter (one varied), a heat map (a grid over two), a
+    histogram with scatters (random), against the run (a list); failed runs drawn apart."""
+    from PIL import Image
+
+    from server.figure import batch_pngs
+
+    rng = np.random.default_rng(0)
+    if kind == "grid2":
+        rows = [{"a": a, "b": b, "status": "finished", "e": 10.0 ** -(a + b)} for a in (1, 2, 3) for b in (1, 2)]
+        params = ["a", "b"]
+    else:
+        rows = [{"a": float(x), "status": "finished", "e": float(np.exp(-x))} for x in rng.uniform(0, 5, 30)]
+        params = ["a"]
+    rows[0].update(status="failed", e=None)
+    paths = batch_pngs(rows, params, ["e", "status"], tmp_path, "t", "grid" if kind.startswith("grid") else kind)
+    assert [p.name for p in paths] == ["e.png"]  # "status" is not a number: no figure
+    img = np.asarray(Image.open(paths[0]).convert("L"), float)
+    assert img.shape[0] > 250 and img.std() > 10  # drawn, not blank

@@ -458,6 +458,19 @@ def test_the_landing_page_lists_experiments_with_figures_and_links(server, brows
     assert page.locator('a[href="/docs"]').count() == 1
     csv = c.get(row.locator("a", has_text="csv").get_attribute("href"))
     assert csv.status_code == 200 and csv.text.startswith("t,")
+    # a batch: its progress, downloads and one figure per metric
+    r = c.post("/api/batches", json={"name": "kr", "scenario": "ch3-emk", "metrics": ["e_final"],
+                                     "sweep": {"type": "grid", "params": {"gains.Kr": [0.5, 1.0, 2.0], "duration": [0.2]}}})
+    assert r.status_code == 201, r.text
+    bid = r.json()["id"]
+    wait_for(lambda: c.get(f"/api/batches/{bid}").json()["status"] == "finished", timeout=120, what="the batch")
+    brow = page.locator(f'tr[data-batch="{bid}"]')
+    wait_for(lambda: brow.count() and "finished" in brow.inner_text(), what="the batch's row")
+    assert "3/3" in brow.inner_text() and page.evaluate("(p) => p.value", brow.locator("progress").element_handle()) == 3
+    bimg = brow.locator("img.fig")
+    wait_for(lambda: page.evaluate("(i) => i.complete && i.naturalWidth", bimg.element_handle()), what="the batch figure")
+    assert page.evaluate("(i) => i.naturalWidth", bimg.element_handle()) > 300
+    assert c.get(brow.locator("a", has_text="csv").get_attribute("href")).text.startswith('"index","gains.Kr"')
     # a running experiment has no figure yet, and says so
     eid2 = start_rest(server, "ch3-emk-nullspace", duration_s=30.0)
     r = c.get(f"/api/experiments/{eid2}/figure.png")
