@@ -387,7 +387,8 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
 
 def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser):
     c = server.client
-    eid = start_rest(server, "ch3-emk-nullspace", duration_s=30.0, overrides={"gains.Kr": 0.5})
+    # long enough for two slow pages on this VM (a clean-clone run's 30 s ended before the checks)
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=120.0, overrides={"gains.Kr": 0.5})
     before = {v["client"] for v in views(server)}
     p1 = open_page(browser, server)
     n1 = my_view(server, before)
@@ -468,7 +469,12 @@ def test_the_landing_page_lists_experiments_with_figures_and_links(server, brows
     wait_for(lambda: brow.count() and "finished" in brow.inner_text(), what="the batch's row")
     assert "3/3" in brow.inner_text() and page.evaluate("(p) => p.value", brow.locator("progress").element_handle()) == 3
     bimg = brow.locator("img.fig")
-    wait_for(lambda: page.evaluate("(i) => i.complete && i.naturalWidth", bimg.element_handle()), what="the batch figure")
+    src = bimg.get_attribute("src")
+    r = c.get(src)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png", (src, r.status_code, r.text[:300])
+    bimg.scroll_into_view_if_needed()  # below the experiments: a lazy image loads once it is in view
+    wait_for(lambda: page.evaluate("(i) => i.complete && i.naturalWidth", bimg.element_handle()),
+             what=f"the batch figure {src} in the page")
     assert page.evaluate("(i) => i.naturalWidth", bimg.element_handle()) > 300
     assert c.get(brow.locator("a", has_text="csv").get_attribute("href")).text.startswith('"index","gains.Kr"')
     # a running experiment has no figure yet, and says so
