@@ -328,14 +328,16 @@ class Lab:
         d.pop("owner", None)
         req = d.pop("request")
         d["overrides"] = req.get("overrides", {})
-        if lv is not None and lv.session is not None and active:
-            d["progress"] = self._progress_of(lv.session)
-            d["loop"] = dict(lv.session.live.stats(), stalls=list(lv.session.stalls))
-            d["faults"] = list(lv.session.faults)
+        s = lv.session if lv is not None else None  # once: the monitor drops it when the run ends
+        if s is not None and active:
+            d["progress"] = self._progress_of(s)
+            d["loop"] = dict(s.live.stats(), stalls=list(s.stalls))
+            d["faults"] = list(s.faults)
             d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
-            d["gains"] = _jsonable(lv.gains)
-        if lv is not None and lv.offline is not None and active:
-            d["progress"] = lv.offline.progress
+            d["gains"] = _jsonable(lv.gains) if lv is not None else d["gains"]
+        off = lv.offline if lv is not None else None
+        if off is not None and active:
+            d["progress"] = off.progress
         lease = lv.lease if lv is not None else None
         now = time.monotonic()
         d["lease"] = ({"holder": lease[0], "expires_in_s": round(lease[1] - now, 3)}
