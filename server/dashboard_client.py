@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -44,6 +45,9 @@ class ClientView:
 
     def __init__(self, dash: Dashboard, client: Any):
         self.dash, self.client, self.lab = dash, client, dash.lab
+        #: one browser's scene is changed by the frame thread and by viser's callback threads
+        #: (Start, the law picker, replay): they take turns (a rebuild under a draw raised KeyError)
+        self._view_lock = threading.RLock()
         self.name = client_name(client.client_id)
         self.throttle = Throttle(COMMAND_PERIOD_S, self._error)
         self.eid: str | None = None
@@ -191,6 +195,10 @@ class ClientView:
 
     # -- which experiment ------------------------------------------------------------------
     def watch(self, eid: str | None) -> None:
+        with self._view_lock:  # the frame thread and viser's callback threads both come here
+            return self._watch_unlocked(eid)
+
+    def _watch_unlocked(self, eid: str | None) -> None:
         if eid == self.eid and (eid is None or self.scene is not None):
             return
         self.eid = eid
@@ -214,6 +222,10 @@ class ClientView:
         self.client.camera.position = tuple(center + np.array([0.0, -d, 0.2 * d]))
 
     def _rebuild(self) -> None:
+        with self._view_lock:  # the frame thread and viser's callback threads both come here
+            return self._rebuild_unlocked()
+
+    def _rebuild_unlocked(self) -> None:
         """The scene objects, gain sliders, walls and plots for the watched experiment."""
         sc = self.replay_scene() if self.replay is not None else self.scene
         cs = self.client.scene
@@ -529,6 +541,10 @@ class ClientView:
 
     # -- frames ----------------------------------------------------------------------------
     def frame(self, plots: bool, slow: bool) -> None:
+        with self._view_lock:  # the frame thread and viser's callback threads both come here
+            return self._frame_unlocked(plots, slow)
+
+    def _frame_unlocked(self, plots: bool, slow: bool) -> None:
         if self.replay is None:
             if self.eid is None or self.eid not in self.lab.live or self.lab.live[self.eid].session is None:
                 nxt = self.dash.active()
