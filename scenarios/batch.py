@@ -117,8 +117,20 @@ class BatchSpec(pydantic.BaseModel):
         return load(self.scenario) if isinstance(self.scenario, str) else parse(self.scenario)
 
     def runs(self) -> list[dict[str, Any]]:
-        """The overrides of every run, in order (validated: a bad one raises ScenarioError
-        naming the run)."""
+        """The overrides of every run, in order, each validated as its scenario (about 5 ms a
+        run): a bad one raises ScenarioError naming the run."""
+        out = self.expand()
+        base = self.base()
+        for i, r in enumerate(out):
+            try:
+                with_overrides(base, r)
+            except ValueError as exc:  # ScenarioError, GainError, ...
+                raise ScenarioError(f"run {i} ({r}): {exc}") from None
+        return out
+
+    def expand(self) -> list[dict[str, Any]]:
+        """The overrides of every run, in order, not validated (for a batch already checked by
+        :meth:`runs`)."""
         sw = self.sweep
         out: list[dict[str, Any]]
         if isinstance(sw, Grid):
@@ -132,14 +144,7 @@ class BatchSpec(pydantic.BaseModel):
             out = [{k: d.draw(rng) for k, d in sw.params.items()} for _ in range(sw.samples)]
         else:
             out = [dict(r) for r in sw.runs]
-        out = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.items()} for r in out]
-        base = self.base()
-        for i, r in enumerate(out):
-            try:
-                with_overrides(base, r)
-            except ValueError as exc:  # ScenarioError, GainError, ...
-                raise ScenarioError(f"run {i} ({r}): {exc}") from None
-        return out
+        return [{k: (list(v) if isinstance(v, tuple) else v) for k, v in r.items()} for r in out]
 
 
 def load_batch(path: str) -> BatchSpec:

@@ -53,8 +53,10 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
     """Every run of ``spec`` but those in ``skip`` on ``workers`` processes (default: the CPU
     count); the rows in run order: ``index``, the run's parameters by path, ``status``,
     ``reason``, the metrics. ``stop`` set: no further run starts, the pool's processes are
-    ended and the rows so far are returned."""
-    runs = spec.runs()
+    ended and the rows so far are returned. The runs are not validated again here: callers
+    expand the batch with :meth:`~scenarios.batch.BatchSpec.runs` first (a bad run then fails
+    alone, with its reason)."""
+    runs = spec.expand()
     base = spec.base().model_dump(mode="json")
     rows: list[dict[str, Any] | None] = [None] * len(runs)
     todo = [i for i in range(len(runs)) if i not in skip]
@@ -141,7 +143,7 @@ class BatchManager:
             metrics = {k: v for k, v in r.items() if k not in spec_params and k not in ("index", "status", "reason")}
             self.store.put_run(bid, r["index"], r["status"], r["reason"], params, metrics)
 
-        spec_params = set().union(*(set(r) for r in spec.runs()))
+        spec_params = set().union(*(set(r) for r in spec.expand()))
         try:
             run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop)
         except Exception as exc:
@@ -203,7 +205,7 @@ class BatchManager:
 def columns(spec: BatchSpec, rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
     """(the swept parameters, the metrics) of a batch's results table."""
     params: list[str] = []
-    for r in spec.runs():
+    for r in spec.expand():
         params += [k for k in r if k not in params]
     fixed = {"index", "status", "reason", "finished_at", *params}
     metrics = list(spec.metrics)
