@@ -27,7 +27,7 @@ from controllers.trajectories import (
     thesis_5_39,
     thesis_6_11,
 )
-from robots import Robot, get_robot
+from robots import Robot, RobotError, get_robot
 from robots.pair import PairRobot
 from sim import HardStops, SimOptions
 from sim.channel import Channel, ChannelError
@@ -55,8 +55,9 @@ THESIS_TRAJECTORIES = {"3.40": thesis_3_40, "4.27": thesis_4_27, "5.39": thesis_
 
 @dataclasses.dataclass(frozen=True)
 class ArmSetup:
-    """A built single-arm scenario: the plant, the law on its model, the trajectory, the initial
-    state [rad], [rad/s] and the simulator's settings (``sim_kwargs()`` for ``sim.simulate``)."""
+    """A built single-arm scenario: the robot (the law's model), the law, the trajectory, the
+    initial state [rad], [rad/s], the simulator's settings (``sim_kwargs()`` for
+    ``sim.simulate``) and the plant, the arm simulated (the robot unless ``plant`` changes it)."""
 
     scenario: M.ArmScenario
     robot: Robot
@@ -65,6 +66,8 @@ class ArmSetup:
     q0: Array
     qd0: Array
     options: SimOptions
+    #: the simulated arm: ``robot`` (the law's model) unless the scenario's ``plant`` changes it
+    plant: Robot
 
     kind = "arm"
 
@@ -147,7 +150,35 @@ def _build_arm(sc: M.ArmScenario) -> ArmSetup:
         raise ScenarioError(f"options: {exc}") from None
     q0 = robot.check_within_limits(robot.home if sc.q0 is None else sc.q0)
     qd0 = robot.check_q(np.zeros(robot.n) if sc.qd0 is None else sc.qd0, "qd0")
-    return ArmSetup(sc, robot, law, traj, q0, qd0, opts)
+    return ArmSetup(sc, robot, law, traj, q0, qd0, opts, _plant(robot, sc.plant))
+
+
+def _plant(robot: Robot, spec: M.PlantModel) -> Robot:
+    """The simulated arm: ``robot`` with the parameters of ``spec.scale`` multiplied and the
+    viscous friction ``spec.friction``; the law keeps ``robot`` (its nominal model)."""
+    if spec.nominal:
+        return robot
+    dyn, kin = robot.phi_dyn.copy(), robot.phi_kin.copy()
+    for name, f in spec.scale.items():
+        if name in robot.phi_dyn_names:
+            dyn[robot.phi_dyn_names.index(name)] *= f
+        elif name in robot.kin_names:
+            kin[robot.kin_names.index(name)] *= f
+        else:
+            raise ScenarioError(f"plant.scale.{name}: {robot.name} has no parameter {name!r}; its parameters: "
+                                f"{', '.join(robot.phi_dyn_names + robot.kin_names)}")
+    changes: dict[str, Any] = {}
+    if spec.scale:
+        changes.update(phi_dyn=dyn, phi_kin=kin)
+    if spec.friction is not None:
+        if len(spec.friction) != robot.n:
+            raise ScenarioError(f"plant.friction: give {robot.n} coefficients (one per joint of {robot.name}), "
+                                f"got {len(spec.friction)}")
+        changes["fd"] = np.asarray(spec.friction, float)
+    try:
+        return robot.replace(**changes)
+    except (RobotError, ValueError, TypeError) as exc:
+        raise ScenarioError(f"plant: {exc}") from None
 
 
 def _trajectory(spec: Any) -> Trajectory:

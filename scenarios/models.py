@@ -141,6 +141,24 @@ class ArmOptions(_Model):
     record_every: Annotated[int, Field(ge=1)] = 1
 
 
+class PlantModel(_Model):
+    """The simulated arm where it differs from the model the law is given (the simulator and
+    the sim device only; a real device is what it is). Empty: the plant is the law's model.
+
+    ``scale`` multiplies the robot's parameters by name: dynamic ones (``p1``..``p7`` of the
+    planar RRR arm, ``k1``..``k10`` of the Omni, ...) and link lengths (``l1``, ...), e.g.
+    ``{p1 = 1.2}`` for a plant 20 % heavier in p1 than the law believes; a batch sweeps them as
+    ``plant.scale.p1``. ``friction`` is the plant's viscous friction F_d = diag(fd)
+    [N m s/rad], one per joint, which the law does not know of unless it regresses it."""
+
+    scale: dict[str, Positive] = {}
+    friction: tuple[NonNegative, ...] | None = None
+
+    @property
+    def nominal(self) -> bool:
+        return not self.scale and self.friction is None
+
+
 class ArmScenario(_ScenarioMethods, _Model):
     """One arm under a law of Chapters 3-6 (or joint PD): see the module docstring."""
 
@@ -163,6 +181,7 @@ class ArmScenario(_ScenarioMethods, _Model):
     subtasks: tuple[SubtaskModel, ...] = ()
     trajectory: Trajectory
     options: ArmOptions = ArmOptions()
+    plant: PlantModel = PlantModel()
 
 
 # -- teleoperation ---------------------------------------------------------------------------

@@ -30,7 +30,9 @@ class ArmExperiment(ExperimentBase):
     def __init__(self, spec: ExperimentSpec, built: ArmSetup, config: WorkerConfig | None = None):
         super().__init__(spec, config)
         self.setup = built
-        self.robot, self.law, self.traj = built.robot, built.law, built.trajectory
+        # the arm simulated (the scenario's plant) on the sim device; the law keeps its model
+        self.robot = built.plant if spec.device == "sim" else built.robot
+        self.law, self.traj = built.law, built.trajectory
         sc = built.scenario  # a simulated arm integrates like the scenario (method, step, stops)
         self.device = open_device(spec.device, self.robot, built.q0, self.config.libhd, max_step=sc.dt, method=sc.method,
                                   stops=built.options.stops)

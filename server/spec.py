@@ -73,6 +73,10 @@ class ExperimentSpec(BaseModel):
         if overrides:
             sc = scenarios.with_overrides(sc, overrides)
         data["scenario"] = sc
+        plant = getattr(sc, "plant", None)
+        if data.get("device", "sim") != "sim" and plant is not None and not plant.nominal:
+            raise ValueError(f"scenario.plant = {plant.model_dump()}: a changed plant is for the simulator; "
+                             f"device = {data['device']!r} is a real arm (drop plant, or use device 'sim')")
         return data
 
 

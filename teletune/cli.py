@@ -229,7 +229,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     failed = None
     res: Any = None
     try:
-        res = simulate(robot, law, built.q0, built.qd0, progress=progress, **kw)
+        res = simulate(built.plant, law, built.q0, built.qd0, progress=progress, **kw)
     except SimulationError as exc:
         failed, res = exc, exc.result
     except ValueError as exc:
@@ -489,9 +489,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/ID-delay)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_delay)
-    p = sub.add_parser("batch", help="run a batch of offline experiments (a sweep over a scenario) on local processes")
+    p = sub.add_parser("batch", help="run a batch of offline experiments (a sweep over a scenario) on local processes "
+                       "or a Dask cluster")
     p.add_argument("file", help="the batch spec, TOML or JSON (scenarios.batch.BatchSpec)")
-    p.add_argument("--workers", type=int, help="worker processes (default: the CPU count)")
+    p.add_argument("--backend", choices=("local", "dask"), default="local",
+                   help="local: a process pool here (default); dask: the Dask distributed scheduler at --address")
+    p.add_argument("--address", help="the Dask scheduler, e.g. tcp://127.0.0.1:8786 (with --backend dask)")
+    p.add_argument("--workers", type=int, help="worker processes of the local backend (default: the CPU count)")
     p.add_argument("--out", help="output folder (default out/NAME)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_batch)
@@ -526,6 +530,10 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         print(f"teletune batch: --workers {args.workers}: allowed: 1 or more", file=sys.stderr)
         return 2
+    if args.backend == "dask" and not args.address:
+        print("teletune batch: --backend dask needs --address, the scheduler's (e.g. tcp://127.0.0.1:8786)",
+              file=sys.stderr)
+        return 2
     try:
         spec = load_batch(args.file)
         total = len(spec.runs())
@@ -537,11 +545,18 @@ def _cmd_batch(args: argparse.Namespace) -> int:
         def progress(done: int, n: int) -> None:
             bar.update(done - bar.n)
 
-        rows = run_batch(spec, args.workers, progress)
+        try:
+            rows = run_batch(spec, args.workers, progress, backend=args.backend, address=args.address)
+        except OSError as exc:  # the Dask scheduler cannot be reached
+            print(f"teletune batch: --address {args.address}: {exc}", file=sys.stderr)
+            return 2
     files = write_results(rows, out) + figures(spec, rows, out / "figures")
     failed = sum(r["status"] == "failed" for r in rows)
-    summary = {"name": spec.name, "runs": len(rows), "failed": failed, "files": [str(f) for f in files]}
-    print(json.dumps(summary) if args.json else f"{len(rows)} runs, {failed} failed; results in {out}/")
+    stopped = sum(r["status"] == "stopped" for r in rows)
+    summary = {"name": spec.name, "runs": len(rows), "failed": failed, "stopped": stopped, "backend": args.backend,
+               "files": [str(f) for f in files]}
+    print(json.dumps(summary) if args.json else
+          f"{len(rows)} runs, {failed} failed, {stopped} cut by a stop rule; results in {out}/")
     return 0
 
 

@@ -157,9 +157,17 @@ def project(cam, p, size=(VIEW["width"], VIEW["height"])):
     return (w / 2 * (1 + x / (z * t * w / h)), h / 2 * (1 - y / (z * t)))
 
 
-def drag(page, a, b, steps=15):
-    page.mouse.move(*a)
+def drag(page, a, b, steps=15, settle=0.0):
+    """A mouse drag from pixel ``a`` to ``b``; with ``settle`` [s] the pointer comes onto ``a``
+    from 20 px away and rests there before and after the button goes down."""
+    if settle:
+        page.mouse.move(a[0] - 20, a[1] + 20)
+        page.mouse.move(*a, steps=4)
+        time.sleep(settle)
+    else:
+        page.mouse.move(*a)
     page.mouse.down()
+    time.sleep(settle)
     for i in range(1, steps + 1):
         page.mouse.move(a[0] + (b[0] - a[0]) * i / steps, a[1] + (b[1] - a[1]) * i / steps)
         time.sleep(0.02)
@@ -205,12 +213,16 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
 def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     """Kr[1] typed into the slider's box (0.5 -> 1): the REST experiment shows it, and the
     recorded torque of joint 1 steps by dKr r_1 at the tick the worker applied it from ((3.9):
-    tau = ... + K_r r), on top of the smooth change of the other terms."""
+    tau = ... + K_r r), on top of the smooth change of the other terms. The simulated arm has
+    joint friction the law does not model (``plant.friction``), so r stays away from 0 (about
+    1e-4 rad/s from 2 s on) however late a slow page applies the change: with the exact model
+    r decays to 1e-8 within 4 s, and a clean-clone run's step was too small to see."""
     c = server.client
     before = {v["client"] for v in views(server)}
-    page = open_page(browser, server)  # first: the slider must move while r is far from 0
+    page = open_page(browser, server)
     name = my_view(server, before)
-    eid = start_rest(server, "ch3-emk-nullspace", duration_s=20.0, overrides={"gains.Kr": 0.5})
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=20.0,
+                     overrides={"gains.Kr": 0.5, "plant.friction": [0.5, 0.5, 0.5]})
     page.get_by_text(eid).wait_for(timeout=10000)
     thumb, box = slider(page, "Kr[1]")
     thumb.wait_for(timeout=10000)
@@ -269,23 +281,39 @@ def test_start_pause_resume_stop_and_estop_from_the_page(server, browser):
 
 
 def _gizmo_drag(page, server, name, where, axis, dist, moved):
-    """Drag a transform gizmo by its ``axis`` arrow over ``dist`` [m]; ``where()`` gives its
-    scene position, ``moved()`` tells when the server has seen the drag. The arrow is found by
-    projecting it onto the screen from the browser's camera; a grab that misses it by a pixel
-    (the camera's last report lags, the handle follows the arm) is tried again a little
-    further along the arrow, at most three times."""
+    """Drag a transform gizmo by its ``axis`` arrow over ``dist`` [m]; ``where(name)`` gives its
+    scene position in the page's view ``name``, ``moved(name)`` tells when the server has seen
+    the drag. Returns the view's name (a new one if the page had to be reloaded).
+
+    The arrow is found by projecting it onto the screen from the browser's camera; the pointer
+    comes to rest over it before the button goes down. A grab that misses (the camera's last
+    report lags, the handle follows the arm) is tried again a little further along the arrow.
+    Now and then (1 in 4 module runs here) a freshly loaded page's gizmo takes no drag at
+    all: the arrow lights up under the pointer, but no drag starts and nothing reaches the
+    server, in every attempt, while the same drag works on the same page layout in the other
+    runs (the cause is in the page's event handling under software WebGL, not found). The
+    page is then reloaded once, as a user would, and the drag tried again."""
     e = np.zeros(3)
     e[axis] = 1.0
-    for along in (0.08, 0.06, 0.1):
-        cam = view_of(server, name)["camera"]
-        grab = np.asarray(where()) + along * e  # on the arrow (it points along +axis)
-        drag(page, project(cam, grab), project(cam, grab + dist * e))
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:
-            if moved():
-                return
-            time.sleep(0.1)
-    raise AssertionError("three drags of the gizmo did not reach the server")
+    for reload in (False, True):
+        if reload:
+            print(f"the gizmo of {name} took no drag in three attempts: reloading the page")
+            before = {v["client"] for v in views(server)}
+            page.reload()
+            page.get_by_role("button", name="Start").wait_for(timeout=30000)
+            name = my_view(server, before)
+            wait_for(lambda: where(name) is not None, what="the reloaded page's gizmo")
+            time.sleep(1.5)
+        for along in (0.08, 0.06, 0.1):
+            cam = view_of(server, name)["camera"]
+            grab = np.asarray(where(name)) + along * e  # on the arrow (it points along +axis)
+            drag(page, project(cam, grab), project(cam, grab + dist * e), settle=0.15)
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                if moved(name):
+                    return name
+                time.sleep(0.1)
+    raise AssertionError("six drags of the gizmo, three of them after a reload, did not reach the server")
 
 
 def held_teleop_page(server, browser):
@@ -321,15 +349,15 @@ def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
     def wall1():
         return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
 
-    _gizmo_drag(page, server, name, lambda: view_of(server, name)["walls"]["wall1"], 2, 0.03,  # up: the task's y
-                lambda: wall1()["center"][1] - w0["center"][1] > 0.01)
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["walls"].get("wall1"), 2, 0.03,  # up: y
+                       lambda n: wall1()["center"][1] - w0["center"][1] > 0.01)
     w1 = wall1()
     assert abs(w1["center"][0] - w0["center"][0]) < 2e-3  # along one axis only
     time.sleep(0.5)
     w1 = c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
     top = w1["center"][1] + w1["half"][1]
-    _gizmo_drag(page, server, name, lambda: view_of(server, name)["operator"], 2, -0.12,  # the master down 12 cm
-                lambda: view_of(server, name)["operator_target"] is not None)
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.12,  # the master down 12 cm
+                       lambda n: view_of(server, n)["operator_target"] is not None)
     time.sleep(6.0)
     x = np.array(view_of(server, name)["x"])
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x,f_env",
@@ -351,8 +379,8 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
     c = server.client
     eid, page, name = held_teleop_page(server, browser)
     x0 = np.array(view_of(server, name)["x"])
-    _gizmo_drag(page, server, name, lambda: view_of(server, name)["operator"], 2, -0.03,  # down: the task's Z
-                lambda: view_of(server, name)["operator_target"] is not None)
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.03,  # down: the task's Z
+                       lambda n: view_of(server, n)["operator_target"] is not None)
     time.sleep(0.5)
     target = np.array(view_of(server, name)["operator_target"])
     assert (c.get(f"/api/experiments/{eid}").json()["lease"] or {}).get("holder") == name, newest_runs()

@@ -77,7 +77,7 @@ def test_the_realtime_loop_in_lockstep_is_the_offline_sampled_run(sid):
     else:
         kw = built.sim_kwargs()
         kw.update(mode="sampled", rate=rate, duration=duration)
-        off = simulate(built.robot, built.law, built.q0, built.qd0, **kw)
+        off = simulate(built.plant, built.law, built.q0, built.qd0, **kw)
         exp, rows = _lockstep(sc, rate, len(off.t))
         pairs = [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("tau_cmd", off.tau_cmd), ("z", off.z),
                  ("xd", off.ref)]
@@ -86,6 +86,48 @@ def test_the_realtime_loop_in_lockstep_is_the_offline_sampled_run(sid):
         _close(exp.layout.block(rows, name), ref, name)
     if sid == "ch8-teleop-redundant-100hz":
         assert np.abs(off.diag["f_env"]).max() > 1e-3  # the comparison includes the contact (from 7.5 s)
+
+
+def test_a_changed_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_model():
+    """ch3-emk-nullspace on a plant 20 % heavier in p1 and p4, with friction the law does not
+    know: the worker's sim device integrates the changed arm (lockstep equals the offline
+    sampled run to 1e-9), and the law keeps the nominal model, so its tracking error differs
+    from the nominal plant's by far more than that."""
+    sets = {"options.saturate": True, "duration": 2.0, "plant.scale.p1": 1.2, "plant.scale.p4": 1.2,
+            "plant.friction": [0.01, 0.01, 0.01]}
+    sc = scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), sets)
+    built = scenarios.build(sc)
+    assert built.plant is not built.robot and built.law.robot is built.robot
+    assert built.plant.phi_dyn[0] == pytest.approx(1.2 * built.robot.phi_dyn[0], rel=1e-15)
+    assert built.plant.phi_dyn[1] == built.robot.phi_dyn[1]
+    kw = built.sim_kwargs()
+    kw.update(mode="sampled", rate=1000.0)
+    off = simulate(built.plant, built.law, built.q0, built.qd0, **kw)
+    exp, rows = _lockstep(sc, 1000.0, len(off.t))
+    np.testing.assert_array_equal(exp.device.robot.phi_dyn, built.plant.phi_dyn)  # the worker's own build
+    np.testing.assert_array_equal(exp.device.robot.fd, [0.01, 0.01, 0.01])
+    np.testing.assert_array_equal(exp.law.robot.phi_dyn, built.robot.phi_dyn)
+    for name, ref in [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("z", off.z)]:
+        _close(exp.layout.block(rows, name), ref, name)
+    nominal = simulate(built.robot, built.law, built.q0, built.qd0, **kw)
+    apart = np.abs(off.diag["e"] - nominal.diag["e"]).max()
+    print(f"the changed plant's tracking error differs from the nominal one's by up to {apart:.2e} m")
+    assert apart > 1e-5  # the law did not get the plant's parameters (measured 3e-4 m)
+
+
+def test_a_changed_plant_is_refused_by_name_where_it_cannot_apply():
+    sc = scenarios.load("ch3-emk-nullspace")
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.scale.k1: planar_rrr has no parameter 'k1'.*p1, p2"):
+        scenarios.with_overrides(sc, {"plant.scale.k1": 1.1})
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.friction: give 3 coefficients"):
+        scenarios.with_overrides(sc, {"plant.friction": [0.1]})
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.scale.p1"):
+        scenarios.with_overrides(sc, {"plant.scale.p1": -1.0})  # a factor must be > 0
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.scale.p1"):
+        scenarios.with_overrides(sc, {"plant.scale.p1": float("nan")})
+    changed = scenarios.with_overrides(sc, {"plant.scale.p1": 1.1})
+    with pytest.raises(ValueError, match=r"scenario.plant = .*device = 'omni' is a real arm"):
+        ExperimentSpec(scenario=changed, device="omni")
 
 
 def test_ch5_converges_in_the_worker_with_missed_ticks():
