@@ -26,6 +26,7 @@ from pydantic import Field, FiniteFloat
 
 from . import ScenarioError, load, parse, with_overrides
 from .models import ArmScenario, TeleopScenario
+from .signals import ExpressionError, check, first_stop, metric, signals
 
 _CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
 #: the most runs a batch may have (each is validated when the batch is expanded: ~5 ms each)
@@ -103,14 +104,64 @@ Sweep = Annotated[Grid | RandomSamples | RunList, Field(discriminator="type")]
 
 
 class BatchSpec(pydantic.BaseModel):
-    """A batch: ``scenario`` (built-in id or model), ``sweep``, and the ``metrics`` to keep
-    (summary keys of ``teletune run --json``; empty: all)."""
+    """A batch: ``scenario`` (built-in id or model), ``sweep``, the ``metrics`` to keep
+    (summary keys of ``teletune run --json``; empty: all), metric ``expressions`` over the
+    recorded signals by name (``{e_rms_last_10s = "rms(norm(e)[t > t_end - 10])"}``) and
+    ``stop`` rules (``["norm(e) > 0.1"]``: a run is cut at the first sample where one holds,
+    status ``stopped``); the language is :mod:`scenarios.signals`."""
 
     model_config = _CONFIG
     name: str = Field("batch", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     scenario: str | dict[str, Any]
     sweep: Sweep
     metrics: tuple[str, ...] = ()
+    expressions: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")], str] = {}
+    stop: tuple[str, ...] = ()
+
+    @pydantic.field_validator("expressions")
+    @classmethod
+    def _expressions(cls, v: dict[str, str]) -> dict[str, str]:
+        for name, expr in v.items():
+            try:
+                check(expr)
+            except ExpressionError as exc:
+                raise ValueError(f"expressions.{name}: {exc}") from None
+        return v
+
+    @pydantic.field_validator("stop")
+    @classmethod
+    def _stop(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        for i, expr in enumerate(v):
+            try:
+                check(expr)
+            except ExpressionError as exc:
+                raise ValueError(f"stop.{i}: {exc}") from None
+        return v
+
+    def probe(self) -> None:
+        """Evaluate the expressions and stop rules on a short run of the base scenario (20
+        samples): a name the run does not record, or a metric that is not one number, raises
+        ScenarioError naming the field."""
+        if not self.expressions and not self.stop:
+            return
+        from .run import run
+
+        base = self.base()
+        period = 1.0 / base.rate if base.rate else base.dt
+        if isinstance(base, ArmScenario) and base.mode == "continuous":
+            period = base.dt
+        res = run(with_overrides(base, {"duration": 20 * period})).result
+        env = signals(res)
+        for name, expr in self.expressions.items():
+            try:
+                metric(expr, env)
+            except ExpressionError as exc:
+                raise ScenarioError(f"expressions.{name}: {exc}") from None
+        for i, expr in enumerate(self.stop):
+            try:
+                first_stop(expr, env)
+            except ExpressionError as exc:
+                raise ScenarioError(f"stop.{i}: {exc}") from None
 
     def base(self) -> ArmScenario | TeleopScenario:
         """The base scenario model."""
@@ -121,6 +172,7 @@ class BatchSpec(pydantic.BaseModel):
         run): a bad one raises ScenarioError naming the run."""
         out = self.expand()
         base = self.base()
+        self.probe()
         for i, r in enumerate(out):
             try:
                 with_overrides(base, r)

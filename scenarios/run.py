@@ -28,6 +28,8 @@ class Outcome:
     result: Any
     summary: dict[str, Any]
     failed: str | None = None
+    #: the stop rule that cut the run, and where (the result and summary end there)
+    stopped: str | None = None
 
 
 def arm_summary(sc: ArmScenario, res: Any, wall: float, law: Any) -> dict[str, Any]:
@@ -61,9 +63,16 @@ def teleop_summary(sc: TeleopScenario, res: Any, wall: float, built: TeleopSetup
     }
 
 
-def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | None = None) -> Outcome:
+def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | None = None,
+        stop: tuple[str, ...] = ()) -> Outcome:
     """Simulate ``sc`` offline. A run the simulator refuses raises ``ValueError``; one that
-    stops early (divergence, a non-finite state) returns with ``failed`` set."""
+    stops early (divergence, a non-finite state) returns with ``failed`` set.
+
+    ``stop``: stop rules (:mod:`scenarios.signals`, e.g. ``"norm(e) > 0.1"``). The run is cut
+    at the first sample where one holds: the result and its summary end there and ``stopped``
+    says which rule, at what time. (Offline the simulation runs to its end first, the compiled
+    loop being one call; the cut is applied to the recording, so the metrics are those at the
+    stop. This is an approximation of stopping only in the time it takes.)"""
     from sim import SimulationError, simulate
     from sim.teleop import simulate_teleop
 
@@ -75,17 +84,27 @@ def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | No
             res = simulate_teleop(built.teleop, built.q0, duration=built.duration, progress=progress)
         else:
             assert isinstance(built, ArmSetup)
-            res = simulate(built.robot, built.law, built.q0, built.qd0, progress=progress, **built.sim_kwargs())
+            res = simulate(built.plant, built.law, built.q0, built.qd0, progress=progress, **built.sim_kwargs())
     except SimulationError as exc:
         if exc.result is None:
             raise
         failed, res = str(exc), exc.result
     wall = time.perf_counter() - t0
+    stopped = None
+    if stop and len(res.t):
+        from .signals import first_stop, signals
+
+        env = signals(res)
+        hits = [(k, rule) for rule in stop if (k := first_stop(rule, env)) is not None]
+        if hits:
+            k, rule = min(hits)
+            stopped = f"stop rule {rule!r} held at t = {float(res.t[k]):.6g} s"
+            res = res.head(k + 1)
     if isinstance(built, TeleopSetup):
         summary = teleop_summary(sc, res, wall, built)  # type: ignore[arg-type]
     else:
         summary = arm_summary(sc, res, wall, built.law)  # type: ignore[arg-type]
-    return Outcome(res, summary, failed)
+    return Outcome(res, summary, failed, stopped)
 
 
 __all__ = ["Outcome", "arm_summary", "run", "teleop_summary", "zoh_max"]

@@ -1,7 +1,7 @@
 """Running a batch (:class:`scenarios.batch.BatchSpec`) offline on a local process pool.
 
 Each run is :func:`scenarios.run.run` of the base scenario with the run's overrides, in a
-worker process (spawned: numba and threads do not survive a fork). A run that fails (its
+worker process (spawned: compiled code and threads do not survive a fork). A run that fails (its
 simulation diverges or stops on a non-finite state, or it raises) is recorded as failed with
 its reason, and the batch goes on. Rows come back as each run finishes (``on_row``, e.g. to
 store them); :func:`write_results` writes the table as CSV, JSON and Parquet.
@@ -9,8 +9,9 @@ store them); :func:`write_results` writes the table as CSV, JSON and Parquet.
 :class:`BatchManager` is the server's side: batches stored (``batches``, ``batch_runs``), run
 on threads, cancelled, and resumed after a restart without re-running stored runs.
 
-Not yet here (issue 15): Dask distributed, stop rules, metric expressions over the recorded signals, plant-parameter sweeps
-with the law on its nominal model, and the summary figures.
+Runs may sweep the plant's parameters with the law on its nominal model (``plant.scale.p1``,
+``plant.friction``: :class:`scenarios.models.PlantModel`), collect metric expressions over the
+recorded signals and be cut by stop rules (:mod:`scenarios.signals`).
 """
 
 from __future__ import annotations
@@ -27,68 +28,150 @@ from typing import Any
 from scenarios.batch import BatchSpec
 
 
-def run_one(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str, ...]) -> dict[str, Any]:
-    """One run in a worker: status (finished | failed), reason and the metrics."""
+def run_one(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str, ...],
+            expressions: dict[str, str] | None = None, stop: tuple[str, ...] = ()) -> dict[str, Any]:
+    """One run in a worker: status (finished | stopped | failed), reason and the metrics (the
+    summary keys ``metrics``, default all, and the ``expressions`` over the recorded signals;
+    a stop rule that held cuts the run, and the metrics are those at the cut)."""
     import scenarios
     from scenarios.run import run
+    from scenarios.signals import metric, signals
 
     try:
-        out = run(scenarios.with_overrides(scenarios.parse(base), overrides))
+        out = run(scenarios.with_overrides(scenarios.parse(base), overrides), stop=tuple(stop))
+        s = out.summary
+        keys = metrics or tuple(k for k, v in s.items()
+                                if isinstance(v, int | float | type(None)) and not isinstance(v, bool))
+        values = {k: s.get(k) for k in keys}
+        if expressions:
+            env = signals(out.result)
+            values.update({name: metric(expr, env) for name, expr in expressions.items()})
     except Exception as exc:  # a run that raises is a failed run, not a failed batch
         return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "metrics": {}}
-    s = out.summary
-    keys = metrics or tuple(k for k, v in s.items() if isinstance(v, int | float | type(None)) and not isinstance(v, bool))
-    values = {k: s.get(k) for k in keys}
     reason = out.failed
     bad = [k for k, v in values.items() if isinstance(v, float) and not math.isfinite(v)]
     if reason is None and bad:
         reason = f"non-finite metrics: {', '.join(bad)}"
     values = {k: None if k in bad else v for k, v in values.items()}  # JSON (and PostgreSQL) have no NaN
-    return {"status": "failed" if reason else "finished", "reason": reason, "metrics": values}
+    if reason:
+        return {"status": "failed", "reason": reason, "metrics": values}
+    if out.stopped:
+        return {"status": "stopped", "reason": out.stopped, "metrics": values}
+    return {"status": "finished", "reason": None, "metrics": values}
 
 
 def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[int, int], None] | None = None,
               on_row: Callable[[dict[str, Any]], None] | None = None, skip: set[int] | frozenset[int] = frozenset(),
-              stop: threading.Event | None = None) -> list[dict[str, Any]]:
-    """Every run of ``spec`` but those in ``skip`` on ``workers`` processes (default: the CPU
-    count); the rows in run order: ``index``, the run's parameters by path, ``status``,
-    ``reason``, the metrics. ``stop`` set: no further run starts, the pool's processes are
-    ended and the rows so far are returned. The runs are not validated again here: callers
-    expand the batch with :meth:`~scenarios.batch.BatchSpec.runs` first (a bad run then fails
-    alone, with its reason)."""
+              stop: threading.Event | None = None, backend: str = "local", address: str | None = None,
+              keep: bool = True) -> list[dict[str, Any]]:
+    """Every run of ``spec`` but those in ``skip``; the rows in run order: ``index``, the run's
+    parameters by path, ``status``, ``reason``, the metrics. ``stop`` set: no further run
+    starts, the runs under way are ended and the rows so far are returned. The runs are not
+    validated again here: callers expand the batch with :meth:`~scenarios.batch.BatchSpec.runs`
+    first (a bad run then fails alone, with its reason). ``keep=False``: the rows only go to
+    ``on_row`` (e.g. the store) and none is kept here, so memory stays flat however many runs
+    there are (at most a few runs per worker are in flight at once).
+
+    ``backend``: ``"local"``, a pool of ``workers`` spawned processes (default: the CPU count),
+    or ``"dask"``, the same runs as tasks on the Dask distributed scheduler at ``address``
+    (e.g. ``tcp://127.0.0.1:8786``; its workers need teletune installed). Each run is a pure
+    function of the spec and its index, so both give the same table."""
+    if backend not in ("local", "dask"):
+        raise ValueError(f"backend = {backend!r}: choose 'local' or 'dask'")
+    if backend == "dask" and not address:
+        raise ValueError("backend = 'dask' needs address = the scheduler's, e.g. tcp://127.0.0.1:8786")
     runs = spec.expand()
     base = spec.base().model_dump(mode="json")
-    rows: list[dict[str, Any] | None] = [None] * len(runs)
+    rows: list[dict[str, Any] | None] = [None] * (len(runs) if keep else 0)
     todo = [i for i in range(len(runs)) if i not in skip]
-    done = len(runs) - len(todo)
+    state = {"done": len(runs) - len(todo)}
+    args = (spec.metrics, dict(spec.expressions), spec.stop)
+
+    def finish(i: int, get: Callable[[], dict[str, Any]]) -> None:
+        try:
+            res = get()
+        except Exception as exc:  # the worker process died, or the task was lost
+            res = {"status": "failed", "reason": f"worker: {type(exc).__name__}: {exc}", "metrics": {}}
+        row = {"index": i, **runs[i], "status": res["status"], "reason": res["reason"], **res["metrics"]}
+        if keep:
+            rows[i] = row
+        state["done"] += 1
+        if on_row is not None:
+            on_row(row)
+        if progress is not None:
+            progress(state["done"], len(runs))
+
+    if backend == "dask":
+        _run_dask(address, base, runs, todo, args, finish, stop)  # type: ignore[arg-type]
+    else:
+        _run_local(workers, base, runs, todo, args, finish, stop)
+    return [r for r in rows if r is not None]
+
+
+#: runs in flight per worker: enough to keep every worker busy, few enough that memory stays flat
+IN_FLIGHT = 4
+
+
+def _run_local(workers: int | None, base: dict[str, Any], runs: list[dict[str, Any]], todo: list[int],
+               args: tuple[Any, ...], finish: Callable[..., None], stop: threading.Event | None) -> None:
+    import os
+
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    window = IN_FLIGHT * (workers or os.cpu_count() or 1)
+    queue = iter(todo)
     try:
-        futures = {ex.submit(run_one, base, runs[i], spec.metrics): i for i in todo}
-        pending = set(futures)
-        while pending:
+        futures: dict[Any, int] = {}
+
+        def top_up() -> None:
+            while len(futures) < window and (i := next(queue, None)) is not None:
+                futures[ex.submit(run_one, base, runs[i], *args)] = i
+
+        top_up()
+        while futures:
             if stop is not None and stop.is_set():
                 break
-            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            finished, _ = wait(set(futures), timeout=0.2, return_when=FIRST_COMPLETED)
             for fut in sorted(finished, key=lambda f: futures[f]):
-                i = futures[fut]
-                try:
-                    res = fut.result()
-                except Exception as exc:  # the worker process died
-                    res = {"status": "failed", "reason": f"worker: {type(exc).__name__}: {exc}", "metrics": {}}
-                row = {"index": i, **runs[i], "status": res["status"], "reason": res["reason"], **res["metrics"]}
-                rows[i] = row
-                done += 1
-                if on_row is not None:
-                    on_row(row)
-                if progress is not None:
-                    progress(done, len(runs))
+                finish(futures.pop(fut), fut.result)
+            top_up()
     finally:
         procs = list(getattr(ex, "_processes", {}).values())  # to end the runs under way on a stop
         ex.shutdown(wait=False, cancel_futures=True)
         if stop is not None and stop.is_set():
             for pr in procs:
                 pr.terminate()
-    return [r for r in rows if r is not None]
+
+
+def _run_dask(address: str, base: dict[str, Any], runs: list[dict[str, Any]], todo: list[int],
+              args: tuple[Any, ...], finish: Callable[..., None], stop: threading.Event | None) -> None:
+    from distributed import Client, as_completed
+
+    with Client(address, timeout=30, set_as_default=False) as client:
+        window = IN_FLIGHT * max(1, len(client.scheduler_info().get("workers", {})))
+        queue = iter(todo)
+        futures: dict[Any, int] = {}
+        tag = id(runs)
+
+        def submit() -> Any:
+            i = next(queue, None)
+            if i is None:
+                return None
+            fut = client.submit(run_one, base, runs[i], *args, key=f"teletune-run-{tag}-{i}", pure=False)
+            futures[fut] = i
+            return fut
+
+        first = [f for f in (submit() for _ in range(window)) if f is not None]
+        it = as_completed(first, loop=client.loop)
+        try:
+            for fut in it:
+                if stop is not None and stop.is_set():
+                    break
+                finish(futures.pop(fut), fut.result)
+                nxt = submit()
+                if nxt is not None:
+                    it.add(nxt)
+        finally:
+            client.cancel([f for f in futures if not f.done()])
 
 
 class NotRunning(Exception):
@@ -145,7 +228,7 @@ class BatchManager:
 
         spec_params = set().union(*(set(r) for r in spec.expand()))
         try:
-            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop)
+            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop, keep=False)
         except Exception as exc:
             self.store.update_batch(bid, status="failed", reason=f"{type(exc).__name__}: {exc}", ended_at=utcnow())
             return
@@ -186,7 +269,7 @@ class BatchManager:
             d["results"] = [r.row() for r in self.store.runs(bid)]
         d["links"] = {f: f"/api/batches/{bid}/results?format={f}" for f in ("csv", "parquet", "json")}
         spec = BatchSpec.model_validate(row.spec)
-        names = list(spec.metrics)
+        names = [*spec.metrics, *spec.expressions] if spec.metrics else []
         if not names and done:  # every summary key: those of the first stored run
             names = list(self.store.runs(bid)[0].metrics)
         d["figures"] = {m: f"/api/batches/{bid}/figures/{m}.png" for m in names}
@@ -208,7 +291,7 @@ def columns(spec: BatchSpec, rows: list[dict[str, Any]]) -> tuple[list[str], lis
     for r in spec.expand():
         params += [k for k in r if k not in params]
     fixed = {"index", "status", "reason", "finished_at", *params}
-    metrics = list(spec.metrics)
+    metrics = [*spec.metrics, *spec.expressions]
     for r in rows:
         metrics += [k for k in r if k not in fixed and k not in metrics]
     return params, metrics

@@ -45,6 +45,13 @@ class SimResult:
     def n_samples(self) -> int:
         return len(self.t)
 
+    def head(self, k: int) -> SimResult:
+        """The first ``k`` samples (e.g. a run cut where a stop rule first held)."""
+        return dataclasses.replace(
+            self, t=self.t[:k], q=self.q[:k], qd=self.qd[:k], tau=self.tau[:k], tau_cmd=self.tau_cmd[:k],
+            z=self.z[:k], x=self.x[:k], ref=self.ref[:k], diag={n: v[:k] for n, v in self.diag.items()},
+            info=dict(self.info))
+
     def columns(self) -> dict[str, Array]:
         """Flat named columns (one per scalar signal), in a stable order."""
         cols: dict[str, Array] = {"t": self.t}

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import scipy.integrate
 
 import scenarios
 from scenarios import ScenarioError
@@ -208,3 +209,139 @@ def test_batch_figures_are_drawn_for_each_sweep_shape(tmp_path, kind):
     assert [p.name for p in paths] == ["e.png"]  # "status" is not a number: no figure
     img = np.asarray(Image.open(paths[0]).convert("L"), float)
     assert img.shape[0] > 250 and img.std() > 10  # drawn, not blank
+
+
+# -- metric expressions, stop rules, plant sweeps, delay studies, Dask --------------------------
+def test_metric_expressions_equal_numpy_on_the_recorded_signals():
+    """Each expression equals the same NumPy computation on the run's own recording."""
+    from scenarios.signals import metric, signals
+
+    sc = scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), {"duration": 2.0})
+    res = run(sc).result
+    env = signals(res)
+    t, e, tau = res.t, res.diag["e"], res.tau
+    last = t > t[-1] - 0.5
+    ne = np.linalg.norm(e, axis=1)
+    nt = np.linalg.norm(tau, axis=1)
+    cases = {
+        "rms(norm(e)[t > t_end - 0.5])": np.sqrt(np.mean(ne[last] ** 2)),
+        "max(abs(tau[:, 1]))": np.abs(tau[:, 1]).max(),
+        "final(norm(diag.e))": ne[-1],
+        "integral(norm(tau))": scipy.integrate.trapezoid(nt, t),
+        "percentile(norm(e), 90)": np.percentile(ne, 90),
+        "mean(q[:, 0]) - first(q)[0]": res.q[:, 0].mean() - res.q[0, 0],
+        "sum((norm(e) > 1e-3) & (t > 0.1)) / 1000": np.sum((ne > 1e-3) & (t > 0.1)) / 1000,
+    }
+    for expr, want in cases.items():
+        assert metric(expr, env) == pytest.approx(want, rel=1e-12, abs=1e-300), expr
+
+
+def test_bad_expressions_and_stop_rules_are_refused_naming_the_field():
+    from scenarios.signals import ExpressionError, metric
+
+    grid = {"type": "grid", "params": {"gains.Kr": [1.0]}}
+    with pytest.raises(ValueError, match=r"expressions.bad: .*'__import__' is not a function"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, expressions={"bad": "__import__('os')"})
+    with pytest.raises(ValueError, match=r"expressions.bad: .*the only attributes are diag.NAME"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, expressions={"bad": "e.__class__"})
+    with pytest.raises(ValueError, match=r"stop.0: .*not a formula"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, stop=["norm(e) >"])
+    with pytest.raises(ValueError, match=r"only numbers are allowed"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, expressions={"s": "max('e')"})
+    # names are checked against a short run of the base scenario, before anything runs
+    with pytest.raises(ScenarioError, match=r"expressions.x: .*no signal 'xE' in this run; signals: .*e, .*q"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, expressions={"x": "max(norm(xE))"}).runs()
+    with pytest.raises(ScenarioError, match=r"expressions.v: .*gives \d+ values.*reduce it"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, expressions={"v": "norm(e)"}).runs()
+    with pytest.raises(ScenarioError, match=r"stop.0: .*one truth value per sample"):
+        BatchSpec(scenario="ch3-emk", sweep=grid, stop=["max(norm(e)) > 1"]).runs()
+    with pytest.raises(ExpressionError, match="no signal 'nope'"):
+        metric("nope + 1", {"t": np.zeros(3)})
+
+
+def test_stop_rules_cut_a_run_where_they_first_hold_and_plant_sweeps_keep_the_law_nominal():
+    """A grid over the plant's p1 (the law keeps its nominal model) and K_r, with a stop rule
+    |e| < 2 mm: every run converges from its 8 mm start, so each is cut at the first sample
+    inside 2 mm, and its e_final is that sample's (just under 2 mm), its status ``stopped``.
+    The plant's p1 changes the run (the cut time moves), K_r more so; and each row equals the
+    same run cut by hand."""
+    spec = BatchSpec(scenario="ch3-emk-nullspace",
+                     sweep={"type": "grid", "params": {"plant.scale.p1": [0.8, 1.0, 1.2], "gains.Kr": [1.0, 3.0]}},
+                     metrics=("e_final",), expressions={"t_stop": "t_end", "e_max": "max(norm(e))"},
+                     stop=["(norm(e) < 2e-3) & (t > 0)"])
+    rows = run_batch(spec, workers=2)
+    assert [r["status"] for r in rows] == ["stopped"] * 6, rows
+    for r in rows:
+        assert "stop rule '(norm(e) < 2e-3) & (t > 0)' held at t = " in r["reason"]
+        assert 1.5e-3 < r["e_final"] < 2e-3
+        assert float(r["reason"].split("t = ")[1].split()[0]) == pytest.approx(r["t_stop"], abs=1e-9)
+    t_stop = {(r["plant.scale.p1"], r["gains.Kr"]): r["t_stop"] for r in rows}
+    assert t_stop[(0.8, 3.0)] != t_stop[(1.2, 3.0)]  # the plant moved the cut
+    # the row of the heaviest plant is that run, cut by hand
+    sc = scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), {"plant.scale.p1": 1.2, "gains.Kr": 3.0})
+    res = run(sc).result
+    ne = np.linalg.norm(res.diag["e"], axis=1)
+    k = int(np.flatnonzero((ne < 2e-3) & (res.t > 0))[0])
+    assert t_stop[(1.2, 3.0)] == pytest.approx(res.t[k], abs=1e-12)
+    assert rows[5]["e_max"] == pytest.approx(ne[: k + 1].max(), rel=1e-12)
+
+
+def test_a_delay_study_is_a_sweep_over_the_channel():
+    """ch7-teleop over channel delays 0, 20 and 100 ms (1 s each): the coordination error grows
+    with the delay (README: about 1e-3 mm at 5 ms, 0.3 mm at 100 ms over the full run), and
+    each row equals the delay's run alone."""
+    base = {"duration": 1.0}
+    short = scenarios.with_overrides(scenarios.load("ch7-teleop"), base).model_dump(mode="json")
+    spec = BatchSpec(scenario=short, sweep={"type": "grid", "params": {"channel.delay": [0.0, 0.02, 0.1]}},
+                     metrics=("xE_max",), expressions={"xE_rms_last": "rms(xE_norm[t > t_end - 0.5])"})
+    rows = run_batch(spec, workers=2)
+    assert [r["status"] for r in rows] == ["finished"] * 3, rows
+    x = [r["xE_max"] for r in rows]
+    assert x[0] < x[1] < x[2], x
+    alone = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {**base, "channel.delay": 0.02})).summary
+    assert rows[1]["xE_max"] == alone["xE_max"]
+
+
+def test_the_dask_backend_gives_the_local_table(tmp_path):
+    """A Dask LocalCluster on 127.0.0.1 (2 worker processes, no dashboards): the same batch
+    (a random sample over a gain and the plant) gives the local backend's table, row for
+    row and bit for bit; the command line runs it too (--backend dask --address)."""
+    distributed = pytest.importorskip("distributed")
+    short = scenarios.with_overrides(scenarios.load("ch3-emk"), SHORT).model_dump(mode="json")
+    spec = BatchSpec(scenario=short, sweep={"type": "random", "samples": 6, "seed": 2,
+                                            "params": {"gains.Kr": {"dist": "log_uniform", "low": 0.3, "high": 3.0},
+                                                       "plant.scale.p1": {"dist": "uniform", "low": 0.8, "high": 1.2}}},
+                     metrics=("e_final", "e_rms", "tau_max"), expressions={"e_last": "rms(norm(e)[t > t_end - 0.1])"})
+    local = run_batch(spec, workers=2)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, worker_dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address
+        assert addr.startswith("tcp://127.0.0.1:")
+        done = []
+        remote = run_batch(spec, backend="dask", address=addr, progress=lambda d, n: done.append(d))
+        assert done[-1] == 6
+        assert remote == local
+        path = tmp_path / "b.json"
+        path.write_text(spec.model_dump_json())
+        p = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(path), "--backend", "dask", "--address", addr,
+                            "--out", str(tmp_path / "out"), "--json"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["backend"] == "dask"
+    table = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert table == local
+    bad = subprocess.run([sys.executable, "-m", "teletune.cli", "batch", str(path), "--backend", "dask"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--backend dask needs --address" in bad.stderr
+
+
+def test_streamed_rows_are_not_kept_and_equal_the_kept_ones():
+    """keep=False (the server's way: rows go to the store as they finish): nothing is kept in
+    the parent, every row reaches on_row once, and the rows equal a kept run's (12 runs, more
+    than the submission window of 2 processes)."""
+    short = scenarios.with_overrides(scenarios.load("ch3-emk"), {"duration": 0.05}).model_dump(mode="json")
+    spec = BatchSpec(scenario=short, sweep={"type": "grid", "params": {"gains.Kr": [0.5 + 0.1 * i for i in range(12)]}},
+                     metrics=("e_final",))
+    seen = []
+    assert run_batch(spec, workers=2, on_row=seen.append, keep=False) == []
+    kept = run_batch(spec, workers=2)
+    assert sorted(seen, key=lambda r: r["index"]) == kept and len(kept) == 12
