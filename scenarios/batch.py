@@ -117,6 +117,10 @@ class BatchSpec(pydantic.BaseModel):
     metrics: tuple[str, ...] = ()
     expressions: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")], str] = {}
     stop: tuple[str, ...] = ()
+    mode: Literal["simulate", "realtime"] = Field(
+        "simulate", description="simulate: offline, as fast as the machine allows, runs in parallel; realtime: one "
+        "run at a time through the realtime worker on the simulated device")
+    rate_hz: float = Field(1000.0, gt=0, le=20000, allow_inf_nan=False, description="the realtime loop's rate [Hz]")
 
     @pydantic.field_validator("expressions")
     @classmethod
@@ -142,8 +146,8 @@ class BatchSpec(pydantic.BaseModel):
         """Evaluate the expressions and stop rules on a short run of the base scenario (20
         samples): a name the run does not record, or a metric that is not one number, raises
         ScenarioError naming the field."""
-        if not self.expressions and not self.stop:
-            return
+        if (not self.expressions and not self.stop) or self.mode == "realtime":
+            return  # a realtime batch's names are those of the telemetry: server.batches.probe_realtime
         from .run import run
 
         base = self.base()

@@ -16,6 +16,7 @@ recorded signals and be cut by stop rules (:mod:`scenarios.signals`).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -60,10 +61,148 @@ def run_one(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str,
     return {"status": "finished", "reason": None, "metrics": values}
 
 
+def realtime_signals(rows: Any, layout: Any) -> dict[str, Any]:
+    """The names an expression can use for recorded realtime ``rows`` (k, width): every
+    telemetry block by name (``t``, ``q``, ``qd``, ``tau``, ``tau_cmd``, ``x``, ``xd`` (the
+    reference), ``z``, the law's diagnostics without their ``diag.`` prefix, ...), ``t_end``
+    and ``pi``."""
+    import numpy as np
+
+    env: dict[str, Any] = {}
+    for name, width in layout.columns:
+        a = rows[:, layout.slice(name)]
+        key = name[5:] if name.startswith("diag.") else name
+        env.setdefault(key, a[:, 0] if width == 1 else a)
+    env["t_end"] = float(rows[-1, layout.index("t")]) if len(rows) else 0.0
+    env["pi"] = float(np.pi)
+    return env
+
+
+def probe_realtime(spec: BatchSpec) -> None:
+    """A realtime batch's expressions and stop rules evaluated on 20 ticks of its base
+    scenario's experiment, built here and ticked in lockstep (nothing is spawned): a name the
+    telemetry does not have raises ScenarioError naming the field."""
+    import numpy as np
+
+    from scenarios import ScenarioError
+    from scenarios.signals import ExpressionError, first_stop, metric
+
+    from .experiment import build
+    from .spec import ExperimentSpec
+
+    if not spec.expressions and not spec.stop:
+        return
+    exp = build(ExperimentSpec(scenario=spec.base(), rate=spec.rate_hz))
+    T = 1.0 / spec.rate_hz
+    rows = np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(20)])
+    env = realtime_signals(rows, exp.layout)
+    for name, expr in spec.expressions.items():
+        try:
+            metric(expr, env)
+        except ExpressionError as exc:
+            raise ScenarioError(f"expressions.{name}: {exc}") from None
+    for i, expr in enumerate(spec.stop):
+        try:
+            first_stop(expr, env)
+        except ExpressionError as exc:
+            raise ScenarioError(f"stop.{i}: {exc}") from None
+
+
+def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str, ...],
+                     expressions: dict[str, str] | None = None, stop_rules: tuple[str, ...] = (),
+                     rate: float = 1000.0, sessions: Any = None, cancel: threading.Event | None = None,
+                     out: str | Path | None = None) -> dict[str, Any]:
+    """One realtime run on the simulated device, through the worker (a :class:`Session`; in a
+    server, through its :class:`SessionManager`, waiting while the device is in use). Its
+    metrics: the realtime summary's numbers (those of ``teletune run --realtime --json``,
+    ``loop.*`` flattened) and the ``expressions`` over the recorded telemetry. A stop rule is
+    checked on every block of rows the recorder reads and stops the run where it first holds
+    (the metrics are those of the rows up to that sample)."""
+    import tempfile
+    import time
+
+    import numpy as np
+
+    import scenarios
+    from scenarios.signals import first_stop, metric
+
+    from .session import DeviceBusy, Session, realtime_metrics
+    from .spec import ExperimentSpec
+
+    try:
+        sc = scenarios.with_overrides(scenarios.parse(base), overrides)
+        spec = ExperimentSpec(scenario=sc, device="sim", rate=rate, duration=sc.duration)
+    except Exception as exc:
+        return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "metrics": {}}
+    folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="teletune-batch-rt-"))
+    while True:
+        try:
+            if sessions is not None:
+                session = sessions.start(spec, folder, csv=False)
+            else:
+                session = Session(spec, folder, csv=False)
+                session.start()
+            break
+        except DeviceBusy:  # a realtime experiment holds the simulator: the batch waits its turn
+            if cancel is not None and cancel.wait(0.5):
+                return {"status": "failed", "reason": "cancelled before it started", "metrics": {}}
+            time.sleep(0.5 if cancel is None else 0.0)
+    layout = session.layout
+    hit: dict[str, Any] = {}
+
+    def check(block: np.ndarray) -> None:
+        if hit or not stop_rules or not len(block):
+            return
+        env = realtime_signals(block, layout)
+        for rule in stop_rules:
+            k = first_stop(rule, env)
+            if k is not None:
+                hit.update(rule=rule, t=float(env["t"][k]))
+                session.stop()
+                return
+
+    session.on_rows.append(check)
+    while session.running:
+        session.pump()
+        if cancel is not None and cancel.is_set():
+            session.stop()
+        time.sleep(0.05)
+    summary = session.finish(csv_name=None)
+    if sessions is not None:
+        sessions.forget(session.name)
+    rows = np.fromfile(folder / "telemetry.f64").reshape(-1, layout.width)
+    if hit:
+        rows = rows[rows[:, layout.index("t")] <= hit["t"] + 1e-12]
+        summary.update(realtime_metrics(rows, layout, session.info.kind if session.info else "arm"))
+    flat = {k: v for k, v in summary.items() if isinstance(v, int | float | type(None)) and not isinstance(v, bool)}
+    flat.update({f"loop.{k}": v for k, v in (summary.get("loop") or {}).items()
+                 if isinstance(v, int | float) and not isinstance(v, bool)})
+    values = {k: flat.get(k) for k in metrics} if metrics else flat
+    try:
+        if expressions and len(rows):
+            env = realtime_signals(rows, layout)
+            values.update({name: metric(expr, env) for name, expr in expressions.items()})
+    except Exception as exc:
+        return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "metrics": values}
+    values = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in values.items()}
+    if session.failed or summary.get("faults"):
+        reason = summary.get("error") or f"{summary.get('stop_reason')}; faults: {summary.get('faults')}"
+        return {"status": "failed", "reason": reason, "metrics": values}
+    if cancel is not None and cancel.is_set():
+        return {"status": "failed", "reason": "cancelled while running", "metrics": values}
+    if not hit and summary.get("stop_reason") != "duration":  # stopped from outside: the e-stop
+        return {"status": "failed", "reason": f"stopped at t = {summary.get('sim_time_s')} s before its end "
+                f"(stop_reason {summary.get('stop_reason')!r}: the e-stop or a stop request)", "metrics": values}
+    if hit:
+        return {"status": "stopped", "reason": f"stop rule {hit['rule']!r} held at t = {hit['t']:.6g} s",
+                "metrics": values}
+    return {"status": "finished", "reason": None, "metrics": values}
+
+
 def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[int, int], None] | None = None,
               on_row: Callable[[dict[str, Any]], None] | None = None, skip: set[int] | frozenset[int] = frozenset(),
               stop: threading.Event | None = None, backend: str = "local", address: str | None = None,
-              keep: bool = True) -> list[dict[str, Any]]:
+              keep: bool = True, sessions: Any = None) -> list[dict[str, Any]]:
     """Every run of ``spec`` but those in ``skip``; the rows in run order: ``index``, the run's
     parameters by path, ``status``, ``reason``, the metrics. ``stop`` set: no further run
     starts, the runs under way are ended and the rows so far are returned. The runs are not
@@ -75,7 +214,12 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
     ``backend``: ``"local"``, a pool of ``workers`` spawned processes (default: the CPU count),
     or ``"dask"``, the same runs as tasks on the Dask distributed scheduler at ``address``
     (e.g. ``tcp://127.0.0.1:8786``; its workers need teletune installed). Each run is a pure
-    function of the spec and its index, so both give the same table."""
+    function of the spec and its index, so both give the same table.
+
+    A realtime batch (``spec.mode == "realtime"``) runs one run at a time through the
+    realtime worker on the simulated device (``sessions``: the server's
+    :class:`~server.session.SessionManager`, so it waits while another realtime experiment
+    holds the simulator); ``backend`` and ``workers`` do not apply."""
     if backend not in ("local", "dask"):
         raise ValueError(f"backend = {backend!r}: choose 'local' or 'dask'")
     if backend == "dask" and not address:
@@ -101,7 +245,15 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
         if progress is not None:
             progress(state["done"], len(runs))
 
-    if backend == "dask":
+    if spec.mode == "realtime":
+        for i in todo:
+            if stop is not None and stop.is_set():
+                break
+            res = run_one_realtime(base, runs[i], *args, rate=spec.rate_hz, sessions=sessions, cancel=stop)
+            if stop is not None and stop.is_set() and str(res["reason"]).startswith("cancelled"):
+                break  # ended by the stop, not a result: a resumed batch runs it again
+            finish(i, functools.partial(dict, res))
+    elif backend == "dask":
         _run_dask(address, base, runs, todo, args, finish, stop)  # type: ignore[arg-type]
     else:
         _run_local(workers, base, runs, todo, args, finish, stop)
@@ -183,10 +335,11 @@ class BatchManager:
     rows stored as each run finishes (:meth:`server.store.Store.put_run`). On start it resumes
     this owner's batches a stopped server left running, without re-running stored runs."""
 
-    def __init__(self, store: Any, workers: int | None = None):
+    def __init__(self, store: Any, workers: int | None = None, sessions: Any = None):
         import os
 
         self.store = store
+        self.sessions = sessions  # the server's SessionManager: realtime batches take their turn on the device
         self.workers = workers or max(1, (os.cpu_count() or 2) - 1)  # a core for the server and the loop
         self._threads: dict[str, tuple[threading.Thread, threading.Event, threading.Event]] = {}
         self._lock = threading.Lock()
@@ -201,6 +354,8 @@ class BatchManager:
         from .store import BatchRow, utcnow
 
         total = len(spec.runs())  # validates every run first: nothing is stored for a bad batch
+        if spec.mode == "realtime":
+            probe_realtime(spec)
         bid = "b" + utcnow().strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
         self.store.add_batch(BatchRow(id=bid, name=spec.name, status="running", spec=spec.model_dump(mode="json"),
                                       total=total, created_at=utcnow(), started_at=utcnow()))
@@ -228,7 +383,7 @@ class BatchManager:
 
         spec_params = set().union(*(set(r) for r in spec.expand()))
         try:
-            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop, keep=False)
+            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop, keep=False, sessions=self.sessions)
         except Exception as exc:
             self.store.update_batch(bid, status="failed", reason=f"{type(exc).__name__}: {exc}", ended_at=utcnow())
             return
@@ -324,4 +479,5 @@ def write_results(rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     return paths
 
 
-__all__ = ["BatchManager", "NotRunning", "columns", "figures", "run_batch", "run_one", "write_results"]
+__all__ = ["BatchManager", "NotRunning", "columns", "figures", "probe_realtime", "realtime_signals", "run_batch",
+           "run_one", "run_one_realtime", "write_results"]

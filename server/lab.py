@@ -159,8 +159,8 @@ class Lab:
         from .batches import BatchManager
 
         #: offline batches on a local process pool (resumes the interrupted ones now)
-        self.batches = BatchManager(self.store)
         self.sessions = SessionManager(warm=warm)
+        self.batches = BatchManager(self.store, sessions=self.sessions)
         self.config = config
         self.live: dict[str, Live] = {}
         self._lock = threading.RLock()
@@ -414,6 +414,7 @@ class Lab:
         for _eid, lv in items:
             lv.stop_asked = True
             lv.session.stop()  # type: ignore[union-attr]
+        self.sessions.stop_all()  # and what no experiment row owns: a realtime batch's run
         for eid, lv in items:
             self._poll(eid, lv, final=True)
         return [eid for eid, _ in items]

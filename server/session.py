@@ -304,6 +304,11 @@ class SessionManager:
         except KeyError:
             raise KeyError(f"no session {sid!r}; sessions: {', '.join(self.sessions) or 'none'}") from None
 
+    def forget(self, sid: str) -> None:
+        """Drop a finished session (a realtime batch's run, once its summary is taken)."""
+        with self._lock:
+            self.sessions.pop(sid, None)
+
     def stop_all(self) -> None:
         """Stop every running session (an emergency stop, or the server's shutdown)."""
         for s in list(self.sessions.values()):

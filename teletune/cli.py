@@ -525,7 +525,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
     from scenarios import ScenarioError
     from scenarios.batch import load_batch
-    from server.batches import figures, run_batch, write_results
+    from server.batches import figures, probe_realtime, run_batch, write_results
 
     if args.workers is not None and args.workers < 1:
         print(f"teletune batch: --workers {args.workers}: allowed: 1 or more", file=sys.stderr)
@@ -537,6 +537,11 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     try:
         spec = load_batch(args.file)
         total = len(spec.runs())
+        if spec.mode == "realtime":
+            if args.backend == "dask":
+                raise ScenarioError("mode = 'realtime': a realtime batch runs one run at a time through this "
+                                    "machine's worker; drop --backend dask")
+            probe_realtime(spec)
     except ScenarioError as exc:
         print(f"teletune batch: {exc}", file=sys.stderr)
         return 2

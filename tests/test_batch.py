@@ -345,3 +345,72 @@ def test_streamed_rows_are_not_kept_and_equal_the_kept_ones():
     assert run_batch(spec, workers=2, on_row=seen.append, keep=False) == []
     kept = run_batch(spec, workers=2)
     assert sorted(seen, key=lambda r: r["index"]) == kept and len(kept) == 12
+
+
+def test_a_realtime_batch_runs_each_run_through_the_worker(tmp_path):
+    """mode = realtime: each run goes through the realtime worker on the simulated device, one
+    at a time. A stop rule (t > 0.25 s) stops each run in the loop (status stopped, the
+    metrics those of the rows up to the stop); the error there is the offline sampled run's at
+    the same time (saturated like the worker's) within 20 % (2-7 % seen; what differs: the worker's torque
+    rate limit over the first 20 ms and the host's missed deadlines; without them the two are
+    one computation, tests/test_lockstep.py); the loop's statistics are metrics too; names the
+    telemetry does not have are refused before anything runs."""
+    from server.batches import probe_realtime
+
+    short = scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), {"duration": 2.0}).model_dump(mode="json")
+    spec = BatchSpec(scenario=short, mode="realtime", sweep={"type": "list", "runs": [{"gains.Kr": 1.0}, {"gains.Kr": 3.0}]},
+                     metrics=("e_final", "sim_time_s", "loop.missed_ticks"),
+                     expressions={"e_at_stop": "final(norm(e))", "xd0": "first(xd)[0]"}, stop=["t > 0.25"])
+    probe_realtime(spec)
+    with pytest.raises(ScenarioError, match=r"expressions.r: .*no signal 'ref'.*xd"):
+        probe_realtime(BatchSpec.model_validate(spec.model_dump() | {"expressions": {"r": "max(ref)"}}))
+    rows = run_batch(spec)
+    assert [r["status"] for r in rows] == ["stopped", "stopped"], rows
+    for r, kr in zip(rows, (1.0, 3.0), strict=True):
+        assert "stop rule 't > 0.25' held at t = 0.25" in r["reason"]
+        assert 0.25 < r["sim_time_s"] <= 0.252
+        assert r["e_at_stop"] == pytest.approx(r["e_final"], rel=1e-12)
+        assert isinstance(r["loop.missed_ticks"], int)
+        off = run(scenarios.with_overrides(scenarios.parse(short), {
+            "gains.Kr": kr, "mode": "sampled", "rate": 1000.0, "options.saturate": True,
+            "duration": round(r["sim_time_s"], 3)})).summary
+        print(f"Kr = {kr}: e at the stop {r['e_final']:.4e} m realtime, {off['e_final']:.4e} m offline; "
+              f"missed {r['loop.missed_ticks']}")
+        assert r["e_final"] == pytest.approx(off["e_final"], rel=0.2)  # 2-7 % seen
+
+
+def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(tmp_path):
+    """Over REST a realtime batch takes its turn on the simulator: submitted while a realtime
+    experiment runs, its first run starts only after that experiment has ended. The e-stop
+    stops a batch's run too; that run is recorded failed, saying so, and the batch goes on."""
+    import datetime as dt
+    import time
+
+    from tests.test_api import Server, wait_status
+
+    s = Server(tmp_path / "data", "--no-dashboard")
+    try:
+        c = s.client
+        r = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 2.0})
+        eid = r.json()["id"]
+        assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+        spec = {"name": "rt", "scenario": "ch3-emk", "mode": "realtime", "metrics": ["e_final", "sim_time_s"],
+                "sweep": {"type": "list", "runs": [{"duration": 0.3}, {"duration": 20.0}, {"duration": 0.3}]}}
+        r = c.post("/api/batches", json=spec)
+        assert r.status_code == 201, r.text
+        bid = r.json()["id"]
+        exp = wait_status(c, eid)
+        assert exp["status"] == "finished"
+        d = _wait(c, bid, lambda d: d["done"] >= 1, timeout=60)
+        first = d["results"][0]
+        assert first["status"] == "finished" and first["sim_time_s"] == pytest.approx(0.3, abs=2e-3), first
+        assert dt.datetime.fromisoformat(first["finished_at"]) > dt.datetime.fromisoformat(exp["ended_at"])
+        time.sleep(6.0)  # the 20 s run is under way (a worker starts in about 2 s here)
+        assert c.post("/api/estop").status_code == 200
+        d = _wait(c, bid, lambda d: d["status"] != "running", timeout=60)
+        res = d["results"]
+        assert [x["status"] for x in res] == ["finished", "failed", "finished"], res
+        assert "before its end" in res[1]["reason"] and res[1]["sim_time_s"] < 19.0
+        assert d["status"] == "finished" and d["failed"] == 1
+    finally:
+        s.stop()
