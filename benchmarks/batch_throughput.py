@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 SCENARIO = "ch3-emk-nullspace"
-SWEEP = {"gains.Kr": {"dist": "uniform", "low": 2.0, "high": 4.0},
+SWEEP = {"gains.Kr": {"dist": "uniform", "low": 0.5, "high": 1.0},  # what a 1 kHz hold holds
          "plant.scale.p1": {"dist": "uniform", "low": 0.8, "high": 1.2}}
 
 
