@@ -350,7 +350,10 @@ def test_a_command_flood_gets_429_and_the_loop_goes_on(server):
     assert set(codes) <= {200, 429} and codes.count(429) > 0 and codes.count(200) > 0, sorted(set(codes))
     d = c.post(f"/api/experiments/{eid}/stop").json()
     assert d["status"] == "stopped" and d["faults"] == []
-    assert d["loop"]["longest_miss_run"] < 20  # no safe stop: the flood never held the loop up
+    # the flood never held the loop up: it lasts a second or two, and a loop held by it would
+    # miss that long; the host's own stalls (10-30 ms here, 25 ticks seen in a loaded
+    # clean-clone run) stay far below
+    assert d["loop"]["longest_miss_run"] < 100
 
 
 def test_a_websocket_streams_the_newest_samples(server):

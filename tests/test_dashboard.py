@@ -188,7 +188,7 @@ def pixels(png: bytes) -> np.ndarray:
 
 def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     # ch8: the scripted operator moves the master, and the slave follows it along the wall
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=30.0)
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=120.0)  # long enough for a slow page
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)

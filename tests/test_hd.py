@@ -198,3 +198,124 @@ def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, mon
     # the scenario's modelled operator (sinusoidal forces) acts on a simulated master only: the
     # law is not told of a human torque the real device does not get (it was, before)
     assert np.all(col(walled, cols, "tau_op") == 0.0)
+
+
+# -- calibration, frames, per-joint clamps, warm motors, priority, close (issue 16) -------------
+def _hooks(fake_lib):
+    raw = ctypes.CDLL(fake_lib)
+    for name in ("fake_frames", "fake_in_frame", "fake_calibration_updates", "fake_disable_device_calls",
+                 "fake_schedule_priority", "fake_enabled", "fake_active_callbacks"):
+        getattr(raw, name).restype = ctypes.c_int
+    raw.fake_last_style.restype = ctypes.c_uint
+    return raw
+
+
+def _triple(fn):
+    buf = (ctypes.c_double * 3)()
+    fn(buf)
+    return list(buf)
+
+
+def test_no_torque_goes_out_before_the_device_is_calibrated(fake_lib):
+    """Needing manual input (the inkwell): the device stays without force output and is sent
+    zero torque in every frame until it reports HD_CALIBRATION_OK; a device that stays so
+    past the timeout is refused with the inkwell hint and everything undone. Needing an
+    update: hdUpdateCalibration with the style the vendor's sample prefers (auto)."""
+    import threading
+
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    try:
+        raw.fake_set_calibration(hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT, hd.HD_CALIBRATION_INKWELL)
+        with pytest.raises(hd.HDNotCalibrated, match=r"HD_CALIBRATION_NEEDS_MANUAL_INPUT.*put the stylus in the inkwell"):
+            hd.HDDevice(lib, calibration_timeout=0.2)
+        assert raw.fake_active_callbacks() == 0 and raw.fake_scheduler_running() == 0  # undone
+        assert raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 0
+        # the user puts the stylus in the inkwell while the device waits
+        raw.fake_reset_max()
+        made: list = []
+        th = threading.Thread(target=lambda: made.append(hd.HDDevice(lib, calibration_timeout=10.0)))
+        th.start()
+        f0 = raw.fake_frames()
+        _until(lambda: raw.fake_frames() > f0 + 50, what="fifty frames while uncalibrated")
+        assert not made and raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 0
+        assert _triple(raw.fake_max_joint_torque) == [0.0, 0.0, 0.0]
+        raw.fake_set_calibration(hd.HD_CALIBRATION_OK, hd.HD_CALIBRATION_INKWELL)
+        th.join(5)
+        dev = made[0]
+        try:
+            assert dev.calibrated and raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 1
+            dev.set_torque(np.array([0.01, 0.0, 0.0]))
+            _until(lambda: _triple(raw.fake_max_joint_torque)[0] == 10.0, what="the torque after calibration")
+        finally:
+            dev.close()
+        raw.fake_set_calibration(hd.HD_CALIBRATION_NEEDS_UPDATE, hd.HD_CALIBRATION_INKWELL | hd.HD_CALIBRATION_AUTO)
+        dev = hd.HDDevice(lib, calibration_timeout=5.0)
+        dev.close()
+        assert raw.fake_calibration_updates() == 1 and raw.fake_last_style() == hd.HD_CALIBRATION_AUTO
+    finally:
+        raw.fake_set_calibration(hd.HD_CALIBRATION_OK, hd.HD_CALIBRATION_INKWELL)
+
+
+def test_an_exception_inside_the_frame_still_ends_it(fake_lib):
+    """A torque buffer that breaks inside the frame: the fault is latched, the frame ended
+    (no HD_ILLEGAL_BEGIN on the next one), and once mended the next frames send torque."""
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    dev = hd.HDDevice(lib)
+    good = dev._tbuf
+    try:
+        dev._tbuf = (ctypes.c_double * 1)()  # index 1 raises IndexError inside the frame
+        _until(lambda: any(f.startswith("callback:") for f in dev.latched()), what="the latched callback fault")
+        f0 = raw.fake_frames()
+        _until(lambda: raw.fake_frames() > f0 + 20, what="twenty more frames")
+        assert raw.fake_in_frame() == 0
+        assert not any("HD_ILLEGAL_BEGIN" in f or "HD_ILLEGAL_END" in f for f in dev.latched()), dev.latched()
+        dev._tbuf = good
+        dev.clear_faults()
+        dev.set_torque(np.array([0.0, 0.03, 0.0]))
+        buf = (ctypes.c_double * 3)()
+        _until(lambda: (raw.fake_last_torque(buf), list(buf))[1] == [0.0, 30.0, 0.0], what="torque after the mend")
+        assert dev.latched() == []
+    finally:
+        dev.close()
+
+
+def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fake_lib):
+    """The binding clamps each joint to (200, 350, 200) mN m by default (configurable), at
+    HD_MAX_SCHEDULER_PRIORITY; HD_WARM_MOTORS turns force output off and latches a named
+    fault; hdDisableDevice is left out on close unless asked for."""
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    buf = (ctypes.c_double * 3)()
+
+    def sent():
+        raw.fake_last_torque(buf)
+        return list(buf)
+
+    dev = hd.HDDevice(lib)
+    calls = raw.fake_disable_device_calls()
+    try:
+        assert raw.fake_schedule_priority() == hd.HD_MAX_SCHEDULER_PRIORITY
+        raw.fake_reset_max()
+        dev.set_torque(np.array([1.0, -1.0, 0.1]))  # N m: 1000, -1000, 100 mN m asked
+        _until(lambda: sent() == [200.0, -350.0, 100.0], what="the clamped torque")
+        f0 = raw.fake_frames()
+        _until(lambda: raw.fake_frames() > f0 + 20, what="twenty more frames")
+        assert _triple(raw.fake_max_joint_torque) == [200.0, 350.0, 100.0]  # never above the limits
+        raw.fake_push_error(hd.HD_WARM_MOTORS)
+        _until(lambda: any("HD_WARM_MOTORS" in f for f in dev.latched()), what="the warm-motor fault")
+        assert raw.fake_enabled(hd.HD_FORCE_OUTPUT) == 0
+        _until(lambda: sent() == [0.0, 0.0, 0.0], what="zero torque")
+    finally:
+        dev.close()
+    assert raw.fake_disable_device_calls() == calls  # left out by default (FireWire Omnis crash)
+    dev = hd.HDDevice(lib, torque_limits_mNm=(50.0, 60.0, 70.0), disable_device=True)
+    try:
+        dev.set_torque(np.array([-1.0, 1.0, -1.0]))
+        _until(lambda: sent() == [-50.0, 60.0, -70.0], what="the configured clamp")
+    finally:
+        dev.close()
+    assert raw.fake_disable_device_calls() == calls + 1
+    with pytest.raises(ValueError, match=r"torque_limits_mNm = .*three finite limits > 0"):
+        hd.HDDevice(lib, torque_limits_mNm=(100.0, float("nan"), 100.0))

@@ -1,7 +1,10 @@
 /* A stand-in libHD for the tests: exports the HD API functions teletune's binding calls and
  * simulates a 3-joint device (joint inertia 1e-3 kg m^2, damping 0.01 N m s/rad), with a
- * scheduler thread calling the registered callbacks every millisecond. Test hooks (fake_*)
- * inject errors and read what the binding did. Built by tests/test_hd.py with gcc. */
+ * scheduler thread calling the registered callbacks every millisecond. It models the frame
+ * rules (HD_ILLEGAL_BEGIN / HD_ILLEGAL_END), the calibration states (OK, needs update, needs
+ * manual input: the inkwell) and the supported calibration styles, force output that can be
+ * turned off, and records the largest torque each joint was sent. Test hooks (fake_*) inject
+ * errors and states and read what the binding did. Built by tests/conftest.py with gcc. */
 #include <math.h>
 #include <pthread.h>
 #include <stdio.h>
@@ -25,6 +28,10 @@ static unsigned int errs[64];
 static int nerr = 0;
 static double q[3] = {0.1, 0.2, 0.3}, qd[3] = {0, 0, 0}, torque_mNm[3] = {0, 0, 0};
 static int in_frame = 0, frames = 0, enabled_caps[8], ncaps = 0;
+/* calibration: 0x5000 OK, 0x5001 needs update, 0x5002 needs manual input (the inkwell) */
+static unsigned int calibration = 0x5000, last_style = 0;
+static int styles = 4 /* HD_CALIBRATION_INKWELL */, updates = 0, disable_device_calls = 0, schedule_priority = -1;
+static double max_joint_mNm[3] = {0, 0, 0};
 
 static void push(unsigned int code) { if (nerr < 64) errs[nerr++] = code; }
 void fake_push_error(unsigned int code) { pthread_mutex_lock(&mu); push(code); pthread_mutex_unlock(&mu); }
@@ -34,12 +41,23 @@ int fake_scheduler_running(void) { return running; }
 void fake_last_torque(double *out) { pthread_mutex_lock(&mu); memcpy(out, torque_mNm, sizeof torque_mNm); pthread_mutex_unlock(&mu); }
 void fake_set_angles(const double *in) { pthread_mutex_lock(&mu); memcpy(q, in, sizeof q); memset(qd, 0, sizeof qd); pthread_mutex_unlock(&mu); }
 int fake_enabled(unsigned int cap) { for (int i = 0; i < ncaps; i++) if (enabled_caps[i] == (int)cap) return 1; return 0; }
+void fake_set_calibration(unsigned int status, int supported_styles) {
+    pthread_mutex_lock(&mu); calibration = status; styles = supported_styles; updates = 0; last_style = 0;
+    pthread_mutex_unlock(&mu);
+}
+int fake_calibration_updates(void) { return updates; }
+unsigned int fake_last_style(void) { return last_style; }
+int fake_disable_device_calls(void) { return disable_device_calls; }
+int fake_schedule_priority(void) { return schedule_priority; }
+int fake_in_frame(void) { return in_frame; }
+void fake_max_joint_torque(double *out) { pthread_mutex_lock(&mu); memcpy(out, max_joint_mNm, sizeof max_joint_mNm); pthread_mutex_unlock(&mu); }
+void fake_reset_max(void) { pthread_mutex_lock(&mu); memset(max_joint_mNm, 0, sizeof max_joint_mNm); pthread_mutex_unlock(&mu); }
 
 HHD hdInitDevice(const char *name) {
     if (name && strcmp(name, "missing") == 0) { fake_push_error(0x0300); return 0xFFFFFFFFu; } /* HD_DEVICE_FAULT */
     return 1;
 }
-void hdDisableDevice(HHD h) { (void)h; }
+void hdDisableDevice(HHD h) { (void)h; disable_device_calls++; }
 void hdMakeCurrentDevice(HHD h) { (void)h; }
 HDErrorInfo hdGetError(void) {
     HDErrorInfo e = {0, 0, 1};
@@ -49,8 +67,23 @@ HDErrorInfo hdGetError(void) {
     return e;
 }
 const char *hdGetErrorString(unsigned int code) { (void)code; return "fake error"; }
-void hdEnable(unsigned int cap) { if (ncaps < 8) enabled_caps[ncaps++] = (int)cap; }
-void hdDisable(unsigned int cap) { (void)cap; }
+void hdEnable(unsigned int cap) { if (!fake_enabled(cap) && ncaps < 8) enabled_caps[ncaps++] = (int)cap; }
+void hdDisable(unsigned int cap) {
+    for (int i = 0; i < ncaps; i++) if (enabled_caps[i] == (int)cap) { enabled_caps[i] = enabled_caps[--ncaps]; return; }
+}
+unsigned int hdCheckCalibration(void) { return calibration; }
+void hdUpdateCalibration(unsigned int style) {
+    pthread_mutex_lock(&mu);
+    last_style = style;
+    updates++;
+    if (calibration == 0x5001 && (style & (unsigned int)styles)) calibration = 0x5000; /* an update the device supports */
+    pthread_mutex_unlock(&mu);
+}
+void hdGetIntegerv(unsigned int pname, int *out) {
+    pthread_mutex_lock(&mu);
+    if (pname == 0x2555) *out = styles; else push(0x0100); /* HD_CALIBRATION_STYLE, else HD_INVALID_ENUM */
+    pthread_mutex_unlock(&mu);
+}
 
 static void *loop(void *arg) {
     (void)arg;
@@ -79,7 +112,7 @@ void hdStopScheduler(void) {
     }
 }
 unsigned long hdScheduleAsynchronous(HDSchedulerCallback cb, void *data, unsigned short prio) {
-    (void)prio;
+    schedule_priority = prio;
     for (int i = 0; i < MAXCB; i++) if (!cbs[i]) { cbs[i] = cb; cbdata[i] = data; ncb_active++; return (unsigned long)(i + 1); }
     fake_push_error(0x0501); /* HD_SCHEDULER_FULL */
     return 0;
@@ -91,8 +124,11 @@ void hdEndFrame(HHD h) {
     if (!in_frame) fake_push_error(0x0401);
     in_frame = 0;
     pthread_mutex_lock(&mu);
+    int forces = fake_enabled(0x4000); /* HD_FORCE_OUTPUT off: the motors get nothing */
     for (int i = 0; i < 3; i++) { /* the frame commits the torque */
+        if (!forces) torque_mNm[i] = 0.0;
         committed_mNm[i] = torque_mNm[i];
+        if (fabs(torque_mNm[i]) > max_joint_mNm[i]) max_joint_mNm[i] = fabs(torque_mNm[i]);
         if (torque_mNm[i] > max_abs_mNm) max_abs_mNm = torque_mNm[i];
         if (-torque_mNm[i] > max_abs_mNm) max_abs_mNm = -torque_mNm[i];
     }
