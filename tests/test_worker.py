@@ -234,7 +234,9 @@ def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
     clears the fault, and the torque comes back from zero at the rate limit, per joint."""
     from robots import get_robot
 
-    spec = {"scenario": "ch7-teleop-offset", "duration": 1.2, "law_wrapper": "faulty_laws:nan_between", "out": str(tmp_path)}
+    # 2.5 s: the reset is sent when the recorded time reaches 0.6 s, and a parent the host
+    # stalls sees that late (a clean-clone run's 1.2 s worker had ended before it took it)
+    spec = {"scenario": "ch7-teleop-offset", "duration": 2.5, "law_wrapper": "faulty_laws:nan_between", "out": str(tmp_path)}
     data, cols, events, h = _run(spec, commands=[(0.6, {"type": "reset_fault"})])
     fin = h.finished
     h.close()
