@@ -317,9 +317,9 @@ def _gizmo_drag(page, server, name, where, axis, dist, moved):
 
 
 def held_teleop_page(server, browser):
-    """A 60 s ch8 run with its operator held at the start, shown in a new page with its
+    """A 180 s ch8 run with its operator held at the start, shown in a new page with its
     operator handle: (experiment id, page, the page's client name)."""
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=60.0, overrides=HOLD)
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=180.0, overrides=HOLD)  # outlives a slow page
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
