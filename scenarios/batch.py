@@ -154,8 +154,12 @@ class BatchSpec(pydantic.BaseModel):
         period = 1.0 / base.rate if base.rate else base.dt
         if isinstance(base, ArmScenario) and base.mode == "continuous":
             period = base.dt
-        res = run(with_overrides(base, {"duration": 20 * period})).result
-        env = signals(res)
+        self.check_signals(signals(run(with_overrides(base, {"duration": 20 * period})).result))
+
+    def check_signals(self, env: dict[str, Any]) -> None:
+        """Evaluate the expressions and stop rules over the signals ``env`` of a short run: a
+        name it does not have, or a metric that is not one number, raises ScenarioError naming
+        the field (the offline probe above; the realtime one in ``server.batches``)."""
         for name, expr in self.expressions.items():
             try:
                 metric(expr, env)

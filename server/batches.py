@@ -84,9 +84,6 @@ def probe_realtime(spec: BatchSpec) -> None:
     telemetry does not have raises ScenarioError naming the field."""
     import numpy as np
 
-    from scenarios import ScenarioError
-    from scenarios.signals import ExpressionError, first_stop, metric
-
     from .experiment import build
     from .spec import ExperimentSpec
 
@@ -95,17 +92,7 @@ def probe_realtime(spec: BatchSpec) -> None:
     exp = build(ExperimentSpec(scenario=spec.base(), rate=spec.rate_hz))
     T = 1.0 / spec.rate_hz
     rows = np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(20)])
-    env = realtime_signals(rows, exp.layout)
-    for name, expr in spec.expressions.items():
-        try:
-            metric(expr, env)
-        except ExpressionError as exc:
-            raise ScenarioError(f"expressions.{name}: {exc}") from None
-    for i, expr in enumerate(spec.stop):
-        try:
-            first_stop(expr, env)
-        except ExpressionError as exc:
-            raise ScenarioError(f"stop.{i}: {exc}") from None
+    spec.check_signals(realtime_signals(rows, exp.layout))
 
 
 def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str, ...],
