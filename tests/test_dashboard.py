@@ -51,8 +51,15 @@ def browser():
 
 
 @pytest.fixture(autouse=True)
-def _clean(server):
+def _clean(server, browser):
     yield
+    # a failed test's pages would otherwise stay open and rendering (software WebGL) through the
+    # module's later tests, starving them on a 2-core host
+    for ctx in list(browser.contexts):
+        try:
+            ctx.close()
+        except playwright.Error:
+            pass
     server.client.post("/api/estop")
 
 
@@ -429,12 +436,17 @@ def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser
     box.press("Enter")
     wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["ks"] == 2.5, what="the first page's gain")
     assert (c.get(f"/api/experiments/{eid}").json()["lease"] or {}).get("holder") == n1, newest_runs()
+    renew = lambda: c.patch(f"/api/experiments/{eid}/gains", json={"ks": 2.5}, headers={"X-Teletune-Client": n1})  # noqa: E731
+    assert renew().status_code == 200
     wait_for(lambda: view_of(server, n2)["read_only"], what="the second page read-only")
     thumb2, _ = slider(p2, "ks")
     wait_for(lambda: thumb2.get_attribute("aria-disabled") == "true", what="the disabled slider")
     p2.get_by_text(f"lease: {n1}").wait_for(timeout=5000)
     assert not view_of(server, n1)["read_only"]
-    # the REST API refuses the second client too, and nothing changes
+    # the REST API refuses the second client too, and nothing changes. The lease ends 10 s after
+    # its holder's last command, and on a loaded host the page checks above can take that long
+    # (a CI run's PATCH got 200 for an expired lease), so the holder renews it (as n1) here and above
+    assert renew().status_code == 200
     r = c.patch(f"/api/experiments/{eid}/gains", json={"ks": 3.0}, headers={"X-Teletune-Client": n2})
     assert r.status_code == 409 and n1 in r.json()["detail"]["message"]
     assert c.get(f"/api/experiments/{eid}").json()["gains"]["ks"] == 2.5
