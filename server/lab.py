@@ -112,6 +112,8 @@ class Live:
     offline: OfflineRun | None = None
     paused: bool = False
     stop_asked: bool = False
+    #: the stored reason when a stop asked for ends it
+    stop_reason: str = "stopped by request"
     lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
     #: the operator lease: (client id, its expiry on time.monotonic())
     lease: tuple[str, float] | None = None
@@ -366,10 +368,14 @@ class Lab:
             except ValueError as exc:
                 raise BadRequest(str(exc)) from None
             lv.session = session
+            if session.stopped_at_start:  # an e-stop came while it started
+                lv.stop_asked, lv.stop_reason = True, "stopped by the e-stop"
         else:
             run = OfflineRun(req["scenario"], out, time.time_ns(), {"id": eid, "scenario": row.scenario_id})
             lv.offline = run.start()
         self._update(eid, status="running", started_at=utcnow(), recording=str(out / "recording.mcap"))
+        if lv.stop_asked:
+            self._poll(eid, lv, final=True)
         return self.describe(eid)
 
     def pause(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
@@ -412,7 +418,7 @@ class Lab:
         with self._lock:
             items = [(eid, lv) for eid, lv in self.live.items() if lv.session is not None and lv.session.running]
         for _eid, lv in items:
-            lv.stop_asked = True
+            lv.stop_asked, lv.stop_reason = True, "stopped by the e-stop"
             lv.session.stop()  # type: ignore[union-attr]
         self.sessions.stop_all()  # and what no experiment row owns: a realtime batch's run
         for eid, lv in items:
@@ -646,7 +652,7 @@ class Lab:
                     if s.faults:
                         reason += "; faults: " + ", ".join(f["fault"] for f in s.faults)
                 elif lv.stop_asked or summary.get("stop_reason") == "stopped":
-                    status, reason = "stopped", "stopped by request"
+                    status, reason = "stopped", lv.stop_reason
                 metrics = {k: v for k, v in summary.items() if k not in ("loop", "faults", "files", "os_realtime")}
                 self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
                                   loop=_jsonable(summary.get("loop", {})), faults=list(s.faults),

@@ -64,6 +64,9 @@ class Session:
         self.info: msg.Started | None = None
         self.summary: dict[str, Any] | None = None
         self.t_start = 0.0
+        #: set by :meth:`SessionManager.start` when a stop of every session (the e-stop) came
+        #: while this one's worker was starting: it was stopped as soon as it had started
+        self.stopped_at_start = False
         #: the loop's time origin (CLOCK_MONOTONIC ns): ``wall`` is seconds since it
         self.clock_t0_ns: int | None = None
         self._lock = threading.RLock()
@@ -266,6 +269,8 @@ class SessionManager:
         self._lock = threading.Lock()
         self.warm = warm
         self._warm: WarmWorker | None = WarmWorker() if warm else None
+        #: how many times :meth:`stop_all` has run: a start that one overlaps stops at once
+        self._stops = 0
 
     def start(self, spec: ExperimentSpec, out: str | Path, config: WorkerConfig | None = None,
               on_rows: list[Callable[[np.ndarray], None]] | None = None, sid: str | None = None,
@@ -273,6 +278,7 @@ class SessionManager:
         """A started session; :class:`DeviceBusy` if one already runs on ``spec.device``.
         ``options`` go to :class:`Session` (``mcap``, ``csv``, ``meta``)."""
         with self._lock:
+            stops = self._stops
             busy = [k for k, s in self.sessions.items() if s.spec.device == spec.device and s.running]
             if busy:
                 raise DeviceBusy(f"device {spec.device!r} is in use by session {busy[0]!r}; stop it first")
@@ -296,6 +302,13 @@ class SessionManager:
         finally:
             if self.warm:  # the next one warms up while this session runs (off the loop's CPU)
                 self._warm = WarmWorker()
+        # An e-stop while the worker started saw this session not yet running and passed it by;
+        # it stops now. (One after this check finds it running: stop_all stops it.)
+        with self._lock:
+            late = self._stops != stops
+        if late:
+            session.stopped_at_start = True
+            session.stop()
         return session
 
     def get(self, sid: str) -> Session:
@@ -310,9 +323,12 @@ class SessionManager:
             self.sessions.pop(sid, None)
 
     def stop_all(self) -> None:
-        """Stop every running session (an emergency stop, or the server's shutdown)."""
+        """Stop every running session (an emergency stop, or the server's shutdown), and any
+        that is starting as soon as it has started."""
+        with self._lock:
+            self._stops += 1
         for s in list(self.sessions.values()):
-            if s.running:
+            if s.info is not None and s.running:  # a session still starting stops once started
                 s.stop()
 
     def close(self) -> None:

@@ -151,3 +151,60 @@ def test_the_session_manager_keeps_a_warm_worker_ready(tmp_path):
     finally:
         manager.close()
     assert s.summary["stop_reason"] == "duration" and manager._warm is None
+
+
+def test_a_stop_of_every_session_while_one_starts_stops_it_once_started(tmp_path):
+    """The e-stop's stop_all during a start (a cold worker takes seconds to import) used to pass
+    the starting session by (no process yet) and leave it running, or to kill its worker
+    half-started (the start then failed). Now it stops as soon as it has started."""
+    import threading
+
+    manager = SessionManager()
+    spec = ExperimentSpec(scenario="ch3-emk-nullspace", duration=30.0)
+    got: list = []
+    th = threading.Thread(target=lambda: got.append(manager.start(spec, tmp_path / "a", sid="x")))
+    try:
+        th.start()
+        deadline = time.monotonic() + 30
+        while "x" not in manager.sessions and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert manager.sessions["x"].info is None  # still starting (a cold worker imports for seconds)
+        t0 = time.monotonic()
+        manager.stop_all()
+        th.join(60)
+        s = got[0]
+        assert s.stopped_at_start
+        assert s.wait(10) and not s.running
+        summary = s.finish()
+        assert summary["stop_reason"] == "stopped" and summary.get("sim_time_s", 0.0) < 2.0, summary
+        assert time.monotonic() - t0 < 30
+        assert s.info is not None  # it did start (not killed while starting)
+        # a start after the stop runs normally
+        later = manager.start(spec.model_copy(update={"duration": 0.2}), tmp_path / "b")
+        assert not later.stopped_at_start and later.wait(30)
+        assert later.finish()["stop_reason"] == "duration"
+    finally:
+        manager.close()
+
+
+def test_the_lab_records_an_estop_during_a_start_as_stopped_by_it(tmp_path):
+    import threading
+
+    from server.lab import ExperimentRequest, Lab
+
+    lab = Lab(tmp_path / "data", warm=False)
+    try:
+        eid = lab.create(ExperimentRequest(scenario="ch3-emk-nullspace", mode="realtime", duration_s=30.0))["id"]
+        out: list = []
+        th = threading.Thread(target=lambda: out.append(lab.start(eid)))
+        th.start()
+        deadline = time.monotonic() + 30
+        while eid not in lab.sessions.sessions and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert lab.estop() == []  # not running yet: no experiment row to stop at once
+        th.join(60)
+        d = lab.describe(eid)
+        assert d["status"] == "stopped" and d["reason"] == "stopped by the e-stop", d
+        assert out[0]["status"] == "stopped"
+    finally:
+        lab.close()
