@@ -34,7 +34,7 @@ JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS, MANIPULABILITY = 1, 2, 3
 SUB_COLS = 8
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def mv(A, x):
     """A x for small matrices, by loops (numba's @ goes through BLAS, slow at this size).
     Same dtype for A and x (real, or complex under complex step)."""
@@ -48,7 +48,7 @@ def mv(A, x):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def mtv(A, x):
     """A^T x for small matrices, by loops."""
     r, c = A.shape
@@ -59,7 +59,7 @@ def mtv(A, x):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def mm(A, B):
     """A B for small matrices, by loops."""
     r, k = A.shape
@@ -74,7 +74,7 @@ def mm(A, B):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def mmt(A):
     """A A^T (plain transpose, no conjugation), by loops."""
     r, k = A.shape
@@ -89,7 +89,7 @@ def mmt(A):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def subtask_eval(S, q, lim, model, P):
     """y_s (k,) and J_s = dy_s/dtheta (k, n) for real or complex q; lim = [q_min, q_max] (2, n);
     model, P: the robot, for the sub-tasks that need its kinematics (manipulability)."""
@@ -181,7 +181,7 @@ def solve_sym(A, B):
     return X
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def cstep_vec(a, b):
     """a + i H_CS b (one allocation): a point advanced along b by a complex step."""
     out = np.empty(a.shape[0], dtype=np.complex128)
@@ -190,7 +190,7 @@ def cstep_vec(a, b):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def right_pinv(J):
     """J^+ = J^T (J J^T)^-1 (n, m) for full row rank J (m, n), m <= 3 by the adjugate of
     J J^T, larger m by LDL^T. No conjugation: valid under complex step."""
@@ -200,10 +200,10 @@ def right_pinv(J):
     if m == 1:
         Ai[0, 0] = 1.0 / A[0, 0]
     elif m == 2:
-        det = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
-        Ai[0, 0] = A[1, 1] / det
-        Ai[1, 1] = A[0, 0] / det
-        Ai[0, 1] = -A[0, 1] / det
+        inv = 1.0 / (A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1])  # one (complex) division, not three
+        Ai[0, 0] = A[1, 1] * inv
+        Ai[1, 1] = A[0, 0] * inv
+        Ai[0, 1] = -A[0, 1] * inv
         Ai[1, 0] = Ai[0, 1]
     elif m == 3:
         c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[1, 2]
@@ -212,10 +212,10 @@ def right_pinv(J):
         c11 = A[0, 0] * A[2, 2] - A[0, 2] * A[0, 2]
         c12 = A[0, 1] * A[0, 2] - A[0, 0] * A[1, 2]
         c22 = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
-        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
-        Ai[0, 0], Ai[0, 1], Ai[0, 2] = c00 / det, c01 / det, c02 / det
-        Ai[1, 0], Ai[1, 1], Ai[1, 2] = Ai[0, 1], c11 / det, c12 / det
-        Ai[2, 0], Ai[2, 1], Ai[2, 2] = Ai[0, 2], Ai[1, 2], c22 / det
+        inv = 1.0 / (A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02)  # 1 / det
+        Ai[0, 0], Ai[0, 1], Ai[0, 2] = c00 * inv, c01 * inv, c02 * inv
+        Ai[1, 0], Ai[1, 1], Ai[1, 2] = Ai[0, 1], c11 * inv, c12 * inv
+        Ai[2, 0], Ai[2, 1], Ai[2, 2] = Ai[0, 2], Ai[1, 2], c22 * inv
     else:
         Ai = solve_sym(A, np.eye(m).astype(J.dtype))
     return mm(J.T, Ai)
@@ -259,7 +259,7 @@ def solve_general(A, b):
     return x, smallest
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p):
     """Y(q, qd, r_a, r_a_dot) phi of (3.8)/(4.13) and the update Gamma Y^T r of (3.28)/(4.15).
 
@@ -290,7 +290,7 @@ def _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p):
 # --------------------------------------------------------------------------------------------
 # Chapter 3: null-space control for one redundant DOF
 # --------------------------------------------------------------------------------------------
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def ch3_ra(model, P, q, xd, xd_dot, alpha, ks, null_mode, S, lim, eps):
     """r_a of (3.5) with the null-space controller h of (3.15) (null_mode 1), (3.17) (2) or
     none (0). Real or complex inputs. Returns r_a, e, y_s, J_s, J, ||J_s (I - J+ J)||^2."""
@@ -575,7 +575,7 @@ def pd_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
 CH3, CH4, CH5, CH6, PD = 1, 2, 3, 4, 5
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim):
     """Dispatch on the law id (CH3, CH4, CH5, CH6, PD): (tau, zdot, diag)."""
     if law == CH3:

@@ -110,8 +110,10 @@ def derived(model: dict[str, Any]) -> dict[str, Any]:
     return {**model, "qd": qd, "v": v, "a": a, "tau": tau, "fd": fd, "J": J, "Jd": Jd, "C": C, "Gv": G, "Y": Y, "h": h}
 
 
-def _body(outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol]]) -> list[str]:
-    """Code lines: unpack the inputs, CSE temporaries, fill the output arrays."""
+def _body(outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol]],
+          alloc: dict[str, str] | None = None) -> list[str]:
+    """Code lines: unpack the inputs, CSE temporaries, fill the output arrays (``alloc`` may
+    give an output's allocation, e.g. a larger array whose leading block it fills)."""
     exprs = [e for _, m in outputs for e in m]
     repl, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), optimizations="basic")
     used = set().union(*(e.free_symbols for e in exprs + [r for _, r in repl])) if exprs else set()
@@ -125,7 +127,13 @@ def _body(outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol
     k = 0
     for name, m in outputs:
         rows, cols = m.shape
-        if cols == 1 and name in ("x", "G", "h"):
+        if alloc and name in alloc:
+            lines.append(f"    {name} = {alloc[name]}")
+            for i in range(rows):
+                for j in range(cols):
+                    lines.append(f"    {name}[{i}, {j}] = {sp.pycode(reduced[k])}")
+                    k += 1
+        elif cols == 1 and name in ("x", "G", "h"):
             lines.append(f"    {name} = np.empty({rows})")
             for i in range(rows):
                 lines.append(f"    {name}[{i}] = {sp.pycode(reduced[k])}")
@@ -145,9 +153,10 @@ def render(model: dict[str, Any], suffix: str) -> str:
     p_dyn = len(d["phi"])
     out = [HEADER.format(title=d["title"], module=d["module"])]
 
-    def fn(sig: str, name: str, args: str, outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol]], ret: str, post: list[str] | None = None) -> None:
+    def fn(sig: str, name: str, args: str, outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol]], ret: str,
+           post: list[str] | None = None, alloc: dict[str, str] | None = None) -> None:
         out.append(f"\n\n@nb.njit(K.{sig}, cache=True)\ndef {name}{suffix}({args}):")
-        out.extend(_body(outputs, inputs))
+        out.extend(_body(outputs, inputs, alloc))
         out.extend(post or [])
         out.append(f"    return {ret}")
 
@@ -157,19 +166,20 @@ def render(model: dict[str, Any], suffix: str) -> str:
     fn("SIG_MASS", "mass", "q, P", [("M", d["M"])], {"q": d["q"], "P": d["P"]}, "M")
     fn("SIG_COR", "coriolis", "q, qd, P", [("C", d["C"])], {"q": d["q"], "qd": d["qd"], "P": d["P"]}, "C")
     fn("SIG_GRAV", "gravity", "q, P", [("G", d["Gv"])], {"q": d["q"], "P": d["P"]}, "G")
-    # regressor: dynamic columns generated, friction columns diag(qd) appended
-    fric = [f"    Yf = np.zeros(({n}, {p_dyn + n}))", f"    Yf[:, :{p_dyn}] = Y"] + [
-        f"    Yf[{i}, {p_dyn + i}] = qd[{i}]" for i in range(n)
-    ]
+    # regressor: dynamic columns generated into Y (n, p_dyn + n), friction columns diag(qd)
+    fric = [f"    Y[{i}, {p_dyn + i}] = qd[{i}]" for i in range(n)]
     fn("SIG_REG", "regressor", "q, qd, v, a, P", [("Y", d["Y"])],
-       {"q": d["q"], "qd": d["qd"], "v": d["v"], "a": d["a"], "P": d["P"]}, "Yf", fric)
+       {"q": d["q"], "qd": d["qd"], "v": d["v"], "a": d["a"], "P": d["P"]}, "Y", fric,
+       alloc={"Y": f"np.zeros(({n}, {p_dyn + n}))"})
     out.append(f'''
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def accel{suffix}(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""''')
     out.extend(_body([("M", d["M"]), ("h", d["h"])], {"q": d["q"], "qd": d["qd"], "P": d["P"], "fd": d["fd"]}))
-    out.append("    return K.cholesky_solve(M, tau - h)")
+    out.append(f"    for i in range({n}):  # h becomes the right-hand side, then qdd (no further allocation)")
+    out.append("        h[i] = tau[i] - h[i]")
+    out.append("    return K.spd_solve_inplace(M, h)")
     return "\n".join(out) + "\n"
 
 

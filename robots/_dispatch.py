@@ -21,7 +21,7 @@ OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
 
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def fk(model, q, P):
     if model == OMNI:
         return _gen_omni.fk3(q, P)
@@ -34,7 +34,7 @@ def fk(model, q, P):
     raise ValueError("unknown model id")
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def jac(model, q, P):
     if model == OMNI:
         return _gen_omni.jac3(q, P)
@@ -112,7 +112,7 @@ def potential(model, q, P):
     raise ValueError("unknown model id")
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def regressor(model, q, qd, v, a, P):
     if model == OMNI:
         return _gen_omni.regressor3(q, qd, v, a, P)
@@ -138,7 +138,7 @@ def vel_regressor(model, q, qd, P):
     raise ValueError("unknown model id")
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def forward_dynamics(model, q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd), (2.33)-(2.34); NaN where M is not positive-definite."""
     if model == OMNI:
@@ -152,7 +152,7 @@ def forward_dynamics(model, q, qd, tau, P, fd):
 
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def fk_any(model, q, P):
     """f(q) for real or complex q (complex steps through the kinematics, for exact derivatives)."""
     if model == OMNI:
@@ -164,7 +164,7 @@ def fk_any(model, q, P):
     return planar_nlink._fk(q, P)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def jac_any(model, q, P):
     """J(q) for real or complex q."""
     if model == OMNI:

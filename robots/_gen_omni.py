@@ -195,7 +195,7 @@ def regressor3(q, qd, v, a, P):
     t14 = q1 - q2
     t15 = math.sin(t14)
     t16 = math.cos(t14)
-    Y = np.empty((3, 10))
+    Y = np.zeros((3, 13))
     Y[0, 0] = a0
     Y[0, 1] = a0*math.cos(t0) - qd1*t1*v0 - t2*v1
     Y[0, 2] = a0*math.cos(t3) - qd2*t4*v0 - t5*v2
@@ -226,15 +226,13 @@ def regressor3(q, qd, v, a, P):
     Y[2, 7] = 0
     Y[2, 8] = t6
     Y[2, 9] = 0
-    Yf = np.zeros((3, 13))
-    Yf[:, :10] = Y
-    Yf[0, 10] = qd[0]
-    Yf[1, 11] = qd[1]
-    Yf[2, 12] = qd[2]
-    return Yf
+    Y[0, 10] = qd[0]
+    Y[1, 11] = qd[1]
+    Y[2, 12] = qd[2]
+    return Y
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def accel3(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q1 = q[1]
@@ -285,4 +283,6 @@ def accel3(q, qd, tau, P, fd):
     h[0] = fd0*qd0 + (1/2)*qd1*(2*P4*qd1*t2 - qd0*t13) - t11*t12 - t12*(qd1*t13 + t11)
     h[1] = P7*t2 + P9*t5 + fd1*qd1 + qd2**2*t14 + t13*t15
     h[2] = P8*t3 + fd2*qd2 - qd1**2*t14 + t10*t15
-    return K.cholesky_solve(M, tau - h)
+    for i in range(3):  # h becomes the right-hand side, then qdd (no further allocation)
+        h[i] = tau[i] - h[i]
+    return K.spd_solve_inplace(M, h)

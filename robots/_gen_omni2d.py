@@ -118,7 +118,7 @@ def regressor2(q, qd, v, a, P):
     t0 = q0 - q1
     t1 = math.sin(t0)
     t2 = math.cos(t0)
-    Y = np.empty((2, 6))
+    Y = np.zeros((2, 8))
     Y[0, 0] = -1/2*a1*t1 + (1/2)*qd1*t2*v1
     Y[0, 1] = a0
     Y[0, 2] = 0
@@ -131,14 +131,12 @@ def regressor2(q, qd, v, a, P):
     Y[1, 3] = 0
     Y[1, 4] = math.sin(q1)
     Y[1, 5] = 0
-    Yf = np.zeros((2, 8))
-    Yf[:, :6] = Y
-    Yf[0, 6] = qd[0]
-    Yf[1, 7] = qd[1]
-    return Yf
+    Y[0, 6] = qd[0]
+    Y[1, 7] = qd[1]
+    return Y
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def accel2(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q0 = q[0]
@@ -165,4 +163,6 @@ def accel2(q, qd, tau, P, fd):
     h = np.empty(2)
     h[0] = P3*math.cos(q0) + P5*math.sin(q0) + fd0*qd0 + qd1**2*t3
     h[1] = P4*math.sin(q1) + fd1*qd1 - qd0**2*t3
-    return K.cholesky_solve(M, tau - h)
+    for i in range(2):  # h becomes the right-hand side, then qdd (no further allocation)
+        h[i] = tau[i] - h[i]
+    return K.spd_solve_inplace(M, h)

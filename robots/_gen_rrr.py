@@ -195,7 +195,7 @@ def regressor(q, qd, v, a, P):
     t18 = a1*t6
     t19 = t10*(qd0 + qd1)
     t20 = a0 + a1
-    Y = np.empty((3, 7))
+    Y = np.zeros((3, 10))
     Y[0, 0] = a0*t0 - t1*t3 - t4*t5
     Y[0, 1] = a0*t9 + a1*t6 - t1*(t11 + t13) - t15*t16 - t17*t4
     Y[0, 2] = a0
@@ -217,15 +217,13 @@ def regressor(q, qd, v, a, P):
     Y[2, 4] = a2 + t20
     Y[2, 5] = 0
     Y[2, 6] = a0*t9 + t18
-    Yf = np.zeros((3, 10))
-    Yf[:, :7] = Y
-    Yf[0, 7] = qd[0]
-    Yf[1, 8] = qd[1]
-    Yf[2, 9] = qd[2]
-    return Yf
+    Y[0, 7] = qd[0]
+    Y[1, 8] = qd[1]
+    Y[2, 9] = qd[2]
+    return Y
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def accel(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q1 = q[1]
@@ -282,4 +280,6 @@ def accel(q, qd, tau, P, fd):
     h[0] = fd0*qd0 - t15*(P1*t12 + qd1*t14) - t21*(qd1*t20 + t11*t16 + t12*t17) - t23*(2*qd1*(P5*t13 + t19) + qd2*t20 + t22)
     h[1] = fd1*qd1 - t15*(-t22 + t24) - t21*t9*(P1*qd1 + qd2*t17 + t16) - t23*t24
     h[2] = fd2*qd2 + (1/2)*t16*(qd0*t11 + qd1*t9) + t18*t23*(qd0 + qd1)
-    return K.cholesky_solve(M, tau - h)
+    for i in range(3):  # h becomes the right-hand side, then qdd (no further allocation)
+        h[i] = tau[i] - h[i]
+    return K.spd_solve_inplace(M, h)

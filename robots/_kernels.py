@@ -130,38 +130,45 @@ def regressor_from_bases(B, dB, Gb, qd, v, a):
 
 @nb.njit(cache=True)
 def cholesky_solve(A, b):
-    """Solve A x = b for a small symmetric positive-definite A (n <= ~10).
+    """Solve A x = b for a small symmetric positive-definite A (n <= ~10); A and b unchanged.
 
     Returns x filled with NaN when A is not positive-definite, so that callers can report it
     (the Omni's mass matrix (2.49) is indefinite outside its workspace).
     """
+    return spd_solve_inplace(A.copy(), b.copy())
+
+
+@nb.njit(cache=True, inline="always")
+def spd_solve_inplace(A, b):
+    """:func:`cholesky_solve` with no allocation, for callers that own A and b: A's lower
+    triangle becomes the Cholesky factor L (A = L L^T) and b becomes x, which is returned
+    (NaN-filled when A is not positive-definite)."""
     n = b.shape[0]
-    L = np.zeros((n, n))
     for j in range(n):
         s = A[j, j]
         for k in range(j):
-            s -= L[j, k] * L[j, k]
+            s -= A[j, k] * A[j, k]
         if not s > 0.0:
-            return np.full(n, np.nan)
-        L[j, j] = np.sqrt(s)
+            b[:] = np.nan
+            return b
+        d = np.sqrt(s)
+        A[j, j] = d
         for i in range(j + 1, n):
             t = A[i, j]
             for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
-    y = np.empty(n)
-    for i in range(n):
+                t -= A[i, k] * A[j, k]
+            A[i, j] = t / d
+    for i in range(n):  # L y = b, y in b
         t = b[i]
         for k in range(i):
-            t -= L[i, k] * y[k]
-        y[i] = t / L[i, i]
-    x = np.empty(n)
-    for i in range(n - 1, -1, -1):
-        t = y[i]
+            t -= A[i, k] * b[k]
+        b[i] = t / A[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = y, x in b
+        t = b[i]
         for k in range(i + 1, n):
-            t -= L[k, i] * x[k]
-        x[i] = t / L[i, i]
-    return x
+            t -= A[k, i] * b[k]
+        b[i] = t / A[i, i]
+    return b
 
 
 def sin_(x):

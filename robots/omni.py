@@ -52,7 +52,7 @@ F_CONT = 0.88
 NP3 = 10
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _fk3(q, P):
     l1, l2, ly, lz = P[NP3], P[NP3 + 1], P[NP3 + 2], P[NP3 + 3]
     s1, c1 = K.sin_(q[0]), K.cos_(q[0])
@@ -64,7 +64,7 @@ def _fk3(q, P):
     return x
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _jac3(q, P):
     l1, l2 = P[NP3], P[NP3 + 1]
     s1, c1 = K.sin_(q[0]), K.cos_(q[0])
@@ -263,7 +263,7 @@ NP2 = 6  # k4, k6, k7, k8, k9, k10
 K_2D = tuple(K_THESIS[i] for i in (3, 5, 6, 7, 8, 9))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _fk2(q, P):
     l1, l2, ly, lz = P[NP2], P[NP2 + 1], P[NP2 + 2], P[NP2 + 3]
     x = np.empty(2, dtype=q.dtype)  # (2.46) with theta1 = 0
@@ -272,7 +272,7 @@ def _fk2(q, P):
     return x
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _jac2(q, P):
     l1, l2 = P[NP2], P[NP2 + 1]
     J = np.empty((2, 2), dtype=q.dtype)  # rows Y, Z of (2.47), columns 2-3, theta1 = 0

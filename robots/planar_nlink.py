@@ -41,7 +41,7 @@ def _abs_angles(q):
     return phi
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _fk(q, P):
     n = q.shape[0]
     L = P[4 * n : 5 * n]
@@ -66,7 +66,7 @@ def _point_jac(q, P, i, phi):
     return J
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _jac(q, P):
     return _point_jac(q, P, q.shape[0], _abs_angles(q))
 

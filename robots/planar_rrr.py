@@ -33,7 +33,7 @@ P_THESIS = (21.3e-3, 2.9e-3, 43.3e-3, 17.7e-3, 1.7e-3, 10.6e-3, 1.5e-3)
 L_THESIS = (0.127, 0.127, 0.127)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _fk(q, P):
     l1, l2, l3 = P[NP], P[NP + 1], P[NP + 2]
     a1 = q[0]
@@ -45,7 +45,7 @@ def _fk(q, P):
     return x
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _jac(q, P):
     l1, l2, l3 = P[NP], P[NP + 1], P[NP + 2]
     a1 = q[0]

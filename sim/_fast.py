@@ -24,15 +24,16 @@ _A4 = _plant._A4
 _B4 = _plant._B4
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop):
-    q = y[:n].copy()
-    qd = y[n : 2 * n].copy()
-    z = y[2 * n :].copy()
+    q = y[:n]  # views: the law and the plant read the state, never write it
+    qd = y[n : 2 * n]
+    z = y[2 * n :]
     ref = TR.traj_eval(tk, R, t)
     tau, zdot, diag = L.law_eval(law, model, Pl, t, q, qd, ref, z, G, cfg, S, lim)
-    applied = tau.copy()
+    applied = tau
     if sat:
+        applied = tau.copy()
         for i in range(n):
             applied[i] = min(max(applied[i], -tau_max[i]), tau_max[i])
     qdd = _plant.stop_torque_and_accel(model, Pp, fdp, q, qd, applied, qmin, qmax, stop)
@@ -71,6 +72,7 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
     X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))  # the task space (m may be the joints' n)
     y = y0.copy()
     K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
     k = 0
     status = 0
     fail_t = 0.0
@@ -91,13 +93,12 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
                 Z[k] = y[2 * n :]
                 DG[k] = diag
                 REF[k] = xd
-                X[k] = D.fk(model, y[:n].copy(), Pp)
+                X[k] = D.fk(model, y[:n], Pp)
                 k += 1
             if i == nsteps:
                 break
             K[0] = dy0
             ny = 2 * n + nz
-            yi = np.empty(ny)
             for st in range(1, s):
                 for r in range(ny):
                     acc = y[r]
@@ -121,12 +122,13 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
         for kk in range(nsamp + 1):
             t = kk * sub * dt
             ref = TR.traj_eval(tk, R, t)
-            tau, zdot, diag = L.law_eval(law, model, Pl, t, yp[:n].copy(), yp[n:].copy(), ref, z, G, cfg, S, lim)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, yp[:n], yp[n:], ref, z, G, cfg, S, lim)
             for j in range(n):
                 if not np.isfinite(tau[j]):
                     return T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j
-            applied = tau.copy()
+            applied = tau
             if sat:
+                applied = tau.copy()
                 for j in range(n):
                     applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
             if kk % every == 0 and k < nrec:
@@ -138,7 +140,7 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
                 Z[k] = z
                 DG[k] = diag
                 REF[k] = ref[0]
-                X[k] = D.fk(model, yp[:n].copy(), Pp)
+                X[k] = D.fk(model, yp[:n], Pp)
                 k += 1
             if kk == nsamp:
                 break

@@ -50,14 +50,19 @@ def stop_torque_and_accel(model, P, fd, q, qd, tau, qmin, qmax, stop):
     stop = [k, b, delta]: stiffness [N m/rad], damping [N m s/rad], transition [rad] of
     :func:`stop_torque`; k = 0 disables the stops.
     """
-    t = tau.copy()
+    t = tau  # copied only when a stop adds torque (tau is the caller's)
+    copied = False
     k, b, delta = stop[0], stop[1], stop[2]
     if k > 0.0:
         for i in range(q.shape[0]):
-            if q[i] > qmax[i]:
-                t[i] += stop_torque(q[i] - qmax[i], qd[i], k, b, delta)
-            elif q[i] < qmin[i]:
-                t[i] -= stop_torque(qmin[i] - q[i], -qd[i], k, b, delta)
+            if q[i] > qmax[i] or q[i] < qmin[i]:
+                if not copied:
+                    t = tau.copy()
+                    copied = True
+                if q[i] > qmax[i]:
+                    t[i] += stop_torque(q[i] - qmax[i], qd[i], k, b, delta)
+                else:
+                    t[i] -= stop_torque(qmin[i] - q[i], -qd[i], k, b, delta)
     return D.forward_dynamics(model, q, qd, t, P, fd)
 
 
@@ -163,6 +168,9 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
     kv = np.empty((s, n))
     kp = np.empty((s, 2))
     yi = np.empty(2 * n)
+    new = np.empty(2 * n)
+    qi = yi[:n]  # views of the stage state (the kernels read them, never write)
+    qdi = yi[n:]
     for step in range(nsub):
         for i in range(s):
             for r in range(2 * n):
@@ -173,8 +181,6 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
                     for r in range(n):
                         yi[r] += h * a * kq[j, r]
                         yi[n + r] += h * a * kv[j, r]
-            qi = yi[:n].copy()
-            qdi = yi[n:].copy()
             if W.shape[0] > 0:
                 te, _, pw = elements_torque(model, P, qi, qdi, W, 1 if i == 0 else 0)
                 acc_i = stop_torque_and_accel(model, P, fd, qi, qdi, tau + te, qmin, qmax, stop)
@@ -188,7 +194,6 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
                 kq[i, r] = yi[n + r]
                 kv[i, r] = acc_i[r]
         ok = True
-        new = y.copy()
         for r in range(n):
             dq = 0.0
             dv = 0.0
