@@ -1,9 +1,15 @@
 """The Chapter 3 study ch3-emk-nullspace: 60 s at 1 kHz, continuous ODE3 (three law
 evaluations per step, each with the exact r_a_dot), wall time against real time.
 
-Baseline: the same law and loop interpreted by Python/NumPy (NUMBA_DISABLE_JIT=1, in a child
-process of this run because numba reads that variable at import), timed on 1 s of the study and
-scaled to 60 s. Run: .venv/bin/python benchmarks/ch3_study.py
+Baselines, each timed on 1 s of the study and scaled to 60 s, in this run:
+
+* the direct NumPy implementation: the law's plain-NumPy ``reference_compute`` (written from
+  the thesis's equations) in the Python simulator with the NumPy robot model;
+* the same compiled code interpreted (NUMBA_DISABLE_JIT=1, in a child process of this run
+  because numba reads that variable at import): element loops in Python, slower still per
+  operation than NumPy's vectorised calls but fewer of them.
+
+Run: .venv/bin/python benchmarks/ch3_study.py
 """
 
 from __future__ import annotations
@@ -30,6 +36,21 @@ def run(duration: float, repeats: int) -> float:
     return best
 
 
+def run_numpy(duration: float) -> float:
+    """Wall time of the direct NumPy implementation (reference law, Python simulator)."""
+    import scenarios
+    from sim import simulate
+
+    b = scenarios.build(scenarios.with_overrides(scenarios.load("ch3-emk-nullspace"), [f"duration={duration}"]))
+    law = b.law.with_gains({})
+    law.compiled = False  # compute() runs reference_compute
+    simulate(b.robot, law, b.q0, b.qd0, fast=False, **dict(b.sim_kwargs(), duration=0.01))
+    t0 = time.perf_counter()
+    res = simulate(b.robot, law, b.q0, b.qd0, fast=False, **b.sim_kwargs())
+    assert res.info["engine"] == "python" and res.t[-1] == duration
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     if "--interpreted" in sys.argv:
         print(json.dumps({"wall_1s": run(1.0, 1)}))
@@ -37,11 +58,18 @@ def main() -> None:
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     out = subprocess.run([sys.executable, __file__, "--interpreted"], env=env, capture_output=True, text=True, check=True)
     numpy_60 = 60.0 * json.loads(out.stdout.strip().splitlines()[-1])["wall_1s"]
+    direct_60 = 60.0 * run_numpy(1.0)
     compiled = run(60.0, 3)
     print("ch3-emk-nullspace, 60 s at 1 kHz, continuous ODE3 (180,000 law evaluations)")
-    print(f"  NumPy (same code interpreted, scaled from 1 s): {numpy_60:8.1f} s  ({60 / numpy_60:.2f}x real time)")
-    print(f"  compiled (numba):                              {compiled:8.3f} s  ({60 / compiled:.0f}x real time)")
-    print(f"  speed-up: {numpy_60 / compiled:.0f}x; target <= 0.5 s: {'met' if compiled <= 0.5 else 'NOT met'}")
+    print(f"  direct NumPy (reference law, Python simulator, scaled from 1 s): {direct_60:8.1f} s  "
+          f"({60 / direct_60:.2f}x real time)")
+    print(f"  the compiled code interpreted (scaled from 1 s):                {numpy_60:8.1f} s  "
+          f"({60 / numpy_60:.2f}x real time)")
+    print(f"  compiled (numba):                                               {compiled:8.3f} s  "
+          f"({60 / compiled:.0f}x real time)")
+    print(f"  speed-up: {direct_60 / compiled:.0f}x the direct NumPy implementation (target >= 150x: "
+          f"{'met' if direct_60 / compiled >= 150 else 'NOT met'}), {numpy_60 / compiled:.0f}x the interpreted code; "
+          f"{60 / compiled:.0f}x real time (target >= 150x: {'met' if 60 / compiled >= 150 else 'NOT met'})")
 
 
 if __name__ == "__main__":

@@ -119,10 +119,12 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
         nsamp = nsteps // sub
         yp = y[: 2 * n].copy()
         z = y[2 * n :].copy()
+        qv = yp[:n]  # views of the plant state, advanced in place
+        qdv = yp[n:]
         for kk in range(nsamp + 1):
             t = kk * sub * dt
             ref = TR.traj_eval(tk, R, t)
-            tau, zdot, diag = L.law_eval(law, model, Pl, t, yp[:n], yp[n:], ref, z, G, cfg, S, lim)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
             for j in range(n):
                 if not np.isfinite(tau[j]):
                     return T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j
@@ -133,19 +135,21 @@ def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, 
                     applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
             if kk % every == 0 and k < nrec:
                 T[k] = t
-                Q[k] = yp[:n]
-                QD[k] = yp[n:]
-                TAU[k] = applied
-                TAUC[k] = tau
+                for j in range(n):  # element loops: no row views to count references of
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
                 Z[k] = z
                 DG[k] = diag
                 REF[k] = ref[0]
-                X[k] = D.fk(model, yp[:n], Pp)
+                X[k] = D.fk(model, qv, Pp)
                 k += 1
             if kk == nsamp:
                 break
             st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
             if st != 0:
                 return T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0]
-            z = z + sub * dt * zdot
+            for j in range(nz):  # forward Euler of the law's state over the sample
+                z[j] += sub * dt * zdot[j]
     return T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i

@@ -43,7 +43,7 @@ def stop_torque(pen, qd, k, b, delta):
     return -t
 
 
-@nb.njit(_V(_I, _V, _V, _V, _V, _V, _V, _V, _V), cache=True)
+@nb.njit(_V(_I, _V, _V, _V, _V, _V, _V, _V, _V), cache=True, inline="always")
 def stop_torque_and_accel(model, P, fd, q, qd, tau, qmin, qmax, stop):
     """Joint acceleration with hard stops, shape (n,) [rad/s^2].
 
@@ -151,7 +151,7 @@ def elements_torque(model, P, q, qd, W, update):
     return tau, f, power
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc):
     """:func:`plant_steps` with the task-space elements W evaluated at every solver stage, so
     walls and couplings act on the continuous plant, not held over a sample.
