@@ -419,8 +419,9 @@ class Lab:
             items = [(eid, lv) for eid, lv in self.live.items() if lv.session is not None and lv.session.running]
         for _eid, lv in items:
             lv.stop_asked, lv.stop_reason = True, "stopped by the e-stop"
-            lv.session.stop()  # type: ignore[union-attr]
-        self.sessions.stop_all()  # and what no experiment row owns: a realtime batch's run
+        # every session of the manager: these experiments', a realtime batch's run, and any
+        # still starting (it stops once started; Lab.start records it)
+        self.sessions.stop_all()
         for eid, lv in items:
             self._poll(eid, lv, final=True)
         return [eid for eid, _ in items]

@@ -302,8 +302,8 @@ class SessionManager:
         finally:
             if self.warm:  # the next one warms up while this session runs (off the loop's CPU)
                 self._warm = WarmWorker()
-        # An e-stop while the worker started saw this session not yet running and passed it by;
-        # it stops now. (One after this check finds it running: stop_all stops it.)
+        # A stop_all while the worker started passed this session by (not started yet); it
+        # stops now. (One after this check finds it started: stop_all stops it.)
         with self._lock:
             late = self._stops != stops
         if late:
