@@ -144,36 +144,60 @@ def loop_stats(data: np.ndarray, columns: list[str], rate: float, missed: int | 
     comp = data[:, c["compute_us"]]
     span = wall[-1] - wall[0]
 
-    def pct(a: np.ndarray, p: float) -> float | None:
-        return float(np.percentile(a, p)) if len(a) else None
+    def pct(a: np.ndarray, *p: float) -> list[float | None]:
+        # one call (one partition of the column) for all of its percentiles
+        return [float(v) for v in np.percentile(a, p)] if len(a) else [None] * len(p)
 
+    (period_p50, period_p99), (late_p50, late_p99) = pct(period, 50, 99), pct(late, 50, 99)
     return {
         "ticks": len(data),
         "rate_hz": float((len(data) - 1) / span) if span > 0 else float(rate),
-        "period_p50_us": pct(period, 50), "period_p99_us": pct(period, 99),
+        "period_p50_us": period_p50, "period_p99_us": period_p99,
         "period_max_us": float(period.max()) if len(period) else None,
-        "wake_late_p50_us": pct(late, 50), "wake_late_p99_us": pct(late, 99),
-        "compute_p99_us": pct(comp, 99),
-        "busy_p99_us": pct(data[1:, c["busy_us"]], 99) if "busy_us" in c else None,
+        "wake_late_p50_us": late_p50, "wake_late_p99_us": late_p99,
+        "compute_p99_us": pct(comp, 99)[0],
+        "busy_p99_us": pct(data[1:, c["busy_us"]], 99)[0] if "busy_us" in c else None,
         "missed_ticks": int(data[-1, c["missed"]] if missed is None else missed),
         "longest_miss_run": int(data[:, c["miss_run"]].max()),
     }
 
 
 class LiveStats:
-    """Loop statistics over the most recent records (a sliding window), for live display:
-    the command line's progress bar now, the dashboard and ``GET /api/experiments/{id}`` later."""
+    """Loop statistics over the most recent records (a sliding window, every column in ``buf``),
+    for live display: the command line's progress bar, the dashboard and
+    ``GET /api/experiments/{id}``.
+
+    The statistics are computed once per :meth:`update` (the recorder's pass, every 50 ms), at
+    the first read after it, not once per reader: a status GET at 200/s then costs a dict copy
+    instead of six percentiles over the window (which was half of the server's interpreter
+    time under the REST benchmark's load). Thread-safe: the recorder's thread updates, the
+    API's event loop and the dashboard read."""
 
     def __init__(self, columns: list[str], rate: float, window_s: float = 1.0):
         self.columns, self.rate = columns, rate
         self.window = max(2, int(rate * window_s))
         self.buf = np.zeros((0, len(columns)))
+        self._lock = threading.Lock()
+        self._version = 0
+        self._cached: tuple[int, dict[str, Any]] | None = None
 
     def update(self, rows: np.ndarray) -> None:
-        self.buf = np.vstack([self.buf, rows])[-self.window :]
+        """Append the recorder's new rows to the window."""
+        buf = np.vstack([self.buf, rows])[-self.window :]
+        with self._lock:
+            self.buf = buf
+            self._version += 1
 
     def stats(self) -> dict[str, Any]:
-        return loop_stats(self.buf, self.columns, self.rate)
+        """:func:`loop_stats` of the window as of the last update (a copy, the caller's to keep)."""
+        with self._lock:
+            version, buf, cached = self._version, self.buf, self._cached
+        if cached is None or cached[0] != version:
+            cached = (version, loop_stats(buf, self.columns, self.rate))
+            with self._lock:
+                if self._version == version:
+                    self._cached = cached
+        return dict(cached[1])
 
     def line(self) -> str:
         s = self.stats()

@@ -168,3 +168,35 @@ def test_a_full_disk_stops_the_recording_with_an_error_and_reading_goes_on(tmp_p
         assert np.array_equal(np.asarray(out), data)
     finally:
         ring.close()
+
+
+def test_live_stats_are_the_loop_stats_of_the_last_window_and_follow_each_update():
+    """LiveStats computes once per update, not per reader; what it reports must still be :func:`loop_stats` of the last ``window`` rows, after every
+    update, and a reader's copy must not alias the cache."""
+    from server.recorder import LiveStats, loop_stats
+
+    cols = ["t", "wall", "q.0", "late_us", "compute_us", "busy_us", "missed", "miss_run"]
+    rng = np.random.default_rng(3)
+    n = 2500
+    data = np.zeros((n, len(cols)))
+    data[:, 1] = np.cumsum(1e-3 + 1e-5 * rng.standard_normal(n))
+    data[:, 2] = rng.standard_normal(n)
+    data[:, 3] = rng.exponential(5.0, n)
+    data[:, 4] = rng.exponential(40.0, n)
+    data[:, 5] = data[:, 4] + 3.0
+    data[:, 6] = np.cumsum(rng.random(n) < 0.01)
+    data[:, 7] = rng.integers(0, 3, n)
+    live = LiveStats(cols, 1000.0)
+    for a, b in ((0, 300), (300, 1200), (1200, 2500)):
+        live.update(data[a:b])
+    assert np.array_equal(live.buf, data[-1000:])
+    # the window is the last 1000 rows
+    want = loop_stats(data[-1000:], cols, 1000.0)
+    got = live.stats()
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, rel=1e-12), k
+    got["ticks"] = -1  # the caller's copy
+    assert live.stats()["ticks"] == 1000
+    live.update(data[:10] * 0 + data[-1])  # ten copies of the last row: p99 of late moves to its value
+    assert live.stats()["wake_late_p99_us"] == pytest.approx(np.percentile(np.r_[data[-990:, 3], [data[-1, 3]] * 10], 99))
