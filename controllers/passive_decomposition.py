@@ -283,9 +283,11 @@ class PassiveDecompositionLaw(Law):
         Jbar = M2i @ J2.T @ np.linalg.inv(J2 @ M2i @ J2.T)
         return np.eye(n2) - J2.T @ Jbar.T
 
-    def task_error(self, q: Array) -> Array:
-        """x_E = x_1' - x_2 (7.15) [m], shape (k,), with the master mapped into the slave's frame."""
-        pair: PairRobot = self.robot  # type: ignore[assignment]
+    def task_error(self, q: Array, arms: PairRobot | None = None) -> Array:
+        """x_E = x_1' - x_2 (7.15) [m], shape (k,), with the master mapped into the slave's frame;
+        ``arms``: whose forward kinematics (default the law's pair; a simulator passes its plant,
+        the true arms)."""
+        pair: PairRobot = self.robot if arms is None else arms  # type: ignore[assignment]
         x = pair.fk(q)
         return self._xoff + self._Amap @ x[: self.k] - x[self.k :]
 

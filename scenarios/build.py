@@ -108,6 +108,11 @@ class TeleopSetup:
     def robot(self) -> PairRobot:
         return self.teleop.pair
 
+    @property
+    def plant(self) -> PairRobot:
+        """The arms simulated: the law's pair unless the scenario's ``plant`` changes them."""
+        return self.teleop.arms
+
     def with_law(self, law: Any) -> TeleopSetup:
         return dataclasses.replace(self, teleop=dataclasses.replace(self.teleop, law=law))
 
@@ -153,9 +158,10 @@ def _build_arm(sc: M.ArmScenario) -> ArmSetup:
     return ArmSetup(sc, robot, law, traj, q0, qd0, opts, _plant(robot, sc.plant))
 
 
-def _plant(robot: Robot, spec: M.PlantModel) -> Robot:
+def _plant(robot: Robot, spec: M.PlantModel, where: str = "plant") -> Robot:
     """The simulated arm: ``robot`` with the parameters of ``spec.scale`` multiplied and the
-    viscous friction ``spec.friction``; the law keeps ``robot`` (its nominal model)."""
+    viscous friction ``spec.friction``; the law keeps ``robot`` (its nominal model). ``where``:
+    the field's path in errors (``plant``, ``plant.slave``)."""
     if spec.nominal:
         return robot
     dyn, kin = robot.phi_dyn.copy(), robot.phi_kin.copy()
@@ -165,20 +171,20 @@ def _plant(robot: Robot, spec: M.PlantModel) -> Robot:
         elif name in robot.kin_names:
             kin[robot.kin_names.index(name)] *= f
         else:
-            raise ScenarioError(f"plant.scale.{name}: {robot.name} has no parameter {name!r}; its parameters: "
+            raise ScenarioError(f"{where}.scale.{name}: {robot.name} has no parameter {name!r}; its parameters: "
                                 f"{', '.join(robot.phi_dyn_names + robot.kin_names)}")
     changes: dict[str, Any] = {}
     if spec.scale:
         changes.update(phi_dyn=dyn, phi_kin=kin)
     if spec.friction is not None:
         if len(spec.friction) != robot.n:
-            raise ScenarioError(f"plant.friction: give {robot.n} coefficients (one per joint of {robot.name}), "
+            raise ScenarioError(f"{where}.friction: give {robot.n} coefficients (one per joint of {robot.name}), "
                                 f"got {len(spec.friction)}")
         changes["fd"] = np.asarray(spec.friction, float)
     try:
         return robot.replace(**changes)
     except (RobotError, ValueError, TypeError) as exc:
-        raise ScenarioError(f"plant: {exc}") from None
+        raise ScenarioError(f"{where}: {exc}") from None
 
 
 def _trajectory(spec: Any) -> Trajectory:
@@ -200,8 +206,10 @@ def _build_teleop(sc: M.TeleopScenario) -> TeleopSetup:
     mapping = _mapping(sc.mapping, xm0, xs0, master.m)
     law = _law(sc.law.type, pair, sc.law, sc.gains, sc.subtasks, mapping=mapping)
     assert isinstance(law, PassiveDecompositionLaw)
+    plant = None if sc.plant.nominal else PairRobot(_plant(master, sc.plant.master, "plant.master"),
+                                                    _plant(slave, sc.plant.slave, "plant.slave"))
     setup = Teleop(pair, law, rate=sc.rate, dt=sc.dt, method=sc.method, saturate=sc.options.saturate,
-                   stops=HardStops(enabled=sc.options.hard_stops))
+                   stops=HardStops(enabled=sc.options.hard_stops), plant=plant)
     _operator(setup, sc.operator, xm0)
     if sc.slave_forces is not None:
         setup.slave_forces = _sines(sc.slave_forces, "slave_forces")

@@ -159,6 +159,19 @@ class PlantModel(_Model):
         return not self.scale and self.friction is None
 
 
+class TeleopPlant(_Model):
+    """The simulated master and slave where they differ from the law's models (see
+    :class:`PlantModel`); a batch sweeps them as ``plant.slave.scale.k1``, ``plant.master.friction``.
+    On a real master (device ``omni``) only the slave may change: the device is what it is."""
+
+    master: PlantModel = PlantModel()
+    slave: PlantModel = PlantModel()
+
+    @property
+    def nominal(self) -> bool:
+        return self.master.nominal and self.slave.nominal
+
+
 class ArmScenario(_ScenarioMethods, _Model):
     """One arm under a law of Chapters 3-6 (or joint PD): see the module docstring."""
 
@@ -299,6 +312,7 @@ class TeleopScenario(_ScenarioMethods, _Model):
     walls: tuple[ScenarioWall, ...] = ()
     channel: ChannelModel = ChannelModel()
     options: TeleopOptions = TeleopOptions()
+    plant: TeleopPlant = TeleopPlant()
 
 
 Scenario = Annotated[

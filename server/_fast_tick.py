@@ -90,7 +90,7 @@ def _elements(model, P, q, qd, W, n, m):
 
 
 @nb.njit(cache=True)
-def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
+def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     """The structures, each built by its owner:
 
     * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.devices.SimDevice.kernel_state`):
@@ -99,6 +99,10 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
     * ``world``: the modelled operator and environment (``TeleopExperiment``): (operator on, A,
       f, phase, slave forces on, A, f, phase, coupling target on, trajectory kind, R);
     * ``law``: :meth:`controllers.passive_decomposition.PassiveDecompositionLaw.kernel_params`;
+    * ``model``: the law's models of the arms (P master, F_d master, P slave), the same models
+      as the devices' with the law's parameters: the law, the observer's model (8.22) and the
+      safety's force limit use them; the plants, the walls' forces and the record use the
+      devices' (the scenario's plant);
     * ``obs``: the force observer (on, K_f, K_l, state w, its last derivative);
     * ``safe1``, ``safe2``: :meth:`server.safety.Safety.kernel_state` (tau_max, rate, force limit on, previous torque);
     * ``out``: (the record, its offsets, the plant's info).
@@ -107,6 +111,7 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
     m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _, _ = dev2
     op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
     Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
     obs_on, Kf, Kl, w, wdot = obs
     tmax1, rate1, flim1, prev1 = safe1
     tmax2, rate2, flim2, prev2 = safe2
@@ -141,7 +146,7 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
             w[i] += dt * wdot[i]  # forward Euler: the previous tick's derivative over the time since it
         ef = d1 - w[:n1]
         th = (Kf + 1.0) * (ef + w[n1 : 2 * n1]) + Kl * w[2 * n1 :]  # (8.24)
-        M1 = D.mass(m1, q1, P1)
+        M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
             for j in range(n1):
@@ -154,7 +159,7 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
     q = np.concatenate((q1, q2))
     qd = np.concatenate((d1, d2))
     tf = np.concatenate((tf1, te2 + tau_sl))
-    tau_cmd, dg = _teleop.pd_eval(m1, P1, m2, P2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
     status = 0
     for i in range(n1 + n2):
         if not np.isfinite(tau_cmd[i]):
@@ -162,8 +167,8 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
     fm1 = 0.0
     fm2 = 0.0
     if status == 0:
-        JT1 = np.ascontiguousarray(D.jac(m1, q1, P1).T) if flim1 else np.zeros((0, 0))
-        JT2 = np.ascontiguousarray(D.jac(m2, q2, P2).T) if flim2 else np.zeros((0, 0))
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
         if JT1.shape[0] != JT1.shape[1]:
             JT1 = np.zeros((0, 0))
         if JT2.shape[0] != JT2.shape[1]:
@@ -183,12 +188,12 @@ def teleop_tick(sc, dev1, dev2, world, law, obs, safe1, safe2, out):
         tau1 = out1
         ef = d1 - w[:n1]
         th = (Kf + 1.0) * (ef + w[n1 : 2 * n1]) + Kl * w[2 * n1 :]
-        M1 = D.mass(m1, q1, P1)
-        C1 = D.coriolis(m1, q1, d1, P1)
-        G1 = D.gravity(m1, q1, P1)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
         rhs = tau1 - G1
         for i in range(n1):
-            s = fd1[i] * d1[i]
+            s = fdl1[i] * d1[i]
             for j in range(n1):
                 s += C1[i, j] * d1[j]
             rhs[i] -= s

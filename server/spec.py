@@ -74,9 +74,11 @@ class ExperimentSpec(BaseModel):
             sc = scenarios.with_overrides(sc, overrides)
         data["scenario"] = sc
         plant = getattr(sc, "plant", None)
-        if data.get("device", "sim") != "sim" and plant is not None and not plant.nominal:
-            raise ValueError(f"scenario.plant = {plant.model_dump()}: a changed plant is for the simulator; "
-                             f"device = {data['device']!r} is a real arm (drop plant, or use device 'sim')")
+        on_device = getattr(plant, "master", plant)  # the arm a real device replaces: the arm, or the master
+        if data.get("device", "sim") != "sim" and on_device is not None and not on_device.nominal:
+            where = "scenario.plant.master" if on_device is not plant else "scenario.plant"
+            raise ValueError(f"{where} = {on_device.model_dump()}: a changed plant is for the simulator; "
+                             f"device = {data['device']!r} is a real arm (drop it, or use device 'sim')")
         return data
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from robots.pair import PairRobot
 from scenarios import TeleopSetup
 from sim import _plant
 from sim.environment import Environment, wall_from
@@ -45,6 +46,10 @@ class TeleopExperiment(ExperimentBase):
         self.setup = st = built.teleop
         self.pair, self.law = st.pair, st.law
         p = self.pair
+        # the true arms: the scenario's plant where simulated (a real master is what it is, and
+        # the law's model stands for it). The law, the observer, the safety and the slave's
+        # position hold keep the law's models (p).
+        self.arms = st.arms if spec.device == "sim" else PairRobot(p.master, st.arms.slave)
         q0 = built.q0
         self.env = st.environment
         W1 = []
@@ -56,10 +61,10 @@ class TeleopExperiment(ExperimentBase):
         W2 = self.env.pack() if self.env is not None else np.zeros((0, _plant.ELEM_COLS))
         sim: dict[str, Any] = {"max_step": st.dt, "method": st.method, "stops": st.stops}  # integrate like the scenario
         if spec.device == "sim":
-            self.master: Device = SimDevice(p.master, q0[: p.n1], elements=self.W1, **sim)
+            self.master: Device = SimDevice(self.arms.master, q0[: p.n1], elements=self.W1, **sim)
         else:
             self.master = open_device(spec.device, p.master, q0[: p.n1], self.config.libhd)
-        self.slave = SimDevice(p.slave, q0[p.n1 :], elements=W2, **sim)
+        self.slave = SimDevice(self.arms.slave, q0[p.n1 :], elements=W2, **sim)
         # the modelled world acts in the simulated arms' own plant steps
         if isinstance(self.master, SimDevice):
             self.master.external = st.operator
@@ -137,7 +142,8 @@ class TeleopExperiment(ExperimentBase):
         world = (*op, *so, cp_traj, f["traj"][0], f["traj"][1])
         observer = (self.obs is not None, f["Kf"], f["Kl"], self.w, self.wdot)
         s1, s2 = self.safe
-        return (ma.kernel_state(), sl.kernel_state(), world, self.law.kernel_params(), observer,
+        model = (p.master.P, np.ascontiguousarray(p.master.fd, float), p.slave.P)  # the law's models of the arms
+        return (ma.kernel_state(), sl.kernel_state(), world, self.law.kernel_params(), model, observer,
                 s1.kernel_state(), s2.kernel_state(), (self.rec, f["off"], f["info"]))
 
     def fast_ready(self, t: float) -> bool:
@@ -216,8 +222,8 @@ class TeleopExperiment(ExperimentBase):
         tau_op = (np.asarray(st.operator(tl, q1, d1), float) if st.operator and isinstance(self.master, SimDevice)
                   else np.zeros(n1))
         tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
-        te1, f1 = element_torque(p.master, q1, d1, _elements(self.master))
-        te2, f2 = element_torque(p.slave, q2, d2, _elements(self.slave))
+        te1, f1 = element_torque(self.arms.master, q1, d1, _elements(self.master))
+        te2, f2 = element_torque(self.arms.slave, q2, d2, _elements(self.slave))
         tf1 = self.obs.estimate(q1, d1, self.w) if self.obs is not None else tau_op + te1
         tf2 = te2 if tau_sl is None else te2 + tau_sl
         tau_cmd = np.zeros(p.n)
@@ -255,11 +261,11 @@ class TeleopExperiment(ExperimentBase):
         return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold)
 
     def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold) -> Array:
-        p, r, L = self.pair, self.rec, self.layout
+        r, L = self.rec, self.layout
         self.write_header(k, t, timing, self.paused, hold)
-        x1, x2 = p.master.fk(q1), p.slave.fk(q2)
-        xE = self.law.task_error(np.concatenate([q1, q2]))  # (7.15), the master mapped into the slave's frame
-        top = tau_op + (p.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
+        x1, x2 = self.arms.master.fk(q1), self.arms.slave.fk(q2)  # the true arms (the plant)
+        xE = self.law.task_error(np.concatenate([q1, q2]), self.arms)  # (7.15), of the true arms
+        top = tau_op + (self.arms.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
         e_op = float(self.master.energy[1] + self.master.work[0]) if isinstance(self.master, SimDevice) else 0.0
         e_env = float(self.slave.energy[0] + self.slave.work[0]) if isinstance(self.slave, SimDevice) else 0.0
         for name, v in (("q", (q1, q2)), ("qd", (d1, d2)), ("tau", tau), ("tau_cmd", tau_cmd), ("x", (x1, x2)),

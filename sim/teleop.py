@@ -69,6 +69,11 @@ class Teleop:
     to_slave, to_master: the two directions of the channel (default ideal).
     rate [Hz], dt [s] (1/rate must be a whole number of dt), method (ode3|rk4), saturate (clip
     each arm's torque at its limits), stops (hard stops of both arms).
+    plant: the arms simulated, where they differ from the law's models (``pair``), e.g. a slave
+        20 % heavier than the law believes; None: the law's pair. What is physical uses the
+        plant: the integration, the walls' and the coupling's forces (so the measured external
+        torques too), the recorded positions, x_E and the port energies. What the controller
+        computes keeps the law's models: the law, the force observer's model (8.22).
     """
 
     pair: PairRobot
@@ -87,10 +92,22 @@ class Teleop:
     method: str = "rk4"
     saturate: bool = False
     stops: HardStops = dataclasses.field(default_factory=HardStops)
+    plant: PairRobot | None = None
 
     def __post_init__(self) -> None:
         if self.law.robot is not self.pair:
             raise ValueError("the law must be built on this pair (law.robot is not pair)")
+        if self.plant is not None:
+            for side in ("master", "slave"):
+                a, b = getattr(self.pair, side), getattr(self.plant, side)
+                if type(a) is not type(b) or a.n != b.n or a.m != b.m:
+                    raise ValueError(f"plant.{side} must be the law's {side} ({a.name}) with other parameters, "
+                                     f"got {b.name}")
+
+    @property
+    def arms(self) -> PairRobot:
+        """The arms simulated: ``plant``, or the law's pair."""
+        return self.plant if self.plant is not None else self.pair
         for name, env, arm in (("environment", self.environment, self.pair.slave),
                                ("fixtures", self.fixtures, self.pair.master)):
             if env is not None and env.robot is not arm:
@@ -146,7 +163,8 @@ def simulate_teleop(
     nsub = steps_for(1.0 / setup.rate, setup.dt, "dt", "the sample period 1/rate")
     check_recording(nsamples + 1, 10 * n + 8 * pair.m + 24, f"duration = {duration!r} s")
     T, dt = 1.0 / setup.rate, setup.dt
-    plants = (Plant(pair.master, setup.stops), Plant(pair.slave, setup.stops))
+    arms = setup.arms  # the simulated arms; the law and the observer keep the law's models (pair)
+    plants = (Plant(arms.master, setup.stops), Plant(arms.slave, setup.stops))
     y1 = np.concatenate([q0a[:n1], qd0a[:n1]])
     y2 = np.concatenate([q0a[n1:], qd0a[n1:]])
     W1 = _elements(setup.fixtures, setup.coupling)
@@ -189,8 +207,8 @@ def simulate_teleop(
         q1, d1, q2, d2 = y1[:n1].copy(), y1[n1:].copy(), y2[:n2].copy(), y2[n2:].copy()
         # 1. measurements of the external torques
         tau_op = np.asarray(setup.operator(t, q1, d1), float) if setup.operator else zero1
-        te1, f1 = element_torque(pair.master, q1, d1, W1)
-        te2, f2 = element_torque(pair.slave, q2, d2, W2)
+        te1, f1 = element_torque(arms.master, q1, d1, W1)
+        te2, f2 = element_torque(arms.slave, q2, d2, W2)
         tau_sl = np.asarray(setup.slave_forces(t, q2, d2), float) if setup.slave_forces else np.zeros(n2)
         tf1 = obs.estimate(q1, d1, w) if obs is not None else tau_op + te1
         tf2 = te2 + tau_sl
@@ -209,13 +227,13 @@ def simulate_teleop(
         cols["qd"].append(np.concatenate([d1, d2]))
         cols["tau"].append(tau)
         cols["tau_cmd"].append(tau_cmd)
-        cols["x"].append(pair.fk(qfull))
+        cols["x"].append(arms.fk(qfull))
         cols["ref"].append(np.concatenate([tf1, rtf2]))
         cols["z"].append(w.copy())
-        xE = law.task_error(qfull)
+        xE = law.task_error(qfull, arms)
         row = {
             "xE": xE, "xE_norm": float(np.linalg.norm(xE)), "g": out_m.diag.get("g", 0.0),
-            "f_env": f2[0], "f_op": f1[1], "f_fix": f1[0], "tau_op": tau_op + J1T(pair, q1, f1[1]),
+            "f_env": f2[0], "f_op": f1[1], "f_fix": f1[0], "tau_op": tau_op + J1T(arms, q1, f1[1]),
             "E_op": acc1[1] + e_joint_op, "E_env": acc2[0] + e_joint_env, "E_fix": acc1[0],
             "age_to_slave": age_s, "age_to_master": age_m,
             "Mbar_offdiag": out_m.diag["Mbar_offdiag"], "tau_null": out_m.diag["tau_null"],
@@ -234,8 +252,8 @@ def simulate_teleop(
             if setup.coupling_target is not None and setup.coupling is not None:
                 W1[-1, 5 : 5 + pair.master.m] = setup.coupling_target(ts)
             q1s, q2s = y1[:n1].copy(), y2[:n2].copy()
-            for y, plant, tq, W, acc, arm in ((y1, plants[0], tau[:n1] + top, W1, acc1, pair.master),
-                                              (y2, plants[1], tau[n1:] + tsl, W2, acc2, pair.slave)):
+            for y, plant, tq, W, acc, arm in ((y1, plants[0], tau[:n1] + top, W1, acc1, arms.master),
+                                              (y2, plants[1], tau[n1:] + tsl, W2, acc2, arms.slave)):
                 status, j = plant.steps_elements(y, tq, dt, 1, setup.method, W, acc)
                 if status:
                     raise fail("state became non-finite (or the mass matrix indefinite)", ts + dt, arm, j)

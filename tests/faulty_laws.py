@@ -34,8 +34,8 @@ class _Wrap:
         w.done = self.done
         return w
 
-    def task_error(self, q):
-        return self.inner.task_error(q)
+    def task_error(self, q, arms=None):
+        return self.inner.task_error(q, arms)
 
 
 class NaNAfter(_Wrap):

@@ -302,6 +302,25 @@ def test_a_delay_study_is_a_sweep_over_the_channel():
     assert rows[1]["xE_max"] == alone["xE_max"]
 
 
+def test_a_teleoperation_plant_sweep_changes_the_slave_and_the_law_keeps_its_model():
+    """ch7-teleop (1 s) over the simulated slave's mass parameter k1 (0.8, 1, 1.2 times the law's)
+    with friction: the heavier slave lags further behind the master, so the coordination error
+    differs between the rows, and each row equals that plant's run alone."""
+    short = scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0}).model_dump(mode="json")
+    spec = BatchSpec(scenario=short, sweep={"type": "grid", "params": {"plant.slave.scale.k1": [0.8, 1.0, 1.2],
+                                                                       "plant.slave.friction": [[0.01, 0.01, 0.01]]}},
+                     metrics=("xE_max", "xE_rms"))
+    rows = run_batch(spec, workers=2)
+    assert [r["status"] for r in rows] == ["finished"] * 3, rows
+    x = [r["xE_rms"] for r in rows]
+    assert len(set(x)) == 3, x  # the plant changed each run
+    nominal = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0})).summary
+    assert nominal["xE_rms"] not in x  # with friction even k1 = 1 is not the law's model
+    alone = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0, "plant.slave.scale.k1": 1.2,
+                                                                        "plant.slave.friction": [0.01, 0.01, 0.01]})).summary
+    assert rows[2]["xE_rms"] == alone["xE_rms"] and rows[2]["xE_max"] == alone["xE_max"]
+
+
 def test_the_dask_backend_gives_the_local_table(tmp_path):
     """A Dask LocalCluster on 127.0.0.1 (2 worker processes, no dashboards): the same batch
     (a random sample over a gain and the plant) gives the local backend's table, row for

@@ -53,11 +53,11 @@ def _lockstep(sc, rate, n):
     return exp, rows
 
 
-def _close(a, b, name):
+def _close(a, b, name, tol=1e-9):
     a, b = np.asarray(a, float).reshape(len(b), -1), np.asarray(b, float).reshape(len(b), -1)
     scale = np.maximum(np.abs(b).max(axis=0), 1e-6)  # a floor [SI] for signals that stay ~0 (x_E of ch7-teleop)
     worst = float((np.abs(a - b) / scale).max()) if a.size else 0.0
-    assert worst <= 1e-9, f"{name}: {worst:.2e} relative"
+    assert worst <= tol, f"{name}: {worst:.2e} relative"
 
 
 @pytest.mark.parametrize("sid", list(CASES))
@@ -115,6 +115,56 @@ def test_a_changed_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_mod
     assert apart > 1e-5  # the law did not get the plant's parameters (measured 3e-4 m)
 
 
+SLAVE_PLANT = {"plant.slave.scale.p1": 1.2, "plant.slave.scale.l1": 1.05, "plant.slave.friction": [0.01, 0.01, 0.01]}
+MASTER_PLANT = {"plant.master.scale.k4": 1.2, "plant.master.friction": [0.002, 0.002]}
+
+
+# The slave changed: the whole run, through the contact (from 8.0 s), to 1e-8: the master's path
+# passes near a kinematic singularity at 7.36 s (cond(J_1) = 5e3 at the sample; the law inverts
+# J_1), which takes the two computations' roundoff to 1.1e-9 in tau (measured). Both changed: up to 7.3 s,
+# to 1e-9, because the heavier master's path crosses the singularity at 7.40 s (cond(J_1) = 1e4),
+# where two correct computations part by 1e-7 (as ch8 at 1 kHz does, CASES).
+@pytest.mark.parametrize("sets, duration, tol", [(SLAVE_PLANT, 12.0, 1e-8), ({**SLAVE_PLANT, **MASTER_PLANT}, 7.3, 1e-9)],
+                         ids=["slave", "master-and-slave"])
+def test_a_changed_teleop_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_models(sets, duration, tol):
+    """ch8 at 100 Hz (force observer, virtual coupling, wall) with a slave 20 % heavier in p1,
+    its first link 5 % longer, and a master 20 % heavier in k4, all with friction the law does
+    not know: the worker's sim devices integrate the changed arms (lockstep equals the offline
+    run to 1e-9, through the contact), the walls act on the true slave, and the law and the
+    observer keep the nominal models, so the run differs from the nominal plant's."""
+    sc = scenarios.with_overrides(scenarios.load("ch8-teleop-redundant-100hz"),
+                                  {"options.saturate": True, "duration": duration, **sets})
+    built = scenarios.build(sc)
+    pair, arms = built.robot, built.plant
+    assert arms is not pair and built.law.robot is pair and built.teleop.observer.robot is pair.master
+    assert arms.slave.phi_dyn[0] == pytest.approx(1.2 * pair.slave.phi_dyn[0], rel=1e-15)
+    assert arms.slave.phi_kin[0] == pytest.approx(1.05 * pair.slave.phi_kin[0], rel=1e-15)
+    assert arms.slave.phi_dyn[1] == pair.slave.phi_dyn[1]
+    off = simulate_teleop(built.teleop, built.q0, duration=duration)
+    exp, rows = _lockstep(sc, sc.rate, len(off.t))
+    assert exp._fast is not None  # the compiled tick
+    np.testing.assert_array_equal(exp.slave.robot.phi_kin, arms.slave.phi_kin)  # the worker's own build
+    np.testing.assert_array_equal(exp.law.robot.slave.phi_kin, pair.slave.phi_kin)
+    if "plant.master.friction" in sets:
+        assert arms.master.phi_dyn[0] == pytest.approx(1.2 * pair.master.phi_dyn[0], rel=1e-15)  # k4: omni_2d's first
+        np.testing.assert_array_equal(exp.master.robot.fd, [0.002, 0.002])
+        np.testing.assert_array_equal(exp.law.robot.master.fd, pair.master.fd)
+    for name, ref in [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("x", off.x), ("xE", off.diag["xE"]),
+                      ("f_env", off.diag["f_env"]), ("E_env", off.diag["E_env"]), ("tau_f_hat", off.diag["tau_f_hat"])]:
+        _close(exp.layout.block(rows, name), ref, name, tol)
+    if duration > 7.5:
+        assert np.abs(off.diag["f_env"]).max() > 1e-3  # the contact is in the comparison
+    # the recorded slave position is the true arm's: its forward kinematics, not the law's model's
+    q2 = off.q[-1, 2:]
+    np.testing.assert_allclose(off.x[-1, 2:], arms.slave.fk(q2), rtol=0, atol=1e-12)
+    assert np.abs(arms.slave.fk(q2) - pair.slave.fk(q2)).max() > 1e-3
+    nominal = simulate_teleop(scenarios.build(scenarios.with_overrides(sc, {"plant": {}})).teleop, built.q0,
+                              duration=duration)
+    apart = np.abs(off.q - nominal.q).max()
+    print(f"the changed plant's joints differ from the nominal one's by up to {apart:.2e} rad")
+    assert apart > 1e-3
+
+
 def test_a_changed_plant_is_refused_by_name_where_it_cannot_apply():
     sc = scenarios.load("ch3-emk-nullspace")
     with pytest.raises(scenarios.ScenarioError, match=r"plant.scale.k1: planar_rrr has no parameter 'k1'.*p1, p2"):
@@ -128,6 +178,18 @@ def test_a_changed_plant_is_refused_by_name_where_it_cannot_apply():
     changed = scenarios.with_overrides(sc, {"plant.scale.p1": 1.1})
     with pytest.raises(ValueError, match=r"scenario.plant = .*device = 'omni' is a real arm"):
         ExperimentSpec(scenario=changed, device="omni")
+    tele = scenarios.load("ch7-teleop")
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.slave.scale.p1: omni has no parameter 'p1'.*k1, k2"):
+        scenarios.with_overrides(tele, {"plant.slave.scale.p1": 1.1})
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.master.friction: give 3 coefficients"):
+        scenarios.with_overrides(tele, {"plant.master.friction": [0.1]})
+    with pytest.raises(scenarios.ScenarioError, match=r"plant.wrist"):
+        scenarios.with_overrides(tele, {"plant.wrist.scale.k1": 1.1})
+    # on a real master only the simulated slave may change
+    with pytest.raises(ValueError, match=r"scenario.plant.master = .*device = 'omni' is a real arm"):
+        ExperimentSpec(scenario=scenarios.with_overrides(tele, {"plant.master.scale.k1": 1.1}), device="omni")
+    spec = ExperimentSpec(scenario=scenarios.with_overrides(tele, {"plant.slave.scale.k1": 1.1}), device="omni")
+    assert spec.scenario.plant.slave.scale == {"k1": 1.1}
 
 
 def test_ch5_converges_in_the_worker_with_missed_ticks():

@@ -637,8 +637,16 @@ def test_bad_commands_are_refused_with_the_field_and_nothing_changes(tmp_path):
     assert np.all(_col(data, cols, "f_env") == 0.0)
 
 
-@pytest.mark.parametrize("scenario", ["ch7-teleop-offset", "ch8-teleop-redundant", "ch8-teleop-redundant-100hz"])
-def test_compiled_tick_equals_the_python_tick(scenario):
+# the last: plants other than the law's models (a heavier master with friction, a heavier slave
+# with a longer first link): what is physical uses the devices' arms, the law and observer not
+PLANT = {"plant.master.scale.k4": 1.2, "plant.master.friction": [0.002, 0.002], "plant.slave.scale.p1": 1.2,
+         "plant.slave.scale.l1": 1.05, "plant.slave.friction": [0.01, 0.01, 0.01]}
+
+
+@pytest.mark.parametrize("scenario, overrides", [("ch7-teleop-offset", {}), ("ch8-teleop-redundant", {}),
+                                                 ("ch8-teleop-redundant-100hz", {}), ("ch8-teleop-redundant", PLANT)],
+                         ids=["ch7-teleop-offset", "ch8-teleop-redundant", "ch8-teleop-redundant-100hz", "ch8-plant"])
+def test_compiled_tick_equals_the_python_tick(scenario, overrides):
     """server/_fast_tick.py (compiled tick and law kernel) against TeleopExperiment's Python
     tick running the law's NumPy reference, in-process, over 2500 ticks with a gain change and
     a moved operator target in the middle."""
@@ -646,7 +654,7 @@ def test_compiled_tick_equals_the_python_tick(scenario):
 
     recs = []
     for fast in (True, False):
-        exp = build(ExperimentSpec(scenario=scenario))
+        exp = build(ExperimentSpec(scenario=scenario, overrides=overrides))
         exp.use_fast = fast
         assert exp._fast is not None and exp.setup.law is exp.law
         exp.law.compiled = fast  # the Python tick runs reference_compute
