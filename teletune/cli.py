@@ -590,8 +590,16 @@ def _cmd_precompile(args: argparse.Namespace) -> int:
             bar.update(1)
             _load_compiled_code((sid,))
             bar.update(1)
-    out = {"cache": str(CACHE_DIR), "scenarios": len(ids), "seconds": round(time.perf_counter() - t0, 2)}
-    print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s)")
+    from server import hd
+
+    try:  # the Omni's servo callback in C (server/hd_servo.c), for a device plugged in later
+        servo = str(hd.servo_library()._name)
+    except (hd.HDServoUnavailable, OSError) as exc:
+        servo = f"not built: {exc}"
+    out = {"cache": str(CACHE_DIR), "scenarios": len(ids), "seconds": round(time.perf_counter() - t0, 2),
+           "omni_servo": servo}
+    print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s); "
+          f"the Omni's servo callback: {servo}")
     return 0
 
 

@@ -54,14 +54,20 @@ def _until(cond, timeout=5.0, what="the condition"):
         time.sleep(1e-3)
 
 
-def test_device_round_trip_errors_and_unschedule(fake_lib, tmp_path, monkeypatch):
+@pytest.mark.parametrize("servo", ["c", "python"])
+def test_device_round_trip_errors_and_unschedule(fake_lib, tmp_path, monkeypatch, servo):
+    """The servo callback in C (the default where gcc is) and in Python (the fallback): state
+    in, torque out in mN m, errors latched by name and cleared, unscheduled on close after a
+    frame committed zero."""
     log = tmp_path / "hd.log"
     monkeypatch.setenv("FAKE_HD_LOG", str(log))  # read by the stand-in when its scheduler stops
     lib = hd.load(fake_lib)
     raw = ctypes.CDLL(fake_lib)  # the same library: the test hooks
     raw.fake_active_callbacks.restype = ctypes.c_int
     raw.fake_frames.restype = ctypes.c_int
-    dev = hd.HDDevice(lib)
+    raw.fake_set_angles((ctypes.c_double * 3)(0.1, 0.2, 0.3))  # at rest where the stand-in starts
+    dev = hd.HDDevice(lib, servo=servo)
+    assert dev.servo == servo
     buf = (ctypes.c_double * 3)()
 
     def sent():
@@ -80,10 +86,10 @@ def test_device_round_trip_errors_and_unschedule(fake_lib, tmp_path, monkeypatch
         _until(lambda: raw.fake_frames() > f0 + 20, what="twenty more frames")
         q1, qd1 = dev.state()
         assert qd1[0] > 0 and qd1[1] < 0 and q1[0] > 0.1  # the simulated joints move with the torque
-        raw.fake_push_error(0x0302)
+        raw.fake_push_error(0x0203)
         raw.fake_push_error(0x1234)  # a code the binding does not know: named, no KeyError
         _until(lambda: len(dev.latched()) == 2, what="two latched errors")
-        assert dev.latched() == ["HD_COMM_ERROR", "HD_UNKNOWN_0x1234"]
+        assert dev.latched() == ["HD_EXCEEDED_MAX_VELOCITY", "HD_UNKNOWN_0x1234"]
         _until(lambda: sent() == [0.0, 0.0, 0.0], what="the zero torque of a latched fault")
         dev.clear_faults()
         _until(lambda: sent() == [10.0, -20.0, 0.0], what="the torque after the faults are cleared")
@@ -128,7 +134,8 @@ def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path):
                  "--out", str(tmp_path), "--json", env={"FAKE_HD_ERROR_AFTER": "300"})
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])
-    assert [f["fault"] for f in s["faults"]] == ["device:HD_COMM_ERROR"]
+    # HD_COMM_ERROR is a scheduler error: the servo callback ended (HD_CALLBACK_DONE), the run goes on safe
+    assert [f["fault"] for f in s["faults"]] == ["device:HD_COMM_ERROR (a scheduler error: the servo loop ended)"]
     assert s["loop"]["ticks"] + s["loop"]["missed_ticks"] == 1000
 
 
@@ -258,11 +265,13 @@ def test_no_torque_goes_out_before_the_device_is_calibrated(fake_lib):
 
 
 def test_an_exception_inside_the_frame_still_ends_it(fake_lib):
-    """A torque buffer that breaks inside the frame: the fault is latched, the frame ended
-    (no HD_ILLEGAL_BEGIN on the next one), and once mended the next frames send torque."""
+    """The Python callback (the fallback without gcc; the C callback has no exceptions and one
+    path through its frame): a torque buffer that breaks inside the frame: the fault is
+    latched, the frame ended (no HD_ILLEGAL_BEGIN on the next one), and once mended the next
+    frames send torque."""
     lib = hd.load(fake_lib)
     raw = _hooks(fake_lib)
-    dev = hd.HDDevice(lib)
+    dev = hd.HDDevice(lib, servo="python")
     good = dev._tbuf
     try:
         dev._tbuf = (ctypes.c_double * 1)()  # index 1 raises IndexError inside the frame
@@ -281,7 +290,8 @@ def test_an_exception_inside_the_frame_still_ends_it(fake_lib):
         dev.close()
 
 
-def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fake_lib):
+@pytest.mark.parametrize("servo", ["c", "python"])
+def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fake_lib, servo):
     """The binding clamps each joint to (200, 350, 200) mN m by default (configurable), at
     HD_MAX_SCHEDULER_PRIORITY; HD_WARM_MOTORS turns force output off and latches a named
     fault; hdDisableDevice is left out on close unless asked for."""
@@ -293,7 +303,7 @@ def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fak
         raw.fake_last_torque(buf)
         return list(buf)
 
-    dev = hd.HDDevice(lib)
+    dev = hd.HDDevice(lib, servo=servo)
     calls = raw.fake_disable_device_calls()
     try:
         assert raw.fake_schedule_priority() == hd.HD_MAX_SCHEDULER_PRIORITY
@@ -310,7 +320,7 @@ def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fak
     finally:
         dev.close()
     assert raw.fake_disable_device_calls() == calls  # left out by default (FireWire Omnis crash)
-    dev = hd.HDDevice(lib, torque_limits_mNm=(50.0, 60.0, 70.0), disable_device=True)
+    dev = hd.HDDevice(lib, torque_limits_mNm=(50.0, 60.0, 70.0), disable_device=True, servo=servo)
     try:
         dev.set_torque(np.array([-1.0, 1.0, -1.0]))
         _until(lambda: sent() == [-50.0, 60.0, -70.0], what="the configured clamp")
@@ -319,3 +329,144 @@ def test_joint_torques_are_clamped_per_joint_and_warm_motors_turn_forces_off(fak
     assert raw.fake_disable_device_calls() == calls + 1
     with pytest.raises(ValueError, match=r"torque_limits_mNm = .*three finite limits > 0"):
         hd.HDDevice(lib, torque_limits_mNm=(100.0, float("nan"), 100.0))
+
+
+# -- the servo callback in C, scheduler errors, motor temperatures, two devices (issue 16) -------
+def _hold_the_gil(seconds, hold_s=0.02):
+    """A Python thread that holds the GIL for ``hold_s`` at a time (libc's usleep through
+    ctypes.PyDLL, which does not release it), again and again for ``seconds``."""
+    import threading
+
+    libc = ctypes.PyDLL(None)
+
+    def run():
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            libc.usleep(int(hold_s * 1e6))
+            time.sleep(1e-4)  # let the others have the GIL for a moment
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def _periods_while(dev, busy, seconds=1.0):
+    n0 = int(dev._s.nperiods)
+    th = _hold_the_gil(seconds) if busy else None
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        time.sleep(0.01)
+    if th is not None:
+        th.join()
+    new = int(dev._s.nperiods) - n0
+    return dev.periods_us()[-new:] if new else np.zeros(0)
+
+
+def test_a_python_thread_holding_the_gil_does_not_stall_the_c_servo_callback(fake_lib, monkeypatch):
+    """With the stand-in's watchdog armed (a callback call longer than 5 ms turns forces off
+    and pushes HD_FORCE_ERROR), a thread that holds the GIL 20 ms at a time for a second: the C
+    callback's period p99 stays what it is without the thread, and the watchdog never trips.
+    The Python callback, under the same thread, stalls for the GIL and trips it (so this test
+    can tell the two apart)."""
+    monkeypatch.setenv("FAKE_HD_WATCHDOG_MS", "5")  # read when the stand-in's scheduler starts
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    raw.fake_watchdog_trips.restype = ctypes.c_int
+    raw.fake_set_angles((ctypes.c_double * 3)(0.1, 0.2, 0.3))
+    raw.fake_reset_watchdog()
+    dev = hd.HDDevice(lib, servo="c")
+    try:
+        quiet = _periods_while(dev, busy=False)
+        busy = _periods_while(dev, busy=True)
+        trips = raw.fake_watchdog_trips()
+        faults = dev.latched()
+    finally:
+        dev.close()
+    p_quiet, p_busy = np.percentile(quiet, 99), np.percentile(busy, 99)
+    print(f"C servo period p99: {p_quiet:.0f} us alone, {p_busy:.0f} us with a thread holding the GIL 20 ms at a time")
+    assert len(quiet) > 500 and len(busy) > 500
+    assert trips == 0 and faults == [], (trips, faults)
+    assert p_busy < 4000 and p_busy < 1.5 * p_quiet + 500, (p_quiet, p_busy)
+    # the Python callback under the same load
+    raw.fake_reset_watchdog()
+    dev = hd.HDDevice(lib, servo="python")
+    try:
+        busy_py = _periods_while(dev, busy=True)
+        trips_py = raw.fake_watchdog_trips()
+        _until(lambda: any("HD_FORCE_ERROR" in f for f in dev.latched()), what="the watchdog's HD_FORCE_ERROR latched")
+    finally:
+        dev.close()
+    print(f"Python servo period p99 with the same thread: {np.percentile(busy_py, 99):.0f} us, watchdog trips {trips_py}")
+    assert trips_py > 0 and np.percentile(busy_py, 99) > 15000
+
+
+def test_a_scheduler_error_ends_the_callback_and_temperatures_are_read_where_reported(fake_lib):
+    """HD_COMM_ERROR (hduIsSchedulerError): the callback returns HD_CALLBACK_DONE, so the
+    scheduler drops it, and the fault says the servo loop ended. HD_MOTOR_TEMPERATURE is read
+    every 100 frames where the device reports it; a device without it (HD_INVALID_ENUM) is no
+    fault, and the binding stops asking."""
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    raw.fake_set_temperature((ctypes.c_double * 3)(0.31, 0.42, 0.53), 1)
+    dev = hd.HDDevice(lib, servo="c")
+    try:
+        _until(lambda: dev.temperature() is not None, what="a temperature read")
+        np.testing.assert_array_equal(dev.temperature(), [0.31, 0.42, 0.53])
+        raw.fake_push_error(0x0302)
+        _until(lambda: not dev.running, what="the callback ending")
+        assert dev.latched() == ["HD_COMM_ERROR (a scheduler error: the servo loop ended)"]
+        assert raw.fake_active_callbacks() == 0  # the stand-in's scheduler dropped it on HD_CALLBACK_DONE
+        c = dev.callbacks
+        time.sleep(0.02)
+        assert dev.callbacks == c
+    finally:
+        dev.close()
+    raw.fake_set_temperature((ctypes.c_double * 3)(0.0, 0.0, 0.0), 0)
+    try:
+        dev = hd.HDDevice(lib, servo="c")
+        try:
+            _until(lambda: dev.callbacks > 250, what="250 callbacks")
+            assert dev.temperature() is None and dev.latched() == [] and dev._s.read_temperature == 0
+        finally:
+            dev.close()
+    finally:
+        raw.fake_set_temperature((ctypes.c_double * 3)(0.2, 0.3, 0.4), 1)
+
+
+def test_two_devices_by_name_on_one_scheduler_each_with_its_own_current_device(fake_lib):
+    """HDDevices(["Left", "Right"]): two stand-in devices, one scheduler; each callback makes
+    its device current before its frame (the stand-in refuses and counts a frame begun on
+    another device), each gets its own torque and reports its own angles."""
+    lib = hd.load(fake_lib)
+    raw = _hooks(fake_lib)
+    for name in ("fake_current_mismatches", "fake_device_index", "fake_dev_enabled", "fake_dev_frames"):
+        getattr(raw, name).restype = ctypes.c_int
+    raw.fake_device_index.argtypes = [ctypes.c_char_p]
+    m0 = raw.fake_current_mismatches()
+    devs = hd.HDDevices(lib, ["Left", "Right"], servo="c")
+    try:
+        left, right = raw.fake_device_index(b"Left"), raw.fake_device_index(b"Right")
+        assert left >= 0 and right >= 0 and left != right
+        raw.fake_dev_set_angles(left, (ctypes.c_double * 3)(0.1, 0.2, 0.3))
+        raw.fake_dev_set_angles(right, (ctypes.c_double * 3)(-0.4, 0.5, 0.6))
+        assert raw.fake_dev_enabled(left, hd.HD_FORCE_OUTPUT) == 1 and raw.fake_dev_enabled(right, hd.HD_FORCE_OUTPUT) == 1
+        f0 = raw.fake_dev_frames(right)
+        _until(lambda: raw.fake_dev_frames(right) > f0 + 5, what="frames on the second device")
+        np.testing.assert_allclose(devs[0].state()[0], [0.1, 0.2, 0.3], atol=1e-12)
+        np.testing.assert_allclose(devs[1].state()[0], [-0.4, 0.5, 0.6], atol=1e-12)
+        devs[0].set_torque(np.array([0.01, 0.0, 0.0]))
+        devs[1].set_torque(np.array([0.0, -0.02, 0.0]))
+        buf = (ctypes.c_double * 3)()
+
+        def sent(i):
+            raw.fake_dev_last_torque(i, buf)
+            return list(buf)
+
+        _until(lambda: sent(left) == [10.0, 0.0, 0.0] and sent(right) == [0.0, -20.0, 0.0], what="each device's torque")
+        assert raw.fake_current_mismatches() == m0 and devs[0].latched() == [] and devs[1].latched() == []
+        assert raw.fake_scheduler_running() == 1 and raw.fake_active_callbacks() == 2
+    finally:
+        devs.close()
+    assert raw.fake_scheduler_running() == 0 and raw.fake_active_callbacks() == 0
+    assert raw.fake_dev_enabled(left, hd.HD_FORCE_OUTPUT) == 0 and raw.fake_dev_enabled(right, hd.HD_FORCE_OUTPUT) == 0
+    assert sent(left) == [0.0, 0.0, 0.0] and sent(right) == [0.0, 0.0, 0.0]  # zero committed before the stop
