@@ -203,7 +203,8 @@ class ServoState(ctypes.Structure):
         ("read_temperature", ctypes.c_int32), ("limits_mNm", ctypes.c_double * 3), ("vel_wc", ctypes.c_double),
         ("cmd_seq", ctypes.c_uint32), ("pad0", ctypes.c_uint32), ("tau_mNm", ctypes.c_double * 3),
         ("state_seq", ctypes.c_uint32), ("pad1", ctypes.c_uint32), ("q", ctypes.c_double * 3), ("qd", ctypes.c_double * 3),
-        ("t", ctypes.c_double), ("sent_mNm", ctypes.c_double * 3), ("temperature", ctypes.c_double * 3),
+        ("t", ctypes.c_double), ("sent_mNm", ctypes.c_double * 3), ("position_mm", ctypes.c_double * 3),
+        ("temperature", ctypes.c_double * 3),
         ("callbacks", ctypes.c_int64), ("calibrated", ctypes.c_int32), ("calibration", ctypes.c_uint32),
         ("updates", ctypes.c_int32), ("faulted", ctypes.c_int32), ("stop", ctypes.c_int32), ("done", ctypes.c_int32),
         ("nfaults", ctypes.c_uint32), ("faults", ctypes.c_uint32 * 16), ("nperiods", ctypes.c_uint32),
@@ -305,6 +306,7 @@ class HDDevice:
         self.faults: list[str] = []
         self._seen = 0  # fault codes of the struct already named in self.faults
         self._buf = (ctypes.c_double * 3)()
+        self._pbuf = (ctypes.c_double * 3)()
         self._tbuf = (ctypes.c_double * 3)()
         self._last_state = (np.zeros(3), np.zeros(3))
         styles = ctypes.c_int(0)
@@ -400,6 +402,7 @@ class HDDevice:
             lib.hdBeginFrame(self.handle)
             try:  # the frame ends in every path: an open frame fails every later one
                 lib.hdGetDoublev(HD_CURRENT_JOINT_ANGLES, self._buf)
+                lib.hdGetDoublev(HD_CURRENT_POSITION, self._pbuf)
                 if not s.calibrated:
                     s.calibration = status = int(lib.hdCheckCalibration())
                     if status == HD_CALIBRATION_NEEDS_UPDATE:
@@ -424,6 +427,7 @@ class HDDevice:
                     s.qd[i] += a * ((q[i] - s.q[i]) / dt - s.qd[i])
                 s.q[i] = q[i]
                 s.sent_mNm[i] = self._tbuf[i]
+                s.position_mm[i] = self._pbuf[i]
             s.t = t
             s.state_seq += 1
             s.callbacks += 1
@@ -483,6 +487,17 @@ class HDDevice:
                     self._last_state = (q, qd)
                     break
         return self._last_state[0].copy(), self._last_state[1].copy()
+
+    def reading(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q [rad], HD_CURRENT_POSITION [mm]) of one servo read (for ``teletune omni check``)."""
+        s = self._s
+        for _ in range(100):
+            a = s.state_seq
+            if a % 2 == 0:
+                q, p = np.array(s.q[:3]), np.array(s.position_mm[:3])
+                if s.state_seq == a:
+                    return q, p
+        raise RuntimeError("the servo thread did not finish a write within 100 tries")
 
     def sent(self) -> np.ndarray:
         """The torque the last frame committed [N m]."""

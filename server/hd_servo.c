@@ -8,7 +8,7 @@
  * (server/hd.py declares the same layout with ctypes), each direction a seqlock.
  *
  * Per call, for its device: hdMakeCurrentDevice (several devices), hdBeginFrame, the joint
- * angles, the calibration check until HD_CALIBRATION_OK (an update where libHD asks for one),
+ * angles and the Cartesian position (for `teletune omni check`), the calibration check until HD_CALIBRATION_OK (an update where libHD asks for one),
  * the torque command clamped per joint (zero until calibrated and while a fault is latched),
  * hdEndFrame (every path ends the frame it began), the joint rates (first-order filtered
  * difference), the motor temperatures every 100 calls where the device reports them, and the
@@ -30,6 +30,7 @@ typedef struct { unsigned int errorCode; int internalErrorCode; HHD hHD; } HDErr
 #define HD_CALLBACK_DONE 0u
 #define HD_CALLBACK_CONTINUE 1u
 #define HD_CURRENT_JOINT_ANGLES 0x2100u
+#define HD_CURRENT_POSITION 0x2050u
 #define HD_CURRENT_JOINT_TORQUE 0x2703u
 #define HD_MOTOR_TEMPERATURE 0x2605u
 #define HD_FORCE_OUTPUT 0x4000u
@@ -70,6 +71,7 @@ typedef struct {
     double q[3], qd[3];         /* [rad], [rad/s] */
     double t;                   /* [s] CLOCK_MONOTONIC of the read */
     double sent_mNm[3];         /* what the frame committed */
+    double position_mm[3];      /* HD_CURRENT_POSITION [mm], the device's frame */
     double temperature[3];      /* HD_MOTOR_TEMPERATURE as reported (NaN: none read) */
     /* status */
     volatile int64_t callbacks;
@@ -133,11 +135,12 @@ unsigned int teletune_servo(void *data) {
     s->t_prev = t;
     if (s->make_current_each) s->make_current(s->handle);
 
-    double q[3] = {0.0, 0.0, 0.0}, tau[3] = {0.0, 0.0, 0.0}, temp[3] = {NAN, NAN, NAN};
+    double q[3] = {0.0, 0.0, 0.0}, pos[3] = {0.0, 0.0, 0.0}, tau[3] = {0.0, 0.0, 0.0}, temp[3] = {NAN, NAN, NAN};
     int read_temp = s->read_temperature && (s->callbacks % TEMPERATURE_EVERY) == 0;
     unsigned int temp_error = 0;
     s->begin_frame(s->handle);
     s->get_doublev(HD_CURRENT_JOINT_ANGLES, q);
+    s->get_doublev(HD_CURRENT_POSITION, pos);
     if (!s->calibrated) {  /* the drivers' rule: no torque before HD_CALIBRATION_OK */
         unsigned int st = s->check_calibration();
         s->calibration = st;
@@ -172,6 +175,7 @@ unsigned int teletune_servo(void *data) {
         if (dt > 0.0) s->qd[i] += a * ((q[i] - s->q[i]) / dt - s->qd[i]);
         s->q[i] = q[i];
         s->sent_mNm[i] = tau[i];
+        s->position_mm[i] = pos[i];
         if (read_temp && temp_error == 0) s->temperature[i] = temp[i];
     }
     s->t = t;

@@ -499,6 +499,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default out/NAME)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_batch)
+    p = sub.add_parser("omni", help="the PHANToM Omni on this machine")
+    osub = p.add_subparsers(dest="omni_cmd", required=True)
+    p = osub.add_parser("check", help="self-test with the device attached: calibration, the joint angles against "
+                        "the model's kinematics (2.46), the torque signs")
+    p.add_argument("--device", help="the device's name as OpenHaptics knows it (default: the default device)")
+    p.add_argument("--libhd", help="path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
+    p.add_argument("--seconds", type=float, default=5.0, help="how long to read while you move the stylus (default 5)")
+    p.add_argument("--torque", type=float, default=25.0, help="the test torque per joint [mN m] (default 25, at most 100)")
+    p.add_argument("--yes", action="store_true", help="apply the test torques without asking (scripts)")
+    p.add_argument("--no-torque", action="store_true", help="skip the torque test")
+    p.add_argument("--wait", type=float, default=10.0, help="how long to wait for the calibration [s] (default 10)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_omni_check)
     p = sub.add_parser("precompile", help="compile and cache every kernel (make install runs it; later runs start at once)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_precompile)
@@ -563,6 +576,33 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     print(json.dumps(summary) if args.json else
           f"{len(rows)} runs, {failed} failed, {stopped} cut by a stop rule; results in {out}/")
     return 0
+
+
+def _cmd_omni_check(args: argparse.Namespace) -> int:
+    """``teletune omni check``: exit 0 when everything is as expected, 1 with findings to look
+    at, 2 when the library or the device cannot be opened."""
+    from server import hd
+
+    from .omni_check import check, report
+
+    def ask(question: str) -> bool:
+        if not sys.stdin.isatty():
+            print("no terminal to confirm the torque test: skipped (--yes applies it)", file=sys.stderr)
+            return False
+        return input(question).strip().lower() in ("y", "yes")
+
+    try:
+        found = check(args.libhd, args.device, seconds=args.seconds, torque_mNm=args.torque,
+                      yes=args.yes and not args.no_torque, confirm=None if args.no_torque else ask,
+                      say=(lambda m: print(m, file=sys.stderr)), calibration_timeout=args.wait)
+    except (hd.HDUnavailable, hd.HDError, hd.HDServoUnavailable) as exc:
+        print(f"teletune omni check: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"teletune omni check: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(found) if args.json else report(found))
+    return 0 if found["ok"] else 1
 
 
 def _cmd_precompile(args: argparse.Namespace) -> int:

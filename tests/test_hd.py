@@ -470,3 +470,36 @@ def test_two_devices_by_name_on_one_scheduler_each_with_its_own_current_device(f
     assert raw.fake_scheduler_running() == 0 and raw.fake_active_callbacks() == 0
     assert raw.fake_dev_enabled(left, hd.HD_FORCE_OUTPUT) == 0 and raw.fake_dev_enabled(right, hd.HD_FORCE_OUTPUT) == 0
     assert sent(left) == [0.0, 0.0, 0.0] and sent(right) == [0.0, 0.0, 0.0]  # zero committed before the stop
+
+
+# -- teletune omni check ----------------------------------------------------------------------
+CHECK_ENV = {"FAKE_HD_WANDER": "0.3", "FAKE_HD_WANDER_S": "2.5", "FAKE_HD_POSITION_OFFSET": "12.5,-30,4"}
+
+
+def test_omni_check_reports_the_offset_the_stand_in_was_built_with_and_the_torque_signs(fake_lib):
+    """The stand-in reports HD_CURRENT_POSITION as (2.46) x 1000 plus (12.5, -30, 4) mm while a
+    'hand' moves its joints: the check fits that offset (to 0.01 mm, no residual) with the
+    angles as reported, and every joint moves with the sign of its test torque."""
+    p = teletune("omni", "check", "--libhd", fake_lib, "--seconds", "2", "--torque", "2", "--yes", "--json", env=CHECK_ENV)
+    assert p.returncode == 0, p.stdout + p.stderr
+    found = json.loads(p.stdout)
+    assert found["ok"] and found["calibrated"] and found["servo"] == "c", found
+    assert found["best"] == "as reported" and found["theta1_sign"] == "as the model"
+    assert found["offset_mm"] == pytest.approx([12.5, -30.0, 4.0], abs=0.01) and found["residual_mm"] < 0.01
+    assert min(f["residual_mm"] for k, f in found["fits"].items() if k != "as reported") > 10.0  # the mappings differ
+    assert [r["sign"] for r in found["torque_test"]] == ["positive"] * 3
+    assert found["motor_temperature"] == pytest.approx([0.2, 0.3, 0.4]) and found["faults"] == []
+
+
+def test_omni_check_finds_a_flipped_theta1_and_an_uncalibrated_device(fake_lib):
+    p = teletune("omni", "check", "--libhd", fake_lib, "--seconds", "2", "--no-torque", env={**CHECK_ENV, "FAKE_HD_FLIP_Q0": "1"})
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "best: theta1 negated; theta1 looks flipped" in p.stdout and "PROBLEM: the reported position fits" in p.stdout
+    assert "torque test: skipped" in p.stdout
+    p = teletune("omni", "check", "--libhd", fake_lib, "--wait", "0.3", "--json", env={"FAKE_HD_CALIBRATION": "0x5002"})
+    assert p.returncode == 1, p.stdout + p.stderr
+    found = json.loads(p.stdout)
+    assert found["calibrated"] is False and found["calibration"] == "HD_CALIBRATION_NEEDS_MANUAL_INPUT"
+    assert "put the stylus in the inkwell" in found["problems"][0]
+    p = teletune("omni", "check", "--libhd", fake_lib, "--torque", "500")
+    assert p.returncode == 2 and "torque_mNm = 500.0: allowed 0 < torque <= 100 mN m" in p.stderr

@@ -10,7 +10,12 @@
  * or HD_INVALID_ENUM for a device without them), an optional watchdog (a callback call that
  * lasts longer than FAKE_HD_WATCHDOG_MS turns every device's forces off and pushes
  * HD_FORCE_ERROR, as a stalled servo loop does to a real device), and records the largest
- * torque each joint was sent. Test hooks (fake_*) inject errors and states and read what the
+ * torque each joint was sent. HD_CURRENT_POSITION [mm] is the Omni model's forward kinematics
+ * (2.46) x 1000 plus FAKE_HD_POSITION_OFFSET ("x,y,z" mm), with theta_1 negated when
+ * FAKE_HD_FLIP_Q0 is set (a device whose sign differs); FAKE_HD_WANDER=A [rad] moves the
+ * joints along slow sines of amplitude A until the first torque is sent or FAKE_HD_WANDER_S
+ * seconds of frames have passed (a user moving the stylus, who then lets go).
+ * Test hooks (fake_*) inject errors and states and read what the
  * binding did; those without a device index act on the first device (the default one).
  * Built by tests/conftest.py with gcc. */
 #include <math.h>
@@ -37,7 +42,7 @@ typedef struct {
     unsigned int calibration, last_style; /* 0x5000 OK, 0x5001 needs update, 0x5002 needs manual input */
     int styles, updates, has_temperature;
     double grip[3];
-    int gripped;
+    int gripped, touched; /* touched: a torque was sent (the wandering hand lets go) */
 } device;
 
 static device devs[MAXDEV];
@@ -58,7 +63,8 @@ static void init_device(device *d, const char *name) {
     snprintf(d->name, sizeof d->name, "%s", name);
     d->used = 1;
     d->q[0] = 0.1; d->q[1] = 0.2; d->q[2] = 0.3;
-    d->calibration = 0x5000;
+    const char *cal = getenv("FAKE_HD_CALIBRATION"); /* a device that starts in another state */
+    d->calibration = cal ? (unsigned int)strtoul(cal, 0, 0) : 0x5000;
     d->styles = 4; /* HD_CALIBRATION_INKWELL */
     d->has_temperature = 1;
     for (int i = 0; i < 3; i++) d->temperature[i] = 0.2 + 0.1 * i;
@@ -222,7 +228,16 @@ void hdEndFrame(HHD h) {
     const char *hand = getenv("FAKE_HD_HAND");
     double k_hand = hand ? atof(hand) : 0.0;
     if (k_hand > 0 && !d->gripped) { memcpy(d->grip, d->q, sizeof d->q); d->gripped = 1; }
-    for (int i = 0; i < 3; i++) { /* 1 ms of the simulated joints */
+    const char *wander = getenv("FAKE_HD_WANDER");
+    double amp = wander ? atof(wander) : 0.0;
+    const char *wander_s = getenv("FAKE_HD_WANDER_S");
+    if (wander_s && d->frames >= 1000.0 * atof(wander_s)) d->touched = 1;
+    if (fabs(d->torque_mNm[0]) + fabs(d->torque_mNm[1]) + fabs(d->torque_mNm[2]) > 0.0) d->touched = 1;
+    if (amp > 0 && !d->touched) { /* the user's hand: slow sines about the first pose, 0.3-0.7 Hz */
+        static const double base[3] = {0.1, 0.9, 0.4};
+        double t = 1e-3 * d->frames;
+        for (int i = 0; i < 3; i++) { d->q[i] = base[i] + amp * sin(2 * M_PI * (0.3 + 0.2 * i) * t + i); d->qd[i] = 0.0; }
+    } else for (int i = 0; i < 3; i++) { /* 1 ms of the simulated joints */
         double t_hand = k_hand > 0 ? -k_hand * (d->q[i] - d->grip[i]) - 2.0 * sqrt(k_hand * 1e-3) * d->qd[i] : 0.0;
         double acc = (d->torque_mNm[i] * 1e-3 + t_hand - 0.01 * d->qd[i]) / 1e-3;
         d->qd[i] += 1e-3 * acc;
@@ -245,6 +260,15 @@ void hdGetDoublev(unsigned int pname, double *out) {
     device *d = dv(cur);
     if (pname == 0x2100) memcpy(out, d->q, sizeof d->q);
     else if (pname == 0x2605 && d->has_temperature) memcpy(out, d->temperature, sizeof d->temperature);
+    else if (pname == 0x2050) { /* (2.46) with l1 = l2 = 0.133, ly = 0.023, lz = 0.168 m, in mm */
+        const char *flip = getenv("FAKE_HD_FLIP_Q0"), *off = getenv("FAKE_HD_POSITION_OFFSET");
+        double q0 = flip ? -d->q[0] : d->q[0], c[3] = {0, 0, 0};
+        if (off) sscanf(off, "%lf,%lf,%lf", &c[0], &c[1], &c[2]);
+        double t0 = 0.133 * cos(d->q[1]) + 0.133 * sin(d->q[2]);
+        out[0] = 1e3 * (-t0 * sin(q0)) + c[0];
+        out[1] = 1e3 * (0.133 * sin(d->q[1]) - 0.133 * cos(d->q[2]) + 0.023) + c[1];
+        out[2] = 1e3 * (-0.168 + t0 * cos(q0)) + c[2];
+    }
     else push(0x0100); /* HD_INVALID_ENUM */
     pthread_mutex_unlock(&mu);
 }
