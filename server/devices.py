@@ -161,16 +161,25 @@ class SimDevice(Device):
 
 
 class OmniDevice(Device):
-    """The Omni (3 joints) through libHD; joint angles as the HD API reports them."""
+    """The Omni (3 joints) through libHD; joint angles as the HD API reports them.
+
+    ``device_name``: the OpenHaptics name (None: the default device). ``hd_device``: one
+    device of an :class:`server.hd.HDDevices` group already open (two Omnis on one scheduler,
+    :func:`open_omni_pair`); the group is closed when its last member is."""
 
     name = "omni"
 
-    def __init__(self, robot: Robot, libhd: str | None = None, device_name: str | None = None):
+    def __init__(self, robot: Robot, libhd: str | None = None, device_name: str | None = None,
+                 hd_device: Any = None, group: Any = None):
         from . import hd
 
         super().__init__(robot)
         if robot.n != 3:
             raise DeviceUnavailable(f"the omni device drives a 3-joint Omni model, not {robot.name!r} (n = {robot.n})")
+        self.group = group
+        if hd_device is not None:
+            self.dev = hd_device
+            return
         try:
             self.lib = hd.load(libhd)
         except hd.HDUnavailable as exc:
@@ -178,7 +187,7 @@ class OmniDevice(Device):
         try:
             self.dev = hd.HDDevice(self.lib, device_name)
         except hd.HDError as exc:
-            raise DeviceUnavailable(f"omni: {exc}") from None
+            raise DeviceUnavailable(f"omni{':' + device_name if device_name else ''}: {exc}") from None
 
     def read(self, t: float, t_law: float | None = None) -> tuple[Array, Array]:
         return self.dev.state()
@@ -194,17 +203,45 @@ class OmniDevice(Device):
         self.dev.clear_faults()
 
     def close(self) -> None:
-        self.dev.close()
+        if self.group is None:
+            self.dev.close()
+            return
+        self.dev.settle()  # zero torque committed now; the scheduler stops with the last member
+        self.group["open"].discard(id(self))
+        if not self.group["open"]:
+            self.group["devices"].close()
 
 
-DEVICES = ("sim", "omni")
+DEVICES = ("sim", "omni", "omni:NAME", "omni:MASTER,SLAVE")
+
+
+def open_omni_pair(names: list[str | None], master: Robot, slave: Robot, libhd: str | None = None) -> tuple[OmniDevice, OmniDevice]:
+    """Two Omnis by name on one libHD scheduler (:class:`server.hd.HDDevices`): the master's
+    and the slave's devices."""
+    from . import hd
+
+    for r in (master, slave):
+        if r.n != 3:
+            raise DeviceUnavailable(f"the omni device drives a 3-joint Omni model, not {r.name!r} (n = {r.n})")
+    try:
+        lib = hd.load(libhd)
+    except hd.HDUnavailable as exc:
+        raise DeviceUnavailable(f"omni: {exc}") from None
+    try:
+        devs = hd.HDDevices(lib, names)
+    except hd.HDError as exc:
+        raise DeviceUnavailable(f"omni:{','.join(n or 'default' for n in names)}: {exc}") from None
+    group: dict[str, Any] = {"devices": devs, "open": set()}
+    pair = (OmniDevice(master, hd_device=devs[0], group=group), OmniDevice(slave, hd_device=devs[1], group=group))
+    group["open"].update(id(d) for d in pair)
+    return pair
 
 
 def open_device(name: str, robot: Robot, q0: Array, libhd: str | None = None, **sim_options: Any) -> Device:
-    """The device ``name`` for ``robot``: ``sim`` (``sim_options`` go to :class:`SimDevice`) or
-    ``omni`` (the Omni through libHD at ``libhd``)."""
+    """The device ``name`` for ``robot``: ``sim`` (``sim_options`` go to :class:`SimDevice`),
+    ``omni`` (the default Omni through libHD at ``libhd``) or ``omni:NAME`` (one by name)."""
     if name == "sim":
         return SimDevice(robot, q0, **sim_options)
-    if name == "omni":
-        return OmniDevice(robot, libhd)
+    if name == "omni" or (name.startswith("omni:") and "," not in name):
+        return OmniDevice(robot, libhd, name.split(":", 1)[1] if ":" in name else None)
     raise DeviceUnavailable(f"device = {name!r}; allowed: {', '.join(DEVICES)}")

@@ -36,7 +36,7 @@ from . import recording
 from .devices import DeviceUnavailable
 from .offline import OfflineRun
 from .session import DeviceBusy, Session, SessionManager
-from .spec import ExperimentSpec, WorkerConfig
+from .spec import DeviceName, ExperimentSpec, WorkerConfig
 from .store import ACTIVE, FINAL, INTERRUPTED, ExperimentRow, Store, utcnow
 from .store import NotFound as StoreNotFound
 from .worker import CommandError, CommandQueueFull
@@ -90,7 +90,7 @@ class ExperimentRequest(pydantic.BaseModel):
     mode: Literal["simulate", "realtime"] = "simulate"
     duration_s: Annotated[float, Field(gt=0, le=7 * 86400, allow_inf_nan=False)] | None = Field(
         None, description="[s]; default: the scenario's (realtime: until stopped when the scenario has none)")
-    device: Literal["sim", "omni"] = "sim"
+    device: DeviceName = Field("sim", description="'sim', 'omni', 'omni:NAME', or 'omni:MASTER,SLAVE' (teleoperation)")
     rate_hz: Annotated[float, Field(gt=0, le=20000, allow_inf_nan=False)] | None = Field(
         None, description="[Hz]; realtime: the loop rate (default 1000); simulate: the sampled law's rate")
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import messages as msg
 from .recorder import LiveStats, Recorder, loop_stats
-from .spec import ExperimentSpec, WorkerConfig
+from .spec import ExperimentSpec, WorkerConfig, device_units
 from .telemetry import Layout
 from .worker import WarmWorker, WorkerHandle
 
@@ -279,7 +279,7 @@ class SessionManager:
         ``options`` go to :class:`Session` (``mcap``, ``csv``, ``meta``)."""
         with self._lock:
             stops = self._stops
-            busy = [k for k, s in self.sessions.items() if s.spec.device == spec.device and s.running]
+            busy = [k for k, s in self.sessions.items() if device_units(s.spec.device) & device_units(spec.device) and s.running]
             if busy:
                 raise DeviceBusy(f"device {spec.device!r} is in use by session {busy[0]!r}; stop it first")
             sid = sid or f"s{next(self._ids)}"

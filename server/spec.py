@@ -13,14 +13,47 @@ files (the command line loads a user's file itself and passes the model).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 import scenarios
 from scenarios.models import Scenario
 
 MISS_RUN_LIMIT = 20
+
+
+def device_names(device: str) -> list[str | None] | None:
+    """The OpenHaptics device names a ``device`` string opens: None for ``sim``; ``[None]`` for
+    ``omni`` (the default device); ``["Left"]`` for ``omni:Left``; ``["Left", "Right"]`` for
+    ``omni:Left,Right`` (a teleoperation scenario's master and slave on two Omnis)."""
+    if device == "sim":
+        return None
+    if device == "omni":
+        return [None]
+    return list(device.split(":", 1)[1].split(","))
+
+
+def _check_device(v: str) -> str:
+    import re
+
+    if not re.fullmatch(r"sim|omni(:[A-Za-z0-9 _.-]{1,64}(,[A-Za-z0-9 _.-]{1,64})?)?", v):
+        raise ValueError(f"device = {v!r}; allowed: 'sim', 'omni' (the default Omni), 'omni:NAME' (one by its "
+                         "OpenHaptics name), 'omni:MASTER,SLAVE' (two Omnis, a teleoperation scenario)")
+    names = device_names(v)
+    if names is not None and len(names) == 2 and names[0] == names[1]:
+        raise ValueError(f"device = {v!r}: the master and the slave must be two devices (two names)")
+    return v
+
+
+#: ``sim``, ``omni``, ``omni:NAME`` or ``omni:MASTER,SLAVE`` (see :func:`device_names`)
+DeviceName = Annotated[str, AfterValidator(_check_device)]
+
+
+def device_units(device: str) -> set[str]:
+    """The hardware a ``device`` string holds (two sessions conflict when these intersect)."""
+    names = device_names(device)
+    return {"sim"} if names is None else {f"omni:{n or 'default'}" for n in names}
 
 
 class ExperimentSpec(BaseModel):
@@ -29,7 +62,7 @@ class ExperimentSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     scenario: Scenario
-    device: Literal["sim", "omni"] = "sim"
+    device: DeviceName = "sim"
     rate: float = Field(1000.0, gt=0, le=20000, allow_inf_nan=False, description="loop rate [Hz]")
     duration: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]; None: until stopped")
     heartbeat_timeout: float | None = Field(None, gt=0, allow_inf_nan=False, description="[s]")
@@ -79,6 +112,10 @@ class ExperimentSpec(BaseModel):
             where = "scenario.plant.master" if on_device is not plant else "scenario.plant"
             raise ValueError(f"{where} = {on_device.model_dump()}: a changed plant is for the simulator; "
                              f"device = {data['device']!r} is a real arm (drop it, or use device 'sim')")
+        device = data.get("device", "sim")
+        names = device_names(device) if isinstance(device, str) and device.startswith("omni") else None
+        if names is not None and len(names) == 2:
+            _check_two_omnis(sc, device)
         return data
 
 
@@ -92,3 +129,19 @@ class WorkerConfig(BaseModel):
 
 
 __all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "WorkerConfig"]
+
+
+def _check_two_omnis(sc: Any, device: str) -> None:
+    """Two real arms: a teleoperation scenario, no changed slave plant, no simulated walls
+    around the slave (its environment is the real one)."""
+    if getattr(sc, "kind", "arm") != "teleop":
+        raise ValueError(f"device = {device!r}: two devices are for a teleoperation scenario (master and slave); "
+                         f"{sc.id!r} is one arm")
+    master = device.split(":", 1)[1].split(",")[0]
+    if not sc.plant.slave.nominal:
+        raise ValueError(f"scenario.plant.slave = {sc.plant.slave.model_dump()}: the slave is a real arm on "
+                         f"device = {device!r} (drop it, or simulate the slave: device 'omni:{master}')")
+    slave_walls = [w.name or f"walls[{i}]" for i, w in enumerate(sc.walls) if w.arm == "slave"]
+    if slave_walls:
+        raise ValueError(f"scenario.walls ({', '.join(slave_walls)}): walls around the slave act on a simulated slave; "
+                         f"on device = {device!r} the slave's environment is the real one (drop them)")

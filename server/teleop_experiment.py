@@ -26,10 +26,10 @@ from sim.environment import Environment, wall_from
 from sim.teleop import element_torque
 
 from . import messages as msg
-from .devices import Device, SimDevice, open_device
+from .devices import Device, SimDevice, open_device, open_omni_pair
 from .experiment_base import Array, ExperimentBase
 from .safety import Safety
-from .spec import ExperimentSpec, WorkerConfig
+from .spec import ExperimentSpec, WorkerConfig, device_names
 
 
 class TeleopExperiment(ExperimentBase):
@@ -49,7 +49,10 @@ class TeleopExperiment(ExperimentBase):
         # the true arms: the scenario's plant where simulated (a real master is what it is, and
         # the law's model stands for it). The law, the observer, the safety and the slave's
         # position hold keep the law's models (p).
-        self.arms = st.arms if spec.device == "sim" else PairRobot(p.master, st.arms.slave)
+        names = device_names(spec.device)  # None: simulated; one name: a real master; two: master and slave real
+        two = names is not None and len(names) == 2
+        self.arms = (st.arms if names is None else PairRobot(p.master, p.slave) if two
+                     else PairRobot(p.master, st.arms.slave))
         q0 = built.q0
         self.env = st.environment
         W1 = []
@@ -60,17 +63,23 @@ class TeleopExperiment(ExperimentBase):
         self.W1 = np.array(W1, float).reshape(len(W1), _plant.ELEM_COLS)
         W2 = self.env.pack() if self.env is not None else np.zeros((0, _plant.ELEM_COLS))
         sim: dict[str, Any] = {"max_step": st.dt, "method": st.method, "stops": st.stops}  # integrate like the scenario
-        if spec.device == "sim":
+        self.slave: Device
+        if names is None:
             self.master: Device = SimDevice(self.arms.master, q0[: p.n1], elements=self.W1, **sim)
+        elif two:  # Chapter 7's two Omnis, on one libHD scheduler
+            assert names is not None
+            self.master, self.slave = open_omni_pair(names, p.master, p.slave, self.config.libhd)
         else:
             self.master = open_device(spec.device, p.master, q0[: p.n1], self.config.libhd)
-        self.slave = SimDevice(self.arms.slave, q0[p.n1 :], elements=W2, **sim)
+        if not two:
+            self.slave = SimDevice(self.arms.slave, q0[p.n1 :], elements=W2, **sim)
         # the modelled world acts in the simulated arms' own plant steps
         if isinstance(self.master, SimDevice):
             self.master.external = st.operator
             if st.coupling is not None:
                 self.master.coupling_target = self._coupling_target
-        self.slave.external = st.slave_forces
+        if isinstance(self.slave, SimDevice):  # a real slave's environment is the real one
+            self.slave.external = st.slave_forces
         self.safe = (self._safety(p.master, self.master), self._safety(p.slave, self.slave))
         self.sites = Sites(st, q0, np.zeros(p.n))
         self.obs = st.observer
@@ -187,6 +196,8 @@ class TeleopExperiment(ExperimentBase):
     def walls(self, cmd: msg.WallAdd | msg.WallUpdate | msg.WallRemove) -> None:
         """Add, change or remove a wall around the slave (WallError, a ValueError, names what
         is wrong; nothing changes then)."""
+        if not isinstance(self.slave, SimDevice):
+            raise ValueError("walls act on a simulated slave; this slave is a real Omni (its environment is the real one)")
         if self.env is None:
             self.env = Environment(self.pair.slave)
         if isinstance(self.slave, SimDevice):
@@ -221,7 +232,8 @@ class TeleopExperiment(ExperimentBase):
         # torque is not measured, so the law must not be told the model's (zero, or the observer's estimate)
         tau_op = (np.asarray(st.operator(tl, q1, d1), float) if st.operator and isinstance(self.master, SimDevice)
                   else np.zeros(n1))
-        tau_sl = np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces else None
+        tau_sl = (np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces and isinstance(self.slave, SimDevice)
+                  else None)
         te1, f1 = element_torque(self.arms.master, q1, d1, _elements(self.master))
         te2, f2 = element_torque(self.arms.slave, q2, d2, _elements(self.slave))
         tf1 = self.obs.estimate(q1, d1, self.w) if self.obs is not None else tau_op + te1

@@ -470,7 +470,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=["continuous", "sampled"])
     p.add_argument("--rate", type=float, help="law rate in sampled mode, or the loop rate with --realtime [Hz]")
     p.add_argument("--realtime", action="store_true", help="run in the realtime worker against a device, in real time")
-    p.add_argument("--device", choices=["sim", "omni"], default="sim", help="with --realtime: the device")
+    p.add_argument("--device", default="sim", help="with --realtime: sim (default), omni (the default Omni), "
+                   "omni:NAME (one by its OpenHaptics name), omni:MASTER,SLAVE (two Omnis, a teleoperation scenario)")
     p.add_argument("--libhd", help="with --device omni: path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
     p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION", help="with --realtime: wrap the law (plugins, tests)")
     p.add_argument("--miss-limit", type=int, default=20,

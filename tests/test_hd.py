@@ -503,3 +503,56 @@ def test_omni_check_finds_a_flipped_theta1_and_an_uncalibrated_device(fake_lib):
     assert "put the stylus in the inkwell" in found["problems"][0]
     p = teletune("omni", "check", "--libhd", fake_lib, "--torque", "500")
     assert p.returncode == 2 and "torque_mNm = 500.0: allowed 0 < torque <= 100 mN m" in p.stderr
+
+
+def test_chapter_7_runs_on_two_stand_in_omnis_each_with_its_own_current_device(fake_lib, tmp_path, monkeypatch):
+    """ch7-teleop-offset with ``device = "omni:Left,Right"``: master and slave on two stand-in
+    devices on one scheduler, each held by a hand at its own start pose. The slave recorded is
+    the Right device (its start angles), the law coordinates the two real arms (x_E shrinks),
+    each device had its own frames with no frame on a device that was not current, and both
+    were sent zero before the scheduler stopped once. A spec with walls around a real slave,
+    or with two names for one arm, is refused naming why."""
+    from server.recorder import Recorder
+    from server.spec import ExperimentSpec, WorkerConfig
+    from server.worker import WorkerHandle
+
+    log = tmp_path / "hd.log"
+    for k, v in {"FAKE_HD_HAND": "0.5", "FAKE_HD_LOG": str(log), "FAKE_HD_ANGLES_Left": "0.0,0.26,-0.37",
+                 "FAKE_HD_ANGLES_Right": "0.2,0.5,-0.1"}.items():
+        monkeypatch.setenv(k, v)
+    spec = {"scenario": "ch7-teleop-offset", "duration": 3.0, "device": "omni:Left,Right", "miss_run_limit": 100000,
+            "force_limit": False}
+    h = WorkerHandle(spec, WorkerConfig(libhd=fake_lib))
+    info = h.start()
+    rec = Recorder(h.ring, info.columns, tmp_path).start()
+    h.wait(40)
+    h.events()
+    data = rec.finish(csv_name=None)
+    fin = h.finished
+    h.close()
+    assert fin is not None and fin.reason == "duration" and not fin.faults, fin
+    cols = info.columns
+
+    def col(name):
+        return data[:, [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]]
+
+    q = col("q")
+    np.testing.assert_allclose(q[0, :3], [0.0, 0.26, -0.37], atol=0.02)  # the Left device, held near its start
+    np.testing.assert_allclose(q[0, 3:], [0.2, 0.5, -0.1], atol=0.02)  # the slave is the Right device
+    xe = col("xE_norm")[:, 0]
+    assert xe[-1] < 0.7 * xe[0], (xe[0], xe[-1])  # the law pulls the two real arms together against the hands
+    assert np.all(col("f_env") == 0.0) and np.all(col("tau_op") == 0.0)  # no modelled world acts on real arms
+    lines = log.read_text().splitlines()
+    right = [ln.split() for ln in lines[1:] if ln.split()[0] in ("Left", "Right")]
+    assert sorted(r[0] for r in right) == ["Left", "Right"], lines
+    for r in right:
+        committed, frames, mismatches = [float(v) for v in r[1:4]], int(r[5]), int(r[6])
+        assert committed == [0.0, 0.0, 0.0] and frames > 2500 and mismatches == 0, r
+    with pytest.raises(ValueError, match=r"walls around the slave act on a simulated slave"):
+        ExperimentSpec(scenario="ch8-teleop-redundant-100hz", device="omni:Left,Right")
+    with pytest.raises(ValueError, match=r"two devices are for a teleoperation scenario"):
+        ExperimentSpec(scenario="ch5-robust", device="omni:Left,Right")
+    with pytest.raises(ValueError, match=r"device = 'omni:Left,Left': the master and the slave must be two devices"):
+        ExperimentSpec(scenario="ch7-teleop", device="omni:Left,Left")
+    with pytest.raises(ValueError, match=r"allowed: 'sim', 'omni'"):
+        ExperimentSpec(scenario="ch7-teleop", device="omni:../x")

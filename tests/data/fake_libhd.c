@@ -63,6 +63,10 @@ static void init_device(device *d, const char *name) {
     snprintf(d->name, sizeof d->name, "%s", name);
     d->used = 1;
     d->q[0] = 0.1; d->q[1] = 0.2; d->q[2] = 0.3;
+    char key[96]; /* FAKE_HD_ANGLES_<name>="a,b,c": where that device starts [rad] */
+    snprintf(key, sizeof key, "FAKE_HD_ANGLES_%s", name);
+    const char *start = getenv(key);
+    if (start) sscanf(start, "%lf,%lf,%lf", &d->q[0], &d->q[1], &d->q[2]);
     const char *cal = getenv("FAKE_HD_CALIBRATION"); /* a device that starts in another state */
     d->calibration = cal ? (unsigned int)strtoul(cal, 0, 0) : 0x5000;
     d->styles = 4; /* HD_CALIBRATION_INKWELL */
@@ -184,13 +188,21 @@ void hdStartScheduler(void) { if (!running) { running = 1; pthread_create(&thr, 
 void hdStopScheduler(void) {
     if (running) { running = 0; pthread_join(thr, 0); }
     /* FAKE_HD_LOG=PATH: what the first device was last sent by a frame, the largest torque it
-       was ever sent, and its frame count, written when the scheduler stops */
+       was ever sent, and its frame count, written when the scheduler stops; then one line per
+       other device opened: its name, the same numbers, and the count of frames begun on a
+       device that was not the current one */
     const char *log = getenv("FAKE_HD_LOG");
     if (log) {
         FILE *fh = fopen(log, "w");
         device *d = dev0();
         if (fh) {
             fprintf(fh, "%.17g %.17g %.17g %.17g %d\n", d->committed_mNm[0], d->committed_mNm[1], d->committed_mNm[2], d->max_abs_mNm, d->frames);
+            for (int i = 1; i < MAXDEV; i++) {
+                device *e = &devs[i];
+                if (e->used)
+                    fprintf(fh, "%s %.17g %.17g %.17g %.17g %d %d\n", e->name, e->committed_mNm[0], e->committed_mNm[1],
+                            e->committed_mNm[2], e->max_abs_mNm, e->frames, mismatches);
+            }
             fclose(fh);
         }
     }
