@@ -14,7 +14,8 @@
  * (2.46) x 1000 plus FAKE_HD_POSITION_OFFSET ("x,y,z" mm), with theta_1 negated when
  * FAKE_HD_FLIP_Q0 is set (a device whose sign differs); FAKE_HD_WANDER=A [rad] moves the
  * joints along slow sines of amplitude A until the first torque is sent or FAKE_HD_WANDER_S
- * seconds of frames have passed (a user moving the stylus, who then lets go).
+ * seconds have passed since the device's first frame (a user moving the stylus, who then
+ * lets go).
  * Test hooks (fake_*) inject errors and states and read what the
  * binding did; those without a device index act on the first device (the default one).
  * Built by tests/conftest.py with gcc. */
@@ -43,6 +44,7 @@ typedef struct {
     int styles, updates, has_temperature;
     double grip[3];
     int gripped, touched; /* touched: a torque was sent (the wandering hand lets go) */
+    double t_first_ms;    /* CLOCK_MONOTONIC of the first frame [ms] */
 } device;
 
 static device devs[MAXDEV];
@@ -243,7 +245,8 @@ void hdEndFrame(HHD h) {
     const char *wander = getenv("FAKE_HD_WANDER");
     double amp = wander ? atof(wander) : 0.0;
     const char *wander_s = getenv("FAKE_HD_WANDER_S");
-    if (wander_s && d->frames >= 1000.0 * atof(wander_s)) d->touched = 1;
+    if (d->frames == 0) d->t_first_ms = now_ms();
+    if (wander_s && now_ms() - d->t_first_ms >= 1000.0 * atof(wander_s)) d->touched = 1; /* wall time: a hand's */
     if (fabs(d->torque_mNm[0]) + fabs(d->torque_mNm[1]) + fabs(d->torque_mNm[2]) > 0.0) d->touched = 1;
     if (amp > 0 && !d->touched) { /* the user's hand: slow sines about the first pose, 0.3-0.7 Hz */
         static const double base[3] = {0.1, 0.9, 0.4};
