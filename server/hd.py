@@ -571,7 +571,8 @@ class HDDevice:
         """After the scheduler stopped: unschedule, force output off, the device released."""
         if self._sched is None:
             return
-        self.lib.hdUnschedule(self._sched)
+        if self._s.done != 2:  # a callback that returned HD_CALLBACK_DONE is no longer scheduled
+            self.lib.hdUnschedule(self._sched)
         self._current()
         self.lib.hdDisable(HD_FORCE_OUTPUT)
         if self.disable_device:  # off by default: it crashes FireWire models (sawSensablePhantom)

@@ -211,7 +211,7 @@ def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, mon
 def _hooks(fake_lib):
     raw = ctypes.CDLL(fake_lib)
     for name in ("fake_frames", "fake_in_frame", "fake_calibration_updates", "fake_disable_device_calls",
-                 "fake_schedule_priority", "fake_enabled", "fake_active_callbacks"):
+                 "fake_schedule_priority", "fake_enabled", "fake_active_callbacks", "fake_stale_unschedules"):
         getattr(raw, name).restype = ctypes.c_int
     raw.fake_last_style.restype = ctypes.c_uint
     return raw
@@ -420,7 +420,9 @@ def test_a_scheduler_error_ends_the_callback_and_temperatures_are_read_where_rep
         time.sleep(0.02)
         assert dev.callbacks == c
     finally:
+        stale = raw.fake_stale_unschedules()
         dev.close()
+    assert raw.fake_stale_unschedules() == stale  # close does not unschedule what the scheduler already dropped
     raw.fake_set_temperature((ctypes.c_double * 3)(0.0, 0.0, 0.0), 0)
     try:
         dev = hd.HDDevice(lib, servo="c")

@@ -215,7 +215,12 @@ unsigned long hdScheduleAsynchronous(HDSchedulerCallback cb, void *data, unsigne
     fake_push_error(0x0501); /* HD_SCHEDULER_FULL */
     return 0;
 }
-void hdUnschedule(unsigned long h) { if (h >= 1 && h <= MAXCB && cbs[h - 1]) { cbs[h - 1] = 0; ncb_active--; } }
+static int stale_unschedules = 0; /* hdUnschedule of a handle that is not scheduled (any more) */
+int fake_stale_unschedules(void) { return stale_unschedules; }
+void hdUnschedule(unsigned long h) {
+    if (h >= 1 && h <= MAXCB && cbs[h - 1]) { cbs[h - 1] = 0; ncb_active--; }
+    else stale_unschedules++;
+}
 void hdBeginFrame(HHD h) {
     device *d = dv(cur);
     if ((int)h - 1 != cur) { /* a frame on a device that is not the current one */
