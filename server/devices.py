@@ -212,9 +212,6 @@ class OmniDevice(Device):
             self.group["devices"].close()
 
 
-DEVICES = ("sim", "omni", "omni:NAME", "omni:MASTER,SLAVE")
-
-
 def open_omni_pair(names: list[str | None], master: Robot, slave: Robot, libhd: str | None = None) -> tuple[OmniDevice, OmniDevice]:
     """Two Omnis by name on one libHD scheduler (:class:`server.hd.HDDevices`): the master's
     and the slave's devices."""
@@ -240,8 +237,12 @@ def open_omni_pair(names: list[str | None], master: Robot, slave: Robot, libhd: 
 def open_device(name: str, robot: Robot, q0: Array, libhd: str | None = None, **sim_options: Any) -> Device:
     """The device ``name`` for ``robot``: ``sim`` (``sim_options`` go to :class:`SimDevice`),
     ``omni`` (the default Omni through libHD at ``libhd``) or ``omni:NAME`` (one by name)."""
+    from .spec import device_names
+
     if name == "sim":
         return SimDevice(robot, q0, **sim_options)
-    if name == "omni" or (name.startswith("omni:") and "," not in name):
-        return OmniDevice(robot, libhd, name.split(":", 1)[1] if ":" in name else None)
-    raise DeviceUnavailable(f"device = {name!r}; allowed: {', '.join(DEVICES)}")
+    names = (device_names(name) or []) if name == "omni" or name.startswith("omni:") else []
+    if len(names) == 1:
+        return OmniDevice(robot, libhd, names[0])
+    raise DeviceUnavailable(f"device = {name!r}; allowed here: sim, omni, omni:NAME (two names are a teleoperation "
+                            f"scenario's master and slave)")

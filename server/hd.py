@@ -213,6 +213,11 @@ class ServoState(ctypes.Structure):
 
 
 NFAULT, NPERIOD, TEMPERATURE_EVERY = 16, 4096, 100
+#: ServoState's function fields and the libHD functions whose addresses they hold
+SERVO_FUNCTIONS = (("begin_frame", "hdBeginFrame"), ("end_frame", "hdEndFrame"), ("make_current", "hdMakeCurrentDevice"),
+                   ("get_doublev", "hdGetDoublev"), ("set_doublev", "hdSetDoublev"), ("get_error", "hdGetError"),
+                   ("check_calibration", "hdCheckCalibration"), ("update_calibration", "hdUpdateCalibration"),
+                   ("disable", "hdDisable"))
 _SERVO_SRC = Path(__file__).with_name("hd_servo.c")
 _servo_lock = threading.Lock()
 _servo_lib: ctypes.CDLL | None = None
@@ -314,12 +319,7 @@ class HDDevice:
         self._check("hdGetIntegerv(HD_CALIBRATION_STYLE)")
         self.calibration_style = calibration_style(styles.value)
         s = self._s = ServoState()
-        for field in ("begin_frame", "end_frame", "make_current", "get_doublev", "set_doublev", "get_error",
-                      "check_calibration", "update_calibration", "disable"):
-            hd_name = {"begin_frame": "hdBeginFrame", "end_frame": "hdEndFrame", "make_current": "hdMakeCurrentDevice",
-                       "get_doublev": "hdGetDoublev", "set_doublev": "hdSetDoublev", "get_error": "hdGetError",
-                       "check_calibration": "hdCheckCalibration", "update_calibration": "hdUpdateCalibration",
-                       "disable": "hdDisable"}[field]
+        for field, hd_name in SERVO_FUNCTIONS:
             setattr(s, field, _address(getattr(lib, hd_name)))
         s.handle, s.calibration_style, s.make_current_each, s.read_temperature = self.handle, self.calibration_style, int(several), 1
         s.limits_mNm[:] = self.limits_mNm.tolist()
@@ -478,26 +478,29 @@ class HDDevice:
         It never waits for the servo thread: when that is in the middle of a write (it may
         have been preempted there by this realtime thread, which would then spin for ever),
         the previous whole read is returned, at most one servo period old."""
+        got = self._seq_read("qd", tries=3)
+        if got is not None:
+            self._last_state = got
+        return self._last_state[0].copy(), self._last_state[1].copy()
+
+    def _seq_read(self, other: str, tries: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(q, the field ``other``) of one whole servo write, or None when ``tries`` reads all met
+        a write in progress (the state seqlock's reader)."""
         s = self._s
-        for _ in range(3):
+        for _ in range(tries):
             a = s.state_seq
             if a % 2 == 0:
-                q, qd = np.array(s.q[:3]), np.array(s.qd[:3])
+                q, v = np.array(s.q[:3]), np.array(getattr(s, other)[:3])
                 if s.state_seq == a:
-                    self._last_state = (q, qd)
-                    break
-        return self._last_state[0].copy(), self._last_state[1].copy()
+                    return q, v
+        return None
 
     def reading(self) -> tuple[np.ndarray, np.ndarray]:
         """(q [rad], HD_CURRENT_POSITION [mm]) of one servo read (for ``teletune omni check``)."""
-        s = self._s
-        for _ in range(100):
-            a = s.state_seq
-            if a % 2 == 0:
-                q, p = np.array(s.q[:3]), np.array(s.position_mm[:3])
-                if s.state_seq == a:
-                    return q, p
-        raise RuntimeError("the servo thread did not finish a write within 100 tries")
+        got = self._seq_read("position_mm", tries=100)
+        if got is None:
+            raise RuntimeError("the servo thread did not finish a write within 100 tries")
+        return got
 
     def sent(self) -> np.ndarray:
         """The torque the last frame committed [N m]."""
