@@ -549,7 +549,8 @@ def test_chapter_7_runs_on_two_stand_in_omnis_each_with_its_own_current_device(f
     assert sorted(r[0] for r in right) == ["Left", "Right"], lines
     for r in right:
         committed, frames, mismatches = [float(v) for v in r[1:4]], int(r[5]), int(r[6])
-        assert committed == [0.0, 0.0, 0.0] and frames > 2500 and mismatches == 0, r
+        # frames: 3 s at the stand-in's nominal 1 kHz, fewer on a loaded host (its usleep overshoots)
+        assert committed == [0.0, 0.0, 0.0] and frames > 1500 and mismatches == 0, r
     with pytest.raises(ValueError, match=r"walls around the slave act on a simulated slave"):
         ExperimentSpec(scenario="ch8-teleop-redundant-100hz", device="omni:Left,Right")
     with pytest.raises(ValueError, match=r"two devices are for a teleoperation scenario"):

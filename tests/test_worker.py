@@ -224,8 +224,13 @@ def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
     faults = [e for e in events if isinstance(e, msg.Fault)]
     assert len(faults) == 1 and faults[0].fault == "law_nonfinite"  # latched once
-    assert np.all(fault[t < 0.3] == 0) and np.all(fault[t >= 0.3] == 1)  # from the first bad tick on
-    assert np.all(tau[t >= 0.3] == 0.0) and np.all(np.isfinite(tau))  # zero torque while latched
+    # from the first bad tick on: the law's time is the sum of the ticks' dt, which after a
+    # missed tick can round to just under the recorded deadline time 0.3 s, so the first
+    # latched row is the one at 0.3 s or the next
+    first = int(np.flatnonzero(fault == 1)[0])
+    assert 0.3 - 1e-9 <= t[first] <= 0.3 + 2.5e-3, t[first]
+    assert np.all(fault[:first] == 0) and np.all(fault[first:] == 1)
+    assert np.all(tau[first:] == 0.0) and np.all(np.isfinite(tau))  # zero torque while latched
     _ticks_ok(data, cols, 1e-3, 800, fin.missed)  # the loop kept running to the end
 
 
