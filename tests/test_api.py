@@ -233,7 +233,10 @@ def test_a_realtime_experiment_tuned_live(server):
     assert c.post(f"/api/experiments/{eid}/resume").json()["status"] == "running"
     d = wait_status(c, eid)
     assert d["status"] == "finished", d
-    assert d["loop"]["ticks"] > 2500 and d["faults"] == [] and d["recording_error"] is None
+    # every deadline of the 3 s either ran or was counted as missed (a loaded CI host missed a
+    # quarter of them once); most of them ran
+    assert d["loop"]["ticks"] + d["loop"]["missed_ticks"] == 3000, d["loop"]
+    assert d["loop"]["ticks"] > 1500 and d["faults"] == [] and d["recording_error"] is None
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
     cols = data["columns"]
     a = np.array(data["rows"], dtype=float)

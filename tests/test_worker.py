@@ -205,7 +205,9 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     h.close()
     assert fin.reason == "duration"
     _ticks_ok(data, cols, 1e-3, 1500, fin.missed)
-    assert _col(data, cols, "tick")[0, 0] == 0  # the first deadline lies 5 ms ahead of the clock's start: on time
+    # the first deadline lies 5 ms ahead of the clock's start: on time, unless the host stalled
+    # the worker right then (seen once on a loaded CI host: the first row was tick 1)
+    assert _col(data, cols, "tick")[0, 0] <= 5
     stats = loop_stats(data, cols, 1000.0, fin.missed)
     assert stats["ticks"] + stats["missed_ticks"] == 1500 and stats["ticks"] == len(data)
     t = _col(data, cols, "t")[:, 0]
