@@ -514,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_omni_check)
     p = sub.add_parser("precompile", help="compile and cache every kernel (make install runs it; later runs start at once)")
+    p.add_argument("--jobs", type=int, help="processes that compile at once (default: 2, or 1 on a single core)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_precompile)
     p = sub.add_parser("serve", help="the REST API, the store and the realtime worker, on the simulator by default")
@@ -607,40 +608,35 @@ def _cmd_omni_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_precompile(args: argparse.Namespace) -> int:
-    """Every kernel a built-in scenario uses, compiled into the cache (robots._cache): each
-    scenario offline for a few steps in its own mode and sampled at 1 kHz, and built as a
-    realtime experiment with its compiled loop loaded (nothing is written; nothing moves)."""
+    """Every kernel a built-in scenario uses, compiled into the cache (robots._cache), in
+    ``--jobs`` processes (teletune/precompile.py says how the work is split)."""
     from tqdm import tqdm
 
-    import scenarios
-    from robots._cache import CACHE_DIR
-    from scenarios.run import run
-    from server.worker import _load_compiled_code
+    from .precompile import precompile
 
-    t0 = time.perf_counter()
-    ids = scenarios.available()
-    with tqdm(total=2 * len(ids), desc="compiling kernels", unit="step", file=sys.stderr, disable=args.json) as bar:
-        for sid in ids:
-            sc = scenarios.load(sid)
-            modes = sorted({sc.mode, "sampled"}) if isinstance(sc, scenarios.ArmScenario) else [None]
-            for mode in modes:
-                over: dict[str, Any] = {"duration": 0.01}
-                if mode is not None:
-                    over.update({"mode": mode, "rate": 1000.0} if mode == "sampled" else {"mode": mode})
-                run(scenarios.with_overrides(sc, over))
-            bar.update(1)
-            _load_compiled_code((sid,))
-            bar.update(1)
-    from server import hd
+    if args.jobs is not None and args.jobs < 1:
+        print(f"teletune precompile: --jobs {args.jobs}: allowed: 1 or more", file=sys.stderr)
+        return 2
+    if not args.json:
+        print("compiling the robots' and the plant's kernels ...", file=sys.stderr, flush=True)
+    bar = None
 
-    try:  # the Omni's servo callback in C (server/hd_servo.c), for a device plugged in later
-        servo = str(hd.servo_library()._name)
-    except (hd.HDServoUnavailable, OSError) as exc:
-        servo = f"not built: {exc}"
-    out = {"cache": str(CACHE_DIR), "scenarios": len(ids), "seconds": round(time.perf_counter() - t0, 2),
-           "omni_servo": servo}
-    print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s); "
-          f"the Omni's servo callback: {servo}")
+    def progress(done: int, total: int, what: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, desc="compiling kernels", unit="job", file=sys.stderr, disable=args.json)
+        if done:
+            bar.update(1)
+            bar.set_postfix_str(what)
+
+    try:
+        out = precompile(args.jobs, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    servo = out["omni_servo"]
+    print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s, "
+          f"{out['jobs']} processes); the Omni's servo callback: {servo}")
     return 0
 
 

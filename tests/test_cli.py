@@ -283,3 +283,24 @@ def test_delay_study_with_jitter_and_loss_reports_each_channel(tmp_path):
             assert delay <= ch["max_age_s"] < delay + 0.004 + 0.05  # at least the delay; loss adds holds
             assert ch["discarded"] > 0  # jitter reorders packets; the overtaken ones are dropped
     assert (tmp_path / "delay.png").stat().st_size > 5000
+
+
+def test_precompile_in_two_processes_and_its_plan():
+    """On the warm cache (make test precompiles first) both stages run in two spawned processes
+    and only load; the plan gives each compiled unit one job in its first stage."""
+    import scenarios
+    from teletune.precompile import _unit, plan
+
+    ids = list(scenarios.available())
+    first, rest = plan(ids)
+    jobs = first + rest
+    assert sorted(jobs) == sorted((k, s) for s in ids for k in ("offline", "loop"))
+    units = [_unit(j) for j in first]
+    assert len(set(units)) == len(units) and {_unit(j) for j in rest} <= set(units)
+    assert first[0] == ("loop", "ch7-teleop") and ("loop", "ch8-teleop-redundant") in first[2:]
+    p = teletune("precompile", "--json", "--jobs", "2")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["jobs"] == 2 and out["scenarios"] == len(ids) and out["seconds"] < 300
+    p = teletune("precompile", "--jobs", "0")
+    assert p.returncode == 2 and "--jobs 0: allowed: 1 or more" in p.stderr
