@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip install --no-compile -e '.[test]'  # byte-compiled on first import instead: 23 s less here
 	touch $@
 
 # Every kernel compiled into the cache (teletune precompile), again after an edit of their sources
