@@ -213,6 +213,8 @@ class ServoState(ctypes.Structure):
 
 
 NFAULT, NPERIOD, TEMPERATURE_EVERY = 16, 4096, 100
+#: ServoState.done (hd_servo.c): the callback ended itself on a stop / on a scheduler error
+DONE_STOPPED, DONE_SCHEDULER_ERROR = 1, 2
 #: ServoState's function fields and the libHD functions whose addresses they hold
 SERVO_FUNCTIONS = (("begin_frame", "hdBeginFrame"), ("end_frame", "hdEndFrame"), ("make_current", "hdMakeCurrentDevice"),
                    ("get_doublev", "hdGetDoublev"), ("set_doublev", "hdSetDoublev"), ("get_error", "hdGetError"),
@@ -390,7 +392,7 @@ class HDDevice:
         lib, s = self.lib, self._s
         try:
             if s.stop:
-                s.done = 1
+                s.done = DONE_STOPPED
                 return HD_CALLBACK_DONE
             t = time.monotonic()
             if s.t_prev > 0:
@@ -443,7 +445,7 @@ class HDDevice:
                     ret = HD_CALLBACK_DONE
                 info = lib.hdGetError()
             if ret == HD_CALLBACK_DONE:
-                s.done = 2
+                s.done = DONE_SCHEDULER_ERROR
             return ret
         except Exception as exc:  # never let an exception cross into C
             with self._lock:
@@ -574,7 +576,7 @@ class HDDevice:
         """After the scheduler stopped: unschedule, force output off, the device released."""
         if self._sched is None:
             return
-        if self._s.done != 2:  # a callback that returned HD_CALLBACK_DONE is no longer scheduled
+        if self._s.done != DONE_SCHEDULER_ERROR:  # a callback that ended itself is no longer scheduled
             self.lib.hdUnschedule(self._sched)
         self._current()
         self.lib.hdDisable(HD_FORCE_OUTPUT)

@@ -71,16 +71,17 @@ def plan(ids: list[str]) -> tuple[list[Job], list[Job]]:
     """The jobs in two stages: the first job of each compiled unit (the longest units first), then
     every other job."""
     jobs = [(kind, sid) for sid in ids for kind in ("offline", "loop")]
+    unit = {job: _unit(job) for job in jobs}
     heads: dict[tuple[Any, ...], Job] = {}
     for job in jobs:
-        heads.setdefault(_unit(job), job)
+        heads.setdefault(unit[job], job)
     # the longest first (cold seconds measured, module docstring), so that the processes end close
     # together; a later kind of teleop pair reuses most of the first one's code (and compiles
     # another signature of the same tick, which must not be saved at the same time as the first)
     weight = {("offline", "arm"): 100.0, ("loop", "arm"): 80.0, ("offline", "teleop"): 35.0}
     teleop_loops = [u for u in heads if u[:2] == ("loop", "teleop")]
     weight.update({u: 135.0 if i == 0 else 30.0 - i for i, u in enumerate(teleop_loops)})
-    first = sorted(heads.values(), key=lambda j: -weight.get(_unit(j), 0.0))
+    first = sorted(heads.values(), key=lambda j: -weight.get(unit[j], 0.0))
     return first, [j for j in jobs if j not in first]
 
 
@@ -92,14 +93,14 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    n = max(1, min(2, os.cpu_count() or 1)) if jobs is None else int(jobs)
+    if n < 1:  # before the import, which compiles for minutes on a cold cache
+        raise ValueError(f"jobs = {jobs}: allowed: 1 or more")
     t0 = time.perf_counter()
     import scenarios  # compiles the robots' and the plant's kernels (eager signatures)
     from robots._cache import CACHE_DIR
 
     ids = list(scenarios.available())
-    n = max(1, min(2, os.cpu_count() or 1)) if jobs is None else int(jobs)
-    if n < 1:
-        raise ValueError(f"jobs = {jobs}: allowed: 1 or more")
     first, rest = plan(ids)
     total = len(first) + len(rest) + 1
     done = 0
