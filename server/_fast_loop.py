@@ -14,7 +14,9 @@ It returns to Python (``R_*``) when Python has to act:
   written, the caller latches the fault, sets the fault column and writes it;
 * ``R_HANDOVER``: the wake is for a tick Python must run (a heartbeat lost: the position hold;
   too many ticks missed in a row: the fault); the wake is in ``li``/``lf``;
-* ``R_PARENT``: the parent process is gone; ``R_END``: the run's last deadline has passed.
+* ``R_PARENT``: the parent process is gone; ``R_END``: the run's last deadline has passed;
+* ``R_STOP``: the parent asked for a stop through the ring's header (``header[telemetry.STOP]``,
+  read at every wake before the tick): the tick does not run, the caller zeroes the torque.
 
 It releases the GIL: the worker's other threads (the event queue's feeder, which delivers
 "started" and the faults to the parent) run while the loop sleeps.
@@ -44,13 +46,13 @@ from ._fast_tick import (
     teleop_tick,
 )
 
-R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT = range(5)
+R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT, R_STOP = range(6)
 
 # int64 state: clock origin [ns], last deadline index, last executed tick, missed total, number
 # of ticks (-1: no end), commands taken, parent pid, miss limit, wake (k, missed, time [ns]),
-# status, spin [ns], late limit [ns]
+# status, spin [ns], late limit [ns], law time in periods (server.experiment_base: t_law = n_law T)
 (LI_T0, LI_K, LI_PREVK, LI_MISSED, LI_NTICKS, LI_TAKEN, LI_PARENT, LI_MISSLIMIT, LI_WK, LI_WMISSED,
- LI_WAKE, LI_STATUS, LI_SPIN, LI_LATE) = range(14)
+ LI_WAKE, LI_STATUS, LI_SPIN, LI_LATE, LI_NLAW) = range(15)
 # float64 state: period [s], law time [s], master and slave plant times [s], last heartbeat and
 # its timeout [s] (inf: none), previous tick's busy time [us], wake (time since t0, lateness) [s],
 # then per arm: force limit on (0/1), allowed, peak, continuous [N] and ramp [s]
@@ -89,6 +91,8 @@ def _wake(sc, header, li, lf, buf):
         li[LI_MISSED] += n - 1 - li[LI_PREVK]  # deadlines skipped before the end
         return R_END
     li[LI_MISSED] += missed
+    if header[telemetry.STOP] != 0:  # a stop request, past the command queue: no more ticks
+        return R_STOP
     t = k * T
     now = (wake - t0) * 1e-9
     li[LI_WK], li[LI_WMISSED], li[LI_WAKE] = k, missed, wake
@@ -100,7 +104,9 @@ def _wake(sc, header, li, lf, buf):
         return R_HANDOVER
     prev = li[LI_PREVK]
     dt = (k - prev) * T if prev >= 0 else 0.0
-    lf[LF_TLAW] += dt
+    if prev >= 0:
+        li[LI_NLAW] += k - prev
+    lf[LF_TLAW] = li[LI_NLAW] * T
     sc[SC_TL], sc[SC_DT], sc[SC_RATE_DT] = lf[LF_TLAW], dt, dt if dt > 0.0 else T
     sc[SC_SPAN1], sc[SC_SPAN2] = t - lf[LF_MAT], t - lf[LF_SLT]
     sc[SC_ALLOWED1] = lf[LF_FL1 + 1] if lf[LF_FL1] > 0.5 else np.inf
@@ -182,7 +188,7 @@ class CompiledLoop:
 
     def __init__(self, clock: Any, ring: telemetry.Ring, n_ticks: int | None, parent_pid: int, miss_limit: int):
         self.clock, self.ring = clock, ring
-        self.li = np.zeros(14, dtype=np.int64)
+        self.li = np.zeros(15, dtype=np.int64)
         self.lf = np.zeros(19)
         self.sc = np.zeros(SC_SIZE)
         self.buf = np.zeros(2, dtype=np.int64)
@@ -214,7 +220,7 @@ class CompiledLoop:
         fls = [s.force_limit for s in safes] + [None]
         li[LI_T0], li[LI_K], li[LI_PREVK] = self.clock.t0_ns, self.clock.k, state.prev_k
         li[LI_MISSED], li[LI_TAKEN] = state.missed_total, state.taken
-        lf[LF_TLAW] = exp.t_law
+        lf[LF_TLAW], li[LI_NLAW] = exp.t_law, exp.n_law
         lf[LF_MAT], lf[LF_SLT] = (d.t if d is not None else 0.0 for d in devs)
         lf[LF_HB] = exp.last_heartbeat
         lf[LF_HBTIMEOUT] = np.inf if exp.spec.heartbeat_timeout is None else exp.spec.heartbeat_timeout
@@ -230,7 +236,7 @@ class CompiledLoop:
         reason = int(fn(self.sc, args, exp.rec, hcol, self.ring.data, self.ring.header, li, lf, self.buf))
         self.clock.k = int(li[LI_K])
         state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])
-        exp.t_law = float(lf[LF_TLAW])
+        exp.t_law, exp.n_law = float(lf[LF_TLAW]), int(li[LI_NLAW])
         exp.last_heartbeat = float(lf[LF_HB])
         for d, slot in zip(devs, (LF_MAT, LF_SLT), strict=True):
             if d is not None:

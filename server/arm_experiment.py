@@ -90,8 +90,7 @@ class ArmExperiment(ExperimentBase):
         time: z(t_k) = z(t_{k-1}) + (t_k - t_{k-1}) zdot(t_{k-1}), applied before the law is
         evaluated at t_k (as the offline sampled simulator does; paused time does not count)."""
         d = self.device
-        dtl = 0.0 if self.paused else dt
-        self.t_law += dtl
+        dtl = self.advance_law_time(dt)
         if self.fast_ready(t):
             return self._fast_tick(k, t, dt, timing)
         self._argv = None  # the Python tick may replace the arrays the compiled tick holds

@@ -60,6 +60,10 @@ class ExperimentBase:
         self.stop_requested = False
         self.columns: list[tuple[str, int]] = list(HEADER_COLUMNS)  # each kind appends its own
         self.events: list[Any] = []  # server.messages events for the parent, sent between ticks
+        #: law time [s] = n_law T: counted in loop periods (an integer; paused ticks do not
+        #: count), so it is exactly the offline simulator's k T and never rounds just under it
+        #: as a running sum of dt would
+        self.n_law = 0
         self.t_law = 0.0
         self.last_heartbeat = 0.0  # [s] on the loop's clock; the worker updates it from the ring's header
 
@@ -151,6 +155,17 @@ class ExperimentBase:
         self.zero()
         self.events.clear()
         self._argv = None
+
+    def advance_law_time(self, dt: float) -> float:
+        """Count the ticks of law time a tick dt [s] after the previous one adds (none while
+        paused); returns the law's dt [s] (0 while paused)."""
+        if self.paused:
+            return 0.0
+        T = 1.0 / self.spec.rate
+        steps = round(dt / T)
+        self.n_law += steps
+        self.t_law = self.n_law * T
+        return dt
 
     def rate_dt(self, dt: float) -> float:
         """The time the torque rate limit allows for at a tick dt [s] after the previous one:

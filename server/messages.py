@@ -190,6 +190,10 @@ class Finished(_Message):
     faults: dict[str, str]
     t_end: float
     wall_end: float
+    #: CLOCK_MONOTONIC [ns]: when the parent asked for the stop (the ring's stop slot; 0: it did
+    #: not), and when the loop, having read it, zeroed the devices' torque (0: not stopped so)
+    stop_requested_ns: int = 0
+    zeroed_ns: int = 0
 
 
 Event = Annotated[Warm | Started | Clock | Applied | Rejected | Fault | Stall | Hold | WorkerError | Finished, Field(discriminator="type")]

@@ -180,6 +180,10 @@ class Session:
                 with self._changed:
                     self._changed.wait(min(left, 0.002))
 
+    def request_stop(self) -> None:
+        """Ask the worker to stop at its next tick (zero torque), without waiting."""
+        self.handle.request_stop()
+
     def stop(self) -> None:
         """Ask the worker to stop (zero torque, recording closed) and wait for it."""
         self.handle.stop()
@@ -210,6 +214,9 @@ class Session:
         summary.update(realtime_metrics(rows, self.layout, self.info.kind if self.info else "arm"))
         summary["loop"] = loop_stats(rows, names, self.spec.rate, fin.missed if fin else None)
         summary["loop"]["stalls"] = list(self.stalls)
+        if fin is not None and fin.stop_requested_ns:  # a stop through the ring: how soon the torque was zero
+            summary["loop"]["stop_requested_ns"] = fin.stop_requested_ns
+            summary["loop"]["stop_latency_ms"] = (fin.zeroed_ns - fin.stop_requested_ns) * 1e-6
         summary["os_realtime"] = self.info.realtime if self.info else None
         summary["compiled_loop"] = self.info.compiled_loop if self.info else None
         summary["faults"] = list(self.faults)
@@ -327,9 +334,11 @@ class SessionManager:
         that is starting as soon as it has started."""
         with self._lock:
             self._stops += 1
-        for s in list(self.sessions.values()):
-            if s.info is not None and s.running:  # a session still starting stops once started
-                s.stop()
+        running = [s for s in list(self.sessions.values()) if s.info is not None and s.running]
+        for s in running:  # every loop told first (each reads it at its next wake), then waited for
+            s.request_stop()
+        for s in running:  # a session still starting stops once started (start())
+            s.stop()
 
     def close(self) -> None:
         self.stop_all()

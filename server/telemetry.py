@@ -10,13 +10,16 @@ any number of readers in other processes read it without ever blocking the write
 * a reader that falls more than ``capacity`` records behind skips the oldest ones and is told
   how many (``lost``).
 
-Layout of the shared block: a header of 8 int64 [magic, version, width, capacity, count,
-closed, sent, heartbeat] followed by capacity x width float64. ``sent`` counts the commands the
+Layout of the shared block: a header of 9 int64 [magic, version, width, capacity, count,
+closed, sent, heartbeat, stop] followed by capacity x width float64. ``sent`` counts the commands the
 parent has queued for the worker (:meth:`Ring.note_sent`): the worker's compiled loop
 compares it with the commands it has taken to know, without a system call, when to return
 to Python for them. ``heartbeat`` is the parent's last heartbeat, CLOCK_MONOTONIC in ns
 (:meth:`Ring.beat`): the loop reads it every tick, so heartbeats never go through the
-command queue. The column names travel separately (the worker's start message, a
+command queue. ``stop`` is the parent's stop request, CLOCK_MONOTONIC in ns when it was made
+(:meth:`Ring.request_stop`, 0: none): the loop reads it at every wake, before the tick, so a
+stop and the emergency stop reach the arm within a tick whatever the command queue holds or
+how long the ticks take. The column names travel separately (the worker's start message, a
 :class:`Layout`), so the block itself has no variable-length parts.
 
 :class:`Layout` names the columns: every column is read and written by name
@@ -35,8 +38,9 @@ from typing import Any
 import numpy as np
 
 MAGIC = 0x7E1E7E1E
-HEADER = 8
-COUNT, CLOSED, SENT, HEARTBEAT = 4, 5, 6, 7  # header slots
+HEADER = 9
+COUNT, CLOSED, SENT, HEARTBEAT, STOP = 4, 5, 6, 7, 8  # header slots
+VERSION = 2  # the header's layout (2: with the stop slot)
 
 #: the loop's own columns, first in every experiment's record: time [s], deadline index,
 #: wake time [s], wake lateness [us], wake-to-torque time [us], missed ticks so far, missed just
@@ -125,6 +129,9 @@ class Ring:
         self.header = np.ndarray((HEADER,), dtype=np.int64, buffer=shm.buf)
         if self.header[0] != MAGIC:
             raise TelemetryError(f"shared block {shm.name!r} is not a telemetry ring")
+        if self.header[1] != VERSION:
+            raise TelemetryError(f"shared block {shm.name!r} is a telemetry ring of version {self.header[1]}, "
+                                 f"this code reads version {VERSION}")
         self.width, self.capacity = int(self.header[2]), int(self.header[3])
         self.data = np.ndarray((self.capacity, self.width), dtype=np.float64, buffer=shm.buf, offset=HEADER * 8)
 
@@ -134,7 +141,7 @@ class Ring:
             raise ValueError(f"telemetry ring needs width >= 1 and capacity >= 2, got {width}, {capacity}")
         shm = shared_memory.SharedMemory(create=True, size=8 * (HEADER + width * capacity))
         h = np.ndarray((HEADER,), dtype=np.int64, buffer=shm.buf)
-        h[:] = [MAGIC, 1, width, capacity, 0, 0, 0, 0]
+        h[:] = [MAGIC, VERSION, width, capacity, 0, 0, 0, 0, 0]
         return cls(shm, owner=True)
 
     @classmethod
@@ -171,6 +178,18 @@ class Ring:
     def beat(self) -> None:
         """The operator's heartbeat: now, on CLOCK_MONOTONIC [ns], for the loop to read."""
         self.header[HEARTBEAT] = time.monotonic_ns()
+
+    def request_stop(self) -> None:
+        """Ask the loop to stop (zero torque, the run ends ``stopped``) at its next wake: now, on
+        CLOCK_MONOTONIC [ns]. It bypasses the command queue, so nothing queued delays it.
+        The first request's time is kept."""
+        if self.header[STOP] == 0:
+            self.header[STOP] = time.monotonic_ns()
+
+    @property
+    def stop_requested_ns(self) -> int:
+        """When the stop was requested [ns, CLOCK_MONOTONIC], 0: not requested."""
+        return int(self.header[STOP])
 
     def last_beat(self, t0_ns: int) -> float | None:
         """The last heartbeat [s] since ``t0_ns`` (the loop's clock origin), or None."""

@@ -215,8 +215,7 @@ class TeleopExperiment(ExperimentBase):
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         p, st = self.pair, self.setup
         n1 = p.n1
-        dtl = 0.0 if self.paused else dt
-        self.t_law += dtl
+        dtl = self.advance_law_time(dt)
         tl = self.t_law
         hold_now = self.spec.heartbeat_timeout is not None and (t - self.last_heartbeat) > self.spec.heartbeat_timeout
         if self.fast_ready(t):

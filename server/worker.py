@@ -14,8 +14,11 @@ Parent side, :class:`WorkerHandle`:
 
 Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick runs
 ``experiment.tick`` (wake to torque written: the ``compute_us`` column), writes the telemetry
-record, then takes at most ``MAX_COMMANDS_PER_TICK`` commands within ``COMMAND_BUDGET_NS`` of
-the wake; they are applied before the next tick, all at once. An experiment with a compiled
+record, then takes commands (:func:`take_commands`: the first always, at most
+``MAX_COMMANDS_PER_TICK``, more only within ``COMMAND_BUDGET_NS`` of the intake's start); they are
+applied before the next tick, all at once. A stop bypasses the queue: the parent sets the ring's
+stop slot (:meth:`server.telemetry.Ring.request_stop`) and the loop reads it at every wake,
+before the tick, so it ends within a tick however full the queue or long the ticks. An experiment with a compiled
 tick runs its ticks in the compiled loop (:mod:`server._fast_loop`) instead, which comes
 back to this loop only when Python has to act (commands, a fault, a hold, the end). ``busy_us`` is the previous
 tick's whole time, commands and telemetry included. It checks every tick that its parent is
@@ -43,7 +46,7 @@ from .experiment import probe
 from .spec import ExperimentSpec, WorkerConfig
 
 MAX_COMMANDS_PER_TICK = 4
-COMMAND_BUDGET_NS = 150_000  # [ns] from the wake: no more commands are taken in this tick after it
+COMMAND_BUDGET_NS = 150_000  # [ns] from the start of a tick's command intake: after the first command, no more past it
 COMMAND_QUEUE_SIZE = 256
 
 
@@ -130,6 +133,9 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
                     _parent_gone(exp, writer)
                 if why == _fast_loop.R_END:
                     break
+                if why == _fast_loop.R_STOP:
+                    reason = "stopped"
+                    break
                 t0 = st.wake_ns
                 w = st.wake
                 writer.sync()
@@ -146,11 +152,14 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
                     break
                 t0 = time.monotonic_ns()
                 st.missed_total += w.missed
+                if ring.header[telemetry.STOP]:  # a stop request, past the command queue: no more ticks
+                    reason = "stopped"
+                    break
                 beat = ring.last_beat(clock.t0_ns)
                 if beat is not None and beat > exp.last_heartbeat:
                     exp.last_heartbeat = beat
                 _python_tick(exp, writer, spec, st, w, t0, T)
-            st.taken += take_commands(exp, cmd_q, ev_q, t0, w.now, st.prev_k + 1)
+            st.taken += take_commands(exp, cmd_q, ev_q, w.now, st.prev_k + 1)
             for ev in exp.events:
                 ev_q.put(ev)
             exp.events.clear()
@@ -173,28 +182,35 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
     finally:
         gc.enable()
         exp.zero()
+        zeroed_ns = time.monotonic_ns()
         exp.close()
         if writer is not None:
             writer.sync()
             writer.finish()
         ev_q.put(msg.Finished(reason=reason, ticks=writer._count if writer else 0, missed=st.missed_total,
-                              faults=dict(exp.faults), t_end=st.prev_k * T, wall_end=st.prev_now))
+                              faults=dict(exp.faults), t_end=st.prev_k * T, wall_end=st.prev_now,
+                              stop_requested_ns=ring.stop_requested_ns if reason == "stopped" else 0,
+                              zeroed_ns=zeroed_ns if reason == "stopped" else 0))
 
 
-def take_commands(exp: Any, cmd_q: Any, ev_q: Any, t0_ns: int, now: float, next_tick: int,
+def take_commands(exp: Any, cmd_q: Any, ev_q: Any, now: float, next_tick: int,
                   clock_ns: Any = time.monotonic_ns) -> int:
-    """Between a tick and the next: take at most ``MAX_COMMANDS_PER_TICK`` commands off the
-    queue, and none once ``COMMAND_BUDGET_NS`` have passed since the wake ``t0_ns`` (so that a
-    flood cannot take the loop's time), and apply each to the experiment at time ``now`` [s].
+    """Between a tick and the next: take commands off the queue, and apply each to the
+    experiment at time ``now`` [s]: the first one always, then more while fewer than
+    ``MAX_COMMANDS_PER_TICK`` were taken and less than ``COMMAND_BUDGET_NS`` have passed since
+    this intake began. So a flood cannot take the loop's time, and a tick of any length (a slow
+    law, a loaded host) still lets one command through per tick. (A stop does not wait here at
+    all: it comes through the ring's header, read at every wake.)
     All are in effect from tick ``next_tick`` on (the next deadline; a missed one moves it
     later), which one :class:`~server.messages.Applied` event says; a command the experiment
     refuses gives a :class:`~server.messages.Rejected` event and changes nothing. The queue
     holds ``(seq, command)``. Returns the number taken."""
+    start = clock_ns()
     taken = 0
     seqs: list[int] = []
     kinds: list[str] = []
-    for _ in range(MAX_COMMANDS_PER_TICK):
-        if clock_ns() - t0_ns > COMMAND_BUDGET_NS:
+    for i in range(MAX_COMMANDS_PER_TICK):
+        if i > 0 and clock_ns() - start > COMMAND_BUDGET_NS:
             break
         try:
             seq, cmd = cmd_q.get_nowait()
@@ -468,6 +484,8 @@ class WorkerHandle:
         ``seq`` of the :class:`~server.messages.Applied` or ``Rejected`` event that follows).
         A full queue raises :class:`CommandQueueFull` at once."""
         command = self.validate(cmd)
+        if isinstance(command, msg.Stop):  # past the queue: read at the loop's next wake
+            self.ring.request_stop()
         with self._send_lock:
             try:
                 self.cmd_q.put_nowait((self._seq + 1, command))
@@ -535,15 +553,18 @@ class WorkerHandle:
             self._drainer.join(2.0)
         return not self.proc.is_alive()
 
+    def request_stop(self) -> None:
+        """Ask the loop to stop at its next wake (zero torque; the run ends ``stopped``) and
+        return at once: through the ring's header, so neither a full command queue nor slow
+        ticks delay it. :meth:`stop` waits for the end as well."""
+        if self.ring.header is not None:
+            self.ring.request_stop()
+
     def stop(self, timeout: float = 5.0) -> None:
+        """Stop the worker (:meth:`request_stop`) and wait up to ``timeout`` [s] for it to
+        end; a worker still alive then (hung: it reads the request at every wake) is killed."""
         if self.proc.is_alive():
-            with self._send_lock:
-                try:
-                    self._seq += 1
-                    self.cmd_q.put((self._seq, msg.Stop()), timeout=1.0)
-                    self.ring.note_sent()
-                except queue.Full:
-                    pass
+            self.request_stop()
             self.proc.join(timeout)
         if self.proc.is_alive():
             self.kill()

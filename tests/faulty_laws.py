@@ -87,4 +87,20 @@ class DieAfter(_Wrap):
         return self.inner.compute(t, q, qd, ref, z)
 
 
-nan_after, nan_between, raise_after, stall_once, die_after = NaNAfter, NaNBetween, RaiseAfter, StallOnce, DieAfter
+SLOW_S = 3e-4  # [s]: twice the worker's command budget (server.worker.COMMAND_BUDGET_NS)
+
+
+class SlowTick(_Wrap):
+    """Every evaluation takes SLOW_S longer (a busy wait: time.sleep overshoots by tens of us),
+    so every tick outlasts the worker's command budget, as a real Omni's Python tick or a loaded
+    host's can."""
+
+    def compute(self, t, q, qd, ref, z):
+        end = time.perf_counter() + SLOW_S
+        while time.perf_counter() < end:
+            pass
+        return self.inner.compute(t, q, qd, ref, z)
+
+
+nan_after, nan_between, raise_after, stall_once, die_after, slow_tick = (NaNAfter, NaNBetween, RaiseAfter, StallOnce,
+                                                                         DieAfter, SlowTick)

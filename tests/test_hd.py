@@ -207,6 +207,70 @@ def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, mon
     assert np.all(col(walled, cols, "tau_op") == 0.0)
 
 
+@pytest.mark.parametrize("servo", ["c", "python"])
+def test_commands_reach_an_omni_worker_and_a_stop_zeroes_the_device_within_10_ms(fake_lib, tmp_path, monkeypatch,
+                                                                                  servo):
+    """The Omni's tick runs in Python (a few hundred us, longer than the loop's command budget:
+    on a slower CPU no command was ever taken). A wall and gain changes sent to an Omni worker
+    are applied within a few ticks, and a stop reaches the device within 10 ms: the stand-in's
+    last frame that committed a non-zero torque (FAKE_HD_LOG) comes at most 10 ms after the
+    request, and the device was last sent zero."""
+    from server import messages as msg
+    from server.spec import WorkerConfig
+    from server.worker import WorkerHandle
+
+    log = tmp_path / "hd.log"
+    monkeypatch.setenv("FAKE_HD_LOG", str(log))
+    monkeypatch.setenv("FAKE_HD_HAND", "0.5")
+    monkeypatch.setenv("TELETUNE_HD_SERVO", servo)
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 60, "device": "omni", "miss_run_limit": 100000,
+                      "force_limit": False}, WorkerConfig(libhd=fake_lib))
+    try:
+        info = h.start()
+        assert info.compiled_loop is False
+        tick_col = h.layout.index("tick")
+
+        def newest():
+            row = h.reader(None).latest()
+            return -1 if row is None else int(row[tick_col])
+
+        _until(lambda: newest() > 200, timeout=30, what="200 ticks")
+        seen: list = []
+
+        def applied(seq):
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                seen.extend(h.events())
+                for e in seen:
+                    if isinstance(e, msg.Applied) and seq in e.seqs:
+                        return e
+                time.sleep(1e-3)
+            raise AssertionError(f"command {seq} was not applied within 10 s: {seen}")
+
+        wall = {"type": "half_space", "point": [0, 0, 0], "normal": [0, 0, 1], "stiffness": 200.0, "damping": 2.0}
+        applied(h.send({"type": "gains", "values": {"Kp": 2.0}}))  # the queue's feeder thread starts with the first
+        for cmd in (msg.WallAdd(name="w", wall=wall), {"type": "gains", "values": {"Kp": 3.0}}):
+            seq = h.send(cmd)
+            k = newest()
+            # in effect within a few ticks of being queued: a tick, and the queue's own delivery
+            # (the parent's feeder thread and a pipe: a few ms when the parent's core is loaded)
+            assert applied(seq).tick - k <= 20
+        t_ask = time.monotonic_ns()
+        h.send({"type": "stop"})
+        assert h.wait(10)
+        seen.extend(h.events())
+        fin = h.finished
+        assert fin is not None and fin.reason == "stopped" and fin.stop_requested_ns >= t_ask, fin
+    finally:
+        h.close()
+    first = log.read_text().splitlines()[0].split()
+    committed, last_torque_ns = [float(v) for v in first[:3]], int(first[5])
+    assert committed == [0.0, 0.0, 0.0] and last_torque_ns > 0
+    late_ms = (last_torque_ns - fin.stop_requested_ns) * 1e-6
+    print(f"the device's last non-zero torque frame came {late_ms:.2f} ms after the stop request")
+    assert late_ms < 10.0
+
+
 # -- calibration, frames, per-joint clamps, warm motors, priority, close (issue 16) -------------
 def _hooks(fake_lib):
     raw = ctypes.CDLL(fake_lib)

@@ -217,6 +217,13 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * t[-1]), rel=0.1)
 
 
+def _law_time(data, cols, rate=1000.0):
+    """The law's time of each recorded row of a run without pauses, as the worker computes it:
+    the periods since the first executed tick, times the period."""
+    k = _col(data, cols, "tick")[:, 0].astype(np.int64)
+    return (k - k[0]) * (1.0 / rate)
+
+
 def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 0.8, "law_wrapper": "faulty_laws:nan_after", "out": str(tmp_path)}
     data, cols, events, h = _run(spec)
@@ -226,11 +233,10 @@ def test_law_nan_latches_a_fault_zero_torque_and_the_loop_goes_on(tmp_path):
     t, fault, tau = _col(data, cols, "t")[:, 0], _col(data, cols, "fault")[:, 0], _col(data, cols, "tau")
     faults = [e for e in events if isinstance(e, msg.Fault)]
     assert len(faults) == 1 and faults[0].fault == "law_nonfinite"  # latched once
-    # from the first bad tick on: the law's time is the sum of the ticks' dt, which after a
-    # missed tick can round to just under the recorded deadline time 0.3 s, so the first
-    # latched row is the one at 0.3 s or the next
+    # from the first bad tick on: the first row whose law time (the worker counts it in periods:
+    # n_law T, n_law the deadlines since the first executed tick) has reached 0.3 s
     first = int(np.flatnonzero(fault == 1)[0])
-    assert 0.3 - 1e-9 <= t[first] <= 0.3 + 2.5e-3, t[first]
+    assert first == int(np.flatnonzero(_law_time(data, cols) >= 0.3)[0]) and t[first] >= 0.3 - 1e-12, t[first]
     assert np.all(fault[:first] == 0) and np.all(fault[first:] == 1)
     assert np.all(tau[first:] == 0.0) and np.all(np.isfinite(tau))  # zero torque while latched
     _ticks_ok(data, cols, 1e-3, 800, fin.missed)  # the loop kept running to the end
@@ -247,11 +253,11 @@ def test_reset_fault_clears_the_bit_and_the_torque_ramps_back(tmp_path):
     data, cols, events, h = _run(spec, commands=[(0.6, {"type": "reset_fault"})])
     fin = h.finished
     h.close()
-    t, k = _col(data, cols, "t")[:, 0], _col(data, cols, "tick")[:, 0]
+    k = _col(data, cols, "tick")[:, 0]
     fault, tau, tau_cmd = _col(data, cols, "fault")[:, 0], _col(data, cols, "tau"), _col(data, cols, "tau_cmd")
     t_sent, k_reset = h.sent_at[0], h.applied_at[0]
     assert k_reset is not None and k_reset * 1e-3 > t_sent  # the worker applied it after it was sent
-    latched = (t >= 0.3) & (k < k_reset)
+    latched = (_law_time(data, cols) >= 0.3) & (k < k_reset)
     assert np.all(fault[latched] == 1) and np.all(tau[latched] == 0.0)
     first = int(np.flatnonzero(k >= k_reset)[0])  # the first tick the reset is in effect
     assert np.all(fault[first:] == 0)  # cleared from that very tick, and it stays
@@ -325,7 +331,7 @@ from server.worker import WorkerHandle
 spec = {spec!r}
 h = WorkerHandle(spec, WorkerConfig(libhd=spec.pop("libhd", None)))
 h.start()
-print(h.proc.pid, flush=True)
+print(h.proc.pid, h.ring.name, flush=True)
 time.sleep(60)
 """
 
@@ -338,43 +344,65 @@ def _gone(pid):
         return True
 
 
-def _kill_parent_and_time_the_worker(spec, env=None):
-    """Start a parent process that starts a worker, SIGKILL the parent, and return how long the
-    worker took to exit [s]."""
+def _kill_parent(spec, env=None):
+    """Start a parent process that starts a worker, let it run 300 ticks, SIGKILL the parent;
+    returns (the worker's ticks after the kill [count], the kill's CLOCK_MONOTONIC [ns]). The
+    ticks are read off the worker's telemetry ring (attached here before the kill, so it
+    outlives the parent): a count of the loop's own deadlines, whatever this process's own
+    scheduling on a loaded host."""
     p = subprocess.Popen([sys.executable, "-c", PARENT.format(here=HERE, spec=spec)], stdout=subprocess.PIPE,
                          text=True, env=env)
+    ring = None
     try:
-        pid = int(p.stdout.readline())
+        pid_s, name = p.stdout.readline().split()
+        pid = int(pid_s)
         assert not _gone(pid)
-        time.sleep(0.3)
+        ring = telemetry.Ring.attach(name)
+        reader = telemetry.Reader(ring, None)
+        tick = None
+        deadline = time.monotonic() + 30
+        while ring.count < 300:
+            assert time.monotonic() < deadline, "the worker did not record 300 ticks in 30 s"
+            time.sleep(0.01)
+        row = reader.latest()  # the newest tick before the kill (a later one would only be later)
+        killed_ns = time.monotonic_ns()
         os.kill(p.pid, signal.SIGKILL)
-        t0 = time.monotonic()
-        while not _gone(pid) and time.monotonic() - t0 < 2.0:
+        deadline = time.monotonic() + 10
+        while not _gone(pid):
+            assert time.monotonic() < deadline, "the worker outlived its parent by 10 s"
             time.sleep(0.002)
-        elapsed = time.monotonic() - t0
+        tick_col = 1  # the layout's second column (server.telemetry.HEADER_COLUMNS)
+        assert telemetry.HEADER_NAMES[tick_col] == "tick"
+        tick = int(row[tick_col])
+        last = int(ring.data[(ring.count - 1) % ring.capacity, tick_col])
     finally:
         p.kill()
-    assert _gone(pid)
-    return elapsed
+        if ring is not None:
+            ring.close()
+    return last - tick, killed_ns
 
 
 def test_parent_death_stops_the_compiled_loop_within_100_ms():
-    elapsed = _kill_parent_and_time_the_worker({"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000})
-    assert elapsed < 0.1, f"the worker took {elapsed * 1e3:.0f} ms to exit"
+    """The loop reads its parent's pid at every wake: it stops within 100 of its own deadlines
+    (1 kHz) of the parent's death, and then the process exits."""
+    after, _ = _kill_parent({"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000})
+    assert 0 <= after < 100, f"the worker ran {after} ticks after its parent died"
 
 
 def test_parent_death_zeroes_the_omni_torque_within_100_ms(fake_lib, tmp_path):
     """On the (stand-in) Omni: the worker commands zero torque, a servo frame sends it, and the
-    device is released, within 100 ms of the parent's death. The stand-in writes what the
-    device was last sent when its scheduler stops."""
+    device is released, within 100 ms of the parent's death: the stand-in's log (written when its
+    scheduler stops) says the last torque it was sent was zero, and when its last frame with a
+    non-zero torque was."""
     log = tmp_path / "hd.log"
     env = dict(os.environ, FAKE_HD_LOG=str(log))
     spec = {"scenario": "ch5-robust", "duration": 60, "device": "omni", "libhd": fake_lib, "miss_run_limit": 100000}
-    elapsed = _kill_parent_and_time_the_worker(spec, env)
-    assert elapsed < 0.1, f"the worker took {elapsed * 1e3:.0f} ms to exit"
+    after, killed_ns = _kill_parent(spec, env)
+    assert 0 <= after < 100, f"the worker ran {after} ticks after its parent died"
     last = [float(v) for v in log.read_text().split()]
     assert last[:3] == [0.0, 0.0, 0.0]  # the last torque the device was sent [mN m]
     assert last[3] > 1.0 and last[4] > 200  # it was driven before (largest |tau| in mN m, frames)
+    assert (last[5] - killed_ns) * 1e-6 < 100.0  # and its last non-zero torque within 100 ms of the death
 
 
 def test_heartbeat_loss_zeroes_the_master_and_holds_the_slave_in_place(tmp_path):
@@ -473,23 +501,111 @@ def test_take_commands_at_most_four_per_tick_within_the_budget():
         cmds.put((seq, msg.SetGains(values={"Kp": float(kp)})))
 
     def take(clock_ns, next_tick=7):
-        return worker.take_commands(exp, cmds, evs, 0, 0.0, next_tick, clock_ns=clock_ns)
+        return worker.take_commands(exp, cmds, evs, 0.0, next_tick, clock_ns=clock_ns)
 
     assert take(lambda: 0) == worker.MAX_COMMANDS_PER_TICK == 4
     assert np.all(exp.law.gains["Kp"] == 13.0) and cmds.qsize() == 6  # all four applied, in order
     applied = evs.get_nowait()  # one event: all four in effect from tick 7
     assert (applied.tick, applied.seqs, applied.commands) == (7, (1, 2, 3, 4), ("gains",) * 4)
-    ticks = iter(range(0, 10**7, 60_000))  # 60 us pass per look at the clock
-    assert take(lambda: next(ticks)) == 3  # 0, 60, 120 us < 150 us
+    ticks = iter(range(10**6, 10**7, 60_000))  # 60 us pass per look at the clock, from 1 ms on
+    assert take(lambda: next(ticks)) == 3  # the first, then at 60 and 120 us < 150 us from the intake's start
     assert worker.COMMAND_BUDGET_NS == 150_000 and np.all(exp.law.gains["Kp"] == 16.0)
-    assert take(lambda: 200_000) == 0  # past the budget: none
+    slow = iter(range(0, 10**8, 200_000))  # each look 200 us later: a slow intake (a loaded host)
+    assert take(lambda: next(slow)) == 1  # still one per tick, however late the tick ran
+    assert np.all(exp.law.gains["Kp"] == 17.0)
     cmds.put((11, msg.WallUpdate(name="nowhere", fields=msg.WallFields(stiffness=1.0))))
-    assert take(lambda: 0) == 4  # 3 gains and the bad one
+    assert take(lambda: 0) == 3  # 2 gains and the bad one
     events = [evs.get_nowait() for _ in range(evs.qsize())]
-    assert [e.seqs for e in events if isinstance(e, msg.Applied)] == [(5, 6, 7), (8, 9, 10)]
+    assert [e.seqs for e in events if isinstance(e, msg.Applied)] == [(5, 6, 7), (8,), (9, 10)]
     rejected = [e for e in events if isinstance(e, msg.Rejected)]
     assert len(rejected) == 1 and rejected[0].seq == 11 and "nowhere" in rejected[0].message
     assert np.all(exp.law.gains["Kp"] == 19.0) and cmds.empty()
+
+
+def _newest_tick(h):
+    """The tick of the newest record in a worker's ring (None before the first)."""
+    row = h.reader(None).latest()
+    return None if row is None else int(row[h.layout.index("tick")])
+
+
+class _Events:
+    """A worker's events as they come; ``wait(match)`` returns the next one ``match`` accepts."""
+
+    def __init__(self, h):
+        self.h, self.seen, self.pos = h, [], 0
+
+    def wait(self, match, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            while self.pos < len(self.seen):
+                ev = self.seen[self.pos]
+                self.pos += 1
+                if match(ev):
+                    return ev
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no such event within {timeout} s; events: {self.seen}")
+            self.seen += self.h.events()
+            time.sleep(0.002)
+
+
+def test_commands_and_stop_reach_a_loop_whose_ticks_outlast_the_command_budget():
+    """Every tick 300 us longer than the law (faulty_laws:slow_tick), so the loop's tick alone
+    outlasts the command budget (150 us), as the Omni's Python tick does on a slow CPU (it did
+    not let a single command through there): commands are still applied within a few ticks of
+    being queued, and a stop ends the run within 10 ms."""
+    from server import worker
+
+    spec = {"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000}
+    h = WorkerHandle(spec, WorkerConfig(law_wrapper="faulty_laws:slow_tick"))
+    try:
+        h.start()
+        events = _Events(h)
+        deadline = time.monotonic() + 30
+        while (_newest_tick(h) or 0) < 200 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        rows = h.reader(0).read().rows
+        compute = rows[50:, h.layout.index("compute_us")]
+        assert np.median(compute) > worker.COMMAND_BUDGET_NS * 1e-3, np.median(compute)  # each tick outlasts the budget
+        seq = h.send({"type": "gains", "values": {"Kp": 9.0}})  # the queue's feeder thread starts with the first
+        events.wait(lambda e: isinstance(e, msg.Applied) and seq in e.seqs)
+        for i in range(10):
+            seq = h.send({"type": "gains", "values": {"Kp": 10.0 + i}})
+            k_sent = _newest_tick(h)
+            ev = events.wait(lambda e, seq=seq: isinstance(e, msg.Applied) and seq in e.seqs)
+            # in effect within a few ticks of being queued: a tick, and the queue's own delivery
+            # (the parent's feeder thread and a pipe: a few ms when the parent's core is loaded)
+            assert ev.tick - k_sent <= 20, (ev.tick, k_sent)
+        t_ask = time.monotonic_ns()
+        h.send({"type": "stop"})
+        fin = events.wait(lambda e: isinstance(e, msg.Finished))
+        assert fin.reason == "stopped" and fin.stop_requested_ns >= t_ask
+        assert 0 < fin.zeroed_ns - fin.stop_requested_ns < 10e6, (fin.zeroed_ns - fin.stop_requested_ns) / 1e6
+    finally:
+        h.close()
+
+
+def test_a_stop_request_passes_a_full_command_queue():
+    """The stop goes through the ring's header, not the queue: with the queue full (the
+    loop takes at most a few commands a tick) the run still ends within 10 ms of the request."""
+    spec = {"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000}
+    h = WorkerHandle(spec)
+    try:
+        h.start()
+        deadline = time.monotonic() + 30
+        while (_newest_tick(h) or 0) < 100 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        import queue as _queue
+
+        cmd = h.validate({"type": "gains", "values": {"Kp": 10.0}})
+        with pytest.raises(_queue.Full):  # put straight on the queue: faster than the loop takes them
+            for seq in range(1000, 1_000_000):
+                h.cmd_q.put_nowait((seq, cmd))
+        h.request_stop()
+        fin = _Events(h).wait(lambda e: isinstance(e, msg.Finished))
+        assert fin.reason == "stopped"
+        assert 0 < fin.zeroed_ns - fin.stop_requested_ns < 10e6, (fin.zeroed_ns - fin.stop_requested_ns) / 1e6
+    finally:
+        h.close()
 
 
 def test_pause_freezes_the_arm_and_law_time_and_resume_continues(tmp_path):

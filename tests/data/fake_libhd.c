@@ -45,6 +45,7 @@ typedef struct {
     double grip[3];
     int gripped, touched; /* touched: a torque was sent (the wandering hand lets go) */
     double t_first_ms;    /* CLOCK_MONOTONIC of the first frame [ms] */
+    long long t_last_torque_ns; /* CLOCK_MONOTONIC of the last frame that committed a non-zero torque [ns] */
 } device;
 
 static device devs[MAXDEV];
@@ -190,7 +191,8 @@ void hdStartScheduler(void) { if (!running) { running = 1; pthread_create(&thr, 
 void hdStopScheduler(void) {
     if (running) { running = 0; pthread_join(thr, 0); }
     /* FAKE_HD_LOG=PATH: what the first device was last sent by a frame, the largest torque it
-       was ever sent, and its frame count, written when the scheduler stops; then one line per
+       was ever sent, its frame count and the CLOCK_MONOTONIC time [ns] of its last frame that
+       committed a non-zero torque (0: none), written when the scheduler stops; then one line per
        other device opened: its name, the same numbers, and the count of frames begun on a
        device that was not the current one */
     const char *log = getenv("FAKE_HD_LOG");
@@ -198,7 +200,8 @@ void hdStopScheduler(void) {
         FILE *fh = fopen(log, "w");
         device *d = dev0();
         if (fh) {
-            fprintf(fh, "%.17g %.17g %.17g %.17g %d\n", d->committed_mNm[0], d->committed_mNm[1], d->committed_mNm[2], d->max_abs_mNm, d->frames);
+            fprintf(fh, "%.17g %.17g %.17g %.17g %d %lld\n", d->committed_mNm[0], d->committed_mNm[1], d->committed_mNm[2],
+                    d->max_abs_mNm, d->frames, d->t_last_torque_ns);
             for (int i = 1; i < MAXDEV; i++) {
                 device *e = &devs[i];
                 if (e->used)
@@ -236,11 +239,18 @@ void hdEndFrame(HHD h) {
     d->in_frame = 0;
     pthread_mutex_lock(&mu);
     int forces = enabled(d, 0x4000); /* HD_FORCE_OUTPUT off: the motors get nothing */
+    int nonzero = 0;
     for (int i = 0; i < 3; i++) { /* the frame commits the torque */
         if (!forces) d->torque_mNm[i] = 0.0;
         d->committed_mNm[i] = d->torque_mNm[i];
+        if (d->torque_mNm[i] != 0.0) nonzero = 1;
         if (fabs(d->torque_mNm[i]) > d->max_joint_mNm[i]) d->max_joint_mNm[i] = fabs(d->torque_mNm[i]);
         if (fabs(d->torque_mNm[i]) > d->max_abs_mNm) d->max_abs_mNm = fabs(d->torque_mNm[i]);
+    }
+    if (nonzero) {
+        struct timespec ts;
+        clock_gettime(CLOCK_MONOTONIC, &ts);
+        d->t_last_torque_ns = 1000000000LL * (long long)ts.tv_sec + (long long)ts.tv_nsec;
     }
     /* FAKE_HD_HAND=K [N m/rad]: a hand holding the stylus where it was at the first frame,
        a spring K with critical damping on each joint (what a user's grip does) */
