@@ -1,11 +1,44 @@
+import os
 import shutil
+import signal
 import subprocess
+import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from robots import get_robot
+from tests import leftovers
+
+# every process the suite starts inherits this mark (tests/leftovers.py)
+SUITE_ID = os.environ.setdefault(leftovers.MARKER, uuid.uuid4().hex)
+_LEFT: list[tuple[int, str]] = []
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session, exitstatus):
+    """After every fixture is torn down: the processes the suite started that still run fail
+    the run; they are listed (pytest_terminal_summary) and then killed."""
+    if hasattr(session.config, "workerinput"):  # an xdist worker: its controller checks
+        return
+    _LEFT[:] = leftovers.wait_left_running(SUITE_ID)
+    if _LEFT and session.exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if hasattr(config, "workerinput"):
+        return
+    tr = terminalreporter
+    tr.section("processes left running by the suite")
+    tr.write_line(f"{len(_LEFT)} processes left running by the suite")
+    for pid, cmd in _LEFT:
+        tr.write_line(f"  {pid}: {cmd[:300]}")
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
 
 BUILTIN = ["omni", "omni_2d", "planar_rrr", "planar_nlink"]
 ALL = [*BUILTIN, "planar_rrr_urdf", "omni_urdf"]

@@ -17,7 +17,7 @@ from tests.conftest import free_port
 
 
 class Server:
-    def __init__(self, data_dir: Path, *extra: str):
+    def __init__(self, data_dir: Path, *extra: str, env: dict[str, str] | None = None):
         self.port = free_port()
         self.data_dir = data_dir
         self.url = f"http://127.0.0.1:{self.port}"
@@ -26,7 +26,7 @@ class Server:
         cmd = [sys.executable, "-m", "teletune.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
                "--no-warm", *dash, *extra]
         self.log = open(data_dir.parent / f"serve-{self.port}.log", "w")
-        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
         deadline = time.monotonic() + 120
         while True:
             try:
@@ -71,6 +71,20 @@ def wait_status(c, eid, done=("finished", "stopped", "failed"), timeout=120.0):
             return d
         assert time.monotonic() < deadline, f"experiment {eid} still {d['status']} after {timeout} s"
         time.sleep(0.1)
+
+
+def wait_rows(c, eid, n, timeout=60.0):
+    """Wait until experiment eid's recording holds at least n rows (the recorder has written
+    them to disk: GET /data reads the file); returns their ticks."""
+    deadline = time.monotonic() + timeout
+    while True:
+        r = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick"})
+        rows = r.json()["rows"] if r.status_code == 200 else []
+        if len(rows) >= n:
+            cols = r.json()["columns"]
+            return [row[cols.index("tick")] for row in rows]
+        assert time.monotonic() < deadline, f"experiment {eid} recorded {len(rows)} < {n} rows in {timeout} s"
+        time.sleep(0.05)
 
 
 def test_reference_routes(server):
@@ -216,7 +230,7 @@ def test_a_realtime_experiment_tuned_live(server):
     other = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 1.0}).json()["id"]
     busy = c.post(f"/api/experiments/{other}/start")
     assert busy.status_code == 409 and "in use" in busy.json()["detail"]["message"]
-    time.sleep(1.0)
+    wait_rows(c, eid, 300)  # under way
     bad = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": [1, 2]})
     assert bad.status_code == 422 and "a number or a list of 3 numbers" in bad.json()["detail"]["message"], \
         (bad.text, c.get(f"/api/experiments/{eid}").json())
@@ -264,11 +278,42 @@ def test_estop_stops_every_realtime_experiment(server):
     c = server.client
     eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime"}).json()["id"]
     assert c.post(f"/api/experiments/{eid}/start").status_code == 200
-    time.sleep(0.5)
+    wait_rows(c, eid, 101)
     r = c.post("/api/estop")
     assert r.status_code == 200 and eid in r.json()["stopped"]
     d = c.get(f"/api/experiments/{eid}").json()
     assert d["status"] == "stopped" and d["metrics"]["samples"] > 100
+
+
+def test_the_estop_zeroes_an_omni_worker_within_10_ms(tmp_path, fake_lib):
+    """POST /api/estop on an experiment whose master is the (stand-in) Omni: the run ends
+    stopped, the loop zeroed the torque within 10 ms of the request (the summary's
+    stop_latency_ms), and the device's last frame with a non-zero torque came within 10 ms of it
+    too (the stand-in's log, written when its scheduler stops)."""
+    log = tmp_path / "hd.log"
+    env = dict(os.environ, TELETUNE_LIBHD=fake_lib, FAKE_HD_LOG=str(log), FAKE_HD_HAND="0.5")
+    s = Server(tmp_path / "data", "--no-dashboard", env=env)
+    try:
+        c = s.client
+        r = c.post("/api/experiments", json={"scenario": "ch7-teleop-offset", "mode": "realtime", "device": "omni",
+                                             "duration_s": 60})
+        assert r.status_code == 201, r.text
+        eid = r.json()["id"]
+        assert c.post(f"/api/experiments/{eid}/start").status_code == 200, s.output()[-2000:]
+        deadline = time.monotonic() + 30
+        while len(c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick"}).json()["rows"]) < 200:
+            assert time.monotonic() < deadline, "the Omni run recorded fewer than 200 ticks in 30 s"
+            time.sleep(0.05)
+        r = c.post("/api/estop")
+        assert r.status_code == 200 and r.json()["stopped"] == [eid]
+        d = c.get(f"/api/experiments/{eid}").json()
+        assert d["status"] == "stopped" and d["device"] == "omni", d
+        assert 0 < d["loop"]["stop_latency_ms"] < 10.0, d["loop"]
+        first = log.read_text().splitlines()[0].split()
+        assert [float(v) for v in first[:3]] == [0.0, 0.0, 0.0]  # the device was last sent zero
+        assert (int(first[5]) - d["loop"]["stop_requested_ns"]) * 1e-6 < 10.0
+    finally:
+        s.stop()
 
 
 def test_a_token_guards_every_route_but_health(tmp_path):
@@ -291,20 +336,19 @@ def test_a_server_killed_while_recording_leaves_a_readable_recording_and_is_mark
     c = s.client
     eid = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "mode": "realtime", "duration_s": 60}).json()["id"]
     assert c.post(f"/api/experiments/{eid}/start").status_code == 200
-    time.sleep(2.0)
-    killed_ns = time.time_ns()
+    seen = wait_rows(c, eid, 1500)  # read back from the recording on disk, just before the kill
     os.kill(s.proc.pid, signal.SIGKILL)
     s.proc.wait(10)
     s.client.close()
     s.log.close()
     path = data / "experiments" / eid / "recording.mcap"
     rows = recording.read_all(path)
-    meta = recording.info(path).meta
-    last_ns = meta["start_ns"] + rows[-1, 0] * 1e9
-    assert len(rows) > 1500
-    # at most the last 100 ms lost (the recorder closes a chunk every 50 ms); 20 ms more for
-    # the recording's clock, taken when the worker had started
-    assert killed_ns - last_ns < 120e6, (killed_ns - last_ns) / 1e6
+    ticks = rows[:, recording.info(path).layout.index("tick")]
+    # nothing the recorder had written is lost: every row a client had read back is still there,
+    # as it was (the recorder closes an MCAP chunk at every pass, so a crash loses at most the
+    # rows of the pass it was in)
+    assert len(rows) >= len(seen) >= 1500
+    np.testing.assert_array_equal(ticks[: len(seen)], seen)
     s2 = Server(data)
     try:
         d = s2.client.get(f"/api/experiments/{eid}").json()
@@ -342,7 +386,7 @@ def test_a_command_flood_gets_429_and_the_loop_goes_on(server):
     eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 30,
                                            "overrides": {"gains.Kr": 0.5}}).json()["id"]
     assert c.post(f"/api/experiments/{eid}/start").status_code == 200
-    time.sleep(0.3)
+    wait_rows(c, eid, 100)
 
     def patch(i):
         with httpx.Client(base_url=server.url, timeout=30) as cl:
@@ -398,7 +442,7 @@ def test_sigterm_stops_running_experiments_and_closes_their_recordings(tmp_path)
     s = Server(data)
     eid = s.client.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime"}).json()["id"]
     assert s.client.post(f"/api/experiments/{eid}/start").status_code == 200
-    time.sleep(1.0)
+    wait_rows(s.client, eid, 600)
     s.stop()  # SIGTERM
     assert s.proc.returncode == 0, s.output()
     assert "running experiments were stopped" in s.output()

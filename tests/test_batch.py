@@ -2,6 +2,7 @@
 runs recorded, bad specs refused, and each row the result of running its scenario alone."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -424,7 +425,24 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         first = d["results"][0]
         assert first["status"] == "finished" and first["sim_time_s"] == pytest.approx(0.3, abs=2e-3), first
         assert dt.datetime.fromisoformat(first["finished_at"]) > dt.datetime.fromisoformat(exp["ended_at"])
-        time.sleep(6.0)  # the 20 s run is under way (a worker starts in about 2 s here)
+        # the 20 s run is under way: its recorder's raw file (in the run's own temporary folder)
+        # holds 3000 rows of at least the loop's 11 columns (more than the 0.3 s runs ever do)
+        import glob
+        import tempfile
+
+        def second_run_going():
+            for f in glob.glob(os.path.join(tempfile.gettempdir(), "teletune-batch-rt-*", "telemetry.f64")):
+                try:
+                    if os.path.getsize(f) >= 3000 * 11 * 8:
+                        return True
+                except OSError:
+                    pass
+            return False
+
+        deadline = time.monotonic() + 60
+        while not second_run_going():
+            assert time.monotonic() < deadline, "the batch's 20 s run did not get under way in 60 s"
+            time.sleep(0.05)
         assert c.post("/api/estop").status_code == 200
         d = _wait(c, bid, lambda d: d["status"] != "running", timeout=60)
         res = d["results"]

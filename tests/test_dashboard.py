@@ -116,6 +116,27 @@ def wait_for(cond, timeout=15.0, what="condition"):
                          f"the server's threads: {dump}")
 
 
+def recorded(server, eid, signals, t0=None):
+    """The experiment's recorded rows of ``signals`` from the file on disk (GET /data), as
+    {column: array}; ``t0``: from that loop time [s] on."""
+    params = {"format": "json", "signals": signals}
+    if t0 is not None:
+        params["t0"] = t0
+    r = server.client.get(f"/api/experiments/{eid}/data", params=params)
+    if r.status_code != 200:
+        return {}
+    d = r.json()
+    a = np.array(d["rows"], dtype=float).reshape(-1, len(d["columns"]))
+    return {c: a[:, i] for i, c in enumerate(d["columns"])}
+
+
+def wait_recorded(server, eid, t_end, what="the recording"):
+    """Wait until the experiment's recording reaches loop time ``t_end`` [s]: the loop's own
+    clock, so a window of it is the same however slow the host runs the test."""
+    return wait_for(lambda: (lambda d: d if len(d.get("t", ())) and d["t"][-1] >= t_end else None)(
+        recorded(server, eid, "t")), timeout=60, what=what)
+
+
 def newest_runs(n=3):
     """Status, reason, faults and stalls of the newest experiments (for failure messages)."""
     if not _SERVERS:
@@ -195,19 +216,20 @@ def pixels(png: bytes) -> np.ndarray:
 
 def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     # ch8: the scripted operator moves the master, and the slave follows it along the wall
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=120.0)  # long enough for a slow page
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=600.0)  # outlives a slow page; stopped at the end
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
     wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], what="the live view")
     page.get_by_text(eid).wait_for(timeout=10000)
-    time.sleep(3.0)  # software WebGL compiles its shaders once (browser-testing.md)
-    a = pixels(canvas_png(page))
-    time.sleep(1.0)
-    b = pixels(canvas_png(page))
+    a = pixels(canvas_png(page))  # the first one waits out software WebGL's shader compilation
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank: the grid and the arm
-    changed = np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1
-    assert changed.mean() > 1e-4, f"the 3D view did not change while the arm moved: {newest_runs()}"
+
+    def changed():
+        b = pixels(canvas_png(page))
+        return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
+
+    wait_for(changed, timeout=60, what="the 3D view to change while the arm moves")
     out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
     if out:
         for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
@@ -228,7 +250,7 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
-    eid = start_rest(server, "ch3-emk-nullspace", duration_s=20.0,
+    eid = start_rest(server, "ch3-emk-nullspace", duration_s=600.0,  # outlives a slow page; stopped below
                      overrides={"gains.Kr": 0.5, "plant.friction": [0.5, 0.5, 0.5]})
     page.get_by_text(eid).wait_for(timeout=10000)
     thumb, box = slider(page, "Kr[1]")
@@ -239,7 +261,8 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"] == [1.0, 0.5, 0.5],
              what="the gain in the REST experiment")
     tick = wait_for(lambda: view_of(server, name)["gains_applied_tick"], what="the applied tick")
-    time.sleep(0.3)
+    wait_for(lambda: (lambda d: len(d.get("tick", ())) and d["tick"][-1] >= tick + 5)(recorded(server, eid, "tick")),
+             what="five recorded ticks after the applied one")
     c.post(f"/api/experiments/{eid}/stop")
     assert wait_status(c, eid)["status"] == "stopped"
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
@@ -271,7 +294,6 @@ def test_start_pause_resume_stop_and_estop_from_the_page(server, browser):
     eid = wait_for(lambda: next((d["id"] for d in c.get("/api/experiments").json()["items"]
                                  if d["id"] not in before and d["status"] == "running"), None), what="a started run")
     assert c.get(f"/api/experiments/{eid}").json()["scenario_id"] == "ch8-teleop-redundant"
-    time.sleep(0.5)
     page.get_by_role("button", name="Pause").click()
     wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["status"] == "paused", what="paused")
     page.get_by_role("button", name="Resume").click()
@@ -309,8 +331,7 @@ def _gizmo_drag(page, server, name, where, axis, dist, moved):
             page.reload()
             page.get_by_role("button", name="Start").wait_for(timeout=30000)
             name = my_view(server, before)
-            wait_for(lambda: where(name) is not None, what="the reloaded page's gizmo")
-            time.sleep(1.5)
+            wait_for(lambda: where(name) is not None and view_of(server, name)["camera"], what="the reloaded page's gizmo")
         for along in (0.08, 0.06, 0.1):
             cam = view_of(server, name)["camera"]
             grab = np.asarray(where(name)) + along * e  # on the arrow (it points along +axis)
@@ -324,14 +345,14 @@ def _gizmo_drag(page, server, name, where, axis, dist, moved):
 
 
 def held_teleop_page(server, browser):
-    """A 180 s ch8 run with its operator held at the start, shown in a new page with its
+    """A 600 s ch8 run (stopped at the test's end) with its operator held at the start, shown in a new page with its
     operator handle: (experiment id, page, the page's client name)."""
-    eid = start_rest(server, "ch8-teleop-redundant", duration_s=180.0, overrides=HOLD)  # outlives a slow page
+    eid = start_rest(server, "ch8-teleop-redundant", duration_s=600.0, overrides=HOLD)  # outlives a slow page
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
-    wait_for(lambda: view_of(server, name)["operator"], what="the live view with its operator handle")
-    time.sleep(1.5)
+    wait_for(lambda: view_of(server, name)["operator"] and view_of(server, name)["camera"],
+             what="the live view with its operator handle, and the page's camera")
     return eid, page, name
 
 
@@ -352,25 +373,32 @@ def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
     xs0 = np.array(view_of(server, name)["x"][2:])
     top0 = np.array(w0["center"]) + np.array([0.0, w0["half"][1]])
     np.testing.assert_allclose(top0, xs0 + np.array([0.0, -0.1]), atol=0.01)  # 10 cm below the slave
-    time.sleep(1.0)
+
     def wall1():
         return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
 
+    wait_for(lambda: view_of(server, name)["walls"].get("wall1") is not None, what="the wall's gizmo in the page")
     name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["walls"].get("wall1"), 2, 0.03,  # up: y
                        lambda n: wall1()["center"][1] - w0["center"][1] > 0.01)
     w1 = wall1()
     assert abs(w1["center"][0] - w0["center"][0]) < 2e-3  # along one axis only
-    time.sleep(0.5)
-    w1 = c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
+    # the drag's last update (the page sends at most one per 50 ms) has arrived: the wall stays put
+    def still():
+        now = wall1()["center"]
+        time.sleep(0.3)
+        return wall1()["center"] == now
+
+    wait_for(still, what="the wall to stay where the drag left it")
+    w1 = wall1()
     top = w1["center"][1] + w1["half"][1]
     name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.12,  # the master down 12 cm
                        lambda n: view_of(server, n)["operator_target"] is not None)
-    time.sleep(6.0)
-    x = np.array(view_of(server, name)["x"])
-    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x,f_env",
-                                                         "t0": view_of(server, name)["t"] - 0.2}).json()
-    row = dict(zip(data["columns"], data["rows"][-1], strict=True))
-    f_y = row["f_env.1"]
+    # 6 s of the loop's own time after the drag: the slave has come down and settled on the wall
+    t_drag = view_of(server, name)["t"]
+    wait_recorded(server, eid, t_drag + 6.0, what="6 s of the loop after the drag")
+    d = recorded(server, eid, "x,f_env", t0=t_drag + 5.8)
+    x = np.array([d[f"x.{i}"][-1] for i in range(4)])
+    f_y = d["f_env.1"][-1]
     pen = top - x[3]
     print(f"wall top {top:.4f} m, slave y {x[3]:.4f} m, penetration {pen * 1e3:.2f} mm, f_env {f_y:.4f} N")
     assert x[3] < xs0[1] - 0.04  # the slave came down to the wall
@@ -388,36 +416,36 @@ def test_the_operator_handle_moves_the_master_and_the_slave_follows(server, brow
     x0 = np.array(view_of(server, name)["x"])
     name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.03,  # down: the task's Z
                        lambda n: view_of(server, n)["operator_target"] is not None)
-    time.sleep(0.5)
     target = np.array(view_of(server, name)["operator_target"])
     assert (c.get(f"/api/experiments/{eid}").json()["lease"] or {}).get("holder") == name, newest_runs()
-    dist = []
-    for _ in range(8):
-        time.sleep(1.0)
-        v = view_of(server, name)
-        dist.append(float(np.linalg.norm(np.array(v["x"][:2]) - target)))
-    x1 = np.array(v["x"])
-    print("distance of the master to the target [m] each second:", np.round(dist, 4))
+    # 8 s of the loop's own time after the drag (however slow the host runs this test)
+    t_drag = view_of(server, name)["t"]
+    wait_recorded(server, eid, t_drag + 8.0, what="8 s of the loop after the drag")
+    d = recorded(server, eid, "x,xE_norm", t0=t_drag)
+    t = d["t"]
+    x = np.c_[[d[f"x.{i}"] for i in range(4)]].T
+    dist = np.linalg.norm(x[:, :2] - target, axis=1)
+    x1 = x[-1]
+    print("distance of the master to the target [m] each second:", np.round(dist[:: int(len(t) / 8) or 1], 4))
     assert np.linalg.norm(x1[:2] - x0[:2]) > 0.01  # the master moved
     # and settles at the dragged target through the soft coupling (2 N/m, 1 N s/m): measured
     # within 0.7 mm of it from 1 s after the drag on
-    assert max(dist[-4:]) < 5e-3
+    assert dist[t >= t_drag + 4.0].max() < 5e-3
     assert np.linalg.norm(x1[2:] - x0[2:]) > 0.01  # the slave moved too
     row = c.get(f"/api/experiments/{eid}").json()
     assert row["status"] == "running", newest_runs()
     # the slave follows: the coordination error stays small
-    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "xE_norm", "t0": v["t"] - 0.5}).json()
-    assert max(r[-1] for r in data["rows"]) < 0.01
-    # closing the lease holder's page: the lease goes, the loop runs on, the slave holds
+    assert d["xE_norm"][t >= t[-1] - 0.5].max() < 0.01
+    # closing the lease holder's page: the lease goes, the loop runs on, the slave holds still
+    # over the next second of the loop's time
     page.close()
     wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["lease"] is None, what="the lease released")
-    xs = []
-    for _ in range(2):
-        time.sleep(1.0)
-        d = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x", "t0": 0}).json()
-        xs.append(np.array(d["rows"][-1][-2:]))
+    t1 = recorded(server, eid, "t")["t"][-1]
+    wait_recorded(server, eid, t1 + 1.0, what="a second of the loop after the page closed")
+    d = recorded(server, eid, "x", t0=t1)
+    xs = np.c_[d["x.2"], d["x.3"]]
     assert c.get(f"/api/experiments/{eid}").json()["status"] == "running", newest_runs()
-    assert np.linalg.norm(xs[1] - xs[0]) < 2e-3
+    assert np.linalg.norm(xs[-1] - xs[0]) < 2e-3
 
 
 def test_a_second_browser_gets_no_lease_while_the_first_holds_it(server, browser):
@@ -463,11 +491,21 @@ def test_replay_shows_the_recorded_pose_at_the_chosen_time(server, browser):
     page = open_page(browser, server)
     name = my_view(server, before)
     page.get_by_text("Replay").first.click()
-    page.get_by_role("button", name="Refresh list").click()
-    time.sleep(0.5)
     uuid = page.locator("label").filter(has_text=re.compile("^Finished experiment$")).first.get_attribute("for")
-    page.locator(f'[id="{uuid}"]').click()
-    page.get_by_role("option", name=re.compile(eid)).click()
+    option = page.get_by_role("option", name=re.compile(eid))
+
+    def listed():  # refreshed, the list offers the finished run (the page may take its time to show it)
+        page.get_by_role("button", name="Refresh list").click()
+        page.locator(f'[id="{uuid}"]').click()
+        try:
+            option.wait_for(timeout=2000)
+            return True
+        except playwright.Error:
+            page.keyboard.press("Escape")
+            return False
+
+    wait_for(listed, timeout=60, what=f"{eid} in the replay list")
+    option.click()
     page.get_by_role("button", name="Load").click()
     wait_for(lambda: view_of(server, name)["mode"] == "replay", what="replay mode")
     _, box = slider(page, "time [s]")

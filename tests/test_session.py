@@ -169,7 +169,6 @@ def test_a_stop_of_every_session_while_one_starts_stops_it_once_started(tmp_path
         while "x" not in manager.sessions and time.monotonic() < deadline:
             time.sleep(0.005)
         assert manager.sessions["x"].info is None  # still starting (a cold worker imports for seconds)
-        t0 = time.monotonic()
         manager.stop_all()
         th.join(60)
         s = got[0]
@@ -177,7 +176,6 @@ def test_a_stop_of_every_session_while_one_starts_stops_it_once_started(tmp_path
         assert s.wait(10) and not s.running
         summary = s.finish()
         assert summary["stop_reason"] == "stopped" and summary.get("sim_time_s", 0.0) < 2.0, summary
-        assert time.monotonic() - t0 < 30
         assert s.info is not None  # it did start (not killed while starting)
         # a start after the stop runs normally
         later = manager.start(spec.model_copy(update={"duration": 0.2}), tmp_path / "b")

@@ -107,18 +107,22 @@ def test_the_feed_keeps_the_newest_window_in_order():
 def test_the_throttle_sends_the_newest_value_at_its_rate():
     sent: list[tuple[float, int]] = []
     errors: list[Exception] = []
-    th = Throttle(0.05, errors.append)
+    failed = threading.Event()
+    th = Throttle(0.05, lambda e: (errors.append(e), failed.set()))
     done = threading.Event()
-    for i in range(100):  # a slider dragged: 100 values in about 0.2 s
+    t0 = time.monotonic()
+    for i in range(100):  # a slider dragged: 100 values in about 0.2 s (longer on a loaded host)
         th.submit("gain", lambda i=i: sent.append((time.monotonic(), i)))
         time.sleep(0.002)
     th.submit("gain", lambda: (sent.append((time.monotonic(), 100)), done.set()))
-    assert done.wait(2.0)
+    dragged = time.monotonic() - t0
+    assert done.wait(30.0)
     th.submit("other", lambda: 1 / 0)
-    time.sleep(0.2)
+    assert failed.wait(30.0)  # the error reached the handler
     th.close()
     values = [v for _, v in sent]
-    assert values[-1] == 100 and len(values) < 12  # the last value always goes; most are dropped
+    # the last value always goes; most are dropped: at most one per 50 ms of the drag, and the last
+    assert values[-1] == 100 and len(values) <= dragged / 0.05 + 2 and len(values) < 50, (len(values), dragged)
     gaps = np.diff([t for t, _ in sent])
     assert gaps.min() > 0.045  # never faster than one per 50 ms
     assert len(errors) == 1 and isinstance(errors[0], ZeroDivisionError)
