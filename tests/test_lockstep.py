@@ -1,6 +1,17 @@
 """The realtime loop's experiment on simulated devices, ticked in lockstep by a clock that never
 misses (no sleeping), against the offline sampled simulator at the same rate: for every
-built-in scenario the two are one computation, to 1e-9.
+built-in scenario the two are one computation, to rounding.
+
+"To rounding" is derived, not set from one machine: the two are different compiled code (built
+for the host's CPU, so FMA contraction and vector width differ from machine to machine), and
+their roundoff grows as the path's conditioning lets it. So each comparison's bound is, per
+sample and signal, ``30 N eps + 10 S(t)``: ``N eps`` for roundoff that accumulates at most
+linearly over the N samples (30: a few operations' worth of it per step), and S(t) the spread
+of the offline run itself when its initial state moves by 4 ulps (three seeded draws, the
+largest divergence up to t, relative to the signal's scale). Near a kinematic singularity S
+grows by orders of magnitude, and so does the bound; on a well-conditioned path the bound is
+about 1e-11. (Measured on a 2-core AMD EPYC: the achieved differences stay below 0.12 of it in
+every case.)
 
 To compare like with like the offline run saturates the torque (the worker's safety always
 does) and the worker's rate limit is set out of reach (the offline simulator has none); the
@@ -53,11 +64,49 @@ def _lockstep(sc, rate, n):
     return exp, rows
 
 
-def _close(a, b, name, tol=1e-9):
+EPS = np.finfo(float).eps
+
+
+def _rel(a, b):
+    """Per sample, the largest difference of a and b relative to the scale of b (k,)."""
     a, b = np.asarray(a, float).reshape(len(b), -1), np.asarray(b, float).reshape(len(b), -1)
     scale = np.maximum(np.abs(b).max(axis=0), 1e-6)  # a floor [SI] for signals that stay ~0 (x_E of ch7-teleop)
-    worst = float((np.abs(a - b) / scale).max()) if a.size else 0.0
-    assert worst <= tol, f"{name}: {worst:.2e} relative"
+    return (np.abs(a - b) / scale).max(axis=1) if a.size else np.zeros(len(b))
+
+
+def _bounds(off, run, q0, pairs_of, seeds=3):
+    """Per signal, the bound of the module docstring: 30 N eps + 10 S(t), S the spread of
+    ``run`` (an offline run from an initial joint state; ``off`` is its run from q0) over
+    ``seeds`` draws of q0 moved by 4 ulps, as the largest divergence up to each sample.
+    ``pairs_of(result)`` lists (name, signal)."""
+    ref = dict(pairs_of(off))
+    n = len(next(iter(ref.values())))
+    spread = {name: np.zeros(n) for name in ref}
+    rng = np.random.default_rng(0)
+    for _ in range(seeds):
+        moved = dict(pairs_of(run(q0 * (1.0 + 4 * EPS * rng.choice([-1.0, 1.0], size=q0.shape)))))
+        for name in ref:
+            spread[name] = np.maximum(spread[name], _rel(moved[name], ref[name]))
+    return {name: 30 * n * EPS + 10 * np.maximum.accumulate(sp) for name, sp in spread.items()}
+
+
+def _close(a, b, name, tol):
+    """a equals b within ``tol`` (per sample, relative to b's scale)."""
+    d = _rel(a, b)
+    worst = int(np.argmax(d / tol))
+    assert d[worst] <= tol[worst], f"{name}: {d[worst]:.2e} relative at sample {worst}, bound {tol[worst]:.2e}"
+
+
+def _arm_pairs(r):
+    return [("q", r.q), ("qd", r.qd), ("tau", r.tau), ("tau_cmd", r.tau_cmd), ("z", r.z), ("xd", r.ref)]
+
+
+def _teleop_pairs(r):
+    out = [("q", r.q), ("qd", r.qd), ("tau", r.tau), ("tau_cmd", r.tau_cmd), ("x", r.x), ("xE", r.diag["xE"]),
+           ("f_env", r.diag["f_env"]), ("E_op", r.diag["E_op"]), ("E_env", r.diag["E_env"])]
+    if "tau_f_hat" in r.diag:
+        out.append(("tau_f_hat", r.diag["tau_f_hat"]))
+    return out
 
 
 @pytest.mark.parametrize("sid", list(CASES))
@@ -67,23 +116,25 @@ def test_the_realtime_loop_in_lockstep_is_the_offline_sampled_run(sid):
     built = scenarios.build(sc)
     if isinstance(built, scenarios.TeleopSetup):
         rate = sc.rate
-        off = simulate_teleop(built.teleop, built.q0, duration=duration)
-        exp, rows = _lockstep(sc, rate, len(off.t))
-        pairs = [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("tau_cmd", off.tau_cmd), ("x", off.x),
-                 ("xE", off.diag["xE"]), ("f_env", off.diag["f_env"]), ("E_op", off.diag["E_op"]),
-                 ("E_env", off.diag["E_env"])]
-        if "tau_f_hat" in off.diag:
-            pairs.append(("tau_f_hat", off.diag["tau_f_hat"]))
+
+        def run(q0):
+            return simulate_teleop(built.teleop, q0, duration=duration)
+
+        pairs_of = _teleop_pairs
     else:
         kw = built.sim_kwargs()
         kw.update(mode="sampled", rate=rate, duration=duration)
-        off = simulate(built.plant, built.law, built.q0, built.qd0, **kw)
-        exp, rows = _lockstep(sc, rate, len(off.t))
-        pairs = [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("tau_cmd", off.tau_cmd), ("z", off.z),
-                 ("xd", off.ref)]
+
+        def run(q0):
+            return simulate(built.plant, built.law, q0, built.qd0, **kw)
+
+        pairs_of = _arm_pairs
+    off = run(built.q0)
+    exp, rows = _lockstep(sc, rate, len(off.t))
     assert len(rows) == round(duration * rate) + 1
-    for name, ref in pairs:
-        _close(exp.layout.block(rows, name), ref, name)
+    tol = _bounds(off, run, built.q0, pairs_of)
+    for name, ref in pairs_of(off):
+        _close(exp.layout.block(rows, name), ref, name, tol[name])
     if sid == "ch8-teleop-redundant-100hz":
         assert np.abs(off.diag["f_env"]).max() > 1e-3  # the comparison includes the contact (from 7.5 s)
 
@@ -91,7 +142,7 @@ def test_the_realtime_loop_in_lockstep_is_the_offline_sampled_run(sid):
 def test_a_changed_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_model():
     """ch3-emk-nullspace on a plant 20 % heavier in p1 and p4, with friction the law does not
     know: the worker's sim device integrates the changed arm (lockstep equals the offline
-    sampled run to 1e-9), and the law keeps the nominal model, so its tracking error differs
+    sampled run to rounding), and the law keeps the nominal model, so its tracking error differs
     from the nominal plant's by far more than that."""
     sets = {"options.saturate": True, "duration": 2.0, "plant.scale.p1": 1.2, "plant.scale.p4": 1.2,
             "plant.friction": [0.01, 0.01, 0.01]}
@@ -102,13 +153,18 @@ def test_a_changed_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_mod
     assert built.plant.phi_dyn[1] == built.robot.phi_dyn[1]
     kw = built.sim_kwargs()
     kw.update(mode="sampled", rate=1000.0)
-    off = simulate(built.plant, built.law, built.q0, built.qd0, **kw)
+
+    def run(q0):
+        return simulate(built.plant, built.law, q0, built.qd0, **kw)
+
+    off = run(built.q0)
     exp, rows = _lockstep(sc, 1000.0, len(off.t))
+    tol = _bounds(off, run, built.q0, _arm_pairs)
     np.testing.assert_array_equal(exp.device.robot.phi_dyn, built.plant.phi_dyn)  # the worker's own build
     np.testing.assert_array_equal(exp.device.robot.fd, [0.01, 0.01, 0.01])
     np.testing.assert_array_equal(exp.law.robot.phi_dyn, built.robot.phi_dyn)
     for name, ref in [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("z", off.z)]:
-        _close(exp.layout.block(rows, name), ref, name)
+        _close(exp.layout.block(rows, name), ref, name, tol[name])
     nominal = simulate(built.robot, built.law, built.q0, built.qd0, **kw)
     apart = np.abs(off.diag["e"] - nominal.diag["e"]).max()
     print(f"the changed plant's tracking error differs from the nominal one's by up to {apart:.2e} m")
@@ -119,18 +175,18 @@ SLAVE_PLANT = {"plant.slave.scale.p1": 1.2, "plant.slave.scale.l1": 1.05, "plant
 MASTER_PLANT = {"plant.master.scale.k4": 1.2, "plant.master.friction": [0.002, 0.002]}
 
 
-# The slave changed: the whole run, through the contact (from 8.0 s), to 1e-8: the master's path
-# passes near a kinematic singularity at 7.36 s (cond(J_1) = 5e3 at the sample; the law inverts
-# J_1), which takes the two computations' roundoff to 1.1e-9 in tau (measured). Both changed: up to 7.3 s,
-# to 1e-9, because the heavier master's path crosses the singularity at 7.40 s (cond(J_1) = 1e4),
-# where two correct computations part by 1e-7 (as ch8 at 1 kHz does, CASES).
-@pytest.mark.parametrize("sets, duration, tol", [(SLAVE_PLANT, 12.0, 1e-8), ({**SLAVE_PLANT, **MASTER_PLANT}, 7.3, 1e-9)],
+# The slave changed: the whole run, through the contact (from 8.0 s). The master's path passes
+# near a kinematic singularity at 7.36 s (cond(J_1) = 5e3 at the sample; the law inverts J_1),
+# where two correct computations part by 1e-8 (1.1e-9 on one CPU, 1.34e-8 on another): the
+# derived bound (module docstring) follows that, about 2e-7 there. Both changed: up to 7.3 s,
+# before the heavier master's path crosses the singularity at 7.40 s (cond(J_1) = 1e4).
+@pytest.mark.parametrize("sets, duration", [(SLAVE_PLANT, 12.0), ({**SLAVE_PLANT, **MASTER_PLANT}, 7.3)],
                          ids=["slave", "master-and-slave"])
-def test_a_changed_teleop_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_models(sets, duration, tol):
+def test_a_changed_teleop_plant_runs_in_the_worker_as_offline_and_the_law_keeps_its_models(sets, duration):
     """ch8 at 100 Hz (force observer, virtual coupling, wall) with a slave 20 % heavier in p1,
     its first link 5 % longer, and a master 20 % heavier in k4, all with friction the law does
     not know: the worker's sim devices integrate the changed arms (lockstep equals the offline
-    run to 1e-9, through the contact), the walls act on the true slave, and the law and the
+    run to rounding, through the contact), the walls act on the true slave, and the law and the
     observer keep the nominal models, so the run differs from the nominal plant's."""
     sc = scenarios.with_overrides(scenarios.load("ch8-teleop-redundant-100hz"),
                                   {"options.saturate": True, "duration": duration, **sets})
@@ -140,8 +196,12 @@ def test_a_changed_teleop_plant_runs_in_the_worker_as_offline_and_the_law_keeps_
     assert arms.slave.phi_dyn[0] == pytest.approx(1.2 * pair.slave.phi_dyn[0], rel=1e-15)
     assert arms.slave.phi_kin[0] == pytest.approx(1.05 * pair.slave.phi_kin[0], rel=1e-15)
     assert arms.slave.phi_dyn[1] == pair.slave.phi_dyn[1]
-    off = simulate_teleop(built.teleop, built.q0, duration=duration)
+    def run(q0):
+        return simulate_teleop(built.teleop, q0, duration=duration)
+
+    off = run(built.q0)
     exp, rows = _lockstep(sc, sc.rate, len(off.t))
+    tol = _bounds(off, run, built.q0, _teleop_pairs)
     assert exp._fast is not None  # the compiled tick
     np.testing.assert_array_equal(exp.slave.robot.phi_kin, arms.slave.phi_kin)  # the worker's own build
     np.testing.assert_array_equal(exp.law.robot.slave.phi_kin, pair.slave.phi_kin)
@@ -151,7 +211,7 @@ def test_a_changed_teleop_plant_runs_in_the_worker_as_offline_and_the_law_keeps_
         np.testing.assert_array_equal(exp.law.robot.master.fd, pair.master.fd)
     for name, ref in [("q", off.q), ("qd", off.qd), ("tau", off.tau), ("x", off.x), ("xE", off.diag["xE"]),
                       ("f_env", off.diag["f_env"]), ("E_env", off.diag["E_env"]), ("tau_f_hat", off.diag["tau_f_hat"])]:
-        _close(exp.layout.block(rows, name), ref, name, tol)
+        _close(exp.layout.block(rows, name), ref, name, tol[name])
     if duration > 7.5:
         assert np.abs(off.diag["f_env"]).max() > 1e-3  # the contact is in the comparison
     # the recorded slave position is the true arm's: its forward kinematics, not the law's model's
