@@ -41,22 +41,35 @@ def test_compiled_plant_order_against_solve_ivp(method, order):
 
 
 # -- energy ----------------------------------------------------------------------------------
-def _drift(robot, q0, qd0, stops, seconds=10.0):
+# An unforced, frictionless arm integrated with RK4 at h = 0.1 ms for 10 s conserves its energy
+# up to RK4's truncation error and the roundoff of N = 1e5 steps. The bound is derived from
+# both, in the test itself: the truncation error at h is estimated by Richardson from a second
+# run at 2h (|E(2h) - E(h)| / (2^4 - 1), RK4 being of order 4), the roundoff as a random walk
+# of sqrt(N) eps; with a factor 10 of margin. For these smooth motions both terms are at
+# rounding level (drifts of 5e-15 to 1.3e-14 seen, bounds about 7e-13).
+def _drift(robot, q0, qd0, stops, seconds=10.0, h=1e-4):
     p = Plant(robot, stops)
-    y = np.concatenate([q0, qd0])
     e0 = p.energy(q0, qd0)
-    status = p.steps(y, np.zeros(robot.n), 1e-4, round(seconds / 1e-4), "rk4")
-    assert status == (0, -1)
     n = robot.n
-    return abs(p.energy(y[:n], y[n:]) - e0) / abs(e0), y
+    out = []
+    for step in (h, 2 * h):
+        y = np.concatenate([q0, qd0])
+        status = p.steps(y, np.zeros(n), step, round(seconds / step), "rk4")
+        assert status == (0, -1)
+        out.append((p.energy(y[:n], y[n:]) - e0) / abs(e0))
+        if step == h:
+            y_h = y
+    drift, drift_2h = out
+    bound = 10 * (abs(drift_2h - drift) / 15 + np.sqrt(seconds / h) * np.finfo(float).eps)
+    return abs(drift), bound, y_h
 
 
 @pytest.mark.parametrize("name", ["planar_rrr", "planar_nlink"])
 def test_energy_conserved_planar(name):
-    """Unforced, frictionless, no stops needed (horizontal plane): drift < 1e-6 over 10 s, RK4 at 0.1 ms."""
+    """Unforced, frictionless, no stops needed (horizontal plane), RK4 at 0.1 ms over 10 s."""
     r = get_robot(name, n=3) if name == "planar_nlink" else get_robot(name)
-    drift, y = _drift(r, r.home, np.array([0.3, -0.2, 0.25]), HardStops(enabled=False))
-    assert drift < 1e-6
+    drift, bound, y = _drift(r, r.home, np.array([0.3, -0.2, 0.25]), HardStops(enabled=False))
+    assert drift < bound < 1e-12, (drift, bound)
     assert np.abs(y[r.n:]).max() > 0.05  # it really moved
 
 
@@ -64,21 +77,21 @@ def test_energy_conserved_nlink_under_gravity():
     """A 3-link pendulum chain swinging freely in a vertical plane (the stops are never reached)."""
     r = get_robot("planar_nlink", n=3, gravity=9.81, limits=None)
     r = r.replace(limits=type(r.limits)(q_min=np.full(3, -50.0), q_max=np.full(3, 50.0), tau_max=np.ones(3)))
-    drift, _ = _drift(r, np.array([-1.2, 0.3, 0.2]), np.zeros(3), HardStops(enabled=False))
-    assert drift < 1e-6
+    drift, bound, _ = _drift(r, np.array([-1.2, 0.3, 0.2]), np.zeros(3), HardStops(enabled=False))
+    assert drift < bound < 1e-12, (drift, bound)
 
 
 @pytest.mark.parametrize("name", ["omni", "omni_2d"])
 def test_energy_conserved_omni_without_gravity(name):
     """The Omni's inertia and Christoffel C alone (k8 = k9 = k10 = 0): it drifts slowly and
-    stays inside its limits, so no stop is touched. Drift < 1e-6 over 10 s at 0.1 ms."""
+    stays inside its limits, so no stop is touched."""
     r = get_robot(name)
     phi = r.phi_dyn.copy()
     phi[-3:] = 0.0  # gravity constants are the last three in both models
     r = r.replace(phi_dyn=phi)
     qd0 = np.array([0.04, -0.03, 0.02])[: r.n]
-    drift, y = _drift(r, r.home, qd0, HardStops(enabled=False))
-    assert drift < 1e-6
+    drift, bound, y = _drift(r, r.home, qd0, HardStops(enabled=False))
+    assert drift < bound < 1e-12, (drift, bound)
     assert np.all(y[: r.n] > r.limits.q_min) and np.all(y[: r.n] < r.limits.q_max)
 
 
@@ -86,9 +99,10 @@ def test_energy_conserved_omni_without_gravity(name):
 def test_energy_conserved_omni_with_gravity_and_elastic_stops(name):
     """With gravity the unforced Omni falls onto its stops (M is indefinite beyond them). With
     undamped stops the energy (including the stop springs) is conserved; the impacts limit RK4
-    at 0.1 ms to about 5e-6 here, so the bound is 1e-5 (see README)."""
+    at 0.1 ms to about 5e-6 here (the stop forces are not smooth, so RK4 is not of order 4
+    through them and Richardson's estimate does not apply): the bound stays 1e-5 (see README)."""
     r = get_robot(name)
-    drift, _ = _drift(r, r.home, np.array([0.3, -0.2, 0.1])[: r.n], HardStops(damping=0.0))
+    drift, _, _ = _drift(r, r.home, np.array([0.3, -0.2, 0.1])[: r.n], HardStops(damping=0.0))
     assert drift < 1e-5
 
 
