@@ -110,15 +110,28 @@ def read_numeric_csv(path: str | Path, what: str, error: type[ValueError] = Valu
     Raises ``error`` naming the file when it cannot be read or a row is not numbers. ``what``
     names the file's role in the messages (e.g. "trajectory CSV")."""
     path = Path(path)
+    rows: list[tuple[int, list[str]]] = []  # (line number, fields)
     try:
-        with path.open() as fh:
-            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+        with path.open(newline="") as fh:
+            reader = csv.reader(fh)
+            for r in reader:
+                if r and not r[0].lstrip().startswith("#"):
+                    rows.append((reader.line_num, r))
     except OSError as exc:
-        raise error(f"cannot read {what} {path}: {exc}") from exc
-    try:
-        return np.array([[float(v) for v in r] for r in rows[1:]], float)
-    except ValueError as exc:
-        raise error(f"{path}: every row after the header must be numbers ({exc})") from exc
+        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, csv.Error):
+        raise error(f"{path}: not a text CSV file (expected a header, then rows of numbers)") from None
+    out = []
+    for line, r in rows[1:]:
+        try:
+            out.append([float(v) for v in r])
+        except ValueError:
+            # the message names the line and what was expected, never the file's contents (a
+            # server must not show a client what a file it was asked to read holds)
+            raise error(f"{path}, line {line}: expected numbers in every column") from None
+    if len({len(r) for r in out}) > 1:
+        raise error(f"{path}: every row after the header must have the same number of columns")
+    return np.array(out, float)
 
 
 def from_csv(path: str | Path) -> PiecewisePolynomial:

@@ -55,7 +55,9 @@ class UrdfRobot(Robot):
         try:
             self.model = pin.buildModelFromUrdf(path)
         except Exception as exc:  # pinocchio raises ValueError/RuntimeError variants
-            raise RobotError(f"could not read URDF {path!r}: {exc}") from exc
+            # its message may quote the file: name the file and what was expected only
+            raise RobotError(f"could not read URDF {path!r}: not a URDF pinocchio can parse "
+                             f"({type(exc).__name__})") from None
         if self.model.nq != self.model.nv:
             raise RobotError(f"{path}: only revolute/prismatic joints are supported (nq != nv)")
         self.data = self.model.createData()

@@ -8,6 +8,11 @@
   (the command line's ``--set``; values are TOML literals): a new, validated scenario;
 * ``build(sc)``: the :class:`ArmSetup` or :class:`TeleopSetup` that runs.
 
+A scenario from outside (the server's clients) may name files only inside one directory:
+``parse(data, files=ROOT)`` and ``with_overrides(sc, sets, files=ROOT)`` check every file the
+result names (:mod:`scenarios.files`: relative, no ``..``, no ``~``, no symlink out) before
+anything opens one, and return it with those paths made absolute.
+
 Every error is a :class:`ScenarioError` (or a :class:`controllers.GainError` for a gain, a
 :class:`robots.RobotError` for a robot) naming the key, the value and what is allowed; nothing
 is changed by a failed override.
@@ -25,6 +30,7 @@ from typing import Any
 import pydantic
 
 from .build import ArmSetup, ScenarioError, TargetPath, TeleopSetup, build
+from .files import FileRefused, confine, named_files
 from .models import SCENARIO, ArmScenario, TeleopScenario
 
 Scenario = ArmScenario | TeleopScenario
@@ -68,12 +74,30 @@ def load(id_or_path: str | Path) -> Scenario:
     return parse(_resolve_paths(data, path.parent), where=str(path))
 
 
-def parse(data: Mapping[str, Any], where: str = "scenario") -> Scenario:
-    """The scenario model of ``data`` (a dict as in a TOML file or a REST body)."""
+def parse(data: Mapping[str, Any], where: str = "scenario", files: str | Path | None = None) -> Scenario:
+    """The scenario model of ``data`` (a dict as in a TOML file or a REST body). ``files``: the
+    only directory it may name files in (:func:`scenarios.files.confine`); their paths come back
+    absolute. A refused file raises :class:`ScenarioError` (a :class:`FileRefused`)."""
     try:
-        return SCENARIO.validate_python(dict(data))
+        sc = SCENARIO.validate_python(dict(data))
     except pydantic.ValidationError as exc:
         raise ScenarioError(f"{where}: {describe_errors(exc, data)}") from None
+    return sc if files is None else _confine(sc, files)
+
+
+def _confine(sc: Scenario, files: str | Path) -> Scenario:
+    try:
+        return confine(sc, files)  # type: ignore[no-any-return]
+    except FileRefused as exc:
+        raise ScenarioFileRefused(str(exc), exc.field, exc.value) from None
+
+
+class ScenarioFileRefused(ScenarioError):
+    """A scenario names a file outside the allowed directory: ``field``, ``value`` and the message."""
+
+    def __init__(self, message: str, field: str, value: str):
+        super().__init__(message)
+        self.field, self.value = field, value
 
 
 def describe_errors(exc: pydantic.ValidationError, data: Mapping[str, Any] | None = None) -> str:
@@ -121,10 +145,37 @@ def _union_tags() -> set[str]:
     return set(LAWS) | set(SUBTASKS) | {"thesis", "sines", "min_jerk", "csv", "coupling", "recorded", "box", "half_space"}
 
 
-def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str]) -> Scenario:
+def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str], files: str | Path | None = None) -> Scenario:
     """A copy of ``sc`` with overrides applied: ``{"gains.Kr": 5}``, or ``["gains.Kr=5"]`` whose
     values are TOML literals (a bare word is a string). Validated and built once; nothing
-    changes on error."""
+    changes on error. ``files``: as for :func:`parse`, checked on the result before it is built
+    (so before anything opens a file it names)."""
+    out = _merged(sc, sets)
+    if files is not None:
+        out = _confine(out, files)
+    build(out)  # validate everything that depends on the robots now
+    return out
+
+
+def resolve_overrides(sc: Scenario, sets: Mapping[str, Any], files: str | Path) -> dict[str, Any]:
+    """``sets`` with every override that names a file (or holds a part that does, e.g. a whole
+    ``trajectory``) replaced by its checked, absolute form (:func:`parse`'s ``files``): what a
+    process that builds ``with_overrides(sc, sets)`` later, anywhere, needs. Not built here."""
+    done = _confine(_merged(sc, sets), files)
+    locs = [loc for loc, _, _ in named_files(done)]
+    dump = done.model_dump(mode="json")
+    out = dict(sets)
+    for key in sets:
+        if any(loc == key or loc.startswith(key + ".") for loc in locs):
+            node: Any = dump
+            for k in key.split("."):
+                node = node[int(k)] if isinstance(node, list) else node[k]
+            out[key] = node
+    return out
+
+
+def _merged(sc: Scenario, sets: Mapping[str, Any] | Iterable[str]) -> Scenario:
+    """``sc`` with ``sets`` applied and validated as a model (not built)."""
     items = list(sets.items()) if isinstance(sets, Mapping) else [_parse_set(s) for s in sets]
     data = sc.model_dump(mode="json", exclude_defaults=False)
     top = type(sc).model_fields
@@ -148,9 +199,7 @@ def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str]) -> Sce
         if isinstance(node, list):
             raise ScenarioError(f"--set {path}: give a key inside one entry, e.g. {path}.0.KEY")
         node[keys[-1]] = copy.deepcopy(value)
-    out = parse(data, where=f"{sc.id} with {', '.join(p for p, _ in items)}")
-    build(out)  # validate everything that depends on the robots now
-    return out
+    return parse(data, where=f"{sc.id} with {', '.join(p for p, _ in items)}")
 
 
 def _parse_set(item: str) -> tuple[str, Any]:
@@ -171,6 +220,7 @@ def _gain_listing(sc: Scenario) -> str:
 
 
 __all__ = [
-    "SCENARIO", "ArmScenario", "ArmSetup", "Scenario", "ScenarioError", "TargetPath", "TeleopScenario", "TeleopSetup",
-    "available", "build", "describe_errors", "load", "parse", "with_overrides",
+    "SCENARIO", "ArmScenario", "ArmSetup", "FileRefused", "Scenario", "ScenarioError", "ScenarioFileRefused",
+    "TargetPath", "TeleopScenario", "TeleopSetup", "available", "build", "confine", "describe_errors", "load",
+    "named_files", "parse", "resolve_overrides", "with_overrides",
 ]

@@ -24,7 +24,7 @@ import numpy as np
 import pydantic
 from pydantic import Field, FiniteFloat
 
-from . import ScenarioError, load, parse, with_overrides
+from . import ScenarioError, _confine, available, load, parse, with_overrides
 from .models import ArmScenario, TeleopScenario
 from .signals import ExpressionError, check, first_stop, metric, signals
 
@@ -142,19 +142,19 @@ class BatchSpec(pydantic.BaseModel):
                 raise ValueError(f"stop.{i}: {exc}") from None
         return v
 
-    def probe(self) -> None:
+    def probe(self, files: Any = None) -> None:
         """Evaluate the expressions and stop rules on a short run of the base scenario (20
         samples): a name the run does not record, or a metric that is not one number, raises
-        ScenarioError naming the field."""
+        ScenarioError naming the field. ``files``: as for :meth:`base`."""
         if (not self.expressions and not self.stop) or self.mode == "realtime":
             return  # a realtime batch's names are those of the telemetry: server.batches.probe_realtime
         from .run import run
 
-        base = self.base()
+        base = self.base(files)
         period = 1.0 / base.rate if base.rate else base.dt
         if isinstance(base, ArmScenario) and base.mode == "continuous":
             period = base.dt
-        self.check_signals(signals(run(with_overrides(base, {"duration": 20 * period})).result))
+        self.check_signals(signals(run(with_overrides(base, {"duration": 20 * period}, files=files)).result))
 
     def check_signals(self, env: dict[str, Any]) -> None:
         """Evaluate the expressions and stop rules over the signals ``env`` of a short run: a
@@ -171,19 +171,31 @@ class BatchSpec(pydantic.BaseModel):
             except ExpressionError as exc:
                 raise ScenarioError(f"stop.{i}: {exc}") from None
 
-    def base(self) -> ArmScenario | TeleopScenario:
-        """The base scenario model."""
-        return load(self.scenario) if isinstance(self.scenario, str) else parse(self.scenario)
+    def base(self, files: Any = None) -> ArmScenario | TeleopScenario:
+        """The base scenario model, its files as given. ``files``: the only directory it may
+        name files in (the server's data directory, :mod:`scenarios.files`): then ``scenario``
+        must be a built-in id or a model (not a file to load), and every file the model names
+        is checked (ScenarioError naming the field) before anything opens it."""
+        if isinstance(self.scenario, str):
+            if files is not None and self.scenario not in available():
+                raise ScenarioError(f"scenario = {self.scenario!r}: allowed: a built-in scenario's id "
+                                    f"({', '.join(available())}) or a scenario model")
+            return load(self.scenario)
+        sc = parse(self.scenario)
+        if files is not None:
+            _confine(sc, files)
+        return sc
 
-    def runs(self) -> list[dict[str, Any]]:
+    def runs(self, files: Any = None) -> list[dict[str, Any]]:
         """The overrides of every run, in order, each validated as its scenario (about 5 ms a
-        run): a bad one raises ScenarioError naming the run."""
+        run): a bad one raises ScenarioError naming the run. ``files``: as for :meth:`base`, and
+        every run's files checked too, before it is built."""
         out = self.expand()
-        base = self.base()
-        self.probe()
+        base = self.base(files)
+        self.probe(files)
         for i, r in enumerate(out):
             try:
-                with_overrides(base, r)
+                with_overrides(base, r, files=files)
             except ValueError as exc:  # ScenarioError, GainError, ...
                 raise ScenarioError(f"run {i} ({r}): {exc}") from None
         return out

@@ -28,6 +28,8 @@ from pydantic import Field, FiniteFloat
 from controllers import LAWS, SUBTASK_SPECS, PassiveDecompositionLaw
 from sim.environment import BoxModel, HalfSpaceModel
 
+from .files import FileRef
+
 CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -36,6 +38,10 @@ Vector = tuple[FiniteFloat, ...]
 Gains = dict[str, FiniteFloat | tuple[FiniteFloat, ...]]
 #: plain values for robot options (e.g. ``n``, ``lengths`` of the N-link arm)
 OptionValue = bool | int | FiniteFloat | str | tuple[FiniteFloat, ...]
+#: a robot by name: a built-in one, or ``urdf:PATH`` (a file: see scenarios.files)
+RobotName = Annotated[str, FileRef("urdf:")]
+#: a file's path (see scenarios.files: the server confines it to its data directory)
+FilePath = Annotated[str, FileRef()]
 
 
 class _Model(pydantic.BaseModel):
@@ -121,7 +127,7 @@ class CsvTrajectory(_Model):
     the scenario file's folder when the scenario is loaded."""
 
     type: Literal["csv"]
-    path: str
+    path: FilePath
 
 
 if not typing.TYPE_CHECKING:
@@ -180,7 +186,7 @@ class ArmScenario(_ScenarioMethods, _Model):
     title: str = ""
     thesis: str = Field("", description="where in the thesis")
     notes: str = Field("", description="the choices where the thesis is silent")
-    robot: str
+    robot: RobotName
     robot_options: dict[str, OptionValue] = {}
     q0: Vector | None = Field(None, description="initial joints [rad] (default: the middle of the limits)")
     qd0: Vector | None = Field(None, description="initial rates [rad/s] (default: 0)")
@@ -246,7 +252,7 @@ class RecordedOperator(_Model):
     """Task forces recorded in a CSV (t, f_1..f_m); ``path`` resolved like a CSV trajectory's."""
 
     type: Literal["recorded"]
-    path: str
+    path: FilePath
 
 
 if not typing.TYPE_CHECKING:
@@ -294,8 +300,8 @@ class TeleopScenario(_ScenarioMethods, _Model):
     title: str = ""
     thesis: str = ""
     notes: str = ""
-    master: str
-    slave: str
+    master: RobotName
+    slave: RobotName
     q0_master: Vector | None = None
     q0_slave: Vector | None = None
     duration: Positive = 10.0

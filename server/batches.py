@@ -78,10 +78,11 @@ def realtime_signals(rows: Any, layout: Any) -> dict[str, Any]:
     return env
 
 
-def probe_realtime(spec: BatchSpec) -> None:
+def probe_realtime(spec: BatchSpec, files: Any = None) -> None:
     """A realtime batch's expressions and stop rules evaluated on 20 ticks of its base
     scenario's experiment, built here and ticked in lockstep (nothing is spawned): a name the
-    telemetry does not have raises ScenarioError naming the field."""
+    telemetry does not have raises ScenarioError naming the field. ``files``: the directory the
+    base may name files in (checked first)."""
     import numpy as np
 
     from .experiment import build
@@ -89,7 +90,10 @@ def probe_realtime(spec: BatchSpec) -> None:
 
     if not spec.expressions and not spec.stop:
         return
-    exp = build(ExperimentSpec(scenario=spec.base(), rate=spec.rate_hz))
+    import scenarios
+
+    base = spec.base(files)
+    exp = build(ExperimentSpec(scenario=base if files is None else scenarios.confine(base, files), rate=spec.rate_hz))
     T = 1.0 / spec.rate_hz
     rows = np.array([exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0)).copy() for k in range(20)])
     spec.check_signals(realtime_signals(rows, exp.layout))
@@ -189,7 +193,7 @@ def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: t
 def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[int, int], None] | None = None,
               on_row: Callable[[dict[str, Any]], None] | None = None, skip: set[int] | frozenset[int] = frozenset(),
               stop: threading.Event | None = None, backend: str = "local", address: str | None = None,
-              keep: bool = True, sessions: Any = None) -> list[dict[str, Any]]:
+              keep: bool = True, sessions: Any = None, files: Any = None) -> list[dict[str, Any]]:
     """Every run of ``spec`` but those in ``skip``; the rows in run order: ``index``, the run's
     parameters by path, ``status``, ``reason``, the metrics. ``stop`` set: no further run
     starts, the runs under way are ended and the rows so far are returned. The runs are not
@@ -206,13 +210,21 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
     A realtime batch (``spec.mode == "realtime"``) runs one run at a time through the
     realtime worker on the simulated device (``sessions``: the server's
     :class:`~server.session.SessionManager`, so it waits while another realtime experiment
-    holds the simulator); ``backend`` and ``workers`` do not apply."""
+    holds the simulator); ``backend`` and ``workers`` do not apply.
+
+    ``files``: the directory the batch may name files in (a server's data directory; the runs
+    were checked by ``spec.runs(files)``): the processes then get the base and every run with
+    those files' checked, absolute paths, while the rows show the values as given."""
     if backend not in ("local", "dask"):
         raise ValueError(f"backend = {backend!r}: choose 'local' or 'dask'")
     if backend == "dask" and not address:
         raise ValueError("backend = 'dask' needs address = the scheduler's, e.g. tcp://127.0.0.1:8786")
+    import scenarios
+
     runs = spec.expand()
-    base = spec.base().model_dump(mode="json")
+    base_sc = spec.base(files)
+    base = (base_sc if files is None else scenarios.confine(base_sc, files)).model_dump(mode="json")
+    work = runs if files is None else [scenarios.resolve_overrides(base_sc, r, files) for r in runs]
     rows: list[dict[str, Any] | None] = [None] * (len(runs) if keep else 0)
     todo = [i for i in range(len(runs)) if i not in skip]
     state = {"done": len(runs) - len(todo)}
@@ -236,14 +248,14 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
         for i in todo:
             if stop is not None and stop.is_set():
                 break
-            res = run_one_realtime(base, runs[i], *args, rate=spec.rate_hz, sessions=sessions, cancel=stop)
+            res = run_one_realtime(base, work[i], *args, rate=spec.rate_hz, sessions=sessions, cancel=stop)
             if stop is not None and stop.is_set() and str(res["reason"]).startswith("cancelled"):
                 break  # ended by the stop, not a result: a resumed batch runs it again
             finish(i, functools.partial(dict, res))
     elif backend == "dask":
-        _run_dask(address, base, runs, todo, args, finish, stop)  # type: ignore[arg-type]
+        _run_dask(address, base, work, todo, args, finish, stop)  # type: ignore[arg-type]
     else:
-        _run_local(workers, base, runs, todo, args, finish, stop)
+        _run_local(workers, base, work, todo, args, finish, stop)
     return [r for r in rows if r is not None]
 
 
@@ -255,7 +267,11 @@ def _run_local(workers: int | None, base: dict[str, Any], runs: list[dict[str, A
                args: tuple[Any, ...], finish: Callable[..., None], stop: threading.Event | None) -> None:
     import os
 
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    from . import lifeline
+
+    # the pool's processes end with this one, however it dies (server.lifeline)
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=lifeline.watch,
+                             initargs=(lifeline.reader(),))
     window = IN_FLIGHT * (workers or os.cpu_count() or 1)
     queue = iter(todo)
     try:
@@ -322,10 +338,11 @@ class BatchManager:
     rows stored as each run finishes (:meth:`server.store.Store.put_run`). On start it resumes
     this owner's batches a stopped server left running, without re-running stored runs."""
 
-    def __init__(self, store: Any, workers: int | None = None, sessions: Any = None):
+    def __init__(self, store: Any, workers: int | None = None, sessions: Any = None, files: Any = None):
         import os
 
         self.store = store
+        self.files = files  # the directory a batch from a client may name files in (scenarios.files)
         self.sessions = sessions  # the server's SessionManager: realtime batches take their turn on the device
         self.workers = workers or max(1, (os.cpu_count() or 2) - 1)  # a core for the server and the loop
         self._threads: dict[str, tuple[threading.Thread, threading.Event, threading.Event]] = {}
@@ -340,9 +357,9 @@ class BatchManager:
 
         from .store import BatchRow, utcnow
 
-        total = len(spec.runs())  # validates every run first: nothing is stored for a bad batch
+        total = len(spec.runs(self.files))  # validates every run first: nothing is stored for a bad batch
         if spec.mode == "realtime":
-            probe_realtime(spec)
+            probe_realtime(spec, self.files)
         bid = "b" + utcnow().strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(3)
         self.store.add_batch(BatchRow(id=bid, name=spec.name, status="running", spec=spec.model_dump(mode="json"),
                                       total=total, created_at=utcnow(), started_at=utcnow()))
@@ -370,7 +387,8 @@ class BatchManager:
 
         spec_params = set().union(*(set(r) for r in spec.expand()))
         try:
-            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop, keep=False, sessions=self.sessions)
+            run_batch(spec, self.workers, on_row=store_row, skip=skip, stop=stop, keep=False, sessions=self.sessions,
+                      files=self.files)
         except Exception as exc:
             self.store.update_batch(bid, status="failed", reason=f"{type(exc).__name__}: {exc}", ended_at=utcnow())
             return

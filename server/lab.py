@@ -30,6 +30,7 @@ from pydantic import ConfigDict, Field
 
 import scenarios
 from controllers import GainError
+from robots import RobotError
 
 from . import messages as msg
 from . import recording
@@ -162,7 +163,7 @@ class Lab:
 
         #: offline batches on a local process pool (resumes the interrupted ones now)
         self.sessions = SessionManager(warm=warm)
-        self.batches = BatchManager(self.store, sessions=self.sessions)
+        self.batches = BatchManager(self.store, sessions=self.sessions, files=self.data_dir)
         self.config = config
         self.live: dict[str, Live] = {}
         self._lock = threading.RLock()
@@ -173,53 +174,50 @@ class Lab:
 
     # -- scenarios ---------------------------------------------------------------------------
     def scenario(self, ref: str | Mapping[str, Any]) -> scenarios.Scenario:
-        """A built-in or stored scenario by id, or a full model; its files must lie in the
-        data directory."""
+        """A built-in or stored scenario by id, or a full model, as given: the files it names
+        are relative to the data directory and not yet checked (:meth:`confined` does, on what
+        is built)."""
         if isinstance(ref, str):
             if ref in scenarios.available():
                 return scenarios.load(ref)
             body = self.store.get_scenario(ref)
             if body is None:
                 raise NotFound(f"no scenario {ref!r}", built_in=scenarios.available(), stored=self.store.scenario_ids())
-            sc = scenarios.parse(body)
-        else:
-            try:
-                sc = scenarios.parse(ref, where="scenario")
-            except scenarios.ScenarioError as exc:
-                raise BadRequest(str(exc)) from None
-        self.check_files(sc)
-        return sc
+            return scenarios.parse(body)
+        try:
+            return scenarios.parse(ref, where="scenario")
+        except scenarios.ScenarioError as exc:
+            raise BadRequest(str(exc)) from None
 
-    def check_files(self, sc: Any) -> None:
-        """Refuse a scenario that names a file outside the data directory (a URDF, a CSV
-        trajectory or a recorded operator): a client must not make the server read files."""
-        paths: list[tuple[str, str]] = []
-        for key in ("robot", "master", "slave"):
-            name = getattr(sc, key, None)
-            if isinstance(name, str) and name.startswith("urdf:"):
-                paths.append((key, name[len("urdf:"):]))
-        for key in ("trajectory", "operator"):
-            part = getattr(sc, key, None)
-            if part is not None and isinstance(getattr(part, "path", None), str):
-                paths.append((f"{key}.path", part.path))
-        for key, p in paths:
-            full = (self.data_dir / p).resolve() if not Path(p).is_absolute() else Path(p).resolve()
-            if not full.is_relative_to(self.data_dir):
-                raise BadRequest(f"{key} = {p!r}: a scenario sent to the server may name only the built-in robots "
-                                 f"and files inside the data directory {self.data_dir}")
+    def confined(self, sc: scenarios.Scenario, overrides: Mapping[str, Any] | None = None) -> scenarios.Scenario:
+        """The gate for what a client asks the server to build (scenarios.files): ``sc`` with
+        ``overrides`` applied, every file it then names checked to lie inside the data
+        directory (relative, no '..', no '~', no symlink out) before anything opens one, and
+        made absolute; then built once. A refused file, or any bad value, is a BadRequest
+        naming the field and the value (never a file's contents)."""
+        try:
+            if overrides:
+                return scenarios.with_overrides(sc, overrides, files=self.data_dir)
+            out = scenarios.confine(sc, self.data_dir)
+            scenarios.build(out)
+            return out
+        except scenarios.FileRefused as exc:
+            raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
+        except scenarios.ScenarioFileRefused as exc:
+            raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
+        except (scenarios.ScenarioError, GainError, RobotError, ValueError, KeyError) as exc:
+            raise BadRequest(str(exc).strip("'\"")) from None
 
     def add_scenario(self, body: Mapping[str, Any]) -> scenarios.Scenario:
+        """Store a user's scenario, as given (its files relative to the data directory), once
+        it passes the gate and builds (:meth:`confined`)."""
         try:
             sc = scenarios.parse(body, where="scenario")
         except scenarios.ScenarioError as exc:
             raise BadRequest(str(exc)) from None
         if sc.id in scenarios.available():
             raise Conflict(f"id = {sc.id!r} is a built-in scenario's; choose another id")
-        self.check_files(sc)
-        try:
-            scenarios.build(sc)
-        except Exception as exc:
-            raise BadRequest(str(exc)) from None
+        self.confined(sc)
         self.store.put_scenario(sc.id, sc.kind, sc.model_dump(mode="json"))
         return sc
 
@@ -241,13 +239,8 @@ class Lab:
             if req.device != "sim":
                 raise BadRequest(f"device = {req.device!r}: a simulate run uses the simulator; use mode = realtime "
                                  "for the Omni")
-        try:
-            if overrides:
-                sc = scenarios.with_overrides(sc, overrides)
-            built = scenarios.build(sc)
-        except (scenarios.ScenarioError, GainError, ValueError, KeyError) as exc:
-            raise BadRequest(str(exc).strip("'\"")) from None
-        self.check_files(sc)
+        sc = self.confined(sc, overrides)  # the gate, before anything opens a file
+        built = scenarios.build(sc)
         law = built.law
         rate = float(req.rate_hz or 1000.0) if req.mode == "realtime" else float(getattr(sc, "rate", None) or 0.0)
         duration = req.duration_s if req.mode == "realtime" else float(sc.duration)
