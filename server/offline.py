@@ -39,6 +39,8 @@ def result_layout(res: Any) -> tuple[Layout, np.ndarray]:
 
 
 def _child(scenario: dict[str, Any], out: str, progress: Any, start_ns: int, meta: dict[str, Any]) -> None:
+    """The run's process (started through :func:`server.lifeline.run`: it ends with the server,
+    however that dies)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops it (SIGTERM)
     folder = Path(out)
     summary_path = folder / "summary.json"
@@ -77,7 +79,10 @@ class OfflineRun:
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self._progress = ctx.Value("d", 0.0, lock=False)
-        self.proc = ctx.Process(target=_child, args=(scenario, str(self.out), self._progress, start_ns, meta),
+        from . import lifeline
+
+        self.proc = ctx.Process(target=lifeline.run, args=(lifeline.reader(), 0.0, "server.offline:_child", scenario,
+                                                           str(self.out), self._progress, start_ns, meta),
                                 name="teletune-simulate", daemon=True)
         self.stopped = False
 

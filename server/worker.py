@@ -67,6 +67,9 @@ def _ctx() -> Any:
 
 
 def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
+    """The worker process (started through :func:`server.lifeline.run`: the parent's death ends
+    it within 0.5 s in any phase; the loop itself notices it within a tick and zeroes the
+    torques first)."""
     from .experiment import build
     from .rt import DeadlineClock, realtime_setup
 
@@ -304,8 +307,11 @@ class WarmWorker:
         ctx = _ctx()
         self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
         self.ev_q = ctx.Queue()
-        self.proc = ctx.Process(target=warm_main, name="teletune-worker", daemon=True,
-                                args=(self.cmd_q, self.ev_q, os.getpid()))
+        from . import lifeline
+
+        self.proc = ctx.Process(target=lifeline.run, name="teletune-worker", daemon=True,
+                                args=(lifeline.reader(), 0.5, "server.worker:warm_main", self.cmd_q, self.ev_q,
+                                      os.getpid()))
         self.proc.start()
         self.warm_s: float | None = None
         self.used = False
@@ -384,11 +390,14 @@ class WorkerHandle:
             self.warm.used = True
             self.cmd_q, self.ev_q, self.proc = self.warm.cmd_q, self.warm.ev_q, self.warm.proc
         else:
+            from . import lifeline
+
             ctx = _ctx()
             self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
             self.ev_q = ctx.Queue()
-            self.proc = ctx.Process(target=worker_main, name="teletune-worker", daemon=True,
-                                    args=(self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
+            self.proc = ctx.Process(target=lifeline.run, name="teletune-worker", daemon=True,
+                                    args=(lifeline.reader(), 0.5, "server.worker:worker_main",
+                                          self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
                                           self.cmd_q, self.ev_q, os.getpid()))
         self.info: msg.Started | None = None
         self.finished: msg.Finished | None = None
