@@ -18,11 +18,12 @@ import datetime as dt
 import hmac
 import re
 from collections.abc import Sequence
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import Body, FastAPI, Header, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+from pydantic import BeforeValidator
 
 import scenarios
 from scenarios import ScenarioError
@@ -45,6 +46,25 @@ from .store import STATUSES
 
 MAX_BODY = 1 << 20
 _ID = re.compile(EXPERIMENT_ID)
+#: the largest integer the stores hold (SQLite INTEGER, PostgreSQL BIGINT): an offset beyond it
+#: is refused (422) instead of overflowing in the database (500)
+MAX_INT64 = 2**63 - 1
+_ISO = re.compile(r"^\d{4}-\d{2}-\d{2}([T ]\d{2}:\d{2}(:\d{2}(\.\d+)?)?(Z|[+-]\d{2}:?\d{2})?)?$")
+
+
+def _iso_datetime(v: Any) -> Any:
+    """A query's date-time must be written as one (ISO 8601): pydantic alone would take a bare
+    number as seconds since 1970 (``until=0.5``)."""
+    if isinstance(v, str) and not _ISO.match(v.strip()):
+        raise ValueError("an ISO 8601 date-time, e.g. 2026-12-17T15:00:00Z")
+    return v
+
+
+#: typed query parameters, validated as strictly as bodies (422 naming the parameter)
+IsoDateTime = Annotated[dt.datetime, BeforeValidator(_iso_datetime)]
+Limit = Annotated[int, Query(ge=1, le=1000, description="items per page")]
+Offset = Annotated[int, Query(ge=0, le=MAX_INT64, description="items to skip")]
+FiniteSeconds = Annotated[float, Query(allow_inf_nan=False, ge=-1e12, le=1e12, description="a time [s]")]
 #: the most samples per second a telemetry stream sends
 MAX_STREAM_HZ = 100.0
 CLIENT = Header(ANONYMOUS, alias="X-Teletune-Client", max_length=128,
@@ -68,6 +88,13 @@ _VERSION: str | None = None
 
 def _error(status: int, message: str, **detail: Any) -> JSONResponse:
     return JSONResponse({"detail": {"message": message, **detail}}, status_code=status)
+
+
+def _links(param: str, operations: list[str]) -> dict[int, dict[str, Any]]:
+    """OpenAPI links from a create route's 201 (its body's ``id``) to the routes that take that
+    id as ``param``: clients, and the fuzzer's stateful phase, follow them to what was made."""
+    return {201: {"description": "Created", "links": {
+        op: {"operationId": op, "parameters": {param: "$response.body#/id"}} for op in operations}}}
 
 
 def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
@@ -119,6 +146,10 @@ class _Guard:
 
         scope.setdefault("state", {})["received"] = time.monotonic()
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        hosts = [v for k, v in scope["headers"] if k.lower() == b"host"]
+        if len(hosts) != 1:  # two Host headers: which one a proxy and this server read may differ
+            return await _error(400, f"the request has {len(hosts)} Host headers; exactly one is allowed")(
+                scope, receive, send)
         host = headers.get("host", "").lower()
         name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
         if name not in self.allowed_hosts:
@@ -199,8 +230,8 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                 "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
 
     @app.get("/api/dashboard")
-    def dashboard_stats(since_s: float | None = Query(None, description="only frames sent since this CLOCK_MONOTONIC "
-                                                                         "time [s]")) -> dict[str, Any]:
+    def dashboard_stats(since_s: Annotated[float | None, Query(allow_inf_nan=False, ge=0, le=1e12, description=(
+            "only frames sent since this CLOCK_MONOTONIC time [s]"))] = None) -> dict[str, Any]:
         """The 3D dashboard's URL, connected clients (what each shows) and the telemetry-to-scene
         latency of its frames."""
         if dashboard is None:
@@ -282,25 +313,27 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                 continue
         return rows
 
-    @app.get("/api/scenarios/{sid}")
+    @app.get("/api/scenarios/{sid}", operation_id="get_scenario")
     def get_scenario(sid: str) -> dict[str, Any]:
         return lab.scenario(sid).model_dump(mode="json")
 
-    @app.post("/api/scenarios", status_code=201)
+    @app.post("/api/scenarios", status_code=201, responses=_links("sid", ["get_scenario"]))
     def post_scenario(body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
         sc = lab.add_scenario(body)
         return sc.model_dump(mode="json")
 
     # -- experiments -------------------------------------------------------------------------
-    @app.post("/api/experiments", status_code=201)
+    @app.post("/api/experiments", status_code=201, responses=_links("eid", [
+        "get_experiment", "delete_experiment", "start", "pause", "resume", "release", "stop", "reset_fault", "gains",
+        "get_walls", "put_walls", "operator", "data", "figure"]))
     def create(req: ExperimentRequest) -> dict[str, Any]:
         return lab.create(req)
 
     @app.get("/api/experiments")
     def list_experiments(status: list[str] | None = Query(None, description=f"any of {', '.join(STATUSES)}"),  # noqa: B008
-                         scenario: str | None = None, since: dt.datetime | None = None,
-                         until: dt.datetime | None = None, limit: int = Query(50, ge=1, le=1000),
-                         offset: int = Query(0, ge=0)) -> dict[str, Any]:
+                         scenario: Annotated[str | None, Query(max_length=128)] = None,
+                         since: IsoDateTime | None = None, until: IsoDateTime | None = None,
+                         limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
         for s in status or []:
             if s not in STATUSES:
                 raise LabError(f"status = {s!r}: allowed: {', '.join(STATUSES)}")
@@ -308,7 +341,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         until = until.replace(tzinfo=dt.UTC) if until is not None and until.tzinfo is None else until
         return lab.page(status, scenario, since, until, limit, offset)
 
-    @app.get("/api/experiments/{eid}")
+    @app.get("/api/experiments/{eid}", operation_id="get_experiment")
     async def get_experiment(eid: str) -> dict[str, Any]:
         # a running experiment is described from memory, on the event loop; the others need
         # the store, in the thread pool
@@ -317,31 +350,31 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         d = lab.describe_live(_eid(eid))
         return d if d is not None else await run_in_threadpool(lab.describe, eid)
 
-    @app.delete("/api/experiments/{eid}", status_code=204)
+    @app.delete("/api/experiments/{eid}", status_code=204, operation_id="delete_experiment")
     def delete_experiment(eid: str) -> None:
         lab.delete(_eid(eid))
 
-    @app.post("/api/experiments/{eid}/start")
+    @app.post("/api/experiments/{eid}/start", operation_id="start")
     def start(eid: str) -> dict[str, Any]:
         return lab.start(_eid(eid))
 
-    @app.post("/api/experiments/{eid}/pause")
+    @app.post("/api/experiments/{eid}/pause", operation_id="pause")
     def pause(eid: str, client: str = CLIENT) -> dict[str, Any]:
         return lab.pause(_eid(eid), client)
 
-    @app.post("/api/experiments/{eid}/resume")
+    @app.post("/api/experiments/{eid}/resume", operation_id="resume")
     def resume(eid: str, client: str = CLIENT) -> dict[str, Any]:
         return lab.resume(_eid(eid), client)
 
-    @app.post("/api/experiments/{eid}/lease/release")
+    @app.post("/api/experiments/{eid}/lease/release", operation_id="release")
     def release(eid: str, client: str = CLIENT) -> dict[str, Any]:
         return lab.release(_eid(eid), client)
 
-    @app.post("/api/experiments/{eid}/stop")
+    @app.post("/api/experiments/{eid}/stop", operation_id="stop")
     def stop(eid: str) -> dict[str, Any]:
         return lab.stop(_eid(eid))
 
-    @app.post("/api/experiments/{eid}/reset_fault")
+    @app.post("/api/experiments/{eid}/reset_fault", operation_id="reset_fault")
     def reset_fault(eid: str, client: str = CLIENT) -> dict[str, Any]:
         return lab.reset_fault(_eid(eid), client)
 
@@ -349,7 +382,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     def estop() -> dict[str, Any]:
         return {"stopped": lab.estop()}
 
-    @app.patch("/api/experiments/{eid}/gains")
+    @app.patch("/api/experiments/{eid}/gains", operation_id="gains")
     def gains(request: Request, eid: str, body: dict[str, Any] = Body(...),  # noqa: B008
               client: str = CLIENT) -> dict[str, Any]:
         """Change gains live: validated against the law's gain schema, applied by the worker
@@ -360,29 +393,24 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
             raise LabError("the body names no gain; give e.g. {\"ks\": 3.5}")
         return {**lab.set_gains(_eid(eid), body, client), "received_s": request.state.received}
 
-    @app.get("/api/experiments/{eid}/walls")
+    @app.get("/api/experiments/{eid}/walls", operation_id="get_walls")
     def get_walls(eid: str) -> dict[str, Any]:
         return lab.walls(_eid(eid))
 
-    @app.put("/api/experiments/{eid}/walls")
+    @app.put("/api/experiments/{eid}/walls", operation_id="put_walls")
     def put_walls(eid: str, body: dict[str, Any] = Body(...), client: str = CLIENT) -> dict[str, Any]:  # noqa: B008
         walls = body.get("walls")
         if not isinstance(walls, dict) or set(body) != {"walls"}:
             raise LabError('the body must be {"walls": {NAME: WALL, ...}}')
         return lab.put_walls(_eid(eid), walls, client)
 
-    @app.post("/api/experiments/{eid}/operator")
+    @app.post("/api/experiments/{eid}/operator", operation_id="operator")
     def operator(eid: str, req: OperatorRequest, client: str = CLIENT) -> dict[str, Any]:
         return lab.operator(_eid(eid), req.target, client)
 
-    @app.get("/api/experiments/{eid}/data")
-    def data(eid: str, format: str = "mcap", signals: str | None = None,
-             t0: float | None = None, t1: float | None = None) -> StreamingResponse:
-        import math
-
-        for name, v in (("t0", t0), ("t1", t1)):
-            if v is not None and not math.isfinite(v):
-                raise LabError(f"{name} = {v!r}: allowed: a finite time [s]")
+    @app.get("/api/experiments/{eid}/data", operation_id="data")
+    def data(eid: str, format: str = "mcap", signals: Annotated[str | None, Query(max_length=4096)] = None,
+             t0: FiniteSeconds | None = None, t1: FiniteSeconds | None = None) -> StreamingResponse:
         if format not in recording.FORMATS:
             raise LabError(f"format = {format!r}: allowed: {', '.join(recording.FORMATS)}")
         sig = [s for s in (signals or "").split(",") if s] or None
@@ -405,7 +433,8 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         except NotRunning as exc:
             raise Conflict(str(exc)) from None
 
-    @app.post("/api/batches", status_code=201)
+    @app.post("/api/batches", status_code=201, responses=_links("bid", ["get_batch", "cancel_batch", "batch_figure",
+                                                                            "batch_results"]))
     def create_batch(spec: BatchSpec) -> dict[str, Any]:
         """Validate every run of the batch (a bad one is refused, naming the run, the path and
         the value; nothing is stored), store it and start it on the local process pool."""
@@ -415,21 +444,21 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
             raise BadRequest(str(exc)) from None
 
     @app.get("/api/batches")
-    def list_batches(limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0)) -> dict[str, Any]:
+    def list_batches(limit: Limit = 50, offset: Offset = 0) -> dict[str, Any]:
         rows, total = lab.store.batches(limit, offset)
         return {"items": [lab.batches.describe(r.id, results=False) for r in rows], "total": total,
                 "limit": limit, "offset": offset}
 
-    @app.get("/api/batches/{bid}")
+    @app.get("/api/batches/{bid}", operation_id="get_batch")
     def get_batch(bid: str) -> dict[str, Any]:
         """Status, done/total, failed, ETA and the results so far."""
         return _batch(lab.batches.describe, bid)
 
-    @app.post("/api/batches/{bid}/cancel")
+    @app.post("/api/batches/{bid}/cancel", operation_id="cancel_batch")
     def cancel_batch(bid: str) -> dict[str, Any]:
         return _batch(lab.batches.cancel, bid)
 
-    @app.get("/api/batches/{bid}/figures/{metric}.png", response_class=Response)
+    @app.get("/api/batches/{bid}/figures/{metric}.png", response_class=Response, operation_id="batch_figure")
     def batch_figure(bid: str, metric: str) -> Response:
         """A summary figure of one metric over the runs so far: against the swept parameter, a
         heat map for a 2-D grid, a histogram for random samples (redrawn until the batch ends)."""
@@ -446,7 +475,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
                                f"{', '.join(p.stem for p in drawn) or 'none yet'}")
         return Response(png.read_bytes(), media_type="image/png")
 
-    @app.get("/api/batches/{bid}/results", response_class=Response)
+    @app.get("/api/batches/{bid}/results", response_class=Response, operation_id="batch_results")
     def batch_results(bid: str, format: str = Query("json", description="csv, parquet or json")) -> Response:
         """One row per run finished so far: its parameters, status, reason and metrics."""
         if format not in ("csv", "parquet", "json"):
@@ -466,7 +495,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         return Response(body, media_type=media,
                         headers={"Content-Disposition": f'attachment; filename="{bid}.{format}"'})
 
-    @app.get("/api/experiments/{eid}/figure.png", response_class=Response)
+    @app.get("/api/experiments/{eid}/figure.png", response_class=Response, operation_id="figure")
     def figure(eid: str) -> Response:
         """A summary figure of a finished experiment (task or coordination error, torques,
         missed ticks), drawn from its recording once and kept beside it."""
@@ -489,7 +518,8 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         return Response(png.read_bytes(), media_type="image/png")
 
     @app.websocket("/api/experiments/{eid}/stream")
-    async def stream(ws: WebSocket, eid: str, rate: float = 30.0, token_q: str | None = Query(None, alias="token")) -> None:
+    async def stream(ws: WebSocket, eid: str, rate: float = 30.0,
+                     token_q: Annotated[str | None, Query(alias="token", max_length=512)] = None) -> None:
         """Live telemetry for scripts: the newest sample at ``rate`` Hz (at most 100), as JSON
         ``{"status": ..., "sample": {name: value}}``; a slow client misses samples instead of
         holding anything up. Ends with the experiment's final status. A browser's ``Origin``
@@ -508,8 +538,9 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
             name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
             if origin not in origins and name not in allowed_hosts:
                 return await reject(f"origin {origin!r} is not allowed")
-        if (ws.headers.get("host") or "").lower().rsplit(":", 1)[0] not in allowed_hosts:
-            return await reject("Host is not a name this server is bound to")
+        hosts = ws.headers.getlist("host")
+        if len(hosts) != 1 or hosts[0].lower().rsplit(":", 1)[0] not in allowed_hosts:
+            return await reject("Host is not a name this server is bound to (exactly one Host header)")
         if token is not None:
             got = ws.headers.get("authorization", "")
             if not (hmac.compare_digest(got.encode(), f"Bearer {token}".encode())

@@ -56,7 +56,7 @@ def resolve_token(host: str, token: str | None) -> tuple[str | None, bool]:
 
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None, db: str | None = None,
           token: str | None = None, warm: bool = True, cors: list[str] | None = None,
-          ready: Any = None, viser_port: int | None = 8080) -> int:
+          ready: Any = None, viser_port: int | None = 8080, law_wrapper: str | None = None) -> int:
     """Run until Ctrl-C or SIGTERM. ``viser_port`` None: no 3D dashboard. The dashboard (viser)
     has no authentication of its own, so it is always bound to loopback (127.0.0.1), whatever
     ``host`` is; reach it remotely through an SSH tunnel."""
@@ -70,7 +70,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     sys.setswitchinterval(5e-4)
     folder = Path(data_dir) if data_dir else default_data_dir()
     token, generated = resolve_token(host, token)
-    lab = Lab(folder, db, warm=warm)
+    from .spec import WorkerConfig
+
+    lab = Lab(folder, db, warm=warm, config=WorkerConfig(law_wrapper=law_wrapper) if law_wrapper else None)
     if lab.recovered:
         print(f"teletune serve: marked {len(lab.recovered)} experiment(s) left running by a stopped server as failed: "
               f"{', '.join(lab.recovered)}", file=sys.stderr)

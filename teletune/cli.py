@@ -528,6 +528,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--token", help="the bearer token clients must send (default $TELETUNE_TOKEN; generated off loopback)")
     p.add_argument("--cors", action="append", metavar="ORIGIN", help="allow this browser origin (repeatable)")
     p.add_argument("--no-warm", action="store_true", help="do not keep a worker process ready")
+    p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION",
+                   help="wrap the law of every realtime experiment (plugins, tests; the server decides it, no client)")
     p.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
     return int(args.func(args))
@@ -651,7 +653,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
     try:
         return serve(args.host, args.port, args.data_dir, args.db, args.token, warm=not args.no_warm, cors=args.cors,
-                     viser_port=None if args.no_dashboard else args.viser_port)
+                     viser_port=None if args.no_dashboard else args.viser_port, law_wrapper=args.law_wrapper)
     except ValueError as exc:
         print(f"teletune serve: {exc}", file=sys.stderr)
         return 2
