@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: run test install system-test-deps lint bench
+.PHONY: run test install system-test-deps lint bench fuzz
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,3 +40,10 @@ bench: install
 	$(PY) benchmarks/plant_step.py
 	$(PY) benchmarks/ch3_study.py
 	$(PY) benchmarks/teleop_law.py
+
+# A longer schemathesis run with random seeds against a server of its own (not in CI):
+# FUZZ_EXAMPLES per operation, FUZZ_ROUNDS rounds.
+FUZZ_EXAMPLES ?= 200
+FUZZ_ROUNDS ?= 5
+fuzz: install
+	$(PY) scripts/fuzz.py --examples $(FUZZ_EXAMPLES) --rounds $(FUZZ_ROUNDS)

@@ -17,14 +17,14 @@ from tests.conftest import free_port
 
 
 class Server:
-    def __init__(self, data_dir: Path, *extra: str, env: dict[str, str] | None = None):
+    def __init__(self, data_dir: Path, *extra: str, env: dict[str, str] | None = None, warm: bool = False):
         self.port = free_port()
         self.data_dir = data_dir
         self.url = f"http://127.0.0.1:{self.port}"
         self.viser_port = None if "--no-dashboard" in extra else free_port()
         dash = [] if self.viser_port is None else ["--viser-port", str(self.viser_port)]
         cmd = [sys.executable, "-m", "teletune.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir),
-               "--no-warm", *dash, *extra]
+               *([] if warm else ["--no-warm"]), *dash, *extra]
         self.log = open(data_dir.parent / f"serve-{self.port}.log", "w")
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
         deadline = time.monotonic() + 120
@@ -214,6 +214,16 @@ def test_the_host_header_is_checked_against_dns_rebinding(server):
     r = httpx.get(server.url + "/api/health", headers={"Host": "evil.example:80"})
     assert r.status_code == 421 and "not a name this server is bound to" in r.text
     assert httpx.get(server.url + "/api/health", headers={"Host": f"localhost:{server.port}"}).status_code == 200
+    # two Host headers (a good one and another): which one a proxy and the server read may differ
+    import socket
+
+    with socket.create_connection(("127.0.0.1", server.port), timeout=30) as sk:
+        sk.sendall(f"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\nHost: evil.example\r\n"
+                   "Connection: close\r\n\r\n".encode())
+        reply = b""
+        while chunk := sk.recv(65536):
+            reply += chunk
+    assert reply.startswith(b"HTTP/1.1 400") and b"exactly one is allowed" in reply, reply[:300]
 
 
 def test_a_realtime_experiment_tuned_live(server):
@@ -470,18 +480,44 @@ def test_the_gain_sweep_example(server):
     assert rows[0]["ys_final"] != rows[1]["ys_final"]
 
 
-def test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error(tmp_path):
-    """schemathesis generates requests from /openapi.json (its coverage and fuzzing phases,
-    seeded) and checks that none gets a 5xx."""
+def fuzz(url: str, cwd: Path, seed: int | None, examples: int, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """schemathesis over the server's OpenAPI document: every phase (examples, coverage, fuzzing,
+    and the stateful one that follows the create routes' links), checking for no 5xx."""
     import shutil
 
-    s = Server(tmp_path / "data")
+    st = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
+    assert st, "schemathesis is a test dependency (pip install -e .[test])"
+    cmd = [st, "run", url + "/openapi.json", "--checks", "not_a_server_error", "-n", str(examples),
+           "--phases", "examples,coverage,fuzzing,stateful", "--no-color", *extra]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=cwd)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error(tmp_path, seed):
+    """schemathesis generates requests from /openapi.json (seeded) and checks that none gets a
+    5xx; through the links from the create routes its stateful phase reaches the routes that
+    take an id with ids that exist (so they answer other than 404)."""
+    s = Server(tmp_path / "data", "--no-dashboard")
     try:
-        st = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
-        assert st, "schemathesis is a test dependency (pip install -e .[test])"
-        out = subprocess.run([st, "run", s.url + "/openapi.json", "--checks", "not_a_server_error", "-n", "25",
-                              "--seed", "1", "--no-color"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+        out = fuzz(s.url, tmp_path, seed, 10)
         assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
         assert " passed" in out.stdout and "failed" not in out.stdout.split("Test cases:")[-1], out.stdout[-2000:]
+        assert "Stateful" in out.stdout or "stateful" in out.stdout, out.stdout[-3000:]
     finally:
+        c = httpx.Client(base_url=s.url, timeout=60)
+        c.post("/api/estop")
+        c.close()
         s.stop()
+
+
+def test_the_openapi_document_links_every_create_route_to_the_routes_of_its_id(server):
+    doc = server.client.get("/openapi.json").json()
+    ops = {op["operationId"]: (path, method) for path, item in doc["paths"].items() for method, op in item.items()}
+    for path, param in (("/api/experiments", "eid"), ("/api/batches", "bid"), ("/api/scenarios", "sid")):
+        links = doc["paths"][path]["post"]["responses"]["201"]["links"]
+        takers = {op for op, (p, _) in ops.items() if "{" + param + "}" in p}
+        assert set(links) == takers and takers, (path, set(links) ^ takers)
+        for op, link in links.items():
+            assert link["parameters"] == {param: "$response.body#/id"} and link["operationId"] == op
