@@ -29,12 +29,13 @@ import numpy as np
 
 from robots import _dispatch as D
 from robots._kernels import H_CS
+from robots._literal import define
 
 JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS, MANIPULABILITY = 1, 2, 3, 4, 5
 SUB_COLS = 8
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def mv(A, x):
     """A x for small matrices, by loops (numba's @ goes through BLAS, slow at this size).
     Same dtype for A and x (real, or complex under complex step)."""
@@ -48,7 +49,7 @@ def mv(A, x):
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def mtv(A, x):
     """A^T x for small matrices, by loops."""
     r, c = A.shape
@@ -59,7 +60,7 @@ def mtv(A, x):
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def mm(A, B):
     """A B for small matrices, by loops."""
     r, k = A.shape
@@ -74,7 +75,7 @@ def mm(A, B):
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def mmt(A):
     """A A^T (plain transpose, no conjugation), by loops."""
     r, k = A.shape
@@ -89,7 +90,7 @@ def mmt(A):
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def subtask_eval(S, q, lim, model, P):
     """y_s (k,) and J_s = dy_s/dtheta (k, n) for real or complex q; lim = [q_min, q_max] (2, n);
     model, P: the robot, for the sub-tasks that need its kinematics (manipulability)."""
@@ -181,7 +182,7 @@ def solve_sym(A, B):
     return X
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def cstep_vec(a, b):
     """a + i H_CS b (one allocation): a point advanced along b by a complex step."""
     out = np.empty(a.shape[0], dtype=np.complex128)
@@ -190,7 +191,7 @@ def cstep_vec(a, b):
     return out
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def right_pinv(J):
     """J^+ = J^T (J J^T)^-1 (n, m) for full row rank J (m, n), m <= 3 by the adjugate of
     J J^T, larger m by LDL^T. No conjugation: valid under complex step."""
@@ -259,7 +260,7 @@ def solve_general(A, b):
     return x, smallest
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p):
     """Y(q, qd, r_a, r_a_dot) phi of (3.8)/(4.13) and the update Gamma Y^T r of (3.28)/(4.15).
 
@@ -290,7 +291,7 @@ def _model_term(model, P, q, qd, ra, ra_dot, z, phi, Gam, r, adaptive, p):
 # --------------------------------------------------------------------------------------------
 # Chapter 3: null-space control for one redundant DOF
 # --------------------------------------------------------------------------------------------
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def ch3_ra(model, P, q, xd, xd_dot, alpha, ks, null_mode, S, lim, eps):
     """r_a of (3.5) with the null-space controller h of (3.15) (null_mode 1), (3.17) (2) or
     none (0). Real or complex inputs. Returns r_a, e, y_s, J_s, J, ||J_s (I - J+ J)||^2."""
@@ -575,15 +576,8 @@ def pd_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim):
 CH3, CH4, CH5, CH6, PD = 1, 2, 3, 4, 5
 
 
-@nb.njit(cache=True, inline="always")
-def law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim):
-    """Dispatch on the law id (CH3, CH4, CH5, CH6, PD): (tau, zdot, diag)."""
-    if law == CH3:
-        return ch3_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
-    if law == CH4:
-        return ch4_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
-    if law == CH5:
-        return ch5_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
-    if law == CH6:
-        return ch6_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
-    return pd_eval(model, P, t, q, qd, ref, z, G, cfg, S, lim)
+#: the compiled laws by id: (tau, zdot, diag) = law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim);
+#: a literal law id (and model id) compiles that law (on that model) only (robots._literal)
+law_eval = define("law_eval", "model, P, t, q, qd, ref, z, G, cfg, S, lim",
+                  {CH3: ch3_eval, CH4: ch4_eval, CH5: ch5_eval, CH6: ch6_eval, PD: pd_eval},
+                  "Dispatch on the law id (CH3, CH4, CH5, CH6, PD): (tau, zdot, diag)", __name__, id_name="law")

@@ -19,7 +19,7 @@ import numpy as np
 SINES, PPOLY = 0, 1
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def traj_eval(kind, R, t):
     """Array (4, m): x_d(t), its first, second and third derivative [m, m/s, m/s^2, m/s^3]."""
     m = int(R[0])

@@ -1,6 +1,6 @@
 """The control-law interface shared by every law, and the gain schema.
 
-A law is a pure computation (style.md, "Computing apart from acting"):
+A law is a pure computation (computed apart from acting):
 
     (t, q, qd, ref, z)  ->  LawOutput(tau, zdot, diag)
 

@@ -46,7 +46,7 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
     conditions = (
         ('(4.6)', 'the extended Jacobian J-bar stays nonsingular (its pivots above eps) along the motion'),
         ('Theorem 4.4.1', 'alpha, K_r and Gamma positive definite: asymptotic task-space tracking and sub-task control'),
-        ('sampled loop', 'lambda_max(M^-1 K_r) T < 2 at the loop period T (a zero-order hold; model-notes.md)'),
+        ('sampled loop', 'lambda_max(M^-1 K_r) T < 2 at the loop period T (a zero-order hold; docs/model-notes.md)'),
     )
     summary = "Chapter 4: pseudo-inverse-free adaptive control with n - m sub-tasks (extended Jacobian)"
     Options = ExtendedJacobianOptions

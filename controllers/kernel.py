@@ -65,9 +65,11 @@ class KernelLaw(Law):
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         if not self.compiled:
             return self.reference_compute(t, q, qd, ref, z)
+        from . import _units
+
         ref = np.asarray(ref, float)
-        tau, zdot, diag = L.law_eval(
-            self.law_id, self.robot.model_id, self.robot.P, float(t),
+        tau, zdot, diag = _units.LAW_EVAL[self.law_id, self.robot.model_id](
+            self.robot.P, float(t),
             np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
             np.ascontiguousarray(ref[:3], float), np.ascontiguousarray(z, float),
             self.G, self.cfg, self.S, self.lim,

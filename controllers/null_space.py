@@ -133,7 +133,7 @@ class NullSpaceLaw(CompiledTaskLaw):
     conditions = (
         ('(3.16)', '||J_s (I_n - J^+ J)|| > eps along the motion: the null-space term (3.14) is defined'),
         ('Theorem 3.3.1', 'K_r, alpha and k_s positive: exponential task-space and sub-task tracking where (3.16) holds'),
-        ('sampled loop', 'lambda_max(M^-1 K_r) T < 2 at the loop period T (a zero-order hold; model-notes.md)'),
+        ('sampled loop', 'lambda_max(M^-1 K_r) T < 2 at the loop period T (a zero-order hold; docs/model-notes.md)'),
     )
     summary = "Chapter 3: task-space tracking with null-space control of one sub-task, exact model or adaptive"
     Options = NullSpaceOptions

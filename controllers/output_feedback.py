@@ -40,7 +40,7 @@ def sdu(A: Array) -> tuple[Array, Array, Array]:
     """A = S D U (6.3): S symmetric positive-definite, D diagonal +-1, U unit upper triangular.
 
     From the LDU factorisation A = L D1 U (no pivoting; needs non-zero leading principal minors):
-    S = L |D1| L^T, D = sign(D1), U' = (D L^-T D) U (model-notes). Returns (S, D, U').
+    S = L |D1| L^T, D = sign(D1), U' = (D L^-T D) U (docs/model-notes.md). Returns (S, D, U').
     """
     A = np.asarray(A, float)
     n = A.shape[0]

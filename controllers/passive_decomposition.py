@@ -301,8 +301,10 @@ class PassiveDecompositionLaw(Law):
             return self.reference_compute(t, q, qd, ref, z)
         pair: PairRobot = self.robot  # type: ignore[assignment]
         r = np.asarray(ref, float)
-        tau, dg = _teleop.pd_eval(
-            pair.master.model_id, pair.master.P, pair.slave.model_id, pair.slave.P,
+        from . import _units
+
+        tau, dg = _units.PD_EVAL[pair.master.model_id, pair.slave.model_id](
+            pair.master.P, pair.slave.P,
             np.ascontiguousarray(q, float), np.ascontiguousarray(qd, float),
             np.ascontiguousarray(r if r.ndim == 1 else r.reshape(-1, self.robot.n)[0]),
             self._Amap, self._xoff, self._G, self._cfg, self._sub, self._lim2,

@@ -191,7 +191,10 @@ def limits_array(robot: Robot) -> np.ndarray:
 
 def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(y_s (k,), J_s (k, n)) at q."""
-    return L.subtask_eval(pack(subtasks, robot), np.ascontiguousarray(q, float), limits_array(robot), robot.model_id, robot.P)
+    from . import _units
+
+    return _units.SUBTASK_EVAL[robot.model_id](pack(subtasks, robot), np.ascontiguousarray(q, float),
+                                               limits_array(robot), robot.P)
 
 
 def evaluate_reference(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -22,6 +22,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Any
 
 _PACKAGES = ("robots", "sim", "controllers", "server")
 KEEP_DAYS = 7
@@ -72,4 +73,48 @@ def _prune(keep: Path) -> None:
             pass
 
 
+def _lock_index_writes() -> None:
+    """numba saves a function's cache index (its signatures) by reading it, adding one and
+    writing it back, without a lock: two processes compiling different signatures of one
+    function at once (``teletune precompile`` in parallel, two workers) could lose one, which
+    then compiled again in the next process. Hold an exclusive lock on the index's own lock
+    file around that read-modify-write, so every signature saved stays in the index."""
+    import fcntl
+
+    from numba.core import caching
+
+    if getattr(caching.IndexDataCacheFile.save, "_teletune_locked", False):
+        return
+    save = caching.IndexDataCacheFile.save
+
+    def locked_save(self: Any, key: Any, data: Any) -> None:
+        try:
+            fh = open(self._index_path + ".lock", "a")
+        except OSError:
+            return save(self, key, data)
+        with fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                return save(self, key, data)
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    locked_save._teletune_locked = True  # type: ignore[attr-defined]
+    caching.IndexDataCacheFile.save = locked_save  # type: ignore[method-assign]
+
+
+def _quiet() -> None:
+    """numba's pedantic IR check warns about variables of functions inlined into others
+    (``inline="always"``; NumbaIRAssumptionWarning, "not in scope") while it compiles them: the
+    compiled code is right (its tests compare it with the NumPy references); the warnings only
+    bury the output of a first run."""
+    import warnings
+
+    from numba.core import errors
+
+    warnings.filterwarnings("ignore", category=errors.NumbaIRAssumptionWarning)
+
+
 CACHE_DIR = configure()
+_lock_index_writes()
+_quiet()

@@ -79,7 +79,7 @@ def rrr() -> dict[str, Any]:
         l1 * sp.sin(q[0]) + l2 * sp.sin(a12) + l3 * sp.sin(a123),
     ]
     c2, c3, c23 = sp.cos(q[1]), sp.cos(q[2]), sp.cos(q[1] + q[2])
-    M11 = p1 * c2 + p2 * (c3 + c23) + p3  # (2.59), M13 corrected (model-notes)
+    M11 = p1 * c2 + p2 * (c3 + c23) + p3  # (2.59), M13 corrected (docs/model-notes.md)
     M12 = p6 * c2 + p2 * c3 + p7 * c23 + p4
     M13 = p5 + p7 * (c3 + c23)
     M22 = p2 * c3 + p4
@@ -155,7 +155,7 @@ def render(model: dict[str, Any], suffix: str) -> str:
 
     def fn(sig: str, name: str, args: str, outputs: list[tuple[str, sp.Matrix]], inputs: dict[str, list[sp.Symbol]], ret: str,
            post: list[str] | None = None, alloc: dict[str, str] | None = None) -> None:
-        out.append(f"\n\n@nb.njit(K.{sig}, cache=True)\ndef {name}{suffix}({args}):")
+        out.append(f"\n\n@nb.njit(cache=True)\ndef {name}{suffix}({args}):")
         out.extend(_body(outputs, inputs, alloc))
         out.extend(post or [])
         out.append(f"    return {ret}")
@@ -173,7 +173,7 @@ def render(model: dict[str, Any], suffix: str) -> str:
        alloc={"Y": f"np.zeros(({n}, {p_dyn + n}))"})
     out.append(f'''
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def accel{suffix}(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""''')
     out.extend(_body([("M", d["M"]), ("h", d["h"])], {"q": d["q"], "qd": d["qd"], "P": d["P"], "fd": d["fd"]}))

@@ -1,189 +1,105 @@
-"""Compiled dispatch on a robot's integer model id.
+"""Compiled dispatch on a robot's integer model id, from one table.
 
-Compiled code (the plant integrator, later the compiled laws) reaches a built-in robot's kernels
-through these functions. Calling compiled code from Python with first-class function arguments
-costs ~100-400 us per call in numba (it types the function objects on every call); an integer
-id and arrays cost ~1 us, and the functions stay cached on disk. Each built-in closed-form robot
-has a ``model_id``; adding one means adding a branch to each function here.
+Compiled code (the plant integrator, the compiled laws, the realtime ticks) reaches a built-in
+robot's kernels through these functions: ``fk(model, q, P)``, ``mass(model, q, P)``, ... . The
+id selects the model's kernel in :data:`TABLE`:
 
-The fixed arms use the generated, unrolled kernels (robots/_gen_*.py); the N-link arm uses its
-generic forms.
+* an integer *literal* (a constant in the compiled caller, or an argument the caller got as a
+  literal: :mod:`robots._units` passes the ids down that way) selects it when the caller is
+  compiled, so the compiled unit holds that one model's code and nothing of the others (a
+  first run compiles only what it runs);
+* a run-time id (an int64 from Python or from an array) selects it at run time among every
+  model of the table, all compiled in.
+
+Calling compiled code from Python with first-class function arguments costs ~100-400 us per
+call in numba (it types the function objects on every call); an integer id and arrays cost ~1 us,
+and the functions stay cached on disk. Each built-in closed-form robot has a ``model_id``;
+adding one means adding its row to :data:`TABLE`. The fixed arms use the generated, unrolled
+kernels (robots/_gen_*.py); the N-link arm its generic forms.
+
+Each function here is made from the table by :func:`robots._literal.define`.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numba as nb
 
 from . import _gen_omni, _gen_omni2d, _gen_rrr, omni, planar_nlink, planar_rrr
 from . import _kernels as K
+from ._literal import define
 
 OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
-
-
-
-@nb.njit(cache=True, inline="always")
-def fk(model, q, P):
-    if model == OMNI:
-        return _gen_omni.fk3(q, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.fk2(q, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.fk(q, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.fk(q, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True, inline="always")
-def jac(model, q, P):
-    if model == OMNI:
-        return _gen_omni.jac3(q, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.jac2(q, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.jac(q, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.jac(q, P)
-    raise ValueError("unknown model id")
+MODEL_NAMES = {OMNI: "omni", OMNI_2D: "omni_2d", PLANAR_RRR: "planar_rrr", PLANAR_NLINK: "planar_nlink"}
 
 
 @nb.njit(cache=True)
-def jdot(model, q, qd, P):
-    if model == OMNI:
-        return _gen_omni.jdot3(q, qd, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.jdot2(q, qd, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.jdot(q, qd, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.jdot(q, qd, P)
-    raise ValueError("unknown model id")
+def _nlink_forward_dynamics(q, qd, tau, P, fd):
+    """qdd = M^-1 (tau - C qd - G - F_d qd), (2.33)-(2.34), for the N-link arm (its generic forms)."""
+    rhs = tau - planar_nlink.coriolis(q, qd, P) @ qd - planar_nlink.gravity(q, P) - fd * qd
+    return K.cholesky_solve(planar_nlink.mass(q, P), rhs)
 
 
 @nb.njit(cache=True)
-def mass(model, q, P):
-    if model == OMNI:
-        return _gen_omni.mass3(q, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.mass2(q, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.mass(q, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.mass(q, P)
-    raise ValueError("unknown model id")
+def _rrr_djac(q, P):
+    return planar_nlink.planar_djac(q, P[7:10])
 
 
 @nb.njit(cache=True)
-def coriolis(model, q, qd, P):
-    if model == OMNI:
-        return _gen_omni.coriolis3(q, qd, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.coriolis2(q, qd, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.coriolis(q, qd, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.coriolis(q, qd, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True)
-def gravity(model, q, P):
-    if model == OMNI:
-        return _gen_omni.gravity3(q, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.gravity2(q, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.gravity(q, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.gravity(q, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True)
-def potential(model, q, P):
-    if model == OMNI:
-        return omni.potential3(q, P)
-    elif model == OMNI_2D:
-        return omni.potential2(q, P)
-    elif model == PLANAR_RRR:
-        return planar_rrr.potential(q, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.potential(q, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True, inline="always")
-def regressor(model, q, qd, v, a, P):
-    if model == OMNI:
-        return _gen_omni.regressor3(q, qd, v, a, P)
-    elif model == OMNI_2D:
-        return _gen_omni2d.regressor2(q, qd, v, a, P)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.regressor(q, qd, v, a, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.regressor(q, qd, v, a, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True)
-def vel_regressor(model, q, qd, P):
-    if model == OMNI:
-        return omni.vel_regressor3(q, qd, P)
-    elif model == OMNI_2D:
-        return omni.vel_regressor2(q, qd, P)
-    elif model == PLANAR_RRR:
-        return planar_rrr.vel_regressor(q, qd, P)
-    elif model == PLANAR_NLINK:
-        return planar_nlink.vel_regressor(q, qd, P)
-    raise ValueError("unknown model id")
-
-
-@nb.njit(cache=True, inline="always")
-def forward_dynamics(model, q, qd, tau, P, fd):
-    """qdd = M^-1 (tau - C qd - G - F_d qd), (2.33)-(2.34); NaN where M is not positive-definite."""
-    if model == OMNI:
-        return _gen_omni.accel3(q, qd, tau, P, fd)
-    elif model == OMNI_2D:
-        return _gen_omni2d.accel2(q, qd, tau, P, fd)
-    elif model == PLANAR_RRR:
-        return _gen_rrr.accel(q, qd, tau, P, fd)
-    rhs = tau - coriolis(model, q, qd, P) @ qd - gravity(model, q, P) - fd * qd
-    return K.cholesky_solve(mass(model, q, P), rhs)
-
-
-
-@nb.njit(cache=True, inline="always")
-def fk_any(model, q, P):
-    """f(q) for real or complex q (complex steps through the kinematics, for exact derivatives)."""
-    if model == OMNI:
-        return omni._fk3(q, P)
-    elif model == OMNI_2D:
-        return omni._fk2(q, P)
-    elif model == PLANAR_RRR:
-        return planar_rrr._fk(q, P)
-    return planar_nlink._fk(q, P)
-
-
-@nb.njit(cache=True, inline="always")
-def jac_any(model, q, P):
-    """J(q) for real or complex q."""
-    if model == OMNI:
-        return omni._jac3(q, P)
-    elif model == OMNI_2D:
-        return omni._jac2(q, P)
-    elif model == PLANAR_RRR:
-        return planar_rrr._jac(q, P)
-    return planar_nlink._jac(q, P)
-
-
-@nb.njit(cache=True)
-def djac_any(model, q, P):
-    """dJ/dtheta_k, shape (n, m, n) ([k] along joint k), for real or complex q."""
-    if model == OMNI:
-        return omni._djac3(q, P)
-    elif model == OMNI_2D:
-        return omni._djac2(q, P)
-    elif model == PLANAR_RRR:
-        return planar_nlink.planar_djac(q, P[7:10])
+def _nlink_djac(q, P):
     n = q.shape[0]
     return planar_nlink.planar_djac(q, P[4 * n : 5 * n])
+
+
+#: operation -> (its arguments after the model id, {model id: kernel}); the docstring of each
+OPS: dict[str, tuple[str, dict[int, Any], str]] = {
+    "fk": ("q, P", {OMNI: _gen_omni.fk3, OMNI_2D: _gen_omni2d.fk2, PLANAR_RRR: _gen_rrr.fk,
+                    PLANAR_NLINK: planar_nlink.fk}, "x = f(q), (2.46) for the Omni [m]"),
+    "jac": ("q, P", {OMNI: _gen_omni.jac3, OMNI_2D: _gen_omni2d.jac2, PLANAR_RRR: _gen_rrr.jac,
+                     PLANAR_NLINK: planar_nlink.jac}, "J(q) = df/dq (m, n)"),
+    "jdot": ("q, qd, P", {OMNI: _gen_omni.jdot3, OMNI_2D: _gen_omni2d.jdot2, PLANAR_RRR: _gen_rrr.jdot,
+                          PLANAR_NLINK: planar_nlink.jdot}, "dJ/dt (m, n)"),
+    "mass": ("q, P", {OMNI: _gen_omni.mass3, OMNI_2D: _gen_omni2d.mass2, PLANAR_RRR: _gen_rrr.mass,
+                      PLANAR_NLINK: planar_nlink.mass}, "M(q) (n, n) [kg m^2]"),
+    "coriolis": ("q, qd, P", {OMNI: _gen_omni.coriolis3, OMNI_2D: _gen_omni2d.coriolis2,
+                              PLANAR_RRR: _gen_rrr.coriolis, PLANAR_NLINK: planar_nlink.coriolis},
+                 "the Christoffel C(q, qd) (n, n)"),
+    "gravity": ("q, P", {OMNI: _gen_omni.gravity3, OMNI_2D: _gen_omni2d.gravity2, PLANAR_RRR: _gen_rrr.gravity,
+                         PLANAR_NLINK: planar_nlink.gravity}, "G(q) (n,) [N m]"),
+    "potential": ("q, P", {OMNI: omni.potential3, OMNI_2D: omni.potential2, PLANAR_RRR: planar_rrr.potential,
+                           PLANAR_NLINK: planar_nlink.potential}, "U(q) [J]"),
+    "regressor": ("q, qd, v, a, P", {OMNI: _gen_omni.regressor3, OMNI_2D: _gen_omni2d.regressor2,
+                                     PLANAR_RRR: _gen_rrr.regressor, PLANAR_NLINK: planar_nlink.regressor},
+                  "Y(q, qd, v, a) with Y phi = M a + C(q, qd) v + G (3.8)"),
+    "vel_regressor": ("q, qd, P", {OMNI: omni.vel_regressor3, OMNI_2D: omni.vel_regressor2,
+                                   PLANAR_RRR: planar_rrr.vel_regressor, PLANAR_NLINK: planar_nlink.vel_regressor},
+                      "the regressor of F_d qd"),
+    "forward_dynamics": ("q, qd, tau, P, fd", {OMNI: _gen_omni.accel3, OMNI_2D: _gen_omni2d.accel2,
+                                               PLANAR_RRR: _gen_rrr.accel, PLANAR_NLINK: _nlink_forward_dynamics},
+                         "qdd = M^-1 (tau - C qd - G - F_d qd), (2.33)-(2.34); NaN where M is not positive-definite"),
+    "fk_any": ("q, P", {OMNI: omni._fk3, OMNI_2D: omni._fk2, PLANAR_RRR: planar_rrr._fk, PLANAR_NLINK: planar_nlink._fk},
+               "f(q) for real or complex q (complex steps through the kinematics, for exact derivatives)"),
+    "jac_any": ("q, P", {OMNI: omni._jac3, OMNI_2D: omni._jac2, PLANAR_RRR: planar_rrr._jac,
+                         PLANAR_NLINK: planar_nlink._jac}, "J(q) for real or complex q"),
+    "djac_any": ("q, P", {OMNI: omni._djac3, OMNI_2D: omni._djac2, PLANAR_RRR: _rrr_djac, PLANAR_NLINK: _nlink_djac},
+                 "dJ/dtheta_k, shape (n, m, n) ([k] along joint k), for real or complex q"),
+}
+
+
+for _name, (_params, _kernels, _doc) in OPS.items():
+    globals()[_name] = define(_name, _params, _kernels, _doc, __name__)
+
+fk: Any
+jac: Any
+jdot: Any
+mass: Any
+coriolis: Any
+gravity: Any
+potential: Any
+regressor: Any
+vel_regressor: Any
+forward_dynamics: Any
+fk_any: Any
+jac_any: Any
+djac_any: Any

@@ -14,7 +14,7 @@ from . import _kernels as K
 
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk3(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -31,7 +31,7 @@ def fk3(q, P):
     return x
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac3(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -58,7 +58,7 @@ def jac3(q, P):
     return J
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot3(q, qd, P):
     q0 = q[0]
     q1 = q[1]
@@ -93,7 +93,7 @@ def jdot3(q, qd, P):
     return Jd
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass3(q, P):
     q1 = q[1]
     q2 = q[2]
@@ -119,7 +119,7 @@ def mass3(q, P):
     return M
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis3(q, qd, P):
     q1 = q[1]
     q2 = q[2]
@@ -151,7 +151,7 @@ def coriolis3(q, qd, P):
     return C
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity3(q, P):
     q1 = q[1]
     q2 = q[2]
@@ -165,7 +165,7 @@ def gravity3(q, P):
     return G
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor3(q, qd, v, a, P):
     q1 = q[1]
     q2 = q[2]
@@ -232,7 +232,7 @@ def regressor3(q, qd, v, a, P):
     return Y
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def accel3(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q1 = q[1]

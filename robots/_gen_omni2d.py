@@ -14,7 +14,7 @@ from . import _kernels as K
 
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk2(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -28,7 +28,7 @@ def fk2(q, P):
     return x
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac2(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -42,7 +42,7 @@ def jac2(q, P):
     return J
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot2(q, qd, P):
     q0 = q[0]
     q1 = q[1]
@@ -60,7 +60,7 @@ def jdot2(q, qd, P):
     return Jd
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass2(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -76,7 +76,7 @@ def mass2(q, P):
     return M
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis2(q, qd, P):
     q0 = q[0]
     q1 = q[1]
@@ -92,7 +92,7 @@ def coriolis2(q, qd, P):
     return C
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity2(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -105,7 +105,7 @@ def gravity2(q, P):
     return G
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor2(q, qd, v, a, P):
     q0 = q[0]
     q1 = q[1]
@@ -136,7 +136,7 @@ def regressor2(q, qd, v, a, P):
     return Y
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def accel2(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q0 = q[0]

@@ -14,7 +14,7 @@ from . import _kernels as K
 
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -30,7 +30,7 @@ def fk(q, P):
     return x
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac(q, P):
     q0 = q[0]
     q1 = q[1]
@@ -54,7 +54,7 @@ def jac(q, P):
     return J
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot(q, qd, P):
     q0 = q[0]
     q1 = q[1]
@@ -84,7 +84,7 @@ def jdot(q, qd, P):
     return Jd
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass(q, P):
     q1 = q[1]
     q2 = q[2]
@@ -116,7 +116,7 @@ def mass(q, P):
     return M
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis(q, qd, P):
     q1 = q[1]
     q2 = q[2]
@@ -152,7 +152,7 @@ def coriolis(q, qd, P):
     return C
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity(q, P):
     G = np.empty(3)
     G[0] = 0
@@ -161,7 +161,7 @@ def gravity(q, P):
     return G
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor(q, qd, v, a, P):
     q1 = q[1]
     q2 = q[2]
@@ -223,7 +223,7 @@ def regressor(q, qd, v, a, P):
     return Y
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def accel(q, qd, tau, P, fd):
     """qdd = M^-1 (tau - C qd - G - F_d qd); NaN where M is not positive-definite."""
     q1 = q[1]

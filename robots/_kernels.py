@@ -9,15 +9,16 @@ derived quantities are built here from those forms, generically and exactly:
   :math:`B \\in \\mathbb{R}^{p \\times n \\times n}`;
 * :math:`\\partial M / \\partial \\theta_k` comes from a complex-step derivative of the basis,
   which is exact to rounding (no subtractive cancellation), and the Coriolis matrix is built
-  from it with Christoffel symbols of the first kind (see ../shared/model-notes.md: the printed
+  from it with Christoffel symbols of the first kind (see docs/model-notes.md: the printed
   Coriolis matrices (2.52) and (2.60) violate Property 4 (2.37); the Christoffel form satisfies
   it to rounding);
 * :math:`\\dot J = \\sum_k \\partial J/\\partial\\theta_k \\dot\\theta_k` is the complex-step
   directional derivative of :math:`J` along :math:`\\dot\\theta`, exact to rounding;
 * the dynamic regressor of (2.38)/(3.8) is assembled column by column from the bases.
 
-The robot-level kernels have the fixed numba signatures defined below (eagerly compiled and
-cached on disk; cheap to call from Python). Compiled code reaches them through
+The robot-level kernels take and return the types of the signatures defined below (documented
+there; they are compiled lazily, at their first call, and cached on disk, so importing a robot
+compiles and loads nothing; cheap to call from Python). Compiled code reaches them through
 ``robots._dispatch``, by the robot's integer model id. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
 """
 
@@ -138,7 +139,7 @@ def cholesky_solve(A, b):
     return spd_solve_inplace(A.copy(), b.copy())
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def spd_solve_inplace(A, b):
     """:func:`cholesky_solve` with no allocation, for callers that own A and b: A's lower
     triangle becomes the Cholesky factor L (A = L L^T) and b becomes x, which is returned

@@ -5,7 +5,7 @@ the third motor drives the second link through a parallel linkage, so x depends 
 directly, not on theta2 + theta3). Task x = [X, Y, Z] end-effector position [m] in the device
 frame of (2.46).
 
-Model notes (../shared/model-notes.md):
+Model notes (docs/model-notes.md):
 
 * M of (2.49) with (2.53) is positive-definite only inside the workspace (e.g. at
   theta = [0, 0, -pi/2], M11 < 0). The joint limits below keep M positive-definite with margin
@@ -52,7 +52,7 @@ F_CONT = 0.88
 NP3 = 10
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _fk3(q, P):
     l1, l2, ly, lz = P[NP3], P[NP3 + 1], P[NP3 + 2], P[NP3 + 3]
     s1, c1 = K.sin_(q[0]), K.cos_(q[0])
@@ -64,7 +64,7 @@ def _fk3(q, P):
     return x
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _jac3(q, P):
     l1, l2 = P[NP3], P[NP3 + 1]
     s1, c1 = K.sin_(q[0]), K.cos_(q[0])
@@ -154,27 +154,27 @@ def _dmass_basis3(q, P):
     return dB
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk3(q, P):
     return _fk3(q, P)
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac3(q, P):
     return _jac3(q, P)
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot3(q, qd, P):
     return _jac3(K.cdir(q, qd), P).imag / K.H_CS
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass3(q, P):
     return K.contract(_mass_basis3(q, P), P[:NP3])
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis3(q, qd, P):
     dB = _dmass_basis3(q, P)
     dM = np.empty((3, 3, 3))
@@ -183,22 +183,22 @@ def coriolis3(q, qd, P):
     return K.christoffel(dM, qd)
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity3(q, P):
     return K.contract_vec(_grav_basis3(q, P), P[:NP3])
 
 
-@nb.njit(K.SIG_POT, cache=True)
+@nb.njit(cache=True)
 def potential3(q, P):
     return P[7] * np.sin(q[1]) + P[9] * np.sin(q[1] - HALF_PI) - P[8] * np.cos(q[2])
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor3(q, qd, v, a, P):
     return K.regressor_from_bases(_mass_basis3(q, P), _dmass_basis3(q, P), _grav_basis3(q, P), qd, v, a)
 
 
-@nb.njit(K.SIG_VREG, cache=True)
+@nb.njit(cache=True)
 def vel_regressor3(q, qd, P):
     """W_j with W_j [l1, l2] = J qd, (5.38)."""
     s1, c1 = np.sin(q[0]), np.cos(q[0])
@@ -250,7 +250,7 @@ class Omni(Robot):
     def urdf_joint_angles(q: np.ndarray) -> np.ndarray:
         """Joint angles of the serial-chain URDF (omni.urdf) for the device angles q.
 
-        The URDF's third joint is relative: q3_urdf = theta3 - theta2 - pi/2 (model-notes).
+        The URDF's third joint is relative: q3_urdf = theta3 - theta2 - pi/2 (docs/model-notes.md).
         """
         q = np.asarray(q, float)
         return np.array([q[0], q[1], q[2] - q[1] - HALF_PI])
@@ -263,7 +263,7 @@ NP2 = 6  # k4, k6, k7, k8, k9, k10
 K_2D = tuple(K_THESIS[i] for i in (3, 5, 6, 7, 8, 9))
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _fk2(q, P):
     l1, l2, ly, lz = P[NP2], P[NP2 + 1], P[NP2 + 2], P[NP2 + 3]
     x = np.empty(2, dtype=q.dtype)  # (2.46) with theta1 = 0
@@ -272,7 +272,7 @@ def _fk2(q, P):
     return x
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _jac2(q, P):
     l1, l2 = P[NP2], P[NP2 + 1]
     J = np.empty((2, 2), dtype=q.dtype)  # rows Y, Z of (2.47), columns 2-3, theta1 = 0
@@ -324,27 +324,27 @@ def _dmass_basis2(q, P):
     return dB
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk2(q, P):
     return _fk2(q, P)
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac2(q, P):
     return _jac2(q, P)
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot2(q, qd, P):
     return _jac2(K.cdir(q, qd), P).imag / K.H_CS
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass2(q, P):
     return K.contract(_mass_basis2(q, P), P[:NP2])
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis2(q, qd, P):
     dB = _dmass_basis2(q, P)
     dM = np.empty((2, 2, 2))
@@ -353,22 +353,22 @@ def coriolis2(q, qd, P):
     return K.christoffel(dM, qd)
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity2(q, P):
     return K.contract_vec(_grav_basis2(q, P), P[:NP2])
 
 
-@nb.njit(K.SIG_POT, cache=True)
+@nb.njit(cache=True)
 def potential2(q, P):
     return P[3] * np.sin(q[0]) + P[5] * np.sin(q[0] - HALF_PI) - P[4] * np.cos(q[1])
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor2(q, qd, v, a, P):
     return K.regressor_from_bases(_mass_basis2(q, P), _dmass_basis2(q, P), _grav_basis2(q, P), qd, v, a)
 
 
-@nb.njit(K.SIG_VREG, cache=True)
+@nb.njit(cache=True)
 def vel_regressor2(q, qd, P):
     """W_j with W_j [l1, l2] = J qd (rows Y, Z of (5.38) with theta1 = 0)."""
     W = np.empty((2, 2))

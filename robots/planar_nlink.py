@@ -41,7 +41,7 @@ def _abs_angles(q):
     return phi
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _fk(q, P):
     n = q.shape[0]
     L = P[4 * n : 5 * n]
@@ -66,7 +66,7 @@ def _point_jac(q, P, i, phi):
     return J
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _jac(q, P):
     return _point_jac(q, P, q.shape[0], _abs_angles(q))
 
@@ -130,27 +130,27 @@ def _dmass_basis(q, P):
     return dB
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk(q, P):
     return _fk(q, P)
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac(q, P):
     return _jac(q, P)
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot(q, qd, P):
     return _jac(K.cdir(q, qd), P).imag / K.H_CS
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass(q, P):
     return K.contract(_mass_basis(q, P), P[: 4 * q.shape[0]])
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis(q, qd, P):
     n = q.shape[0]
     dB = _dmass_basis(q, P)
@@ -160,12 +160,12 @@ def coriolis(q, qd, P):
     return K.christoffel(dM, qd)
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity(q, P):
     return K.contract_vec(_grav_basis(q, P), P[: 4 * q.shape[0]])
 
 
-@nb.njit(K.SIG_POT, cache=True)
+@nb.njit(cache=True)
 def potential(q, P):
     n = q.shape[0]
     g = P[5 * n]
@@ -180,12 +180,12 @@ def potential(q, P):
     return U
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor(q, qd, v, a, P):
     return K.regressor_from_bases(_mass_basis(q, P), _dmass_basis(q, P), _grav_basis(q, P), qd, v, a)
 
 
-@nb.njit(K.SIG_VREG, cache=True)
+@nb.njit(cache=True)
 def vel_regressor(q, qd, P):
     """W_j with W_j l = J qd: column j is u'(phi_j) times link j's absolute rate."""
     n = q.shape[0]

@@ -4,7 +4,7 @@ Moves in a horizontal plane (no gravity, as in the thesis); task x = [X, Y] end-
 position [m], so the arm is redundant by one DOF. Joint order theta1..theta3 from the base,
 relative angles.
 
-Model corrections (../shared/model-notes.md):
+Model corrections (docs/model-notes.md):
 
 * M13 is printed ``p7 (c3 + c23)`` in (2.59); the physical lumped form is
   ``M13 = p5 + p7 (c3 + c23)``. We use the corrected entry.
@@ -33,7 +33,7 @@ P_THESIS = (21.3e-3, 2.9e-3, 43.3e-3, 17.7e-3, 1.7e-3, 10.6e-3, 1.5e-3)
 L_THESIS = (0.127, 0.127, 0.127)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _fk(q, P):
     l1, l2, l3 = P[NP], P[NP + 1], P[NP + 2]
     a1 = q[0]
@@ -45,7 +45,7 @@ def _fk(q, P):
     return x
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _jac(q, P):
     l1, l2, l3 = P[NP], P[NP + 1], P[NP + 2]
     a1 = q[0]
@@ -83,7 +83,7 @@ def _mass_basis(q, P):
     B[3, 0, 1] = 1.0
     B[3, 1, 0] = 1.0
     B[3, 1, 1] = 1.0
-    # p5: M23 += p5; M33 = p5; M13 += p5 (the correction of model-notes)
+    # p5: M23 += p5; M33 = p5; M13 += p5 (the correction in docs/model-notes.md)
     B[4, 1, 2] = 1.0
     B[4, 2, 1] = 1.0
     B[4, 2, 2] = 1.0
@@ -110,27 +110,27 @@ def _dmass_basis(q, P):
     return dB
 
 
-@nb.njit(K.SIG_FK, cache=True)
+@nb.njit(cache=True)
 def fk(q, P):
     return _fk(q, P)
 
 
-@nb.njit(K.SIG_JAC, cache=True)
+@nb.njit(cache=True)
 def jac(q, P):
     return _jac(q, P)
 
 
-@nb.njit(K.SIG_JDOT, cache=True)
+@nb.njit(cache=True)
 def jdot(q, qd, P):
     return _jac(K.cdir(q, qd), P).imag / K.H_CS
 
 
-@nb.njit(K.SIG_MASS, cache=True)
+@nb.njit(cache=True)
 def mass(q, P):
     return K.contract(_mass_basis(q, P), P[:NP])
 
 
-@nb.njit(K.SIG_COR, cache=True)
+@nb.njit(cache=True)
 def coriolis(q, qd, P):
     dM = np.empty((NQ, NQ, NQ))
     dB = _dmass_basis(q, P)
@@ -139,22 +139,22 @@ def coriolis(q, qd, P):
     return K.christoffel(dM, qd)
 
 
-@nb.njit(K.SIG_GRAV, cache=True)
+@nb.njit(cache=True)
 def gravity(q, P):
     return np.zeros(NQ)  # horizontal plane (Section 2.2.2)
 
 
-@nb.njit(K.SIG_POT, cache=True)
+@nb.njit(cache=True)
 def potential(q, P):
     return 0.0
 
 
-@nb.njit(K.SIG_REG, cache=True)
+@nb.njit(cache=True)
 def regressor(q, qd, v, a, P):
     return K.regressor_from_bases(_mass_basis(q, P), _dmass_basis(q, P), np.zeros((NP, NQ)), qd, v, a)
 
 
-@nb.njit(K.SIG_VREG, cache=True)
+@nb.njit(cache=True)
 def vel_regressor(q, qd, P):
     """W_j with W_j [l1, l2, l3] = J qd (Property 1, (2.29))."""
     w1 = qd[0]
@@ -186,7 +186,7 @@ class PlanarRRR(Robot):
     phi_dyn_names = ("p1", "p2", "p3", "p4", "p5", "p6", "p7")
     kin_names = ("l1", "l2", "l3")
     #: Joint ranges of a physical planar arm (links may not fold onto each other); torque limit
-    #: 0.3 N m, the saturation with which model-notes shows the Ch4 gains still converge (the
+    #: 0.3 N m, the saturation with which docs/model-notes.md shows the Ch4 gains still converge (the
     #: motors' nominal continuous torque is 78.2 mN m, Section 2.2.2).
     limits = Limits(
         q_min=np.array([-np.pi, -2.8, -2.8]),
@@ -204,7 +204,7 @@ class PlanarRRR(Robot):
 
 # -- A physical arm close to the lumped model, for the URDF and the 3D view --------------------
 # A physical arm with equal links needs p1 = 2 p6 and p2 = 2 p7; the printed (rounded) values
-# miss these by 0.5 % and 3 % (model-notes), so a URDF matches (2.59) only to a few percent.
+# miss these by 0.5 % and 3 % (docs/model-notes.md), so a URDF matches (2.59) only to a few percent.
 def physical_parameters(p=P_THESIS, l=0.127, m=(0.5, 0.6, 0.1), lc1=0.0635):
     """Masses, centre-of-mass distances and inertias (about the COM) of a physical planar 3R arm
     with equal links l [m] reproducing p3..p7 exactly (p1 and p2 then follow as 2 p6 and 2 p7).

@@ -8,7 +8,7 @@ output, so the two cannot drift apart.
 * omni.urdf: a serial chain with the Omni's kinematics (2.46) for display. Its third joint is
   relative, q3_urdf = theta3 - theta2 - pi/2 (``Omni.urdf_joint_angles``); its inertias are
   rough display values, not the dynamics (2.49), which a serial chain cannot reproduce
-  (model-notes).
+  (docs/model-notes.md).
 """
 
 from __future__ import annotations

@@ -151,36 +151,36 @@ def _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2):
 
 
 # One loop per kernel, alike but for the tick they call: a loop that took its tick as an
-# argument would not be served from numba's cache (it compiled anew in every process).
+# argument would not be served from numba's cache (it compiled anew in every process). The ids
+# come as literals from the entry points of server._units, one per law and robot (pair).
 
 
 @nb.njit(cache=True, nogil=True)
-def run(sc, args, rec, hcol, data, header, li, lf, buf):
-    """The loop for :func:`server._fast_tick.teleop_tick`."""
+def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
+    """The loop for :func:`server._fast_tick.teleop_tick` (models m1, m2)."""
     while True:
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
-        status, fm1, fm2 = teleop_tick(sc, *args)
+        status, fm1, fm2 = teleop_tick(m1, m2, sc, *args)
         r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
 
 
 @nb.njit(cache=True, nogil=True)
-def run_arm(sc, args, rec, hcol, data, header, li, lf, buf):
-    """The loop for :func:`server._fast_tick.arm_tick`."""
+def run_arm(law_id, m, sc, args, rec, hcol, data, header, li, lf, buf):
+    """The loop for :func:`server._fast_tick.arm_tick` (law law_id on model m)."""
     while True:
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
-        status, fm1, fm2 = arm_tick(sc, *args)
+        status, fm1, fm2 = arm_tick(law_id, m, sc, *args)
         r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
 
 
-_LOOPS = {"teleop_tick": run, "arm_tick": run_arm}  # by the experiment's fast_kernel
 
 
 class CompiledLoop:
@@ -230,8 +230,10 @@ class CompiledLoop:
                 lf[i : i + 5] = (1.0, fl.allowed, fl.peak, fl.continuous, fl.ramp_s)
             else:
                 lf[i] = 0.0
+        from . import _units
+
         args = exp.fast_args()
-        fn = _LOOPS[exp.fast_kernel]
+        fn = {"teleop_tick": _units.RUN_TELEOP, "arm_tick": _units.RUN_ARM}[exp.fast_kernel][exp.fast_ids]
         hcol = exp.layout.offsets(*telemetry.HEADER_NAMES)
         reason = int(fn(self.sc, args, exp.rec, hcol, self.ring.data, self.ring.header, li, lf, self.buf))
         self.clock.k = int(li[LI_K])

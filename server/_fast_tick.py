@@ -90,8 +90,10 @@ def _elements(model, P, q, qd, W, n, m):
 
 
 @nb.njit(cache=True)
-def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
-    """The structures, each built by its owner:
+def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    """One tick of :class:`server.experiment.TeleopExperiment`; ``m1``, ``m2``: the master's and
+    the slave's model ids (literals from :mod:`server._units`: only those robots are compiled in;
+    the ids in the structures are the same and not read). The structures, each built by its owner:
 
     * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.devices.SimDevice.kernel_state`):
       (model, P, fd, y, held torque, q_min, q_max, stops, elements W, port energies, work,
@@ -107,8 +109,8 @@ def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     * ``safe1``, ``safe2``: :meth:`server.safety.Safety.kernel_state` (tau_max, rate, force limit on, previous torque);
     * ``out``: (the record, its offsets, the plant's info).
     """
-    m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
-    m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _, _ = dev2
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
     op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
     Amap, xoff, G, cfg, Ssub, lim2 = law
     Pl1, fdl1, Pl2 = model
@@ -173,8 +175,8 @@ def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
             JT1 = np.zeros((0, 0))
         if JT2.shape[0] != JT2.shape[1]:
             JT2 = np.zeros((0, 0))
-        out1, fm1, _ = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
-        out2, fm2, _ = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
     else:
         out1 = np.zeros(n1)
         out2 = np.zeros(n2)
@@ -227,6 +229,11 @@ def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
         rec[off[9] + r] = f1[1, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
+    # the port energies before the J^T f loop below: written after it (as before the compiled
+    # units), numba 0.68 dropped these two stores (the NumPy reference wrote them, py_func too);
+    # tests/test_worker.py::test_compiled_tick_equals_the_python_tick checks every column
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -234,15 +241,13 @@ def teleop_tick(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
             s += J1[r, i] * f1[1, r]
         rec[off[10] + i] = s
         rec[off[11] + i] = tf1[i]
-    rec[off[12]] = acc1[1] + work1[0]
-    rec[off[13]] = acc2[0] + work2[0]
     if s1 != 0 or s2 != 0:
         status = 2
     return status, fm1, fm2
 
 
 @nb.njit(cache=True)
-def arm_tick(sc, dev, lawp, traj, state, safe, out):
+def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
     """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and
     joint PD, ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
     forward-Euler step, safety, torque, record. The same computation as its Python tick
@@ -253,9 +258,11 @@ def arm_tick(sc, dev, lawp, traj, state, safe, out):
     ``dev``, ``safe``, ``out`` as for :func:`teleop_tick`; ``lawp``:
     :meth:`controllers.kernel.KernelLaw.kernel_params`; ``traj``:
     :meth:`controllers.trajectories.Trajectory.kernel_params`; ``state``: the law's state z and
-    its last derivative."""
-    m, P, fd, y, hold, qmin, qmax, stop, W, acc, _, max_step, method = dev
-    law, lm, Pl, G, cfg, S, lim = lawp
+    its last derivative. ``law_id``, ``m``: the law's id and the arm's model id (literals from
+    :mod:`server._units`: only that law and robot are compiled in; the ids in the structures are
+    the same and not read; the law's model is the arm's)."""
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
     tk, R = traj
     z, zdot_prev = state
     tmax, rate, flim, prev = safe
@@ -268,7 +275,7 @@ def arm_tick(sc, dev, lawp, traj, state, safe, out):
     q = y[:n].copy()
     qd = y[n:].copy()
     ref = TR.traj_eval(tk, R, tl)
-    tau_cmd, zdot, diag = L.law_eval(law, lm, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
     status = 0
     for i in range(n):
         if not np.isfinite(tau_cmd[i]):
@@ -283,7 +290,7 @@ def arm_tick(sc, dev, lawp, traj, state, safe, out):
         JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
         if JT.shape[0] != JT.shape[1]:
             JT = np.zeros((0, 0))
-        out, fm, _ = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
     else:
         out = np.zeros(n)
     for i in range(n):

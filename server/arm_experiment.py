@@ -69,6 +69,10 @@ class ArmExperiment(ExperimentBase):
         off = np.append(self.layout.offsets(*names), self.layout.slice("z").stop)
         return {"off": off, "info": np.full(1, -1, dtype=np.int64)}
 
+    @property
+    def fast_ids(self) -> tuple[int, int]:
+        return self.law.law_id, self.robot.model_id
+
     def _fast_argv(self) -> tuple[Any, ...]:
         """:func:`server._fast_tick.arm_tick`'s structures after ``sc``, each from its owner."""
         f, d = self._fast, self.device

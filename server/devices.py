@@ -82,15 +82,16 @@ class SimDevice(Device):
     def _warm_up(self) -> None:
         """Load the compiled plant functions now (from numba's cache, ~10-50 ms the first time),
         not in the first ticks of the loop."""
-        from sim import _plant
+        from sim import _plant, _units
 
         r, pl = self.robot, self.plant
         y = self.y.copy()
-        _plant.plant_steps(r.model_id, r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop, self._info.copy())
+        _units.PLANT_STEPS[r.model_id](r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
+                                       self._info.copy())
         W = self.W.copy() if self.W.shape[0] else np.zeros((1, _plant.ELEM_COLS))
-        _plant.plant_steps_elements(r.model_id, r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
-                                    self._info.copy(), W, np.zeros(2))
-        _plant.elements_torque(r.model_id, r.P, y[: r.n].copy(), y[r.n :].copy(), W, 0)
+        _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
+                                                self._info.copy(), W, np.zeros(2))
+        _units.ELEMENTS_TORQUE[r.model_id](r.P, y[: r.n].copy(), y[r.n :].copy(), W, 0)
         r.fk(y[: r.n])
         r.jacobian(y[: r.n])
         r.gravity(y[: r.n])
@@ -113,7 +114,7 @@ class SimDevice(Device):
         """The arm at time t [s], integrated from the previous read with the held torque;
         ``t_law`` [s] is the law time at the start of the span (for ``external`` and
         ``coupling_target``; default: t of the previous read)."""
-        from sim import _plant
+        from sim import _units
 
         n = self.robot.n
         span = t - self.t
@@ -125,11 +126,12 @@ class SimDevice(Device):
             pl, r = self.plant, self.robot
             # the compiled plant directly (Plant.steps* add ~10 us of checks per call)
             if self.W.shape[0]:
-                status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, self.method,
-                                                     pl._qmin, pl._qmax, pl._stop, self._info, self.W, self.energy)
+                status = _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, self.y, self.tau, h, k, self.method,
+                                                                 pl._qmin, pl._qmax, pl._stop, self._info, self.W,
+                                                                 self.energy)
             else:
-                status = _plant.plant_steps(r.model_id, r.P, pl._fd, self.y, self.tau, h, k, self.method,
-                                            pl._qmin, pl._qmax, pl._stop, self._info)
+                status = _units.PLANT_STEPS[r.model_id](r.P, pl._fd, self.y, self.tau, h, k, self.method,
+                                                        pl._qmin, pl._qmax, pl._stop, self._info)
             if status:
                 self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
         self.t = max(self.t, t)
@@ -137,7 +139,7 @@ class SimDevice(Device):
 
     def _read_world(self, span: float, t0: float) -> None:
         """``read`` step by step, the modelled world evaluated at each step's start."""
-        from sim import _plant
+        from sim import _units
 
         n, pl, r = self.robot.n, self.plant, self.robot
         k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
@@ -149,8 +151,9 @@ class SimDevice(Device):
                 self.W[-1, 5 : 5 + m] = self.coupling_target(ts)
             ext = np.zeros(n) if self.external is None else np.asarray(self.external(ts, self.y[:n], self.y[n:]), float)
             q_before = self.y[:n].copy()
-            status = _plant.plant_steps_elements(r.model_id, r.P, pl._fd, self.y, self.tau + ext, h, 1, self.method,
-                                                 pl._qmin, pl._qmax, pl._stop, self._info, self.W, self.energy)
+            status = _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, self.y, self.tau + ext, h, 1, self.method,
+                                                             pl._qmin, pl._qmax, pl._stop, self._info, self.W,
+                                                             self.energy)
             if status:
                 self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
                 return

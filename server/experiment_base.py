@@ -101,6 +101,12 @@ class ExperimentBase:
             self._argv = self._fast_argv()
         return self._argv
 
+    @property
+    def fast_ids(self) -> tuple[int, int]:
+        """The ids the compiled tick's unit is chosen by (server._units): (law id, model id) of
+        a single arm, (master, slave) model ids of teleoperation."""
+        raise NotImplementedError
+
     def fast_parts(self) -> tuple[list[Any], list[Safety]]:
         """The simulated devices and safety stages whose state the compiled tick advances."""
         return [], []
@@ -115,6 +121,7 @@ class ExperimentBase:
     def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         """One compiled tick called from Python (the compiled loop does the same in itself)."""
         from . import _fast_tick as F
+        from . import _units
 
         devs, safes = self.fast_parts()
         sc = self._sc
@@ -125,7 +132,7 @@ class ExperimentBase:
             sc[F.SC_SPAN1 + i] = t - d.t
             if sf.force_limit is not None:
                 sc[F.SC_ALLOWED1 + i] = sf.force_limit.allowed
-        status, *fms = getattr(F, self.fast_kernel)(sc, *self.fast_args())
+        status, *fms = getattr(_units, self.fast_kernel.upper())[self.fast_ids](sc, *self.fast_args())
         for d, sf, fm in zip(devs, safes, fms, strict=False):
             d.t = max(d.t, t)
             if sf.force_limit is not None and np.isfinite(fm):  # nan: no update (a fault tick)

@@ -134,6 +134,10 @@ class TeleopExperiment(ExperimentBase):
             "off": self.layout.offsets(*names), "info": np.full(1, -1, dtype=np.int64),
         }
 
+    @property
+    def fast_ids(self) -> tuple[int, int]:
+        return self.pair.master.model_id, self.pair.slave.model_id
+
     def _fast_argv(self) -> tuple[Any, ...]:
         """The compiled tick's arguments after the per-tick array ``sc``. Arrays are passed once
         and updated in place by the kernel. Rebuilt whenever an array may have been replaced

@@ -24,7 +24,7 @@ _A4 = _plant._A4
 _B4 = _plant._B4
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop):
     q = y[:n]  # views: the law and the plant read the state, never write it
     qd = y[n : 2 * n]

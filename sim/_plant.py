@@ -9,12 +9,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from numba import types as nt
 
 from robots import _dispatch as D
-
-_V = nt.float64[::1]
-_I = nt.int64
 
 # Butcher tableaux (same as sim.integrators.TABLEAUX), as module constants numba can read.
 _C3 = np.array([0.0, 0.5, 0.75])
@@ -25,7 +21,7 @@ _A4 = np.array([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.0]
 _B4 = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
 
 
-@nb.njit(nt.float64(nt.float64, nt.float64, nt.float64, nt.float64, nt.float64), cache=True)
+@nb.njit(cache=True)
 def stop_torque(pen, qd, k, b, delta):
     """Hard-stop torque for a penetration pen >= 0 [rad] into a stop, with qd [rad/s] the rate
     in the direction of penetration: -(k pen^2/(pen + delta) + b qd pen/(pen + delta)) with the
@@ -43,7 +39,7 @@ def stop_torque(pen, qd, k, b, delta):
     return -t
 
 
-@nb.njit(_V(_I, _V, _V, _V, _V, _V, _V, _V, _V), cache=True, inline="always")
+@nb.njit(cache=True)
 def stop_torque_and_accel(model, P, fd, q, qd, tau, qmin, qmax, stop):
     """Joint acceleration with hard stops, shape (n,) [rad/s^2].
 
@@ -151,7 +147,7 @@ def elements_torque(model, P, q, qd, W, update):
     return tau, f, power
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc):
     """:func:`plant_steps` with the task-space elements W evaluated at every solver stage, so
     walls and couplings act on the continuous plant, not held over a sample.
@@ -218,7 +214,7 @@ def plant_steps_elements(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop
     return 0
 
 
-@nb.njit(_I(_I, _V, _V, _V, _V, nt.float64, _I, _I, _V, _V, _V, nt.int64[::1]), cache=True)
+@nb.njit(cache=True)
 def plant_steps(model, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
     """Advance y = [q, qd] (shape (2n,), in place) by nsub steps of size h [s] with torque tau
     held. method 0 = ODE3, 1 = RK4. Returns 0, or the 1-based step at which the state stopped

@@ -14,7 +14,7 @@ import numpy as np
 
 from robots import Robot
 
-from . import _plant
+from . import _plant, _units
 from .integrators import METHOD_ID, TABLEAUX, check_method
 
 Array = np.ndarray
@@ -89,8 +89,8 @@ class Plant:
         qd = np.ascontiguousarray(qd, float)
         tau = np.ascontiguousarray(tau, float)
         if self.compiled:
-            return _plant.stop_torque_and_accel(
-                self.robot.model_id, self.robot.P, self._fd, q, qd, tau, self._qmin, self._qmax, self._stop
+            return _units.STOP_TORQUE_AND_ACCEL[self.robot.model_id](
+                self.robot.P, self._fd, q, qd, tau, self._qmin, self._qmax, self._stop
             )
         try:
             return self.robot.forward_dynamics(q, qd, tau + self.stop_torque(q, qd))
@@ -115,8 +115,8 @@ class Plant:
         n = self.robot.n
         if self.compiled:
             info = np.full(1, -1, dtype=np.int64)
-            status = int(_plant.plant_steps_elements(
-                self.robot.model_id, self.robot.P, self._fd, y, tau, float(h), int(nsub),
+            status = int(_units.PLANT_STEPS_ELEMENTS[self.robot.model_id](
+                self.robot.P, self._fd, y, tau, float(h), int(nsub),
                 METHOD_ID[method], self._qmin, self._qmax, self._stop, info, W, acc,
             ))
             return status, (int(info[0]) % n if status else -1)

@@ -377,13 +377,13 @@ def _compiled_ok(robot: Robot, law: Law, reference: Any, opts: SimOptions, tau_e
 
 
 def _simulate_compiled(robot, law, traj, q0, qd0, z0, plant, opts, tau_max, dt, nsteps, mode, sub, rec) -> SimResult:
-    from . import _fast
+    from . import _units
     from .integrators import METHOD_ID
 
     t0 = _time.perf_counter()
     y0 = np.concatenate([q0, qd0, z0])
-    T, Q, QD, TAU, TAUC, Z, DG, REF, X, status, t_fail, i_fail = _fast.run(
-        robot.model_id, robot.P, plant._fd, law.law_id, law.robot.P, law.G, law.cfg, law.S, law.lim,
+    T, Q, QD, TAU, TAUC, Z, DG, REF, X, status, t_fail, i_fail = _units.RUN[law.law_id, robot.model_id](
+        robot.P, plant._fd, law.robot.P, law.G, law.cfg, law.S, law.lim,
         traj.kind, traj.R, y0, float(dt), int(nsteps), METHOD_ID[opts.method], int(mode == "sampled"),
         int(sub), bool(opts.saturate), np.ascontiguousarray(tau_max, float), plant._qmin, plant._qmax,
         plant._stop, law.n_diag, int(opts.record_every),

@@ -130,7 +130,9 @@ def element_torque(arm: Any, q: Array, qd: Array, W: Array) -> tuple[Array, Arra
     if W.shape[0] == 0:
         return np.zeros(arm.n), np.zeros((2, arm.m))
     if arm.model_id >= 0:
-        tau, f, _ = _plant.elements_torque(arm.model_id, arm.P, q, qd, W.copy(), 0)
+        from . import _units
+
+        tau, f, _ = _units.ELEMENTS_TORQUE[arm.model_id](arm.P, q, qd, W.copy(), 0)
         return tau, f
     J = arm.jacobian(q)
     f = _plant.elements_force(arm.fk(q), J @ qd, W.copy(), 0)

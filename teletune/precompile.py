@@ -1,23 +1,15 @@
-"""``teletune precompile``: every kernel a built-in scenario uses, compiled into the cache.
+"""``teletune precompile``: every compiled unit a built-in scenario uses, into the cache.
 
-A cold compilation is numba's single-threaded work of several minutes (about 470 s on one
-core of the 2-core CI machine), in a few large units that do not depend on each other once the
-robots' and the plant's kernels exist:
-
-* importing the packages compiles the robots' kernels and the plant integrator (their explicit
-  signatures compile them eagerly): about 105 s, done first, in this process;
-* the offline simulator of the single-arm laws (``sim._fast.run``, every law inlined): ~100 s;
-* the realtime loop of the single arm (``server._fast_tick.arm_tick`` and its loop): ~80 s;
-* the offline teleoperation laws (``controllers._teleop``): ~35 s;
-* the realtime teleoperation tick, once per kind of pair of arms (the tuple types differ):
-  ~130 s for the similar arms of Chapter 7, ~35 s for the redundant slave of Chapter 8.
-
-So after the import the units are spread over ``jobs`` processes (default: two, or one on a
-single core): first the first job of each unit, so that no two processes compile the same unit
-at once, then the rest, which only load from the cache. A last pass in this process loads
-everything once more and compiles what is missing (numba's cache index is written without a
-lock, so two processes saving different signatures of one function at once can drop one; the
-pass then compiles it again). Nothing is written but the cache; nothing moves.
+The compiled code is cut into units (teletune/units.py): one per law and robot model for the
+single-arm offline simulator and realtime loop, one per pair of models for teleoperation; a unit
+holds only its own law and robots, and units share what they have in common (a law on one model
+is compiled once and loaded by the offline and the realtime unit). A first run compiles just the
+units it uses (a minute or so for one scenario, cold); this command compiles all of the built-in
+scenarios' units at once, in ``jobs`` processes (default: two, or one on a single core), the
+longest first, with a progress bar that names each unit as it is done. numba's cache index is
+written under a lock (robots/_cache.py), so processes that compile different signatures of one
+function at once lose none. A last pass in this process loads everything once more (and
+compiles what is missing, if anything). Nothing is written but the cache; nothing moves.
 """
 
 from __future__ import annotations
@@ -57,32 +49,44 @@ def compile_job(job: Job) -> tuple[Job, float]:
 
 
 def _unit(job: Job) -> tuple[Any, ...]:
-    """The compiled unit a job needs (the list in the module's docstring)."""
+    """The compiled unit a job needs: (kind, law id, model id) of a single arm, (kind,
+    "teleop", master model id, slave model id) of teleoperation (server._units, sim._units)."""
     import scenarios
 
     kind, sid = job
-    sc = scenarios.load(sid)
-    if isinstance(sc, scenarios.ArmScenario):
-        return (kind, "arm")
-    return (kind, "teleop") if kind == "offline" else (kind, "teleop", sc.master, sc.slave, sc.observer is None)
+    built = scenarios.build(scenarios.load(sid))
+    if isinstance(built, scenarios.TeleopSetup):
+        pair = built.robot
+        return (kind, "teleop", pair.master.model_id, pair.slave.model_id)
+    return (kind, getattr(built.law, "law_id", -1), built.robot.model_id)
+
+
+#: how long a unit takes cold, relatively (measured: a realtime teleoperation tick is the
+#: largest; the single-arm units are alike): the longest go first, so the processes end together
+_WEIGHT = {("loop", True): 3.0, ("offline", False): 2.0, ("loop", False): 2.0, ("offline", True): 1.5}
 
 
 def plan(ids: list[str]) -> tuple[list[Job], list[Job]]:
-    """The jobs in two stages: the first job of each compiled unit (the longest units first), then
-    every other job."""
+    """The jobs in two stages: the first job of each compiled unit (the longest units first),
+    then every other job (they only load what the first stage compiled)."""
     jobs = [(kind, sid) for sid in ids for kind in ("offline", "loop")]
     unit = {job: _unit(job) for job in jobs}
     heads: dict[tuple[Any, ...], Job] = {}
     for job in jobs:
         heads.setdefault(unit[job], job)
-    # the longest first (cold seconds measured, module docstring), so that the processes end close
-    # together; a later kind of teleop pair reuses most of the first one's code (and compiles
-    # another signature of the same tick, which must not be saved at the same time as the first)
-    weight = {("offline", "arm"): 100.0, ("loop", "arm"): 80.0, ("offline", "teleop"): 35.0}
-    teleop_loops = [u for u in heads if u[:2] == ("loop", "teleop")]
-    weight.update({u: 135.0 if i == 0 else 30.0 - i for i, u in enumerate(teleop_loops)})
-    first = sorted(heads.values(), key=lambda j: -weight.get(unit[j], 0.0))
+    first = sorted(heads.values(), key=lambda j: -_WEIGHT[(j[0], unit[j][1] == "teleop")])
     return first, [j for j in jobs if j not in first]
+
+
+def describe(job: Job) -> str:
+    """A job as the progress bar names it: what it compiles."""
+    from teletune.units import LAWS, MODELS
+
+    u = _unit(job)
+    what = "realtime loop" if job[0] == "loop" else "offline simulator"
+    if u[1] == "teleop":
+        return f"{what}: teleoperation {MODELS[u[2]]} -> {MODELS[u[3]]} ({job[1]})"
+    return f"{what}: {LAWS.get(u[1], '?')} on {MODELS.get(u[2], '?')} ({job[1]})"
 
 
 def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
@@ -97,11 +101,12 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
     if n < 1:  # before the import, which compiles for minutes on a cold cache
         raise ValueError(f"jobs = {jobs}: allowed: 1 or more")
     t0 = time.perf_counter()
-    import scenarios  # compiles the robots' and the plant's kernels (eager signatures)
+    import scenarios
     from robots._cache import CACHE_DIR
 
     ids = list(scenarios.available())
     first, rest = plan(ids)
+    names = {job: describe(job) for job in first + rest}
     total = len(first) + len(rest) + 1
     done = 0
 
@@ -116,14 +121,19 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
     if n == 1:
         for job in first + rest:
             compile_job(job)
-            tick(f"{job[0]} {job[1]}")
+            tick(names[job])
     else:
-        with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+        from server import lifeline
+
+        # the pool's processes end with this one, whatever ends it (server/lifeline.py): a
+        # background precompile of `teletune serve --precompile` dies with the server
+        with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=lifeline.watch, initargs=(lifeline.reader(),)) as pool:
             for stage in (first, rest):  # every unit compiled (stage 1) before its other jobs load it
                 futures = [pool.submit(compile_job, job) for job in stage]
                 for fut in as_completed(futures):
                     job, _ = fut.result()
-                    tick(f"{job[0]} {job[1]}")
+                    tick(names[job])
     for job in first + rest:  # loads everything here; compiles what a racing cache write dropped
         compile_job(job)
     tick("checked")

@@ -1,0 +1,92 @@
+"""The compiled units (teletune/units.py): generated files current, and each unit compiles only
+its own law and robots (the literal dispatch of robots._literal)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teletune import units
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_the_generated_unit_files_are_current():
+    for path in units.SPECS:
+        assert (ROOT / path).read_text() == units.render(path), f"run python -m teletune.units ({path})"
+
+
+def test_every_unit_table_covers_every_combination():
+    from controllers import _units as C
+    from server import _units as S
+    from sim import _units as M
+
+    n_m, n_l = len(units.MODELS), len(units.LAWS)
+    assert len(C.LAW_EVAL) == len(M.RUN) == len(S.ARM_TICK) == len(S.RUN_ARM) == n_l * n_m
+    assert len(C.PD_EVAL) == len(S.TELEOP_TICK) == len(S.RUN_TELEOP) == n_m * n_m
+    assert set(M.PLANT_STEPS) == set(units.MODELS) and (1, 2) in C.LAW_EVAL
+
+
+CHILD = r"""
+import json, sys
+import numba.core.event as ev
+names = []
+
+class L(ev.Listener):
+    def on_start(self, e):
+        d = e.data["dispatcher"]
+        names.append(f"{d.py_func.__module__}.{d.py_func.__qualname__}")
+    def on_end(self, e):
+        pass
+
+ev.register("numba:compile", L())
+import numpy as np
+from robots import get_robot
+from sim import HardStops, Plant
+r = get_robot("planar_rrr")
+p = Plant(r, HardStops())
+y = np.concatenate([r.home, np.zeros(3)])
+st = p.steps(y, np.array([0.01, 0.0, 0.0]), 1e-3, 10, "rk4")
+print(json.dumps({"names": names, "status": list(st), "y": list(y)}))
+"""
+
+
+def test_a_unit_compiles_only_its_own_robot(tmp_path):
+    """The planar RRR arm's plant steps, compiled cold in a process of their own (an empty cache):
+    its unit compiles the RRR arm's kernels and none of the Omni's or the N-link arm's. (A
+    dispatch on a run-time id would compile every model's.)"""
+    env = dict(os.environ, TELETUNE_CACHE_DIR=str(tmp_path / "cache"))
+    p = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    names = out["names"]
+    assert any(n.startswith("robots._gen_rrr.") for n in names), names
+    others = [n for n in names if n.startswith(("robots._gen_omni", "robots._gen_omni2d", "robots.omni."))
+              or ("planar_nlink" in n and "planar_djac" not in n)]
+    assert others == [], others
+    assert out["status"] == [0, -1] and np.all(np.isfinite(out["y"])) and out["y"][0] != 0.0
+
+
+def test_a_dispatch_on_a_run_time_id_still_works_from_python():
+    from robots import _dispatch as D
+    from robots import get_robot
+
+    for name in ("omni", "omni_2d", "planar_rrr"):
+        r = get_robot(name)
+        np.testing.assert_allclose(D.mass(r.model_id, r.home, r.P), r.mass(r.home), rtol=1e-14)
+    with pytest.raises(ValueError, match="unknown model id"):
+        D.mass(7, np.zeros(3), get_robot("planar_rrr").P)
+
+
+def test_the_realtime_loops_release_the_gil():
+    """The compiled realtime loops run for a whole experiment: holding the GIL there would starve
+    the worker's queue feeder (its events reach the server only at the end) and its lifeline."""
+    from server import _units
+
+    loops = [*_units.RUN_ARM.values(), *_units.RUN_TELEOP.values()]
+    assert len(loops) == 36 and all(fn.targetoptions.get("nogil") is True for fn in loops)
+    assert not any(fn.targetoptions.get("nogil") for fn in _units.ARM_TICK.values())  # the ticks need not
