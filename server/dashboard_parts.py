@@ -243,7 +243,7 @@ def conditions(sc: Scene, gains: dict[str, Any], row: np.ndarray,
                walls: dict[str, dict[str, Any]] | None = None) -> list[tuple[str, bool, str]]:
     """The live stability checks of the watched experiment at its newest sample ``row``:
     (equation, holds, text). For single-arm laws: the sampled-loop bound
-    lambda_max(M(q)^-1 K) T < 2 on the joint damping gain K (K_r, K_d or K; model-notes.md),
+    lambda_max(M(q)^-1 K) T < 2 on the joint damping gain K (K_r, K_d or K; docs/model-notes.md),
     (3.16) from the recorded ||J_s (I - J^+ J)||^2, and (5.22)-(5.23) with the law's xi. For
     teleoperation: each wall's Colgate-Schenkel bound b > K T/2 + |B| (b the slave's damping)."""
     out: list[tuple[str, bool, str]] = []

@@ -35,7 +35,7 @@ must not inherit (issue 5): this binding
   name, each callback making its device current before its frame, the scheduler started once.
 
 Constants and prototypes: OpenHaptics 3.x ``hdDefines.h``, ``hdDevice.h``, ``hdScheduler.h``
-(``../shared/omni-notes.md`` says where). Threads: the seqlock writers rely on x86-64's
+(``docs/omni.md`` says where). Threads: the seqlock writers rely on x86-64's
 store order for the Python side (each ctypes store is one machine store, in program order);
 the C side uses acquire/release atomics.
 

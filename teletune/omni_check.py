@@ -22,7 +22,7 @@ Approximations: the torque test has no gravity compensation (it measures the mot
 pulse adds, against the arm's drift before it; hold the stylus lightly, or rest the arm in
 the middle of its workspace); the fit assumes the device frame differs from (2.46)'s only by
 a translation, which is what the OpenHaptics frame and the thesis's model suggest (inferred,
-not measured: ../shared/omni-notes.md).
+not measured: docs/omni.md).
 """
 
 from __future__ import annotations

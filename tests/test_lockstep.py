@@ -30,7 +30,7 @@ from sim import simulate
 from sim.teleop import simulate_teleop
 
 # per scenario: the rate [Hz], the duration [s] and overrides. Chapter 4's thesis gains are far
-# beyond what a 1 kHz zero-order hold holds (model-notes): the loop rides the 0.3 N m
+# beyond what a 1 kHz zero-order hold holds (docs/model-notes.md): the loop rides the 0.3 N m
 # saturation, whose clip turns 1e-15 differences into 1e-4 within 350 ticks, so the loops are
 # compared with gains that 1 kHz holds (lambda_max(M^-1 K_r) T = 0.6).
 CASES = {

@@ -51,7 +51,7 @@ def test_recorded_force(tmp_path):
 
 
 def test_mapping_puts_the_section_8_4_start_poses_into_coordination():
-    """model-notes: the master starts near (-0.029, 0.001) m, the slave near (0.000, 0.127) m."""
+    """docs/model-notes.md: the master starts near (-0.029, 0.001) m, the slave near (0.000, 0.127) m."""
     master, slave = get_robot("omni_2d"), get_robot("planar_rrr")
     xm0, xs0 = master.fk(np.array([0.55, 0.43])), slave.fk(np.array([0.0, 1.57, 1.57]))
     assert np.allclose(xm0, [-0.029, 0.001], atol=1e-3) and np.allclose(xs0, [0.000, 0.127], atol=1e-3)

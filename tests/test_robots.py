@@ -142,7 +142,7 @@ def test_gravity_is_gradient_of_potential(robot):
 
 
 def test_omni_limits_keep_mass_positive_definite():
-    """model-notes: M of (2.49) is indefinite outside the workspace; the limits keep it PD."""
+    """docs/model-notes.md: M of (2.49) is indefinite outside the workspace; the limits keep it PD."""
     o = Omni()
     lo, hi = o.limits.q_min, o.limits.q_max
     worst = min(

@@ -144,7 +144,7 @@ def test_the_live_conditions_compute_what_they_say():
         assert got["sampled loop"][0] == (lam < 2) and f"{lam:.3g}" in got["sampled loop"][1]
         assert got["(3.16)"][0] is True  # 0.04 > 0.1^2
     assert conditions(sc, {"Kr": 3.0, "eps": 0.3}, row)[1][1] is False  # 0.04 < 0.3^2
-    # the thesis's K_r = 3 breaks the 1 kHz bound at q0 (model-notes.md), 0.5 keeps it
+    # the thesis's K_r = 3 breaks the 1 kHz bound at q0 (docs/model-notes.md), 0.5 keeps it
     assert not conditions(sc, {"Kr": 3.0}, row)[0][1] and conditions(sc, {"Kr": 0.5}, row)[0][1]
 
     rob = scenarios.load("ch5-robust")
