@@ -38,7 +38,7 @@ class FileRefused(ValueError):
     def __init__(self, field: str, value: str, why: str, root: Path):
         self.field, self.value, self.why = field, value, why
         super().__init__(f"{field} = {value!r}: {why}; a scenario sent to the server may name only the built-in "
-                         f"robots and files inside its data directory {root}, by a path relative to it")
+                         f"robots and files inside the data directory ({root}), by a path relative to it")
 
 
 def _refs(info: Any) -> FileRef | None:

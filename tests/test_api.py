@@ -229,7 +229,7 @@ def test_the_host_header_is_checked_against_dns_rebinding(server):
 def test_a_realtime_experiment_tuned_live(server):
     """A gain PATCH on a running experiment: validated, applied by the worker from a given
     tick, and seen in the recorded torque at that tick as (3.9) says. K_r = 0.5 and 1.0 keep
-    lambda_max(M^-1 K_r) T below 2 at 1 kHz (the thesis's 3 does not: model-notes.md)."""
+    lambda_max(M^-1 K_r) T below 2 at 1 kHz (the thesis's 3 does not: docs/model-notes.md)."""
     c = server.client
     r = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "mode": "realtime", "duration_s": 3.0,
                                          "overrides": {"gains.Kr": 0.5}})
@@ -273,14 +273,15 @@ def test_a_realtime_experiment_tuned_live(server):
     rr = a[:, [i for i, n in enumerate(cols) if n.startswith("diag.r.")]]
     # (3.9) tau = Y phi + K_r r + J^T e - y_s J_s^T: a step of K_r by 0.5 steps tau by 0.5 r at tick
     # k, on top of the smooth change of the other terms (extrapolated over the ticks between the
-    # rows, which a missed deadline makes two). (The step stays below the rate limit of 0.015
-    # N m per tick, which would spread a larger one.)
+    # rows, which a missed deadline makes two). The safety layer then limits the change per
+    # executed tick to tau_max / 0.02 s * T = 0.3 / 0.02 * 1e-3 = 0.015 N m (server/safety.py):
+    # an early PATCH, while r is still large, is clipped there, and that is checked too.
     g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]
-    step = (tau[k] - tau[k - 1]) - (tau[k - 1] - tau[k - 2]) * g1 / g0
     smooth = np.abs(np.diff(tau[k - 60:k], n=2, axis=0)).max()
     assert np.abs(rr[k]).max() > 40 * smooth  # the step is visible
-    assert np.abs(tau[k] - tau[k - 1]).max() < 0.014
-    np.testing.assert_allclose(step, 0.5 * rr[k], atol=3 * smooth * max(g1, g0) ** 2)
+    predicted = (tau[k - 1] - tau[k - 2]) * g1 / g0 + 0.5 * rr[k]
+    np.testing.assert_allclose(tau[k] - tau[k - 1], np.clip(predicted, -0.015, 0.015),
+                               atol=3 * smooth * max(g1, g0) ** 2 + 1e-12)
     assert c.get(f"/api/experiments/{other}").json()["status"] == "created"
 
 

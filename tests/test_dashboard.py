@@ -1,7 +1,7 @@
 """The viser dashboard in real headless Chromium (Debian's, driven by Playwright), against a real
 ``teletune serve`` on free ports with a realtime worker on the simulated device.
 
-The page is found as ../shared/browser-testing.md says: a slider by its label's ``for``
+The page is found as docs/testing.md says: a slider by its label's ``for``
 attribute, buttons by role and name. Server state persists between pages, so every test
 starts its own experiment and stops everything at its end.
 """
@@ -33,7 +33,9 @@ HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("dash") / "data")
+    # 20 frames a second: every frame is rendered by every open page in software WebGL, and at
+    # the default 60 a 2-core host's renderer has no time left for the clicks
+    s = Server(tmp_path_factory.mktemp("dash") / "data", "--dashboard-fps", "20")
     _SERVERS[:] = [s]
     yield s
     _SERVERS.clear()
