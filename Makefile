@@ -3,12 +3,23 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
+# Python writes the byte code of what it imports (site-packages and the project) the first time,
+# even where the environment says PYTHONDONTWRITEBYTECODE=1 (this machine's image does): without
+# it every process of the dashboard, the CLI and the suite compiles some 750 modules from source
+# again, 4.7 s each time here. An empty value means "write" to Python.
+export PYTHONDONTWRITEBYTECODE :=
+
 .PHONY: run test install system-test-deps lint bench fuzz
 
+# What the dashboard needs (the test-only packages come with `make test`)
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install --no-compile -e '.[test]'  # byte-compiled on first import instead: 23 s less here
+	$(PY) -m pip install --no-compile -e .  # byte-compiled on first import instead: 23 s less here
+	touch $@
+
+$(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
+	$(PY) -m pip install --no-compile -e '.[test]'
 	touch $@
 
 # Every kernel compiled into the cache (teletune precompile), again after an edit of their sources
@@ -17,19 +28,23 @@ $(VENV)/.compiled: $(VENV)/.installed $(KERNEL_SOURCES)
 	$(VENV)/bin/teletune precompile
 	touch $@
 
-install: $(VENV)/.installed $(VENV)/.compiled
+install: $(VENV)/.installed-test $(VENV)/.compiled
 
-# Installs everything and starts the dashboard on the built-in simulator (`teletune serve`): it
-# prints the landing page's URL (http://127.0.0.1:8000/) and the 3D view's (http://127.0.0.1:8080).
-run: install
-	$(VENV)/bin/teletune serve
+# Installs what the dashboard needs and starts it on the built-in simulator (`teletune serve`):
+# it prints the landing page's URL (http://127.0.0.1:8000/) and the 3D view's
+# (http://127.0.0.1:8080) at once, and compiles every built-in scenario's kernels in the
+# background (--precompile: progress in /api/health); a study started before they are done
+# compiles what it needs itself.
+SERVE_ARGS ?=
+run: $(VENV)/.installed
+	$(VENV)/bin/teletune serve --precompile $(SERVE_ARGS)
 
 # Test-only system packages (Debian): chromium for the browser tests, gcc for the stand-in libHD.
 system-test-deps:
 	bash scripts/install-test-system-packages.sh
 
 # Installs everything, including the test-only system packages, and runs the whole suite.
-test: install system-test-deps
+test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
 	$(PY) -m pytest
 
 lint: install

@@ -186,10 +186,12 @@ class _Guard:
 
 
 def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), token: str | None = None,
-               cors_origins: Sequence[str] = (), viser_url: str | None = None, dashboard: Any = None) -> FastAPI:
+               cors_origins: Sequence[str] = (), viser_url: str | None = None, dashboard: Any = None,
+               kernels: Any = None) -> FastAPI:
     """The app over ``lab``. ``hosts``: the names clients may reach it by (the Host header);
     ``token``: required as a bearer token on every route but health when set; ``dashboard``:
-    the :class:`server.dashboard.Dashboard` beside it, if any (its URL and frame statistics)."""
+    the :class:`server.dashboard.Dashboard` beside it, if any (its URL and frame statistics);
+    ``kernels``: a callable giving the background compilation's state for /api/health."""
     if dashboard is not None and viser_url is None:
         viser_url = dashboard.url
     # FastAPI's OpenTelemetry hooks off, whatever the environment says: nothing here may send
@@ -226,8 +228,11 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     # -- reference -------------------------------------------------------------------------
     @app.get("/api/health")
     async def health() -> dict[str, Any]:
+        """``kernels``: the background compilation of ``teletune serve --precompile`` (done and
+        total units, the last one, finished, error), or null without it."""
         return {"status": "ok", "version": _version(), "viser_url": viser_url, "devices": ["sim", "omni"],
-                "store": lab.store.engine.dialect.name, "schema_version": lab.store.version}
+                "store": lab.store.engine.dialect.name, "schema_version": lab.store.version,
+                "kernels": kernels() if kernels is not None else None}
 
     @app.get("/api/dashboard")
     def dashboard_stats(since_s: Annotated[float | None, Query(allow_inf_nan=False, ge=0, le=1e12, description=(

@@ -54,12 +54,59 @@ def resolve_token(host: str, token: str | None) -> tuple[str | None, bool]:
     return token, False
 
 
+class BackgroundPrecompile:
+    """``teletune precompile`` in a child process at nice 10, its progress in a JSON file of the
+    data directory (``state`` reads it for /api/health). The child gets SIGKILL when the server
+    dies (PR_SET_PDEATHSIG: it is started from the main thread, which lives as long as the
+    server), and its compiling pool is tied to it by server.lifeline."""
+
+    def __init__(self, folder: Path):
+        import signal
+        import subprocess
+
+        folder.mkdir(parents=True, exist_ok=True)
+        self.path = folder / "precompile.json"
+        self.path.unlink(missing_ok=True)
+        self.log = folder / "precompile.log"
+
+        def child() -> None:  # in the child, before exec
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+            os.nice(10)
+
+        with open(self.log, "w") as log:
+            self.proc = subprocess.Popen([sys.executable, "-m", "teletune.cli", "precompile", "--json",
+                                          "--progress-file", str(self.path)], stdout=log, stderr=log,
+                                         stdin=subprocess.DEVNULL, preexec_fn=child)
+
+    def state(self) -> dict[str, Any]:
+        """{"running", "done", "total", "last", "finished", "error", "elapsed_s"}."""
+        import json
+
+        try:
+            st = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            st = {"done": 0, "total": None, "last": None, "finished": False, "error": None}
+        running = self.proc.poll() is None
+        if not running and not st.get("finished"):
+            st.update(finished=True, error=f"teletune precompile ended with code {self.proc.returncode} (see {self.log})")
+        return {"running": running, **st}
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None = None, db: str | None = None,
           token: str | None = None, warm: bool = True, cors: list[str] | None = None,
-          ready: Any = None, viser_port: int | None = 8080, law_wrapper: str | None = None) -> int:
+          ready: Any = None, viser_port: int | None = 8080, law_wrapper: str | None = None,
+          dashboard_fps: float = 60.0, precompile: bool = False) -> int:
     """Run until Ctrl-C or SIGTERM. ``viser_port`` None: no 3D dashboard. The dashboard (viser)
     has no authentication of its own, so it is always bound to loopback (127.0.0.1), whatever
-    ``host`` is; reach it remotely through an SSH tunnel."""
+    ``host`` is; reach it remotely through an SSH tunnel. ``precompile``: compile every
+    built-in scenario's kernels in the background (:class:`BackgroundPrecompile`)."""
     import uvicorn
 
     from .api import create_app
@@ -83,12 +130,14 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
 
         api_host = "127.0.0.1" if host in ("0.0.0.0", "::") else shown
         try:
-            dash = Dashboard(lab, "127.0.0.1", viser_port, api_url=f"http://{api_host}:{port}")
+            dash = Dashboard(lab, "127.0.0.1", viser_port, api_url=f"http://{api_host}:{port}", fps=dashboard_fps)
         except OSError as exc:
             lab.close()
             raise ValueError(f"--viser-port {viser_port}: cannot listen there ({exc.strerror or exc}); choose another "
                              "port") from None
-    app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or (), dashboard=dash)
+    background = BackgroundPrecompile(folder) if precompile else None
+    app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or (), dashboard=dash,
+                     kernels=background.state if background is not None else None)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off")
     server = uvicorn.Server(config)
     print(f"teletune serve: dashboard on http://{shown}:{port}/ (3D view: "
@@ -97,6 +146,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
           f"data in {folder}; store {lab.store.engine.dialect.name}", flush=True)
     if generated:
         print(f"teletune serve: bound off loopback; clients need 'Authorization: Bearer {token}'", flush=True)
+    if background is not None:
+        print("teletune serve: compiling the built-in scenarios' kernels in the background (progress: "
+              f"/api/health's 'kernels'; log {background.log}); a study started meanwhile compiles what it "
+              "needs itself", flush=True)
     import faulthandler
     import signal
 
@@ -112,6 +165,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     try:
         server.run()
     finally:
+        if background is not None:
+            background.close()
         if dash is not None:
             dash.close()
         lab.close()

@@ -22,9 +22,10 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np  # imported where used: a name error answers before numpy loads
 
 
 def _input_errors() -> tuple[type[Exception], ...]:
@@ -72,6 +73,8 @@ def _progress_bar(desc: str, disable: bool):
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from controllers import JointPD
     from robots import RobotError, get_robot
     from sim import SimOptions, SimulationError, simulate
@@ -142,8 +145,10 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
 def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int = 400) -> str | None:
     """Warn when lambda_max(M^-1 K_r) T exceeds 2, beyond which the zero-order-hold loop on the
-    r-dynamics M r_dot = -K_r r + ... is unstable (model-notes: K_r = 3 on the RRR arm gives
+    r-dynamics M r_dot = -K_r r + ... is unstable (docs/model-notes.md: K_r = 3 on the RRR arm gives
     about 3.5 at 1 kHz). Evaluated at q0 and, seeded, over the joint range: the worst case."""
+    import numpy as np
+
     Kr = law.gains.get("Kr") if hasattr(law, "gains") else None
     if Kr is None:
         return None
@@ -177,6 +182,8 @@ def _sampled_defaults(sc: Any) -> Any:
     """A sampled single-arm run needs a rate, and a plant step that divides its period: 1 kHz
     when none is given, and the largest step <= the scenario's dt that divides 1/rate (each
     said on stderr)."""
+    import numpy as np
+
     import scenarios
 
     if sc.kind == "teleop" or sc.mode != "sampled":
@@ -299,6 +306,7 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
 def _run_realtime(args: argparse.Namespace) -> int:
     """``teletune run ID --realtime``: the scenario in the realtime worker, against a device,
     through a :class:`server.session.Session`."""
+
     from server import messages as msg
     from server.devices import DeviceUnavailable
     from server.session import Session
@@ -379,6 +387,8 @@ def _stop_on_signals():
 
 def _cmd_delay(args: argparse.Namespace) -> int:
     """The same teleoperation scenario over channels with several delays: delay.png and a table."""
+    import numpy as np
+
     import scenarios
     from sim import SimulationError
     from sim.teleop import metrics, simulate_teleop
@@ -448,6 +458,38 @@ def _write_outputs(res: Any, out: Path, figures: Any) -> list[Path]:
     return [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat"), *figures()]
 
 
+def _finite(text: str) -> float:
+    """An argparse type: a finite number (NaN and infinity are refused, naming the value)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: a finite number is needed")
+    return v
+
+
+def _unknown_scenario(cmd: str, name: str) -> int | None:
+    """Exit code 2 and the message when ``name`` is neither a file (it has a suffix) nor a
+    built-in id, found from the package's folder without importing it (so a misspelt id is
+    answered before the kernels and the models load); None when it may be one."""
+    import importlib.util
+
+    if Path(name).suffix:
+        return None
+    spec = importlib.util.find_spec("scenarios")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    folder = Path(next(iter(spec.submodule_search_locations))) / "builtin"
+    known = sorted(p.stem for p in folder.glob("*.toml"))
+    if name in known:
+        return None
+    print(f"teletune {cmd}: unknown scenario {name!r}; built-in scenarios: {', '.join(known)}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teletune", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -456,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_cmd_robots)
     p = sub.add_parser("demo", help="simulate a PD demo and write its figures")
     p.add_argument("--robot", default="omni")
-    p.add_argument("--duration", type=float, default=8.0)
+    p.add_argument("--duration", type=_finite, default=8.0)
     p.add_argument("--out", default="out/demo")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_demo)
@@ -466,9 +508,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("run", help="run one scenario and write its data and figures")
     p.add_argument("scenario", help="a built-in scenario id or a TOML file")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override, e.g. gains.Kr=5 (repeatable)")
-    p.add_argument("--duration", type=float)
+    p.add_argument("--duration", type=_finite)
     p.add_argument("--mode", choices=["continuous", "sampled"])
-    p.add_argument("--rate", type=float, help="law rate in sampled mode, or the loop rate with --realtime [Hz]")
+    p.add_argument("--rate", type=_finite, help="law rate in sampled mode, or the loop rate with --realtime [Hz]")
     p.add_argument("--realtime", action="store_true", help="run in the realtime worker against a device, in real time")
     p.add_argument("--device", default="sim", help="with --realtime: sim (default), omni (the default Omni), "
                    "omni:NAME (one by its OpenHaptics name), omni:MASTER,SLAVE (two Omnis, a teleoperation scenario)")
@@ -483,10 +525,10 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("delay", help="run a teleoperation scenario over delayed channels; figure delay.png")
     p.add_argument("scenario")
     p.add_argument("--delays", default="0,0.005,0.02,0.05", help="one-way delays [s], comma-separated")
-    p.add_argument("--jitter", type=float, default=0.0, help="jitter [s] on top of each delay")
-    p.add_argument("--loss", type=float, default=0.0, help="packet-loss probability")
+    p.add_argument("--jitter", type=_finite, default=0.0, help="jitter [s] on top of each delay")
+    p.add_argument("--loss", type=_finite, default=0.0, help="packet-loss probability")
     p.add_argument("--set", action="append", metavar="PATH=VALUE")
-    p.add_argument("--duration", type=float)
+    p.add_argument("--duration", type=_finite)
     p.add_argument("--out", help="output folder (default out/ID-delay)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_delay)
@@ -506,15 +548,17 @@ def main(argv: list[str] | None = None) -> int:
                         "the model's kinematics (2.46), the torque signs")
     p.add_argument("--device", help="the device's name as OpenHaptics knows it (default: the default device)")
     p.add_argument("--libhd", help="path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
-    p.add_argument("--seconds", type=float, default=5.0, help="how long to read while you move the stylus (default 5)")
-    p.add_argument("--torque", type=float, default=25.0, help="the test torque per joint [mN m] (default 25, at most 100)")
+    p.add_argument("--seconds", type=_finite, default=5.0, help="how long to read while you move the stylus (default 5)")
+    p.add_argument("--torque", type=_finite, default=25.0, help="the test torque per joint [mN m] (default 25, at most 100)")
     p.add_argument("--yes", action="store_true", help="apply the test torques without asking (scripts)")
     p.add_argument("--no-torque", action="store_true", help="skip the torque test")
-    p.add_argument("--wait", type=float, default=10.0, help="how long to wait for the calibration [s] (default 10)")
+    p.add_argument("--wait", type=_finite, default=10.0, help="how long to wait for the calibration [s] (default 10)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_omni_check)
     p = sub.add_parser("precompile", help="compile and cache every kernel (make install runs it; later runs start at once)")
     p.add_argument("--jobs", type=int, help="processes that compile at once (default: 2, or 1 on a single core)")
+    p.add_argument("--progress-file", help="keep this JSON file up to date: done, total, the last unit, finished, "
+                   "error (teletune serve --precompile shows it in /api/health)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_precompile)
     p = sub.add_parser("serve", help="the REST API, the store and the realtime worker, on the simulator by default")
@@ -523,15 +567,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--viser-port", type=int, default=8080, help="the 3D dashboard's port (always bound to 127.0.0.1)")
     p.add_argument("--no-dashboard", action="store_true", help="serve the REST API only, no 3D dashboard")
+    p.add_argument("--dashboard-fps", type=_finite, default=60.0,
+                   help="frames a second the 3D view is sent at, 1-240 (default 60; lower it on a slow host: each "
+                   "frame is rendered by every open page)")
     p.add_argument("--data-dir", help="recordings and the SQLite store (default: the per-user data directory)")
     p.add_argument("--db", help="the store's URL, e.g. postgresql://user@host/db (default: SQLite in the data directory)")
     p.add_argument("--token", help="the bearer token clients must send (default $TELETUNE_TOKEN; generated off loopback)")
     p.add_argument("--cors", action="append", metavar="ORIGIN", help="allow this browser origin (repeatable)")
     p.add_argument("--no-warm", action="store_true", help="do not keep a worker process ready")
+    p.add_argument("--precompile", action="store_true",
+                   help="compile every built-in scenario's kernels in the background (teletune precompile, at a "
+                   "lower priority; progress in /api/health's 'kernels'), so that studies start at once later; "
+                   "`make run` uses it")
     p.add_argument("--law-wrapper", metavar="MODULE:FUNCTION",
                    help="wrap the law of every realtime experiment (plugins, tests; the server decides it, no client)")
     p.set_defaults(func=_cmd_serve)
     args = parser.parse_args(argv)
+    if args.cmd in ("run", "delay"):
+        code = _unknown_scenario(args.cmd, args.scenario)
+        if code is not None:
+            return code
     return int(args.func(args))
 
 
@@ -619,23 +674,40 @@ def _cmd_precompile(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         print(f"teletune precompile: --jobs {args.jobs}: allowed: 1 or more", file=sys.stderr)
         return 2
-    if not args.json:
-        print("compiling the robots' and the plant's kernels ...", file=sys.stderr, flush=True)
     bar = None
+    t_start = time.monotonic()
+    last: dict[str, Any] = {"done": 0, "total": None, "last": None}
+
+    def write_progress(state: dict[str, Any]) -> None:
+        """The progress file of --progress-file (`teletune serve --precompile` reads it for
+        /api/health): written whole and renamed into place, so a reader never sees half of it."""
+        if args.progress_file is None:
+            return
+        path = Path(args.progress_file)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps({**state, "elapsed_s": round(time.monotonic() - t_start, 1)}))
+        tmp.replace(path)
 
     def progress(done: int, total: int, what: str) -> None:
         nonlocal bar
-        if bar is None:
-            bar = tqdm(total=total, desc="compiling kernels", unit="job", file=sys.stderr, disable=args.json)
+        last.update(done=done, total=total, last=what)
+        write_progress({**last, "finished": False, "error": None})
+        if bar is None:  # no time-left estimate: the units differ too much in size for one
+            bar = tqdm(total=total, desc="compiling kernels", unit="unit", file=sys.stderr, disable=args.json,
+                       bar_format="{desc}: {n_fmt}/{total_fmt} |{bar}| {elapsed} {postfix}")
         if done:
             bar.update(1)
-            bar.set_postfix_str(what)
+            bar.set_postfix_str(f"done: {what}")
 
     try:
         out = precompile(args.jobs, progress)
+    except BaseException as exc:
+        write_progress({**last, "finished": True, "error": f"{type(exc).__name__}: {exc}"})
+        raise
     finally:
         if bar is not None:
             bar.close()
+    write_progress({**last, "finished": True, "error": None, "seconds": out["seconds"]})
     servo = out["omni_servo"]
     print(json.dumps(out) if args.json else f"compiled kernels cached in {out['cache']} ({out['seconds']} s, "
           f"{out['jobs']} processes); the Omni's servo callback: {servo}")
@@ -651,9 +723,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if not args.no_dashboard and not 0 < args.viser_port < 65536:
         print(f"teletune serve: --viser-port {args.viser_port}: allowed: 1-65535", file=sys.stderr)
         return 2
+    if not 1.0 <= args.dashboard_fps <= 240.0:
+        print(f"teletune serve: --dashboard-fps {args.dashboard_fps:g}: allowed: 1-240", file=sys.stderr)
+        return 2
     try:
         return serve(args.host, args.port, args.data_dir, args.db, args.token, warm=not args.no_warm, cors=args.cors,
-                     viser_port=None if args.no_dashboard else args.viser_port, law_wrapper=args.law_wrapper)
+                     viser_port=None if args.no_dashboard else args.viser_port, law_wrapper=args.law_wrapper,
+                     dashboard_fps=args.dashboard_fps, precompile=args.precompile)
     except ValueError as exc:
         print(f"teletune serve: {exc}", file=sys.stderr)
         return 2

@@ -57,6 +57,19 @@ def test_bad_gain_lists_valid_gains(tmp_path):
 def test_unknown_scenario_lists_builtins():
     p = teletune("run", "ch9-nope")
     assert p.returncode == 2 and "ch3-emk-nullspace" in p.stderr
+    p = teletune("delay", "ch9-nope")
+    assert p.returncode == 2 and "unknown scenario 'ch9-nope'" in p.stderr and "ch7-teleop" in p.stderr
+    # answered before the kernels and the models load: nothing of numba, numpy or pydantic imported
+    code = ("import sys; from teletune.cli import main; rc = main(['run', 'ch9-nope']); "
+            "print([m for m in ('numba', 'numpy', 'pydantic', 'scenarios') if m in sys.modules]); sys.exit(rc)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stdout.strip() == "[]", (p.stdout, p.stderr)
+
+
+@pytest.mark.parametrize("arg", [["--duration", "nan"], ["--duration", "inf"], ["--rate", "1e999"], ["--duration", "x"]])
+def test_a_non_finite_or_non_numeric_option_is_refused_naming_it(arg):
+    p = teletune("run", "ch3-emk", *arg)
+    assert p.returncode == 2 and f"argument {arg[0]}" in p.stderr and repr(arg[1]) in p.stderr, p.stderr
 
 
 def test_sampled_mode_defaults_its_rate_and_derives_a_dividing_step(tmp_path):
@@ -81,7 +94,7 @@ def test_a_run_too_long_to_record_is_refused_up_front(tmp_path, extra):
 
 
 def test_sampled_mode_warns_about_gains(tmp_path):
-    """model-notes: K_r = 3 at 1 kHz is beyond what the zero-order-hold loop holds (~3.5 > 2)."""
+    """docs/model-notes.md: K_r = 3 at 1 kHz is beyond what the zero-order-hold loop holds (~3.5 > 2)."""
     p = teletune("run", "ch3-emk-nullspace", "--mode", "sampled", "--rate", "1000", "--duration", "0.05",
                  "--out", str(tmp_path), "--json")
     assert "warning: lambda_max(M^-1 K_r) T" in p.stderr
@@ -297,7 +310,10 @@ def test_precompile_in_two_processes_and_its_plan():
     assert sorted(jobs) == sorted((k, s) for s in ids for k in ("offline", "loop"))
     units = [_unit(j) for j in first]
     assert len(set(units)) == len(units) and {_unit(j) for j in rest} <= set(units)
-    assert first[0] == ("loop", "ch7-teleop") and ("loop", "ch8-teleop-redundant") in first[2:]
+    # the realtime teleoperation units first (the largest), one per pair of arms: ch7's Omni
+    # pair and ch8's Omni (2-D) with the planar RRR arm
+    assert {u[:2] for u in units[:2]} == {("loop", "teleop")}
+    assert {u[2:] for u in units if u[:2] == ("loop", "teleop")} == {(0, 0), (1, 2)}
     p = teletune("precompile", "--json", "--jobs", "2")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)

@@ -207,10 +207,10 @@ def test_query_parameters_are_typed_and_bounded(gate):
 
 
 # -- orphans -------------------------------------------------------------------------------
-def _marked_server(tmp_path, warm=False):
+def _marked_server(tmp_path, *extra, warm=False):
     mark = uuid.uuid4().hex
     env = dict(os.environ, **{leftovers.MARKER: mark})
-    return Server(tmp_path / "data", "--no-dashboard", env=env, warm=warm), mark
+    return Server(tmp_path / "data", "--no-dashboard", *extra, env=env, warm=warm), mark
 
 
 def _kill_and_count(s, mark):
@@ -225,13 +225,21 @@ def _kill_and_count(s, mark):
     return started, leftovers.left_running(mark, leftovers.ancestors())
 
 
-@pytest.mark.parametrize("what", ["batch", "simulate", "realtime", "realtime-warm"])
+@pytest.mark.parametrize("what", ["batch", "simulate", "realtime", "realtime-warm", "precompile"])
 def test_a_killed_server_leaves_no_process_behind(tmp_path, what):
-    s, mark = _marked_server(tmp_path, warm=what == "realtime-warm")
+    s, mark = _marked_server(tmp_path, *(["--precompile"] if what == "precompile" else []),
+                             warm=what == "realtime-warm")
     left: list = []
     try:
         c = s.client
-        if what == "batch":
+        if what == "precompile":  # serve --precompile: the background teletune precompile and its pool
+            deadline = time.monotonic() + 120
+            while (c.get("/api/health").json()["kernels"] or {}).get("total") is None:
+                assert time.monotonic() < deadline, "the background precompile did not start"
+                time.sleep(0.1)
+            time.sleep(1.0)  # its pool's processes are spawned
+            assert c.get("/api/health").json()["kernels"]["running"]
+        elif what == "batch":
             r = c.post("/api/batches", json={"scenario": "ch3-emk", "metrics": ["e_final"],
                                              "sweep": {"type": "grid", "params": {"gains.Kr": [0.5 + 0.01 * i for i in range(200)]}}})
             assert r.status_code == 201, r.text

@@ -255,3 +255,33 @@ def test_the_server_on_postgresql_runs_exports_and_recovers_after_a_kill(tmp_pat
         assert len(recorded(c, rt, "t")["t"]) >= 300  # its recording up to the kill reads
     finally:
         s2.stop()
+
+
+# -- serve --precompile ---------------------------------------------------------------------
+def test_serve_precompile_compiles_in_the_background_and_health_shows_its_progress(tmp_path):
+    """``teletune serve --precompile`` (what ``make run`` starts): the API answers at once, a
+    background ``teletune precompile`` at nice 10 goes through every unit, /api/health's
+    ``kernels`` shows its progress and its end; a server without the flag says null."""
+    s = Server(tmp_path / "data", "--no-dashboard", "--precompile")
+    try:
+        c = s.client
+        k = c.get("/api/health").json()["kernels"]
+        assert k is not None and k["error"] is None, k
+        seen = []
+
+        def finished():
+            k = c.get("/api/health").json()["kernels"]
+            seen.append(k["done"])
+            return k if k["finished"] else None
+
+        k = wait_until(finished, timeout=600, what="the background precompile's end")
+        assert k["error"] is None and not k["running"] and k["total"] > 20 and k["done"] == k["total"], k
+        assert k["last"] == "checked" and k["seconds"] > 0
+        assert seen == sorted(seen)  # progress only goes forward
+    finally:
+        s.stop()
+    s2 = Server(tmp_path / "data2", "--no-dashboard")
+    try:
+        assert s2.client.get("/api/health").json()["kernels"] is None
+    finally:
+        s2.stop()
