@@ -193,8 +193,13 @@ def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[
     """(y_s (k,), J_s (k, n)) at q."""
     from . import _units
 
-    return _units.SUBTASK_EVAL[robot.model_id](pack(subtasks, robot), np.ascontiguousarray(q, float),
-                                               limits_array(robot), robot.P)
+    S = pack(subtasks, robot)  # first: it refuses what the robot cannot give (closed-form kinematics)
+    fn = _units.SUBTASK_EVAL.get(robot.model_id)
+    if fn is None:  # no compiled kinematics (a URDF arm): the NumPy reference, tested equal
+        if not subtasks:  # as the compiled kernel gives for its one zero row: no sub-task
+            return np.zeros(1), np.zeros((1, robot.n))
+        return evaluate_reference(subtasks, robot, q)
+    return fn(S, np.ascontiguousarray(q, float), limits_array(robot), robot.P)
 
 
 def evaluate_reference(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,7 +26,11 @@ HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
 def recorded(c, eid, signals, t0=None):
     """{column: array} of the recording on disk (GET /data as JSON)."""
     params = {"format": "json", "signals": signals, **({} if t0 is None else {"t0": t0})}
-    d = c.get(f"/api/experiments/{eid}/data", params=params).json()
+    r = c.get(f"/api/experiments/{eid}/data", params=params)
+    if r.status_code == 404 and "no recording yet" in r.text:  # the worker is starting: nothing recorded yet
+        return {col: np.zeros(0) for col in signals.split(",")}
+    assert r.status_code == 200, r.text
+    d = r.json()
     a = np.array(d["rows"], dtype=float).reshape(-1, len(d["columns"]))
     return {col: a[:, i] for i, col in enumerate(d["columns"])}
 
@@ -272,7 +276,7 @@ def test_serve_precompile_compiles_in_the_background_and_health_shows_its_progre
         def finished():
             k = c.get("/api/health").json()["kernels"]
             seen.append(k["done"])
-            return k if k["finished"] else None
+            return k if k["finished"] and not k["running"] else None  # its last write, then its exit
 
         k = wait_until(finished, timeout=600, what="the background precompile's end")
         assert k["error"] is None and not k["running"] and k["total"] > 20 and k["done"] == k["total"], k

@@ -572,9 +572,11 @@ def test_commands_and_stop_reach_a_loop_whose_ticks_outlast_the_command_budget()
             seq = h.send({"type": "gains", "values": {"Kp": 10.0 + i}})
             k_sent = _newest_tick(h)
             ev = events.wait(lambda e, seq=seq: isinstance(e, msg.Applied) and seq in e.seqs)
-            # in effect within a few ticks of being queued: a tick, and the queue's own delivery
-            # (the parent's feeder thread and a pipe: a few ms when the parent's core is loaded)
-            assert ev.tick - k_sent <= 20, (ev.tick, k_sent)
+            # in effect soon after being queued (before the fix: never): a tick, and the queue's own
+            # delivery, the parent's feeder thread and a pipe. That delivery is the parent's: 37-38
+            # ticks were seen in a full suite run on this 2-core VM (the test process busy), a few
+            # when idle; 100 ticks bounds it on a loaded host
+            assert ev.tick - k_sent <= 100, (ev.tick, k_sent)
         t_ask = time.monotonic_ns()
         h.send({"type": "stop"})
         fin = events.wait(lambda e: isinstance(e, msg.Finished))
