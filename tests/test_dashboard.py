@@ -25,7 +25,11 @@ ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--d
         "--disable-sync", "--no-first-run", "--disable-quic",
         # several pages at once: Chromium would otherwise stop rendering the ones behind the front one
         "--disable-renderer-backgrounding", "--disable-backgrounding-occluded-windows",
-        "--disable-background-timer-throttling"]
+        "--disable-background-timer-throttling",
+        # no shader or HTTP cache on disk: late in a full suite run the disk is busy with the
+        # recordings of earlier tests (20 % I/O wait seen), and the software renderer's cache
+        # writes then stalled the pages (screenshots "waiting for fonts", clicks that never ended)
+        "--disable-gpu-shader-disk-cache", "--disk-cache-size=1", "--media-cache-size=1"]
 VIEW = {"width": 1400, "height": 900}
 #: ch8's operator (a virtual coupling) holding the master where it starts, for the page to move
 HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
