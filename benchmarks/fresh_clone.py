@@ -93,11 +93,51 @@ def serve_to_health(py: Path, env: dict, cwd: Path, data: Path, runs: int = 3) -
     return statistics.median(times)
 
 
+WARM_ROWS = [("warm teletune run ch3-emk --duration 1", ["run", "ch3-emk", "--duration", "1"], 4.0),
+             ("teletune run no-such-scenario", ["run", "no-such-scenario"], 1.5),
+             ("teletune run ch3-emk --duration nan", ["run", "ch3-emk", "--duration", "nan"], 1.5),
+             ("teletune run ch3-emk --set gains.Kr=-1", ["run", "ch3-emk", "--set", "gains.Kr=-1"], 1.5)]
+
+
+def warm_rows(py: Path, env: dict, cwd: Path, out_dir: Path) -> tuple[float, list[dict]]:
+    """The baseline import and each warm command's median time and ratio to it."""
+    base, _ = timed([str(py), "-c", "import numpy, pydantic"], env, cwd, runs=5)
+    rows = []
+    for name, argv, target in WARM_ROWS:
+        extra = ["--out", str(out_dir)] if argv[-1] == "1" else []
+        s, code = timed([str(py), "-m", "teletune.cli", *argv, *extra], env, cwd)
+        rows.append({"what": name, "s": round(s, 3), "ratio": round(s / base, 2), "target_ratio": target, "exit": code})
+    return base, rows
+
+
+def warm_only(args: argparse.Namespace) -> int:
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="")
+    tmp = Path(tempfile.mkdtemp(prefix="teletune-warm-"))
+    try:
+        base, rows = warm_rows(Path(sys.executable), env, ROOT, tmp / "out")
+        health = serve_to_health(Path(sys.executable), env, ROOT, tmp / "data")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if args.json:
+        print(json.dumps({"baseline_import_s": round(base, 3), "rows": rows, "serve_to_health_s": round(health, 2)}))
+        return 0
+    print(f"warm, this checkout ({os.cpu_count()} cores)\n| step | s | target |\n| --- | --- | --- |")
+    print(f"| bare import numpy, pydantic (baseline) | {base:.3f} | |")
+    for r in rows:
+        print(f"| {r['what']} | {r['s']} ({r['ratio']}x) | <= {r['target_ratio']}x |")
+    print(f"| teletune serve -> /api/health | {health:.2f} | <= 1.5 |")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", action="store_true", help="keep the temporary clone")
+    ap.add_argument("--warm-only", action="store_true",
+                    help="only the warm measurements, on this checkout and its caches (no clone, no install)")
     args = ap.parse_args()
+    if args.warm_only:
+        return warm_only(args)
     tmp = Path(tempfile.mkdtemp(prefix="teletune-fresh-"))
     clone = tmp / "teletune"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("TELETUNE_", "NUMBA_", "VIRTUAL_ENV"))}
@@ -131,20 +171,8 @@ def main() -> int:
         serve.wait(60)
         serve = None
         py = clone / ".venv" / "bin" / "python"
-        base, _ = timed([str(py), "-c", "import numpy, pydantic"], env, clone, runs=5)
+        base, out["rows"] = warm_rows(py, env, clone, tmp / "out")
         out["baseline_import_s"] = round(base, 3)
-        rows = [("warm teletune run ch3-emk --duration 1", [str(py), "-m", "teletune.cli", "run", "ch3-emk", "--duration",
-                                                            "1", "--out", str(tmp / "out")], 4.0),
-                ("teletune run no-such-scenario", [str(py), "-m", "teletune.cli", "run", "no-such-scenario"], 1.5),
-                ("teletune run ch3-emk --duration nan", [str(py), "-m", "teletune.cli", "run", "ch3-emk", "--duration",
-                                                         "nan"], 1.5),
-                ("teletune run ch3-emk --set gains.Kr=-1", [str(py), "-m", "teletune.cli", "run", "ch3-emk", "--set",
-                                                            "gains.Kr=-1"], 1.5)]
-        out["rows"] = []
-        for name, cmd, target in rows:
-            s, code = timed(cmd, env, clone)
-            out["rows"].append({"what": name, "s": round(s, 3), "ratio": round(s / base, 2), "target_ratio": target,
-                                "exit": code})
         out["serve_to_health_s"] = round(serve_to_health(py, env, clone, tmp / "data2"), 2)
     finally:
         if serve is not None and serve.poll() is None:
