@@ -156,11 +156,13 @@ class ExperimentBase:
     def after_warm_up(self) -> None:
         """Undo what warm-up ticks at t = 0 with dt = 0 leave behind: they move no plant and no
         law state, but the first tick's rate limit allows one period of change, so the held
-        torques and the rate limiters start again from zero; their events are dropped."""
+        torques and the rate limiters start again from zero; their events are dropped, but for
+        a fault: a device error latched while the worker was starting (an Omni that fails in
+        its first frames) is reported like any other."""
         for sf in self.fast_parts()[1]:
             sf.zero()
         self.zero()
-        self.events.clear()
+        self.events[:] = [e for e in self.events if isinstance(e, msg.Fault)]
         self._argv = None
 
     def advance_law_time(self, dt: float) -> float:

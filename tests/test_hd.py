@@ -129,13 +129,7 @@ def test_cli_omni_without_library_is_a_clear_error_and_sim_still_works(tmp_path)
     assert s["compiled_loop"] is True  # Chapter 5 has a compiled kernel: the compiled loop
 
 
-@pytest.mark.parametrize("after, duration", [
-    (1500, 3),
-    pytest.param(300, 1, marks=pytest.mark.xfail(strict=True, reason=(
-        "an error within about 0.35 s of opening the device, before the loop's first ticks, is not "
-        "reported with the C servo (the Python servo reports it; 600 frames and later are): open, "
-        "noted on issue 22"))),
-], ids=["mid-run", "at-start"])
+@pytest.mark.parametrize("after, duration", [(1500, 3), (300, 1)], ids=["mid-run", "at-start"])
 def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path, after, duration):
     p = teletune("run", "ch5-robust", "--realtime", "--device", "omni", "--libhd", fake_lib, "--duration", str(duration),
                  "--miss-limit", "500", "--out", str(tmp_path), "--json", env={"FAKE_HD_ERROR_AFTER": str(after)})
