@@ -47,6 +47,8 @@ class Recorder:
         self.lost = 0
         self._stop = threading.Event()
         self._lock = threading.Lock()
+        self._events: list[dict[str, Any]] = []
+        self._events_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="teletune-recorder", daemon=True)
         self.callbacks: list[Any] = []
 
@@ -81,10 +83,22 @@ class Recorder:
             return False
 
     def event(self, ev: dict[str, Any]) -> None:
-        """Record a worker event in the MCAP file (the events channel)."""
+        """Record a worker event in the MCAP file (the events channel): queued here and written
+        by the recorder's thread at its next pass, stamped with the newest row written before
+        it. The caller never waits for the file: it is the event pump, and a command waits on
+        it for its Applied event (before, a write held up by the disk or a starved process
+        held the pump, and with it a Pause from the dashboard, for tens of seconds)."""
         if self.mcap is not None and self.error is None:
-            with self._lock:
-                self._guard(self.mcap.event, ev)
+            with self._events_lock:
+                self._events.append(ev)
+
+    def _write_events(self) -> None:
+        with self._events_lock:
+            evs, self._events = self._events, []
+        for ev in evs:
+            if self.mcap is None or self.error is not None:
+                return
+            self._guard(self.mcap.event, ev)
 
     def _flush(self) -> None:
         if self.raw_ok:
@@ -96,6 +110,7 @@ class Recorder:
         while True:
             stopping = self._stop.is_set()  # one more pass after the stop: what came last
             with self._lock:
+                self._write_events()
                 self._drain()
                 self._flush()
             if stopping:
@@ -106,6 +121,7 @@ class Recorder:
         self._stop.set()
         self._thread.join()
         self._guard(self.fh.close)
+        self._write_events()  # those that came after the thread's last pass
         if self.mcap is not None and self.error is None:
             self._guard(self.mcap.close)
         data = self.rows_on_disk()
