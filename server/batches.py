@@ -20,6 +20,7 @@ import functools
 import json
 import math
 import multiprocessing as mp
+import shutil
 import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -110,14 +111,9 @@ def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: t
     checked on every block of rows the recorder reads and stops the run where it first holds
     (the metrics are those of the rows up to that sample)."""
     import tempfile
-    import time
-
-    import numpy as np
 
     import scenarios
-    from scenarios.signals import first_stop, metric
 
-    from .session import DeviceBusy, Session, realtime_metrics
     from .spec import ExperimentSpec
 
     try:
@@ -125,7 +121,27 @@ def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: t
         spec = ExperimentSpec(scenario=sc, device="sim", rate=rate, duration=sc.duration)
     except Exception as exc:
         return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "metrics": {}}
-    folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="teletune-batch-rt-"))
+    if out is not None:
+        return _realtime_run_in(Path(out), spec, metrics, expressions, stop_rules, cancel, sessions)
+    # the run's raw rows are only read for its metrics here: its folder goes with the run (a
+    # batch's failed or e-stopped runs used to leave them in the temporary directory for good)
+    folder = Path(tempfile.mkdtemp(prefix="teletune-batch-rt-"))
+    try:
+        return _realtime_run_in(folder, spec, metrics, expressions, stop_rules, cancel, sessions)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _realtime_run_in(folder: Path, spec: Any, metrics: Any, expressions: Any, stop_rules: Any, cancel: Any,
+                     sessions: Any) -> dict[str, Any]:
+    import time
+
+    import numpy as np
+
+    from scenarios.signals import first_stop, metric
+
+    from .session import DeviceBusy, Session, realtime_metrics
+
     while True:
         try:
             if sessions is not None:

@@ -404,6 +404,8 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
     experiment runs, its first run starts only after that experiment has ended. The e-stop
     stops a batch's run too; that run is recorded failed, saying so, and the batch goes on."""
     import datetime as dt
+    import glob
+    import tempfile
     import time
 
     from tests.test_api import Server, wait_status
@@ -416,6 +418,7 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         assert c.post(f"/api/experiments/{eid}/start").status_code == 200
         spec = {"name": "rt", "scenario": "ch3-emk", "mode": "realtime", "metrics": ["e_final", "sim_time_s"],
                 "sweep": {"type": "list", "runs": [{"duration": 0.3}, {"duration": 20.0}, {"duration": 0.3}]}}
+        before = set(glob.glob(os.path.join(tempfile.gettempdir(), "teletune-batch-rt-*")))
         r = c.post("/api/batches", json=spec)
         assert r.status_code == 201, r.text
         bid = r.json()["id"]
@@ -427,11 +430,12 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         assert dt.datetime.fromisoformat(first["finished_at"]) > dt.datetime.fromisoformat(exp["ended_at"])
         # the 20 s run is under way: its recorder's raw file (in the run's own temporary folder)
         # holds 3000 rows of at least the loop's 11 columns (more than the 0.3 s runs ever do)
-        import glob
-        import tempfile
+        pattern = os.path.join(tempfile.gettempdir(), "teletune-batch-rt-*")
+        ours = set(glob.glob(pattern)) - before  # not another run's folder (of another suite on this host)
 
         def second_run_going():
-            for f in glob.glob(os.path.join(tempfile.gettempdir(), "teletune-batch-rt-*", "telemetry.f64")):
+            ours.update(set(glob.glob(pattern)) - before)
+            for f in (os.path.join(p, "telemetry.f64") for p in ours):
                 try:
                     if os.path.getsize(f) >= 3000 * 11 * 8:
                         return True
@@ -449,5 +453,7 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         assert [x["status"] for x in res] == ["finished", "failed", "finished"], res
         assert "before its end" in res[1]["reason"] and res[1]["sim_time_s"] < 19.0
         assert d["status"] == "finished" and d["failed"] == 1
+        # every run's temporary folder went with it, the e-stopped one's too
+        assert ours and not [p for p in ours if os.path.exists(p)]
     finally:
         s.stop()
