@@ -403,15 +403,18 @@ def test_a_command_flood_gets_429_and_the_loop_goes_on(server):
         with httpx.Client(base_url=server.url, timeout=30) as cl:
             return cl.patch(f"/api/experiments/{eid}/gains", json={"ks": 1.0 + (i % 7) * 0.1}).status_code
 
+    t0 = time.monotonic()
     with ThreadPoolExecutor(48) as pool:
         codes = list(pool.map(patch, range(240)))
+    flood_s = time.monotonic() - t0
     assert set(codes) <= {200, 429} and codes.count(429) > 0 and codes.count(200) > 0, sorted(set(codes))
     d = c.post(f"/api/experiments/{eid}/stop").json()
     assert d["status"] == "stopped" and d["faults"] == []
-    # the flood never held the loop up: it lasts a second or two, and a loop held by it would
-    # miss that long; the host's own stalls (10-30 ms here, 25 ticks seen in a loaded
-    # clean-clone run) stay far below
-    assert d["loop"]["longest_miss_run"] < 100
+    # the flood never held the loop up: a loop held by it would miss for as long as it lasts
+    # (1-2 s here: over 1000 ticks in a row). The host's own stalls stay below the bound of 250
+    # ticks: 10-30 ms here, 25 ticks seen in a loaded clean-clone run, one run of 100 ticks
+    # (0.1 s) in a CI run.
+    assert d["loop"]["longest_miss_run"] < 250, (d["loop"], flood_s)
 
 
 def test_a_websocket_streams_the_newest_samples(server):
