@@ -200,3 +200,45 @@ def test_live_stats_are_the_loop_stats_of_the_last_window_and_follow_each_update
     assert live.stats()["ticks"] == 1000
     live.update(data[:10] * 0 + data[-1])  # ten copies of the last row: p99 of late moves to its value
     assert live.stats()["wake_late_p99_us"] == pytest.approx(np.percentile(np.r_[data[-990:, 3], [data[-1, 3]] * 10], 99))
+
+
+def test_an_event_never_waits_for_a_slow_write_and_is_recorded(tmp_path):
+    """The event pump calls Recorder.event under the session's lock while a command waits for
+    its Applied event: it must not wait for the recorder's file writes. A write held up (as by
+    a stalled disk) for 2 s: the event returns at once, and is in the file after the finish."""
+    import threading
+    import time
+
+    from mcap.reader import make_reader
+
+    from server.recorder import Recorder
+    from server.telemetry import Ring, Writer
+
+    ring = Ring.create(LAYOUT.width, 4096)
+    try:
+        sink = recording.McapSink(tmp_path / "recording.mcap", LAYOUT, START)
+        entered, release = threading.Event(), threading.Event()
+        write = sink.write
+
+        def slow_write(r):
+            entered.set()
+            release.wait(2.0)
+            write(r)
+
+        sink.write = slow_write
+        rec = Recorder(ring, LAYOUT.names(), tmp_path, period=0.01, mcap=sink).start()
+        writer = Writer(ring)
+        for r in rows(50):
+            writer.write(r)
+        assert entered.wait(5.0)  # the recorder's thread is inside the held write
+        t0 = time.monotonic()
+        rec.event({"type": "applied", "seqs": [1]})
+        waited = time.monotonic() - t0
+        release.set()
+        rec.finish(csv_name=None)
+        assert waited < 0.5, waited
+        with open(tmp_path / "recording.mcap", "rb") as fh:
+            evs = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=[recording.EVENTS])]
+        assert evs == [{"type": "applied", "seqs": [1]}]
+    finally:
+        ring.close()
