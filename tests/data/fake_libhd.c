@@ -168,7 +168,21 @@ static void *loop(void *arg) {
     (void)arg;
     const char *wd = getenv("FAKE_HD_WATCHDOG_MS");
     double watchdog_ms = wd ? atof(wd) : 0.0;
+    /* a 1 kHz servo clock on absolute deadlines (a relative usleep overshoots on a loaded host:
+       1213 frames in 3 s were seen); after a stall of over 50 ms it starts again from now
+       instead of running the missed frames back to back */
+    struct timespec next;
+    clock_gettime(CLOCK_MONOTONIC, &next);
     while (running) {
+        next.tv_nsec += 1000000L;
+        if (next.tv_nsec >= 1000000000L) { next.tv_nsec -= 1000000000L; next.tv_sec++; }
+        {
+            struct timespec now;
+            clock_gettime(CLOCK_MONOTONIC, &now);
+            double behind = (now.tv_sec - next.tv_sec) * 1e3 + (now.tv_nsec - next.tv_nsec) * 1e-6;
+            if (behind > 50.0) next = now;
+            else clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, 0);
+        }
         for (int i = 0; i < MAXCB; i++) {
             HDSchedulerCallback cb = cbs[i];
             if (!cb) continue;
@@ -183,7 +197,6 @@ static void *loop(void *arg) {
             }
             if (r == 0 && cbs[i] == cb) { cbs[i] = 0; ncb_active--; }
         }
-        usleep(1000);
     }
     return 0;
 }
