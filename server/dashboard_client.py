@@ -72,6 +72,9 @@ class ClientView:
         #: when the slider's update reached this server (CLOCK_MONOTONIC [s])
         self.last_received_s: float | None = None
         self._build_panel()
+        # no shadow maps: the default lights' shadows render the scene again for every cascade of
+        # every frame, which a laptop's or a software renderer's GPU pays for at the arms' frame rate
+        client.scene.configure_default_lights(enabled=True, cast_shadow=False)
         client.scene.add_grid("/grid", width=1.0, height=1.0, cell_size=0.05, section_size=0.25, plane="xy",
                               position=(0.0, 0.0, -0.3))
         client.camera.position = (0.0, -0.9, 0.2)
