@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +38,48 @@ HOLD = {"operator.waypoints": ["start"], "operator.times": [0.0]}
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    # 20 frames a second: every frame is rendered by every open page in software WebGL, and at
-    # the default 60 a 2-core host's renderer has no time left for the clicks
-    s = Server(tmp_path_factory.mktemp("dash") / "data", "--dashboard-fps", "20")
+    # 5 frames a second. Each scene update makes viser draw every frame for the next 250 ms, and
+    # a frame costs Chromium's software WebGL about 0.1 s of its GPU process here, so a page
+    # draws about 10 frames a second however fast updates come. At 20 updates a second, in
+    # full runs, the module's first three tests (ch8 pages) failed with pages that lagged the
+    # server: the experiment's id not shown after 10 s, clicks waiting for a stable frame; the
+    # later ones passed. A page falling behind the update rate for good is the likely reason
+    # (measured: the frame cost and rate above; not proven: the page's message queue)
+    s = Server(tmp_path_factory.mktemp("dash") / "data", "--dashboard-fps", "5")
     _SERVERS[:] = [s]
     yield s
     _SERVERS.clear()
     s.stop()
+
+
+class Browser:
+    """Headless Chromium, relaunched when its pages get no frames (see :func:`open_page`)."""
+
+    def __init__(self, pw):
+        self.pw = pw
+        self.restarts = 0
+        self.b = self._launch()
+
+    def _launch(self):
+        return self.pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+
+    def new_page(self, **kw):
+        return self.b.new_page(**kw)
+
+    @property
+    def contexts(self):
+        return self.b.contexts
+
+    def restart(self):
+        try:
+            self.b.close()
+        except playwright.Error:
+            pass
+        self.restarts += 1
+        self.b = self._launch()
+
+    def close(self):
+        self.b.close()
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +87,11 @@ def browser():
     if not os.path.exists(CHROMIUM):
         pytest.fail("chromium is missing: `make test` installs it (scripts/install-test-system-packages.sh)")
     with playwright.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        b = Browser(p)
         yield b
+        if b.restarts:  # in the run's warnings summary: how often the browser had to be relaunched
+            warnings.warn(f"Chromium was relaunched {b.restarts} time(s) in {__name__}: its pages got no frames",
+                          stacklevel=1)
         b.close()
 
 
@@ -69,10 +108,41 @@ def _clean(server, browser):
     server.client.post("/api/estop")
 
 
-def open_page(browser, server):
-    page = browser.new_page(viewport=VIEW)
-    page.goto(server.client.get("/api/health").json()["viser_url"])
-    page.get_by_role("button", name="Start").wait_for(timeout=30000)
+#: a frame within this many ms, and the 3D canvas laid out: the page is alive
+FRAME_JS = """(ms) => new Promise((done) => {
+  setTimeout(() => done(false), ms);
+  requestAnimationFrame(() => requestAnimationFrame(() => {
+    done(Array.from(document.querySelectorAll("canvas")).some((c) => c.width > 0 && c.height > 0));
+  }));
+})"""
+
+
+def open_page(browser, server, attempts=3):
+    """The dashboard in a new page, its panel up and its 3D view drawing.
+
+    A page whose 3D view gets no frame in 20 s (no requestAnimationFrame callback, no canvas
+    laid out) is given up, Chromium is relaunched (counted, and a warning at the module's end
+    says how often) and the page opened again, at most ``attempts`` times in all. Why: in full
+    suite runs the module's first three tests failed with pages that seemed frozen (a canvas
+    screenshot, then clicks in the next tests, timing out). The first of them was the test's own
+    fault, found late: it took the screenshot of the page's 0 x 0 overlay canvas, which is now
+    and then first in the document (see CANVAS); whether the next tests' stalls followed from
+    that timed-out screenshot was not established, so the relaunch stays as a guard."""
+    url = server.client.get("/api/health").json()["viser_url"]
+    for attempt in range(attempts):
+        page = browser.new_page(viewport=VIEW)
+        try:
+            page.goto(url)
+            page.get_by_role("button", name="Start").wait_for(timeout=30000)
+            alive = page.evaluate(FRAME_JS, 20000)
+        except playwright.Error:
+            alive = False
+        if alive:
+            break
+        if attempt == attempts - 1:
+            raise AssertionError(f"the dashboard page got no frame in 20 s, {attempts} times, "
+                                 f"Chromium relaunched between them")
+        browser.restart()
     close = page.locator(".mantine-Notification-closeButton")
     try:
         close.first.click(timeout=1500)
@@ -208,8 +278,13 @@ def drag(page, a, b, steps=15, settle=0.0):
     page.mouse.up()
 
 
+#: the 3D view's canvas: the page also holds a 0 x 0 overlay canvas, first in the document now
+#: and then (a screenshot of it waits for a visible size until it times out)
+CANVAS = 'canvas:not([width="0"])'
+
+
 def canvas_png(page):
-    return page.locator("canvas").first.screenshot()
+    return page.locator(CANVAS).first.screenshot()
 
 
 def pixels(png: bytes) -> np.ndarray:
@@ -227,7 +302,9 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     page = open_page(browser, server)
     name = my_view(server, before)
     wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], what="the live view")
-    page.get_by_text(eid).wait_for(timeout=10000)
+    # the module's first page: software WebGL compiles its shaders first (over 10 s was seen in
+    # a full run), and the panel's text waits for that frame
+    page.get_by_text(eid).wait_for(timeout=60000)
     a = pixels(canvas_png(page))  # the first one waits out software WebGL's shader compilation
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank: the grid and the arm
 
@@ -258,7 +335,7 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     name = my_view(server, before)
     eid = start_rest(server, "ch3-emk-nullspace", duration_s=600.0,  # outlives a slow page; stopped below
                      overrides={"gains.Kr": 0.5, "plant.friction": [0.5, 0.5, 0.5]})
-    page.get_by_text(eid).wait_for(timeout=10000)
+    page.get_by_text(eid).wait_for(timeout=30000)
     thumb, box = slider(page, "Kr[1]")
     thumb.wait_for(timeout=10000)
     assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.5)
