@@ -44,8 +44,13 @@ system-test-deps:
 	bash scripts/install-test-system-packages.sh
 
 # Installs everything, including the test-only system packages, and runs the whole suite.
+# The browser tests run in a pytest process of their own, after the rest: in one process after
+# the other modules their first pages failed now and then (cause open, see docs/testing.md);
+# alone they passed every time here. Both parts always run; either failing fails the target.
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
-	$(PY) -m pytest
+	$(PY) -m pytest --ignore=tests/test_dashboard.py; a=$$?; \
+	$(PY) -m pytest tests/test_dashboard.py; b=$$?; \
+	test $$a -eq 0 -a $$b -eq 0
 
 lint: install
 	$(VENV)/bin/ruff check robots controllers sim scenarios server teletune tests benchmarks examples
