@@ -13,6 +13,7 @@ deadline; such a tick is skipped, so its period shows as > 1.1 T).
 
 from __future__ import annotations
 
+import collections
 import csv
 import threading
 import time
@@ -46,9 +47,9 @@ class Recorder:
         self.rows = 0
         self.lost = 0
         self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._events: list[dict[str, Any]] = []
-        self._events_lock = threading.Lock()
+        #: worker events for the MCAP file, written by the recorder's thread (deque: append and
+        #: popleft are atomic, so the caller never takes a lock)
+        self._events: collections.deque[dict[str, Any]] = collections.deque()
         self._thread = threading.Thread(target=self._run, name="teletune-recorder", daemon=True)
         self.callbacks: list[Any] = []
 
@@ -89,16 +90,13 @@ class Recorder:
         it for its Applied event (before, a write held up by the disk or a starved process
         held the pump, and with it a Pause from the dashboard, for tens of seconds)."""
         if self.mcap is not None and self.error is None:
-            with self._events_lock:
-                self._events.append(ev)
+            self._events.append(ev)
 
     def _write_events(self) -> None:
-        with self._events_lock:
-            evs, self._events = self._events, []
-        for ev in evs:
-            if self.mcap is None or self.error is not None:
-                return
-            self._guard(self.mcap.event, ev)
+        while self._events:
+            ev = self._events.popleft()
+            if self.mcap is not None and self.error is None:
+                self._guard(self.mcap.event, ev)
 
     def _flush(self) -> None:
         if self.raw_ok:
@@ -109,10 +107,10 @@ class Recorder:
     def _run(self) -> None:
         while True:
             stopping = self._stop.is_set()  # one more pass after the stop: what came last
-            with self._lock:
-                self._write_events()
-                self._drain()
-                self._flush()
+            # the only writer of both files (event() only queues; finish() joins this thread first)
+            self._write_events()
+            self._drain()
+            self._flush()
             if stopping:
                 return
             time.sleep(self.period)
