@@ -565,25 +565,27 @@ class Lab:
         except pydantic.ValidationError as exc:
             raise BadRequest(scenarios.describe_errors(exc)) from None
         self._claim(eid, lv, client)
+        applied: list[int] = []  # the worker tick of each command's Applied event
         with self._slot(lv):
             old = dict(lv.walls)
             for name in old:
                 if name not in models:
-                    self._send(lv, msg.WallRemove(name=name))
+                    applied.append(self._send(lv, msg.WallRemove(name=name)).tick)
                     lv.walls.pop(name, None)
             for name, model in models.items():
                 d = model.model_dump(mode="json")
                 if name not in old:
-                    self._send(lv, msg.WallAdd(name=name, wall=model))
+                    applied.append(self._send(lv, msg.WallAdd(name=name, wall=model)).tick)
                 elif old[name] != d:
                     if old[name]["type"] == d["type"]:
                         fields = {k: v for k, v in d.items() if k != "type" and old[name].get(k) != v}
-                        self._send(lv, msg.WallUpdate(name=name, fields=msg.WallFields(**fields)))
+                        applied.append(self._send(lv, msg.WallUpdate(name=name, fields=msg.WallFields(**fields))).tick)
                     else:
-                        self._send(lv, msg.WallRemove(name=name))
-                        self._send(lv, msg.WallAdd(name=name, wall=model))
+                        applied.append(self._send(lv, msg.WallRemove(name=name)).tick)
+                        applied.append(self._send(lv, msg.WallAdd(name=name, wall=model)).tick)
                 lv.walls[name] = d
-        return {"walls": lv.walls}
+        # applied_tick: from this worker tick on every wall of the body acts (None: nothing changed)
+        return {"walls": lv.walls, "applied_tick": max(applied) if applied else None}
 
     def operator(self, eid: str, target: tuple[float, ...], client: str = ANONYMOUS) -> dict[str, Any]:
         lv, _ = self._running_session(eid, "an operator target", client)

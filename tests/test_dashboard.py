@@ -365,7 +365,15 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     smooth = np.abs(d2[k - 60:k]).max()  # the same gap-aware difference on the rows before
     assert abs(r1[k]) * 0.5 > 40 * smooth  # the step is visible
     assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
-    np.testing.assert_allclose(step, 0.5 * r1[k], atol=3 * smooth * max(g1, g0) ** 2)
+    # A deadline missed right before the applied tick (g1 or g0 > 1, seen in CI) held the old
+    # torque in the plant for a tick: the state then differs from the smooth path by about
+    # dt * (the torque's change per tick) / M, and the law's feedback (K_r r, J^T e) turns that
+    # into a change of tau of about 1e-7 N m here, 0.2 % of the step (measured: 5.5357e-05 against
+    # 0.5 r = 5.5464e-05 after one missed tick). A relative 1 % covers it; a wrong gain (any
+    # other value than 1 off by more than 0.005) still fails.
+    rtol = 0.01 if max(g1, g0) > 1 else 0.0
+    np.testing.assert_allclose(step, 0.5 * r1[k], rtol=rtol, atol=3 * smooth * max(g1, g0) ** 2,
+                               err_msg=f"tick gaps before the step {g[k - 5:k + 1]}, smooth {smooth:.3g}")
     page.close()
 
 

@@ -87,11 +87,20 @@ def test_put_walls_acts_in_the_telemetry(server):
         print(f"wall top {top:.4f} m, slave y {y:.4f} m, penetration {pen * 1e3:.2f} mm, f_env {f:.4f} N")
         assert f > 0.02 and 0.0 < pen < 0.01  # on the wall, pushed back out
         np.testing.assert_allclose(pen, f / K, atol=1e-3)  # f = K d at rest (damping: no speed)
-        assert c.put(f"/api/experiments/{eid}/walls", json={"walls": {}}).json()["walls"] == {}
-        t_off = recorded(c, eid, "t")["t"][-1]
-        wait_loop_time(c, eid, t_off + 2.0)
-        d = recorded(c, eid, "x,f_env", t0=t_off + 0.1)
-        assert np.all(d["f_env.0"] == 0.0) and np.all(d["f_env.1"] == 0.0)  # removed
+        r = c.put(f"/api/experiments/{eid}/walls", json={"walls": {}}).json()
+        assert r["walls"] == {} and isinstance(r["applied_tick"], int), r
+        # from the tick the worker applied the removal on (the recording file lags the loop, so
+        # its last row is no time reference under load)
+        tick_off = r["applied_tick"]
+        wait_until(lambda: (lambda d: len(d["tick"]) and d["tick"][-1] >= tick_off + 2000)(recorded(c, eid, "tick")),
+                   what="two seconds recorded after the removal")
+        d = recorded(c, eid, "tick,x,f_env")
+        after = d["tick"] >= tick_off
+        assert d["tick"][-1] >= tick_off + 2000 and (~after).sum() > 0
+        before = d["f_env.1"][~after][-1]
+        print(f"f_env.1 on the tick before the removal {before:.4f} N")
+        assert before > 0.02  # still pressed until then: the tick is the removal's
+        assert np.all(d["f_env.0"][after] == 0.0) and np.all(d["f_env.1"][after] == 0.0)  # removed
         assert d["x.3"][-1] < y - 0.005  # and the slave went on down
     finally:
         c.post(f"/api/experiments/{eid}/stop")
