@@ -348,8 +348,11 @@ def _kill_parent(spec, env=None):
     """Start a parent process that starts a worker, let it run 300 ticks, SIGKILL the parent;
     returns (the worker's ticks after the kill [count], the kill's CLOCK_MONOTONIC [ns]). The
     ticks are read off the worker's telemetry ring (attached here before the kill, so it
-    outlives the parent): a count of the loop's own deadlines, whatever this process's own
-    scheduling on a loaded host."""
+    outlives the parent): a count of the loop's own deadlines after the kill's time, whatever
+    this process's own scheduling on a loaded host. The loop's start t0 [ns] (its ``wall``
+    column is wake - t0 [s]) is bounded from above by sampling the ring: a row read at
+    monotonic time ``now`` was woken before it, so t0 <= now - wall; the smallest bound over
+    the samples overcounts the ticks after the kill by at most the sampling's latency."""
     p = subprocess.Popen([sys.executable, "-c", PARENT.format(here=HERE, spec=spec)], stdout=subprocess.PIPE,
                          text=True, env=env)
     ring = None
@@ -361,20 +364,29 @@ def _kill_parent(spec, env=None):
         reader = telemetry.Reader(ring, None)
         tick = None
         deadline = time.monotonic() + 30
+        tick_col, wall_col = 1, 2  # the layout's second and third columns (server.telemetry.HEADER_COLUMNS)
+        assert telemetry.HEADER_NAMES[tick_col] == "tick" and telemetry.HEADER_NAMES[wall_col] == "wall"
+        t0_up = None
         while ring.count < 300:
             assert time.monotonic() < deadline, "the worker did not record 300 ticks in 30 s"
-            time.sleep(0.01)
-        row = reader.latest()  # the newest tick before the kill (a later one would only be later)
+            row = reader.latest()
+            if row is not None:
+                bound = time.monotonic_ns() - float(row[wall_col]) * 1e9
+                t0_up = bound if t0_up is None else min(t0_up, bound)
+            time.sleep(0.002)
+        assert t0_up is not None
         killed_ns = time.monotonic_ns()
         os.kill(p.pid, signal.SIGKILL)
         deadline = time.monotonic() + 10
         while not _gone(pid):
             assert time.monotonic() < deadline, "the worker outlived its parent by 10 s"
             time.sleep(0.002)
-        tick_col = 1  # the layout's second column (server.telemetry.HEADER_COLUMNS)
-        assert telemetry.HEADER_NAMES[tick_col] == "tick"
-        tick = int(row[tick_col])
-        last = int(ring.data[(ring.count - 1) % ring.capacity, tick_col])
+        n = min(ring.count, ring.capacity - 1)  # not the slot a next write would fill
+        rows = ring.data[(np.arange(ring.count - n, ring.count)) % ring.capacity]
+        after = t0_up + rows[:, wall_col] * 1e9 > killed_ns  # woken after the kill (or within the bound's slack)
+        assert not after.all(), "the ring holds no tick from before the kill"
+        tick = int(rows[~after][-1, tick_col])  # the last tick before the kill
+        last = int(rows[-1, tick_col])
     finally:
         p.kill()
         if ring is not None:
