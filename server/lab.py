@@ -596,8 +596,9 @@ class Lab:
     def reset_fault(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
         lv, _ = self._running_session(eid, "a fault reset", client)
         with self._slot(lv):
-            self._send(lv, msg.ResetFault())
-        return self.describe(eid)
+            ev = self._send(lv, msg.ResetFault())
+        # the experiment, and the worker tick from which the fault is cleared
+        return {**self.describe(eid), "applied_tick": ev.tick}
 
     # -- data --------------------------------------------------------------------------------
     def data(self, eid: str, fmt: str, signals: list[str] | None, t0: float | None,

@@ -274,14 +274,15 @@ def test_a_realtime_experiment_tuned_live(server):
     # (3.9) tau = Y phi + K_r r + J^T e - y_s J_s^T: a step of K_r by 0.5 steps tau by 0.5 r at tick
     # k, on top of the smooth change of the other terms (extrapolated over the ticks between the
     # rows, which a missed deadline makes two). The safety layer then limits the change per
-    # executed tick to tau_max / 0.02 s * T = 0.3 / 0.02 * 1e-3 = 0.015 N m (server/safety.py):
-    # an early PATCH, while r is still large, is clipped there, and that is checked too.
+    # tick to tau_max / 0.02 s * T = 0.3 / 0.02 * 1e-3 = 0.015 N m (server/safety.py), times the
+    # ticks since the last executed one (a rate in N m/s: 0.03 across a missed deadline, seen in
+    # a loaded run): an early PATCH, while r is still large, is clipped there, and that is checked too.
     g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]
     smooth = np.abs(np.diff(tau[k - 60:k], n=2, axis=0)).max()
     assert np.abs(rr[k]).max() > 40 * smooth  # the step is visible
     predicted = (tau[k - 1] - tau[k - 2]) * g1 / g0 + 0.5 * rr[k]
-    np.testing.assert_allclose(tau[k] - tau[k - 1], np.clip(predicted, -0.015, 0.015),
-                               atol=3 * smooth * max(g1, g0) ** 2 + 1e-12)
+    np.testing.assert_allclose(tau[k] - tau[k - 1], np.clip(predicted, -0.015 * g1, 0.015 * g1),
+                               atol=3 * smooth * max(g1, g0) ** 2 + 1e-12, err_msg=f"tick gaps {g0:g}, {g1:g}")
     assert c.get(f"/api/experiments/{other}").json()["status"] == "created"
 
 

@@ -180,7 +180,9 @@ def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, mon
     def col(rows, cols, name):
         return rows[:, [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]]
 
-    free, cols = _teleop_on_the_omni(fake_lib, tmp_path / "free")
+    # 6 s: alone it is within 0.1 mm in 3 s, but a loaded run, whose Python Omni loop missed more
+    # deadlines (it misses about a tenth of them even here, idle), was still at 19 mm at 4 s
+    free, cols = _teleop_on_the_omni(fake_lib, tmp_path / "free", seconds=6.0)
     x = col(free, cols, "x")
     xm, xs = x[0, :3], x[0, 3:]
     d0 = np.linalg.norm(xs - xm)

@@ -199,13 +199,15 @@ def test_reset_fault_over_rest_clears_the_fault(tmp_path):
         assert [f["fault"] for f in d["faults"]] == ["law_nonfinite"], d["faults"]
         rec = recorded(c, eid, "t,fault,tau")
         assert rec["fault"][-1] == 1 and all(rec[k][-1] == 0.0 for k in rec if k.startswith("tau"))  # zero torque
-        t_reset = rec["t"][-1]
         r = c.post(f"/api/experiments/{eid}/reset_fault")
         assert r.status_code == 200, r.text
-        wait_loop_time(c, eid, t_reset + 0.2)
-        rec = recorded(c, eid, "t,fault", t0=t_reset)
-        cleared = np.flatnonzero(rec["fault"] == 0)
-        assert len(cleared) and np.all(rec["fault"][cleared[0]:] == 0)  # cleared, and it stays
+        tick = r.json()["applied_tick"]  # the recording file lags the loop: the worker's tick is the reference
+        wait_until(lambda: (lambda d: len(d["tick"]) and d["tick"][-1] >= tick + 200)(recorded(c, eid, "tick")),
+                   what="0.2 s recorded after the reset")
+        rec = recorded(c, eid, "tick,fault")
+        after = rec["tick"] >= tick
+        assert (~after).sum() and rec["fault"][~after][-1] == 1  # latched until the reset's tick
+        assert np.all(rec["fault"][after] == 0)  # cleared from it on, and it stays
         assert c.get(f"/api/experiments/{eid}").json()["status"] == "running"
         c.post(f"/api/experiments/{eid}/stop")
     finally:

@@ -346,10 +346,10 @@ def _gone(pid):
 
 def _kill_parent(spec, env=None):
     """Start a parent process that starts a worker, let it run 300 ticks, SIGKILL the parent;
-    returns (the worker's ticks after the kill [count], the kill's CLOCK_MONOTONIC [ns]). The
-    ticks are read off the worker's telemetry ring (attached here before the kill, so it
-    outlives the parent): a count of the loop's own deadlines after the kill's time, whatever
-    this process's own scheduling on a loaded host. The loop's start t0 [ns] (its ``wall``
+    returns (the worker's ticks after the parent's death [count], the death's CLOCK_MONOTONIC
+    [ns]). The ticks are read off the worker's telemetry ring (attached here before the kill, so
+    it outlives the parent): a count of the loop's own deadlines after the death's time,
+    whatever this process's own scheduling on a loaded host. The loop's start t0 [ns] (its ``wall``
     column is wake - t0 [s]) is bounded from above by sampling the ring: a row read at
     monotonic time ``now`` was woken before it, so t0 <= now - wall; the smallest bound over
     the samples overcounts the ticks after the kill by at most the sampling's latency."""
@@ -375,17 +375,24 @@ def _kill_parent(spec, env=None):
                 t0_up = bound if t0_up is None else min(t0_up, bound)
             time.sleep(0.002)
         assert t0_up is not None
-        killed_ns = time.monotonic_ns()
+        kill_ns = time.monotonic_ns()
         os.kill(p.pid, signal.SIGKILL)
+        # the parent's death: its exit is complete (and its children re-parented, which is what
+        # the worker watches) when it can be waited for; the kernel takes a while to tear down a
+        # parent that has numba and LLVM mapped (126 ms from the kill, once, in a loaded run).
+        # This process may notice it late, which can only undercount by that scheduling delay.
+        p.wait(timeout=10)
+        killed_ns = time.monotonic_ns()
+        print(f"the parent's death {(killed_ns - kill_ns) * 1e-6:.1f} ms after the SIGKILL")  # shown on a failure
         deadline = time.monotonic() + 10
         while not _gone(pid):
             assert time.monotonic() < deadline, "the worker outlived its parent by 10 s"
             time.sleep(0.002)
         n = min(ring.count, ring.capacity - 1)  # not the slot a next write would fill
         rows = ring.data[(np.arange(ring.count - n, ring.count)) % ring.capacity]
-        after = t0_up + rows[:, wall_col] * 1e9 > killed_ns  # woken after the kill (or within the bound's slack)
-        assert not after.all(), "the ring holds no tick from before the kill"
-        tick = int(rows[~after][-1, tick_col])  # the last tick before the kill
+        after = t0_up + rows[:, wall_col] * 1e9 > killed_ns  # woken after the death (or within the bound's slack)
+        assert not after.all(), "the ring holds no tick from before the death"
+        tick = int(rows[~after][-1, tick_col])  # the last tick before the death
         last = int(rows[-1, tick_col])
     finally:
         p.kill()
