@@ -10,6 +10,14 @@ cache; edits to pure-Python files do not cost a recompilation.
 Caches of other source versions that have not been used for ``KEEP_DAYS`` are removed (each is
 tens of MB; one that is still wanted is simply compiled again).
 
+Inside that directory numba would file each module's code under a hash of the module's
+*absolute* folder, so a second clone of the same sources (another folder, a CI checkout, a
+worktree) compiled everything again (about 10 minutes here). :class:`CheckoutLocator` files
+the code of this checkout's modules under their folder relative to the checkout instead
+(``robots``, ``server``, ...): every checkout of the same sources shares one cache. That is safe
+because the directory is already keyed on the content of every compiled source, and numba
+checks each file's content hash besides.
+
 Must run before any ``@njit(cache=True)`` function is defined: ``robots/__init__.py`` imports it
 first. The base directory is ``$TELETUNE_CACHE_DIR`` or ``$XDG_CACHE_HOME/teletune``
 (default ``~/.cache/teletune``).
@@ -60,7 +68,36 @@ def configure() -> Path:
 
     os.environ["NUMBA_CACHE_DIR"] = str(path)
     numba.config.CACHE_DIR = str(path)  # type: ignore[attr-defined]
+    # ours first; numba's own (its names, in numba.core.caching) for code outside the checkout
+    locators = ",".join(["robots._cache.CheckoutLocator", "UserProvidedCacheLocator", "InTreeCacheLocator",
+                         "UserWideCacheLocator", "IPythonCacheLocator", "ZipCacheLocator"])
+    os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = locators  # the processes this one starts
+    numba.config.CACHE_LOCATOR_CLASSES = locators  # type: ignore[attr-defined]
     return path
+
+
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _checkout_locator() -> type:
+    from numba.core.caching import UserProvidedCacheLocator
+
+    class CheckoutLocator(UserProvidedCacheLocator):
+        """numba's user-directory locator with the module's folder taken relative to the
+        checkout (see the module docstring); None for code outside it (numba's own then)."""
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if not os.path.abspath(py_file).startswith(str(_ROOT) + os.sep):
+                return None
+            return super().from_function(py_func, py_file)
+
+        @classmethod
+        def get_suitable_cache_subpath(cls, py_file: str) -> str:
+            rel = Path(os.path.abspath(py_file)).parent.relative_to(_ROOT)
+            return "checkout_" + "_".join(rel.parts)
+
+    return CheckoutLocator
 
 
 def _prune(keep: Path) -> None:
@@ -115,6 +152,7 @@ def _quiet() -> None:
     warnings.filterwarnings("ignore", category=errors.NumbaIRAssumptionWarning)
 
 
+CheckoutLocator = _checkout_locator()
 CACHE_DIR = configure()
 _lock_index_writes()
 _quiet()

@@ -71,9 +71,32 @@ def run(conn: Any, grace: float, target: str, *args: Any) -> Any:
 
 def watch(conn: Any, grace: float = 0.0, code: int = 70) -> threading.Thread | None:
     """In a child: exit (``os._exit(code)``) ``grace`` [s] after the parent that gave it ``conn``
-    (:func:`reader`) has died. ``conn`` None: nothing to watch."""
+    (:func:`reader`) has died. ``conn`` None: nothing to watch.
+
+    The watching thread needs the interpreter's lock, which a long compiled call holds for its
+    whole length (a simulate run's process is in one such call for most of its life, a minute
+    for a long study): it left the child running that long after the server's death. With no
+    grace the kernel ends the child itself: the pipe is set to signal SIGIO on end-of-file
+    (O_ASYNC, owned by this process), and SIGIO's default action ends the process at once,
+    whatever it is running. (The realtime worker has a grace: it checks its parent at every
+    tick and zeroes its device's torque before it leaves.)"""
     if conn is None:
         return None
+    if grace == 0.0:
+        _die_with_the_pipe(conn.fileno())
     t = threading.Thread(target=_wait, args=(conn, grace, code), name="teletune-lifeline", daemon=True)
     t.start()
     return t
+
+
+def _die_with_the_pipe(fd: int) -> None:
+    """SIGIO (default action: end the process) when the pipe's write end closes (Linux)."""
+    import fcntl
+    import signal
+
+    try:
+        signal.signal(signal.SIGIO, signal.SIG_DFL)
+        fcntl.fcntl(fd, fcntl.F_SETOWN, os.getpid())
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) | os.O_ASYNC)
+    except (OSError, ValueError, AttributeError):  # not Linux, or not the main thread: the thread alone
+        pass

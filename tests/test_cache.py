@@ -1,5 +1,6 @@
 """robots/_cache.py: the numba cache directory keyed on the sources, its override and pruning."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -73,3 +74,40 @@ def test_old_caches_are_pruned(tmp_path):
     _cache._prune(keep)
     assert keep.exists() and recent.exists() and other.exists()  # only numba-* caches are ours
     assert not old.exists()
+
+
+def test_a_second_checkout_of_the_same_sources_loads_the_compiled_code(tmp_path):
+    """A copy of the compiled packages in another folder (a second clone, a CI checkout) finds
+    the code this checkout compiled: numba files it under the module's folder relative to the
+    checkout (robots/_cache.py, CheckoutLocator), not under a hash of its absolute path."""
+    import numpy as np
+
+    from robots import get_robot
+    from robots import _gen_rrr as rrr  # the kernels the robot's methods call
+
+    r = get_robot("planar_rrr")
+    r.mass(r.home)  # compiled or loaded here: the cache holds it now
+    assert rrr.mass.signatures
+    copy = tmp_path / "other-clone"
+    for pkg in (*_cache._PACKAGES, "teletune", "scenarios", "web"):
+        shutil.copytree(ROOT / pkg, copy / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    code = (
+        "import numpy as np, robots\n"
+        "from robots import get_robot, _gen_rrr as rrr, _cache\n"
+        "r = get_robot('planar_rrr'); M = r.mass(r.home)\n"
+        "print(robots.__file__); print(_cache.CACHE_DIR)\n"
+        "print(sum(rrr.mass.stats.cache_hits.values()), sum(rrr.mass.stats.cache_misses.values()))\n"
+        "import json; print(json.dumps(M.tolist()))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    env.pop("NUMBA_CACHE_DIR", None)
+    env.pop("NUMBA_CACHE_LOCATOR_CLASSES", None)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=copy, timeout=300)
+    assert p.returncode == 0, p.stderr
+    where, cache_dir, counts, mass = p.stdout.strip().splitlines()
+    assert Path(where).resolve().parent == (copy / "robots").resolve()  # the copy's code ran
+    assert cache_dir == str(_cache.CACHE_DIR)  # the same sources: the same cache directory
+    hits, misses = map(int, counts.split())
+    assert hits == 1 and misses == 0, (hits, misses)  # loaded, not compiled
+    np.testing.assert_array_equal(np.array(json.loads(mass)), r.mass(r.home))
+    assert not list(Path(cache_dir).glob("robots_*"))  # nothing filed under an absolute folder's hash

@@ -1,6 +1,12 @@
-"""The teletune command line, run as a user would (a real subprocess)."""
+"""The teletune command line: its ``main(argv)`` in this process, with its output captured
+(a subprocess per call loaded numba and the kernels again each time), and as a user runs it
+(a real subprocess) where the process matters: the entry point, signals, the precompile's
+processes."""
 
+import contextlib
+import io
 import json
+import os
 import subprocess
 import sys
 
@@ -9,7 +15,36 @@ from scipy.io import loadmat
 
 
 def teletune(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "teletune.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+    """``teletune ARGS`` through :func:`teletune.cli.main` in this process: its exit code (an
+    argparse error's SystemExit included) and what it wrote to stdout and stderr."""
+    from teletune.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main([str(a) for a in args])
+            except SystemExit as exc:
+                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(["teletune", *args], rc, out.getvalue(), err.getvalue())
+
+
+def teletune_process(*args, cwd=None):
+    """``python -m teletune.cli ARGS`` in a subprocess, as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "teletune.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=600)
+
+
+def test_the_command_line_runs_as_a_process_and_answers_a_bad_name():
+    p = teletune_process("run", "ch9-nope")
+    assert p.returncode == 2 and "ch9-nope" in p.stderr and "ch3-emk" in p.stderr, p.stderr
+    p = teletune_process("scenarios", "--json")
+    assert p.returncode == 0 and "ch8-teleop-redundant" in {r["id"] for r in json.loads(p.stdout)}, p.stderr
 
 
 def test_scenarios_lists_the_thesis_studies():
@@ -314,7 +349,7 @@ def test_precompile_in_two_processes_and_its_plan():
     # pair and ch8's Omni (2-D) with the planar RRR arm
     assert {u[:2] for u in units[:2]} == {("loop", "teleop")}
     assert {u[2:] for u in units if u[:2] == ("loop", "teleop")} == {(0, 0), (1, 2)}
-    p = teletune("precompile", "--json", "--jobs", "2")
+    p = teletune_process("precompile", "--json", "--jobs", "2")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["jobs"] == 2 and out["scenarios"] == len(ids) and out["seconds"] > 0

@@ -213,6 +213,15 @@ def _marked_server(tmp_path, *extra, warm=False):
     return Server(tmp_path / "data", "--no-dashboard", *extra, env=env, warm=warm), mark
 
 
+def _cpu_s(pid):
+    """The CPU time [s] a process has used (user + system), 0 if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
 def _kill_and_count(s, mark):
     """SIGKILL the server; 2 s later, the processes that carry its mark (not zombies)."""
     started = leftovers.left_running(mark, leftovers.ancestors())
@@ -252,10 +261,14 @@ def test_a_killed_server_leaves_no_process_behind(tmp_path, what):
             eid = c.post("/api/experiments", json={"scenario": "ch3-emk-nullspace", "mode": "simulate",
                                                    "duration_s": 3600.0}).json()["id"]
             assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+            # mid-run: its process has used 3 s of CPU (imports and kernels take about 2 s). Its
+            # progress is no sign: a compiled simulation reports it only at its end (about 50 s).
             deadline = time.monotonic() + 120
-            while c.get(f"/api/experiments/{eid}").json()["progress"] <= 0.0:
-                assert time.monotonic() < deadline
+            while not any(_cpu_s(pid) > 3.0 for pid, _ in leftovers.left_running(mark, leftovers.ancestors())
+                          if pid != s.proc.pid):
+                assert time.monotonic() < deadline, "the simulate run's process did not get going"
                 time.sleep(0.1)
+            assert c.get(f"/api/experiments/{eid}").json()["status"] == "running"
         else:
             eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime",
                                                    "duration_s": 600.0}).json()["id"]
