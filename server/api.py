@@ -90,7 +90,7 @@ def _error(status: int, message: str, **detail: Any) -> JSONResponse:
     return JSONResponse({"detail": {"message": message, **detail}}, status_code=status)
 
 
-def _links(param: str, operations: list[str]) -> dict[int, dict[str, Any]]:
+def _links(param: str, operations: list[str]) -> dict[int | str, dict[str, Any]]:
     """OpenAPI links from a create route's 201 (its body's ``id``) to the routes that take that
     id as ``param``: clients, and the fuzzer's stateful phase, follow them to what was made."""
     return {201: {"description": "Created", "links": {
