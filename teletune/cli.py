@@ -205,7 +205,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import scenarios
     from scenarios.run import arm_summary
     from sim import SimulationError, simulate
-    from teletune.figures import task_figures
 
     if getattr(args, "realtime", False):
         return _run_realtime(args)
@@ -248,7 +247,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         bar.close()  # always: a bar left open leaves its line without a newline
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
-    files = _write_outputs(res, out, lambda: task_figures(res, out, sc.id, law))
+
+    def figures() -> list[Path]:  # matplotlib is loaded only for a run that has figures to draw
+        from teletune.figures import task_figures
+
+        return task_figures(res, out, sc.id, law)
+
+    files = _write_outputs(res, out, figures)
     summary = arm_summary(sc, res, wall, law)
     summary["files"] = [str(f) for f in files]
     for eq in ("5.22", "5.23"):
@@ -267,7 +272,6 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
     from scenarios.run import teleop_summary
     from sim import SimulationError
     from sim.teleop import simulate_teleop
-    from teletune.figures import teleop_figures
 
     setup, law = built.teleop, built.law
     zoh0 = law.zoh_number(built.q0, setup.rate)
@@ -292,7 +296,12 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
         bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
-    files = _write_outputs(res, out, lambda: teleop_figures(res, out, sc.id, setup))
+    def figures() -> list[Path]:
+        from teletune.figures import teleop_figures
+
+        return teleop_figures(res, out, sc.id, setup)
+
+    files = _write_outputs(res, out, figures)
     summary = teleop_summary(sc, res, wall, built)
     summary["files"] = [str(f) for f in files]
     g = summary["g_final"]
