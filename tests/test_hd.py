@@ -258,8 +258,9 @@ def test_commands_reach_an_omni_worker_and_a_stop_zeroes_the_device_within_10_ms
             # in effect soon after being queued (before the fix: never): a tick, and the queue's own
             # delivery, the parent's feeder thread and a pipe. That delivery is the parent's: 37-38
             # ticks were seen in a full suite run on this 2-core VM (the test process busy), a few
-            # when idle; 100 ticks bounds it on a loaded host
-            assert applied(seq).tick - k <= 100
+            # when idle, 102 in a clean-clone run with a busy process beside it; 300 ticks bound it
+            # on a loaded host (a starved queue, the bug this tests, never applies it at all)
+            assert applied(seq).tick - k <= 300
         t_ask = time.monotonic_ns()
         h.send({"type": "stop"})
         assert h.wait(10)
