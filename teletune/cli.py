@@ -296,6 +296,7 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
         bar.close()
     wall = time.perf_counter() - t0
     out = Path(args.out or f"out/{sc.id}")
+
     def figures() -> list[Path]:
         from teletune.figures import teleop_figures
 
