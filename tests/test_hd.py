@@ -192,15 +192,26 @@ def test_a_wall_the_slave_presses_on_is_felt_on_the_omni(fake_lib, tmp_path, mon
     K = 200.0
     wall = {"type": "half_space", "point": list(xm + 0.5 * d0 * normal), "normal": list(normal),
             "stiffness": K, "damping": 2.0}
-    walled, cols2 = _teleop_on_the_omni(fake_lib, tmp_path / "wall", wall)
+    # 8 s, and the quietest 0.2 s of the last 4 (the slave's largest speed in it): with the
+    # deadlines the Omni's Python tick misses (about a tenth of them here, more under load) the
+    # contact can bounce for a while before it settles (16 mm off the wall at 3.2 s in one run)
+    walled, cols2 = _teleop_on_the_omni(fake_lib, tmp_path / "wall", wall, seconds=8.0)
     assert cols2 == cols
-    end = slice(-200, None)  # the last 0.2 s, at rest
+    xs_all = col(walled, cols, "x")[:, 3:]
+    t_all = col(walled, cols, "t")[:, 0]
+    speed = np.linalg.norm(np.diff(xs_all, axis=0), axis=1) / np.maximum(np.diff(t_all), 1e-9)  # [m/s]
+    starts = range(len(speed) - 4000, len(speed) - 200 + 1, 50)
+    s0 = min(starts, key=lambda i: speed[i : i + 200].max())
+    # at rest there: under 5 mm/s, so the wall's damping (2 N s/m) adds under 0.01 N to a contact
+    # force of about 0.09 N (1-2 mm/s is seen idle and under load: the held torques of missed ticks)
+    assert speed[s0 : s0 + 200].max() < 5e-3, speed[s0 : s0 + 200].max()
+    end = slice(s0 + 1, s0 + 201)  # the window's rows
     f = col(walled, cols, "f_env")[end].mean(axis=0)
     assert np.linalg.norm(f) > 0.02 and f @ normal > 0.9 * np.linalg.norm(f), (f, normal)  # the wall pushes the slave back
     depth = -(col(walled, cols, "x")[end, 3:].mean(axis=0) - np.array(wall["point"])) @ normal
     assert depth == pytest.approx(np.linalg.norm(f) / K, rel=0.1), (depth, f)  # in by what its stiffness implies
     tau_m = col(walled, cols, "tau")[end, :3].mean(axis=0)  # what the Omni was sent [N m]
-    qm = col(walled, cols, "q")[-1, :3]
+    qm = col(walled, cols, "q")[end][-1, :3]
     # the master's task-space force from the law [N], its gravity compensation taken out (the
     # stand-in has no gravity: the hand holds that part)
     F_m = np.linalg.solve(omni.jacobian(qm).T, tau_m - omni.gravity(qm))
