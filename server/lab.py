@@ -566,23 +566,27 @@ class Lab:
             raise BadRequest(scenarios.describe_errors(exc)) from None
         self._claim(eid, lv, client)
         applied: list[int] = []  # the worker tick of each command's Applied event
+
+        def send(cmd: msg.Command) -> None:
+            applied.append(self._send(lv, cmd).tick)
+
         with self._slot(lv):
             old = dict(lv.walls)
             for name in old:
                 if name not in models:
-                    applied.append(self._send(lv, msg.WallRemove(name=name)).tick)
+                    send(msg.WallRemove(name=name))
                     lv.walls.pop(name, None)
             for name, model in models.items():
                 d = model.model_dump(mode="json")
                 if name not in old:
-                    applied.append(self._send(lv, msg.WallAdd(name=name, wall=model)).tick)
+                    send(msg.WallAdd(name=name, wall=model))
                 elif old[name] != d:
                     if old[name]["type"] == d["type"]:
                         fields = {k: v for k, v in d.items() if k != "type" and old[name].get(k) != v}
-                        applied.append(self._send(lv, msg.WallUpdate(name=name, fields=msg.WallFields(**fields))).tick)
+                        send(msg.WallUpdate(name=name, fields=msg.WallFields(**fields)))
                     else:
-                        applied.append(self._send(lv, msg.WallRemove(name=name)).tick)
-                        applied.append(self._send(lv, msg.WallAdd(name=name, wall=model)).tick)
+                        send(msg.WallRemove(name=name))
+                        send(msg.WallAdd(name=name, wall=model))
                 lv.walls[name] = d
         # applied_tick: from this worker tick on every wall of the body acts (None: nothing changed)
         return {"walls": lv.walls, "applied_tick": max(applied) if applied else None}

@@ -45,6 +45,12 @@ def wait_until(cond, timeout=60.0, what="the condition"):
         time.sleep(0.05)
 
 
+def wait_tick(c, eid, tick):
+    """Until the recording reaches the loop's tick ``tick`` (the worker's own count)."""
+    return wait_until(lambda: (lambda d: d if len(d["tick"]) and d["tick"][-1] >= tick else None)(recorded(c, eid, "tick")),
+                      what=f"the recording at tick {tick}")
+
+
 def wait_loop_time(c, eid, t_end):
     """Until the recording reaches the loop's time t_end [s] (the loop's own clock)."""
     return wait_until(lambda: (lambda d: d if len(d["t"]) and d["t"][-1] >= t_end else None)(recorded(c, eid, "t")),
@@ -92,8 +98,7 @@ def test_put_walls_acts_in_the_telemetry(server):
         # from the tick the worker applied the removal on (the recording file lags the loop, so
         # its last row is no time reference under load)
         tick_off = r["applied_tick"]
-        wait_until(lambda: (lambda d: len(d["tick"]) and d["tick"][-1] >= tick_off + 2000)(recorded(c, eid, "tick")),
-                   what="two seconds recorded after the removal")
+        wait_tick(c, eid, tick_off + 2000)  # two seconds recorded after the removal
         d = recorded(c, eid, "tick,x,f_env")
         after = d["tick"] >= tick_off
         assert d["tick"][-1] >= tick_off + 2000 and (~after).sum() > 0
@@ -202,8 +207,7 @@ def test_reset_fault_over_rest_clears_the_fault(tmp_path):
         r = c.post(f"/api/experiments/{eid}/reset_fault")
         assert r.status_code == 200, r.text
         tick = r.json()["applied_tick"]  # the recording file lags the loop: the worker's tick is the reference
-        wait_until(lambda: (lambda d: len(d["tick"]) and d["tick"][-1] >= tick + 200)(recorded(c, eid, "tick")),
-                   what="0.2 s recorded after the reset")
+        wait_tick(c, eid, tick + 200)  # 0.2 s recorded after the reset
         rec = recorded(c, eid, "tick,fault")
         after = rec["tick"] >= tick
         assert (~after).sum() and rec["fault"][~after][-1] == 1  # latched until the reset's tick
