@@ -815,16 +815,46 @@ def test_compiled_tick_equals_the_python_tick(scenario, overrides):
     assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
 
 
+def _replayed(spec, ticks, T):
+    """The experiment of ``spec`` ticked in this process at the deadlines ``ticks`` (the ones a
+    worker ran, gaps and all), with the dt the loop gives each tick: the rows (len(ticks), width)."""
+    from server.experiment import build
+
+    exp = build(ExperimentSpec(**spec))
+    rows, prev = [], -1
+    for k in ticks.astype(int):
+        dt = (k - prev) * T if prev >= 0 else 0.0
+        rows.append(exp.tick(int(k), k * T, dt, (0.0, k * T, 0, 0)).copy())
+        prev = k
+    return np.array(rows)
+
+
 def test_simulated_device_at_4_khz(tmp_path):
-    data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0, "out": str(tmp_path)})
+    """At 4 kHz (a 25 us late limit) a loaded host makes the worker skip deadlines, and a long
+    skip early in the run is a long zero-order hold of a large coordination torque: a 100 ms
+    stall at the start (SIGSTOP) leaves x_E(0.5 s)/x_E(0) at 0.12 where (7.14) gives 0.37, as
+    it should. So the worker is checked against its own ticks, replayed in this process (equal
+    to rounding whatever it missed), and (7.14) against the same experiment run at every
+    deadline."""
+    spec = {"scenario": "ch7-teleop-offset", "duration": 0.5, "rate": 4000.0}
+    T = 1 / 4000.0
+    data, cols, _, h = _run({**spec, "out": str(tmp_path)})
     fin = h.finished
     h.close()
-    _ticks_ok(data, cols, 1 / 4000.0, 2000, fin.missed)
+    _ticks_ok(data, cols, T, 2000, fin.missed)
     st = loop_stats(data, cols, 4000.0, fin.missed)
     assert st["ticks"] + st["missed_ticks"] == 2000
-    xE = _col(data, cols, "xE_norm")[:, 0]
-    t = _col(data, cols, "t")[:, 0]
-    assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * t[-1]), rel=0.1)  # (7.14), as at 1 kHz
+    k = _col(data, cols, "tick")[:, 0]
+    replay = _replayed(spec, k, T)
+    # roundoff accumulating at most linearly over the N ticks (tests/test_lockstep.py's 30 N eps)
+    bound = 30 * len(k) * np.finfo(float).eps
+    for name in ("xE_norm", "q", "qd", "tau"):
+        idx = [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]
+        d = np.abs(data[:, idx] - replay[:, idx]).max() / np.abs(replay[:, idx]).max()
+        assert d <= bound, f"{name}: {d:.2e} relative to the replay of the worker's ticks (bound {bound:.1e})"
+    every = _replayed(spec, np.arange(2000.0), T)
+    xE = every[:, cols.index("xE_norm")]
+    assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * 1999 * T), rel=0.1)  # (7.14), as at 1 kHz
     from server.recorder import LiveStats
 
     live = LiveStats(cols, 4000.0)
