@@ -199,7 +199,8 @@ def _ticks_ok(data, cols, T, n_deadlines, missed):
 
 
 def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
-    data, cols, _, h = _run({"scenario": "ch7-teleop-offset", "duration": 1.5, "out": str(tmp_path)})
+    spec = {"scenario": "ch7-teleop-offset", "duration": 1.5}
+    data, cols, _, h = _run({**spec, "out": str(tmp_path)})
     assert h.info.compiled_loop  # the whole loop compiled (server/_fast_loop.py)
     fin = h.finished
     h.close()
@@ -210,11 +211,17 @@ def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     assert _col(data, cols, "tick")[0, 0] <= 5
     stats = loop_stats(data, cols, 1000.0, fin.missed)
     assert stats["ticks"] + stats["missed_ticks"] == 1500 and stats["ticks"] == len(data)
-    t = _col(data, cols, "t")[:, 0]
     xE = _col(data, cols, "xE_norm")[:, 0]
     assert xE[0] == pytest.approx(0.0362, abs=1e-3)
-    # coordinating: (7.14) with K_p/K_v = 2 /s predicts x_E(t) = x_E(0) exp(-2 t) (0.048 seen offline at 1.5 s)
-    assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * t[-1]), rel=0.1)
+    # coordinating: (7.14) with K_p/K_v = 2 /s predicts x_E(t) = x_E(0) exp(-2 t) (0.048 seen
+    # offline at 1.5 s), checked on the same experiment ticked at every deadline in this
+    # process: a long host stall early in the worker's run holds the large first torque and
+    # moves x_E off (7.14), as it should (see the 4 kHz test). The worker must equal its own
+    # ticks replayed, gaps and all.
+    _as_replayed(data, cols, spec, 1e-3)
+    every = _replayed(spec, np.arange(1500.0), 1e-3)
+    xE_every = every[:, cols.index("xE_norm")]
+    assert xE_every[-1] / xE_every[0] == pytest.approx(np.exp(-2.0 * 1.499), rel=0.1)
 
 
 def _law_time(data, cols, rate=1000.0):
@@ -829,6 +836,17 @@ def _replayed(spec, ticks, T):
     return np.array(rows)
 
 
+def _as_replayed(data, cols, spec, T):
+    """The worker's record equals its ticks replayed in this process (:func:`_replayed`), to
+    roundoff accumulating at most linearly over the N ticks (tests/test_lockstep.py's 30 N eps)."""
+    replay = _replayed(spec, _col(data, cols, "tick")[:, 0], T)
+    bound = 30 * len(data) * np.finfo(float).eps
+    for name in ("xE_norm", "q", "qd", "tau"):
+        idx = [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]
+        d = np.abs(data[:, idx] - replay[:, idx]).max() / np.abs(replay[:, idx]).max()
+        assert d <= bound, f"{name}: {d:.2e} relative to the replay of the worker's ticks (bound {bound:.1e})"
+
+
 def test_simulated_device_at_4_khz(tmp_path):
     """At 4 kHz (a 25 us late limit) a loaded host makes the worker skip deadlines, and a long
     skip early in the run is a long zero-order hold of a large coordination torque: a 100 ms
@@ -844,14 +862,7 @@ def test_simulated_device_at_4_khz(tmp_path):
     _ticks_ok(data, cols, T, 2000, fin.missed)
     st = loop_stats(data, cols, 4000.0, fin.missed)
     assert st["ticks"] + st["missed_ticks"] == 2000
-    k = _col(data, cols, "tick")[:, 0]
-    replay = _replayed(spec, k, T)
-    # roundoff accumulating at most linearly over the N ticks (tests/test_lockstep.py's 30 N eps)
-    bound = 30 * len(k) * np.finfo(float).eps
-    for name in ("xE_norm", "q", "qd", "tau"):
-        idx = [i for i, c in enumerate(cols) if c == name or c.startswith(name + ".")]
-        d = np.abs(data[:, idx] - replay[:, idx]).max() / np.abs(replay[:, idx]).max()
-        assert d <= bound, f"{name}: {d:.2e} relative to the replay of the worker's ticks (bound {bound:.1e})"
+    _as_replayed(data, cols, spec, T)
     every = _replayed(spec, np.arange(2000.0), T)
     xE = every[:, cols.index("xE_norm")]
     assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * 1999 * T), rel=0.1)  # (7.14), as at 1 kHz
