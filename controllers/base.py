@@ -35,13 +35,14 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from functools import cached_property
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import pydantic
 from numpy.typing import NDArray
 
-from robots import Robot
+if TYPE_CHECKING:
+    from robots import Robot
 
 Array = NDArray[np.float64]
 

@@ -18,19 +18,18 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pydantic
-import scipy.linalg
 from pydantic import FiniteFloat
 
-from robots import Robot
-
-from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, rate_along
 from .null_space import CompiledTaskLaw
 from .subtasks import Subtask, evaluate_reference
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 
 class ExtendedJacobianOptions(pydantic.BaseModel):
@@ -51,7 +50,7 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
     summary = "Chapter 4: pseudo-inverse-free adaptive control with n - m sub-tasks (extended Jacobian)"
     Options = ExtendedJacobianOptions
     subtask_count = (1, 16)
-    law_id = L.CH4
+    kernel = "CH4"
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 2.0, "n", "extended error gain, diagonal of alpha", "(4.10)"),
         GainSpec("Kr", "N m s/rad", 0.0, 1000.0, 3.0, "n", "auxiliary error gain, diagonal of K_r", "(4.14)"),
@@ -86,6 +85,8 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
 
     def _reference_ra(self, q: Array, xd: Array, xd_dot: Array) -> tuple[Array, dict[str, Any]]:
         """J-bar^-1 (x-bar-dot_d + alpha e) of (4.10) [rad/s] and its parts, in NumPy."""
+        import scipy.linalg  # here, not at the top: validating a scenario needs no scipy
+
         rob, k = self.robot, self.robot.n - self.robot.m
         ys, Js = evaluate_reference(self.subtasks, rob, q)
         Jb = np.vstack([rob.jacobian(q), Js])  # (4.6)

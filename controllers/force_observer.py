@@ -20,13 +20,14 @@ how the Chapter 8 teleoperation law will use it and how the tests check it.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from robots import Robot
-
 from .base import Array, GainSchema, GainSpec, Law, LawOutput
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 OBSERVER_GAINS = (
     GainSpec("Kf", "1/s", 0.0, 1e4, 10.0, "n", "observer gain, diagonal of K_f", "(8.24)"),

@@ -10,16 +10,16 @@ With K_p = K_d = 0 and gravity compensation it is the pure gravity-compensation 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pydantic
 
-from robots import Robot
-
-from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput
 from .kernel import KernelLaw
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 
 class JointPDOptions(pydantic.BaseModel):
@@ -41,7 +41,7 @@ class JointPD(KernelLaw):
     Options = JointPDOptions
     ref_space = "joint"
     ref_order = 1
-    law_id = L.PD
+    kernel = "PD"
     gain_specs = (
         GainSpec("Kp", "N m/rad", 0.0, 1000.0, 1.0, "n", "proportional gain, diagonal of K_p"),
         GainSpec("Kd", "N m s/rad", 0.0, 100.0, 0.05, "n", "derivative gain, diagonal of K_d"),

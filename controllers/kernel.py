@@ -11,18 +11,24 @@ The compiled simulator (:mod:`sim._fast`) and the realtime worker's compiled tic
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from . import _laws as L
 from .base import Array, Law, LawOutput
+from .lazy import lazy_import
+
+if TYPE_CHECKING:
+    from . import _laws as L
+else:
+    L = lazy_import("controllers._laws")  # the compiled kernels: loaded when a law is first built
 
 
 class KernelLaw(Law):
     """A single-arm law with a compiled kernel (``law_id`` in :func:`controllers._laws.law_eval`)."""
 
-    law_id: int = 0
+    #: the name of the law's id in controllers._laws (CH3, CH4, CH5, CH6, PD)
+    kernel: ClassVar[str] = ""
     G: np.ndarray  # packed gains for the kernel (set by _pack)
     cfg: np.ndarray  # packed integer configuration
     S: np.ndarray  # sub-task rows (one zero row: none)
@@ -49,6 +55,11 @@ class KernelLaw(Law):
         assert isinstance(new, KernelLaw)
         new._pack()
         return new
+
+    @property
+    def law_id(self) -> int:
+        """The law's id in :func:`controllers._laws.law_eval` (the constant named ``kernel``)."""
+        return int(getattr(L, self.kernel))
 
     def kernel_params(self) -> tuple[Any, ...]:
         """(law id, the law robot's model id and packed parameters, packed gains G, configuration,

@@ -28,18 +28,18 @@ the exact-model Y phi has no F_d term: the law does not know that friction.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from robots import Robot
-
-from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, rate_along
 from .kernel import KernelLaw
 from .subtasks import Subtask, limits_array, pack
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 
 class CompiledTaskLaw(KernelLaw):
@@ -138,7 +138,7 @@ class NullSpaceLaw(CompiledTaskLaw):
     summary = "Chapter 3: task-space tracking with null-space control of one sub-task, exact model or adaptive"
     Options = NullSpaceOptions
     subtask_count = (0, 1)
-    law_id = L.CH3
+    kernel = "CH3"
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 2.0, "m", "task error gain, diagonal of alpha", "(3.3)"),
         GainSpec("Kr", "N m s/rad", 0.0, 1000.0, 3.0, "n", "auxiliary error gain, diagonal of K_r", "(3.9)"),

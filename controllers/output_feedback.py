@@ -25,15 +25,15 @@ reference raises and the kernel returns a non-finite torque: both are faults in 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from robots import Robot
-
-from . import _laws as L
 from .base import Array, GainSpec, LawOutput, require_non_redundant
 from .kernel import KernelLaw
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 
 def sdu(A: Array) -> tuple[Array, Array, Array]:
@@ -71,7 +71,7 @@ class OutputFeedbackLaw(KernelLaw):
     )
     ref_space = "task"
     ref_order = 1
-    law_id = L.CH6
+    kernel = "CH6"
     summary = "Chapter 6: robust output feedback (position only) with a high-gain observer"
     gain_specs = (
         GainSpec("K", "N m s/m", 0.0, 1000.0, 3.0, "n", "control gain, diagonal of K", "(6.7)"),

@@ -59,16 +59,21 @@ Chapter 8 will supply an estimate where no sensor exists.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pydantic
 
-from robots.pair import PairRobot
-
-from . import _teleop
 from .base import OPTIONS_CONFIG, Array, GainSchema, GainSpec, Law, LawOutput
+from .lazy import lazy_import
 from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
+
+if TYPE_CHECKING:
+    from robots.pair import PairRobot
+
+    from . import _teleop
+else:
+    _teleop = lazy_import("controllers._teleop")  # the compiled kernel: loaded when the law is first built
 
 _EMPTY = np.zeros(0)
 
@@ -161,6 +166,8 @@ class PassiveDecompositionLaw(Law):
         projector: str = "thesis",
         mapping: Any = None,
     ):
+        from robots.pair import PairRobot
+
         if not isinstance(robot, PairRobot):
             raise TypeError(f"{self.name} needs a robots.pair.PairRobot, got {type(robot).__name__}")
         if robot.n1 != robot.master.m or robot.n2 < robot.master.m:

@@ -31,17 +31,17 @@ reported as such.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from robots import Robot
-
-from . import _laws as L
 from .base import OPTIONS_CONFIG, Array, GainSpec, LawOutput, require_non_redundant
 from .kernel import KernelLaw
+
+if TYPE_CHECKING:
+    from robots import Robot
 
 
 class RobustOptions(pydantic.BaseModel):
@@ -68,7 +68,7 @@ class RobustLaw(KernelLaw):
     Options = RobustOptions
     ref_space = "task"
     ref_order = 1
-    law_id = L.CH5
+    kernel = "CH5"
     gain_specs = (
         GainSpec("alpha", "1/s", 0.0, 1000.0, 10.0, "n", "task error gain, diagonal of alpha", "(5.3)"),
         GainSpec("K", "N m s/rad", 0.0, 100.0, 0.05, "n", "feedback gain, diagonal of K", "(5.14)"),

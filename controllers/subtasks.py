@@ -14,14 +14,19 @@ from __future__ import annotations
 import dataclasses
 import typing
 from collections.abc import Sequence
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 import pydantic
 
-from robots import Robot
+from .lazy import lazy_import
 
-from . import _laws as L
+if TYPE_CHECKING:
+    from robots import Robot
+
+    from . import _laws as L
+else:
+    L = lazy_import("controllers._laws")  # the compiled kernels: loaded when a law first runs
 
 
 class SubtaskError(ValueError):

@@ -25,13 +25,30 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pydantic
 
-from .build import ArmSetup, ScenarioError, TargetPath, TeleopSetup, build
+from .errors import ScenarioError
 from .files import FileRefused, confine, named_files
 from .models import SCENARIO, ArmScenario, TeleopScenario
+
+if TYPE_CHECKING:
+    from .setups import ArmSetup, TargetPath, TeleopSetup, build
+
+#: loaded from scenarios.setups on first use: building a scenario loads its robots and kernels;
+#: loading, parsing and validating one does not (the command line's errors answer at once)
+_FROM_SETUPS = {"ArmSetup", "TargetPath", "TeleopSetup", "build"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FROM_SETUPS:
+        from . import setups
+
+        value = globals()[name] = getattr(setups, name)  # once: later lookups find it here
+        return value
+    raise AttributeError(f"module 'scenarios' has no attribute {name!r}")
+
 
 Scenario = ArmScenario | TeleopScenario
 
@@ -153,6 +170,8 @@ def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str], files:
     out = _merged(sc, sets)
     if files is not None:
         out = _confine(out, files)
+    from .setups import build
+
     build(out)  # validate everything that depends on the robots now
     return out
 
@@ -213,6 +232,8 @@ def _parse_set(item: str) -> tuple[str, Any]:
 
 
 def _gain_listing(sc: Scenario) -> str:
+    from .setups import build
+
     try:
         return build(sc).law.schema.listing()
     except Exception:  # the scenario itself does not build: nothing to list

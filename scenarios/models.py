@@ -60,7 +60,7 @@ class _ScenarioMethods:
 
     def build(self) -> Any:
         """The typed setup that runs (see :func:`scenarios.build`)."""
-        from .build import build
+        from .setups import build
 
         return build(self)  # type: ignore[arg-type]
 

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .build import ArmSetup, TeleopSetup, build
 from .models import ArmScenario, TeleopScenario
+from .setups import ArmSetup, TeleopSetup, build
 
 
 @dataclasses.dataclass

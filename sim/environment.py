@@ -22,15 +22,20 @@ period T are passive when the device's physical damping b satisfies b > K T / 2 
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from robots import Robot
+from controllers.lazy import lazy_import
 
-from . import _plant
+if TYPE_CHECKING:
+    from robots import Robot
+
+    from . import _plant
+else:
+    _plant = lazy_import("sim._plant")  # the compiled plant: loaded when a wall is first packed
 
 Array = np.ndarray
 

@@ -29,14 +29,11 @@ if TYPE_CHECKING:
 
 
 def _input_errors() -> tuple[type[Exception], ...]:
-    """The errors that mean bad input (exit code 2, the message on stderr)."""
-    from pydantic import ValidationError
-
-    from controllers import GainError
-    from robots import RobotError
-    from scenarios import ScenarioError
-
-    return (GainError, ScenarioError, RobotError, ValueError, KeyError, ValidationError)
+    """The errors that mean bad input (exit code 2, the message on stderr): every one of the
+    project's input errors (GainError, ScenarioError, RobotError, SubtaskError, pydantic's
+    ValidationError) is a ValueError, an unknown name a KeyError. Named by their bases so that
+    an error answers without importing the packages that define them (the robots' kernels)."""
+    return (ValueError, KeyError)
 
 
 def _cmd_robots(args: argparse.Namespace) -> int:
@@ -203,8 +200,6 @@ def _sampled_defaults(sc: Any) -> Any:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     import scenarios
-    from scenarios.run import arm_summary
-    from sim import SimulationError, simulate
 
     if getattr(args, "realtime", False):
         return _run_realtime(args)
@@ -224,6 +219,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     if isinstance(built, scenarios.TeleopSetup):
         return _run_teleop(args, sc, built)
+    from scenarios.run import arm_summary  # after the input is checked: these load the kernels
+    from sim import SimulationError, simulate
+
     robot, law, kw = built.robot, built.law, built.sim_kwargs()
     if kw["mode"] == "sampled":
         warn = sampled_gain_warning(robot, law, built.q0, float(kw["rate"]))

@@ -47,6 +47,23 @@ def test_the_command_line_runs_as_a_process_and_answers_a_bad_name():
     assert p.returncode == 0 and "ch8-teleop-redundant" in {r["id"] for r in json.loads(p.stdout)}, p.stderr
 
 
+@pytest.mark.parametrize("args, says", [
+    (["run", "ch9-nope"], "unknown scenario 'ch9-nope'"),
+    (["run", "ch3-emk", "--set", "gains.Kr=abc"], "gains.Kr = 'abc'; allowed: a valid number"),
+    (["run", "ch3-emk", "--duration", "-1"], "duration = -1.0"),
+])
+def test_an_input_error_answers_without_loading_the_kernels(args, says):
+    """The scenario's name, the TOML and the types are checked before anything loads the
+    compiled kernels or scipy (issue 24: an error in about the time of ``import numpy,
+    pydantic``; the time is measured by benchmarks/fresh_clone.py, not here)."""
+    code = ("import sys\nfrom teletune.cli import main\nrc = main(sys.argv[1:])\n"
+            "print([m for m in ('numba', 'scipy.linalg', 'robots', 'controllers._laws', 'sim._plant') "
+            "if m in sys.modules and type(sys.modules[m]).__name__ != '_LazyModule'], rc)")  # a lazy one: not run
+    p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+    assert says in p.stderr, p.stderr
+    assert p.stdout.split() == ["[]", "2"], p.stdout
+
+
 def test_scenarios_lists_the_thesis_studies():
     p = teletune("scenarios", "--json")
     assert p.returncode == 0, p.stderr

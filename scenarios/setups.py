@@ -42,12 +42,9 @@ from sim.operator import (
 from sim.teleop import Teleop
 
 from . import models as M
+from .errors import ScenarioError
 
 Array = np.ndarray
-
-
-class ScenarioError(ValueError):
-    """A bad scenario file, model or override: names the key, the value and what is allowed."""
 
 
 THESIS_TRAJECTORIES = {"3.40": thesis_3_40, "4.27": thesis_4_27, "5.39": thesis_5_39, "6.11": thesis_6_11}
