@@ -30,11 +30,9 @@ from pydantic import ConfigDict, Field
 
 import scenarios
 from controllers import GainError
-from robots import RobotError
 
 from . import messages as msg
 from . import recording
-from .devices import DeviceUnavailable
 from .offline import OfflineRun
 from .session import DeviceBusy, Session, SessionManager
 from .spec import DeviceName, ExperimentSpec, WorkerConfig
@@ -205,7 +203,7 @@ class Lab:
             raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
         except scenarios.ScenarioFileRefused as exc:
             raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
-        except (scenarios.ScenarioError, GainError, RobotError, ValueError, KeyError) as exc:
+        except (scenarios.ScenarioError, GainError, ValueError, KeyError) as exc:  # a RobotError is a ValueError
             raise BadRequest(str(exc).strip("'\"")) from None
 
     def add_scenario(self, body: Mapping[str, Any]) -> scenarios.Scenario:
@@ -349,6 +347,8 @@ class Lab:
         out = self.folder(eid)
         out.mkdir(parents=True, exist_ok=True)
         if row.mode == "realtime":
+            from .devices import DeviceUnavailable  # here: the devices load the robots' models
+
             try:
                 spec = ExperimentSpec(scenario=req["scenario"], device=row.device, rate=row.rate_hz,
                                       duration=row.duration_s)

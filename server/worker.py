@@ -38,12 +38,18 @@ import signal
 import threading
 import time
 import traceback
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from . import _fast_loop, telemetry
+from controllers.lazy import lazy_import
+
 from . import messages as msg
-from .experiment import probe
+from . import telemetry
 from .spec import ExperimentSpec, WorkerConfig
+
+if TYPE_CHECKING:
+    from . import _fast_loop
+else:  # the compiled loop: loaded by the worker process, not by the server that starts it
+    _fast_loop = lazy_import("server._fast_loop")
 
 MAX_COMMANDS_PER_TICK = 4
 COMMAND_BUDGET_NS = 150_000  # [ns] from the start of a tick's command intake: after the first command, no more past it
@@ -381,6 +387,8 @@ class WorkerHandle:
         self.config = config or WorkerConfig()
         # build once in the parent: validates the scenario and gives the law's schema and the
         # telemetry layout (no devices are opened here)
+        from .experiment import probe  # builds the scenario: loads its robots and kernels
+
         self._probe = probe(self.spec, self.config)
         self.width = self._probe["width"]
         self.law = self._probe["law"]
