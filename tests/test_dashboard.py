@@ -362,7 +362,14 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     d2[2:] = (tau[2:] - tau[1:-1]) - (tau[1:-1] - tau[:-2]) * g[1:] / g[:-1]
     g1, g0 = g[k - 1], g[k - 2]
     step = d2[k]
-    smooth = np.abs(d2[k - 60:k]).max()  # the same gap-aware difference on the rows before
+    # the same difference on the last 60 rows before, each one tick after the two before it: across
+    # a gap of g ticks the extrapolation is off by the curvature times g^2 (a loaded clean-clone
+    # run failed on a 7e-5 N m "smooth" change, 500 times the usual 1e-7; 30 rows cut out of a
+    # passing run's window give 8.4e-5)
+    even = np.flatnonzero((np.arange(len(tau)) < k) & (np.arange(len(tau)) >= 2)
+                          & np.r_[False, False, (g[1:] == 1) & (g[:-1] == 1)])
+    assert len(even) >= 30, f"only {len(even)} evenly spaced rows before the applied tick"
+    smooth = np.abs(d2[even[-60:]]).max()
     assert abs(r1[k]) * 0.5 > 40 * smooth  # the step is visible
     assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
     # A deadline missed right before the applied tick (g1 or g0 > 1, seen in CI) held the old
