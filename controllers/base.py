@@ -10,7 +10,7 @@ A law is a pure computation (computed apart from acting):
 * ``z`` the law's internal state, shape (n_z,) (parameter estimates, integrals, observers);
 * ``tau`` joint torque [N m], shape (n,); ``zdot`` dz/dt, shape (n_z,);
 * ``diag`` named diagnostics (errors, sub-task values, Lyapunov functions, ...), scalars or
-  arrays, recorded by the simulator and, later, streamed as telemetry.
+  arrays, recorded by the simulator and streamed as the worker's telemetry.
 
 The same law runs in the continuous simulator (zdot integrated with the plant), in the sampled
 simulator and realtime loop (z advanced once per sample), and in tests. Only the loop applies
@@ -18,7 +18,7 @@ torques to a device.
 
 Gains: each law declares its gains as a tuple of :class:`GainSpec` (name, unit, range, default,
 size). That one declaration drives validation (:meth:`GainSchema.validate`), the pydantic model
-used by the REST API (:meth:`GainSchema.model`) and, later, the dashboard's sliders
+used by the REST API (:meth:`GainSchema.model`) and the dashboard's sliders
 (:meth:`GainSchema.describe`).
 
 Options: each law declares its other settings (adaptive or not, the null-space variant, the

@@ -52,8 +52,8 @@ kernel of ``controllers._teleop`` (a few microseconds); :meth:`reference_compute
 law in plain NumPy (~0.3 ms), used for URDF arms and as the tests' reference.
 
 Reference input: the measured external joint torques, ``ref[0] = [tau_f1; tau_f2]`` (2n,) [N m]
-(human on the master, environment on the slave; (7.13) needs tau_fE). The force observer of
-Chapter 8 will supply an estimate where no sensor exists.
+(human on the master, environment on the slave; (7.13) needs tau_fE). Where no sensor exists,
+the force observer of Chapter 8 (:mod:`controllers.force_observer`, (8.22)-(8.24)) estimates it.
 """
 
 from __future__ import annotations

@@ -239,11 +239,6 @@ class Robot:
         qd = np.asarray(qd, float)
         return 0.5 * float(qd @ self.mass(q) @ qd) + self.potential(q)
 
-    def mass_dot(self, q: Array, qd: Array) -> Array:
-        """dM/dt along (q, qd), shape (n, n): C + C^T for the Christoffel C (Property 4)."""
-        C = self.coriolis(q, qd)
-        return C + C.T
-
     def _P_kin(self, phi_kin: Array | None) -> Array:
         if phi_kin is None:
             return self.P

@@ -209,13 +209,6 @@ class TeleopLaw(PassiveDecompositionLaw.Options):  # type: ignore[misc, valid-ty
 
     type: Literal["ch7-passive-decomposition"] = "ch7-passive-decomposition"
 
-    @pydantic.model_validator(mode="before")
-    @classmethod
-    def _alias(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("type") == "passive-decomposition":  # the files' short name
-            data = {**data, "type": "ch7-passive-decomposition"}
-        return data
-
 
 class Mapping(_Model):
     """The master-to-slave task mapping: the offset that puts both start poses into

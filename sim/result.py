@@ -41,10 +41,6 @@ class SimResult:
     def recorder(robot: Any, law: Any, opts: Any, **info: Any) -> _Recorder:
         return _Recorder(robot, law, opts, info)
 
-    @property
-    def n_samples(self) -> int:
-        return len(self.t)
-
     def head(self, k: int) -> SimResult:
         """The first ``k`` samples (e.g. a run cut where a stop rule first held)."""
         return dataclasses.replace(

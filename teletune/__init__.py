@@ -1,7 +1,8 @@
 """teletune: teleoperation and live controller tuning for robot arms.
 
 Packages: ``robots`` (bodies), ``controllers`` (laws), ``sim`` (closed-loop simulator),
-``server`` (realtime worker, API, dashboard: coming), ``teletune`` (command line).
+``scenarios`` (typed studies), ``server`` (realtime worker, API, store, dashboard), ``teletune``
+(command line and figures).
 """
 
 __version__ = "0.1.0"
