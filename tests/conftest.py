@@ -96,13 +96,17 @@ def _pg_bin(name: str) -> str:
 
 
 @pytest.fixture(scope="session")
-def postgres_url(tmp_path_factory):
+def postgres_url():
     """A real PostgreSQL server of the tests' own: initdb and pg_ctl on a free loopback port,
     as an unprivileged user (postgres refuses to run as root), removed afterwards."""
     import os
+    import tempfile
     import time
 
-    base = tmp_path_factory.mktemp("pg")
+    # its own directory, not pytest's numbered basetemp: another pytest session started meanwhile
+    # (a developer's second run) deletes all but the three newest basetemps, this server's data
+    # directory with them, and pg_ctl then cannot stop it (seen: a postgres left running)
+    base = Path(tempfile.mkdtemp(prefix="teletune-pg-"))
     data, sock = base / "data", base / "sock"
     sock.mkdir()
     prefix: list[str] = []
@@ -127,6 +131,7 @@ def postgres_url(tmp_path_factory):
     opts = f"-p {port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off"
     subprocess.run([*prefix, _pg_bin("pg_ctl"), "-D", str(data), "-o", opts, "-l", str(base / "log"), "-w", "start"],
                    check=True, capture_output=True)
+    postmaster = int((data / "postmaster.pid").read_text().split()[0])
     try:
         url = f"postgresql://teletune@127.0.0.1:{port}/postgres"
         deadline = time.monotonic() + 30
@@ -146,4 +151,9 @@ def postgres_url(tmp_path_factory):
         yield url
     finally:
         subprocess.run([*prefix, _pg_bin("pg_ctl"), "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        try:  # whatever pg_ctl managed, the server is gone before its files are (if that pid is still it)
+            if str(data).encode() in Path(f"/proc/{postmaster}/cmdline").read_bytes():
+                os.kill(postmaster, signal.SIGKILL)
+        except OSError:
+            pass
         shutil.rmtree(base, ignore_errors=True)
