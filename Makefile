@@ -9,7 +9,7 @@ PY     := $(VENV)/bin/python
 # again, 4.7 s each time here. An empty value means "write" to Python.
 export PYTHONDONTWRITEBYTECODE :=
 
-.PHONY: run test install system-test-deps lint bench fuzz
+.PHONY: run test install system-test-deps lint bench fuzz docs
 
 # What the dashboard needs (the test-only packages come with `make test`)
 $(VENV)/.installed: pyproject.toml
@@ -50,7 +50,14 @@ system-test-deps:
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
 	$(PY) -m pytest --ignore=tests/test_dashboard.py; a=$$?; \
 	$(PY) -m pytest tests/test_dashboard.py; b=$$?; \
-	test $$a -eq 0 -a $$b -eq 0
+	$(MAKE) --no-print-directory docs; c=$$?; \
+	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0
+
+# The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference
+# fails the build (make test runs it, so CI does). The equations page must be current.
+docs: $(VENV)/.installed-test
+	$(PY) scripts/equations.py --check
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir site
 
 lint: install
 	$(VENV)/bin/ruff check robots controllers sim scenarios server teletune tests benchmarks examples

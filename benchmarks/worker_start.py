@@ -4,7 +4,7 @@
 Measured from the moment a caller with a validated spec asks for a worker (``WorkerHandle``:
 the parent's probe, the spawn or the hand-over, the worker's build and warm-up ticks) to the
 first telemetry record in the ring. numba's cache is warm in both (the first run after an
-install compiles; see the README). The warm worker's own warm-up happens before it is used and
+install compiles; see docs/benchmarks.md). The warm worker's own warm-up happens before it is used and
 is reported apart. Target: warm at most 0.5 s.
 
     .venv/bin/python benchmarks/worker_start.py [--rounds 5]

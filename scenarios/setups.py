@@ -85,7 +85,7 @@ class ArmSetup:
 @dataclasses.dataclass(frozen=True)
 class TeleopSetup:
     """A built teleoperation scenario: the :class:`sim.teleop.Teleop` (pair, law, operator,
-    walls, observer, channel) and the pair's initial joints q0 = [theta_1; theta_2] [rad]."""
+    walls, observer, channel) and the pair's initial joints q0 = (theta_1, theta_2) [rad], stacked."""
 
     scenario: M.TeleopScenario
     teleop: Teleop

@@ -20,7 +20,7 @@ The file
 Chunks are zstd-compressed and closed at every :meth:`McapSink.flush`, which the recorder
 calls every 50 ms: a file cut short (the server killed) stays readable up to its last complete
 chunk, so at most the last 100 ms are lost. Why protobuf and not JSON: ``benchmarks/recording.py``
-(README, "Recordings"): the same rows in a tenth of the time and half the bytes.
+(docs/rest.md, "Recordings"): the same rows in a tenth of the time and half the bytes.
 """
 
 from __future__ import annotations

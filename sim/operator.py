@@ -4,7 +4,7 @@ Each operator model is a callable ``(t, q, qd) -> joint torque`` [N m] on one ar
 simulator's ``tau_ext`` (alone or summed with an :class:`sim.environment.Environment`):
 
 * :class:`SinusoidalForces`: joint torques a_i sin(2 pi f t + ph_i), e.g. Section 7.4's
-  tau_f1 = 1e-3 [sin, cos, sin](2 pi t);
+  tau_f1 = 1e-3 (sin, cos, sin) of 2 pi t;
 * :class:`VirtualCoupling`: a spring-damper from a target position to the end-effector,
   f = K (x_target - x) - B xdot, tau = J^T f; the browser's drag handle will move the target;
 * :class:`RecordedForce`: task-space forces from a CSV (t, f_1..f_m), linearly interpolated

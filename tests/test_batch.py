@@ -289,7 +289,7 @@ def test_stop_rules_cut_a_run_where_they_first_hold_and_plant_sweeps_keep_the_la
 
 def test_a_delay_study_is_a_sweep_over_the_channel():
     """ch7-teleop over channel delays 0, 20 and 100 ms (1 s each): the coordination error grows
-    with the delay (README: about 1e-3 mm at 5 ms, 0.3 mm at 100 ms over the full run), and
+    with the delay (docs/teleoperation.md: about 1e-3 mm at 5 ms, 0.3 mm at 100 ms over the full run), and
     each row equals the delay's run alone."""
     base = {"duration": 1.0}
     short = scenarios.with_overrides(scenarios.load("ch7-teleop"), base).model_dump(mode="json")

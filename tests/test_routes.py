@@ -223,7 +223,7 @@ def test_off_loopback_a_token_guards_every_route_the_websocket_cors_and_bodies(t
     """``teletune serve --host 10.254.0.1`` (an address of a private network namespace's own
     loopback device, so nothing leaves the machine: ``unshare -rn``, run by
     tests/offloopback_check.py inside it) generates and prints a token; the check asserts what
-    the README's security section says, and prints one line per rule."""
+    docs/rest.md's security rules say, and prints one line per rule."""
     import shutil
 
     if shutil.which("unshare") is None:

@@ -100,7 +100,7 @@ def test_energy_conserved_omni_with_gravity_and_elastic_stops(name):
     """With gravity the unforced Omni falls onto its stops (M is indefinite beyond them). With
     undamped stops the energy (including the stop springs) is conserved; the impacts limit RK4
     at 0.1 ms to about 5e-6 here (the stop forces are not smooth, so RK4 is not of order 4
-    through them and Richardson's estimate does not apply): the bound stays 1e-5 (see README)."""
+    through them and Richardson's estimate does not apply): the bound stays 1e-5 (see docs/testing.md)."""
     r = get_robot(name)
     drift, _, _ = _drift(r, r.home, np.array([0.3, -0.2, 0.1])[: r.n], HardStops(damping=0.0))
     assert drift < 1e-5
