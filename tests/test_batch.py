@@ -426,7 +426,10 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         assert exp["status"] == "finished"
         d = _wait(c, bid, lambda d: d["done"] >= 1, timeout=60)
         first = d["results"][0]
-        assert first["status"] == "finished" and first["sim_time_s"] == pytest.approx(0.3, abs=2e-3), first
+        # its duration (0.3 s, not the next run's 20 s): the last recorded tick is 299 at 1 kHz,
+        # earlier by a tick for each deadline a loaded host made it miss at the very end (0.297,
+        # two missed, in a loaded clean-clone run); 20 in a row would be a stall
+        assert first["status"] == "finished" and 0.299 - 0.020 <= first["sim_time_s"] <= 0.299 + 1e-9, first
         assert dt.datetime.fromisoformat(first["finished_at"]) > dt.datetime.fromisoformat(exp["ended_at"])
         # the 20 s run is under way: its recorder's raw file (in the run's own temporary folder)
         # holds 3000 rows of at least the loop's 11 columns (more than the 0.3 s runs ever do)
