@@ -96,6 +96,7 @@ def serve_to_health(py: Path, env: dict, cwd: Path, data: Path, runs: int = 3) -
 WARM_ROWS = [("warm teletune run ch3-emk --duration 1", ["run", "ch3-emk", "--duration", "1"], 4.0),
              ("teletune run no-such-scenario", ["run", "no-such-scenario"], 1.5),
              ("teletune run ch3-emk --duration nan", ["run", "ch3-emk", "--duration", "nan"], 1.5),
+             ("teletune run ch3-emk --set gains.Kr=abc", ["run", "ch3-emk", "--set", "gains.Kr=abc"], 1.5),
              ("teletune run ch3-emk --set gains.Kr=-1", ["run", "ch3-emk", "--set", "gains.Kr=-1"], 1.5)]
 
 
