@@ -11,6 +11,7 @@ The compiled simulator (:mod:`sim._fast`) and the realtime worker's compiled tic
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import cached_property
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -56,9 +57,10 @@ class KernelLaw(Law):
         new._pack()
         return new
 
-    @property
+    @cached_property
     def law_id(self) -> int:
-        """The law's id in :func:`controllers._laws.law_eval` (the constant named ``kernel``)."""
+        """The law's id in :func:`controllers._laws.law_eval` (the constant named ``kernel``),
+        looked up once per law (``compute`` reads it every tick)."""
         return int(getattr(L, self.kernel))
 
     def kernel_params(self) -> tuple[Any, ...]:

@@ -28,12 +28,11 @@ if TYPE_CHECKING:
     import numpy as np  # imported where used: a name error answers before numpy loads
 
 
-def _input_errors() -> tuple[type[Exception], ...]:
-    """The errors that mean bad input (exit code 2, the message on stderr): every one of the
-    project's input errors (GainError, ScenarioError, RobotError, SubtaskError, pydantic's
-    ValidationError) is a ValueError, an unknown name a KeyError. Named by their bases so that
-    an error answers without importing the packages that define them (the robots' kernels)."""
-    return (ValueError, KeyError)
+#: the errors that mean bad input (exit code 2, the message on stderr): every one of the
+#: project's input errors (GainError, ScenarioError, RobotError, SubtaskError, pydantic's
+#: ValidationError) is a ValueError, an unknown name a KeyError. Named by their bases so that
+#: an error answers without importing the packages that define them (the robots' kernels).
+INPUT_ERRORS: tuple[type[Exception], ...] = (ValueError, KeyError)
 
 
 def _cmd_robots(args: argparse.Namespace) -> int:
@@ -214,7 +213,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         sc = _load(args, extra)
         sc = _sampled_defaults(sc)
         built = scenarios.build(sc)
-    except _input_errors() as exc:
+    except INPUT_ERRORS as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
     if isinstance(built, scenarios.TeleopSetup):
@@ -328,7 +327,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
         session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
                           WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
-    except _input_errors() as exc:
+    except INPUT_ERRORS as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
     try:
@@ -410,7 +409,7 @@ def _cmd_delay(args: argparse.Namespace) -> int:
         base = list(args.set or []) + ([f"duration={args.duration!r}"] if args.duration else [])
         variants = [scenarios.with_overrides(sc, [*base, f"channel.delay={d!r}", f"channel.jitter={args.jitter!r}",
                                                   f"channel.loss={args.loss!r}"]) for d in delays]
-    except _input_errors() as exc:
+    except INPUT_ERRORS as exc:
         print(f"teletune delay: {exc}", file=sys.stderr)
         return 2
     runs: list[tuple[str, Any]] = []
