@@ -153,6 +153,10 @@ def _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2):
 # One loop per kernel, alike but for the tick they call: a loop that took its tick as an
 # argument would not be served from numba's cache (it compiled anew in every process). The ids
 # come as literals from the entry points of server._units, one per law and robot (pair).
+# The tick's structures are passed one by one, not as ``*args``: numba types a call with a
+# starred tuple with every literal argument made plain (int64), so the tick behind the loop
+# was compiled a second time with run-time ids, every law on every robot compiled in (about
+# half of a cold realtime start: benchmarks/compile_cost.py).
 
 
 @nb.njit(cache=True, nogil=True)
@@ -162,7 +166,8 @@ def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
-        status, fm1, fm2 = teleop_tick(m1, m2, sc, *args)
+        status, fm1, fm2 = teleop_tick(m1, m2, sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6],
+                                        args[7], args[8])
         r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
@@ -175,7 +180,7 @@ def run_arm(law_id, m, sc, args, rec, hcol, data, header, li, lf, buf):
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
             return r
-        status, fm1, fm2 = arm_tick(law_id, m, sc, *args)
+        status, fm1, fm2 = arm_tick(law_id, m, sc, args[0], args[1], args[2], args[3], args[4], args[5])
         r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r

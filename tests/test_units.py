@@ -90,3 +90,26 @@ def test_the_realtime_loops_release_the_gil():
     loops = [*_units.RUN_ARM.values(), *_units.RUN_TELEOP.values()]
     assert len(loops) == 36 and all(fn.targetoptions.get("nogil") is True for fn in loops)
     assert not any(fn.targetoptions.get("nogil") for fn in _units.ARM_TICK.values())  # the ticks need not
+
+
+def test_no_compiled_function_calls_with_a_starred_tuple():
+    """numba types a call ``f(id, *args)`` with every literal argument made plain (int64): the
+    callee is then compiled a second time with run-time ids, every law on every robot compiled
+    in (the realtime loops did this: a cold ch3 loop took 273 s instead of 60 s). So no
+    function of the compiled modules calls with ``*``."""
+    import ast
+
+    found = []
+    for pkg in ("robots", "sim", "controllers", "server"):
+        for path in sorted((ROOT / pkg).glob("*.py")):
+            tree = ast.parse(path.read_text())
+            for fn in ast.walk(tree):
+                if not isinstance(fn, ast.FunctionDef):
+                    continue
+                jitted = any("njit" in ast.unparse(d) or "nb.jit" in ast.unparse(d) for d in fn.decorator_list)
+                if not jitted:
+                    continue
+                for call in ast.walk(fn):
+                    if isinstance(call, ast.Call) and any(isinstance(a, ast.Starred) for a in call.args):
+                        found.append(f"{path.relative_to(ROOT)}:{call.lineno} {ast.unparse(call)[:80]}")
+    assert found == []
