@@ -22,12 +22,19 @@ from typing import Any
 import numpy as np
 
 from . import _rtclock
+from .cpus import usable_cpus
 
 PR_SET_TIMERSLACK = 29
+
+
 def realtime_setup(priority: int | None = 50, cpu: int | None = -1, timer_slack_ns: int = 1000) -> dict[str, Any]:
     """Apply what the OS allows; returns {"sched": ..., "cpu": ..., "timer_slack_ns": ...}.
 
-    priority None keeps the normal scheduler; cpu -1 means the last CPU, None no pinning.
+    priority None keeps the normal scheduler; cpu -1 means the last CPU, None no pinning. The
+    CPU is picked among the server's CPUs (:func:`usable_cpus`), not the parent's current set:
+    the parent moves itself off a worker's CPU (``WorkerHandle._leave_cpu``), and a second
+    worker that inherited that narrowed set pinned itself to the parent's one CPU, beside the
+    server and its other threads, with the worker's CPU left idle.
     """
     got: dict[str, Any] = {"sched": "other", "cpu": None, "timer_slack_ns": None}
     if priority is not None and hasattr(os, "sched_setscheduler"):
@@ -38,11 +45,16 @@ def realtime_setup(priority: int | None = 50, cpu: int | None = -1, timer_slack_
             pass
     if cpu is not None and hasattr(os, "sched_setaffinity"):
         try:
-            cpus = sorted(os.sched_getaffinity(0))
-            c = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else None
-            if c is not None:
-                os.sched_setaffinity(0, {c})
+            for cpus in (usable_cpus(), sorted(os.sched_getaffinity(0))):
+                c = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else None
+                if c is None:
+                    continue
+                try:
+                    os.sched_setaffinity(0, {c})
+                except OSError:  # not ours now (a cgroup changed): the current set's instead
+                    continue
                 got["cpu"] = c
+                break
         except (OSError, IndexError):
             pass
     try:

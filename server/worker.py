@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 from controllers.lazy import lazy_import
 
+from . import cpus as _cpus  # noqa: F401  (notes the server's CPUs before any worker narrows them)
 from . import messages as msg
 from . import telemetry
 from .spec import ExperimentSpec, WorkerConfig
@@ -461,7 +462,8 @@ class WorkerHandle:
     def _leave_cpu(cpu: int | None) -> None:
         """Move this (parent) process, and the processes it starts later, off the worker's CPU,
         when another CPU remains: the API, the dashboard and any reader then never compete
-        with the loop for its core."""
+        with the loop for its core. (The next worker still picks among all of the server's
+        CPUs: :mod:`server.cpus`.)"""
         if cpu is None or not hasattr(os, "sched_setaffinity"):
             return
         try:

@@ -14,6 +14,7 @@ import pytest
 from controllers import GainError
 from server import messages as msg
 from server import telemetry
+from server.cpus import usable_cpus
 from server.recorder import Recorder, loop_stats
 from server.rt import DeadlineClock
 from server.safety import ForceLimit, Safety
@@ -1116,3 +1117,34 @@ def test_a_flooded_worker_whose_events_nobody_reads_still_ends(tmp_path):
     applied = [s for e in events if isinstance(e, msg.Applied) for s in e.seqs]
     assert len(sent) > 1000 and len(applied) > 500, (len(sent), len(applied))  # the pipe would have filled (64 KB) many times over
     assert applied == sorted(applied) and set(applied) <= set(sent)  # in order, none made up
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(usable_cpus()) < 2, reason="needs two CPUs")
+def test_a_second_worker_pins_the_same_cpu_and_the_parent_stays_off_it(tmp_path):
+    """The parent moves itself off a worker's CPU; a second worker it starts later inherits the
+    parent's narrowed CPU set, and used to pin itself to the parent's CPU (beside the server,
+    with the first worker's CPU idle). Both workers take the last of the server's CPUs
+    (server.cpus), and the parent is off it each time."""
+    # a fresh process on all of the CPUs: this one's set was narrowed by the workers of the tests before
+    code = (
+        "import os, sys\n"
+        "from server.worker import WorkerHandle\n"
+        "got = []\n"
+        "for _ in range(2):\n"
+        "    h = WorkerHandle({'scenario': 'ch7-teleop-offset', 'duration': 0.05, 'miss_run_limit': 500})\n"
+        "    info = h.start()\n"
+        "    got.append((info.realtime.get('sched'), info.realtime.get('cpu'), sorted(os.sched_getaffinity(0))))\n"
+        "    h.wait(20); h.close()\n"
+        "print(got)\n"
+    )
+    cpus = usable_cpus()
+    env = {k: v for k, v in os.environ.items() if k != "TELETUNE_CPUS"}  # the child notes its own
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env,
+                       cwd=str(tmp_path), preexec_fn=lambda: os.sched_setaffinity(0, cpus))
+    assert p.returncode == 0, p.stderr[-3000:]
+    got = eval(p.stdout.strip().splitlines()[-1])
+    if got[0][0] == "other":
+        pytest.skip("the OS refused SCHED_FIFO here (no privilege)")
+    (_, c1, parent1), (_, c2, parent2) = got
+    assert c1 == c2 == cpus[-1], got
+    assert c1 not in parent1 and c2 not in parent2, got
