@@ -2,6 +2,7 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
+TEST_JOBS ?= $(shell [ "$$(nproc 2>/dev/null || echo 1)" -ge 2 ] && echo 2 || echo 1)
 
 # Python writes the byte code of what it imports (site-packages and the project) the first time,
 # even where the environment says PYTHONDONTWRITEBYTECODE=1 (this machine's image does): without
@@ -44,11 +45,14 @@ system-test-deps:
 	bash scripts/install-test-system-packages.sh
 
 # Installs everything, including the test-only system packages, and runs the whole suite.
+# Part 1 runs in two pytest-xdist workers (one on a single core): the modules that time a
+# realtime loop, a server or the C servo in one of them, one after the other (the
+# "realtime" group of tests/conftest.py), the CPU-only modules in the other.
 # The browser tests run in a pytest process of their own, after the rest: in one process after
 # the other modules their first pages failed now and then (cause open, see docs/testing.md);
 # alone they passed every time here. Both parts always run; either failing fails the target.
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
-	$(PY) -m pytest --ignore=tests/test_dashboard.py; a=$$?; \
+	$(PY) -m pytest -n $(TEST_JOBS) --dist loadgroup --ignore=tests/test_dashboard.py; a=$$?; \
 	$(PY) -m pytest tests/test_dashboard.py; b=$$?; \
 	$(MAKE) --no-print-directory docs; c=$$?; \
 	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0

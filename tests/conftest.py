@@ -27,6 +27,37 @@ def pytest_sessionfinish(session, exitstatus):
         session.exitstatus = 1
 
 
+#: the modules whose tests time a realtime loop, a server or a C servo thread: under pytest-xdist
+#: (``make test`` runs ``-n 2 --dist loadgroup``) they all run in one worker, one after the other,
+#: so that two realtime loops never compete for the machine's two cores; the other tests (CPU
+#: only: models, laws, kernels, offline runs and batches, the store, the command line's offline
+#: runs) run in the other worker meanwhile. That is the load of ``scripts/with-cpu-load`` (one
+#: busy process beside the loop), under which the suite passed. In ``PARTLY_REALTIME`` only the
+#: tests that run the realtime loop (``realtime`` in their id or parameters) join the group. The
+#: browser module runs in a pytest process of its own (Makefile).
+REALTIME_MODULES = {"test_api", "test_dashboard", "test_hardening", "test_hd", "test_lockstep", "test_routes",
+                    "test_session", "test_worker"}
+PARTLY_REALTIME = {"test_batch", "test_cli"}
+#: tests of those modules that start no realtime loop (a background precompile): CPU only
+NOT_REALTIME = ("test_serve_precompile_compiles_in_the_background", "test_a_killed_server_leaves_no_process_behind[precompile]")
+
+
+def _realtime(item) -> bool:
+    module = item.module.__name__.rsplit(".", 1)[-1]
+    if item.name.startswith(NOT_REALTIME):
+        return False
+    if module in REALTIME_MODULES:
+        return True
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    return module in PARTLY_REALTIME and ("realtime" in item.name or "realtime" in repr(params))
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if _realtime(item):
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     if hasattr(config, "workerinput"):
         return

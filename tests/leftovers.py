@@ -77,12 +77,39 @@ def _own_helpers() -> set[int]:
     return set() if pid is None else {pid}
 
 
+def _parent(pid: int) -> int | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat[stat.rindex(")") + 2 :].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _xdist_workers() -> set[int]:
+    """This process's pytest-xdist workers (execnet's bootstrap: ``exec(eval(sys.stdin...``)
+    and their multiprocessing resource trackers: the controller checks for leftovers before
+    xdist shuts its workers down (their tests and fixtures are all done by then); whatever a
+    worker's tests started is still checked."""
+    me = os.getpid()
+    workers, trackers = set(), set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        pid = int(entry)
+        _, cmd = _state_and_cmdline(pid)
+        if _parent(pid) == me and "exec(eval(sys.stdin.readline()))" in cmd:
+            workers.add(pid)
+        elif "multiprocessing.resource_tracker" in cmd:
+            trackers.add(pid)
+    return workers | {t for t in trackers if _parent(t) in workers}
+
+
 def wait_left_running(suite_id: str, grace: float = 5.0) -> list[tuple[int, str]]:
-    """:func:`left_running` (but this process, its ancestors and its own helpers) once the
-    stragglers have had ``grace`` [s] to exit."""
+    """:func:`left_running` (but this process, its ancestors, its own helpers and its xdist
+    workers) once the stragglers have had ``grace`` [s] to exit."""
     deadline = time.monotonic() + grace
     while True:
-        left = left_running(suite_id, ancestors() | _own_helpers())
+        left = left_running(suite_id, ancestors() | _own_helpers() | _xdist_workers())
         if not left or time.monotonic() > deadline:
             return left
         time.sleep(0.1)

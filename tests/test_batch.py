@@ -3,6 +3,7 @@ runs recorded, bad specs refused, and each row the result of running its scenari
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -387,8 +388,13 @@ def test_a_realtime_batch_runs_each_run_through_the_worker(tmp_path):
     rows = run_batch(spec)
     assert [r["status"] for r in rows] == ["stopped", "stopped"], rows
     for r, kr in zip(rows, (1.0, 3.0), strict=True):
-        assert "stop rule 't > 0.25' held at t = 0.25" in r["reason"]
-        assert 0.25 < r["sim_time_s"] <= 0.252
+        m = re.fullmatch(r"stop rule 't > 0.25' held at t = (\S+) s", r["reason"])
+        assert m, r["reason"]
+        # the first recorded tick past 0.25 s: the next one, unless the host made the loop miss
+        # deadlines there (seen: 0.254 s on a loaded host); the run's missed total bounds that
+        held = float(m.group(1))
+        assert 0.25 < held <= 0.25 + 1e-3 * (1 + r["loop.missed_ticks"]) + 1e-9, (held, r["loop.missed_ticks"])
+        assert r["sim_time_s"] == pytest.approx(held, abs=1e-9)  # the metrics are those at the cut
         assert r["e_at_stop"] == pytest.approx(r["e_final"], rel=1e-12)
         assert isinstance(r["loop.missed_ticks"], int)
         off = run(scenarios.with_overrides(scenarios.parse(short), {

@@ -49,3 +49,31 @@ def test_this_session_is_marked():
     out = subprocess.run([sys.executable, "-c", f"import os; print(os.environ['{leftovers.MARKER}'])"],
                          capture_output=True, text=True, check=True).stdout.strip()
     assert out == os.environ[leftovers.MARKER]
+
+
+def test_the_controllers_own_xdist_workers_are_not_leftovers_but_their_children_are():
+    """Under pytest-xdist the controller checks before xdist shuts its workers down: a child
+    running execnet's bootstrap is its worker (not counted); another child, or a process a
+    worker started, still is."""
+    mark = uuid.uuid4().hex
+    env = dict(os.environ, **{leftovers.MARKER: mark})
+    worker = subprocess.Popen([sys.executable, "-c", "import sys;exec(eval(sys.stdin.readline()))"], env=env,
+                              stdin=subprocess.PIPE, text=True)
+    # the "worker" starts a process of its own, as a test in it would
+    worker.stdin.write(repr("import subprocess, sys, time; subprocess.Popen([sys.executable, '-c', "
+                            "'import time; time.sleep(60)']); time.sleep(60)") + "\n")
+    worker.stdin.flush()
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], env=env)
+    try:
+        deadline = time.monotonic() + 20
+        while len(leftovers.left_running(mark, leftovers.ancestors())) < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert worker.pid in leftovers._xdist_workers() and other.pid not in leftovers._xdist_workers()
+        left = dict(leftovers.left_running(mark, leftovers.ancestors() | leftovers._xdist_workers()))
+        assert other.pid in left and worker.pid not in left and len(left) == 2, left  # other + the worker's child
+    finally:
+        for pid in [p for p, _ in leftovers.left_running(mark, leftovers.ancestors())]:
+            os.kill(pid, 9)
+        worker.wait(10)
+        other.wait(10)
