@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import sys
 import threading
 import time
@@ -35,6 +36,11 @@ from .dashboard_parts import (
 )
 from .lab import ExperimentRequest, LabError
 from .views import wall_box, wall_center
+
+#: the start notification's text: a first run compiles the kernels of its law and robots
+STARTING_BODY = ("building it and loading its compiled code: {s:.0f} s so far. The first run of a law and robot "
+                 "on this machine compiles that code, which takes a few minutes; later runs load it in about a "
+                 "second.")
 
 if TYPE_CHECKING:
     from .dashboard import Dashboard
@@ -191,10 +197,34 @@ class ClientView:
         dur = float(self.duration.value)
         req = ExperimentRequest(scenario=self.scenario_dd.value, mode="realtime", device=self.device_dd.value,
                                 duration_s=dur if dur > 0 else None, overrides=overrides)
-        d = self.lab.create(req)
-        self.lab.start(d["id"])
+        with self._starting(req.scenario):
+            d = self.lab.create(req)
+            self.lab.start(d["id"])
         self._replay_close()
         self.watch(d["id"])
+
+    @contextlib.contextmanager
+    def _starting(self, sid: str) -> Any:
+        """A notification while a start is under way, with the time it has taken: loading the
+        compiled code takes about a second, but the first run of a law and robot on this
+        machine (or after an edit of the kernels) compiles it, which takes minutes, and the
+        page must not look stuck meanwhile. It closes when the run starts (an error gets its
+        own notification)."""
+        t0 = time.monotonic()
+        note = self.client.add_notification(title=f"Starting {sid}", body=STARTING_BODY.format(s=0), loading=True,
+                                            with_close_button=False)
+        done = threading.Event()
+
+        def tick() -> None:
+            while not done.wait(1.0):
+                note.body = STARTING_BODY.format(s=time.monotonic() - t0)
+
+        threading.Thread(target=tick, name="teletune-starting", daemon=True).start()
+        try:
+            yield
+        finally:
+            done.set()
+            note.remove()
 
     # -- which experiment ------------------------------------------------------------------
     def watch(self, eid: str | None) -> None:

@@ -110,6 +110,15 @@ class Warm(_Message):
     seconds: float
 
 
+class Warming(_Message):
+    """The worker has built its experiment and opened its devices, and now loads its compiled
+    code: from numba's cache in about a second, or, the first time a law and robot run on this
+    machine (or after an edit of the kernels), compiling it, which takes minutes. The parent
+    waits for that without its start timeout (:attr:`server.worker.WorkerHandle.warming_since`)."""
+
+    type: Literal["warming"] = "warming"
+
+
 class Started(_Message):
     type: Literal["started"] = "started"
     layout: tuple[tuple[str, int], ...] = Field(description="the telemetry columns: (name, width)")
@@ -196,11 +205,11 @@ class Finished(_Message):
     zeroed_ns: int = 0
 
 
-Event = Annotated[Warm | Started | Clock | Applied | Rejected | Fault | Stall | Hold | WorkerError | Finished, Field(discriminator="type")]
+Event = Annotated[Warm | Warming | Started | Clock | Applied | Rejected | Fault | Stall | Hold | WorkerError | Finished, Field(discriminator="type")]
 
 
 __all__ = [
     "COMMAND", "COMMAND_TYPES", "Applied", "Clock", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
     "Rejected", "ResetFault", "Resume", "SetGains", "Stall", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
-    "WallUpdate", "Warm", "WorkerError",
+    "WallUpdate", "Warm", "Warming", "WorkerError",
 ]

@@ -55,6 +55,7 @@ else:  # the compiled loop: loaded by the worker process, not by the server that
 MAX_COMMANDS_PER_TICK = 4
 COMMAND_BUDGET_NS = 150_000  # [ns] from the start of a tick's command intake: after the first command, no more past it
 COMMAND_QUEUE_SIZE = 256
+COMPILE_TIMEOUT = 1800.0  # [s] a worker's warm-up may take: a cold compile on a loaded 2-core host
 
 
 class WorkerError(RuntimeError):
@@ -95,7 +96,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
         if ring.width != exp.width:
             raise WorkerError(f"telemetry ring has width {ring.width}, the experiment needs {exp.width}")
         writer = telemetry.Writer(ring)
-        rt = realtime_setup() if spec.realtime else {"sched": "other", "cpu": None, "timer_slack_ns": None}
+        ev_q.put(msg.Warming())  # what follows may compile for minutes: the parent waits for it
         # warm-up: a tick at t = 0 with dt = 0 changes nothing (no time passes for the plant,
         # the law's state or the rate limit) but loads every compiled function it touches
         for _ in range(3):
@@ -107,6 +108,9 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
         if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server._fast_loop)
             fast = _fast_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
             fast.warm_up(exp, _LoopState())
+        # SCHED_FIFO and the CPU only now: a warm-up that compiles (minutes, the first time)
+        # must not hold a CPU at realtime priority over the server and everything else on it
+        rt = realtime_setup() if spec.realtime else {"sched": "other", "cpu": None, "timer_slack_ns": None}
         ev_q.put(msg.Started(layout=exp.layout.columns, kind=exp.kind, realtime=rt, pid=os.getpid(), rate=spec.rate,
                              compiled_loop=fast is not None))
     except BaseException as exc:  # report and leave: nothing has moved yet
@@ -409,6 +413,7 @@ class WorkerHandle:
                                           self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
                                           self.cmd_q, self.ev_q, os.getpid()))
         self.info: msg.Started | None = None
+        self.warming_since: float | None = None  # time.monotonic() when it began to load its compiled code
         self.finished: msg.Finished | None = None
         self._events: list[Any] = []
         self._events_lock = threading.Lock()
@@ -424,7 +429,11 @@ class WorkerHandle:
     def layout(self) -> telemetry.Layout:
         return self._probe["layout"]
 
-    def start(self, timeout: float = 180.0) -> msg.Started:
+    def start(self, timeout: float = 180.0, compile_timeout: float = COMPILE_TIMEOUT) -> msg.Started:
+        """Start the worker and wait for it to run: up to ``timeout`` [s] for it to build its
+        experiment and open its devices, then, once it says it is loading its compiled code
+        (:class:`~server.messages.Warming`), up to ``compile_timeout`` [s] more (a cold
+        compile takes minutes; ``warming_since`` tells a caller it is under way)."""
         if self.warm is not None:
             self.cmd_q.put(("start", self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name))
         else:
@@ -445,6 +454,10 @@ class WorkerHandle:
                 return ev
             if isinstance(ev, msg.Warm):
                 continue
+            if isinstance(ev, msg.Warming):
+                self.warming_since = time.monotonic()
+                t_end = max(t_end, self.warming_since + compile_timeout)
+                continue
             if isinstance(ev, msg.WorkerError) and ev.message.startswith("warm-up:"):
                 continue  # the warm-up failed; the run itself goes on, cold
             if isinstance(ev, msg.WorkerError):
@@ -456,6 +469,8 @@ class WorkerHandle:
                 raise WorkerError(f"the worker could not start: {ev.error}: {ev.message}")
             self._events.append(ev)
         self.kill()
+        if self.warming_since is not None:
+            raise WorkerError(f"the worker did not load or compile its compiled code within {compile_timeout:g} s")
         raise WorkerError(f"the worker did not start within {timeout} s")
 
     @staticmethod

@@ -102,5 +102,22 @@ class SlowTick(_Wrap):
         return self.inner.compute(t, q, qd, ref, z)
 
 
-nan_after, nan_between, raise_after, stall_once, die_after, slow_tick = (NaNAfter, NaNBetween, RaiseAfter, StallOnce,
-                                                                         DieAfter, SlowTick)
+WARM_UP_S = 3.0  # [s] per warm-up tick of SlowWarmUp
+
+
+class SlowWarmUp(_Wrap):
+    """Its 2nd to 4th evaluations take WARM_UP_S each: the worker's three warm-up ticks (the
+    1st is the experiment's own warm-up while it is built), as a cold compile of the ticks
+    would take; then as fast as the law."""
+
+    calls = 0
+
+    def compute(self, t, q, qd, ref, z):
+        SlowWarmUp.calls += 1
+        if 2 <= SlowWarmUp.calls <= 4:
+            time.sleep(WARM_UP_S)
+        return self.inner.compute(t, q, qd, ref, z)
+
+
+nan_after, nan_between, raise_after, stall_once, die_after, slow_tick, slow_warm_up = (
+    NaNAfter, NaNBetween, RaiseAfter, StallOnce, DieAfter, SlowTick, SlowWarmUp)

@@ -19,7 +19,7 @@ from server.recorder import Recorder, loop_stats
 from server.rt import DeadlineClock
 from server.safety import ForceLimit, Safety
 from server.spec import ExperimentSpec, WorkerConfig
-from server.worker import CommandError, CommandQueueFull, WorkerHandle
+from server.worker import CommandError, CommandQueueFull, WorkerError, WorkerHandle
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 if HERE not in sys.path:  # faulty_laws, for the law_wrapper tests (the spawned worker inherits sys.path)
@@ -1148,3 +1148,31 @@ def test_a_second_worker_pins_the_same_cpu_and_the_parent_stays_off_it(tmp_path)
     (_, c1, parent1), (_, c2, parent2) = got
     assert c1 == c2 == cpus[-1], got
     assert c1 not in parent1 and c2 not in parent2, got
+
+
+def test_a_warm_up_longer_than_the_start_timeout_is_waited_for_and_reported():
+    """A worker's warm-up loads its compiled code, or compiles it the first time (minutes on a
+    fresh machine, so a 180 s start timeout failed first runs on a loaded host). It says so
+    (Warming) once its experiment is built and its devices open; the parent then waits for the
+    warm-up beyond its start timeout. Stand-in for a cold compile: a law whose three warm-up
+    ticks take 3 s each (tests/faulty_laws.py), against a 6 s start timeout."""
+    from faulty_laws import WARM_UP_S
+
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 0.2, "miss_run_limit": 500},
+                     WorkerConfig(law_wrapper="faulty_laws:slow_warm_up"))
+    try:
+        t0 = time.monotonic()
+        info = h.start(timeout=6.0)
+        waited = time.monotonic() - t0
+        assert info.kind == "teleop" and h.warming_since is not None
+        assert waited > 3 * WARM_UP_S > 6.0 and h.warming_since - t0 < 6.0, (waited, h.warming_since - t0)
+        assert h.wait(20) and h.finished is not None and h.finished.reason == "duration"
+    finally:
+        h.close()
+    # and a worker that never says it is warming is still held to the start timeout
+    h = WorkerHandle({"scenario": "ch7-teleop-offset", "duration": 0.2})
+    try:
+        with pytest.raises(WorkerError, match=r"did not start within 0\.05 s"):
+            h.start(timeout=0.05)
+    finally:
+        h.close()
