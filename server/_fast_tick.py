@@ -89,6 +89,8 @@ def _elements(model, P, q, qd, W, n, m):
     return tau, f
 
 
+# The template of server/_units.py's teleop_tick__* (copies with the ids set, teletune/units.py): after an
+# edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     """One tick of :class:`server.experiment.TeleopExperiment`; ``m1``, ``m2``: the master's and
@@ -246,6 +248,8 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
     return status, fm1, fm2
 
 
+# The template of server/_units.py's arm_tick__* (copies with the ids set, teletune/units.py): after an
+# edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
     """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and

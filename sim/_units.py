@@ -6,108 +6,2173 @@ them on as literals, so that each compiles only its own law and robots (teletune
 """
 
 import numba as nb
+import numpy as np
+
+import controllers._laws as L
+import controllers._traj as TR
+import robots._dispatch as D
 
 from . import _fast, _plant
 
 
+# sim._fast.run with model = 0, law = 1
 @nb.njit(cache=True)
 def run__ch3__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(0, Pp, fdp, 1, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 0
+    law = 1
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 1, law = 1
 @nb.njit(cache=True)
 def run__ch3__omni_2d(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(1, Pp, fdp, 1, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 1
+    law = 1
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 2, law = 1
 @nb.njit(cache=True)
 def run__ch3__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(2, Pp, fdp, 1, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 2
+    law = 1
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 3, law = 1
 @nb.njit(cache=True)
 def run__ch3__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(3, Pp, fdp, 1, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 3
+    law = 1
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 0, law = 2
 @nb.njit(cache=True)
 def run__ch4__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(0, Pp, fdp, 2, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 0
+    law = 2
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 1, law = 2
 @nb.njit(cache=True)
 def run__ch4__omni_2d(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(1, Pp, fdp, 2, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 1
+    law = 2
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 2, law = 2
 @nb.njit(cache=True)
 def run__ch4__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(2, Pp, fdp, 2, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 2
+    law = 2
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 3, law = 2
 @nb.njit(cache=True)
 def run__ch4__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(3, Pp, fdp, 2, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 3
+    law = 2
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 0, law = 3
 @nb.njit(cache=True)
 def run__ch5__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(0, Pp, fdp, 3, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 0
+    law = 3
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 1, law = 3
 @nb.njit(cache=True)
 def run__ch5__omni_2d(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(1, Pp, fdp, 3, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 1
+    law = 3
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 2, law = 3
 @nb.njit(cache=True)
 def run__ch5__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(2, Pp, fdp, 3, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 2
+    law = 3
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 3, law = 3
 @nb.njit(cache=True)
 def run__ch5__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(3, Pp, fdp, 3, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 3
+    law = 3
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 0, law = 4
 @nb.njit(cache=True)
 def run__ch6__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(0, Pp, fdp, 4, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 0
+    law = 4
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 1, law = 4
 @nb.njit(cache=True)
 def run__ch6__omni_2d(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(1, Pp, fdp, 4, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 1
+    law = 4
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 2, law = 4
 @nb.njit(cache=True)
 def run__ch6__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(2, Pp, fdp, 4, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 2
+    law = 4
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 3, law = 4
 @nb.njit(cache=True)
 def run__ch6__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(3, Pp, fdp, 4, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 3
+    law = 4
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 0, law = 5
 @nb.njit(cache=True)
 def run__pd__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(0, Pp, fdp, 5, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 0
+    law = 5
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 1, law = 5
 @nb.njit(cache=True)
 def run__pd__omni_2d(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(1, Pp, fdp, 5, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 1
+    law = 5
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 2, law = 5
 @nb.njit(cache=True)
 def run__pd__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(2, Pp, fdp, 5, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 2
+    law = 5
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 3, law = 5
 @nb.njit(cache=True)
 def run__pd__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
-    return _fast.run(3, Pp, fdp, 5, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every)
+    model = 3
+    law = 5
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
 RUN = {

@@ -8,14 +8,28 @@ compiles the offline simulator of the Chapter 3 law on the planar RRR arm and no
 Python picks the entry by the ids (the ``*_UNITS`` tables). So a scenario compiles only the
 code it runs, the first time it runs it, into numba's on-disk cache.
 
+Most entries call the shared function with the ids as literals. The offline simulator, the
+realtime ticks and the realtime loops are instead *copies* of their function's body with the ids
+set as constants (:func:`copy_function`), and each loop calls its own unit's tick: numba links
+every callee's compiled module into its caller's and optimises the whole again, so a wrapper
+that only calls the shared function costs as much to compile as what it calls (12-19 s of the
+170 s of a cold teleoperation loop), and the shared function a second time. The functions
+copied are the templates: edit them, then regenerate.
+
 ``python -m teletune.units`` writes ``controllers/_units.py``, ``sim/_units.py`` and
 ``server/_units.py``; ``tests/test_units.py`` checks that they are current.
 """
 
 from __future__ import annotations
 
+import ast
+import importlib
+import inspect
 import itertools
+import symtable
+import textwrap
 from pathlib import Path
+from typing import Any
 
 MODELS = {0: "omni", 1: "omni_2d", 2: "planar_rrr", 3: "planar_nlink"}
 LAWS = {1: "ch3", 2: "ch4", 3: "ch5", 4: "ch6", 5: "pd"}
@@ -32,10 +46,7 @@ SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
          "T.pd_eval({model0}, P1, {model1}, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)"),
     ]),
     "sim/_units.py": ("from . import _fast, _plant", [
-        ("run", ("law", "model"), "Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, "
-         "tau_max, qmin, qmax, stop, ndiag, every",
-         "_fast.run({model}, Pp, fdp, {law}, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, "
-         "tau_max, qmin, qmax, stop, ndiag, every)"),
+        ("run", ("law", "model"), "", "COPY sim._fast.run model=model law=law"),
         ("plant_steps", ("model",), "P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info",
          "_plant.plant_steps({model}, {args})"),
         ("plant_steps_elements", ("model",), "P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc",
@@ -45,14 +56,10 @@ SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
          "_plant.stop_torque_and_accel({model}, {args})"),
     ]),
     "server/_units.py": ("from . import _fast_loop, _fast_tick", [
-        ("arm_tick", ("law", "model"), "sc, dev, lawp, traj, state, safe, out",
-         "_fast_tick.arm_tick({law}, {model}, {args})"),
-        ("teleop_tick", ("model", "model"), "sc, dev1, dev2, world, law, model, obs, safe1, safe2, out",
-         "_fast_tick.teleop_tick({model0}, {model1}, {args})"),
-        ("run_arm", ("law", "model"), "sc, args, rec, hcol, data, header, li, lf, buf",
-         "_fast_loop.run_arm({law}, {model}, {args})"),
-        ("run_teleop", ("model", "model"), "sc, args, rec, hcol, data, header, li, lf, buf",
-         "_fast_loop.run({model0}, {model1}, {args})"),
+        ("arm_tick", ("law", "model"), "", "COPY server._fast_tick.arm_tick law_id=law m=model"),
+        ("teleop_tick", ("model", "model"), "", "COPY server._fast_tick.teleop_tick m1=model0 m2=model1"),
+        ("run_arm", ("law", "model"), "", "COPY server._fast_loop.run_arm law_id=law m=model arm_tick->arm_tick"),
+        ("run_teleop", ("model", "model"), "", "COPY server._fast_loop.run m1=model0 m2=model1 teleop_tick->teleop_tick"),
     ]),
 }
 
@@ -74,23 +81,105 @@ import numba as nb
 NOGIL = {"run_arm", "run_teleop"}
 
 
+#: the modules the copied functions use by a global name of theirs (``np``, ``D``...): the
+#: generated module imports them under the same names (filled by :func:`copy_function`)
+_MODULE_GLOBALS: dict[str, str] = {}
+_FIRST_PARTY = {"robots", "controllers", "sim", "scenarios", "server", "teletune"}
+
+
+def copy_function(module: str, func: str, new_name: str, consts: dict[str, int], calls: dict[str, str]) -> str:
+    """The source of ``module.func`` as ``new_name``: without its decorators and docstring,
+    its parameters in ``consts`` removed and set as constants at the top of its body (numba
+    types them as literals, as it would the literal arguments of a caller), every global name
+    it reads qualified by its module's alias (``_fast_tick._read``; the generated module imports
+    those modules), and each call ``f(id, id, ...)`` of a name in ``calls`` made a call of
+    ``calls[f]`` without the ids (a loop calls its own unit's tick)."""
+    mod = importlib.import_module(module)
+    alias = module.rsplit(".", 1)[-1]
+    src = textwrap.dedent(inspect.getsource(getattr(mod, func).py_func))
+    table = next(t for t in symtable.symtable(src, module, "exec").get_children() if t.get_name() == func)
+    globs = {sym.get_name() for sym in table.get_symbols() if sym.is_global() and hasattr(mod, sym.get_name())}
+    for g in sorted(globs):
+        if inspect.ismodule(getattr(mod, g)):  # a module: imported by the generated file as it is here
+            _MODULE_GLOBALS[g] = getattr(mod, g).__name__
+    globs = {g for g in globs if g not in _MODULE_GLOBALS}
+    tree = ast.parse(src)
+    fn = tree.body[0]
+    assert isinstance(fn, ast.FunctionDef), f"{module}.{func} is not a plain function"
+    params = [a.arg for a in fn.args.args]
+    missing = set(consts) - set(params)
+    assert not missing, f"{module}.{func} has no parameters {missing}"
+
+    class Qualify(ast.NodeTransformer):
+        def visit_Call(self, node: ast.Call) -> Any:
+            if isinstance(node.func, ast.Name) and node.func.id in calls:
+                drop = [a for a in node.args[: len(consts)] if isinstance(a, ast.Name) and a.id in consts]
+                assert len(drop) == len(consts), f"{module}.{func}: {ast.unparse(node)} does not pass the ids first"
+                node.func = ast.Name(calls[node.func.id], ast.Load())
+                node.args = node.args[len(consts) :]
+            self.generic_visit(node)
+            return node
+
+        def visit_Name(self, node: ast.Name) -> Any:
+            if isinstance(node.ctx, ast.Load) and node.id in globs and node.id not in calls.values():
+                return ast.copy_location(ast.Attribute(ast.Name(alias, ast.Load()), node.id, ast.Load()), node)
+            return node
+
+    body = fn.body[1:] if (fn.body and isinstance(fn.body[0], ast.Expr)
+                           and isinstance(fn.body[0].value, ast.Constant)) else fn.body
+    body = [Qualify().visit(stmt) for stmt in body]
+    used = {n.id for stmt in body for n in ast.walk(stmt) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
+    fn.body = [ast.Assign([ast.Name(k, ast.Store())], ast.Constant(v), lineno=0)
+               for k, v in consts.items() if k in used] + body
+    fn.args.args = [a for a in fn.args.args if a.arg not in consts]
+    fn.decorator_list = []
+    fn.name = new_name
+    ast.fix_missing_locations(tree)
+    return ast.unparse(fn)
+
+
+def _entry(name: str, ids: tuple[str, ...], combo: tuple[int, ...], args: str, call: str) -> tuple[str, str]:
+    """(the entry's name, its source without decorator) for the ids ``combo``."""
+    fill = {"args": args}
+    for i, (k, v) in enumerate(zip(ids, combo, strict=True)):
+        fill[f"{k}{i}" if ids.count(k) > 1 else k] = str(v)
+    suffix = "__".join(_IDS[k][v] for k, v in zip(ids, combo, strict=True))
+    fn = f"{name}__{suffix}"
+    if not call.startswith("COPY "):
+        return fn, f"def {fn}({args}):\n    return {call.format(**fill)}\n"
+    _, target, *rest = call.split()
+    consts = {p: int(fill[v]) for p, v in (r.split("=") for r in rest if "=" in r)}
+    calls = {old: f"{new}__{suffix}" for old, new in (r.split("->") for r in rest if "->" in r)}
+    module, func = target.rsplit(".", 1)
+    head = f"# {target} with {', '.join(f'{k} = {v}' for k, v in consts.items())}\n"
+    return fn, head + copy_function(module, func, fn, consts, calls) + "\n"
+
+
 def render(path: str) -> str:
     imports, families = SPECS[path]
     tables = ", ".join(f"{name.upper()}" for name, *_ in families)
-    out = [HEADER.format(imports=imports, table=tables)]
+    _MODULE_GLOBALS.clear()
+    local = {n.strip() for line in imports.splitlines() for n in line.split(" import ", 1)[-1].split(",")}
+    out: list[str] = []
     for name, ids, args, call in families:
         entries = []
         for combo in itertools.product(*(sorted(_IDS[k]) for k in ids)):
-            fill = {"args": args}
-            for i, (k, v) in enumerate(zip(ids, combo, strict=True)):
-                fill[f"{k}{i}" if ids.count(k) > 1 else k] = str(v)
-            fn = "__".join([name, *(_IDS[k][v] for k, v in zip(ids, combo, strict=True))])
+            fn, src = _entry(name, ids, combo, args, call)
             deco = "@nb.njit(cache=True, nogil=True)" if name in NOGIL else "@nb.njit(cache=True)"
-            out.append(f"\n\n{deco}\ndef {fn}({args}):\n    return {call.format(**fill)}\n")
+            if src.startswith("#"):
+                comment, src = src.split("\n", 1)
+                out.append(f"\n\n{comment}\n{deco}\n{src}")
+            else:
+                out.append(f"\n\n{deco}\n{src}")
             entries.append((combo, fn))
         rows = "".join(f"    {combo if len(combo) > 1 else combo[0]!r}: {fn},\n" for combo, fn in entries)
         out.append(f"\n\n{name.upper()} = {{\n{rows}}}\n")
-    return "".join(out)
+    mods = sorted(((g, m) for g, m in _MODULE_GLOBALS.items() if g not in local), key=lambda x: x[1])
+    third = "".join(f"import {mod} as {g}\n" for g, mod in mods if mod.split(".")[0] not in _FIRST_PARTY)
+    first = "".join(f"import {mod} as {g}\n" for g, mod in mods if mod.split(".")[0] in _FIRST_PARTY)
+    head = HEADER.format(imports=(first + "\n" if first else "") + imports, table=tables)
+    head = head.replace("import numba as nb\n", "import numba as nb\n" + third, 1)
+    return head + "".join(out)
 
 
 def main() -> None:
