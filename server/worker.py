@@ -259,8 +259,10 @@ class _LoopState:
 
 # -- a worker spawned ahead ---------------------------------------------------------------------
 #: the experiments a warm worker builds and ticks to load the compiled code (one of each kernel
-#: family: a compiled Chapter 3-4 arm, teleoperation with and without a redundant slave)
-WARM_SCENARIOS = ("ch3-emk-nullspace", "ch7-teleop-offset", "ch8-teleop-redundant")
+#: family: teleoperation with and without a redundant slave, a compiled Chapter 3-4 arm), the
+#: dashboard's default study first: on a cold cache the warm-up compiles them, and a start sent
+#: meanwhile waits only for the one under way (see :func:`warm_main`)
+WARM_SCENARIOS = ("ch8-teleop-redundant", "ch7-teleop-offset", "ch3-emk-nullspace")
 
 
 def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
@@ -271,8 +273,9 @@ def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     t0 = time.perf_counter()
-    try:
-        _load_compiled_code()
+    try:  # a start that arrives meanwhile ends the warm-up after the scenario under way (which,
+        # on a cold cache, is compiling: minutes each), instead of after all of them
+        _load_compiled_code(stop=lambda: not cmd_q.empty())
     except BaseException as exc:  # a worker that cannot warm up still runs cold
         ev_q.put(msg.WorkerError(error=type(exc).__name__, message=f"warm-up: {exc}", trace=traceback.format_exc()))
     ev_q.put(msg.Warm(seconds=time.perf_counter() - t0))
@@ -289,15 +292,18 @@ def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
             return
 
 
-def _load_compiled_code(scenario_ids: tuple[str, ...] = WARM_SCENARIOS) -> None:
+def _load_compiled_code(scenario_ids: tuple[str, ...] = WARM_SCENARIOS, stop: Any = None) -> None:
     """Build and tick (at t = 0, dt = 0: nothing moves) one experiment of each kernel family
     (or of each of ``scenario_ids``), and load their compiled loops, so that the cached compiled
     code is loaded in this process (compiled first, if the cache does not have it:
-    ``teletune precompile`` passes every built-in scenario)."""
+    ``teletune precompile`` passes every built-in scenario). ``stop()`` true before a scenario:
+    leave the rest."""
     from .experiment import build
     from .rt import DeadlineClock
 
-    for sid in scenario_ids:
+    for i, sid in enumerate(scenario_ids):
+        if i and stop is not None and stop():
+            return
         exp = build(ExperimentSpec(scenario=sid))
         for _ in range(2):
             exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))

@@ -1176,3 +1176,34 @@ def test_a_warm_up_longer_than_the_start_timeout_is_waited_for_and_reported():
             h.start(timeout=0.05)
     finally:
         h.close()
+
+
+def test_a_warm_up_ends_after_the_scenario_under_way_when_a_start_arrives(monkeypatch):
+    """A warm worker loads (on a cold cache: compiles, minutes each) its scenarios one by one,
+    the dashboard's default study first; a start that arrives meanwhile (``stop()`` true) ends
+    the warm-up after the scenario under way instead of after all of them."""
+    import server.experiment
+    from server import worker
+
+    built = []
+
+    class Dummy:
+        fast_capable = False
+
+        def tick(self, *a):
+            pass
+
+        def close(self):
+            pass
+
+    def fake_build(spec, config=None):
+        built.append(spec.scenario.id)
+        return Dummy()
+
+    monkeypatch.setattr(server.experiment, "build", fake_build)
+    assert worker.WARM_SCENARIOS[0] == "ch8-teleop-redundant"
+    worker._load_compiled_code(stop=lambda: len(built) >= 1)
+    assert built == ["ch8-teleop-redundant"]
+    built.clear()
+    worker._load_compiled_code(stop=lambda: False)
+    assert built == list(worker.WARM_SCENARIOS)
