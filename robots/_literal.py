@@ -37,11 +37,13 @@ def define(name: str, params: str, kernels: dict[int, Any], doc: str, module: st
     id_name_shown, id_name = id_name, f"_{name}_id"
     params = ", ".join(f"_{name}_{j}" for j in range(n_par))
     head = f"{id_name}, {params}" if params else id_name
-    exec(f"def _{name}({head}):\n    raise NotImplementedError('compiled code only')\n", ns)
-    stub = ns[f"_{name}"]
     chain = "".join(f"    {'if' if j == 0 else 'elif'} {id_name} == {i}:\n        return k{i}({params})\n"
                     for j, i in enumerate(kernels))
     exec(f"def generic({head}):\n{chain}    raise ValueError('unknown {id_name_shown} id')\n", ns)
+    # the stub's own body runs only where nothing is compiled (NUMBA_DISABLE_JIT=1, the
+    # interpreted baseline of benchmarks/ch3_study.py): compiled callers get the overload below
+    exec(f"def _{name}({head}):\n    return generic({head})\n", ns)
+    stub = ns[f"_{name}"]
     for i in kernels:
         exec(f"def lit{i}({head}):\n    return k{i}({params})\n", ns)
 

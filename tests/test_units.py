@@ -113,3 +113,22 @@ def test_no_compiled_function_calls_with_a_starred_tuple():
                     if isinstance(call, ast.Call) and any(isinstance(a, ast.Starred) for a in call.args):
                         found.append(f"{path.relative_to(ROOT)}:{call.lineno} {ast.unparse(call)[:80]}")
     assert found == []
+
+
+def test_the_dispatch_runs_interpreted_too():
+    """With numba's JIT off (NUMBA_DISABLE_JIT=1: the interpreted baseline of
+    benchmarks/ch3_study.py, and a debugger's view of the kernels) a dispatch on a model id runs
+    the plain Python of that model's kernel: it raised "compiled code only" before."""
+    code = ("import json, numpy as np\n"
+            "from robots import _dispatch as D, get_robot\n"
+            "r = get_robot('planar_rrr')\n"
+            "print(json.dumps(D.mass(2, r.home, r.P).tolist()))\n")
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    interpreted = json.loads(p.stdout.strip().splitlines()[-1])
+    from robots import _dispatch as D
+    from robots import get_robot
+
+    r = get_robot("planar_rrr")
+    np.testing.assert_allclose(interpreted, D.mass(2, r.home, r.P), rtol=1e-12)  # the compiled code, here
