@@ -81,19 +81,19 @@ import numba as nb
 NOGIL = {"run_arm", "run_teleop"}
 
 
-#: the modules the copied functions use by a global name of theirs (``np``, ``D``...): the
-#: generated module imports them under the same names (filled by :func:`copy_function`)
-_MODULE_GLOBALS: dict[str, str] = {}
 _FIRST_PARTY = {"robots", "controllers", "sim", "scenarios", "server", "teletune"}
 
 
-def copy_function(module: str, func: str, new_name: str, consts: dict[str, int], calls: dict[str, str]) -> str:
+def copy_function(module: str, func: str, new_name: str, consts: dict[str, int], calls: dict[str, str],
+                  modules: dict[str, str]) -> str:
     """The source of ``module.func`` as ``new_name``: without its decorators and docstring,
     its parameters in ``consts`` removed and set as constants at the top of its body (numba
     types them as literals, as it would the literal arguments of a caller), every global name
     it reads qualified by its module's alias (``_fast_tick._read``; the generated module imports
     those modules), and each call ``f(id, id, ...)`` of a name in ``calls`` made a call of
-    ``calls[f]`` without the ids (a loop calls its own unit's tick)."""
+    ``calls[f]`` without the ids (a loop calls its own unit's tick). The modules it uses by a global
+    name of theirs (``np``, ``D``...) go into ``modules`` {name: module}: the generated module
+    imports them under the same names."""
     mod = importlib.import_module(module)
     alias = module.rsplit(".", 1)[-1]
     src = textwrap.dedent(inspect.getsource(getattr(mod, func).py_func))
@@ -101,8 +101,8 @@ def copy_function(module: str, func: str, new_name: str, consts: dict[str, int],
     globs = {sym.get_name() for sym in table.get_symbols() if sym.is_global() and hasattr(mod, sym.get_name())}
     for g in sorted(globs):
         if inspect.ismodule(getattr(mod, g)):  # a module: imported by the generated file as it is here
-            _MODULE_GLOBALS[g] = getattr(mod, g).__name__
-    globs = {g for g in globs if g not in _MODULE_GLOBALS}
+            modules[g] = getattr(mod, g).__name__
+    globs = {g for g in globs if g not in modules}
     tree = ast.parse(src)
     fn = tree.body[0]
     assert isinstance(fn, ast.FunctionDef), f"{module}.{func} is not a plain function"
@@ -138,7 +138,8 @@ def copy_function(module: str, func: str, new_name: str, consts: dict[str, int],
     return ast.unparse(fn)
 
 
-def _entry(name: str, ids: tuple[str, ...], combo: tuple[int, ...], args: str, call: str) -> tuple[str, str]:
+def _entry(name: str, ids: tuple[str, ...], combo: tuple[int, ...], args: str, call: str,
+           modules: dict[str, str]) -> tuple[str, str]:
     """(the entry's name, its source without decorator) for the ids ``combo``."""
     fill = {"args": args}
     for i, (k, v) in enumerate(zip(ids, combo, strict=True)):
@@ -152,19 +153,19 @@ def _entry(name: str, ids: tuple[str, ...], combo: tuple[int, ...], args: str, c
     calls = {old: f"{new}__{suffix}" for old, new in (r.split("->") for r in rest if "->" in r)}
     module, func = target.rsplit(".", 1)
     head = f"# {target} with {', '.join(f'{k} = {v}' for k, v in consts.items())}\n"
-    return fn, head + copy_function(module, func, fn, consts, calls) + "\n"
+    return fn, head + copy_function(module, func, fn, consts, calls, modules) + "\n"
 
 
 def render(path: str) -> str:
     imports, families = SPECS[path]
     tables = ", ".join(f"{name.upper()}" for name, *_ in families)
-    _MODULE_GLOBALS.clear()
+    modules: dict[str, str] = {}
     local = {n.strip() for line in imports.splitlines() for n in line.split(" import ", 1)[-1].split(",")}
     out: list[str] = []
     for name, ids, args, call in families:
         entries = []
         for combo in itertools.product(*(sorted(_IDS[k]) for k in ids)):
-            fn, src = _entry(name, ids, combo, args, call)
+            fn, src = _entry(name, ids, combo, args, call, modules)
             deco = "@nb.njit(cache=True, nogil=True)" if name in NOGIL else "@nb.njit(cache=True)"
             if src.startswith("#"):
                 comment, src = src.split("\n", 1)
@@ -174,7 +175,7 @@ def render(path: str) -> str:
             entries.append((combo, fn))
         rows = "".join(f"    {combo if len(combo) > 1 else combo[0]!r}: {fn},\n" for combo, fn in entries)
         out.append(f"\n\n{name.upper()} = {{\n{rows}}}\n")
-    mods = sorted(((g, m) for g, m in _MODULE_GLOBALS.items() if g not in local), key=lambda x: x[1])
+    mods = sorted(((g, m) for g, m in modules.items() if g not in local), key=lambda x: x[1])
     third = "".join(f"import {mod} as {g}\n" for g, mod in mods if mod.split(".")[0] not in _FIRST_PARTY)
     first = "".join(f"import {mod} as {g}\n" for g, mod in mods if mod.split(".")[0] in _FIRST_PARTY)
     head = HEADER.format(imports=(first + "\n" if first else "") + imports, table=tables)
