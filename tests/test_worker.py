@@ -698,7 +698,8 @@ def _floor(stiffness):
 
 def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
     """ch7-teleop-offset's slave moves along -y: a half-space across its path is met from free
-    space at ~0.61 s, and the recorded f_env is (8.25) at the recorded slave state; moved away
+    space (at ~0.61 s when no tick is missed), and the recorded f_env is (8.25) at the recorded
+    slave state; moved away
     and removed, the force is gone; a box switched on around the end-effector gives no force."""
     from robots import get_robot
 
@@ -717,9 +718,15 @@ def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
     at = [k * 1e-3 for k in h.applied_at]  # when each command was in effect [s]
     which = _wall_force_ok(data, cols, get_robot("omni"), (200.0,), 1.0, FLOOR_POINT, FLOOR_NORMAL)
     contact = np.flatnonzero(which == 0)
-    assert len(contact) > 50 and t[contact].min() > at[0] + 0.2  # met from free space, after it appeared
-    assert t[contact].max() < at[1]  # nothing once it was moved away
     y2 = _col(data, cols, "x")[:, 4]
+    # met from free space after it appeared: between the wall's first tick and the first contact
+    # the slave was recorded on the free side. (When it is met depends on the host: a stall early
+    # in the run holds the large first coordination torque and the slave gets there sooner; ~0.61 s
+    # on time, 0.30 s seen on a loaded CI host with 70 missed ticks before it.)
+    assert len(contact) > 50
+    free = (t >= at[0]) & (t < t[contact].min())
+    assert free.sum() >= 5 and np.all(y2[free] >= FLOOR_POINT[1])
+    assert t[contact].max() < at[1]  # nothing once it was moved away
     assert y2[t < at[1]].min() > FLOOR_POINT[1] - 0.01  # the wall stopped the slave
     assert np.all(_col(data, cols, "f_env")[t >= at[1]] == 0.0)  # moved, removed; the box never armed
 
