@@ -57,13 +57,17 @@ def post(url: str, body: dict | None = None) -> dict:
         return json.loads(r.read())
 
 
-def timed(cmd: list[str], env: dict, cwd: Path, runs: int = 3) -> tuple[float, int]:
-    """The median wall time [s] of ``runs`` runs of ``cmd``, and its last exit code."""
+def timed(cmd: list[str], env: dict, cwd: Path, runs: int = 3, after=None) -> tuple[float, int]:
+    """The median wall time [s] of ``runs`` runs of ``cmd``, and its last exit code; ``after``,
+    untimed, after each run (waiting for a run's background figures: they must not take the
+    next run's CPU)."""
     times, code = [], 0
     for _ in range(runs):
         t = time.perf_counter()
         code = subprocess.run(cmd, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
         times.append(time.perf_counter() - t)
+        if after is not None:
+            after()
     return statistics.median(times), code
 
 
@@ -94,6 +98,8 @@ def serve_to_health(py: Path, env: dict, cwd: Path, data: Path, runs: int = 3) -
 
 
 WARM_ROWS = [("warm teletune run ch3-emk --duration 1", ["run", "ch3-emk", "--duration", "1"], 4.0),
+             ("the same, --figures wait (figures drawn before it returns)",
+              ["run", "ch3-emk", "--figures", "wait", "--duration", "1"], None),
              ("teletune run no-such-scenario", ["run", "no-such-scenario"], 1.5),
              ("teletune run ch3-emk --duration nan", ["run", "ch3-emk", "--duration", "nan"], 1.5),
              ("teletune run ch3-emk --set gains.Kr=abc", ["run", "ch3-emk", "--set", "gains.Kr=abc"], 1.5),
@@ -104,9 +110,15 @@ def warm_rows(py: Path, env: dict, cwd: Path, out_dir: Path) -> tuple[float, lis
     """The baseline import and each warm command's median time and ratio to it."""
     base, _ = timed([str(py), "-c", "import numpy, pydantic"], env, cwd, runs=5)
     rows = []
+    done = out_dir / "figures.json"
+
+    def figures_done() -> None:  # the background drawer of a run: finished before the next run
+        if argv[-1] == "1":
+            until(done.exists, 120.0, "the background figures")
+
     for name, argv, target in WARM_ROWS:
         extra = ["--out", str(out_dir)] if argv[-1] == "1" else []
-        s, code = timed([str(py), "-m", "teletune.cli", *argv, *extra], env, cwd)
+        s, code = timed([str(py), "-m", "teletune.cli", *argv, *extra], env, cwd, after=figures_done)
         rows.append({"what": name, "s": round(s, 3), "ratio": round(s / base, 2), "target_ratio": target, "exit": code})
     return base, rows
 
@@ -125,7 +137,8 @@ def warm_only(args: argparse.Namespace) -> int:
     print(f"warm, this checkout ({os.cpu_count()} cores)\n| step | s | target |\n| --- | --- | --- |")
     print(f"| bare import numpy, pydantic (baseline) | {base:.3f} | |")
     for r in rows:
-        print(f"| {r['what']} | {r['s']} ({r['ratio']}x) | <= {r['target_ratio']}x |")
+        target = "" if r["target_ratio"] is None else f"<= {r['target_ratio']}x"
+        print(f"| {r['what']} | {r['s']} ({r['ratio']}x) | {target} |")
     print(f"| teletune serve -> /api/health | {health:.2f} | <= 1.5 |")
     return 0
 
@@ -190,7 +203,8 @@ def main() -> int:
     print(f"| make run -> every kernel compiled (background) | {out['make_run_to_all_compiled_s']} | out of the way |")
     print(f"| bare import numpy, pydantic (baseline) | {out['baseline_import_s']} | |")
     for r in out["rows"]:
-        print(f"| {r['what']} | {r['s']} ({r['ratio']}x) | <= {r['target_ratio']}x |")
+        target = "" if r["target_ratio"] is None else f"<= {r['target_ratio']}x"
+        print(f"| {r['what']} | {r['s']} ({r['ratio']}x) | {target} |")
     print(f"| teletune serve -> /api/health | {out['serve_to_health_s']} | <= 1.5 |")
     return 0
 

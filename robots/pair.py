@@ -10,9 +10,17 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.linalg import block_diag
 
 from .base import Array, Limits, Robot, RobotError
+
+
+def block_diag(a: Array, b: Array) -> Array:
+    """[[a, 0], [0, b]] of two 2-D blocks (scipy.linalg.block_diag's two-block case, without
+    scipy's import on every command that builds a pair)."""
+    out = np.zeros((a.shape[0] + b.shape[0], a.shape[1] + b.shape[1]), dtype=np.result_type(a, b))
+    out[: a.shape[0], : a.shape[1]] = a
+    out[a.shape[0] :, a.shape[1] :] = b
+    return out
 
 
 class PairRobot(Robot):

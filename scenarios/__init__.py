@@ -170,10 +170,35 @@ def with_overrides(sc: Scenario, sets: Mapping[str, Any] | Iterable[str], files:
     out = _merged(sc, sets)
     if files is not None:
         out = _confine(out, files)
+    _check_gains_early(out)
     from .setups import build
 
     build(out)  # validate everything that depends on the robots now
     return out
+
+
+def _check_gains_early(sc: Scenario) -> None:
+    """The gains of an arm scenario on a built-in robot checked against its law's schema with
+    the robot's sizes from a table (:mod:`scenarios.robot_sizes`), before the robot and its
+    kernels load: the same :class:`controllers.GainError` the build would raise, at once.
+    Anything else (another robot, a teleoperation scenario) waits for the build."""
+    schema = _early_schema(sc) if sc.gains else None
+    if schema is not None:
+        schema.validate(sc.gains)
+
+
+def _early_schema(sc: Scenario) -> Any:
+    """The gain schema of an arm scenario's law on a robot of :mod:`scenarios.robot_sizes`
+    (None otherwise), without building either."""
+    if not isinstance(sc, ArmScenario):
+        return None
+    from controllers import LAWS, GainSchema
+
+    from .robot_sizes import sizes
+
+    robot = sizes(sc.robot, sc.robot_options)
+    cls = LAWS.get(sc.law.type)
+    return None if robot is None or cls is None else GainSchema(cls.name, cls.gain_specs, robot)  # type: ignore[arg-type]
 
 
 def resolve_overrides(sc: Scenario, sets: Mapping[str, Any], files: str | Path) -> dict[str, Any]:
@@ -232,6 +257,9 @@ def _parse_set(item: str) -> tuple[str, Any]:
 
 
 def _gain_listing(sc: Scenario) -> str:
+    schema = _early_schema(sc)
+    if schema is not None:
+        return schema.listing()
     from .setups import build
 
     try:

@@ -197,7 +197,7 @@ class ClientView:
         dur = float(self.duration.value)
         req = ExperimentRequest(scenario=self.scenario_dd.value, mode="realtime", device=self.device_dd.value,
                                 duration_s=dur if dur > 0 else None, overrides=overrides)
-        with self._starting(req.scenario):
+        with self._starting(self.scenario_dd.value):
             d = self.lab.create(req)
             self.lab.start(d["id"])
         self._replay_close()

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -250,9 +251,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         return task_figures(res, out, sc.id, law)
 
-    files = _write_outputs(res, out, figures)
+    files, drawing = _write_outputs(res, out, figures, _figures_mode(args))
     summary = arm_summary(sc, res, wall, law)
     summary["files"] = [str(f) for f in files]
+    summary.update(drawing)
     for eq in ("5.22", "5.23"):
         c = summary.get("gain_conditions", {}).get(eq)
         if c is not None and not c["holds"] and not args.json:
@@ -299,9 +301,10 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
 
         return teleop_figures(res, out, sc.id, setup)
 
-    files = _write_outputs(res, out, figures)
+    files, drawing = _write_outputs(res, out, figures, _figures_mode(args))
     summary = teleop_summary(sc, res, wall, built)
     summary["files"] = [str(f) for f in files]
+    summary.update(drawing)
     g = summary["g_final"]
     return _report(args, summary, out, failed,
                    f"{sc.id}: |x_E| final {summary['xE_final']:.3g} m, rms {summary['xE_rms']:.3g} m, "
@@ -453,16 +456,31 @@ def _report(args: argparse.Namespace, summary: dict, out: Path, failed: Exceptio
         summary["error"] = str(failed)
         print(f"teletune run: {failed} (the samples before it are written to {out}/)", file=sys.stderr)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps(summary) if args.json else f"{line}; files in {out}/")
+    where = f"files in {out}/"
+    if "figures" in summary:
+        where += f" (figures being drawn in the background; {summary['figures']['done']} lists them when done)"
+    print(json.dumps(summary) if args.json else f"{line}; {where}")
     return 1 if failed is not None else 0
 
 
-def _write_outputs(res: Any, out: Path, figures: Any) -> list[Path]:
-    """timeseries.csv, timeseries.mat and the figures of a run (nothing when it has no samples)."""
+def _write_outputs(res: Any, out: Path, figures: Any, mode: str) -> tuple[list[Path], dict[str, Any]]:
+    """timeseries.csv and timeseries.mat of a run, and its figures as ``mode`` says (see
+    :mod:`teletune.figure_job`); nothing when it has no samples. Returns the files written and
+    what the summary says of figures being drawn in the background."""
+    from teletune.figure_job import draw
+
     out.mkdir(parents=True, exist_ok=True)
     if res is None or not len(res.t):
-        return []
-    return [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat"), *figures()]
+        return [], {}
+    files = [res.to_csv(out / "timeseries.csv"), res.to_mat(out / "timeseries.mat")]
+    drawn = draw(mode, out, figures)
+    return files + drawn.pop("files", []), drawn
+
+
+def _figures_mode(args: argparse.Namespace) -> str:
+    from teletune.figure_job import default_mode
+
+    return args.figures or default_mode(args.json)
 
 
 def _finite(text: str) -> float:
@@ -527,6 +545,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --realtime: more missed ticks in a row than this (default 20) are a safe stop "
                    "on the Omni and a reported stall on the simulator")
     p.add_argument("--out", help="output folder (default out/ID)")
+    p.add_argument("--figures", choices=("wait", "background", "none"),
+                   help="draw the PNG figures before returning (wait, the default with --json), in a background "
+                   "process that writes OUT/figures.json when done (background, the default otherwise), or not "
+                   "at all (none); offline runs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("delay", help="run a teleoperation scenario over delayed channels; figure delay.png")
@@ -742,5 +764,29 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
 
 
+def entry() -> None:
+    """The ``teletune`` command: :func:`main`, then the exit handlers, then the exit itself
+    without the interpreter's teardown of every module and object (0.3-0.4 s after the kernels
+    are loaded: freeing numba's and LLVM's objects one by one, for nothing). Every file the
+    commands write is closed when they return; stdout and stderr are flushed here."""
+    import atexit
+    import logging
+
+    try:
+        code = main()
+    except SystemExit as exc:  # argparse's errors and --help
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if exc.code is not None and not isinstance(exc.code, int):
+            print(exc.code, file=sys.stderr)
+    atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can reach it
+            code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import matplotlib
@@ -15,9 +16,13 @@ from sim import SimResult
 
 
 def _save(fig, path: Path) -> Path:
+    """Writes the PNG under a temporary name and renames it: a figure file is whole or absent
+    (a background drawer may be read while it works, teletune.figure_job)."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    part = path.with_name(path.name + ".part")
+    fig.savefig(part, dpi=110, format="png")
     plt.close(fig)
+    os.replace(part, path)
     return path
 
 

@@ -51,6 +51,8 @@ def test_the_command_line_runs_as_a_process_and_answers_a_bad_name():
     (["run", "ch9-nope"], "unknown scenario 'ch9-nope'"),
     (["run", "ch3-emk", "--set", "gains.Kr=abc"], "gains.Kr = 'abc'; allowed: a valid number"),
     (["run", "ch3-emk", "--duration", "-1"], "duration = -1.0"),
+    (["run", "ch3-emk", "--set", "gains.Kr=-1"], "gain 'Kr' = -1.0 is not allowed; allowed: a number or a list of 3"),
+    (["run", "ch3-emk-nullspace", "--set", "gainz.Kr=1"], "Kr[3]: [0, 1000]"),
 ])
 def test_an_input_error_answers_without_loading_the_kernels(args, says):
     """The scenario's name, the TOML and the types are checked before anything loads the
@@ -86,6 +88,79 @@ def test_run_json_and_files(tmp_path):
     assert mat["q"].shape == (5001, 3)
     header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert "q.theta1" in header and "e.0" in header
+
+
+def _gone(pid, timeout=30.0):
+    """True once process ``pid`` has exited (a zombie counts as gone)."""
+    import time
+    from pathlib import Path
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            return True
+        if stat[stat.rindex(")") + 2] in "ZX":
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_without_json_the_figures_are_drawn_after_the_command_returns(tmp_path, monkeypatch):
+    """The run returns with its data written while a background process draws; the drawer
+    (held here on a file until the test lets it go) writes whole PNGs, then figures.json, and
+    exits. With --figures none no figure is drawn."""
+    import time
+
+    from teletune import figures as drawing
+
+    go = tmp_path / "go"
+    real = drawing.task_figures
+
+    def held(*args, **kwargs):  # in the drawing process, a copy of this one
+        while not go.exists():
+            time.sleep(0.01)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(drawing, "task_figures", held)
+    out = tmp_path / "out"
+    p = teletune("run", "ch3-emk", "--duration", "0.3", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "figures being drawn in the background" in p.stdout and str(out / "figures.json") in p.stdout
+    s = json.loads((out / "summary.json").read_text())
+    assert s["figures"]["state"] == "drawing" and s["figures"]["done"] == str(out / "figures.json")
+    assert {os.path.basename(f) for f in s["files"]} == {"timeseries.csv", "timeseries.mat"}  # the data: written
+    assert loadmat(out / "timeseries.mat")["q"].shape == (301, 3)
+    assert not (out / "figures.json").exists() and not list(out.glob("*.png"))  # the drawer is held
+    go.touch()
+    assert _gone(s["figures"]["pid"], 60.0)
+    done = json.loads((out / "figures.json").read_text())
+    assert done["error"] is None
+    names = {os.path.basename(f) for f in done["files"]}
+    assert {"task_error.png", "torques.png", "joints.png", "desired_vs_actual.png", "task_path.png"} <= names
+    assert all(os.path.getsize(f) > 1000 for f in done["files"]) and not list(out.glob("*.part"))
+
+    none = tmp_path / "none"
+    p = teletune("run", "ch3-emk", "--duration", "0.3", "--out", str(none), "--figures", "none")
+    assert p.returncode == 0 and "figures" not in json.loads((none / "summary.json").read_text())
+    assert not list(none.glob("*.png")) and not (none / "figures.json").exists()
+
+
+def test_a_figure_that_fails_in_the_background_is_reported_in_figures_json(tmp_path, monkeypatch):
+    from teletune import figures as drawing
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no ink")
+
+    monkeypatch.setattr(drawing, "task_figures", broken)
+    p = teletune("run", "ch3-emk", "--duration", "0.2", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr  # the run and its data are fine
+    assert _gone(json.loads((tmp_path / "summary.json").read_text())["figures"]["pid"], 60.0)
+    done = json.loads((tmp_path / "figures.json").read_text())
+    assert done["files"] == [] and done["error"].startswith("RuntimeError: no ink")
+    assert "figures.log" in done["error"] and "no ink" in (tmp_path / "figures.log").read_text()
+    assert (tmp_path / "timeseries.csv").stat().st_size > 1000
 
 
 def test_run_without_subtask_reports_null_ys(tmp_path):

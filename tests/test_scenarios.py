@@ -167,3 +167,37 @@ def test_the_experiment_spec_carries_the_scenario_model_and_takes_no_file_or_ser
             ExperimentSpec(scenario="ch3-emk", **server_side)
     with pytest.raises(pydantic.ValidationError, match="rate"):
         ExperimentSpec(scenario="ch3-emk", rate=float("nan"))
+
+
+def test_the_robot_size_table_matches_the_robots():
+    """scenarios.robot_sizes answers a bad gain before the robots load: its sizes are theirs."""
+    from robots import get_robot
+    from scenarios.robot_sizes import known, sizes
+
+    for name in known():
+        r, s = get_robot(name), sizes(name)
+        assert (s.n, s.m, s.p, len(s.kin_names)) == (r.n, r.m, r.p, len(r.kin_names)), name
+    assert sizes("planar_nlink", {"n": 7}) is None and sizes("urdf:arm.urdf") is None
+
+
+@pytest.mark.parametrize("sid", [s for s in scenarios.available() if scenarios.load(s).kind == "arm"])
+def test_a_bad_gain_is_answered_before_the_build_with_the_builds_error(sid):
+    """Out of range, a wrong-sized list and an unknown name: the early check's GainError is
+    the one the law raises when built with the robot, word for word (that nothing loads on
+    the way: tests/test_cli.py)."""
+    from scenarios.setups import build
+
+    sc = scenarios.load(sid)
+    schema = build(sc).law.schema
+    spec = schema.specs[0]
+    wrong_size = [spec.lo] * (schema.sizes[spec.name] + 1)
+    for value in (spec.hi * 2.0 + 1.0, spec.lo - 1.0, wrong_size):
+        bad = scenarios.parse({**sc.model_dump(mode="json"), "gains": {**sc.gains, spec.name: value}})
+        with pytest.raises(GainError) as built:
+            build(bad)
+        with pytest.raises(GainError) as early:
+            scenarios.with_overrides(sc, {f"gains.{spec.name}": value})
+        assert str(early.value) == str(built.value)
+    with pytest.raises(scenarios.ScenarioError) as err:
+        scenarios.with_overrides(sc, {"gainz.x": 1.0})
+    assert schema.listing() in str(err.value)
