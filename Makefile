@@ -13,10 +13,9 @@ export PYTHONDONTWRITEBYTECODE :=
 .PHONY: run test install system-test-deps lint bench fuzz docs
 
 # What the dashboard needs (the test-only packages come with `make test`)
-$(VENV)/.installed: pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install --no-compile -e .  # byte-compiled on first import instead: 23 s less here
+# (the compiler's packages first, then the default study's kernels compile while the rest installs)
+$(VENV)/.installed: pyproject.toml scripts/install.sh
+	bash scripts/install.sh $(PYTHON) $(VENV)
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml

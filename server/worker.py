@@ -298,22 +298,50 @@ def _load_compiled_code(scenario_ids: tuple[str, ...] = WARM_SCENARIOS, stop: An
     code is loaded in this process (compiled first, if the cache does not have it:
     ``teletune precompile`` passes every built-in scenario). ``stop()`` true before a scenario:
     leave the rest."""
-    from .experiment import build
-    from .rt import DeadlineClock
+    from robots.claims import claim
 
     for i, sid in enumerate(scenario_ids):
         if i and stop is not None and stop():
             return
-        exp = build(ExperimentSpec(scenario=sid))
-        for _ in range(2):
-            exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
-        if exp.fast_capable:
-            ring = telemetry.Ring.create(exp.width, 1024)
-            try:
-                _fast_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
-            finally:
-                ring.close()
-        exp.close()
+        with claim(unit_name("loop", sid)):  # compiled once, whoever else is compiling it now
+            load_loop(sid)
+
+
+def load_loop(sid: str) -> None:
+    """Build built-in scenario ``sid`` as a realtime experiment on the simulator, tick it twice
+    (at t = 0, dt = 0: nothing moves) and load its compiled loop: its compiled code is then
+    loaded in this process (and compiled into the cache first, if it was not there)."""
+    from .experiment import build
+    from .rt import DeadlineClock
+
+    exp = build(ExperimentSpec(scenario=sid))
+    for _ in range(2):
+        exp.tick(0, 0.0, 0.0, (0.0, 0.0, 0, 0))
+    if exp.fast_capable:
+        ring = telemetry.Ring.create(exp.width, 1024)
+        try:
+            _fast_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
+        finally:
+            ring.close()
+    exp.close()
+
+
+def unit_ids(sid: str) -> tuple[Any, ...]:
+    """The ids of the compiled unit built-in scenario ``sid`` runs: ("teleop", master model id,
+    slave model id), or (law id, model id) of a single arm (-1: a law without compiled code)."""
+    import scenarios
+
+    built = scenarios.build(scenarios.load(sid))
+    if isinstance(built, scenarios.TeleopSetup):
+        pair = built.robot
+        return ("teleop", pair.master.model_id, pair.slave.model_id)
+    return (getattr(built.law, "law_id", -1), built.robot.model_id)
+
+
+def unit_name(kind: str, sid: str) -> str:
+    """The name of a compile claim (robots.claims): ``kind`` ("loop", "offline") and the ids of
+    ``sid``'s unit, e.g. ``loop-teleop-1-2``: scenarios that run the same unit share it."""
+    return "-".join(str(v) for v in (kind, *unit_ids(sid)))
 
 
 class WarmWorker:

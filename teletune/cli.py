@@ -588,6 +588,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, help="processes that compile at once (default: 2, or 1 on a single core)")
     p.add_argument("--progress-file", help="keep this JSON file up to date: done, total, the last unit, finished, "
                    "error (teletune serve --precompile shows it in /api/health)")
+    p.add_argument("--only", action="append", metavar="KIND:ID",
+                   help="compile only this job, loop:ID (a scenario's realtime loop) or offline:ID (repeatable; in "
+                   "this process, in order; `make run` compiles the default study so while the rest installs)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_precompile)
     p = sub.add_parser("serve", help="the REST API, the store and the realtime worker, on the simulator by default")
@@ -698,10 +701,15 @@ def _cmd_precompile(args: argparse.Namespace) -> int:
     ``--jobs`` processes (teletune/precompile.py says how the work is split)."""
     from tqdm import tqdm
 
-    from .precompile import precompile
+    from .precompile import parse_job, precompile
 
     if args.jobs is not None and args.jobs < 1:
         print(f"teletune precompile: --jobs {args.jobs}: allowed: 1 or more", file=sys.stderr)
+        return 2
+    try:
+        only = None if args.only is None else [parse_job(j) for j in args.only]
+    except ValueError as exc:
+        print(f"teletune precompile: {exc}", file=sys.stderr)
         return 2
     bar = None
     t_start = time.monotonic()
@@ -729,7 +737,7 @@ def _cmd_precompile(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"done: {what}")
 
     try:
-        out = precompile(args.jobs, progress)
+        out = precompile(args.jobs, progress, only=only)
     except BaseException as exc:
         write_progress({**last, "finished": True, "error": f"{type(exc).__name__}: {exc}"})
         raise

@@ -23,42 +23,43 @@ from typing import Any
 Job = tuple[str, str]  # ("offline" | "loop", scenario id)
 
 
-def compile_job(job: Job) -> tuple[Job, float]:
+def compile_job(job: Job, wait: bool = True) -> tuple[Job, float | None]:
     """Run one job (in any process): a scenario offline for 10 ms in its own mode and sampled at
-    1 kHz, or built as a realtime experiment with its compiled loop loaded. Returns the job and
-    its wall time [s]."""
+    1 kHz, or built as a realtime experiment with its compiled loop loaded. Holds the unit's
+    compile claim (robots.claims) meanwhile: another process compiling the unit is waited for
+    (then this one loads it), or with ``wait=False`` left to it (the job is not run: the time is
+    None). Returns the job and its wall time [s]."""
     import scenarios
+    from robots.claims import claim
     from scenarios.run import run
-    from server.worker import _load_compiled_code
+    from server.worker import load_loop, unit_name
 
     kind, sid = job
-    t0 = time.perf_counter()
-    if kind == "offline":
-        sc = scenarios.load(sid)
-        modes = sorted({sc.mode, "sampled"}) if isinstance(sc, scenarios.ArmScenario) else [None]
-        for mode in modes:
-            over: dict[str, Any] = {"duration": 0.01}
-            if mode is not None:
-                over.update({"mode": mode, "rate": 1000.0} if mode == "sampled" else {"mode": mode})
-            run(scenarios.with_overrides(sc, over))
-    elif kind == "loop":
-        _load_compiled_code((sid,))
-    else:
+    if kind not in ("offline", "loop"):
         raise ValueError(f"job kind {kind!r}: allowed: 'offline', 'loop'")
+    t0 = time.perf_counter()
+    with claim(unit_name(kind, sid), wait=wait) as held:
+        if not held:
+            return job, None
+        if kind == "offline":
+            sc = scenarios.load(sid)
+            modes = sorted({sc.mode, "sampled"}) if isinstance(sc, scenarios.ArmScenario) else [None]
+            for mode in modes:
+                over: dict[str, Any] = {"duration": 0.01}
+                if mode is not None:
+                    over.update({"mode": mode, "rate": 1000.0} if mode == "sampled" else {"mode": mode})
+                run(scenarios.with_overrides(sc, over))
+        else:
+            load_loop(sid)
     return job, time.perf_counter() - t0
 
 
 def _unit(job: Job) -> tuple[Any, ...]:
     """The compiled unit a job needs: (kind, law id, model id) of a single arm, (kind,
     "teleop", master model id, slave model id) of teleoperation (server._units, sim._units)."""
-    import scenarios
+    from server.worker import unit_ids
 
-    kind, sid = job
-    built = scenarios.build(scenarios.load(sid))
-    if isinstance(built, scenarios.TeleopSetup):
-        pair = built.robot
-        return (kind, "teleop", pair.master.model_id, pair.slave.model_id)
-    return (kind, getattr(built.law, "law_id", -1), built.robot.model_id)
+    return (job[0], *unit_ids(job[1]))
 
 
 #: how long a unit takes cold, relatively (measured: a realtime teleoperation tick is the
@@ -89,11 +90,28 @@ def describe(job: Job) -> str:
     return f"{what}: {LAWS.get(u[1], '?')} on {MODELS.get(u[2], '?')} ({job[1]})"
 
 
-def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+def parse_job(text: str) -> Job:
+    """``loop:ID`` or ``offline:ID`` (a built-in scenario) as a job; a ValueError naming what is
+    allowed otherwise (checked without loading anything compiled)."""
+    from pathlib import Path
+
+    kind, _, sid = text.partition(":")
+    if kind not in ("loop", "offline") or not sid:
+        raise ValueError(f"--only {text!r}: allowed: loop:ID or offline:ID")
+    folder = Path(__file__).resolve().parent.parent / "scenarios" / "builtin"
+    known = sorted(p.stem for p in folder.glob("*.toml"))
+    if sid not in known:
+        raise ValueError(f"--only {text!r}: unknown scenario {sid!r}; built-in scenarios: {', '.join(known)}")
+    return kind, sid
+
+
+def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None] | None = None,
+               only: list[Job] | None = None) -> dict[str, Any]:
     """Compile every built-in scenario's kernels into the cache with ``jobs`` processes (default
-    min(2, cores)). ``progress(done, total, what)`` is called as jobs end. Returns the cache
-    directory, the number of scenarios, the number of processes, the wall time [s] and the Omni's
-    servo library."""
+    min(2, cores)), or only the jobs ``only`` (in order, in this process: ``make run`` compiles
+    the dashboard's default study this way while the rest installs). ``progress(done, total,
+    what)`` is called as jobs end. Returns the cache directory, the number of scenarios, the
+    number of processes, the wall time [s] and the Omni's servo library."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -104,10 +122,14 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
     import scenarios
     from robots._cache import CACHE_DIR
 
-    ids = list(scenarios.available())
-    first, rest = plan(ids)
+    ids = list(scenarios.available()) if only is None else sorted({sid for _, sid in only})
+    rest: list[Job]
+    if only is not None:
+        n, first, rest = 1, list(dict.fromkeys(only)), []
+    else:
+        first, rest = plan(ids)
     names = {job: describe(job) for job in first + rest}
-    total = len(first) + len(rest) + 1
+    total = len(first) + len(rest) + (0 if only is not None else 1)
     done = 0
 
     def tick(what: str) -> None:
@@ -130,10 +152,20 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=lifeline.watch, initargs=(lifeline.reader(),)) as pool:
             for stage in (first, rest):  # every unit compiled (stage 1) before its other jobs load it
-                futures = [pool.submit(compile_job, job) for job in stage]
-                for fut in as_completed(futures):
-                    job, _ = fut.result()
-                    tick(names[job])
+                # a unit another process is compiling (the dashboard's warm worker, make run's
+                # early precompile) is left to it and taken up again after the others
+                later = []
+                for fut in as_completed([pool.submit(compile_job, job, False) for job in stage]):
+                    job, took = fut.result()
+                    if took is None:
+                        later.append(job)
+                    else:
+                        tick(names[job])
+                for fut in as_completed([pool.submit(compile_job, job) for job in later]):
+                    tick(names[fut.result()[0]])
+    if only is not None:  # compiled and loaded in this process already; the servo is make install's
+        return {"cache": str(CACHE_DIR), "scenarios": len(ids), "jobs": n,
+                "seconds": round(time.perf_counter() - t0, 2), "omni_servo": "not built (--only)"}
     for job in first + rest:  # loads everything here; compiles what a racing cache write dropped
         compile_job(job)
     tick("checked")

@@ -111,3 +111,97 @@ def test_a_second_checkout_of_the_same_sources_loads_the_compiled_code(tmp_path)
     assert hits == 1 and misses == 0, (hits, misses)  # loaded, not compiled
     np.testing.assert_array_equal(np.array(json.loads(mass)), r.mass(r.home))
     assert not list(Path(cache_dir).glob("robots_*"))  # nothing filed under an absolute folder's hash
+
+
+HOLDER = """
+import sys, time
+from pathlib import Path
+from robots.claims import claim
+d = Path(sys.argv[1])
+with claim(sys.argv[2]):
+    (d / "in").write_text(repr(time.time()))
+    while not (d / "release").exists():
+        time.sleep(0.01)
+    (d / "out").write_text(repr(time.time()))
+"""
+
+
+def _holder(tmp_path, name):
+    p = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path), name], cwd=ROOT)
+    end = time.monotonic() + 60
+    while not (tmp_path / "in").exists():
+        assert p.poll() is None and time.monotonic() < end, "the holder never took the claim"
+        time.sleep(0.01)
+    return p
+
+
+def test_a_compile_claim_is_held_by_one_process_at_a_time_and_dies_with_it(tmp_path):
+    """robots.claims: while a process holds a claim, another is told so at once (wait=False) or
+    waits for it (its block starts after the holder's ended); a killed holder frees it."""
+    from robots.claims import claim
+
+    name = f"test-claim-{os.getpid()}"
+    p = _holder(tmp_path, name)
+    try:
+        with claim(name, wait=False) as held:
+            assert held is False
+        with claim("another-unit", wait=False) as held:
+            assert held is True  # claims are per name
+        (tmp_path / "release").touch()
+        with claim(name) as held:  # waits for the holder
+            got = time.time()
+            assert held is True
+        assert p.wait(30) == 0 and float((tmp_path / "out").read_text()) <= got
+    finally:
+        p.kill()
+        p.wait()
+    for f in ("in", "out", "release"):
+        (tmp_path / f).unlink(missing_ok=True)
+    p = _holder(tmp_path, name)
+    p.kill()  # dies holding it
+    p.wait()
+    with claim(name, wait=False) as held:
+        assert held is True
+
+
+def test_a_precompile_job_whose_unit_another_process_compiles_is_left_to_it(tmp_path):
+    """teletune.precompile.compile_job(wait=False) does not compile a unit whose claim another
+    process holds (the dashboard's warm worker, make run's early precompile): it returns at once
+    with no time, and the pool takes it up after the others."""
+    from server.worker import unit_name
+    from teletune.precompile import compile_job
+
+    job = ("offline", "ch3-emk")
+    assert unit_name(*job) == unit_name("offline", "ch3-emk-nullspace")  # one unit, one claim
+    assert unit_name(*job) != unit_name("loop", "ch3-emk")
+    p = _holder(tmp_path, unit_name(*job))
+    try:
+        assert compile_job(job, wait=False) == (job, None)
+    finally:
+        (tmp_path / "release").touch()
+        p.wait(30)
+    done, took = compile_job(job, wait=False)
+    assert done == job and took is not None and took > 0
+
+
+def test_the_warm_up_waits_for_a_unit_another_process_is_compiling(tmp_path):
+    """The dashboard's warm worker (server.worker._load_compiled_code) does not compile a unit
+    a second time while another process holds its claim (make run's early compile): its
+    warm-up ends after the holder lets go."""
+    import threading
+
+    from server.worker import _load_compiled_code, unit_name
+
+    p = _holder(tmp_path, unit_name("loop", "ch3-emk-nullspace"))
+    ended = []
+    th = threading.Thread(target=lambda: (_load_compiled_code(("ch3-emk-nullspace",)), ended.append(time.time())))
+    try:
+        th.start()
+        time.sleep(3.0)  # a warm load takes about a second: it would have ended by now
+        released = time.time()
+        (tmp_path / "release").touch()
+        th.join(120)
+    finally:
+        p.kill()
+        p.wait()
+    assert ended and ended[0] >= released

@@ -447,3 +447,21 @@ def test_precompile_in_two_processes_and_its_plan():
     assert out["jobs"] == 2 and out["scenarios"] == len(ids) and out["seconds"] > 0
     p = teletune("precompile", "--jobs", "0")
     assert p.returncode == 2 and "--jobs 0: allowed: 1 or more" in p.stderr
+
+
+def test_precompile_only_the_jobs_named_and_their_errors(tmp_path):
+    """make run's early compile: ``--only loop:ID`` runs that job alone, in this process (its
+    progress file says 1 of 1); a bad kind or an unknown scenario is refused naming it."""
+    prog = tmp_path / "progress.json"
+    p = teletune("precompile", "--only", "loop:ch3-emk", "--only", "offline:ch3-emk", "--json",
+                 "--progress-file", str(prog))
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["jobs"] == 1 and out["scenarios"] == 1 and out["omni_servo"] == "not built (--only)"
+    state = json.loads(prog.read_text())
+    assert state["done"] == state["total"] == 2 and state["finished"] and state["error"] is None
+    assert "ch3-emk" in state["last"]
+    p = teletune("precompile", "--only", "loops:ch3-emk")
+    assert p.returncode == 2 and "--only 'loops:ch3-emk': allowed: loop:ID or offline:ID" in p.stderr
+    p = teletune("precompile", "--only", "loop:ch9")
+    assert p.returncode == 2 and "unknown scenario 'ch9'" in p.stderr and "ch8-teleop-redundant" in p.stderr

@@ -651,12 +651,14 @@ def test_pause_freezes_the_arm_and_law_time_and_resume_continues(tmp_path):
     _ticks_ok(data, cols, 1e-3, 1200, fin.missed)  # the loop ticked through the pause
     paused = _col(data, cols, "paused")[:, 0] == 1.0
     idx = np.flatnonzero(paused)
-    assert len(idx) > 200 and np.array_equal(idx, np.arange(idx[0], idx[-1] + 1))  # one block, ~0.3 s
+    k = _col(data, cols, "tick")[:, 0]
+    assert np.array_equal(idx, np.arange(idx[0], idx[-1] + 1))  # one block
+    # ~0.3 s of ticks (counted in ticks, not rows: a loaded host misses some; 196 rows seen)
+    assert (k[idx[-1]] - k[idx[0]]) * 1e-3 > 0.2 and len(idx) > 50
     q, tau, xd = _col(data, cols, "q"), _col(data, cols, "tau"), _col(data, cols, "xd")
     assert np.all(tau[paused] == 0.0)
     assert np.all(q[paused] == q[idx[0]]) and np.all(xd[paused] == xd[idx[0]])  # frozen, exactly
     before, after = idx[0] - 1, idx[-1] + 1
-    k = _col(data, cols, "tick")[:, 0]
     gap = (k[after] - k[idx[-1]]) * 1e-3  # [s] of law time the resumed tick adds
     xd_rate = max(np.abs(thesis_3_40()(tt)[1]).max() for tt in np.linspace(0.0, 1.2, 200))
     assert np.abs(xd[after] - xd[before]).max() <= xd_rate * (gap + 1e-3)  # the reference continues
