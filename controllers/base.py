@@ -255,6 +255,36 @@ class Law(ABC):
             out["gains"] = GainSchema(cls.name, cls.gain_specs, robot).describe()
         return out
 
+    # -- the sampled loop's bound (the one home of it: the command line and the dashboard ask) --
+    #: the joint damping gains the bound is on, by preference: the first the law has, per rad
+    zoh_gains: ClassVar[tuple[str, ...]] = ("Kr", "Kd", "K")
+    #: beyond this the held loop is unstable
+    zoh_limit: ClassVar[float] = 2.0
+
+    def zoh_gain(self) -> str | None:
+        """The gain :meth:`zoh_number` is on: the first of :attr:`zoh_gains` this law has with a
+        unit per radian (a joint damping: K_r of Chapters 3-5, K_d of joint PD); None if none."""
+        specs = {s.name: s for s in self.gain_specs}
+        for name in self.zoh_gains:
+            spec = specs.get(name)
+            if spec is not None and name in self.gains and "rad" in spec.unit:
+                return name
+        return None
+
+    def zoh_number(self, q: Array, rate: float, gains: Mapping[str, Any] | None = None) -> float | None:
+        """lambda_max(M(q)^-1 K) T [-] at q [rad], T = 1/rate [s], K = diag of the joint damping
+        gain (:meth:`zoh_gain`; from ``gains`` where given, e.g. a slider's value, else the
+        law's): with a zero-order hold, the r-dynamics M r_dot = -K r + ... are unstable beyond
+        :attr:`zoh_limit` (docs/model-notes.md: K_r = 3 on the RRR arm gives about 3.5 at 1
+        kHz). None for a law without such a gain."""
+        name = self.zoh_gain()
+        if name is None:
+            return None
+        value = (gains or {}).get(name, self.gains[name])
+        K = np.diag(np.broadcast_to(np.asarray(value, float), (self.robot.n,)))
+        lam = np.linalg.eigvals(np.linalg.solve(self.robot.mass(np.asarray(q, float)), K)).real
+        return float(np.max(lam)) / float(rate)
+
     # -- the pure computation ------------------------------------------------------------------
     @abstractmethod
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:

@@ -270,15 +270,15 @@ class PassiveDecompositionLaw(Law):
         return cls(robot, gains, subtask=subtasks[0] if subtasks else None, mapping=context.get("mapping"),
                    **opts.model_dump())
 
-    def zoh_number(self, q: Array, rate: float) -> float:
+    def zoh_number(self, q: Array, rate: float, gains: Mapping[str, Any] | None = None) -> float:
         """lambda_max(Mbar_E^-1 K_v) T at q [-]: the shape damper's step in a zero-order-hold
-        loop at ``rate`` [Hz]. Beyond 2 a held damper alone is unstable; with the stiffness
-        and the coupling terms, runs here diverged from about 1.7 (Section 8.4's gains at
-        100 Hz), so warnings start at 1.5."""
+        loop at ``rate`` [Hz] (K_v from ``gains`` where given). Beyond 2 a held damper alone is
+        unstable; with the stiffness and the coupling terms, runs here diverged from about 1.7
+        (Section 8.4's gains at 100 Hz), so warnings start at 1.5."""
         k = self.k
         d = self.decomposition(np.asarray(q, float), np.zeros(self.robot.n))
         ME = d["M_bar"][k:, k:]
-        Kv = np.diag(np.broadcast_to(np.asarray(self.gains["Kv"], float), (k,)))
+        Kv = np.diag(np.broadcast_to(np.asarray((gains or {}).get("Kv", self.gains["Kv"]), float), (k,)))
         return float(np.max(np.linalg.eigvals(np.linalg.solve(ME, Kv)).real)) / float(rate)
 
     def null_space_projector(self, d: dict[str, Array]) -> Array:

@@ -256,16 +256,11 @@ def conditions(sc: Scene, gains: dict[str, Any], row: np.ndarray,
             out.append(("Colgate", b > need, f"wall {name}: b = {b:.3g} N s/m, must be > K T/2 + |B| = {need:.3g}"))
         return out
     q = row[L.slice("q")]
-    specs = {s.name: s for s in type(sc.law).gain_specs}
-    for name in ("Kr", "Kd", "K"):
-        spec = specs.get(name)
-        if name not in gains or spec is None or "rad" not in spec.unit:
-            continue
-        K = np.diag(np.broadcast_to(np.asarray(gains[name], float), (sc.robot.n,)))
-        lam = float(np.max(np.real(np.linalg.eigvals(np.linalg.solve(sc.robot.mass(q), K)))))
-        out.append(("sampled loop", lam * T < 2.0, f"lambda_max(M^-1 {name}) T = {lam * T:.3g}, must be < 2 at "
-                                                   f"{sc.rate:g} Hz"))
-        break
+    name = sc.law.zoh_gain()  # the law's own bound (controllers.base.Law.zoh_number), with the live gains
+    if name is not None and name in gains:
+        v, limit = sc.law.zoh_number(q, sc.rate, gains), sc.law.zoh_limit
+        out.append(("sampled loop", v < limit, f"lambda_max(M^-1 {name}) T = {v:.3g}, must be < {limit:g} at "
+                                               f"{sc.rate:g} Hz"))
     if "diag.js_null_sq" in L:
         v = float(row[L.index("diag.js_null_sq")])
         eps = float(np.asarray(gains.get("eps", 1e-6), float))

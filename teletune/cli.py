@@ -141,28 +141,24 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int = 400) -> str | None:
-    """Warn when lambda_max(M^-1 K_r) T exceeds 2, beyond which the zero-order-hold loop on the
-    r-dynamics M r_dot = -K_r r + ... is unstable (docs/model-notes.md: K_r = 3 on the RRR arm gives
-    about 3.5 at 1 kHz). Evaluated at q0 and, seeded, over the joint range: the worst case."""
+    """Warn when the law's sampled-loop bound (``law.zoh_number``: lambda_max(M^-1 K) T on its
+    joint damping gain) exceeds its limit of 2 at q0 or, seeded, anywhere over the joint range
+    (the worst case); docs/model-notes.md: K_r = 3 on the RRR arm gives about 3.5 at 1 kHz."""
     import numpy as np
 
-    Kr = law.gains.get("Kr") if hasattr(law, "gains") else None
-    if Kr is None:
+    name = law.zoh_gain() if hasattr(law, "zoh_gain") else None
+    if name is None:
         return None
-    K = np.diag(np.broadcast_to(np.asarray(Kr, float), (robot.n,)))
     rng = np.random.default_rng(0)
     qs = [np.asarray(q0, float), *rng.uniform(robot.limits.q_min, robot.limits.q_max, (samples, robot.n))]
-
-    def lam(q: np.ndarray) -> float:
-        return float(np.max(np.linalg.eigvals(np.linalg.solve(robot.mass(q), K)).real))
-
-    worst = max(lam(q) for q in qs)
-    value, at_q0 = worst / rate, lam(qs[0]) / rate
-    if value > 2.0:
-        return (f"warning: lambda_max(M^-1 K_r) T = {value:.3g} > 2 at {rate:g} Hz (worst case over the "
+    value = max(law.zoh_number(q, rate) for q in qs)
+    at_q0, limit = law.zoh_number(qs[0], rate), law.zoh_limit
+    sym = {"Kr": "K_r", "Kd": "K_d"}.get(name, name)
+    if value > limit:
+        return (f"warning: lambda_max(M^-1 {sym}) T = {value:.3g} > {limit:g} at {rate:g} Hz (worst case over the "
                 f"joint range; {at_q0:.3g} at q0): the sampled loop cannot hold these gains with a "
-                f"zero-order hold; expect oscillation or divergence. Lower K_r by {value / 2:.3g}x or "
-                f"raise the rate above {worst / 2.0:.4g} Hz.")
+                f"zero-order hold; expect oscillation or divergence. Lower {sym} by {value / limit:.3g}x or "
+                f"raise the rate above {value * rate / limit:.4g} Hz.")
     return None
 
 

@@ -419,3 +419,28 @@ def test_ch3_with_regressed_friction(adaptive):
         r, e, ys = res.diag["r"], res.diag["e"], res.diag["ys"]
         V = 0.5 * np.sum(e * e, 1) + 0.5 * np.array([ri @ plant.mass(q) @ ri for ri, q in zip(r, res.q, strict=True)]) + 0.5 * ys**2
         assert np.diff(V).max() <= 1e-9 * V[0]
+
+
+def test_the_sampled_loop_bound_lives_on_the_law():
+    """Law.zoh_number: lambda_max(M(q)^-1 K) T of the law's joint damping gain (K_r of the
+    Chapter 3 law, K_d of joint PD), from live gains where given; none for a law without one.
+    The command line's warning is the worst of it over the joint range."""
+    from controllers import JointPD, ZeroTorque
+    from teletune.cli import sampled_gain_warning
+
+    rrr = get_robot("planar_rrr")
+    q = np.array([0.3, 1.1, -0.4])
+    law = NullSpaceLaw(rrr, {"Kr": 3.0}, [JointTarget(0, 0.5)])
+    direct = np.max(np.linalg.eigvals(np.linalg.solve(rrr.mass(q), 3.0 * np.eye(3))).real) / 1000.0
+    assert law.zoh_gain() == "Kr" and law.zoh_number(q, 1000.0) == pytest.approx(direct, rel=1e-12)
+    assert law.zoh_number(q, 1000.0, {"Kr": 1.5}) == pytest.approx(direct / 2, rel=1e-12)  # linear in K
+    assert law.zoh_number(q, 2000.0) == pytest.approx(direct / 2, rel=1e-12)  # and in T
+    pd = JointPD(rrr, {"Kd": 2.0})
+    assert pd.zoh_gain() == "Kd"
+    assert pd.zoh_number(q, 1000.0) == pytest.approx(
+        np.max(np.linalg.eigvals(np.linalg.solve(rrr.mass(q), 2.0 * np.eye(3))).real) / 1000.0, rel=1e-12)
+    assert ZeroTorque(rrr).zoh_gain() is None and ZeroTorque(rrr).zoh_number(q, 1000.0) is None
+    warn = sampled_gain_warning(rrr, law, q, 1000.0)
+    worst = float(warn.split("T = ")[1].split()[0])
+    assert worst >= law.zoh_number(q, 1000.0) * (1 - 1e-3) and worst > 2.0
+    assert sampled_gain_warning(rrr, NullSpaceLaw(rrr, {"Kr": 0.1}, [JointTarget(0, 0.5)]), q, 1000.0) is None
