@@ -53,9 +53,13 @@ class ForceObserver:
         return w
 
     def _tau_hat(self, qd: Array, w: Array) -> tuple[Array, Array]:
+        """(tau_hat_f.1 (8.24), e_f (8.23)): controllers.force_observer_kernel, the one home of
+        the arithmetic the compiled realtime tick runs too."""
+        from . import force_observer_kernel as FO
+
         n, g = self.robot.n, self.gains
-        ef = qd - w[:n]  # (8.23)
-        return (g["Kf"] + 1.0) * (ef + w[n : 2 * n]) + g["Kl"] * w[2 * n :], ef  # (8.24)
+        Kf, Kl = (np.ascontiguousarray(np.broadcast_to(np.asarray(g[k], float), (n,))) for k in ("Kf", "Kl"))
+        return FO.tau_hat(np.ascontiguousarray(qd, float), np.ascontiguousarray(w, float), Kf, Kl)
 
     def estimate(self, q: Array, qd: Array, w: Array) -> Array:
         """Estimated external joint torque M_1 tau_hat_f.1 [N m], shape (n,)."""
@@ -64,10 +68,14 @@ class ForceObserver:
 
     def derivative(self, q: Array, qd: Array, tau: Array, w: Array) -> Array:
         """dw/dt given the applied joint torque tau (n,) [N m]."""
+        from . import force_observer_kernel as FO
+
         r = self.robot
         tau_hat, ef = self._tau_hat(qd, w)
         model = np.linalg.solve(r.mass(q), tau - r.coriolis(q, qd) @ qd - r.gravity(q) - r.friction(qd))
-        return np.concatenate([model + tau_hat, ef, np.tanh(ef)])  # (8.22), d/dt of the integrals
+        wdot = np.empty(3 * r.n)
+        FO.derivative(np.ascontiguousarray(model, float), tau_hat, ef, wdot)  # (8.22), d/dt of the integrals
+        return wdot
 
 
 class ObservedLaw(Law):

@@ -20,6 +20,7 @@ import numpy as np
 from controllers import _laws as L
 from controllers import _teleop
 from controllers import _traj as TR
+from controllers import force_observer_kernel as FO
 from robots import _dispatch as D
 from sim import _plant
 
@@ -148,8 +149,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]  # forward Euler: the previous tick's derivative over the time since it
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1 : 2 * n1]) + Kl * w[2 * n1 :]  # (8.24)
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)  # (8.23)-(8.24)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -190,8 +190,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1 : 2 * n1]) + Kl * w[2 * n1 :]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)  # (8.23)-(8.24)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -202,10 +201,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)  # (8.22): M^-1 (tau - C qd - G - F_d qd)
-        for i in range(n1):  # the observer's derivative, applied at the next tick (8.21)-(8.24)
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)  # the observer's derivative, applied at the next tick (8.21)-(8.24)
     # the record (offsets: q, qd, tau, tau_cmd, x, xE, xE_norm, g, f_env, f_op, tau_op, tau_f_hat, E_op, E_env)
     n = n1 + n2
     for i in range(n):

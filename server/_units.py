@@ -11,6 +11,7 @@ import numpy as np
 import controllers._laws as L
 import controllers._teleop as _teleop
 import controllers._traj as TR
+import controllers.force_observer_kernel as FO
 import robots._dispatch as D
 import server._safety as _safety
 
@@ -1257,8 +1258,7 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1299,8 +1299,7 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1311,10 +1310,7 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -1389,8 +1385,7 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1431,8 +1426,7 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1443,10 +1437,7 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -1521,8 +1512,7 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1563,8 +1553,7 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1575,10 +1564,7 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -1653,8 +1639,7 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1695,8 +1680,7 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1707,10 +1691,7 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -1785,8 +1766,7 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1827,8 +1807,7 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1839,10 +1818,7 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -1917,8 +1893,7 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -1959,8 +1934,7 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -1971,10 +1945,7 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2049,8 +2020,7 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2091,8 +2061,7 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2103,10 +2072,7 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2181,8 +2147,7 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2223,8 +2188,7 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2235,10 +2199,7 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2313,8 +2274,7 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2355,8 +2315,7 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2367,10 +2326,7 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2445,8 +2401,7 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2487,8 +2442,7 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2499,10 +2453,7 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2577,8 +2528,7 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2619,8 +2569,7 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2631,10 +2580,7 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2709,8 +2655,7 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2751,8 +2696,7 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2763,10 +2707,7 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2841,8 +2782,7 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -2883,8 +2823,7 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -2895,10 +2834,7 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -2973,8 +2909,7 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -3015,8 +2950,7 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -3027,10 +2961,7 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -3105,8 +3036,7 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -3147,8 +3077,7 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -3159,10 +3088,7 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
@@ -3237,8 +3163,7 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
     if obs_on:
         for i in range(w.shape[0]):
             w[i] += dt * wdot[i]
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         for i in range(n1):
             s = 0.0
@@ -3279,8 +3204,7 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
         hold2[i] = out2[i]
     if obs_on:
         tau1 = out1
-        ef = d1 - w[:n1]
-        th = (Kf + 1.0) * (ef + w[n1:2 * n1]) + Kl * w[2 * n1:]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
@@ -3291,10 +3215,7 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
                 s += C1[i, j] * d1[j]
             rhs[i] -= s
         model = np.linalg.solve(M1, rhs)
-        for i in range(n1):
-            wdot[i] = model[i] + th[i]
-            wdot[n1 + i] = ef[i]
-            wdot[2 * n1 + i] = np.tanh(ef[i])
+        FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]

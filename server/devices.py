@@ -80,7 +80,7 @@ class SimDevice(Device):
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Load the compiled plant functions now (from numba's cache, ~10-50 ms the first time),
+        """Load the compiled plant functions now (from the kernel cache, ~10-50 ms the first time),
         not in the first ticks of the loop."""
         from sim import _plant, _units
 

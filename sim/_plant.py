@@ -12,13 +12,13 @@ import numpy as np
 
 from robots import _dispatch as D
 
-# Butcher tableaux (same as sim.integrators.TABLEAUX), as module constants numba can read.
-_C3 = np.array([0.0, 0.5, 0.75])
-_A3 = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.75, 0.0]])
-_B3 = np.array([2.0 / 9.0, 1.0 / 3.0, 4.0 / 9.0])
-_C4 = np.array([0.0, 0.5, 0.5, 1.0])
-_A4 = np.array([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-_B4 = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+from .integrators import TABLEAUX
+
+# the Butcher tableaux of sim.integrators (their one home), as module constants numba reads when
+# it compiles (their values are frozen into the compiled code: sim/integrators.py is therefore
+# part of the kernel cache's key, robots/_cache.py)
+_C3, _A3, _B3 = TABLEAUX["ode3"]
+_C4, _A4, _B4 = TABLEAUX["rk4"]
 
 
 @nb.njit(cache=True)

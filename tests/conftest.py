@@ -38,8 +38,12 @@ def pytest_sessionfinish(session, exitstatus):
 REALTIME_MODULES = {"test_api", "test_dashboard", "test_hardening", "test_hd", "test_lockstep", "test_routes",
                     "test_session", "test_worker"}
 PARTLY_REALTIME = {"test_batch", "test_cli"}
-#: tests of those modules that start no realtime loop (a background precompile): CPU only
-NOT_REALTIME = ("test_serve_precompile_compiles_in_the_background", "test_a_killed_server_leaves_no_process_behind[precompile]")
+#: tests of those modules that start no realtime loop (a background precompile, an offline run or
+#: batch on a server): CPU only, like the batch tests of the other worker
+NOT_REALTIME = ("test_serve_precompile_compiles_in_the_background", "test_a_killed_server_leaves_no_process_behind[precompile]",
+                "test_a_killed_server_leaves_no_process_behind[batch]",
+                "test_a_killed_server_leaves_no_process_behind[simulate]",
+                "test_a_cancelled_batch_keeps_its_rows_and_stops_its_runs")
 
 
 def _realtime(item) -> bool:

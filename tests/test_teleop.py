@@ -162,6 +162,28 @@ def test_force_observer_converges_to_a_constant_force(name):
     assert np.abs(est[5] - f).max() > 0.1 * np.abs(f).max()  # it did have to converge
 
 
+@pytest.mark.parametrize("name", ["omni_2d", "omni_urdf"])
+def test_the_force_observer_kernel_is_8_22_to_8_24(name):
+    """controllers.force_observer_kernel, the arithmetic the Python observer and the compiled
+    tick share: against (8.22)-(8.24) written out in NumPy at a random state, on a closed-form
+    arm and on a URDF arm (pinocchio's model terms)."""
+    from controllers.force_observer import ForceObserver
+
+    r = get_robot(name)
+    n = r.n
+    rng = np.random.default_rng(7)
+    kf, kl = rng.uniform(1.0, 50.0, n), rng.uniform(0.1, 5.0, n)
+    obs = ForceObserver(r, {"Kf": kf, "Kl": kl})
+    q, qd, tau = r.home + rng.uniform(-0.2, 0.2, n), rng.uniform(-1.0, 1.0, n), rng.uniform(-0.05, 0.05, n)
+    w = rng.uniform(-0.5, 0.5, 3 * n)
+    ef = qd - w[:n]  # (8.23)
+    th = (kf + 1.0) * (ef + w[n : 2 * n]) + kl * w[2 * n :]  # (8.24)
+    model = np.linalg.solve(r.mass(q), tau - r.coriolis(q, qd) @ qd - r.gravity(q) - r.friction(qd))
+    want = np.concatenate([model + th, ef, np.tanh(ef)])  # (8.22) and the integrands
+    np.testing.assert_allclose(obs.derivative(q, qd, tau, w), want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(obs.estimate(q, qd, w), r.mass(q) @ th, rtol=1e-12, atol=1e-15)
+
+
 def test_damped_null_space_with_the_dynamic_projector():
     """With the dynamically consistent projector and no null-space damping the slave's
     self-motion runs away (the finding reported on (8.20)); D_null > 0 (not in the thesis)
