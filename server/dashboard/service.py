@@ -23,11 +23,11 @@ start (so it is fine enough to tune); the REST API takes any value in the schema
 Changes go to the worker rate-limited: the newest value at most every
 :data:`COMMAND_PERIOD_S`.
 
-Modules: this one holds :class:`Dashboard` (the viser server, the clients, the frame loop,
-the per-experiment feeds); :mod:`server.dashboard_client` one browser's panel and scene
-(:class:`ClientView`); :mod:`server.dashboard_parts` the parts without viser (the telemetry
+Modules of this package: ``service`` holds :class:`Dashboard` (the viser server, the clients, the frame loop,
+the per-experiment feeds); :mod:`server.dashboard.client` one browser's panel and scene
+(:class:`ClientView`); :mod:`server.dashboard.parts` the parts without viser (the telemetry
 window, the command throttle, what an experiment looks like, replay, the plots and the live
-stability checks); :mod:`server.views` the display geometry. Replay reads a finished
+stability checks); :mod:`server.dashboard.views` the display geometry. Replay reads a finished
 experiment's MCAP recording.
 """
 
@@ -40,8 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from .dashboard_client import ClientView
-from .dashboard_parts import (
+from ..lab import Lab
+from ..telemetry import Layout
+from .client import ClientView
+from .parts import (
     COMMAND_PERIOD_S,
     DUTY,
     WINDOW_S,
@@ -53,8 +55,6 @@ from .dashboard_parts import (
     conditions,
     plot_specs,
 )
-from .lab import Lab
-from .telemetry import Layout
 
 
 class Dashboard:

@@ -15,8 +15,9 @@ import numpy as np
 
 import scenarios
 
-from . import recording
-from .dashboard_parts import (
+from .. import recording
+from ..lab import ExperimentRequest, LabError
+from .parts import (
     ARM_COLOR,
     COMMAND_PERIOD_S,
     MASTER_COLOR,
@@ -34,7 +35,6 @@ from .dashboard_parts import (
     device_damping,
     plot_specs,
 )
-from .lab import ExperimentRequest, LabError
 from .views import wall_box, wall_center
 
 #: the start notification's text: a first run compiles the kernels of its law and robots
@@ -43,7 +43,7 @@ STARTING_BODY = ("building it and loading its compiled code: {s:.0f} s so far. T
                  "second.")
 
 if TYPE_CHECKING:
-    from .dashboard import Dashboard
+    from .service import Dashboard
 
 
 class ClientView:
