@@ -27,8 +27,8 @@ def main() -> int:
 
     import scenarios
     from scenarios.run import run
-    from server import recording
     from server.offline import result_layout
+    from server.store import recording
 
     sc = scenarios.with_overrides(scenarios.load(args.scenario), {"duration": args.duration})
     layout, rows = result_layout(run(sc).result)

@@ -29,7 +29,6 @@ import scenarios
 from scenarios import ScenarioError
 from scenarios.batch import BatchSpec
 
-from . import recording
 from . import store as _store
 from .lab import (
     ANONYMOUS,
@@ -42,7 +41,7 @@ from .lab import (
     NotFound,
     OperatorRequest,
 )
-from .store import STATUSES
+from .store import STATUSES, recording
 
 MAX_BODY = 1 << 20
 _ID = re.compile(EXPERIMENT_ID)
@@ -510,7 +509,7 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
         folder = lab.folder(eid)
         png = folder / "summary.png"
         if not png.exists():
-            from .figure import summary_png
+            from .store.figure import summary_png
 
             rec = folder / "recording.mcap"
             if not rec.exists() or recording.file_size(rec) == 0:

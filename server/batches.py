@@ -474,8 +474,8 @@ def columns(spec: BatchSpec, rows: list[dict[str, Any]]) -> tuple[list[str], lis
 
 
 def figures(spec: BatchSpec, rows: list[dict[str, Any]], folder: Path) -> list[Path]:
-    """The batch's summary figures (:func:`server.figure.batch_pngs`), one PNG per metric."""
-    from .figure import batch_pngs
+    """The batch's summary figures (:func:`server.store.figure.batch_pngs`), one PNG per metric."""
+    from .store.figure import batch_pngs
 
     params, metrics = columns(spec, rows)
     return batch_pngs(rows, params, metrics, folder, spec.name, spec.sweep.type)

@@ -32,11 +32,10 @@ import scenarios
 from controllers import GainError
 
 from . import messages as msg
-from . import recording
 from .offline import OfflineRun
 from .session import DeviceBusy, Session, SessionManager
 from .spec import DeviceName, ExperimentSpec, WorkerConfig
-from .store import ACTIVE, FINAL, INTERRUPTED, ExperimentRow, Store, utcnow
+from .store import ACTIVE, FINAL, INTERRUPTED, ExperimentRow, Store, recording, utcnow
 from .store import NotFound as StoreNotFound
 from .worker import CommandError, CommandQueueFull
 

@@ -48,7 +48,7 @@ def _child(scenario: dict[str, Any], out: str, progress: Any, start_ns: int, met
         import scenarios
         from scenarios.run import run
 
-        from . import recording
+        from .store import recording
 
         sc = scenarios.parse(scenario)
 

@@ -27,7 +27,7 @@ from .telemetry import Reader, Ring
 
 class Recorder:
     """Reads the ring every ``period`` s into ``telemetry.f64`` and, given an ``mcap`` sink
-    (:class:`server.recording.McapSink`), into the experiment's MCAP recording, whose chunk is
+    (:class:`server.store.recording.McapSink`), into the experiment's MCAP recording, whose chunk is
     closed and handed to the OS at every pass. A write to the MCAP file that fails (a full
     disk) stops the recording with ``error`` set; reading the ring, the live statistics and the
     control loop go on."""

@@ -75,14 +75,14 @@ class Session:
     def _check_space(self) -> None:
         """Refuse up front a run whose recording would not fit on the disk: the raw telemetry
         (8 bytes per value), its CSV (about 24) and its MCAP file (at most
-        :data:`server.recording.BYTES_PER_VALUE`), as this session writes them. The command
+        :data:`server.store.recording.BYTES_PER_VALUE`), as this session writes them. The command
         line's CSV also needs its rows in memory. A run without a duration is not checked (it
         is stopped by hand)."""
         import shutil
 
         from sim.simulator import check_recording
 
-        from .recording import BYTES_PER_VALUE
+        from .store.recording import BYTES_PER_VALUE
 
         if self.spec.duration is None:
             return
@@ -111,7 +111,7 @@ class Session:
             raise
         sink = None
         if self.mcap:
-            from .recording import McapSink
+            from .store.recording import McapSink
 
             meta = {"scenario": self.spec.scenario.id, "device": self.spec.device, "rate_hz": self.spec.rate,
                     **self.meta}

@@ -167,7 +167,7 @@ def test_a_simulate_experiment_from_creation_to_its_downloads(server, tmp_path):
     assert np.array_equal(table.column("diag.e.1").to_numpy(), rows[:, e_cols[1]])
     mcap = tmp_path / "x.mcap"
     mcap.write_bytes(c.get(f"/api/experiments/{eid}/data", params={"format": "mcap"}).content)
-    from server import recording
+    from server.store import recording
 
     assert np.array_equal(recording.read_all(mcap)[:, recording.info(mcap).layout.slice("diag.e")], rows[:, e_cols])
     win = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "q", "t0": 0.5, "t1": 0.502}).json()
@@ -341,7 +341,7 @@ def test_a_token_guards_every_route_but_health(tmp_path):
 
 
 def test_a_server_killed_while_recording_leaves_a_readable_recording_and_is_marked_failed_on_restart(tmp_path):
-    from server import recording
+    from server.store import recording
 
     data = tmp_path / "data"
     s = Server(data)

@@ -197,7 +197,7 @@ def test_batch_figures_are_drawn_for_each_sweep_shape(tmp_path, kind):
     histogram with scatters (random), against the run (a list); failed runs drawn apart."""
     from PIL import Image
 
-    from server.figure import batch_pngs
+    from server.store.figure import batch_pngs
 
     rng = np.random.default_rng(0)
     if kind == "grid2":

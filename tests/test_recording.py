@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from server import recording
+from server.store import recording
 from server.telemetry import Layout
 
 LAYOUT = Layout([("t", 1), ("q", 3), ("tau", 3), ("diag.e", 2)])

@@ -15,8 +15,8 @@ import numpy as np
 
 import scenarios
 
-from .. import recording
 from ..lab import ExperimentRequest, LabError
+from ..store import recording
 from .parts import (
     ARM_COLOR,
     COMMAND_PERIOD_S,

@@ -6,7 +6,7 @@ One :class:`Store` per server. The URL picks the database:
   WAL mode with a busy timeout, so the API's readers never wait for the writer;
 * ``postgresql://user@host:port/db`` (psycopg 3) for a lab's shared server.
 
-The schema is versioned with Alembic (``server/migrations``); :class:`Store` upgrades the
+The schema is versioned with Alembic (``server/store/migrations``); :class:`Store` upgrades the
 database to the newest version when it opens it, so an old file keeps working.
 
 Tables: ``experiments`` (one row per experiment: what was asked, its status and reason, its
@@ -187,7 +187,7 @@ def migrate(engine: sa.Engine) -> str:
     from alembic.runtime.migration import MigrationContext
 
     cfg = Config()
-    cfg.set_main_option("script_location", str(resources.files("server") / "migrations"))
+    cfg.set_main_option("script_location", str(resources.files("server.store") / "migrations"))
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, "head")
