@@ -30,6 +30,7 @@ simulator they are reported as a :class:`server.messages.Stall` and the run goes
 
 from __future__ import annotations
 
+import functools
 import gc
 import multiprocessing as mp
 import os
@@ -326,6 +327,7 @@ def load_loop(sid: str) -> None:
     exp.close()
 
 
+@functools.cache
 def unit_ids(sid: str) -> tuple[Any, ...]:
     """The ids of the compiled unit built-in scenario ``sid`` runs: ("teleop", master model id,
     slave model id), or (law id, model id) of a single arm (-1: a law without compiled code)."""

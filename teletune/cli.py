@@ -151,8 +151,8 @@ def sampled_gain_warning(robot, law, q0: np.ndarray, rate: float, samples: int =
         return None
     rng = np.random.default_rng(0)
     qs = [np.asarray(q0, float), *rng.uniform(robot.limits.q_min, robot.limits.q_max, (samples, robot.n))]
-    value = max(law.zoh_number(q, rate) for q in qs)
-    at_q0, limit = law.zoh_number(qs[0], rate), law.zoh_limit
+    values = [law.zoh_number(q, rate) for q in qs]
+    value, at_q0, limit = max(values), values[0], law.zoh_limit
     sym = {"Kr": "K_r", "Kd": "K_d"}.get(name, name)
     if value > limit:
         return (f"warning: lambda_max(M^-1 {sym}) T = {value:.3g} > {limit:g} at {rate:g} Hz (worst case over the "
@@ -492,20 +492,25 @@ def _finite(text: str) -> float:
     return v
 
 
-def _unknown_scenario(cmd: str, name: str) -> int | None:
-    """Exit code 2 and the message when ``name`` is neither a file (it has a suffix) nor a
-    built-in id, found from the package's folder without importing it (so a misspelt id is
-    answered before the kernels and the models load); None when it may be one."""
+def builtin_ids() -> list[str] | None:
+    """The built-in scenario ids, from the package's folder without importing it (so a misspelt
+    id is answered before the kernels and the models load); None where it cannot be found."""
     import importlib.util
 
-    if Path(name).suffix:
-        return None
     spec = importlib.util.find_spec("scenarios")
     if spec is None or not spec.submodule_search_locations:
         return None
     folder = Path(next(iter(spec.submodule_search_locations))) / "builtin"
-    known = sorted(p.stem for p in folder.glob("*.toml"))
-    if name in known:
+    return sorted(p.stem for p in folder.glob("*.toml"))
+
+
+def _unknown_scenario(cmd: str, name: str) -> int | None:
+    """Exit code 2 and the message when ``name`` is neither a file (it has a suffix) nor a
+    built-in id (:func:`builtin_ids`); None when it may be one."""
+    if Path(name).suffix:
+        return None
+    known = builtin_ids()
+    if known is None or name in known:
         return None
     print(f"teletune {cmd}: unknown scenario {name!r}; built-in scenarios: {', '.join(known)}", file=sys.stderr)
     return 2
@@ -703,7 +708,7 @@ def _cmd_precompile(args: argparse.Namespace) -> int:
         print(f"teletune precompile: --jobs {args.jobs}: allowed: 1 or more", file=sys.stderr)
         return 2
     try:
-        only = None if args.only is None else [parse_job(j) for j in args.only]
+        only = None if args.only is None else [parse_job(j, builtin_ids() or []) for j in args.only]
     except ValueError as exc:
         print(f"teletune precompile: {exc}", file=sys.stderr)
         return 2

@@ -90,16 +90,12 @@ def describe(job: Job) -> str:
     return f"{what}: {LAWS.get(u[1], '?')} on {MODELS.get(u[2], '?')} ({job[1]})"
 
 
-def parse_job(text: str) -> Job:
-    """``loop:ID`` or ``offline:ID`` (a built-in scenario) as a job; a ValueError naming what is
-    allowed otherwise (checked without loading anything compiled)."""
-    from pathlib import Path
-
+def parse_job(text: str, known: list[str]) -> Job:
+    """``loop:ID`` or ``offline:ID`` (ID one of the built-in scenarios ``known``) as a job; a
+    ValueError naming what is allowed otherwise."""
     kind, _, sid = text.partition(":")
     if kind not in ("loop", "offline") or not sid:
         raise ValueError(f"--only {text!r}: allowed: loop:ID or offline:ID")
-    folder = Path(__file__).resolve().parent.parent / "scenarios" / "builtin"
-    known = sorted(p.stem for p in folder.glob("*.toml"))
     if sid not in known:
         raise ValueError(f"--only {text!r}: unknown scenario {sid!r}; built-in scenarios: {', '.join(known)}")
     return kind, sid

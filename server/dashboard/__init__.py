@@ -4,19 +4,7 @@ clients, the frame loop, the feeds), :mod:`.client` (one browser's panel and sce
 plots, the live stability checks) and :mod:`.views` (the display geometry). It reads the
 Lab's public methods and the telemetry; it computes no control."""
 
-from .service import (
-    COMMAND_PERIOD_S,
-    WINDOW_S,
-    ClientView,
-    Dashboard,
-    Feed,
-    Replay,
-    Scene,
-    Throttle,
-    client_name,
-    conditions,
-    plot_specs,
-)
+from . import service as _service
+from .service import *  # noqa: F403
 
-__all__ = ["COMMAND_PERIOD_S", "WINDOW_S", "ClientView", "Dashboard", "Feed", "Replay", "Scene", "Throttle",
-           "client_name", "conditions", "plot_specs"]
+__all__ = _service.__all__
