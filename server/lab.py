@@ -509,6 +509,36 @@ class Lab:
             raise Conflict(f"the worker did not apply the command within {timeout:g} s (it is stopping)")
         return ev
 
+    # -- what the dashboard reads: the same service the routes call, no internals --------------
+    def session_of(self, eid: str) -> Session | None:
+        """The realtime session of an experiment running here, else None."""
+        with self._lock:
+            lv = self.live.get(eid)
+        return lv.session if lv is not None else None
+
+    def realtime_ids(self) -> list[str]:
+        """The experiments with a realtime session here, in the order they were made."""
+        with self._lock:
+            return [eid for eid, lv in self.live.items() if lv.session is not None]
+
+    def controls(self, eid: str) -> tuple[Any, dict[str, Any], dict[str, dict[str, Any]]] | None:
+        """(the law's gain schema, the gains in force, the walls) of an experiment this process
+        knows, else None (copies: the caller may keep them)."""
+        with self._lock:
+            lv = self.live.get(eid)
+            return None if lv is None else (lv.schema, dict(lv.gains), dict(lv.walls))
+
+    def scenario_ids(self) -> list[str]:
+        """Every scenario id this server runs: the built-in ones, then the stored ones."""
+        builtin = scenarios.available()
+        return builtin + [s for s in self.store.scenario_ids() if s not in builtin]
+
+    def scenario_of(self, eid: str) -> tuple[dict[str, Any], float]:
+        """(the experiment's scenario as stored, JSON; its rate [Hz], 0 for a simulate run that
+        keeps the scenario's); :class:`NotFound` for an unknown id."""
+        row = self._row(eid)
+        return row.request["scenario"], float(row.rate_hz)
+
     def latest(self, eid: str) -> tuple[str, dict[str, Any] | None]:
         """The status and the newest telemetry sample (by name) of an experiment, for streams."""
         with self._lock:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import free_port
+from tests.openapi_check import client as checked_client
 
 
 class Server:
@@ -37,7 +38,8 @@ class Server:
             if self.proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"teletune serve did not come up: {self.output()}")
             time.sleep(0.2)
-        self.client = httpx.Client(base_url=self.url, timeout=60)
+        # every JSON answer the tests get is checked against the server's OpenAPI document
+        self.client, self.conformance = checked_client(self.url, timeout=60)
 
     def output(self) -> str:
         if not self.log.closed:
@@ -487,12 +489,14 @@ def test_the_gain_sweep_example(server):
 
 def fuzz(url: str, cwd: Path, seed: int | None, examples: int, extra: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     """schemathesis over the server's OpenAPI document: every phase (examples, coverage, fuzzing,
-    and the stateful one that follows the create routes' links), checking for no 5xx."""
+    and the stateful one that follows the create routes' links), checking for no 5xx and that
+    every answer's body matches the schema the document gives for its status."""
     import shutil
 
     st = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
     assert st, "schemathesis is a test dependency (pip install -e .[test])"
-    cmd = [st, "run", url + "/openapi.json", "--checks", "not_a_server_error", "-n", str(examples),
+    cmd = [st, "run", url + "/openapi.json", "--checks", "not_a_server_error,response_schema_conformance", "-n",
+           str(examples),
            "--phases", "examples,coverage,fuzzing,stateful", "--no-color", *extra]
     if seed is not None:
         cmd += ["--seed", str(seed)]
@@ -502,7 +506,7 @@ def fuzz(url: str, cwd: Path, seed: int | None, examples: int, extra: tuple[str,
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error(tmp_path, seed):
     """schemathesis generates requests from /openapi.json (seeded) and checks that none gets a
-    5xx; through the links from the create routes its stateful phase reaches the routes that
+    5xx and that every body matches its response schema; through the links from the create routes its stateful phase reaches the routes that
     take an id with ids that exist (so they answer other than 404)."""
     s = Server(tmp_path / "data", "--no-dashboard")
     try:
@@ -514,6 +518,114 @@ def test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error(tmp_path, seed):
         c = httpx.Client(base_url=s.url, timeout=60)
         c.post("/api/estop")
         c.close()
+        s.stop()
+
+
+def _json_2xx(doc):
+    """(METHOD, path template, status) of every documented 2xx answer with a JSON body."""
+    out = set()
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            for code, r in op["responses"].items():
+                if code.startswith("2") and "application/json" in r.get("content", {}):
+                    out.add((method.upper(), path, int(code)))
+    return out
+
+
+def test_every_2xx_answer_of_the_openapi_document_has_a_schema(server):
+    """Every route's success answers are described: a schema for each media type (a model for
+    JSON, a binary string for files); only a 204 has no body."""
+    doc = server.client.get("/openapi.json").json()
+    assert len(doc["paths"]) >= 25
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            ok = {c: r for c, r in op["responses"].items() if c.startswith("2")}
+            assert ok, (method, path)
+            for code, r in ok.items():
+                if code == "204":
+                    assert not r.get("content"), (method, path)
+                    continue
+                assert r.get("content"), (method, path, code)
+                for media, entry in r["content"].items():
+                    schema = entry.get("schema") or {}
+                    assert schema.get("$ref") or schema.get("type") or schema.get("anyOf") or schema.get("oneOf"), \
+                        (method, path, code, media, schema)
+            # the error answers too, with the one error body
+            for code in ("404", "422"):
+                if code in op["responses"]:
+                    assert op["responses"][code]["content"]["application/json"]["schema"] == {
+                        "$ref": "#/components/schemas/ErrorBody"}, (method, path, code)
+    assert doc["components"]["schemas"]["Experiment"]["additionalProperties"] is False
+
+
+def test_the_checker_refuses_a_body_off_its_schema(server):
+    """The response check of these tests (tests/openapi_check.py) is not blind: a body with a
+    wrong type, one with an unknown key, or a status the document does not describe fail."""
+    check = server.conformance
+    good = server.client.get("/api/health").json()
+    assert check.validate("GET", "/api/health", 200, "application/json", good) is None
+    assert "does not match" in check.validate("GET", "/api/health", 200, "application/json", {**good, "version": 1})
+    assert "does not match" in check.validate("GET", "/api/health", 200, "application/json", {**good, "extra": 1})
+    assert "does not describe" in check.validate("GET", "/api/health", 299, "application/json", good)
+    assert "does not match" in check.validate("GET", "/api/experiments/0123456789ab", 404, "application/json",
+                                              {"detail": "Not Found"})
+
+
+def test_every_json_route_answers_as_its_openapi_document_says(tmp_path):
+    """One pass over every route with a JSON answer, on a server of its own with the dashboard:
+    each 2xx body (and every error body met on the way) is validated against the document by
+    the client's hook; then every documented JSON 2xx must have been met and checked."""
+    s = Server(tmp_path / "data")
+    c = s.client
+    try:
+        c.get("/api/health"), c.get("/api/dashboard"), c.get("/api/robots")
+        c.get("/api/controllers"), c.get("/api/controllers", params={"robot": "planar_rrr"})
+        c.get("/api/scenarios")
+        body = c.get("/api/scenarios/ch3-emk").json()
+        assert c.post("/api/scenarios", json={**body, "id": "mine", "duration": 0.3}).status_code == 201
+        assert c.get("/api/experiments/0123456789ab").status_code == 404  # an error body, checked too
+        sim = c.post("/api/experiments", json={"scenario": "mine"}).json()["id"]
+        assert c.post(f"/api/experiments/{sim}/start").status_code == 200
+        wait_status(c, sim)
+        assert c.get(f"/api/experiments/{sim}/data", params={"format": "json", "signals": "t,q"}).status_code == 200
+        c.get("/api/experiments", params={"limit": 5})
+        eid = c.post("/api/experiments", json={"scenario": "ch8-teleop-redundant", "mode": "realtime",
+                                               "duration_s": 600, "overrides": {
+                                                   "operator.waypoints": ["start"], "operator.times": [0.0]}}).json()["id"]
+        assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+        ticks = wait_rows(c, eid, 50)
+        assert ticks
+        c.get(f"/api/experiments/{eid}")
+        assert c.post(f"/api/experiments/{eid}/pause").status_code == 200
+        assert c.post(f"/api/experiments/{eid}/resume").status_code == 200
+        assert c.patch(f"/api/experiments/{eid}/gains", json={"K_null": 1.2}).status_code == 200
+        walls = c.get(f"/api/experiments/{eid}/walls").json()
+        assert c.put(f"/api/experiments/{eid}/walls", json=walls).status_code == 200
+        x = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "x"}).json()["rows"][-1]
+        assert c.post(f"/api/experiments/{eid}/operator", json={"target": x[:2]}).status_code == 200
+        assert c.post(f"/api/experiments/{eid}/reset_fault").status_code == 200
+        assert c.post(f"/api/experiments/{eid}/lease/release").status_code == 200
+        assert c.post(f"/api/experiments/{eid}/stop").status_code == 200
+        rt = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime"}).json()["id"]
+        assert c.post(f"/api/experiments/{rt}/start").status_code == 200
+        assert c.post("/api/estop").status_code == 200
+        spec = {"scenario": "ch3-emk", "sweep": {"type": "grid", "params": {"gains.Kr": [0.5 + 0.01 * i for i in
+                                                                                            range(200)]}}}
+        bid = c.post("/api/batches", json=spec).json()["id"]
+        assert c.post(f"/api/batches/{bid}/cancel").status_code == 200
+        c.get(f"/api/batches/{bid}"), c.get("/api/batches"), c.get(f"/api/batches/{bid}/results")
+        small = c.post("/api/batches", json={**spec, "sweep": {"type": "grid", "params": {"duration": [0.2]}}}).json()
+        d = c.get(f"/api/batches/{small['id']}").json()
+        deadline = time.monotonic() + 120
+        while d["status"] == "running" and time.monotonic() < deadline:
+            time.sleep(0.1)
+            d = c.get(f"/api/batches/{small['id']}").json()
+        assert d["status"] == "finished" and len(d["results"]) == 1, d
+        doc = c.get("/openapi.json").json()
+        met = {(m, p, st) for (m, p, st) in s.conformance.checked}
+        assert _json_2xx(doc) <= met, sorted(_json_2xx(doc) - met)
+    finally:
+        c.post("/api/estop")
         s.stop()
 
 

@@ -13,8 +13,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-import scenarios
-
 from ..lab import ExperimentRequest, LabError
 from ..store import recording
 from .parts import (
@@ -93,7 +91,7 @@ class ClientView:
         self.estop.on_click(lambda _: self._do(self._estop))
         self.status_md = gui.add_markdown("connecting ...")
         with gui.add_folder("Experiment"):
-            ids = scenarios.available() + [s for s in self.lab.store.scenario_ids() if s not in scenarios.available()]
+            ids = self.lab.scenario_ids()
             self.scenario_dd = gui.add_dropdown("Scenario", ids, initial_value="ch8-teleop-redundant" if
                                                 "ch8-teleop-redundant" in ids else ids[0])
             from robots import available_robots
@@ -242,8 +240,8 @@ class ClientView:
             feed = self.dash.feed(eid)
             if feed is None:
                 return
-            lv = self.lab.live.get(eid)
-            self.scene = self.dash.scene_of(eid, feed.layout, lv.session.spec.rate if lv and lv.session else 1000.0)
+            s = self.lab.session_of(eid)
+            self.scene = self.dash.scene_of(eid, feed.layout, s.spec.rate if s is not None else 1000.0)
             self._frame_camera(self.scene)
         self._rebuild()
 
@@ -312,16 +310,16 @@ class ClientView:
         if sc is None or self.eid is None:
             self.gains_md.content = "no running experiment" if self.replay is None else "replaying"
             return
-        lv = self.lab.live.get(self.eid)
-        if lv is None:
+        ctl = self.lab.controls(self.eid)
+        if ctl is None:
             return
-        schema = lv.schema
+        schema, gains, _walls = ctl
         self.gains_md.content = f"**{schema.law}** (the sliders act live; units in each label)"
         with self.gains_folder:
             for spec in schema.specs:
-                if spec.name not in lv.gains:
+                if spec.name not in gains:
                     continue
-                vals = np.atleast_1d(np.asarray(lv.gains[spec.name], float))
+                vals = np.atleast_1d(np.asarray(gains[spec.name], float))
                 for i, v in enumerate(vals):
                     label = spec.name if len(vals) == 1 and schema.sizes[spec.name] == 1 else f"{spec.name}[{i + 1}]"
                     if spec.log_scale:
@@ -362,8 +360,8 @@ class ClientView:
     def _walls(self) -> dict[str, dict[str, Any]]:
         if self.replay is not None or self.eid is None:
             return {}
-        lv = self.lab.live.get(self.eid)
-        return dict(lv.walls) if lv is not None else {}
+        ctl = self.lab.controls(self.eid)
+        return ctl[2] if ctl is not None else {}
 
     def _walls_changed(self) -> None:
         sc = self.scene
@@ -520,8 +518,8 @@ class ClientView:
         if not len(rows):
             raise LabError(f"experiment {eid}'s recording is empty")
         self.replay = Replay(eid, rows, info.layout)
-        row = self.lab._row(eid)
-        self._replay_scene = Scene.of(row.request["scenario"], info.layout, row.rate_hz or 1000.0)
+        scenario, rate = self.lab.scenario_of(eid)
+        self._replay_scene = Scene.of(scenario, info.layout, rate or 1000.0)
         self._suppress = True
         try:
             self.replay_t.min, self.replay_t.max = float(self.replay.t[0]), float(self.replay.t[-1])
@@ -579,7 +577,7 @@ class ClientView:
 
     def _frame_unlocked(self, plots: bool, slow: bool) -> None:
         if self.replay is None:
-            if self.eid is None or self.eid not in self.lab.live or self.lab.live[self.eid].session is None:
+            if self.eid is None or self.lab.session_of(self.eid) is None:
                 nxt = self.dash.active()
                 if nxt != self.eid:
                     self.watch(nxt)
@@ -736,10 +734,10 @@ class ClientView:
             g.visible = not ro
 
     def _conditions(self, sc: Scene, row: np.ndarray) -> None:
-        lv = self.lab.live.get(self.eid) if self.eid else None
-        if lv is None:
+        ctl = self.lab.controls(self.eid) if self.eid else None
+        if ctl is None:
             return
-        items = conditions(sc, lv.gains, row, lv.walls)
+        items = conditions(sc, ctl[1], row, ctl[2])
         html = "".join(
             f'<div style="color:{"#1a7f37" if ok else "#cf222e"};font-size:0.85em;margin:2px 0">'
             f'{"✓" if ok else "⚠"} <b>{eq}</b> {text}</div>' for eq, ok, text in items)

@@ -105,8 +105,7 @@ class Dashboard:
             f = self.feeds.get(eid)
             if f is not None:
                 return f
-            lv = self.lab.live.get(eid)
-            s = lv.session if lv is not None else None
+            s = self.lab.session_of(eid)
             if s is None:
                 return None
             f = Feed(s.layout, s.spec.rate, lambda: s.clock_t0_ns, s.handle.ring)
@@ -120,16 +119,15 @@ class Dashboard:
         with self._lock:
             sc = self.scenes.get(eid)
         if sc is None:
-            row = self.lab._row(eid)
-            sc = Scene.of(row.request["scenario"], layout, rate)
+            scenario, _rate = self.lab.scenario_of(eid)
+            sc = Scene.of(scenario, layout, rate)
             with self._lock:
                 self.scenes[eid] = sc
         return sc
 
     def active(self) -> str | None:
         """The newest running realtime experiment, if any."""
-        with self._lock:
-            ids = [eid for eid, lv in self.lab.live.items() if lv.session is not None]
+        ids = self.lab.realtime_ids()
         return ids[-1] if ids else None
 
     def geometry(self, sc: Scene, row: np.ndarray, overlay: bool) -> dict[str, np.ndarray]:
@@ -171,7 +169,7 @@ class Dashboard:
             last_slow = t0 if slow else last_slow
             with self._lock:
                 clients = list(self.clients.values())
-                for eid in [e for e in self.feeds if e not in self.lab.live or self.lab.live[e].session is None]:
+                for eid in [e for e in self.feeds if self.lab.session_of(e) is None]:
                     self.feeds.pop(eid, None)
             for cv in clients:
                 try:
