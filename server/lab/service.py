@@ -1,149 +1,44 @@
-"""The server's experiments: what the REST API (and the dashboard) call. It validates, stores
-and forwards typed commands; it never computes control.
+"""The Lab: the service the REST API and the dashboard call. It validates, stores and forwards
+typed commands; it never computes control.
 
 :class:`Lab` holds the :class:`server.store.Store`, the data directory (one folder per
 experiment: ``recording.mcap``, ``summary.json``), the realtime
-:class:`server.session.SessionManager` and the simulate-mode processes
-(:class:`server.offline.OfflineRun`). A monitor thread pumps the running experiments every
-50 ms: events, progress, the end, and writes what it learns to the store.
-
-Errors are typed so the API can answer with the right status: :class:`BadRequest` (422),
-:class:`NotFound` (404), :class:`Conflict` (409), :class:`Busy` (429), :class:`Unavailable` (503).
+:class:`server.session.SessionManager`, the simulate-mode processes
+(:class:`server.offline.OfflineRun`) and the batches (:class:`server.batches.BatchManager`).
+A monitor thread pumps the running experiments every 50 ms: events, progress, the end, and
+writes what it learns to the store. The live commands are :class:`.commands.LiveCommands`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as dt
 import shutil
 import threading
 import time
 import uuid
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import pydantic
-from pydantic import ConfigDict, Field
 
 import scenarios
 from controllers import GainError
 
-from . import messages as msg
-from .offline import OfflineRun
-from .session import DeviceBusy, Session, SessionManager
-from .spec import DeviceName, ExperimentSpec, WorkerConfig
-from .store import ACTIVE, FINAL, INTERRUPTED, ExperimentRow, Store, recording, utcnow
-from .store import NotFound as StoreNotFound
-from .worker import CommandError, CommandQueueFull
-
-EXPERIMENT_ID = r"^[0-9a-f]{12}$"
-#: how long the operator lease outlives its holder's last command [s]
-LEASE_S = 10.0
-#: commands of one experiment that may wait for the worker at once; more get 429 at once
-MAX_INFLIGHT = 8
-ANONYMOUS = "anonymous"
+from .. import messages as msg
+from ..offline import OfflineRun
+from ..session import DeviceBusy, Session, SessionManager
+from ..spec import ExperimentSpec, WorkerConfig
+from ..store import ACTIVE, INTERRUPTED, ExperimentRow, Store, recording, utcnow
+from ..store import NotFound as StoreNotFound
+from .commands import LiveCommands
+from .errors import BadRequest, Conflict, NotFound, Unavailable
+from .live import Live, jsonable, wall_dict
+from .requests import ANONYMOUS, ExperimentRequest
 
 
-class LabError(Exception):
-    status = 400
-
-    def __init__(self, message: str, **detail: Any):
-        super().__init__(message)
-        self.detail = {"message": message, **detail}
-
-
-class BadRequest(LabError):
-    status = 422
-
-
-class NotFound(LabError):
-    status = 404
-
-
-class Conflict(LabError):
-    status = 409
-
-
-class Busy(LabError):
-    status = 429
-
-
-class Unavailable(LabError):
-    status = 503
-
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-
-
-class ExperimentRequest(pydantic.BaseModel):
-    """``POST /api/experiments``: what to run and how."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    scenario: str | dict[str, Any] = Field(description="a scenario id (built-in or stored) or a full scenario model")
-    overrides: dict[str, Any] = Field(default_factory=dict, description='{"gains.Kr": 5, ...}: the --set logic')
-    mode: Literal["simulate", "realtime"] = "simulate"
-    duration_s: Annotated[float, Field(gt=0, le=7 * 86400, allow_inf_nan=False)] | None = Field(
-        None, description="[s]; default: the scenario's (realtime: until stopped when the scenario has none)")
-    device: DeviceName = Field("sim", description="'sim', 'omni', 'omni:NAME', or 'omni:MASTER,SLAVE' (teleoperation)")
-    rate_hz: Annotated[float, Field(gt=0, le=20000, allow_inf_nan=False)] | None = Field(
-        None, description="[Hz]; realtime: the loop rate (default 1000); simulate: the sampled law's rate")
-
-
-class OperatorRequest(pydantic.BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    target: tuple[Finite, ...] = Field(min_length=1, description="the coupling's set point [m], the master's task frame")
-
-
-@dataclasses.dataclass
-class Live:
-    """A running experiment's parts in this process."""
-
-    kind: str
-    schema: Any
-    gains: dict[str, Any]
-    walls: dict[str, dict[str, Any]]
-    session: Session | None = None
-    offline: OfflineRun | None = None
-    paused: bool = False
-    stop_asked: bool = False
-    #: the stored reason when a stop asked for ends it
-    stop_reason: str = "stopped by request"
-    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
-    #: the operator lease: (client id, its expiry on time.monotonic())
-    lease: tuple[str, float] | None = None
-    inflight: int = 0
-    #: the experiment's row as last written by this lab (the only writer of its rows), so a
-    #: status GET of a running experiment needs no query
-    row: dict[str, Any] | None = None
-    progress_written: float = 0.0
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.floating | np.integer):
-        return v.item()
-    return v
-
-
-def _wall_dict(wall: Any) -> dict[str, Any]:
-    d: dict[str, Any] = {"type": "half_space" if hasattr(wall, "normal") else "box", "stiffness": float(wall.stiffness),
-         "damping": float(wall.damping), "enabled": bool(wall.enabled)}
-    for k in ("center", "half", "point", "normal"):
-        if hasattr(wall, k):
-            d[k] = [float(x) for x in np.asarray(getattr(wall, k), float)]
-    return d
-
-
-class Lab:
+class Lab(LiveCommands):
     """See the module docstring."""
 
     def __init__(self, data_dir: str | Path, db_url: str | None = None, warm: bool = False,
@@ -156,7 +51,7 @@ class Lab:
         self.db_url = db_url or f"sqlite:///{self.data_dir / 'teletune.db'}"
         self.store = Store(self.db_url, owner=owner or f"{socket.gethostname()}:{self.data_dir}")
         self.recovered = self.store.recover()
-        from .batches import BatchManager
+        from ..batches import BatchManager
 
         #: offline batches on a local process pool (resumes the interrupted ones now)
         self.sessions = SessionManager(warm=warm)
@@ -251,17 +146,17 @@ class Lab:
         teleop = getattr(built, "teleop", None)
         env = getattr(teleop, "environment", None)
         if env is not None:
-            walls = {name: _wall_dict(w) for name, w in env.walls.items()}
+            walls = {name: wall_dict(w) for name, w in env.walls.items()}
         eid = uuid.uuid4().hex[:12]
         row = ExperimentRow(
             id=eid, scenario_id=sc.id, kind=sc.kind, mode=req.mode, device=req.device, rate_hz=rate,
             duration_s=duration, status="created", progress=0.0, created_at=utcnow(),
             request={"scenario": sc.model_dump(mode="json"), "overrides": req.overrides, "mode": req.mode,
                      "device": req.device, "rate_hz": req.rate_hz, "duration_s": req.duration_s},
-            gains=_jsonable(dict(law.gains)), metrics={}, loop={}, faults=[], recording=None, recording_bytes=0)
+            gains=jsonable(dict(law.gains)), metrics={}, loop={}, faults=[], recording=None, recording_bytes=0)
         self.store.add(row)
         with self._lock:
-            self.live[eid] = Live(sc.kind, law.schema, _jsonable(dict(law.gains)), walls)
+            self.live[eid] = Live(sc.kind, law.schema, jsonable(dict(law.gains)), walls)
         return self.describe(eid)
 
     def _check_disk(self, rate: float, duration: float, built: Any) -> None:
@@ -326,7 +221,7 @@ class Lab:
             d["loop"] = dict(s.live.stats(), stalls=list(s.stalls))
             d["faults"] = list(s.faults)
             d["recording_bytes"] = recording.file_size(self.folder(eid) / "recording.mcap")
-            d["gains"] = _jsonable(lv.gains) if lv is not None else d["gains"]
+            d["gains"] = jsonable(lv.gains) if lv is not None else d["gains"]
         off = lv.offline if lv is not None else None
         if off is not None and active:
             d["progress"] = off.progress
@@ -346,7 +241,7 @@ class Lab:
         out = self.folder(eid)
         out.mkdir(parents=True, exist_ok=True)
         if row.mode == "realtime":
-            from .devices import DeviceUnavailable  # here: the devices load the robots' models
+            from ..devices import DeviceUnavailable  # here: the devices load the robots' models
 
             try:
                 spec = ExperimentSpec(scenario=req["scenario"], device=row.device, rate=row.rate_hz,
@@ -438,77 +333,6 @@ class Lab:
             items.append(d)
         return {"items": items, "total": total, "limit": limit, "offset": offset}
 
-    # -- live commands -----------------------------------------------------------------------
-    def _claim(self, eid: str, lv: Live, client: str) -> None:
-        """Take or renew the operator lease for ``client``; another holder's gives 409."""
-        now = time.monotonic()
-        with self._lock:
-            if lv.lease is not None and lv.lease[0] != client and lv.lease[1] > now:
-                left = lv.lease[1] - now
-                raise Conflict(f"experiment {eid} is operated by client {lv.lease[0]!r}; its lease ends {left:.1f} s "
-                               f"after its last command, or when it is released", holder=lv.lease[0],
-                               expires_in_s=round(left, 3))
-            lv.lease = (client, now + LEASE_S)
-
-    def release(self, eid: str, client: str) -> dict[str, Any]:
-        """Give the operator lease back (only its holder can)."""
-        lv = self._live(eid)
-        with self._lock:
-            if lv.lease is not None and lv.lease[0] != client and lv.lease[1] > time.monotonic():
-                raise Conflict(f"experiment {eid}'s lease is held by client {lv.lease[0]!r}, not {client!r}",
-                               holder=lv.lease[0])
-            lv.lease = None
-        return {"lease": None}
-
-    def _running_session(self, eid: str, what: str, client: str | None = None) -> tuple[Live, Session]:
-        row = self._row(eid)
-        lv = self._live(eid, row)
-        if row.status not in ACTIVE or lv.session is None:
-            if row.mode == "simulate":
-                raise Conflict(f"experiment {eid} is a simulate run; {what} applies to a running realtime experiment "
-                               "(a simulate run's settings are fixed at creation: use overrides)")
-            raise Conflict(f"experiment {eid} is {row.status}; {what} applies to a running or paused experiment")
-        if client is not None:
-            self._claim(eid, lv, client)
-        return lv, lv.session
-
-    @contextmanager
-    def _slot(self, lv: Live) -> Iterator[None]:
-        """One of the :data:`MAX_INFLIGHT` places of an experiment's commands: a request beyond
-        them gets 429 at once instead of queueing, so a flood never slows the loop."""
-        with self._lock:
-            if lv.inflight >= MAX_INFLIGHT:
-                raise Busy(f"{lv.inflight} commands of this experiment are waiting for the worker (at most "
-                           f"{MAX_INFLIGHT}); retry later", retry_after_s=0.05)
-            lv.inflight += 1
-        try:
-            with lv.lock:
-                yield
-        finally:
-            with self._lock:
-                lv.inflight -= 1
-
-    def _send(self, lv: Live, cmd: msg.Command, timeout: float = 2.0) -> Any:
-        """Queue ``cmd`` and wait for the worker's answer: the Applied event, or an error."""
-        if lv.session is None:
-            raise Conflict("the experiment has ended")
-        try:
-            seq = lv.session.send(cmd)
-        except CommandQueueFull as exc:
-            raise Busy(str(exc)) from None
-        except (CommandError, GainError, ValueError) as exc:
-            raise BadRequest(str(exc)) from None
-        ev = lv.session.wait_event(
-            lambda e: (isinstance(e, msg.Applied) and seq in e.seqs) or (isinstance(e, msg.Rejected) and e.seq == seq)
-            or isinstance(e, msg.Finished), timeout)
-        if isinstance(ev, msg.Rejected):
-            raise BadRequest(ev.message)
-        if isinstance(ev, msg.Finished):
-            raise Conflict(f"the experiment ended ({ev.reason}) before the worker applied the command")
-        if ev is None:
-            raise Conflict(f"the worker did not apply the command within {timeout:g} s (it is stopping)")
-        return ev
-
     # -- what the dashboard reads: the same service the routes call, no internals --------------
     def session_of(self, eid: str) -> Session | None:
         """The realtime session of an experiment running here, else None."""
@@ -553,85 +377,6 @@ class Lab:
             vals = [float(x) if np.isfinite(x) else None for x in v]
             out[name] = vals[0] if w == 1 else vals
         return ("paused" if lv is not None and lv.paused else "running"), out
-
-    def set_gains(self, eid: str, values: Mapping[str, Any], client: str = ANONYMOUS) -> dict[str, Any]:
-        """Validate against the law's schema, apply in the worker (bumpless), and return the
-        gains in force once the worker has applied them."""
-        lv, _ = self._running_session(eid, "a gain change")
-        try:
-            lv.schema.model.model_validate(dict(values))
-            lv.schema.validate(values, base=lv.gains)
-        except pydantic.ValidationError as exc:
-            raise BadRequest(_gain_errors(exc, lv.schema), errors=exc.errors(include_url=False, include_context=False)) from None
-        except GainError as exc:
-            raise BadRequest(str(exc)) from None
-        self._claim(eid, lv, client)
-        clean = {k: (tuple(v) if isinstance(v, list | tuple) else v) for k, v in values.items()}
-        with self._slot(lv):
-            ev = self._send(lv, msg.SetGains(values=clean))
-            new = lv.schema.validate(values, base=lv.gains)
-            lv.gains = _jsonable(new)
-            self._update(eid, gains=lv.gains)
-        s = lv.session
-        t0 = s.clock_t0_ns if s is not None else None
-        return {"gains": lv.gains, "applied_tick": ev.tick, "clock_t0_s": None if t0 is None else t0 * 1e-9}
-
-    def walls(self, eid: str) -> dict[str, Any]:
-        row = self._row(eid)
-        lv = self._live(eid, row)
-        return {"walls": lv.walls}
-
-    def put_walls(self, eid: str, walls: Mapping[str, Any], client: str = ANONYMOUS) -> dict[str, Any]:
-        lv, _ = self._running_session(eid, "a wall change")
-        if lv.kind != "teleop":
-            raise Conflict(f"experiment {eid} is a single-arm run; walls apply to a teleoperation experiment")
-        from sim.environment import WALL_ADAPTER
-
-        try:
-            models = {str(k): WALL_ADAPTER.validate_python(v) for k, v in walls.items()}
-            for k in models:
-                msg.WallRemove(name=k)  # validates the name
-        except pydantic.ValidationError as exc:
-            raise BadRequest(scenarios.describe_errors(exc)) from None
-        self._claim(eid, lv, client)
-        applied: list[int] = []  # the worker tick of each command's Applied event
-
-        def send(cmd: msg.Command) -> None:
-            applied.append(self._send(lv, cmd).tick)
-
-        with self._slot(lv):
-            old = dict(lv.walls)
-            for name in old:
-                if name not in models:
-                    send(msg.WallRemove(name=name))
-                    lv.walls.pop(name, None)
-            for name, model in models.items():
-                d = model.model_dump(mode="json")
-                if name not in old:
-                    send(msg.WallAdd(name=name, wall=model))
-                elif old[name] != d:
-                    if old[name]["type"] == d["type"]:
-                        fields = {k: v for k, v in d.items() if k != "type" and old[name].get(k) != v}
-                        send(msg.WallUpdate(name=name, fields=msg.WallFields(**fields)))
-                    else:
-                        send(msg.WallRemove(name=name))
-                        send(msg.WallAdd(name=name, wall=model))
-                lv.walls[name] = d
-        # applied_tick: from this worker tick on every wall of the body acts (None: nothing changed)
-        return {"walls": lv.walls, "applied_tick": max(applied) if applied else None}
-
-    def operator(self, eid: str, target: tuple[float, ...], client: str = ANONYMOUS) -> dict[str, Any]:
-        lv, _ = self._running_session(eid, "an operator target", client)
-        with self._slot(lv):
-            ev = self._send(lv, msg.OperatorTarget(target=target))
-        return {"target": list(target), "applied_tick": ev.tick}
-
-    def reset_fault(self, eid: str, client: str = ANONYMOUS) -> dict[str, Any]:
-        lv, _ = self._running_session(eid, "a fault reset", client)
-        with self._slot(lv):
-            ev = self._send(lv, msg.ResetFault())
-        # the experiment, and the worker tick from which the fault is cleared
-        return {**self.describe(eid), "applied_tick": ev.tick}
 
     # -- data --------------------------------------------------------------------------------
     def data(self, eid: str, fmt: str, signals: list[str] | None, t0: float | None,
@@ -684,8 +429,8 @@ class Lab:
                 elif lv.stop_asked or summary.get("stop_reason") == "stopped":
                     status, reason = "stopped", lv.stop_reason
                 metrics = {k: v for k, v in summary.items() if k not in ("loop", "faults", "files", "os_realtime")}
-                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
-                                  loop=_jsonable(summary.get("loop", {})), faults=list(s.faults),
+                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=jsonable(metrics),
+                                  loop=jsonable(summary.get("loop", {})), faults=list(s.faults),
                                   progress=1.0 if status == "finished" else self._progress_of(s),
                                   recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"),
                                   recording_error=summary.get("recording_error"))
@@ -709,7 +454,7 @@ class Lab:
                     status = "failed" if "error" in summary else "finished"
                     reason = summary.get("error")
                 metrics = {k: v for k, v in summary.items() if k not in ("trace", "files")}
-                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=_jsonable(metrics),
+                self._update(eid, status=status, reason=reason, ended_at=utcnow(), metrics=jsonable(metrics),
                                   progress=run.progress,
                                   recording_bytes=recording.file_size(self.folder(eid) / "recording.mcap"))
                 lv.offline = None
@@ -743,32 +488,4 @@ class Lab:
         self.store.close()
 
 
-def _gain_errors(exc: pydantic.ValidationError, schema: Any) -> str:
-    out = []
-    for e in exc.errors():
-        name = str(e["loc"][0]) if e["loc"] else "gains"
-        spec = schema.by_name.get(name)
-        allowed = schema.allowed(spec) if spec is not None else "valid gains: " + ", ".join(schema.names())
-        if e["type"] == "extra_forbidden":
-            out.append(f"gain {name!r} is not a gain of {schema.law}; valid gains: {', '.join(schema.names())}")
-        else:
-            out.append(f"gain {name!r} = {e.get('input')!r} is not allowed; {allowed}")
-    return "; ".join(dict.fromkeys(out))
-
-
-__all__ = [
-    "ANONYMOUS",
-    "EXPERIMENT_ID",
-    "FINAL",
-    "LEASE_S",
-    "MAX_INFLIGHT",
-    "BadRequest",
-    "Busy",
-    "Conflict",
-    "ExperimentRequest",
-    "Lab",
-    "LabError",
-    "NotFound",
-    "OperatorRequest",
-    "Unavailable",
-]
+__all__ = ["Lab"]
