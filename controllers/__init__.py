@@ -5,7 +5,7 @@ The registry: ``LAWS`` maps each law's name to its class (gains in ``gain_specs`
 model (``controllers.subtasks.spec_model``).
 """
 
-from .base import GainError, GainSchema, GainSpec, Law, LawOutput
+from .base import GainError, GainSchema, GainSpec, Law, LawError, LawOutput
 from .extended_jacobian import ExtendedJacobianLaw
 from .joint_pd import JointPD, ZeroTorque
 from .null_space import NullSpaceLaw
@@ -39,7 +39,24 @@ def get_law(name: str) -> type[Law]:
 
 
 __all__ = [
-    "LAWS", "SUBTASKS", "SUBTASK_SPECS", "ExtendedJacobianLaw", "GainError", "GainSchema", "GainSpec", "JointPD", "Law",
-    "LawOutput", "NullSpaceLaw", "OutputFeedbackLaw", "PassiveDecompositionLaw", "RobustLaw", "Subtask", "SubtaskError",
-    "UnknownLawError", "ZeroTorque", "get_law",
+    "LAWS",
+    "SUBTASKS",
+    "SUBTASK_SPECS",
+    "ExtendedJacobianLaw",
+    "GainError",
+    "GainSchema",
+    "GainSpec",
+    "JointPD",
+    "Law",
+    "LawError",
+    "LawOutput",
+    "NullSpaceLaw",
+    "OutputFeedbackLaw",
+    "PassiveDecompositionLaw",
+    "RobustLaw",
+    "Subtask",
+    "SubtaskError",
+    "UnknownLawError",
+    "ZeroTorque",
+    "get_law",
 ]

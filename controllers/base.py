@@ -47,6 +47,11 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 
 
+class LawError(ValueError):
+    """A law's options, sub-tasks or robot do not fit it: the message names the option, the
+    value and what is allowed (a bad gain is a :class:`GainError`)."""
+
+
 class GainError(ValueError):
     """A bad gain: names the gain, the value and what is allowed."""
 
@@ -235,7 +240,7 @@ class Law(ABC):
         lo, hi = cls.subtask_count
         if not lo <= len(subtasks) <= hi:
             allowed = "no sub-tasks" if hi == 0 else f"{lo} to {hi} sub-tasks" if lo != hi else f"{lo} sub-task(s)"
-            raise ValueError(f"law {cls.name!r} takes {allowed}, got {len(subtasks)}")
+            raise LawError(f"law {cls.name!r} takes {allowed}, got {len(subtasks)}")
         return cls._from_options(robot, gains, opts, tuple(subtasks), context)
 
     @classmethod
@@ -365,4 +370,4 @@ def rate_along(fn: Any, q: Array, qd: Array, ref: Array, step: float = 2e-3, rto
 def require_non_redundant(law_name: str, robot: Robot) -> None:
     """The laws with a square Jacobian (Chapters 5-6) need n = m."""
     if robot.n != robot.m:
-        raise ValueError(f"{law_name} is for non-redundant arms (n = m); {robot.name} has n = {robot.n}, m = {robot.m}")
+        raise LawError(f"{law_name} is for non-redundant arms (n = m); {robot.name} has n = {robot.n}, m = {robot.m}")

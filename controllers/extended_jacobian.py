@@ -24,7 +24,7 @@ import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from .base import OPTIONS_CONFIG, Array, GainSpec, rate_along
+from .base import OPTIONS_CONFIG, Array, GainSpec, LawError, rate_along
 from .null_space import CompiledTaskLaw
 from .subtasks import Subtask, evaluate_reference
 
@@ -68,7 +68,7 @@ class ExtendedJacobianLaw(CompiledTaskLaw):
         phi_hat0: Sequence[float] | None = None,
     ):
         if len(subtasks) != robot.n - robot.m:
-            raise ValueError(
+            raise LawError(
                 f"the extended Jacobian needs n - m = {robot.n - robot.m} sub-tasks for {robot.name!r}, got {len(subtasks)}"
             )
         self.adaptive = bool(adaptive)

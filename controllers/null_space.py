@@ -34,7 +34,7 @@ import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawOutput, rate_along
+from .base import OPTIONS_CONFIG, Array, GainSpec, Law, LawError, LawOutput, rate_along
 from .kernel import KernelLaw
 from .subtasks import Subtask, limits_array, pack
 
@@ -58,7 +58,7 @@ class CompiledTaskLaw(KernelLaw):
         phi_hat0: Sequence[float] | None = None,
     ):
         if robot.model_id < 0:
-            raise ValueError(
+            raise LawError(
                 f"{self.name} runs as a compiled kernel and needs a closed-form robot "
                 f"(omni, omni_2d, planar_rrr, planar_nlink), not {robot.name!r}"
             )
@@ -69,7 +69,7 @@ class CompiledTaskLaw(KernelLaw):
         self._pack()
         self.phi_hat0 = np.array(robot.phi if phi_hat0 is None else phi_hat0, float)
         if self.phi_hat0.shape != (robot.p,) or not np.all(np.isfinite(self.phi_hat0)):
-            raise ValueError(
+            raise LawError(
                 f"phi_hat0 must be {robot.p} finite numbers ({', '.join(robot.phi_names)}), got {phi_hat0!r}"
             )
 
@@ -159,11 +159,11 @@ class NullSpaceLaw(CompiledTaskLaw):
         phi_hat0: Sequence[float] | None = None,
     ):
         if null_space not in ("3.15", "3.17", "none"):
-            raise ValueError(f"null_space must be '3.15', '3.17' or 'none', got {null_space!r}")
+            raise LawError(f"null_space must be '3.15', '3.17' or 'none', got {null_space!r}")
         if torque not in ("3.9", "3.10"):
-            raise ValueError(f"torque must be '3.9' or '3.10', got {torque!r}")
+            raise LawError(f"torque must be '3.9' or '3.10', got {torque!r}")
         if null_space != "none" and len(subtasks) != 1:
-            raise ValueError(f"Chapter 3 null-space control takes exactly one sub-task, got {len(subtasks)}")
+            raise LawError(f"Chapter 3 null-space control takes exactly one sub-task, got {len(subtasks)}")
         self.adaptive, self.null_space, self.torque = bool(adaptive), null_space, torque
         super().__init__(robot, gains, subtasks, phi_hat0)
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .base import Array, GainSpec, LawOutput, require_non_redundant
+from .base import Array, GainSpec, LawError, LawOutput, require_non_redundant
 from .kernel import KernelLaw
 
 if TYPE_CHECKING:
@@ -48,7 +48,7 @@ def sdu(A: Array) -> tuple[Array, Array, Array]:
     Ur = A.copy()
     for j in range(n):
         if abs(Ur[j, j]) < 1e-300:
-            raise ValueError(f"SDU decomposition needs non-zero leading principal minors; minor {j + 1} is zero")
+            raise LawError(f"SDU decomposition needs non-zero leading principal minors; minor {j + 1} is zero")
         for i in range(j + 1, n):
             L[i, j] = Ur[i, j] / Ur[j, j]
             Ur[i, :] -= L[i, j] * Ur[j, :]

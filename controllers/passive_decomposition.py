@@ -64,7 +64,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import pydantic
 
-from .base import OPTIONS_CONFIG, Array, GainSchema, GainSpec, Law, LawOutput
+from .base import OPTIONS_CONFIG, Array, GainSchema, GainSpec, Law, LawError, LawOutput
 from .lazy import lazy_import
 from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
 
@@ -171,12 +171,12 @@ class PassiveDecompositionLaw(Law):
         if not isinstance(robot, PairRobot):
             raise TypeError(f"{self.name} needs a robots.pair.PairRobot, got {type(robot).__name__}")
         if robot.n1 != robot.master.m or robot.n2 < robot.master.m:
-            raise ValueError(
+            raise LawError(
                 f"{self.name} needs a non-redundant master (n1 = m) and a slave with n2 >= m; got "
                 f"n1 = {robot.n1}, n2 = {robot.n2}, m = {robot.master.m}"
             )
         if projector not in ("thesis", "dynamic"):
-            raise ValueError(f"projector must be 'thesis' (8.19) or 'dynamic', got {projector!r}")
+            raise LawError(f"projector must be 'thesis' (8.19) or 'dynamic', got {projector!r}")
         self.k = robot.n1
         self.redundant = robot.n2 > robot.master.m
         self.projector = projector
@@ -217,7 +217,7 @@ class PassiveDecompositionLaw(Law):
             A = float(mapping.scale) * np.asarray(mapping.R, float)
             off = np.asarray(mapping.offset, float)
             if A.shape != (k, k) or off.shape != (k,):
-                raise ValueError(f"mapping must be for {k} task coordinates, got R {A.shape}, offset {off.shape}")
+                raise LawError(f"mapping must be for {k} task coordinates, got R {A.shape}, offset {off.shape}")
             self._Amap, self._xoff = np.ascontiguousarray(A), np.ascontiguousarray(off)
         self.mapping = mapping
 

@@ -37,7 +37,7 @@ import numpy as np
 import pydantic
 from pydantic import FiniteFloat
 
-from .base import OPTIONS_CONFIG, Array, GainSpec, LawOutput, require_non_redundant
+from .base import OPTIONS_CONFIG, Array, GainSpec, LawError, LawOutput, require_non_redundant
 from .kernel import KernelLaw
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ class RobustLaw(KernelLaw):
     ):
         require_non_redundant(self.name, robot)
         if len(robot.kin_names) == 0:
-            raise ValueError(f"{self.name} needs a robot with a link-length regressor W_j, not {robot.name!r}")
+            raise LawError(f"{self.name} needs a robot with a link-length regressor W_j, not {robot.name!r}")
         self.pk = len(robot.kin_names)
         super().__init__(robot, gains)
         nom = robot.phi_kin
@@ -96,7 +96,7 @@ class RobustLaw(KernelLaw):
         self.lo = self._vec("phi_j_min", 0.5 * nom if phi_j_min is None else phi_j_min)
         self.hi = self._vec("phi_j_max", 1.5 * nom if phi_j_max is None else phi_j_max)
         if np.any(self.lo > self.hi) or np.any(self.phi_j0 < self.lo) or np.any(self.phi_j0 > self.hi):
-            raise ValueError(
+            raise LawError(
                 f"projection bounds must satisfy phi_j_min <= phi_j0 <= phi_j_max, got "
                 f"{self.lo.tolist()} <= {self.phi_j0.tolist()} <= {self.hi.tolist()}"
             )
@@ -114,7 +114,7 @@ class RobustLaw(KernelLaw):
     def _vec(self, name: str, v: Any) -> Array:
         a = np.asarray(v, float)
         if a.shape != (self.pk,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
-            raise ValueError(f"{name} must be {self.pk} finite lengths > 0 [m] ({', '.join(self.robot.kin_names)}), got {v!r}")
+            raise LawError(f"{name} must be {self.pk} finite lengths > 0 [m] ({', '.join(self.robot.kin_names)}), got {v!r}")
         return a
 
     @property

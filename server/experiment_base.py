@@ -246,10 +246,10 @@ class ExperimentBase:
         self.law = self.law.with_gains(values)  # validated again; all at once, between ticks
 
     def walls(self, cmd: msg.WallAdd | msg.WallUpdate | msg.WallRemove) -> None:
-        raise ValueError("this experiment has no environment")
+        raise msg.CommandError("this experiment has no environment")
 
     def operator_target(self, target: Array) -> None:
-        raise ValueError("this experiment has no operator coupling")
+        raise msg.CommandError("this experiment has no operator coupling")
 
     def close(self) -> None:
         for d in self.devices():

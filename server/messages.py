@@ -112,7 +112,7 @@ class Warm(_Message):
 
 class Warming(_Message):
     """The worker has built its experiment and opened its devices, and now loads its compiled
-    code: from numba's cache in about a second, or, the first time a law and robot run on this
+    code: from the kernel cache in about a second, or, the first time a law and robot run on this
     machine (or after an edit of the kernels), compiling it, which takes minutes. The parent
     waits for that without its start timeout (:attr:`server.worker.WorkerHandle.warming_since`)."""
 
@@ -153,13 +153,21 @@ class Applied(_Message):
     commands: tuple[str, ...]
 
 
+class CommandError(ValueError):
+    """A command refused as bad input: names the field, the value, what is allowed (before it
+    reaches the worker, or by the experiment: walls where there is no environment...)."""
+
+
 class Rejected(_Message):
-    """A command the worker refused: nothing changed."""
+    """A command the worker refused: nothing changed. ``bug``: the command raised an exception
+    that is not bad input (:mod:`server.inputs`), a fault of the server; ``message`` then
+    holds its traceback."""
 
     type: Literal["rejected"] = "rejected"
     seq: int
     command: str
     message: str
+    bug: bool = False
 
 
 class Fault(_Message):
@@ -209,7 +217,7 @@ Event = Annotated[Warm | Warming | Started | Clock | Applied | Rejected | Fault 
 
 
 __all__ = [
-    "COMMAND", "COMMAND_TYPES", "Applied", "Clock", "Command", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
+    "COMMAND", "COMMAND_TYPES", "Applied", "Clock", "Command", "CommandError", "Event", "Fault", "Finished", "Hold", "OperatorTarget", "Pause",
     "Rejected", "ResetFault", "Resume", "SetGains", "Stall", "Started", "Stop", "WallAdd", "WallFields", "WallRemove",
     "WallUpdate", "Warm", "Warming", "WorkerError",
 ]

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import messages as msg
 from .recorder import LiveStats, Recorder, loop_stats
-from .spec import ExperimentSpec, WorkerConfig, device_units
+from .spec import ExperimentSpec, SpecError, WorkerConfig, device_units
 from .telemetry import Layout
 from .worker import WarmWorker, WorkerHandle
 
@@ -96,7 +96,7 @@ class Session:
         per_value = 8 + (24 if self.csv else 0) + (BYTES_PER_VALUE if self.mcap else 0)
         need, free = per_value * rows * width, shutil.disk_usage(self.out).free
         if need > free:
-            raise ValueError(f"duration = {self.spec.duration!r} s: the recording would take about "
+            raise SpecError(f"duration = {self.spec.duration!r} s: the recording would take about "
                              f"{need / 2**30:.3g} GiB, and {self.out} has {free / 2**30:.3g} GiB free; shorten the run")
 
     # -- running ----------------------------------------------------------------------------

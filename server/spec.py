@@ -23,6 +23,11 @@ from scenarios.models import Scenario
 MISS_RUN_LIMIT = 20
 
 
+class SpecError(ValueError):
+    """A run the server cannot take as asked (its recording would not fit on the disk...):
+    names the field, the value and what is allowed."""
+
+
 def device_names(device: str) -> list[str | None] | None:
     """The OpenHaptics device names a ``device`` string opens: None for ``sim``; ``[None]`` for
     ``omni`` (the default device); ``["Left"]`` for ``omni:Left``; ``["Left", "Right"]`` for
@@ -128,7 +133,7 @@ class WorkerConfig(BaseModel):
     libhd: str | None = Field(None, description="path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
 
 
-__all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "WorkerConfig"]
+__all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "SpecError", "WorkerConfig"]
 
 
 def _check_two_omnis(sc: Any, device: str) -> None:

@@ -191,9 +191,9 @@ class TeleopExperiment(ExperimentBase):
     def operator_target(self, target: Array) -> None:
         m = self.pair.master.m
         if self.setup.coupling is None:
-            raise ValueError("this scenario's operator is not a virtual coupling; no target to move")
+            raise msg.CommandError("this scenario's operator is not a virtual coupling; no target to move")
         if target.shape != (m,) or not np.all(np.isfinite(target)):
-            raise ValueError(f"operator target must be {m} finite numbers [m], got {target.tolist()}")
+            raise msg.CommandError(f"operator target must be {m} finite numbers [m], got {target.tolist()}")
         self.target_override = target.copy()
         self._argv = None
 
@@ -201,7 +201,7 @@ class TeleopExperiment(ExperimentBase):
         """Add, change or remove a wall around the slave (WallError, a ValueError, names what
         is wrong; nothing changes then)."""
         if not isinstance(self.slave, SimDevice):
-            raise ValueError("walls act on a simulated slave; this slave is a real Omni (its environment is the real one)")
+            raise msg.CommandError("walls act on a simulated slave; this slave is a real Omni (its environment is the real one)")
         if self.env is None:
             self.env = Environment(self.pair.slave)
         if isinstance(self.slave, SimDevice):

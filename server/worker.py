@@ -46,6 +46,8 @@ from controllers.lazy import lazy_import
 from . import cpus as _cpus  # noqa: F401  (notes the server's CPUs before any worker narrows them)
 from . import messages as msg
 from . import telemetry
+from .inputs import is_input_error
+from .messages import CommandError
 from .spec import ExperimentSpec, WorkerConfig
 
 if TYPE_CHECKING:
@@ -65,10 +67,6 @@ class WorkerError(RuntimeError):
 
 class CommandQueueFull(RuntimeError):
     pass
-
-
-class CommandError(ValueError):
-    """A command refused before it reached the worker: names the field, the value, what is allowed."""
 
 
 def _ctx() -> Any:
@@ -234,8 +232,10 @@ def take_commands(exp: Any, cmd_q: Any, ev_q: Any, now: float, next_tick: int,
         taken += 1
         try:
             exp.command(cmd, now)
-        except Exception as exc:
-            ev_q.put(msg.Rejected(seq=seq, command=cmd.type, message=str(exc)))
+        except Exception as exc:  # the loop goes on: the command is refused, a bug reported as one
+            bug = not is_input_error(exc)
+            text = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}" if bug else str(exc)
+            ev_q.put(msg.Rejected(seq=seq, command=cmd.type, message=text, bug=bug))
         else:
             seqs.append(seq)
             kinds.append(cmd.type)

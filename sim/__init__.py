@@ -10,6 +10,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from .errors import SetupError
     from .integrators import ORDER, TABLEAUX, integrate, rk_step
     from .plant import HardStops, Plant
     from .result import SimResult
@@ -18,7 +19,7 @@ if TYPE_CHECKING:
 _HOME = {
     "ORDER": "integrators", "TABLEAUX": "integrators", "integrate": "integrators", "rk_step": "integrators",
     "HardStops": "plant", "Plant": "plant", "SimResult": "result",
-    "SimOptions": "simulator", "SimulationError": "simulator", "simulate": "simulator", "steps_for": "simulator",
+    "SetupError": "errors", "SimOptions": "simulator", "SimulationError": "simulator", "simulate": "simulator", "steps_for": "simulator",
 }
 
 
@@ -30,6 +31,6 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "ORDER", "TABLEAUX", "HardStops", "Plant", "SimOptions", "SimResult", "SimulationError",
+    "ORDER", "TABLEAUX", "HardStops", "Plant", "SetupError", "SimOptions", "SimResult", "SimulationError",
     "integrate", "rk_step", "simulate", "steps_for",
 ]

@@ -15,6 +15,7 @@ import numpy as np
 from robots import Robot
 
 from . import _plant, _units
+from .errors import SetupError
 from .integrators import METHOD_ID, TABLEAUX, check_method
 
 Array = np.ndarray
@@ -39,11 +40,11 @@ class HardStops:
         for name in ("stiffness", "damping", "delta"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
-                raise ValueError(f"hard stop {name} must be finite and >= 0, got {v!r}")
+                raise SetupError(f"hard stop {name} must be finite and >= 0, got {v!r}")
 
     def vector(self) -> Array:
         if self.delta <= 0:
-            raise ValueError(f"hard stop delta must be > 0, got {self.delta!r}")
+            raise SetupError(f"hard stop delta must be > 0, got {self.delta!r}")
         return np.array([self.stiffness, self.damping, self.delta]) if self.enabled else np.zeros(3)
 
 

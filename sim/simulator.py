@@ -35,6 +35,7 @@ from robots import Robot, ShapeError
 from robots.base import Vector
 
 from . import _plant
+from .errors import SetupError
 from .integrators import TABLEAUX, check_method, rk_step
 from .plant import HardStops, Plant
 from .result import SimResult
@@ -83,19 +84,19 @@ class SimOptions:
         for name in ("noise_q", "noise_qd"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+                raise SetupError(f"{name} must be finite and >= 0, got {v!r}")
         if not isinstance(self.record_every, int) or self.record_every < 1:
-            raise ValueError(f"record_every must be an integer >= 1, got {self.record_every!r}")
+            raise SetupError(f"record_every must be an integer >= 1, got {self.record_every!r}")
 
 
 def steps_for(duration: float, step: float, what: str = "dt", of: str = "duration") -> int:
     """Number of steps of size ``step`` in ``duration``; an error unless it divides exactly."""
     for name, v in ((of, duration), (what, step)):
         if not isinstance(v, int | float) or not np.isfinite(v) or v <= 0:
-            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            raise SetupError(f"{name} must be a finite number > 0, got {v!r}")
     k = round(duration / step)
     if k < 1 or abs(k * step - duration) > 1e-9 * max(1.0, duration):
-        raise ValueError(
+        raise SetupError(
             f"{what} = {step!r} s does not divide {of} = {duration!r} s "
             f"({duration / step:.6g} steps); choose a {what} that divides it exactly"
         )
@@ -117,7 +118,7 @@ def check_recording(samples: int, width: int, what: str) -> None:
     naming the estimate and the way out, rather than fail with a MemoryError part way."""
     need = 8 * samples * max(width, 1)
     if need > memory_limit():
-        raise ValueError(
+        raise SetupError(
             f"{what}: the run would record {samples:.3g} samples ({need / 2**30:.3g} GiB, more than the "
             f"{memory_limit() / 2**30:.3g} GiB allowed); shorten the duration, or keep fewer samples "
             f"(options.record_every)"
@@ -132,7 +133,7 @@ class _Measurement:
         q = opts.quantization
         self.quant = None if q is None else np.broadcast_to(np.asarray(q, float), (n,)).copy()
         if self.quant is not None and (np.any(~np.isfinite(self.quant)) or np.any(self.quant <= 0)):
-            raise ValueError(f"quantization must be > 0 [rad], got {q!r}")
+            raise SetupError(f"quantization must be > 0 [rad], got {q!r}")
         self.sq, self.sqd, self.n = opts.noise_q, opts.noise_qd, n
         self.dq = np.zeros(n)
         self.dqd = np.zeros(n)
@@ -197,14 +198,14 @@ def simulate(
     opts = options or SimOptions()
     n = robot.n
     if law.robot.n != n:
-        raise ValueError(f"law {law.name!r} is for {law.robot.n} joints, the plant has {n}")
+        raise SetupError(f"law {law.name!r} is for {law.robot.n} joints, the plant has {n}")
     if mode not in ("continuous", "sampled"):
-        raise ValueError(f"mode must be 'continuous' or 'sampled', got {mode!r}")
+        raise SetupError(f"mode must be 'continuous' or 'sampled', got {mode!r}")
     q0a = robot.check_within_limits(q0)
     qd0a = robot.check_q(np.zeros(n) if qd0 is None else qd0, "qd0")
     if reference is None:
         if law.ref_space != "joint":
-            raise ValueError(f"law {law.name!r} tracks a task-space reference; pass reference=")
+            raise SetupError(f"law {law.name!r} tracks a task-space reference; pass reference=")
         hold = np.zeros((law.ref_order + 1, n))
         hold[0] = q0a
         reference = lambda t: hold  # noqa: E731
@@ -214,7 +215,7 @@ def simulate(
     nsteps = steps_for(duration, dt)
     if mode == "sampled":
         if rate is None:
-            raise ValueError("sampled mode needs rate= (the law's rate in Hz)")
+            raise SetupError("sampled mode needs rate= (the law's rate in Hz)")
         T = steps_for(1.0 / rate if rate > 0 else -1.0, dt, "dt", "the sample period 1/rate")
         sub = T
         nsamples = steps_for(duration, sub * dt, "the sample period 1/rate", "duration")
@@ -228,7 +229,7 @@ def simulate(
     rec = SimResult.recorder(robot, law, opts, mode=mode, dt=dt, rate=rate, engine="python")
     ext = tau_ext or (lambda t, q, qd: 0.0)
     if environment is not None and environment.robot is not robot:
-        raise ValueError("environment must be an Environment of the simulated robot")
+        raise SetupError("environment must be an Environment of the simulated robot")
     W = environment.pack() if environment is not None else np.zeros((0, 12))
     e_acc = np.zeros(2)
     env_on = W.shape[0] > 0

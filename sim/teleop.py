@@ -43,6 +43,7 @@ from robots.pair import PairRobot
 from . import _plant
 from .channel import Channel
 from .environment import Environment
+from .errors import SetupError
 from .operator import VirtualCoupling
 from .plant import HardStops, Plant
 from .result import SimResult
@@ -96,12 +97,12 @@ class Teleop:
 
     def __post_init__(self) -> None:
         if self.law.robot is not self.pair:
-            raise ValueError("the law must be built on this pair (law.robot is not pair)")
+            raise SetupError("the law must be built on this pair (law.robot is not pair)")
         if self.plant is not None:
             for side in ("master", "slave"):
                 a, b = getattr(self.pair, side), getattr(self.plant, side)
                 if type(a) is not type(b) or a.n != b.n or a.m != b.m:
-                    raise ValueError(f"plant.{side} must be the law's {side} ({a.name}) with other parameters, "
+                    raise SetupError(f"plant.{side} must be the law's {side} ({a.name}) with other parameters, "
                                      f"got {b.name}")
 
     @property
@@ -111,11 +112,11 @@ class Teleop:
         for name, env, arm in (("environment", self.environment, self.pair.slave),
                                ("fixtures", self.fixtures, self.pair.master)):
             if env is not None and env.robot is not arm:
-                raise ValueError(f"{name} must be an Environment of the {'slave' if arm is self.pair.slave else 'master'} arm")
+                raise SetupError(f"{name} must be an Environment of the {'slave' if arm is self.pair.slave else 'master'} arm")
         if self.coupling is not None and self.coupling.robot is not self.pair.master:
-            raise ValueError("coupling must be a VirtualCoupling on the master arm")
+            raise SetupError("coupling must be a VirtualCoupling on the master arm")
         if self.observer is not None and self.observer.robot is not self.pair.master:
-            raise ValueError("observer must be a ForceObserver on the master arm")
+            raise SetupError("observer must be a ForceObserver on the master arm")
 
 
 def _elements(env: Environment | None, coupling: VirtualCoupling | None) -> Array:

@@ -119,5 +119,13 @@ class SlowWarmUp(_Wrap):
         return self.inner.compute(t, q, qd, ref, z)
 
 
-nan_after, nan_between, raise_after, stall_once, die_after, slow_tick, slow_warm_up = (
-    NaNAfter, NaNBetween, RaiseAfter, StallOnce, DieAfter, SlowTick, SlowWarmUp)
+class BuggyGains(_Wrap):
+    """A law whose gain change in the worker fails with a plain ValueError: a bug of the law's
+    code, not bad input (the gains were valid)."""
+
+    def with_gains(self, updates):
+        raise ValueError("a bug in with_gains (tests/faulty_laws.py)")
+
+
+nan_after, nan_between, raise_after, stall_once, die_after, slow_tick, slow_warm_up, buggy_gains = (
+    NaNAfter, NaNBetween, RaiseAfter, StallOnce, DieAfter, SlowTick, SlowWarmUp, BuggyGains)

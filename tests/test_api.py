@@ -638,3 +638,52 @@ def test_the_openapi_document_links_every_create_route_to_the_routes_of_its_id(s
         assert set(links) == takers and takers, (path, set(links) ^ takers)
         for op, link in links.items():
             assert link["parameters"] == {param: "$response.body#/id"} and link["operationId"] == op
+
+
+def test_a_bug_in_the_service_is_a_500_with_its_traceback_and_bad_input_a_422(tmp_path, monkeypatch, caplog):
+    """The API maps exactly the input errors (server.inputs) to 4xx: a plain ValueError from
+    the scenario's build (a bug) is a 500 in the one error body with its traceback logged,
+    where it used to be a 422 that blamed the request; a ScenarioError there is a 422. A real
+    uvicorn server on a free port, in this process so the build can be made to fail."""
+    import logging
+    import threading
+
+    import uvicorn
+
+    import server.lab.service as service
+    from scenarios import ScenarioError
+    from server.api import create_app
+    from server.lab import Lab
+
+    lab = Lab(tmp_path / "data")
+    srv = uvicorn.Server(uvicorn.Config(create_app(lab), host="127.0.0.1", port=free_port(), log_config=None))
+    th = threading.Thread(target=srv.run, daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not srv.started:
+            assert time.monotonic() < deadline and th.is_alive(), "uvicorn did not start"
+            time.sleep(0.05)
+        c, _check = checked_client(f"http://127.0.0.1:{srv.config.port}", timeout=30)
+
+        def bug(sc):
+            raise ValueError("a bug in the build")
+
+        def bad(sc):
+            raise ScenarioError("law.gains.Kr = -1: allowed: >= 0")
+
+        monkeypatch.setattr(service.scenarios, "build", bug)
+        with caplog.at_level(logging.ERROR):
+            r = c.post("/api/experiments", json={"scenario": "ch3-emk"})
+        assert r.status_code == 500, r.text
+        assert "fault of the server (ValueError)" in r.json()["detail"]["message"]
+        assert "a bug in the build" in caplog.text and "Traceback" in caplog.text
+        assert c.get("/api/experiments").json()["total"] == 0  # nothing stored
+        monkeypatch.setattr(service.scenarios, "build", bad)
+        r = c.post("/api/experiments", json={"scenario": "ch3-emk"})
+        assert r.status_code == 422 and "law.gains.Kr = -1" in r.json()["detail"]["message"], r.text
+        c.close()
+    finally:
+        srv.should_exit = True
+        th.join(10)
+        lab.close()

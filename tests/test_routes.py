@@ -188,6 +188,34 @@ def test_a_cancelled_batch_keeps_its_rows_and_stops_its_runs(tmp_path):
         s.stop()
 
 
+def test_a_bug_in_the_worker_is_a_500_with_its_traceback_and_bad_input_stays_a_422(tmp_path):
+    """A law whose gain change fails in the worker with a plain ValueError (a bug, not bad
+    input): PATCH gains answers 500 naming a fault of the server, the server logs the
+    traceback, the loop goes on with the old gains; a gain out of range is still a 422."""
+    env = dict(os.environ, PYTHONPATH=str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    s = Server(tmp_path / "data", "--no-dashboard", "--law-wrapper", "faulty_laws:buggy_gains", env=env)
+    try:
+        c = s.client
+        eid = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "realtime", "duration_s": 600,
+                                               "overrides": {"gains.Kr": 0.5}}).json()["id"]
+        assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+        wait_loop_time(c, eid, 0.1)
+        bad = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": -1})
+        assert bad.status_code == 422 and "'Kr'" in bad.json()["detail"]["message"], bad.text
+        r = c.patch(f"/api/experiments/{eid}/gains", json={"Kr": 0.6})
+        assert r.status_code == 500, r.text
+        assert "fault of the server" in r.json()["detail"]["message"] and "ValueError" in r.json()["detail"]["message"]
+        log = s.output()
+        assert "Traceback" in log and "a bug in with_gains" in log, log[-3000:]
+        d = c.get(f"/api/experiments/{eid}").json()
+        assert d["status"] == "running" and d["gains"]["Kr"] == [0.5, 0.5, 0.5], d  # nothing changed
+        t0 = recorded(c, eid, "t")["t"][-1]
+        wait_loop_time(c, eid, t0 + 0.2)  # the loop goes on
+    finally:
+        c.post("/api/estop")
+        s.stop()
+
+
 def test_reset_fault_over_rest_clears_the_fault(tmp_path):
     """A server whose realtime laws are wrapped to return NaN for 0.3 s <= t < 0.5 s (the
     server decides a wrapper, never a client): the fault latches (zero torque), POST

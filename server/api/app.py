@@ -132,6 +132,13 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     async def lab_error(request: Request, exc: LabError) -> JSONResponse:
         return JSONResponse({"detail": clean(exc.detail)}, status_code=exc.status)
 
+    @app.exception_handler(Exception)
+    async def bug(request: Request, exc: Exception) -> JSONResponse:
+        # anything but bad input is a bug: 500 in the one error body (Starlette re-raises it
+        # after this answer, so the server logs its traceback); never a 4xx that blames the input
+        return error(500, f"a fault of the server ({type(exc).__name__}), logged with its traceback; not a fault of "
+                     "the request")
+
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # FastAPI's and Starlette's own errors (an unparsable body, an unknown path, a method

@@ -55,7 +55,8 @@ ERRORS: dict[int | str, dict[str, Any]] = {
         (404, "Not found"), (409, "Conflict with the resource's state"), (413, "Body too large"),
         (421, "Host is not a name this server is bound to"), (422, "Invalid: names the field, the value and what is "
                                                                   "allowed"),
-        (429, "Too many commands in flight"), (503, "The device is unavailable"))}
+        (429, "Too many commands in flight"), (500, "A fault of the server, logged with its traceback"),
+        (503, "The device is unavailable"))}
 
 
 def error(status: int, message: str, **detail: Any) -> JSONResponse:

@@ -184,7 +184,7 @@ def figure(eid: str, lab: LabDep) -> Response:
             raise NotFound(f"experiment {eid} has no recording")
         try:
             summary_png(rec, png.with_suffix(".tmp.png"), f"{d['scenario_id']} ({eid}, {d['status']})")
-        except ValueError as exc:
+        except recording.RecordingError as exc:
             raise NotFound(str(exc)) from None
         png.with_suffix(".tmp.png").replace(png)
     return Response(png.read_bytes(), media_type="image/png")

@@ -61,7 +61,7 @@ def robots() -> list[dict[str, Any]]:
 def controllers(robot: str | None = None) -> list[dict[str, Any]]:
     """Every law: its gains (JSON Schema; sizes resolved for ``robot`` when given), its
     stability conditions and its options."""
-    from controllers import LAWS, GainSchema
+    from controllers import LAWS
     from robots import RobotError, available_robots, get_robot
 
     bot = None
@@ -79,10 +79,7 @@ def controllers(robot: str | None = None) -> list[dict[str, Any]]:
             num = {"type": "number", "minimum": s.lo, "maximum": s.hi}
             size = s.size
             if bot is not None:
-                try:
-                    size = GainSchema(name, (s,), bot).sizes[s.name]
-                except (ValueError, KeyError):
-                    size = s.size
+                size = s.resolve(bot)  # "n", "m", "p", "pk" of this robot
             props[s.name] = {
                 "description": s.description, "x-unit": s.unit, "x-equation": s.equation, "x-size": size,
                 "x-log-scale": s.log_scale, "default": list(s.default) if isinstance(s.default, list | tuple) else s.default,

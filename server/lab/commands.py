@@ -5,6 +5,7 @@ from which it applies), or refused with the reason."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterator, Mapping
@@ -17,15 +18,18 @@ import scenarios
 from controllers import GainError
 
 from .. import messages as msg
+from ..inputs import input_errors
 from ..store import ACTIVE
-from ..worker import CommandError, CommandQueueFull
-from .errors import BadRequest, Busy, Conflict
+from ..worker import CommandQueueFull
+from .errors import BadRequest, Busy, Conflict, InternalError
 from .live import LEASE_S, MAX_INFLIGHT, Live, jsonable
 from .requests import ANONYMOUS
 
 if TYPE_CHECKING:
     from ..session import Session
     from ..store import ExperimentRow
+
+log = logging.getLogger("teletune.lab")
 
 
 class LiveCommands:
@@ -105,11 +109,15 @@ class LiveCommands:
             seq = lv.session.send(cmd)
         except CommandQueueFull as exc:
             raise Busy(str(exc)) from None
-        except (CommandError, GainError, ValueError) as exc:
+        except input_errors() as exc:
             raise BadRequest(str(exc)) from None
         ev = lv.session.wait_event(
             lambda e: (isinstance(e, msg.Applied) and seq in e.seqs) or (isinstance(e, msg.Rejected) and e.seq == seq)
             or isinstance(e, msg.Finished), timeout)
+        if isinstance(ev, msg.Rejected) and ev.bug:  # the experiment's code failed: not the request's fault
+            log.error("the worker failed on a %s command:\n%s", ev.command, ev.message)
+            raise InternalError(f"the worker failed on the {ev.command} command (a fault of the server, logged): "
+                                f"{ev.message.splitlines()[0]}")
         if isinstance(ev, msg.Rejected):
             raise BadRequest(ev.message)
         if isinstance(ev, msg.Finished):

@@ -24,9 +24,9 @@ import numpy as np
 import pydantic
 
 import scenarios
-from controllers import GainError
 
 from .. import messages as msg
+from ..inputs import input_errors
 from ..offline import OfflineRun
 from ..session import DeviceBusy, Session, SessionManager
 from ..spec import ExperimentSpec, WorkerConfig
@@ -97,7 +97,7 @@ class Lab(LiveCommands):
             raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
         except scenarios.ScenarioFileRefused as exc:
             raise BadRequest(str(exc), field=exc.field, value=exc.value) from None
-        except (scenarios.ScenarioError, GainError, ValueError, KeyError) as exc:  # a RobotError is a ValueError
+        except input_errors() as exc:  # bad input only: any other exception is a bug (500)
             raise BadRequest(str(exc).strip("'\"")) from None
 
     def add_scenario(self, body: Mapping[str, Any]) -> scenarios.Scenario:
@@ -252,7 +252,7 @@ class Lab(LiveCommands):
                 raise Conflict(str(exc)) from None
             except DeviceUnavailable as exc:
                 raise Unavailable(str(exc)) from None
-            except ValueError as exc:
+            except input_errors() as exc:
                 raise BadRequest(str(exc)) from None
             lv.session = session
             if session.stopped_at_start:  # an e-stop came while it started
@@ -389,9 +389,7 @@ class Lab(LiveCommands):
             rec = recording.info(path)
             recording.select(rec.layout, signals)
             return recording.export(path, fmt, signals, t0, t1)
-        except KeyError as exc:
-            raise BadRequest(str(exc).strip("'\"")) from None
-        except ValueError as exc:
+        except recording.RecordingError as exc:
             raise BadRequest(str(exc)) from None
 
     # -- the monitor -------------------------------------------------------------------------

@@ -26,7 +26,7 @@ def summary_png(path: str | Path, out: str | Path, title: str) -> Path:
     L = rec.layout
     rows = recording.read_all(path)
     if not len(rows):
-        raise ValueError(f"{path}: the recording has no samples")
+        raise recording.RecordingError(f"{path}: the recording has no samples")
     rows = rows[:: max(1, len(rows) // POINTS)]
     t = rows[:, L.index("t")]
     err = "diag.e" if "diag.e" in L else ("xE" if "xE" in L else None)

@@ -51,6 +51,18 @@ MEDIA_TYPES = {"mcap": "application/octet-stream", "csv": "text/csv", "mat": "ap
 BYTES_PER_VALUE = 12
 
 
+class RecordingError(ValueError):
+    """A file that is not a teletune recording (or not of its own layout), or a request it
+    cannot answer: an unknown format, no samples."""
+
+
+class UnknownSignal(RecordingError, KeyError):
+    """A signal name the recording does not hold; the message lists those it does."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
 def proto_name(name: str) -> str:
     """A protobuf field name for a block: ``diag.e`` -> ``diag_e``."""
     out = "".join(c if c.isalnum() or c == "_" else "_" for c in name)
@@ -263,7 +275,7 @@ def info(path: str | Path) -> RecordingInfo:
         if isinstance(rec, Metadata) and rec.name == "teletune":
             meta = {k: json.loads(v) for k, v in rec.metadata.items()}
             return RecordingInfo(Layout(meta["layout"]), meta)
-    raise ValueError(f"{path}: not a teletune recording (no 'teletune' metadata record)")
+    raise RecordingError(f"{path}: not a teletune recording (no 'teletune' metadata record)")
 
 
 def select(layout: Layout, signals: Sequence[str] | None) -> list[int]:
@@ -279,7 +291,7 @@ def select(layout: Layout, signals: Sequence[str] | None) -> list[int]:
         elif s in names:
             cols.append(names.index(s))
         else:
-            raise KeyError(f"signals: {s!r} is not a recorded signal; signals: {', '.join(n for n, _ in layout.columns)}")
+            raise UnknownSignal(f"signals: {s!r} is not a recorded signal; signals: {', '.join(n for n, _ in layout.columns)}")
     return list(dict.fromkeys(cols))
 
 
@@ -303,7 +315,7 @@ def blocks(path: str | Path, cols: Sequence[int] | None = None, t0: float | None
             assert proto is not None
             raw = b"".join(buf)
             if len(raw) != proto.size * len(buf):
-                raise ValueError(f"{path}: a telemetry message is not of this recording's layout")
+                raise RecordingError(f"{path}: a telemetry message is not of this recording's layout")
             a = proto.decode(np.frombuffer(raw, dtype=np.uint8).reshape(len(buf), proto.size))
         else:
             a = np.array([_json_row(m, layout) for m in buf], dtype=np.float64)
@@ -387,7 +399,7 @@ def export(path: str | Path, fmt: str, signals: Sequence[str] | None = None, t0:
            t1: float | None = None) -> Iterator[bytes]:
     """The recording (or a window of it) in ``fmt``, as a stream of byte blocks."""
     if fmt not in FORMATS:
-        raise ValueError(f"format = {fmt!r}; allowed: {', '.join(FORMATS)}")
+        raise RecordingError(f"format = {fmt!r}; allowed: {', '.join(FORMATS)}")
     rec = info(path)
     cols = select(rec.layout, signals)
     names = [rec.layout.names()[i] for i in cols]
@@ -529,7 +541,9 @@ __all__ = [
     "TOPIC",
     "McapSink",
     "ProtoRows",
+    "RecordingError",
     "RecordingInfo",
+    "UnknownSignal",
     "blocks",
     "export",
     "file_size",
