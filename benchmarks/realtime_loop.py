@@ -1,11 +1,11 @@
 """The realtime worker against a bare loop on the same machine, in the same run.
 
 1. Bare loop: a spawned process with the worker's realtime settings and clock
-   (server.rt), doing nothing in its ticks, for the same duration. This is the machine's
+   (server.realtime.rt), doing nothing in its ticks, for the same duration. This is the machine's
    floor: on a shared VM the host alone makes a sleep-then-spin loop miss some ticks.
 2. Worker: teleoperation of two simulated Omnis (ch7-teleop) at 1 kHz, the recorder on, and
    a reader taking the newest sample at 60 Hz (as the dashboard will). The whole loop is
-   compiled (server/_fast_loop.py).
+   compiled (server/realtime/_fast_loop.py).
 3. The same with a CPU-heavy telemetry reader (another process re-reading the whole ring
    and computing over it without pause).
 4. The same with a command flood (a thread sending commands as fast as the bounded queue
@@ -48,7 +48,7 @@ def bare_loop(duration: float, rate: float, work_us: float, out: mp.Queue) -> No
     "compute" floor (what the host and cold caches make of a fixed amount of work)."""
     import numba as nb
 
-    from server.rt import DeadlineClock, realtime_setup
+    from server.realtime.rt import DeadlineClock, realtime_setup
 
     @nb.njit(cache=False)
     def work(a, reps):
@@ -96,8 +96,7 @@ def run_bare(duration: float, rate: float, work_us: float = 0.0) -> dict:
 
 
 def heavy_reader(ring_name: str, stop: mp.Event) -> None:
-    from server import telemetry
-
+    from server.realtime import telemetry
     ring = telemetry.Ring.attach(ring_name)
     while not stop.is_set():  # re-read everything, compute, forever
         rows = telemetry.Reader(ring, max(0, ring.count - ring.capacity + 1)).read().rows
@@ -107,8 +106,8 @@ def heavy_reader(ring_name: str, stop: mp.Event) -> None:
 
 
 def run_worker(duration: float, rate: float, mode: str, scenario: str = "ch7-teleop") -> dict:
-    from server.recorder import Recorder, loop_stats
-    from server.worker import CommandQueueFull, WorkerHandle
+    from server.realtime.recorder import Recorder, loop_stats
+    from server.realtime.worker import CommandQueueFull, WorkerHandle
 
     h = WorkerHandle({"scenario": scenario, "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop",
                       "miss_run_limit": 100000})

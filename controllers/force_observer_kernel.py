@@ -1,7 +1,7 @@
 """The arithmetic of the force observer of Section 8.4, (8.22)-(8.24), compiled: its one home.
 
 :class:`controllers.force_observer.ForceObserver` (on any robot: the model terms come from the
-robot's Python API) and the realtime worker's compiled teleoperation tick (``server._fast_tick``,
+robot's Python API) and the realtime worker's compiled teleoperation tick (``server.realtime._fast_tick``,
 the model terms from the compiled kinematics) both call these two functions; only the model
 term M^-1 (tau - C qd - G - F_d qd) is each caller's own.
 

@@ -5,7 +5,7 @@ A :class:`KernelLaw` packs its gains and settings into the arrays the kernel tak
 :meth:`KernelLaw.reference_compute` the same law written in plain NumPy from the thesis's
 equations (the kernel's reference, compared in the tests; it runs when ``compiled`` is False).
 The compiled simulator (:mod:`sim._fast`) and the realtime worker's compiled tick
-(:func:`server._fast_tick.arm_tick`) take any KernelLaw on a closed-form robot.
+(:func:`server.realtime._fast_tick.arm_tick`) take any KernelLaw on a closed-form robot.
 """
 
 from __future__ import annotations

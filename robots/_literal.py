@@ -31,7 +31,7 @@ def define(name: str, params: str, kernels: dict[int, Any], doc: str, module: st
     ns: dict[str, Any] = {f"k{i}": f for i, f in kernels.items()}
     # the generated code's names are its own (``_mass_id``, ``_mass_1``...): these wrappers are
     # inlined at numba's IR level, and a parameter named like a local of the caller (a ``model``
-    # tuple in server._fast_tick.teleop_tick) made the inlined code clobber the caller's SSA
+    # tuple in server.realtime._fast_tick.teleop_tick) made the inlined code clobber the caller's SSA
     # variables: the record's last writes were lost (tests/test_worker.py caught it)
     n_par = len([p for p in params.split(",") if p.strip()])
     id_name_shown, id_name = id_name, f"_{name}_id"

@@ -86,8 +86,8 @@ def probe_realtime(spec: BatchSpec, files: Any = None) -> None:
     base may name files in (checked first)."""
     import numpy as np
 
-    from .experiment import build
-    from .spec import ExperimentSpec
+    from .realtime.experiment import build
+    from .realtime.spec import ExperimentSpec
 
     if not spec.expressions and not spec.stop:
         return
@@ -114,7 +114,7 @@ def run_one_realtime(base: dict[str, Any], overrides: dict[str, Any], metrics: t
 
     import scenarios
 
-    from .spec import ExperimentSpec
+    from .realtime.spec import ExperimentSpec
 
     try:
         sc = scenarios.with_overrides(scenarios.parse(base), overrides)
@@ -140,7 +140,7 @@ def _realtime_run_in(folder: Path, spec: Any, metrics: Any, expressions: Any, st
 
     from scenarios.signals import first_stop, metric
 
-    from .session import DeviceBusy, Session, realtime_metrics
+    from .realtime.session import DeviceBusy, Session, realtime_metrics
 
     while True:
         try:
@@ -225,7 +225,7 @@ def run_batch(spec: BatchSpec, workers: int | None = None, progress: Callable[[i
 
     A realtime batch (``spec.mode == "realtime"``) runs one run at a time through the
     realtime worker on the simulated device (``sessions``: the server's
-    :class:`~server.session.SessionManager`, so it waits while another realtime experiment
+    :class:`~server.realtime.session.SessionManager`, so it waits while another realtime experiment
     holds the simulator); ``backend`` and ``workers`` do not apply.
 
     ``files``: the directory the batch may name files in (a server's data directory; the runs
@@ -283,9 +283,9 @@ def _run_local(workers: int | None, base: dict[str, Any], runs: list[dict[str, A
                args: tuple[Any, ...], finish: Callable[..., None], stop: threading.Event | None) -> None:
     import os
 
-    from . import lifeline
+    from .realtime import lifeline
 
-    # the pool's processes end with this one, however it dies (server.lifeline)
+    # the pool's processes end with this one, however it dies (server.realtime.lifeline)
     ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=lifeline.watch,
                              initargs=(lifeline.reader(),))
     window = IN_FLIGHT * (workers or os.cpu_count() or 1)

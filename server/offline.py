@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .telemetry import Layout
+from .store.layout import Layout
 
 
 def result_layout(res: Any) -> tuple[Layout, np.ndarray]:
@@ -39,7 +39,7 @@ def result_layout(res: Any) -> tuple[Layout, np.ndarray]:
 
 
 def _child(scenario: dict[str, Any], out: str, progress: Any, start_ns: int, meta: dict[str, Any]) -> None:
-    """The run's process (started through :func:`server.lifeline.run`: it ends with the server,
+    """The run's process (started through :func:`server.realtime.lifeline.run`: it ends with the server,
     however that dies)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops it (SIGTERM)
     folder = Path(out)
@@ -79,7 +79,7 @@ class OfflineRun:
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self._progress = ctx.Value("d", 0.0, lock=False)
-        from . import lifeline
+        from .realtime import lifeline
 
         self.proc = ctx.Process(target=lifeline.run, args=(lifeline.reader(), 0.0, "server.offline:_child", scenario,
                                                            str(self.out), self._progress, start_ns, meta),

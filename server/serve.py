@@ -58,7 +58,7 @@ class BackgroundPrecompile:
     """``teletune precompile`` in a child process at nice 10, its progress in a JSON file of the
     data directory (``state`` reads it for /api/health). The child gets SIGKILL when the server
     dies (PR_SET_PDEATHSIG: it is started from the main thread, which lives as long as the
-    server), and its compiling pool is tied to it by server.lifeline."""
+    server), and its compiling pool is tied to it by server.realtime.lifeline."""
 
     def __init__(self, folder: Path):
         import signal
@@ -117,7 +117,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     sys.setswitchinterval(5e-4)
     folder = Path(data_dir) if data_dir else default_data_dir()
     token, generated = resolve_token(host, token)
-    from .spec import WorkerConfig
+    from .realtime.spec import WorkerConfig
 
     lab = Lab(folder, db, warm=warm, config=WorkerConfig(law_wrapper=law_wrapper) if law_wrapper else None)
     if lab.recovered:

@@ -311,13 +311,13 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
 
 def _run_realtime(args: argparse.Namespace) -> int:
     """``teletune run ID --realtime``: the scenario in the realtime worker, against a device,
-    through a :class:`server.session.Session`."""
+    through a :class:`server.realtime.session.Session`."""
 
-    from server import messages as msg
-    from server.devices import DeviceUnavailable
-    from server.session import Session
-    from server.spec import ExperimentSpec, WorkerConfig
-    from server.worker import WorkerError
+    from server.realtime import messages as msg
+    from server.realtime.devices import DeviceUnavailable
+    from server.realtime.session import Session
+    from server.realtime.spec import ExperimentSpec, WorkerConfig
+    from server.realtime.worker import WorkerError
 
     try:
         sc = _load(args, [])
@@ -673,7 +673,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 def _cmd_omni_check(args: argparse.Namespace) -> int:
     """``teletune omni check``: exit 0 when everything is as expected, 1 with findings to look
     at, 2 when the library or the device cannot be opened."""
-    from server import hd
+    from server.realtime import hd
 
     from .omni_check import check, report
 

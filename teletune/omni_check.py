@@ -2,7 +2,7 @@
 
 What it does, in order:
 
-1. Opens the device through libHD (:class:`server.hd.HDDevice`: calibration awaited, the
+1. Opens the device through libHD (:class:`server.realtime.hd.HDDevice`: calibration awaited, the
    servo callback in C where gcc is) and reports the calibration state; an uncalibrated
    device is reported with the inkwell hint and nothing else is done.
 2. Reads the joint angles and HD_CURRENT_POSITION [mm] (the device's frame) at 100 Hz for
@@ -68,8 +68,7 @@ def check(libhd: str | None = None, device: str | None = None, seconds: float = 
     """Run the check (see the module docstring); returns the findings (``ok``: everything as
     expected). ``confirm(question)`` asks before the torque test unless ``yes``; ``say``
     prints progress."""
-    from server import hd
-
+    from server.realtime import hd
     if not (np.isfinite(seconds) and seconds > 0):
         raise ValueError(f"seconds = {seconds!r}: give a duration > 0 [s]")
     if not (np.isfinite(torque_mNm) and 0 < torque_mNm <= 100):

@@ -32,7 +32,7 @@ def compile_job(job: Job, wait: bool = True) -> tuple[Job, float | None]:
     import scenarios
     from robots.claims import claim
     from scenarios.run import run
-    from server.worker import load_loop, unit_name
+    from server.realtime.worker import load_loop, unit_name
 
     kind, sid = job
     if kind not in ("offline", "loop"):
@@ -56,8 +56,8 @@ def compile_job(job: Job, wait: bool = True) -> tuple[Job, float | None]:
 
 def _unit(job: Job) -> tuple[Any, ...]:
     """The compiled unit a job needs: (kind, law id, model id) of a single arm, (kind,
-    "teleop", master model id, slave model id) of teleoperation (server._units, sim._units)."""
-    from server.worker import unit_ids
+    "teleop", master model id, slave model id) of teleoperation (server.realtime._units, sim._units)."""
+    from server.realtime.worker import unit_ids
 
     return (job[0], *unit_ids(job[1]))
 
@@ -141,9 +141,8 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
             compile_job(job)
             tick(names[job])
     else:
-        from server import lifeline
-
-        # the pool's processes end with this one, whatever ends it (server/lifeline.py): a
+        from server.realtime import lifeline
+        # the pool's processes end with this one, whatever ends it (server/realtime/lifeline.py): a
         # background precompile of `teletune serve --precompile` dies with the server
         with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=lifeline.watch, initargs=(lifeline.reader(),)) as pool:
@@ -165,9 +164,8 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
     for job in first + rest:  # loads everything here; compiles what a racing cache write dropped
         compile_job(job)
     tick("checked")
-    from server import hd
-
-    try:  # the Omni's servo callback in C (server/hd_servo.c), for a device plugged in later
+    from server.realtime import hd
+    try:  # the Omni's servo callback in C (server/realtime/hd_servo.c), for a device plugged in later
         servo = str(hd.servo_library()._name)
     except (hd.HDServoUnavailable, OSError) as exc:
         servo = f"not built: {exc}"

@@ -17,7 +17,7 @@ that only calls the shared function costs as much to compile as what it calls (1
 copied are the templates: edit them, then regenerate.
 
 ``python -m teletune.units`` writes ``controllers/_units.py``, ``sim/_units.py`` and
-``server/_units.py``; ``tests/test_units.py`` checks that they are current.
+``server/realtime/_units.py``; ``tests/test_units.py`` checks that they are current.
 """
 
 from __future__ import annotations
@@ -55,11 +55,11 @@ SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
         ("stop_torque_and_accel", ("model",), "P, fd, q, qd, tau, qmin, qmax, stop",
          "_plant.stop_torque_and_accel({model}, {args})"),
     ]),
-    "server/_units.py": ("from . import _fast_loop, _fast_tick", [
-        ("arm_tick", ("law", "model"), "", "COPY server._fast_tick.arm_tick law_id=law m=model"),
-        ("teleop_tick", ("model", "model"), "", "COPY server._fast_tick.teleop_tick m1=model0 m2=model1"),
-        ("run_arm", ("law", "model"), "", "COPY server._fast_loop.run_arm law_id=law m=model arm_tick->arm_tick"),
-        ("run_teleop", ("model", "model"), "", "COPY server._fast_loop.run m1=model0 m2=model1 teleop_tick->teleop_tick"),
+    "server/realtime/_units.py": ("from . import _fast_loop, _fast_tick", [
+        ("arm_tick", ("law", "model"), "", "COPY server.realtime._fast_tick.arm_tick law_id=law m=model"),
+        ("teleop_tick", ("model", "model"), "", "COPY server.realtime._fast_tick.teleop_tick m1=model0 m2=model1"),
+        ("run_arm", ("law", "model"), "", "COPY server.realtime._fast_loop.run_arm law_id=law m=model arm_tick->arm_tick"),
+        ("run_teleop", ("model", "model"), "", "COPY server.realtime._fast_loop.run m1=model0 m2=model1 teleop_tick->teleop_tick"),
     ]),
 }
 

@@ -87,7 +87,7 @@ class DieAfter(_Wrap):
         return self.inner.compute(t, q, qd, ref, z)
 
 
-SLOW_S = 3e-4  # [s]: twice the worker's command budget (server.worker.COMMAND_BUDGET_NS)
+SLOW_S = 3e-4  # [s]: twice the worker's command budget (server.realtime.worker.COMMAND_BUDGET_NS)
 
 
 class SlowTick(_Wrap):

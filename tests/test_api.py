@@ -276,7 +276,7 @@ def test_a_realtime_experiment_tuned_live(server):
     # (3.9) tau = Y phi + K_r r + J^T e - y_s J_s^T: a step of K_r by 0.5 steps tau by 0.5 r at tick
     # k, on top of the smooth change of the other terms (extrapolated over the ticks between the
     # rows, which a missed deadline makes two). The safety layer then limits the change per
-    # tick to tau_max / 0.02 s * T = 0.3 / 0.02 * 1e-3 = 0.015 N m (server/safety.py), times the
+    # tick to tau_max / 0.02 s * T = 0.3 / 0.02 * 1e-3 = 0.015 N m (server/realtime/safety.py), times the
     # ticks since the last executed one (a rate in N m/s: 0.03 across a missed deadline, seen in
     # a loaded run): an early PATCH, while r is still large, is clipped there, and that is checked too.
     g1, g0 = ticks[k] - ticks[k - 1], ticks[k - 1] - ticks[k - 2]

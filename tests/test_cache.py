@@ -31,9 +31,9 @@ def test_the_hash_follows_compiled_sources_only(tmp_path):
         finally:
             path.write_bytes(original)
 
-    for compiled in ("controllers/_laws.py", "robots/_gen_rrr.py", "sim/_plant.py", "server/_fast_tick.py"):
+    for compiled in ("controllers/_laws.py", "robots/_gen_rrr.py", "sim/_plant.py", "server/realtime/_fast_tick.py"):
         assert edited(compiled) != base, compiled
-    for pure in ("controllers/null_space.py", "sim/simulator.py", "server/worker.py", "teletune/cli.py"):
+    for pure in ("controllers/null_space.py", "sim/simulator.py", "server/realtime/worker.py", "teletune/cli.py"):
         assert edited(pure) == base, pure
     assert _cache.source_hash(tmp_path) == base  # restored
 
@@ -168,7 +168,7 @@ def test_a_precompile_job_whose_unit_another_process_compiles_is_left_to_it(tmp_
     """teletune.precompile.compile_job(wait=False) does not compile a unit whose claim another
     process holds (the dashboard's warm worker, make run's early precompile): it returns at once
     with no time, and the pool takes it up after the others."""
-    from server.worker import unit_name
+    from server.realtime.worker import unit_name
     from teletune.precompile import compile_job
 
     job = ("offline", "ch3-emk")
@@ -185,12 +185,12 @@ def test_a_precompile_job_whose_unit_another_process_compiles_is_left_to_it(tmp_
 
 
 def test_the_warm_up_waits_for_a_unit_another_process_is_compiling(tmp_path):
-    """The dashboard's warm worker (server.worker._load_compiled_code) does not compile a unit
+    """The dashboard's warm worker (server.realtime.worker._load_compiled_code) does not compile a unit
     a second time while another process holds its claim (make run's early compile): its
     warm-up ends after the holder lets go."""
     import threading
 
-    from server.worker import _load_compiled_code, unit_name
+    from server.realtime.worker import _load_compiled_code, unit_name
 
     p = _holder(tmp_path, unit_name("loop", "ch3-emk-nullspace"))
     ended = []

@@ -9,7 +9,7 @@
   line, never what it holds.
 * Query parameters: integers bounded to what the store holds, date-times only as date-times,
   NaN and infinity refused.
-* A killed server leaves no process behind (server.lifeline): SIGKILL mid-batch, mid-simulate
+* A killed server leaves no process behind (server.realtime.lifeline): SIGKILL mid-batch, mid-simulate
   and mid-realtime (a cold and a warm worker); 2 s later no process it started is alive,
   found by walking /proc for the environment mark every child inherits.
 """

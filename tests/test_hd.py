@@ -1,4 +1,4 @@
-"""The libHD binding (server.hd) and the omni device, against a stand-in libHD built with gcc.
+"""The libHD binding (server.realtime.hd) and the omni device, against a stand-in libHD built with gcc.
 
 The PHANToM Omni cannot be attached here; tests/data/fake_libhd.c exports the HD functions
 the binding calls and simulates a 3-joint device with a 1 ms scheduler thread, so the ctypes
@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from server import hd
+from server.realtime import hd
 
 
 def test_missing_library_says_what_to_install(monkeypatch, tmp_path):
@@ -35,12 +35,12 @@ def test_import_does_not_load_the_library(fake_lib):
     """Even with TELETUNE_LIBHD pointing at a library, importing loads nothing (lazy)."""
     import os
 
-    code = "import server.hd, server.devices, server.worker; print(open('/proc/self/maps').read())"
+    code = "import server.realtime.hd, server.realtime.devices, server.realtime.worker; print(open('/proc/self/maps').read())"
     env = dict(os.environ, TELETUNE_LIBHD=fake_lib)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr
     assert fake_lib not in p.stdout
-    code2 = "import server.hd as h; h.load(); print(open('/proc/self/maps').read())"
+    code2 = "import server.realtime.hd as h; h.load(); print(open('/proc/self/maps').read())"
     p2 = subprocess.run([sys.executable, "-c", code2], capture_output=True, text=True, env=env)
     assert fake_lib in p2.stdout  # and load() does find it through the variable
 
@@ -143,10 +143,10 @@ def test_worker_on_the_omni_device_latches_a_device_error(fake_lib, tmp_path, af
 def _teleop_on_the_omni(fake_lib, out, wall=None, seconds=4.0):
     """ch7-teleop-offset with the master on the stand-in Omni (held by FAKE_HD_HAND) and
     optionally a wall given to the worker right after the start; the recorded rows."""
-    from server import messages as msg
-    from server.recorder import Recorder
-    from server.spec import WorkerConfig
-    from server.worker import WorkerHandle
+    from server.realtime import messages as msg
+    from server.realtime.recorder import Recorder
+    from server.realtime.spec import WorkerConfig
+    from server.realtime.worker import WorkerHandle
 
     # the Omni's force limit off: it would clip the gravity compensation and the reflected force
     # together at 0.88 N (tested in tests/test_worker.py)
@@ -229,9 +229,9 @@ def test_commands_reach_an_omni_worker_and_a_stop_zeroes_the_device_within_10_ms
     are applied within a few ticks, and a stop reaches the device within 10 ms: the stand-in's
     last frame that committed a non-zero torque (FAKE_HD_LOG) comes at most 10 ms after the
     request, and the device was last sent zero."""
-    from server import messages as msg
-    from server.spec import WorkerConfig
-    from server.worker import WorkerHandle
+    from server.realtime import messages as msg
+    from server.realtime.spec import WorkerConfig
+    from server.realtime.worker import WorkerHandle
 
     log = tmp_path / "hd.log"
     monkeypatch.setenv("FAKE_HD_LOG", str(log))
@@ -600,9 +600,9 @@ def test_chapter_7_runs_on_two_stand_in_omnis_each_with_its_own_current_device(f
     each device had its own frames with no frame on a device that was not current, and both
     were sent zero before the scheduler stopped once. A spec with walls around a real slave,
     or with two names for one arm, is refused naming why."""
-    from server.recorder import Recorder
-    from server.spec import ExperimentSpec, WorkerConfig
-    from server.worker import WorkerHandle
+    from server.realtime.recorder import Recorder
+    from server.realtime.spec import ExperimentSpec, WorkerConfig
+    from server.realtime.worker import WorkerHandle
 
     log = tmp_path / "hd.log"
     for k, v in {"FAKE_HD_HAND": "0.5", "FAKE_HD_LOG": str(log), "FAKE_HD_ANGLES_Left": "0.0,0.26,-0.37",

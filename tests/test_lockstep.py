@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import scenarios
-from server.experiment import ExperimentSpec, build
+from server.realtime.experiment import ExperimentSpec, build
 from sim import simulate
 from sim.teleop import simulate_teleop
 

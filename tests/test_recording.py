@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
+from server.realtime.telemetry import Layout
 from server.store import recording
-from server.telemetry import Layout
 
 LAYOUT = Layout([("t", 1), ("q", 3), ("tau", 3), ("diag.e", 2)])
 START = 1_765_000_000_000_000_000
@@ -142,8 +142,8 @@ def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(tmp_path):
 
 def test_a_full_disk_stops_the_recording_with_an_error_and_reading_goes_on(tmp_path):
     """/dev/full fails every write with ENOSPC, as a full disk does."""
-    from server.recorder import Recorder
-    from server.telemetry import Ring, Writer
+    from server.realtime.recorder import Recorder
+    from server.realtime.telemetry import Ring, Writer
 
     ring = Ring.create(LAYOUT.width, 4096)
     try:
@@ -173,7 +173,7 @@ def test_a_full_disk_stops_the_recording_with_an_error_and_reading_goes_on(tmp_p
 def test_live_stats_are_the_loop_stats_of_the_last_window_and_follow_each_update():
     """LiveStats computes once per update, not per reader; what it reports must still be :func:`loop_stats` of the last ``window`` rows, after every
     update, and a reader's copy must not alias the cache."""
-    from server.recorder import LiveStats, loop_stats
+    from server.realtime.recorder import LiveStats, loop_stats
 
     cols = ["t", "wall", "q.0", "late_us", "compute_us", "busy_us", "missed", "miss_run"]
     rng = np.random.default_rng(3)
@@ -211,8 +211,8 @@ def test_an_event_never_waits_for_a_slow_write_and_is_recorded(tmp_path):
 
     from mcap.reader import make_reader
 
-    from server.recorder import Recorder
-    from server.telemetry import Ring, Writer
+    from server.realtime.recorder import Recorder
+    from server.realtime.telemetry import Ring, Writer
 
     ring = Ring.create(LAYOUT.width, 4096)
     try:

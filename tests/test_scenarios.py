@@ -152,7 +152,7 @@ def test_walls_are_parsed_in_one_place():
 
 
 def test_the_experiment_spec_carries_the_scenario_model_and_takes_no_file_or_server_settings(tmp_path):
-    from server.spec import ExperimentSpec
+    from server.realtime.spec import ExperimentSpec
 
     spec = ExperimentSpec(scenario="ch3-emk-nullspace", overrides={"gains.Kr": 0.8}, duration=1.0)
     assert isinstance(spec.scenario, ArmScenario) and spec.scenario.gains["Kr"] == 0.8

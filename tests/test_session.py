@@ -1,5 +1,5 @@
 """The named telemetry layout, the worker's typed messages, the heartbeat in the ring's header,
-and sessions (server/session.py) with a real worker process."""
+and sessions (server/realtime/session.py) with a real worker process."""
 
 import json
 import time
@@ -8,10 +8,10 @@ import numpy as np
 import pydantic
 import pytest
 
-from server import messages as msg
-from server import telemetry
-from server.session import DeviceBusy, Session, SessionManager
-from server.spec import ExperimentSpec
+from server.realtime import messages as msg
+from server.realtime import telemetry
+from server.realtime.session import DeviceBusy, Session, SessionManager
+from server.realtime.spec import ExperimentSpec
 
 
 def test_layout_addresses_columns_by_name():
@@ -115,9 +115,9 @@ def test_one_realtime_session_per_device(tmp_path):
 
 
 def test_a_warm_worker_runs_the_spec_it_is_given(tmp_path):
-    """A worker spawned ahead (server.worker.WarmWorker) imports and loads the compiled code
+    """A worker spawned ahead (server.realtime.worker.WarmWorker) imports and loads the compiled code
     first, then runs whatever spec it gets, like a new one; it serves one run only."""
-    from server.worker import WarmWorker, WorkerHandle
+    from server.realtime.worker import WarmWorker, WorkerHandle
 
     warm = WarmWorker()
     try:

@@ -22,7 +22,7 @@ def test_the_generated_unit_files_are_current():
 
 def test_every_unit_table_covers_every_combination():
     from controllers import _units as C
-    from server import _units as S
+    from server.realtime import _units as S
     from sim import _units as M
 
     n_m, n_l = len(units.MODELS), len(units.LAWS)
@@ -85,8 +85,7 @@ def test_a_dispatch_on_a_run_time_id_still_works_from_python():
 def test_the_realtime_loops_release_the_gil():
     """The compiled realtime loops run for a whole experiment: holding the GIL there would starve
     the worker's queue feeder (its events reach the server only at the end) and its lifeline."""
-    from server import _units
-
+    from server.realtime import _units
     loops = [*_units.RUN_ARM.values(), *_units.RUN_TELEOP.values()]
     assert len(loops) == 36 and all(fn.targetoptions.get("nogil") is True for fn in loops)
     assert not any(fn.targetoptions.get("nogil") for fn in _units.ARM_TICK.values())  # the ticks need not

@@ -14,7 +14,7 @@ import pytest
 from robots import get_robot
 from server.dashboard import Feed, Throttle
 from server.dashboard.views import ArmView, Overlay, quat_z_to, wall_box
-from server.telemetry import Layout
+from server.realtime.telemetry import Layout
 
 ROBOTS = ["omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf"]
 

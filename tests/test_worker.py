@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from controllers import GainError
-from server import messages as msg
-from server import telemetry
-from server.cpus import usable_cpus
-from server.recorder import Recorder, loop_stats
-from server.rt import DeadlineClock
-from server.safety import ForceLimit, Safety
-from server.spec import ExperimentSpec, WorkerConfig
-from server.worker import CommandError, CommandQueueFull, WorkerError, WorkerHandle
+from server.realtime import messages as msg
+from server.realtime import telemetry
+from server.realtime.cpus import usable_cpus
+from server.realtime.recorder import Recorder, loop_stats
+from server.realtime.rt import DeadlineClock
+from server.realtime.safety import ForceLimit, Safety
+from server.realtime.spec import ExperimentSpec, WorkerConfig
+from server.realtime.worker import CommandError, CommandQueueFull, WorkerError, WorkerHandle
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 if HERE not in sys.path:  # faulty_laws, for the law_wrapper tests (the spawned worker inherits sys.path)
@@ -202,7 +202,7 @@ def _ticks_ok(data, cols, T, n_deadlines, missed):
 def test_worker_runs_in_real_time_and_records_every_tick(tmp_path):
     spec = {"scenario": "ch7-teleop-offset", "duration": 1.5}
     data, cols, _, h = _run({**spec, "out": str(tmp_path)})
-    assert h.info.compiled_loop  # the whole loop compiled (server/_fast_loop.py)
+    assert h.info.compiled_loop  # the whole loop compiled (server/realtime/_fast_loop.py)
     fin = h.finished
     h.close()
     assert fin.reason == "duration"
@@ -334,8 +334,8 @@ def test_worker_death_is_reported_and_the_state_at_death_is_kept(tmp_path):
 PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
-from server.spec import ExperimentSpec, WorkerConfig
-from server.worker import WorkerHandle
+from server.realtime.spec import ExperimentSpec, WorkerConfig
+from server.realtime.worker import WorkerHandle
 spec = {spec!r}
 h = WorkerHandle(spec, WorkerConfig(libhd=spec.pop("libhd", None)))
 h.start()
@@ -372,7 +372,7 @@ def _kill_parent(spec, env=None):
         reader = telemetry.Reader(ring, None)
         tick = None
         deadline = time.monotonic() + 30
-        tick_col, wall_col = 1, 2  # the layout's second and third columns (server.telemetry.HEADER_COLUMNS)
+        tick_col, wall_col = 1, 2  # the layout's second and third columns (server.realtime.telemetry.HEADER_COLUMNS)
         assert telemetry.HEADER_NAMES[tick_col] == "tick" and telemetry.HEADER_NAMES[wall_col] == "wall"
         t0_up = None
         while ring.count < 300:
@@ -515,12 +515,12 @@ def test_gain_commands_are_validated_applied_bumplessly_and_the_queue_is_bounded
 
 
 def test_take_commands_at_most_four_per_tick_within_the_budget():
-    """The worker's command intake between two ticks (server.worker.take_commands), on a real
+    """The worker's command intake between two ticks (server.realtime.worker.take_commands), on a real
     experiment with a clock the test controls."""
     import queue as _queue
 
-    from server import worker
-    from server.experiment import ExperimentSpec, build
+    from server.realtime import worker
+    from server.realtime.experiment import ExperimentSpec, build
 
     exp = build(ExperimentSpec(scenario="ch7-teleop-offset"))
     cmds, evs = _queue.Queue(), _queue.Queue()
@@ -580,8 +580,7 @@ def test_commands_and_stop_reach_a_loop_whose_ticks_outlast_the_command_budget()
     outlasts the command budget (150 us), as the Omni's Python tick does on a slow CPU (it did
     not let a single command through there): commands are still applied within a few ticks of
     being queued, and a stop ends the run within 10 ms."""
-    from server import worker
-
+    from server.realtime import worker
     spec = {"scenario": "ch7-teleop-offset", "duration": 60, "miss_run_limit": 100000}
     h = WorkerHandle(spec, WorkerConfig(law_wrapper="faulty_laws:slow_tick"))
     try:
@@ -734,7 +733,7 @@ def test_walls_added_moved_and_removed_in_the_worker(tmp_path):
 
 
 def _lockstep_teleop(scenario, ticks, script):
-    from server.experiment import ExperimentSpec, build
+    from server.realtime.experiment import ExperimentSpec, build
 
     exp = build(ExperimentSpec(scenario=scenario))
     rows = []
@@ -808,10 +807,10 @@ PLANT = {"plant.master.scale.k4": 1.2, "plant.master.friction": [0.002, 0.002], 
                                                  ("ch8-teleop-redundant-100hz", {}), ("ch8-teleop-redundant", PLANT)],
                          ids=["ch7-teleop-offset", "ch8-teleop-redundant", "ch8-teleop-redundant-100hz", "ch8-plant"])
 def test_compiled_tick_equals_the_python_tick(scenario, overrides):
-    """server/_fast_tick.py (compiled tick and law kernel) against TeleopExperiment's Python
+    """server/realtime/_fast_tick.py (compiled tick and law kernel) against TeleopExperiment's Python
     tick running the law's NumPy reference, in-process, over 2500 ticks with a gain change and
     a moved operator target in the middle."""
-    from server.experiment import ExperimentSpec, build
+    from server.realtime.experiment import ExperimentSpec, build
 
     recs = []
     for fast in (True, False):
@@ -835,7 +834,7 @@ def test_compiled_tick_equals_the_python_tick(scenario, overrides):
 def _replayed(spec, ticks, T):
     """The experiment of ``spec`` ticked in this process at the deadlines ``ticks`` (the ones a
     worker ran, gaps and all), with the dt the loop gives each tick: the rows (len(ticks), width)."""
-    from server.experiment import build
+    from server.realtime.experiment import build
 
     exp = build(ExperimentSpec(**spec))
     rows, prev = [], -1
@@ -876,7 +875,7 @@ def test_simulated_device_at_4_khz(tmp_path):
     every = _replayed(spec, np.arange(2000.0), T)
     xE = every[:, cols.index("xE_norm")]
     assert xE[-1] / xE[0] == pytest.approx(np.exp(-2.0 * 1999 * T), rel=0.1)  # (7.14), as at 1 kHz
-    from server.recorder import LiveStats
+    from server.realtime.recorder import LiveStats
 
     live = LiveStats(cols, 4000.0)
     live.update(data)
@@ -884,7 +883,7 @@ def test_simulated_device_at_4_khz(tmp_path):
     assert "Hz" in live.line()
 
 
-# -- the compiled loop (server/_fast_loop.py), in-process ---------------------------------
+# -- the compiled loop (server/realtime/_fast_loop.py), in-process ---------------------------------
 
 
 class _St:
@@ -895,13 +894,13 @@ def _loop(scenario, n_ticks, capacity, **spec):
     """An experiment, a ring, a clock and the compiled loop in this process, warmed up and
     with the clock just restarted: (experiment, ring, clock, loop, loop state). The Omni's
     force limit is on (off by default on a simulated Omni), so that the loops carry it."""
-    from server import _fast_loop
-    from server.experiment import ExperimentSpec, build
+    from server.realtime import compiled_loop
+    from server.realtime.experiment import ExperimentSpec, build
 
     exp = build(ExperimentSpec(scenario=scenario, force_limit=True, **spec))
     ring = telemetry.Ring.create(exp.width, capacity)
     clock = DeadlineClock(1000.0)
-    loop = _fast_loop.CompiledLoop(clock, ring, n_ticks, os.getppid(), 10_000)
+    loop = compiled_loop.CompiledLoop(clock, ring, n_ticks, os.getppid(), 10_000)
     st = _St()
     loop.warm_up(exp, st)
     clock.restart()
@@ -911,15 +910,14 @@ def _loop(scenario, n_ticks, capacity, **spec):
 def _compiled(scenario, ticks):
     """Run the compiled loop in this process for ``ticks`` ticks, with a gain change in the
     middle; returns the experiment, the recorded rows and the loop."""
-    from server import _fast_loop
-
+    from server.realtime import compiled_loop
     exp, ring, clock, loop, st = _loop(scenario, ticks // 2, 4096)
-    assert loop.run(exp, st) == _fast_loop.R_END
+    assert loop.run(exp, st) == compiled_loop.R_END
     assert ring.count + st.missed_total == ticks // 2  # every deadline before the end run or counted
     count1, missed1, k1 = ring.count, st.missed_total, clock.k  # k1: the deadline woken for, not run
     exp.command({"type": "gains", "values": {"Kv": 12.0, "Kp": 9.0}}, 0.0)
-    loop.li[_fast_loop.LI_NTICKS] = ticks
-    assert loop.run(exp, st) == _fast_loop.R_END
+    loop.li[compiled_loop.LI_NTICKS] = ticks
+    assert loop.run(exp, st) == compiled_loop.R_END
     assert (ring.count - count1) + (st.missed_total - missed1) == ticks - 1 - k1
     rows = ring.data[: ring.count].copy()
     ring.close()
@@ -929,7 +927,7 @@ def _compiled(scenario, ticks):
 def test_compiled_loop_equals_the_python_tick():
     """The compiled loop's records equal TeleopExperiment's Python tick at the same ticks, with
     a gain change in the middle: the force limit, law time, plant times and columns."""
-    from server.experiment import ExperimentSpec, build
+    from server.realtime.experiment import ExperimentSpec, build
 
     exp, rows, _, _ = _compiled("ch7-teleop-offset", 600)
     assert exp.safe[0].force_limit is not None  # the Omni's force limit is in the comparison
@@ -955,12 +953,11 @@ def test_compiled_loop_equals_the_python_tick():
 
 
 def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torque():
-    from server import _fast_loop
-
+    from server.realtime import compiled_loop
     exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
     assert exp.fast_args()[3] == exp.law.kernel_params() and exp.law.kernel_params()[2] is exp.law._G  # shared
     exp.law._G[0] = np.nan  # the law's K_v, poisoned in place
-    assert loop.run(exp, st) == _fast_loop.R_STATUS and st.status == 1
+    assert loop.run(exp, st) == compiled_loop.R_STATUS and st.status == 1
     assert ring.count == 0  # not published: the worker latches the fault first
     o = exp.offsets()["tau"]
     assert np.all(exp.rec[o : o + exp.pair.n] == 0.0)  # zero torque from the arms' safety stage
@@ -971,16 +968,15 @@ def test_compiled_loop_returns_a_non_finite_law_output_unwritten_with_zero_torqu
 
 
 def test_commands_bring_the_compiled_loop_back_to_python():
-    from server import _fast_loop
-
+    from server.realtime import compiled_loop
     exp, ring, _, loop, st = _loop("ch7-teleop-offset", 1000, 64)
     ring.note_sent()
-    assert loop.run(exp, st) == _fast_loop.R_COMMANDS
+    assert loop.run(exp, st) == compiled_loop.R_COMMANDS
     # after one tick, written (deadlines the host made us miss before it are counted)
     assert ring.count == 1 and st.prev_k == int(ring.data[0, exp.layout.index("tick")]) == st.missed_total
     st.taken = 1
     exp.last_heartbeat, exp.spec = 0.0, exp.spec.model_copy(update={"heartbeat_timeout": 0.02})
-    assert loop.run(exp, st) == _fast_loop.R_HANDOVER  # the heartbeat is lost: Python holds
+    assert loop.run(exp, st) == compiled_loop.R_HANDOVER  # the heartbeat is lost: Python holds
     assert st.wake.k >= 21 and st.wake.k * 1e-3 > 0.02  # the first tick after 20 ms
     assert ring.count + st.missed_total == st.wake.k  # every earlier deadline run or counted
     ring.close()
@@ -1027,7 +1023,7 @@ def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
     at 1 kHz (lambda_max(M^-1 K_r) T = 3.5 > 2), so the loop rides the torque rate limit, whose
     clipping turns differences of 1e-15 between two correct computations into 1e-4 within 300
     ticks. With K_r = 0.8 (0.9) they agree to 4e-14."""
-    from server.experiment import ExperimentSpec, build
+    from server.realtime.experiment import ExperimentSpec, build
 
     sets = ["gains.Kr=0.8"] if scenario.startswith("ch3") else []
     sc = PD_SCENARIO if scenario == "pd-omni" else scenario
@@ -1049,7 +1045,7 @@ def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
 
 def _lockstep(scenario, ticks, rate=1000.0, sets=()):
     """The experiment ticked in this process on an exact clock (no sleeping, no misses)."""
-    from server.experiment import ExperimentSpec, build
+    from server.realtime.experiment import ExperimentSpec, build
 
     exp = build(ExperimentSpec(scenario=scenario, rate=rate, overrides=list(sets)))
     T = 1.0 / rate
@@ -1133,11 +1129,11 @@ def test_a_second_worker_pins_the_same_cpu_and_the_parent_stays_off_it(tmp_path)
     """The parent moves itself off a worker's CPU; a second worker it starts later inherits the
     parent's narrowed CPU set, and used to pin itself to the parent's CPU (beside the server,
     with the first worker's CPU idle). Both workers take the last of the server's CPUs
-    (server.cpus), and the parent is off it each time."""
+    (server.realtime.cpus), and the parent is off it each time."""
     # a fresh process on all of the CPUs: this one's set was narrowed by the workers of the tests before
     code = (
         "import os, sys\n"
-        "from server.worker import WorkerHandle\n"
+        "from server.realtime.worker import WorkerHandle\n"
         "got = []\n"
         "for _ in range(2):\n"
         "    h = WorkerHandle({'scenario': 'ch7-teleop-offset', 'duration': 0.05, 'miss_run_limit': 500})\n"
@@ -1191,9 +1187,8 @@ def test_a_warm_up_ends_after_the_scenario_under_way_when_a_start_arrives(monkey
     """A warm worker loads (on a cold cache: compiles, minutes each) its scenarios one by one,
     the dashboard's default study first; a start that arrives meanwhile (``stop()`` true) ends
     the warm-up after the scenario under way instead of after all of them."""
-    import server.experiment
-    from server import worker
-
+    import server.realtime.experiment
+    from server.realtime import worker
     built = []
 
     class Dummy:
@@ -1209,7 +1204,7 @@ def test_a_warm_up_ends_after_the_scenario_under_way_when_a_start_arrives(monkey
         built.append(spec.scenario.id)
         return Dummy()
 
-    monkeypatch.setattr(server.experiment, "build", fake_build)
+    monkeypatch.setattr(server.realtime.experiment, "build", fake_build)
     assert worker.WARM_SCENARIOS[0] == "ch8-teleop-redundant"
     worker._load_compiled_code(stop=lambda: len(built) >= 1)
     assert built == ["ch8-teleop-redundant"]

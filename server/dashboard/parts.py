@@ -15,7 +15,7 @@ import numpy as np
 
 import scenarios
 
-from ..telemetry import Layout, Reader
+from ..realtime.telemetry import Layout, Reader
 from .views import ArmView, Overlay
 
 #: seconds of telemetry kept per running experiment (traces and plots)

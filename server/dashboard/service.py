@@ -4,7 +4,7 @@ status and replay, one page per browser.
 The dashboard computes no control. It sends the same typed commands as the REST API, through
 the same :class:`server.lab.Lab` (create, start, pause, stop, e-stop, gains, walls, operator
 target, fault reset), and it reads each running experiment's telemetry as the session's
-recorder delivers it (:attr:`server.session.Session.on_rows`): a rolling window of
+recorder delivers it (:attr:`server.realtime.session.Session.on_rows`): a rolling window of
 :data:`WINDOW_S` seconds per experiment, and the newest tick straight from the worker's shared
 ring. The scene shows the newest sample only, at up to ``fps`` (60) frames a second; each
 frame is one batched update (``client.atomic()``).
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from ..lab import Lab
-from ..telemetry import Layout
+from ..realtime.telemetry import Layout
 from .client import ClientView
 from .parts import (
     COMMAND_PERIOD_S,

@@ -17,16 +17,16 @@ import pydantic
 import scenarios
 from controllers import GainError
 
-from .. import messages as msg
-from ..inputs import input_errors
+from ..realtime import messages as msg
+from ..realtime.inputs import input_errors
+from ..realtime.worker import CommandQueueFull
 from ..store import ACTIVE
-from ..worker import CommandQueueFull
 from .errors import BadRequest, Busy, Conflict, InternalError
 from .live import LEASE_S, MAX_INFLIGHT, Live, jsonable
 from .requests import ANONYMOUS
 
 if TYPE_CHECKING:
-    from ..session import Session
+    from ..realtime.session import Session
     from ..store import ExperimentRow
 
 log = logging.getLogger("teletune.lab")

@@ -10,7 +10,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from ..offline import OfflineRun
-    from ..session import Session
+    from ..realtime.session import Session
 
 #: how long the operator lease outlives its holder's last command [s]
 LEASE_S = 10.0

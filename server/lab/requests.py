@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 import pydantic
 from pydantic import ConfigDict, Field
 
-from ..spec import DeviceName
+from ..realtime.spec import DeviceName
 
 EXPERIMENT_ID = r"^[0-9a-f]{12}$"
 #: the client of a command that names none (the X-Teletune-Client header)

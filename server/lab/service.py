@@ -3,7 +3,7 @@ typed commands; it never computes control.
 
 :class:`Lab` holds the :class:`server.store.Store`, the data directory (one folder per
 experiment: ``recording.mcap``, ``summary.json``), the realtime
-:class:`server.session.SessionManager`, the simulate-mode processes
+:class:`server.realtime.session.SessionManager`, the simulate-mode processes
 (:class:`server.offline.OfflineRun`) and the batches (:class:`server.batches.BatchManager`).
 A monitor thread pumps the running experiments every 50 ms: events, progress, the end, and
 writes what it learns to the store. The live commands are :class:`.commands.LiveCommands`.
@@ -25,11 +25,11 @@ import pydantic
 
 import scenarios
 
-from .. import messages as msg
-from ..inputs import input_errors
 from ..offline import OfflineRun
-from ..session import DeviceBusy, Session, SessionManager
-from ..spec import ExperimentSpec, WorkerConfig
+from ..realtime import messages as msg
+from ..realtime.inputs import input_errors
+from ..realtime.session import DeviceBusy, Session, SessionManager
+from ..realtime.spec import ExperimentSpec, WorkerConfig
 from ..store import ACTIVE, INTERRUPTED, ExperimentRow, Store, recording, utcnow
 from ..store import NotFound as StoreNotFound
 from .commands import LiveCommands
@@ -241,7 +241,9 @@ class Lab(LiveCommands):
         out = self.folder(eid)
         out.mkdir(parents=True, exist_ok=True)
         if row.mode == "realtime":
-            from ..devices import DeviceUnavailable  # here: the devices load the robots' models
+            from ..realtime.devices import (
+                DeviceUnavailable,  # here: the devices load the robots' models
+            )
 
             try:
                 spec = ExperimentSpec(scenario=req["scenario"], device=row.device, rate=row.rate_hz,

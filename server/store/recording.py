@@ -39,7 +39,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from ..telemetry import Layout
+from .layout import Layout
 
 TOPIC, EVENTS = "/telemetry", "/events"
 FORMATS = ("mcap", "csv", "mat", "parquet", "json")

@@ -1,7 +1,7 @@
 """Recording the worker's telemetry to disk, and the loop statistics.
 
 :class:`Recorder` is a thread in the parent that reads every record from the shared ring
-(``server.telemetry``) and appends it to ``telemetry.f64`` (raw float64 rows, so a crash
+(``server.realtime.telemetry``) and appends it to ``telemetry.f64`` (raw float64 rows, so a crash
 loses nothing already read); ``finish()`` writes ``timeseries.csv`` with the column names and
 returns the rows. It keeps reading after the worker has died, so the state at death is kept.
 

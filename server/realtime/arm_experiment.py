@@ -2,7 +2,7 @@
 trajectory on a device (the simulated arm or the Omni).
 
 The common case, a simulated arm under a compiled law (Chapters 3-6, joint PD), runs as one compiled tick
-(:func:`server._fast_tick.arm_tick`, tested equal to :meth:`ArmExperiment.tick` running the
+(:func:`server.realtime._fast_tick.arm_tick`, tested equal to :meth:`ArmExperiment.tick` running the
 law's NumPy reference).
 """
 
@@ -52,7 +52,7 @@ class ArmExperiment(ExperimentBase):
     def devices(self) -> list[Device]:
         return [self.device]
 
-    # -- the compiled tick (server._fast_tick.arm_tick) --------------------------------------
+    # -- the compiled tick (server.realtime._fast_tick.arm_tick) --------------------------------------
     def _fast_args(self) -> dict[str, Any] | None:
         """The compiled tick's fixed parts, or None where this experiment needs the Python tick
         (the Omni, a law without a compiled kernel (a URDF robot, the zero law), a wrapped law,
@@ -74,7 +74,7 @@ class ArmExperiment(ExperimentBase):
         return self.law.law_id, self.robot.model_id
 
     def _fast_argv(self) -> tuple[Any, ...]:
-        """:func:`server._fast_tick.arm_tick`'s structures after ``sc``, each from its owner."""
+        """:func:`server.realtime._fast_tick.arm_tick`'s structures after ``sc``, each from its owner."""
         f, d = self._fast, self.device
         assert f is not None and isinstance(d, SimDevice)
         self.z = np.ascontiguousarray(self.z, float).copy()

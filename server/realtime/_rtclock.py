@@ -4,8 +4,8 @@ libc's clock_gettime, clock_nanosleep and getppid are declared as numba external
 resolved by name in the process (libc is always loaded), so everything here is cached like
 the rest of the compiled code: no compilation when a worker starts.
 
-:func:`wait` is the deadline logic of :class:`server.rt.DeadlineClock` (the one
-implementation, used by its ``wait`` and by the compiled loop of ``server._fast_loop``):
+:func:`wait` is the deadline logic of :class:`server.realtime.rt.DeadlineClock` (the one
+implementation, used by its ``wait`` and by the compiled loop of ``server.realtime._fast_loop``):
 sleep to ``spin`` before the deadline on an absolute-time sleep, then spin; a wake more
 than ``late_limit`` after its deadline misses that tick, and every deadline already past is
 counted and skipped.

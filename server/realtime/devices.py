@@ -7,7 +7,7 @@ A device holds the torque it was last given (zero-order hold) and reports its jo
   steps of at most ``max_step``, the scenario's dt: as the offline sampled simulator), with
   walls and the operator's coupling acting at every solver stage (``sim._plant``), so the
   simulation runs in real time, driven by the loop's deadlines.
-* :class:`OmniDevice`: the Omni through :mod:`server.hd`. It needs libHD; without it,
+* :class:`OmniDevice`: the Omni through :mod:`server.realtime.hd`. It needs libHD; without it,
   :func:`open_device` raises :class:`DeviceUnavailable` saying what to install.
 """
 
@@ -167,7 +167,7 @@ class OmniDevice(Device):
     """The Omni (3 joints) through libHD; joint angles as the HD API reports them.
 
     ``device_name``: the OpenHaptics name (None: the default device). ``hd_device``: one
-    device of an :class:`server.hd.HDDevices` group already open (two Omnis on one scheduler,
+    device of an :class:`server.realtime.hd.HDDevices` group already open (two Omnis on one scheduler,
     :func:`open_omni_pair`); the group is closed when its last member is."""
 
     name = "omni"
@@ -216,7 +216,7 @@ class OmniDevice(Device):
 
 
 def open_omni_pair(names: list[str | None], master: Robot, slave: Robot, libhd: str | None = None) -> tuple[OmniDevice, OmniDevice]:
-    """Two Omnis by name on one libHD scheduler (:class:`server.hd.HDDevices`): the master's
+    """Two Omnis by name on one libHD scheduler (:class:`server.realtime.hd.HDDevices`): the master's
     and the slave's devices."""
     from . import hd
 

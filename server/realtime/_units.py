@@ -13,12 +13,12 @@ import controllers._teleop as _teleop
 import controllers._traj as TR
 import controllers.force_observer_kernel as FO
 import robots._dispatch as D
-import server._safety as _safety
+import server.realtime._safety as _safety
 
 from . import _fast_loop, _fast_tick
 
 
-# server._fast_tick.arm_tick with law_id = 1, m = 0
+# server.realtime._fast_tick.arm_tick with law_id = 1, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch3__omni(sc, dev, lawp, traj, state, safe, out):
     law_id = 1
@@ -77,7 +77,7 @@ def arm_tick__ch3__omni(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 1, m = 1
+# server.realtime._fast_tick.arm_tick with law_id = 1, m = 1
 @nb.njit(cache=True)
 def arm_tick__ch3__omni_2d(sc, dev, lawp, traj, state, safe, out):
     law_id = 1
@@ -136,7 +136,7 @@ def arm_tick__ch3__omni_2d(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 1, m = 2
+# server.realtime._fast_tick.arm_tick with law_id = 1, m = 2
 @nb.njit(cache=True)
 def arm_tick__ch3__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     law_id = 1
@@ -195,7 +195,7 @@ def arm_tick__ch3__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 1, m = 3
+# server.realtime._fast_tick.arm_tick with law_id = 1, m = 3
 @nb.njit(cache=True)
 def arm_tick__ch3__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 1
@@ -254,7 +254,7 @@ def arm_tick__ch3__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 2, m = 0
+# server.realtime._fast_tick.arm_tick with law_id = 2, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch4__omni(sc, dev, lawp, traj, state, safe, out):
     law_id = 2
@@ -313,7 +313,7 @@ def arm_tick__ch4__omni(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 2, m = 1
+# server.realtime._fast_tick.arm_tick with law_id = 2, m = 1
 @nb.njit(cache=True)
 def arm_tick__ch4__omni_2d(sc, dev, lawp, traj, state, safe, out):
     law_id = 2
@@ -372,7 +372,7 @@ def arm_tick__ch4__omni_2d(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 2, m = 2
+# server.realtime._fast_tick.arm_tick with law_id = 2, m = 2
 @nb.njit(cache=True)
 def arm_tick__ch4__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     law_id = 2
@@ -431,7 +431,7 @@ def arm_tick__ch4__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 2, m = 3
+# server.realtime._fast_tick.arm_tick with law_id = 2, m = 3
 @nb.njit(cache=True)
 def arm_tick__ch4__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 2
@@ -490,7 +490,7 @@ def arm_tick__ch4__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 3, m = 0
+# server.realtime._fast_tick.arm_tick with law_id = 3, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch5__omni(sc, dev, lawp, traj, state, safe, out):
     law_id = 3
@@ -549,7 +549,7 @@ def arm_tick__ch5__omni(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 3, m = 1
+# server.realtime._fast_tick.arm_tick with law_id = 3, m = 1
 @nb.njit(cache=True)
 def arm_tick__ch5__omni_2d(sc, dev, lawp, traj, state, safe, out):
     law_id = 3
@@ -608,7 +608,7 @@ def arm_tick__ch5__omni_2d(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 3, m = 2
+# server.realtime._fast_tick.arm_tick with law_id = 3, m = 2
 @nb.njit(cache=True)
 def arm_tick__ch5__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     law_id = 3
@@ -667,7 +667,7 @@ def arm_tick__ch5__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 3, m = 3
+# server.realtime._fast_tick.arm_tick with law_id = 3, m = 3
 @nb.njit(cache=True)
 def arm_tick__ch5__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 3
@@ -726,7 +726,7 @@ def arm_tick__ch5__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 4, m = 0
+# server.realtime._fast_tick.arm_tick with law_id = 4, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch6__omni(sc, dev, lawp, traj, state, safe, out):
     law_id = 4
@@ -785,7 +785,7 @@ def arm_tick__ch6__omni(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 4, m = 1
+# server.realtime._fast_tick.arm_tick with law_id = 4, m = 1
 @nb.njit(cache=True)
 def arm_tick__ch6__omni_2d(sc, dev, lawp, traj, state, safe, out):
     law_id = 4
@@ -844,7 +844,7 @@ def arm_tick__ch6__omni_2d(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 4, m = 2
+# server.realtime._fast_tick.arm_tick with law_id = 4, m = 2
 @nb.njit(cache=True)
 def arm_tick__ch6__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     law_id = 4
@@ -903,7 +903,7 @@ def arm_tick__ch6__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 4, m = 3
+# server.realtime._fast_tick.arm_tick with law_id = 4, m = 3
 @nb.njit(cache=True)
 def arm_tick__ch6__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 4
@@ -962,7 +962,7 @@ def arm_tick__ch6__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 5, m = 0
+# server.realtime._fast_tick.arm_tick with law_id = 5, m = 0
 @nb.njit(cache=True)
 def arm_tick__pd__omni(sc, dev, lawp, traj, state, safe, out):
     law_id = 5
@@ -1021,7 +1021,7 @@ def arm_tick__pd__omni(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 5, m = 1
+# server.realtime._fast_tick.arm_tick with law_id = 5, m = 1
 @nb.njit(cache=True)
 def arm_tick__pd__omni_2d(sc, dev, lawp, traj, state, safe, out):
     law_id = 5
@@ -1080,7 +1080,7 @@ def arm_tick__pd__omni_2d(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 5, m = 2
+# server.realtime._fast_tick.arm_tick with law_id = 5, m = 2
 @nb.njit(cache=True)
 def arm_tick__pd__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     law_id = 5
@@ -1139,7 +1139,7 @@ def arm_tick__pd__planar_rrr(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
-# server._fast_tick.arm_tick with law_id = 5, m = 3
+# server.realtime._fast_tick.arm_tick with law_id = 5, m = 3
 @nb.njit(cache=True)
 def arm_tick__pd__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 5
@@ -1222,7 +1222,7 @@ ARM_TICK = {
 }
 
 
-# server._fast_tick.teleop_tick with m1 = 0, m2 = 0
+# server.realtime._fast_tick.teleop_tick with m1 = 0, m2 = 0
 @nb.njit(cache=True)
 def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 0
@@ -1349,7 +1349,7 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 0, m2 = 1
+# server.realtime._fast_tick.teleop_tick with m1 = 0, m2 = 1
 @nb.njit(cache=True)
 def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 0
@@ -1476,7 +1476,7 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 0, m2 = 2
+# server.realtime._fast_tick.teleop_tick with m1 = 0, m2 = 2
 @nb.njit(cache=True)
 def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 0
@@ -1603,7 +1603,7 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 0, m2 = 3
+# server.realtime._fast_tick.teleop_tick with m1 = 0, m2 = 3
 @nb.njit(cache=True)
 def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 0
@@ -1730,7 +1730,7 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 1, m2 = 0
+# server.realtime._fast_tick.teleop_tick with m1 = 1, m2 = 0
 @nb.njit(cache=True)
 def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 1
@@ -1857,7 +1857,7 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 1, m2 = 1
+# server.realtime._fast_tick.teleop_tick with m1 = 1, m2 = 1
 @nb.njit(cache=True)
 def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 1
@@ -1984,7 +1984,7 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 1, m2 = 2
+# server.realtime._fast_tick.teleop_tick with m1 = 1, m2 = 2
 @nb.njit(cache=True)
 def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 1
@@ -2111,7 +2111,7 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 1, m2 = 3
+# server.realtime._fast_tick.teleop_tick with m1 = 1, m2 = 3
 @nb.njit(cache=True)
 def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 1
@@ -2238,7 +2238,7 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 2, m2 = 0
+# server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 0
 @nb.njit(cache=True)
 def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 2
@@ -2365,7 +2365,7 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 2, m2 = 1
+# server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 1
 @nb.njit(cache=True)
 def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 2
@@ -2492,7 +2492,7 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 2, m2 = 2
+# server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 2
 @nb.njit(cache=True)
 def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 2
@@ -2619,7 +2619,7 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 2, m2 = 3
+# server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 3
 @nb.njit(cache=True)
 def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 2
@@ -2746,7 +2746,7 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 3, m2 = 0
+# server.realtime._fast_tick.teleop_tick with m1 = 3, m2 = 0
 @nb.njit(cache=True)
 def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 3
@@ -2873,7 +2873,7 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 3, m2 = 1
+# server.realtime._fast_tick.teleop_tick with m1 = 3, m2 = 1
 @nb.njit(cache=True)
 def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 3
@@ -3000,7 +3000,7 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 3, m2 = 2
+# server.realtime._fast_tick.teleop_tick with m1 = 3, m2 = 2
 @nb.njit(cache=True)
 def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 3
@@ -3127,7 +3127,7 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
     return (status, fm1, fm2)
 
 
-# server._fast_tick.teleop_tick with m1 = 3, m2 = 3
+# server.realtime._fast_tick.teleop_tick with m1 = 3, m2 = 3
 @nb.njit(cache=True)
 def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 3
@@ -3274,7 +3274,7 @@ TELEOP_TICK = {
 }
 
 
-# server._fast_loop.run_arm with law_id = 1, m = 0
+# server.realtime._fast_loop.run_arm with law_id = 1, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch3__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3287,7 +3287,7 @@ def run_arm__ch3__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 1, m = 1
+# server.realtime._fast_loop.run_arm with law_id = 1, m = 1
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch3__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3300,7 +3300,7 @@ def run_arm__ch3__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 1, m = 2
+# server.realtime._fast_loop.run_arm with law_id = 1, m = 2
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch3__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3313,7 +3313,7 @@ def run_arm__ch3__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 1, m = 3
+# server.realtime._fast_loop.run_arm with law_id = 1, m = 3
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch3__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3326,7 +3326,7 @@ def run_arm__ch3__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 2, m = 0
+# server.realtime._fast_loop.run_arm with law_id = 2, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch4__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3339,7 +3339,7 @@ def run_arm__ch4__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 2, m = 1
+# server.realtime._fast_loop.run_arm with law_id = 2, m = 1
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch4__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3352,7 +3352,7 @@ def run_arm__ch4__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 2, m = 2
+# server.realtime._fast_loop.run_arm with law_id = 2, m = 2
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch4__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3365,7 +3365,7 @@ def run_arm__ch4__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 2, m = 3
+# server.realtime._fast_loop.run_arm with law_id = 2, m = 3
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch4__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3378,7 +3378,7 @@ def run_arm__ch4__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 3, m = 0
+# server.realtime._fast_loop.run_arm with law_id = 3, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch5__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3391,7 +3391,7 @@ def run_arm__ch5__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 3, m = 1
+# server.realtime._fast_loop.run_arm with law_id = 3, m = 1
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch5__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3404,7 +3404,7 @@ def run_arm__ch5__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 3, m = 2
+# server.realtime._fast_loop.run_arm with law_id = 3, m = 2
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch5__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3417,7 +3417,7 @@ def run_arm__ch5__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 3, m = 3
+# server.realtime._fast_loop.run_arm with law_id = 3, m = 3
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch5__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3430,7 +3430,7 @@ def run_arm__ch5__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 4, m = 0
+# server.realtime._fast_loop.run_arm with law_id = 4, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch6__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3443,7 +3443,7 @@ def run_arm__ch6__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 4, m = 1
+# server.realtime._fast_loop.run_arm with law_id = 4, m = 1
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch6__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3456,7 +3456,7 @@ def run_arm__ch6__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 4, m = 2
+# server.realtime._fast_loop.run_arm with law_id = 4, m = 2
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch6__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3469,7 +3469,7 @@ def run_arm__ch6__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 4, m = 3
+# server.realtime._fast_loop.run_arm with law_id = 4, m = 3
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch6__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3482,7 +3482,7 @@ def run_arm__ch6__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 5, m = 0
+# server.realtime._fast_loop.run_arm with law_id = 5, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__pd__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3495,7 +3495,7 @@ def run_arm__pd__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 5, m = 1
+# server.realtime._fast_loop.run_arm with law_id = 5, m = 1
 @nb.njit(cache=True, nogil=True)
 def run_arm__pd__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3508,7 +3508,7 @@ def run_arm__pd__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 5, m = 2
+# server.realtime._fast_loop.run_arm with law_id = 5, m = 2
 @nb.njit(cache=True, nogil=True)
 def run_arm__pd__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3521,7 +3521,7 @@ def run_arm__pd__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run_arm with law_id = 5, m = 3
+# server.realtime._fast_loop.run_arm with law_id = 5, m = 3
 @nb.njit(cache=True, nogil=True)
 def run_arm__pd__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3558,7 +3558,7 @@ RUN_ARM = {
 }
 
 
-# server._fast_loop.run with m1 = 0, m2 = 0
+# server.realtime._fast_loop.run with m1 = 0, m2 = 0
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3571,7 +3571,7 @@ def run_teleop__omni__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run with m1 = 0, m2 = 1
+# server.realtime._fast_loop.run with m1 = 0, m2 = 1
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3584,7 +3584,7 @@ def run_teleop__omni__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run with m1 = 0, m2 = 2
+# server.realtime._fast_loop.run with m1 = 0, m2 = 2
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3597,7 +3597,7 @@ def run_teleop__omni__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf)
             return r
 
 
-# server._fast_loop.run with m1 = 0, m2 = 3
+# server.realtime._fast_loop.run with m1 = 0, m2 = 3
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3610,7 +3610,7 @@ def run_teleop__omni__planar_nlink(sc, args, rec, hcol, data, header, li, lf, bu
             return r
 
 
-# server._fast_loop.run with m1 = 1, m2 = 0
+# server.realtime._fast_loop.run with m1 = 1, m2 = 0
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni_2d__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3623,7 +3623,7 @@ def run_teleop__omni_2d__omni(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# server._fast_loop.run with m1 = 1, m2 = 1
+# server.realtime._fast_loop.run with m1 = 1, m2 = 1
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni_2d__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3636,7 +3636,7 @@ def run_teleop__omni_2d__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf)
             return r
 
 
-# server._fast_loop.run with m1 = 1, m2 = 2
+# server.realtime._fast_loop.run with m1 = 1, m2 = 2
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni_2d__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3649,7 +3649,7 @@ def run_teleop__omni_2d__planar_rrr(sc, args, rec, hcol, data, header, li, lf, b
             return r
 
 
-# server._fast_loop.run with m1 = 1, m2 = 3
+# server.realtime._fast_loop.run with m1 = 1, m2 = 3
 @nb.njit(cache=True, nogil=True)
 def run_teleop__omni_2d__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3662,7 +3662,7 @@ def run_teleop__omni_2d__planar_nlink(sc, args, rec, hcol, data, header, li, lf,
             return r
 
 
-# server._fast_loop.run with m1 = 2, m2 = 0
+# server.realtime._fast_loop.run with m1 = 2, m2 = 0
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_rrr__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3675,7 +3675,7 @@ def run_teleop__planar_rrr__omni(sc, args, rec, hcol, data, header, li, lf, buf)
             return r
 
 
-# server._fast_loop.run with m1 = 2, m2 = 1
+# server.realtime._fast_loop.run with m1 = 2, m2 = 1
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_rrr__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3688,7 +3688,7 @@ def run_teleop__planar_rrr__omni_2d(sc, args, rec, hcol, data, header, li, lf, b
             return r
 
 
-# server._fast_loop.run with m1 = 2, m2 = 2
+# server.realtime._fast_loop.run with m1 = 2, m2 = 2
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_rrr__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3701,7 +3701,7 @@ def run_teleop__planar_rrr__planar_rrr(sc, args, rec, hcol, data, header, li, lf
             return r
 
 
-# server._fast_loop.run with m1 = 2, m2 = 3
+# server.realtime._fast_loop.run with m1 = 2, m2 = 3
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_rrr__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3714,7 +3714,7 @@ def run_teleop__planar_rrr__planar_nlink(sc, args, rec, hcol, data, header, li, 
             return r
 
 
-# server._fast_loop.run with m1 = 3, m2 = 0
+# server.realtime._fast_loop.run with m1 = 3, m2 = 0
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_nlink__omni(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3727,7 +3727,7 @@ def run_teleop__planar_nlink__omni(sc, args, rec, hcol, data, header, li, lf, bu
             return r
 
 
-# server._fast_loop.run with m1 = 3, m2 = 1
+# server.realtime._fast_loop.run with m1 = 3, m2 = 1
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_nlink__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3740,7 +3740,7 @@ def run_teleop__planar_nlink__omni_2d(sc, args, rec, hcol, data, header, li, lf,
             return r
 
 
-# server._fast_loop.run with m1 = 3, m2 = 2
+# server.realtime._fast_loop.run with m1 = 3, m2 = 2
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_nlink__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:
@@ -3753,7 +3753,7 @@ def run_teleop__planar_nlink__planar_rrr(sc, args, rec, hcol, data, header, li, 
             return r
 
 
-# server._fast_loop.run with m1 = 3, m2 = 3
+# server.realtime._fast_loop.run with m1 = 3, m2 = 3
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_nlink__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
     while True:

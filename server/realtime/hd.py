@@ -22,7 +22,7 @@ must not inherit (issue 5): this binding
   steps done so far when enabling, scheduling or starting fails;
 * leaves ``hdDisableDevice`` out on close unless asked (``disable_device=True``):
   sawSensablePhantom compiles it out because it crashes FireWire models, the original Omni;
-* runs the servo callback in C (``server/hd_servo.c``, built with gcc on first use into
+* runs the servo callback in C (``server/realtime/hd_servo.c``, built with gcc on first use into
   teletune's cache directory): libHD's servo thread then never waits for Python's GIL, which a
   Python callback must take at every call (a stalled servo loop trips the device's watchdog).
   The callback and the worker share one struct (:class:`ServoState`), each direction a
@@ -192,7 +192,7 @@ class HDServoUnavailable(RuntimeError):
 
 
 class ServoState(ctypes.Structure):
-    """``teletune_servo_t`` of ``server/hd_servo.c``, field for field (its size is checked
+    """``teletune_servo_t`` of ``server/realtime/hd_servo.c``, field for field (its size is checked
     against the library's ``teletune_servo_size()``)."""
 
     _fields_ = [
@@ -226,7 +226,7 @@ _servo_lib: ctypes.CDLL | None = None
 
 
 def servo_library(cache_dir: str | os.PathLike[str] | None = None) -> ctypes.CDLL:
-    """``server/hd_servo.c`` built (once per source version) with gcc into the cache directory
+    """``server/realtime/hd_servo.c`` built (once per source version) with gcc into the cache directory
     (``$TELETUNE_CACHE_DIR`` or ``~/.cache/teletune``) and loaded; :class:`HDServoUnavailable`
     names what to install when gcc is missing or the build fails."""
     global _servo_lib

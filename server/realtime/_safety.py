@@ -1,4 +1,4 @@
-"""Compiled core of :class:`server.safety.Safety` (one call per arm per tick)."""
+"""Compiled core of :class:`server.realtime.safety.Safety` (one call per arm per tick)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
-"""The realtime loop in compiled code, for the compiled ticks of ``server._fast_tick``.
+"""The realtime loop in compiled code, for the compiled ticks of ``server.realtime._fast_tick``.
 
 :func:`run` (teleoperation) and :func:`run_arm` (one arm) repeat, without returning to
-Python: the compiled clock's wait (:func:`server._rtclock.wait`), the compiled tick
-(:func:`server._fast_tick.teleop_tick` or ``arm_tick``), the Omni force limits' update, the loop-timing columns and the telemetry write into the
+Python: the compiled clock's wait (:func:`server.realtime._rtclock.wait`), the compiled tick
+(:func:`server.realtime._fast_tick.teleop_tick` or ``arm_tick``), the Omni force limits' update, the loop-timing columns and the telemetry write into the
 shared ring. So from the wake to the torque written, and from there to the record published,
 no interpreter runs, and between ticks the caches hold only the loop.
 
@@ -22,12 +22,11 @@ It releases the GIL: the worker's other threads (the event queue's feeder, which
 "started" and the faults to the parent) run while the loop sleeps.
 
 The loop's state lives in two arrays (slots ``LI_*`` and ``LF_*``) that the caller syncs with
-the Python loop and the experiment at every entry and return (:class:`CompiledLoop`).
+the Python loop and the experiment at every entry and return
+(:class:`server.realtime.compiled_loop.CompiledLoop`, which calls the generated units).
 """
 
 from __future__ import annotations
-
-from typing import Any
 
 import numba as nb
 import numpy as np
@@ -38,7 +37,6 @@ from ._fast_tick import (
     SC_ALLOWED2,
     SC_DT,
     SC_RATE_DT,
-    SC_SIZE,
     SC_SPAN1,
     SC_SPAN2,
     SC_TL,
@@ -50,7 +48,7 @@ R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT, R_STOP = range(6)
 
 # int64 state: clock origin [ns], last deadline index, last executed tick, missed total, number
 # of ticks (-1: no end), commands taken, parent pid, miss limit, wake (k, missed, time [ns]),
-# status, spin [ns], late limit [ns], law time in periods (server.experiment_base: t_law = n_law T)
+# status, spin [ns], late limit [ns], law time in periods (server.realtime.experiment_base: t_law = n_law T)
 (LI_T0, LI_K, LI_PREVK, LI_MISSED, LI_NTICKS, LI_TAKEN, LI_PARENT, LI_MISSLIMIT, LI_WK, LI_WMISSED,
  LI_WAKE, LI_STATUS, LI_SPIN, LI_LATE, LI_NLAW) = range(15)
 # float64 state: period [s], law time [s], master and slave plant times [s], last heartbeat and
@@ -59,14 +57,14 @@ R_END, R_COMMANDS, R_STATUS, R_HANDOVER, R_PARENT, R_STOP = range(6)
 (LF_T, LF_TLAW, LF_MAT, LF_SLT, LF_HB, LF_HBTIMEOUT, LF_BUSY, LF_NOW, LF_LATE) = range(9)
 LF_FL1, LF_FL2 = 9, 14
 #: the loop's columns in the order of ``hcol``, the offsets the caller takes from the
-#: experiment's layout (server.telemetry.HEADER_NAMES)
+#: experiment's layout (server.realtime.telemetry.HEADER_NAMES)
 (HC_T, HC_TICK, HC_WALL, HC_LATE, HC_COMPUTE, HC_MISSED, HC_RUN, HC_FAULT, HC_PAUSED, HC_HOLD,
  HC_BUSY) = range(len(telemetry.HEADER_NAMES))
 
 
 @nb.njit(cache=True)
 def _force_limit(lf, i, f_cmd, dt):
-    """server.safety.ForceLimit.update on the slots at i: [on, allowed, peak, continuous, ramp]."""
+    """server.realtime.safety.ForceLimit.update on the slots at i: [on, allowed, peak, continuous, ramp]."""
     if lf[i] < 0.5:
         return
     peak, cont = lf[i + 2], lf[i + 3]
@@ -152,18 +150,18 @@ def _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2):
 
 # One loop per kernel, alike but for the tick they call: a loop that took its tick as an
 # argument would not be served from numba's cache (it compiled anew in every process). Each
-# unit of server._units is a copy of one of them with its ids set, calling its own unit's tick.
+# unit of server.realtime._units is a copy of one of them with its ids set, calling its own unit's tick.
 # The tick's structures are passed one by one, not as ``*args``: numba types a call with a
 # starred tuple with every literal argument made plain (int64), so the tick behind the loop
 # was compiled a second time with run-time ids, every law on every robot compiled in (about
 # half of a cold realtime start: benchmarks/compile_cost.py).
 
 
-# The template of server/_units.py's run_teleop__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/_units.py's run_teleop__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True, nogil=True)
 def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
-    """The loop for :func:`server._fast_tick.teleop_tick` (models m1, m2)."""
+    """The loop for :func:`server.realtime._fast_tick.teleop_tick` (models m1, m2)."""
     while True:
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
@@ -175,11 +173,11 @@ def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# The template of server/_units.py's run_arm__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/_units.py's run_arm__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True, nogil=True)
 def run_arm(law_id, m, sc, args, rec, hcol, data, header, li, lf, buf):
-    """The loop for :func:`server._fast_tick.arm_tick` (law law_id on model m)."""
+    """The loop for :func:`server.realtime._fast_tick.arm_tick` (law law_id on model m)."""
     while True:
         r = _wake(sc, header, li, lf, buf)
         if r >= 0:
@@ -188,76 +186,3 @@ def run_arm(law_id, m, sc, args, rec, hcol, data, header, li, lf, buf):
         r = _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
-
-
-
-
-class CompiledLoop:
-    """The state arrays of :func:`run` and their sync with the worker's Python loop."""
-
-    def __init__(self, clock: Any, ring: telemetry.Ring, n_ticks: int | None, parent_pid: int, miss_limit: int):
-        self.clock, self.ring = clock, ring
-        self.li = np.zeros(15, dtype=np.int64)
-        self.lf = np.zeros(19)
-        self.sc = np.zeros(SC_SIZE)
-        self.buf = np.zeros(2, dtype=np.int64)
-        li = self.li
-        li[LI_NTICKS] = -1 if n_ticks is None else n_ticks
-        li[LI_PARENT], li[LI_MISSLIMIT] = parent_pid, miss_limit
-        li[LI_SPIN], li[LI_LATE] = clock.spin_ns, clock.late_limit_ns
-        self.lf[LF_T] = clock.T
-
-    def warm_up(self, exp: Any, state: Any) -> None:
-        """Load the compiled loop for this experiment's argument types without running a tick
-        (a parent pid that cannot match returns at once)."""
-        pid = int(self.li[LI_PARENT])
-        self.li[LI_PARENT] = -1
-        try:
-            self.run(exp, state)
-        finally:
-            self.li[LI_PARENT] = pid
-
-    def run(self, exp: Any, state: Any) -> int:
-        """Run compiled ticks from the Python loop's ``state`` (prev_k, missed_total,
-        busy_prev, taken) until Python must act; returns the reason and updates ``state``,
-        the clock, the experiment and ``state.wake`` (a server.rt.Wake, for R_HANDOVER/R_STATUS/R_COMMANDS)."""
-        from .rt import Wake
-
-        li, lf = self.li, self.lf
-        devs, safes = exp.fast_parts()
-        devs = [*devs, None][:2]
-        fls = [s.force_limit for s in safes] + [None]
-        li[LI_T0], li[LI_K], li[LI_PREVK] = self.clock.t0_ns, self.clock.k, state.prev_k
-        li[LI_MISSED], li[LI_TAKEN] = state.missed_total, state.taken
-        lf[LF_TLAW], li[LI_NLAW] = exp.t_law, exp.n_law
-        lf[LF_MAT], lf[LF_SLT] = (d.t if d is not None else 0.0 for d in devs)
-        lf[LF_HB] = exp.last_heartbeat
-        lf[LF_HBTIMEOUT] = np.inf if exp.spec.heartbeat_timeout is None else exp.spec.heartbeat_timeout
-        lf[LF_BUSY] = state.busy_prev
-        for i, fl in ((LF_FL1, fls[0]), (LF_FL2, fls[1])):
-            if fl is not None:
-                lf[i : i + 5] = (1.0, fl.allowed, fl.peak, fl.continuous, fl.ramp_s)
-            else:
-                lf[i] = 0.0
-        from . import _units
-
-        args = exp.fast_args()
-        fn = {"teleop_tick": _units.RUN_TELEOP, "arm_tick": _units.RUN_ARM}[exp.fast_kernel][exp.fast_ids]
-        hcol = exp.layout.offsets(*telemetry.HEADER_NAMES)
-        reason = int(fn(self.sc, args, exp.rec, hcol, self.ring.data, self.ring.header, li, lf, self.buf))
-        self.clock.k = int(li[LI_K])
-        state.prev_k, state.missed_total, state.busy_prev = int(li[LI_PREVK]), int(li[LI_MISSED]), float(lf[LF_BUSY])
-        exp.t_law, exp.n_law = float(lf[LF_TLAW]), int(li[LI_NLAW])
-        exp.last_heartbeat = float(lf[LF_HB])
-        for d, slot in zip(devs, (LF_MAT, LF_SLT), strict=True):
-            if d is not None:
-                d.t = float(lf[slot])
-        for i, fl in ((LF_FL1, fls[0]), (LF_FL2, fls[1])):
-            if fl is not None:
-                fl.allowed = float(lf[i + 1])
-        k = int(li[LI_WK])
-        state.wake = Wake(k, k * self.clock.T, float(lf[LF_NOW]), float(lf[LF_LATE]), int(li[LI_WMISSED]))
-        state.wake_ns = int(li[LI_WAKE])
-        state.status = int(li[LI_STATUS])
-        li[LI_STATUS] = 0
-        return reason

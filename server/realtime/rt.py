@@ -4,7 +4,7 @@
 going where the OS refuses (no privilege, no such CPU, not Linux): it returns what it got.
 
 :class:`DeadlineClock` schedules tick k at t0 + k T on the monotonic clock. ``wait`` sleeps to
-``spin`` before the deadline, then spins (compiled: :mod:`server._rtclock`). A wake more than ``late_limit`` (0.1 T) after its
+``spin`` before the deadline, then spins (compiled: :mod:`server.realtime._rtclock`). A wake more than ``late_limit`` (0.1 T) after its
 deadline misses that tick: the tick is not run (no control update, no sample), it is counted,
 and the clock moves on to the next deadline. So the samples are always within 0.1 T of their
 deadlines, and the number of samples equals the deadlines passed minus the missed ticks.
@@ -77,7 +77,7 @@ class Wake:
 
 class DeadlineClock:
     """Absolute deadlines t0 + k T (time.monotonic_ns); the waiting is compiled
-    (:func:`server._rtclock.wait`)."""
+    (:func:`server.realtime._rtclock.wait`)."""
 
     def __init__(self, rate: float, spin: float = 2e-4, late_limit: float | None = None):
         if not rate > 0:

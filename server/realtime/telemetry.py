@@ -22,7 +22,7 @@ stop and the emergency stop reach the arm within a tick whatever the command que
 how long the ticks take. The column names travel separately (the worker's start message, a
 :class:`Layout`), so the block itself has no variable-length parts.
 
-:class:`Layout` names the columns: every column is read and written by name
+:class:`Layout` (:mod:`server.store.layout`) names the columns: every column is read and written by name
 (``layout.slice("q")``, ``layout.index("fault")``, ``layout.offsets("q", "tau")`` for the
 compiled kernels). The first columns of every experiment are :data:`HEADER_COLUMNS`.
 """
@@ -31,11 +31,11 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Iterable, Sequence
 from multiprocessing import shared_memory
-from typing import Any
 
 import numpy as np
+
+from ..store.layout import Layout  # noqa: F401  (the ring's columns: imported from here too)
 
 MAGIC = 0x7E1E7E1E
 HEADER = 9
@@ -52,69 +52,6 @@ HEADER_COLUMNS: tuple[tuple[str, int], ...] = (
 HEADER_NAMES = tuple(name for name, _ in HEADER_COLUMNS)
 #: the columns the clock decides (left out when records of two runs are compared)
 TIMING_NAMES = ("wall", "late_us", "compute_us", "missed", "miss_run", "busy_us")
-
-
-class Layout:
-    """Named columns of fixed widths: ``(name, width)`` pairs, in order.
-
-    ``names()`` gives one label per column (``q.0``, ``q.1``, ... for a block of width > 1);
-    ``slice(name)``, ``index(name)`` (a width-1 column) and ``offsets(*names)`` address them.
-    """
-
-    def __init__(self, columns: Iterable[tuple[str, int] | Sequence[Any]]):
-        self.columns: tuple[tuple[str, int], ...] = tuple((str(n), int(w)) for n, w in columns)
-        self._slices: dict[str, slice] = {}
-        i = 0
-        for name, w in self.columns:
-            if name in self._slices:
-                raise ValueError(f"telemetry column {name!r} appears twice")
-            self._slices[name], i = slice(i, i + w), i + w
-        self.width = i
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, Layout) and other.columns == self.columns
-
-    def __hash__(self) -> int:
-        return hash(self.columns)
-
-    def __contains__(self, name: str) -> bool:
-        return name in self._slices
-
-    def __repr__(self) -> str:
-        return f"Layout({list(self.columns)})"
-
-    def names(self) -> list[str]:
-        out = []
-        for name, w in self.columns:
-            out += [name] if w == 1 else [f"{name}.{j}" for j in range(w)]
-        return out
-
-    def size(self, name: str) -> int:
-        sl = self.slice(name)
-        return sl.stop - sl.start
-
-    def slice(self, name: str) -> slice:
-        try:
-            return self._slices[name]
-        except KeyError:
-            raise KeyError(f"no telemetry column {name!r}; columns: {', '.join(self._slices)}") from None
-
-    def index(self, name: str) -> int:
-        sl = self.slice(name)
-        if sl.stop - sl.start != 1:
-            raise ValueError(f"telemetry column {name!r} has width {sl.stop - sl.start}: use slice()")
-        return sl.start
-
-    def offsets(self, *names: str) -> np.ndarray:
-        """The first column of each name, as int64 (for the compiled kernels)."""
-        return np.array([self.slice(n).start for n in names], dtype=np.int64)
-
-    def block(self, rows: np.ndarray, name: str) -> np.ndarray:
-        """The columns of ``name`` in recorded ``rows`` (k, width): shape (k, its width)."""
-        return rows[..., self.slice(name)]
-
-
-
 
 
 class TelemetryError(RuntimeError):
@@ -226,7 +163,7 @@ class Writer:
         self._header[COUNT] = self._count  # publish after the data
 
     def sync(self) -> None:
-        """Take up the count after records were written by the compiled loop (server._fast_loop)."""
+        """Take up the count after records were written by the compiled loop (server.realtime._fast_loop)."""
         self._count = int(self._header[COUNT])
 
     def finish(self) -> None:

@@ -9,7 +9,7 @@ once, not ramped down. A new heartbeat resumes teleoperation (bumpless through t
 limit).
 
 The common case, two simulated arms over an ideal channel, runs as one compiled tick
-(:func:`server._fast_tick.teleop_tick`, tested equal to :meth:`TeleopExperiment.tick`
+(:func:`server.realtime._fast_tick.teleop_tick`, tested equal to :meth:`TeleopExperiment.tick`
 running the law's NumPy reference).
 """
 

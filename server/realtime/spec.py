@@ -90,7 +90,7 @@ class ExperimentSpec(BaseModel):
         """Whether a run of missed ticks over the limit stops the run. On the Omni it must: the
         device's torque was held for the whole stall. On the simulator nothing physical is at
         risk (the plant integrates the stall's span with the held torque), so by default the
-        stall is reported (a :class:`server.messages.Stall` event) and the session goes on."""
+        stall is reported (a :class:`server.realtime.messages.Stall` event) and the session goes on."""
         return self.device != "sim" if self.stop_on_missed is None else self.stop_on_missed
 
     @model_validator(mode="before")

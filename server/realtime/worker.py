@@ -5,27 +5,27 @@ Parent side, :class:`WorkerHandle`:
 * ``start()`` spawns the process, which builds the experiment, opens the devices, warms up
   the compiled code and only then starts its clock; ``start`` returns the worker's start
   message (telemetry columns, what realtime means the OS granted) or raises the worker's
-  error (e.g. :class:`server.devices.DeviceUnavailable` naming what to install);
+  error (e.g. :class:`server.realtime.devices.DeviceUnavailable` naming what to install);
 * ``send(command)`` validates the command (gains against the law's schema, walls, targets) and
   puts it on a bounded queue without blocking: a full queue raises :class:`CommandQueueFull`;
-* ``reader()`` is a :class:`server.telemetry.Reader` on the shared ring; ``events()`` drains
+* ``reader()`` is a :class:`server.realtime.telemetry.Reader` on the shared ring; ``events()`` drains
   the worker's messages (faults, holds, the end);
 * ``wait()`` / ``stop()``; ``alive`` and ``exitcode`` report a worker that died.
 
-Worker side, :func:`worker_main`: the loop of :class:`server.rt.DeadlineClock`. Each tick runs
+Worker side, :func:`worker_main`: the loop of :class:`server.realtime.rt.DeadlineClock`. Each tick runs
 ``experiment.tick`` (wake to torque written: the ``compute_us`` column), writes the telemetry
 record, then takes commands (:func:`take_commands`: the first always, at most
 ``MAX_COMMANDS_PER_TICK``, more only within ``COMMAND_BUDGET_NS`` of the intake's start); they are
 applied before the next tick, all at once. A stop bypasses the queue: the parent sets the ring's
-stop slot (:meth:`server.telemetry.Ring.request_stop`) and the loop reads it at every wake,
+stop slot (:meth:`server.realtime.telemetry.Ring.request_stop`) and the loop reads it at every wake,
 before the tick, so it ends within a tick however full the queue or long the ticks. An experiment with a compiled
-tick runs its ticks in the compiled loop (:mod:`server._fast_loop`) instead, which comes
+tick runs its ticks in the compiled loop (:mod:`server.realtime._fast_loop`) instead, which comes
 back to this loop only when Python has to act (commands, a fault, a hold, the end). ``busy_us`` is the previous
 tick's whole time, commands and telemetry included. It checks every tick that its parent is
 alive: if not, it zeroes the torques and exits (well within 100 ms). More than 20 missed ticks
 in a row latch ``missed_ticks`` and stop the run safely (zero torque) on the Omni; on the
-simulator they are reported as a :class:`server.messages.Stall` and the run goes on
-(:attr:`server.spec.ExperimentSpec.stops_on_missed`).
+simulator they are reported as a :class:`server.realtime.messages.Stall` and the run goes on
+(:attr:`server.realtime.spec.ExperimentSpec.stops_on_missed`).
 """
 
 from __future__ import annotations
@@ -51,9 +51,9 @@ from .messages import CommandError
 from .spec import ExperimentSpec, WorkerConfig
 
 if TYPE_CHECKING:
-    from . import _fast_loop
+    from . import compiled_loop
 else:  # the compiled loop: loaded by the worker process, not by the server that starts it
-    _fast_loop = lazy_import("server._fast_loop")
+    compiled_loop = lazy_import("server.realtime.compiled_loop")
 
 MAX_COMMANDS_PER_TICK = 4
 COMMAND_BUDGET_NS = 150_000  # [ns] from the start of a tick's command intake: after the first command, no more past it
@@ -74,7 +74,7 @@ def _ctx() -> Any:
 
 
 def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
-    """The worker process (started through :func:`server.lifeline.run`: the parent's death ends
+    """The worker process (started through :func:`server.realtime.lifeline.run`: the parent's death ends
     it within 0.5 s in any phase; the loop itself notices it within a tick and zeroes the
     torques first)."""
     from .experiment import build
@@ -104,8 +104,8 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
         clock = DeadlineClock(spec.rate, spin=float(os.environ.get("TELETUNE_SPIN_S", "2e-4")))
         n_ticks = None if spec.duration is None else round(spec.duration * spec.rate)
         fast = None
-        if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server._fast_loop)
-            fast = _fast_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
+        if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server.realtime._fast_loop)
+            fast = compiled_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
             fast.warm_up(exp, _LoopState())
         # SCHED_FIFO and the CPU only now: a warm-up that compiles (minutes, the first time)
         # must not hold a CPU at realtime priority over the server and everything else on it
@@ -142,21 +142,21 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
             w = None
             if fast is not None and exp.fast_ready((clock.k + 1) * T):
                 why = fast.run(exp, st)
-                if why == _fast_loop.R_PARENT:
+                if why == compiled_loop.R_PARENT:
                     _parent_gone(exp, writer)
-                if why == _fast_loop.R_END:
+                if why == compiled_loop.R_END:
                     break
-                if why == _fast_loop.R_STOP:
+                if why == compiled_loop.R_STOP:
                     reason = "stopped"
                     break
                 t0 = st.wake_ns
                 w = st.wake
                 writer.sync()
-                if why == _fast_loop.R_STATUS:  # the tick ran: latch its fault, then record it
+                if why == compiled_loop.R_STATUS:  # the tick ran: latch its fault, then record it
                     exp.fast_status(st.status)
                     exp.rec[fault_col] = exp.fault_code
                     writer.write(exp.rec)
-                elif why == _fast_loop.R_HANDOVER:
+                elif why == compiled_loop.R_HANDOVER:
                     _python_tick(exp, writer, spec, st, w, t0, T)
             else:
                 w = clock.wait()
@@ -215,8 +215,8 @@ def take_commands(exp: Any, cmd_q: Any, ev_q: Any, now: float, next_tick: int,
     law, a loaded host) still lets one command through per tick. (A stop does not wait here at
     all: it comes through the ring's header, read at every wake.)
     All are in effect from tick ``next_tick`` on (the next deadline; a missed one moves it
-    later), which one :class:`~server.messages.Applied` event says; a command the experiment
-    refuses gives a :class:`~server.messages.Rejected` event and changes nothing. The queue
+    later), which one :class:`~server.realtime.messages.Applied` event says; a command the experiment
+    refuses gives a :class:`~server.realtime.messages.Rejected` event and changes nothing. The queue
     holds ``(seq, command)``. Returns the number taken."""
     start = clock_ns()
     taken = 0
@@ -245,7 +245,7 @@ def take_commands(exp: Any, cmd_q: Any, ev_q: Any, now: float, next_tick: int,
 
 
 class _LoopState:
-    """The worker loop's own state, shared with the compiled loop (server._fast_loop)."""
+    """The worker loop's own state, shared with the compiled loop (server.realtime._fast_loop)."""
 
     def __init__(self) -> None:
         self.prev_k = -1  # the last executed tick
@@ -268,7 +268,7 @@ WARM_SCENARIOS = ("ch8-teleop-redundant", "ch7-teleop-offset", "ch3-emk-nullspac
 
 def warm_main(cmd_q: Any, ev_q: Any, parent_pid: int) -> None:
     """A worker spawned ahead (:class:`WarmWorker`): import everything, load the compiled code
-    of the loop and the ticks, report :class:`~server.messages.Warm`, then wait for the start
+    of the loop and the ticks, report :class:`~server.realtime.messages.Warm`, then wait for the start
     message ``("start", spec_json, config_json, ring_name)`` and run :func:`worker_main`. It
     leaves when its parent does."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -321,7 +321,7 @@ def load_loop(sid: str) -> None:
     if exp.fast_capable:
         ring = telemetry.Ring.create(exp.width, 1024)
         try:
-            _fast_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
+            compiled_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
         finally:
             ring.close()
     exp.close()
@@ -357,7 +357,7 @@ class WarmWorker:
         from . import lifeline
 
         self.proc = ctx.Process(target=lifeline.run, name="teletune-worker", daemon=True,
-                                args=(lifeline.reader(), 0.5, "server.worker:warm_main", self.cmd_q, self.ev_q,
+                                args=(lifeline.reader(), 0.5, "server.realtime.worker:warm_main", self.cmd_q, self.ev_q,
                                       os.getpid()))
         self.proc.start()
         self.warm_s: float | None = None
@@ -445,7 +445,7 @@ class WorkerHandle:
             self.cmd_q = ctx.Queue(maxsize=COMMAND_QUEUE_SIZE)
             self.ev_q = ctx.Queue()
             self.proc = ctx.Process(target=lifeline.run, name="teletune-worker", daemon=True,
-                                    args=(lifeline.reader(), 0.5, "server.worker:worker_main",
+                                    args=(lifeline.reader(), 0.5, "server.realtime.worker:worker_main",
                                           self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name,
                                           self.cmd_q, self.ev_q, os.getpid()))
         self.info: msg.Started | None = None
@@ -468,7 +468,7 @@ class WorkerHandle:
     def start(self, timeout: float = 180.0, compile_timeout: float = COMPILE_TIMEOUT) -> msg.Started:
         """Start the worker and wait for it to run: up to ``timeout`` [s] for it to build its
         experiment and open its devices, then, once it says it is loading its compiled code
-        (:class:`~server.messages.Warming`), up to ``compile_timeout`` [s] more (a cold
+        (:class:`~server.realtime.messages.Warming`), up to ``compile_timeout`` [s] more (a cold
         compile takes minutes; ``warming_since`` tells a caller it is under way)."""
         if self.warm is not None:
             self.cmd_q.put(("start", self.spec.model_dump_json(), self.config.model_dump_json(), self.ring.name))
@@ -514,7 +514,7 @@ class WorkerHandle:
         """Move this (parent) process, and the processes it starts later, off the worker's CPU,
         when another CPU remains: the API, the dashboard and any reader then never compete
         with the loop for its core. (The next worker still picks among all of the server's
-        CPUs: :mod:`server.cpus`.)"""
+        CPUs: :mod:`server.realtime.cpus`.)"""
         if cpu is None or not hasattr(os, "sched_setaffinity"):
             return
         try:
@@ -525,7 +525,7 @@ class WorkerHandle:
             pass
 
     def validate(self, cmd: msg.Command | dict[str, Any]) -> msg.Command:
-        """The command as a :mod:`server.messages` model, checked as far as the parent can:
+        """The command as a :mod:`server.realtime.messages` model, checked as far as the parent can:
         its fields, gains against the law's schema (:class:`controllers.GainError` names the
         gain, the value and the range), a new wall's geometry. Raises :class:`CommandError`."""
         from pydantic import ValidationError
@@ -551,7 +551,7 @@ class WorkerHandle:
 
     def send(self, cmd: msg.Command | dict[str, Any]) -> int:
         """Validate ``cmd`` and queue it without blocking; returns its sequence number (the
-        ``seq`` of the :class:`~server.messages.Applied` or ``Rejected`` event that follows).
+        ``seq`` of the :class:`~server.realtime.messages.Applied` or ``Rejected`` event that follows).
         A full queue raises :class:`CommandQueueFull` at once."""
         command = self.validate(cmd)
         if isinstance(command, msg.Stop):  # past the queue: read at the loop's next wake
@@ -594,7 +594,7 @@ class WorkerHandle:
                     self.finished = ev
 
     def events(self) -> list[Any]:
-        """The worker's events since the last call (:mod:`server.messages` models)."""
+        """The worker's events since the last call (:mod:`server.realtime.messages` models)."""
         if self._drainer is None:  # not started (or failed to): read what is there
             while True:
                 try:

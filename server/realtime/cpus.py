@@ -1,10 +1,10 @@
 """The CPUs a realtime worker may pin itself to.
 
-The server moves itself off a running worker's CPU (``server.worker.WorkerHandle._leave_cpu``),
+The server moves itself off a running worker's CPU (``server.realtime.worker.WorkerHandle._leave_cpu``),
 and a process inherits its parent's CPU set: a second worker started from that server would
 see only the server's CPU, and pin itself there, beside the server, leaving its own CPU idle.
 So the first process that imports this module notes its CPUs in the environment
-(``TELETUNE_CPUS``, inherited by every process it starts), and :func:`server.rt.realtime_setup`
+(``TELETUNE_CPUS``, inherited by every process it starts), and :func:`server.realtime.rt.realtime_setup`
 picks a worker's CPU among those.
 """
 

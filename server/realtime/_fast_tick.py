@@ -1,4 +1,4 @@
-"""One teleoperation tick in compiled code: the common case of :class:`server.experiment.TeleopExperiment`.
+"""One teleoperation tick in compiled code: the common case of :class:`server.realtime.experiment.TeleopExperiment`.
 
 Two simulated arms, an ideal channel, the operator as joint sinusoids and/or a virtual
 coupling whose target follows a compiled trajectory, optional slave sinusoids and force
@@ -33,7 +33,7 @@ SC_SIZE = 7
 
 @nb.njit(cache=True)
 def _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method, info):
-    """server.devices.SimDevice.read: the plant advanced by ``span`` [s] in equal steps of at
+    """server.realtime.devices.SimDevice.read: the plant advanced by ``span`` [s] in equal steps of at
     most ``max_step`` with ``method`` (0 ODE3, 1 RK4)."""
     if span <= 0.0:
         return 0
@@ -47,7 +47,7 @@ def _read(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method
 @nb.njit(cache=True)
 def _read_world(model, P, fd, y, tau, qmin, qmax, stop, W, acc, span, max_step, method, info,
                 ext_on, A, f, ph, cp, tk, R, t0, work):
-    """:meth:`server.devices.SimDevice.read` with the modelled world: in each plant step of the
+    """:meth:`server.realtime.devices.SimDevice.read` with the modelled world: in each plant step of the
     span (the law time t0 [s] at its start) the joint sinusoids (if ``ext_on``) are added to the
     held torque and the coupling's target (if ``cp``, the last element row) follows its
     trajectory, both evaluated at the step's start; ``work[0]`` gains the sinusoids' work."""
@@ -90,15 +90,15 @@ def _elements(model, P, q, qd, W, n, m):
     return tau, f
 
 
-# The template of server/_units.py's teleop_tick__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/_units.py's teleop_tick__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
-    """One tick of :class:`server.experiment.TeleopExperiment`; ``m1``, ``m2``: the master's and
-    the slave's model ids (literals from :mod:`server._units`: only those robots are compiled in;
+    """One tick of :class:`server.realtime.experiment.TeleopExperiment`; ``m1``, ``m2``: the master's and
+    the slave's model ids (literals from :mod:`server.realtime._units`: only those robots are compiled in;
     the ids in the structures are the same and not read). The structures, each built by its owner:
 
-    * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.devices.SimDevice.kernel_state`):
+    * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.realtime.devices.SimDevice.kernel_state`):
       (model, P, fd, y, held torque, q_min, q_max, stops, elements W, port energies, work,
       max step, method);
     * ``world``: the modelled operator and environment (``TeleopExperiment``): (operator on, A,
@@ -109,7 +109,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
       safety's force limit use them; the plants, the walls' forces and the record use the
       devices' (the scenario's plant);
     * ``obs``: the force observer (on, K_f, K_l, state w, its last derivative);
-    * ``safe1``, ``safe2``: :meth:`server.safety.Safety.kernel_state` (tau_max, rate, force limit on, previous torque);
+    * ``safe1``, ``safe2``: :meth:`server.realtime.safety.Safety.kernel_state` (tau_max, rate, force limit on, previous torque);
     * ``out``: (the record, its offsets, the plant's info).
     """
     _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
@@ -244,11 +244,11 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
     return status, fm1, fm2
 
 
-# The template of server/_units.py's arm_tick__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/_units.py's arm_tick__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
-    """One tick of :class:`server.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and
+    """One tick of :class:`server.realtime.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and
     joint PD, ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
     forward-Euler step, safety, torque, record. The same computation as its Python tick
     (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
@@ -259,7 +259,7 @@ def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
     :meth:`controllers.kernel.KernelLaw.kernel_params`; ``traj``:
     :meth:`controllers.trajectories.Trajectory.kernel_params`; ``state``: the law's state z and
     its last derivative. ``law_id``, ``m``: the law's id and the arm's model id (literals from
-    :mod:`server._units`: only that law and robot are compiled in; the ids in the structures are
+    :mod:`server.realtime._units`: only that law and robot are compiled in; the ids in the structures are
     the same and not read; the law's model is the arm's)."""
     _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
     _law, _model, Pl, G, cfg, S, lim = lawp

@@ -1,9 +1,9 @@
 """Building an experiment for the realtime worker from its spec.
 
-:func:`build` turns an :class:`server.spec.ExperimentSpec` (the validated scenario model, the
-device, the rate, the duration) and the server's :class:`server.spec.WorkerConfig` into an
-:class:`server.arm_experiment.ArmExperiment` (a single-arm law and its trajectory) or a
-:class:`server.teleop_experiment.TeleopExperiment` (Chapters 7-8). :func:`probe` builds one on
+:func:`build` turns an :class:`server.realtime.spec.ExperimentSpec` (the validated scenario model, the
+device, the rate, the duration) and the server's :class:`server.realtime.spec.WorkerConfig` into an
+:class:`server.realtime.arm_experiment.ArmExperiment` (a single-arm law and its trajectory) or a
+:class:`server.realtime.teleop_experiment.TeleopExperiment` (Chapters 7-8). :func:`probe` builds one on
 simulated devices for the parent's checks.
 """
 

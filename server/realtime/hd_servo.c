@@ -5,7 +5,7 @@
  * whenever the worker's Python code holds it, and a stalled servo loop trips the device's
  * watchdog, which turns forces off. This one touches no Python object: it exchanges the joint
  * state and the torque command with the worker through the shared teletune_servo_t below
- * (server/hd.py declares the same layout with ctypes), each direction a seqlock.
+ * (server/realtime/hd.py declares the same layout with ctypes), each direction a seqlock.
  *
  * Per call, for its device: hdMakeCurrentDevice (several devices), hdBeginFrame, the joint
  * angles and the Cartesian position (for `teletune omni check`), the calibration check until HD_CALIBRATION_OK (an update where libHD asks for one),
@@ -18,7 +18,7 @@
  * callback with HD_CALLBACK_DONE, as the vendor's samples and the drivers do.
  *
  * libHD's functions come as addresses from Python (the library may be any libHD.so, or the
- * tests' stand-in), so this file needs no OpenHaptics headers to build. Built by server/hd.py
+ * tests' stand-in), so this file needs no OpenHaptics headers to build. Built by server/realtime/hd.py
  * with gcc on first use, into teletune's cache directory. Units: rad, rad/s, mN m, s. */
 #include <math.h>
 #include <stdint.h>
@@ -44,7 +44,7 @@ typedef struct { unsigned int errorCode; int internalErrorCode; HHD hHD; } HDErr
 #define TEMPERATURE_EVERY 100
 
 typedef struct {
-    /* libHD's functions (addresses handed over by server/hd.py) */
+    /* libHD's functions (addresses handed over by server/realtime/hd.py) */
     void (*begin_frame)(HHD);
     void (*end_frame)(HHD);
     void (*make_current)(HHD);
@@ -198,5 +198,5 @@ unsigned int teletune_servo(void *data) {
     return ret;
 }
 
-/* the struct's size, for server/hd.py to check its ctypes layout against */
+/* the struct's size, for server/realtime/hd.py to check its ctypes layout against */
 unsigned long teletune_servo_size(void) { return (unsigned long)sizeof(teletune_servo_t); }

@@ -1,7 +1,7 @@
 """Sessions: one running realtime experiment each, and the manager that holds a process's sessions.
 
 A :class:`Session` owns everything of one run in the realtime worker: the
-:class:`server.worker.WorkerHandle`, the :class:`server.recorder.Recorder` writing its
+:class:`server.realtime.worker.WorkerHandle`, the :class:`server.realtime.recorder.Recorder` writing its
 telemetry to disk, the live loop statistics, the event pump (faults, holds, applied and
 rejected commands) and, at the end, the summary (the keys of ``teletune run --realtime
 --json``, its ``loop`` statistics among them), also written as ``summary.json``. The command
@@ -82,7 +82,7 @@ class Session:
 
         from sim.simulator import check_recording
 
-        from .store.recording import BYTES_PER_VALUE
+        from ..store.recording import BYTES_PER_VALUE
 
         if self.spec.duration is None:
             return
@@ -102,8 +102,8 @@ class Session:
     # -- running ----------------------------------------------------------------------------
     def start(self, timeout: float = 180.0) -> msg.Started:
         """Start the worker and the recorder; returns the worker's start message. A device that
-        cannot be opened raises :class:`server.devices.DeviceUnavailable`, a worker that fails
-        :class:`server.worker.WorkerError` (the session is then closed)."""
+        cannot be opened raises :class:`server.realtime.devices.DeviceUnavailable`, a worker that fails
+        :class:`server.realtime.worker.WorkerError` (the session is then closed)."""
         try:
             self.info = self.handle.start(timeout)
         except BaseException:
@@ -111,7 +111,7 @@ class Session:
             raise
         sink = None
         if self.mcap:
-            from .store.recording import McapSink
+            from ..store.recording import McapSink
 
             meta = {"scenario": self.spec.scenario.id, "device": self.spec.device, "rate_hz": self.spec.rate,
                     **self.meta}
@@ -137,7 +137,7 @@ class Session:
         return self.handle.alive
 
     def send(self, cmd: msg.Command | dict[str, Any]) -> int:
-        """Validate and queue a command (see :meth:`server.worker.WorkerHandle.send`)."""
+        """Validate and queue a command (see :meth:`server.realtime.worker.WorkerHandle.send`)."""
         return self.handle.send(cmd)
 
     def heartbeat(self) -> None:
@@ -267,7 +267,7 @@ def realtime_metrics(rows: np.ndarray, layout: Layout, kind: str) -> dict[str, A
 
 class SessionManager:
     """The sessions of one process, by id; one running realtime session per device. With
-    ``warm``, a :class:`server.worker.WarmWorker` is kept ready, so a start does not wait for a
+    ``warm``, a :class:`server.realtime.worker.WarmWorker` is kept ready, so a start does not wait for a
     new process to import and load the compiled code (the next one is spawned at once)."""
 
     def __init__(self, warm: bool = False) -> None:

@@ -3,14 +3,14 @@
 Commands (parent to worker, through the bounded command queue; also the REST bodies):
 
 * :class:`SetGains` ``values`` by name, validated against the law's gain schema before they
-  are queued (:meth:`server.worker.WorkerHandle.send`), applied bumplessly (rate limit);
+  are queued (:meth:`server.realtime.worker.WorkerHandle.send`), applied bumplessly (rate limit);
 * :class:`Pause`, :class:`Resume`, :class:`Stop`, :class:`ResetFault`;
 * :class:`WallAdd` (a :data:`sim.environment.WallModel`), :class:`WallUpdate` (some of a wall's
   fields), :class:`WallRemove`;
 * :class:`OperatorTarget`: the virtual coupling's set point [m] in the master's task frame.
 
 The operator's heartbeat is not a command: it is a time stamp the parent writes into the
-telemetry ring's header (:meth:`server.telemetry.Ring.beat`), which the loop reads every tick.
+telemetry ring's header (:meth:`server.realtime.telemetry.Ring.beat`), which the loop reads every tick.
 
 Events (worker to parent): :class:`Started`, :class:`Clock` (the loop's time origin), :class:`Applied` (a command in effect from a
 given tick), :class:`Rejected` (a command the worker refused), :class:`Fault`, :class:`Hold`,
@@ -114,7 +114,7 @@ class Warming(_Message):
     """The worker has built its experiment and opened its devices, and now loads its compiled
     code: from the kernel cache in about a second, or, the first time a law and robot run on this
     machine (or after an edit of the kernels), compiling it, which takes minutes. The parent
-    waits for that without its start timeout (:attr:`server.worker.WorkerHandle.warming_since`)."""
+    waits for that without its start timeout (:attr:`server.realtime.worker.WorkerHandle.warming_since`)."""
 
     type: Literal["warming"] = "warming"
 
@@ -178,7 +178,7 @@ class Fault(_Message):
 
 class Stall(_Message):
     """More ticks missed in a row than the limit, on a run that goes on (the simulator's
-    default, :attr:`server.spec.ExperimentSpec.stops_on_missed`): reported, not latched."""
+    default, :attr:`server.realtime.spec.ExperimentSpec.stops_on_missed`): reported, not latched."""
 
     type: Literal["stall"] = "stall"
     t: float = Field(description="the deadline of the first tick after the stall [s]")

@@ -2,18 +2,18 @@
 
 An experiment is one run inside the worker: its devices, its law, the safety stages, one tick
 at a time. ``tick(k, t, dt, timing)`` is everything one loop tick does after waking: read the
-devices, evaluate the law, check it, pass it through :class:`server.safety.Safety`, write the
+devices, evaluate the law, check it, pass it through :class:`server.realtime.safety.Safety`, write the
 devices, advance the law's state by forward Euler over the measured dt, and return the
-telemetry record. :mod:`server.arm_experiment` and :mod:`server.teleop_experiment` are the two
-kinds; :func:`server.experiment.build` makes one from an :class:`server.spec.ExperimentSpec`.
+telemetry record. :mod:`server.realtime.arm_experiment` and :mod:`server.realtime.teleop_experiment` are the two
+kinds; :func:`server.realtime.experiment.build` makes one from an :class:`server.realtime.spec.ExperimentSpec`.
 
 Faults latch until a ``reset_fault`` command: a non-finite torque (``law_nonfinite``), a law
 that raises (``law_exception``), a device error (its name, e.g. ``HD_COMM_ERROR``), more than
 20 missed ticks in a row (``missed_ticks``, which also stops the run; on the simulator by
-default a stall is reported instead, see :attr:`server.spec.ExperimentSpec.stops_on_missed`). While a fault is
+default a stall is reported instead, see :attr:`server.realtime.spec.ExperimentSpec.stops_on_missed`). While a fault is
 latched the devices get zero torque and the loop keeps running.
 
-Every record starts with the loop's own columns (:data:`server.telemetry.HEADER_COLUMNS`);
+Every record starts with the loop's own columns (:data:`server.realtime.telemetry.HEADER_COLUMNS`);
 each kind appends its own, and the whole record is addressed by name through ``layout``.
 """
 
@@ -59,7 +59,7 @@ class ExperimentBase:
         self.paused = False
         self.stop_requested = False
         self.columns: list[tuple[str, int]] = list(HEADER_COLUMNS)  # each kind appends its own
-        self.events: list[Any] = []  # server.messages events for the parent, sent between ticks
+        self.events: list[Any] = []  # server.realtime.messages events for the parent, sent between ticks
         #: law time [s] = n_law T: counted in loop periods (an integer; paused ticks do not
         #: count), so it is exactly the offline simulator's k T and never rounds just under it
         #: as a running sum of dt would
@@ -67,9 +67,9 @@ class ExperimentBase:
         self.t_law = 0.0
         self.last_heartbeat = 0.0  # [s] on the loop's clock; the worker updates it from the ring's header
 
-    # -- the compiled tick and loop (server._fast_tick, server._fast_loop) ---------------
+    # -- the compiled tick and loop (server.realtime._fast_tick, server.realtime._fast_loop) ---------------
     # A subclass that has a compiled tick sets ``_fast`` (its fixed parts, None where it needs
-    # the Python tick), ``fast_kernel`` (the kernel's name in server._fast_tick) and
+    # the Python tick), ``fast_kernel`` (the kernel's name in server.realtime._fast_tick) and
     # ``nonfinite_what``, and implements ``_fast_argv`` and ``fast_parts``.
     _fast: dict[str, Any] | None = None
     fast_kernel = ""
@@ -80,7 +80,7 @@ class ExperimentBase:
         self._argv: tuple[Any, ...] | None = None
         from . import _fast_tick as F
 
-        self._sc = np.zeros(F.SC_SIZE)  # the kernel's per-tick values (server._fast_tick.SC_*)
+        self._sc = np.zeros(F.SC_SIZE)  # the kernel's per-tick values (server.realtime._fast_tick.SC_*)
 
     @property
     def fast_capable(self) -> bool:
@@ -103,7 +103,7 @@ class ExperimentBase:
 
     @property
     def fast_ids(self) -> tuple[int, int]:
-        """The ids the compiled tick's unit is chosen by (server._units): (law id, model id) of
+        """The ids the compiled tick's unit is chosen by (server.realtime._units): (law id, model id) of
         a single arm, (master, slave) model ids of teleoperation."""
         raise NotImplementedError
 
@@ -208,7 +208,7 @@ class ExperimentBase:
 
     # -- commands ------------------------------------------------------------------------
     def command(self, cmd: msg.Command | dict[str, Any], now: float) -> None:
-        """Apply a command (a :mod:`server.messages` model, or its dict) between two ticks at
+        """Apply a command (a :mod:`server.realtime.messages` model, or its dict) between two ticks at
         time ``now`` [s]. A command that does not fit this experiment raises ValueError and
         changes nothing."""
         if isinstance(cmd, dict):
