@@ -140,6 +140,28 @@ def element_torque(arm: Any, q: Array, qd: Array, W: Array) -> tuple[Array, Arra
     return J.T @ f.sum(axis=0), f
 
 
+def measure(setup: Teleop, arms: PairRobot, t: float, q1: Array, d1: Array, q2: Array, d2: Array, W1: Array,
+            W2: Array, w: Array, operator: bool = True, slave_forces: bool = True
+            ) -> tuple[Array, Array, Array, Array, Array]:
+    """Step 1 of a sample, shared by the offline run and the realtime worker's Python tick: the
+    external torques the two sites measure at the arms' state.
+
+    ``arms``: the simulated arms (the plant); W1, W2: the master's (fixtures, coupling) and the
+    slave's (walls) element rows; ``w``: the force observer's state; ``operator`` and
+    ``slave_forces``: whether the scenario's modelled operator and slave forces act (only on a
+    simulated arm: a real device's human torque is not measured). Returns (tau_op (n1,) [N m],
+    f1 (2, m1) and f2 (2, m2), the element forces per port [N], tau_f1 (n1,): the observer's
+    estimate (8.22) or the true operator plus element torque, tau_f2 (n2,) [N m])."""
+    n1 = arms.master.n
+    tau_op = np.asarray(setup.operator(t, q1, d1), float) if setup.operator and operator else np.zeros(n1)
+    te1, f1 = element_torque(arms.master, q1, d1, W1)
+    te2, f2 = element_torque(arms.slave, q2, d2, W2)
+    obs = setup.observer
+    tf1 = obs.estimate(q1, d1, w) if obs is not None else tau_op + te1
+    tf2 = te2 + np.asarray(setup.slave_forces(t, q2, d2), float) if setup.slave_forces and slave_forces else te2
+    return tau_op, f1, f2, tf1, tf2
+
+
 def simulate_teleop(
     setup: Teleop,
     q0: Array,
@@ -209,12 +231,7 @@ def simulate_teleop(
             W1[-1, 5 : 5 + pair.master.m] = setup.coupling_target(t)
         q1, d1, q2, d2 = y1[:n1].copy(), y1[n1:].copy(), y2[:n2].copy(), y2[n2:].copy()
         # 1. measurements of the external torques
-        tau_op = np.asarray(setup.operator(t, q1, d1), float) if setup.operator else zero1
-        te1, f1 = element_torque(arms.master, q1, d1, W1)
-        te2, f2 = element_torque(arms.slave, q2, d2, W2)
-        tau_sl = np.asarray(setup.slave_forces(t, q2, d2), float) if setup.slave_forces else np.zeros(n2)
-        tf1 = obs.estimate(q1, d1, w) if obs is not None else tau_op + te1
-        tf2 = te2 + tau_sl
+        tau_op, f1, f2, tf1, tf2 = measure(setup, arms, t, q1, d1, q2, d2, W1, W2, w)
         # 2.-3. channel and the two sites
         try:
             tau_cmd, out_m, age_s, age_m, rtf2 = sites.torque(t, q1, d1, q2, d2, tf1, tf2)

@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -41,7 +41,27 @@ STARTING_BODY = ("building it and loading its compiled code: {s:.0f} s so far. T
                  "second.")
 
 if TYPE_CHECKING:
-    from .service import Dashboard
+    from ..lab import Lab
+    from ..store.layout import Layout
+    from .parts import Feed
+
+
+class Dashboard(Protocol):
+    """What a client's view uses of :class:`server.dashboard.service.Dashboard` (which makes
+    the views: named here, not imported, so the two modules do not import each other)."""
+
+    lab: Lab
+    api_url: str
+    frames: int
+    latency: collections.deque[tuple[float, float]]
+
+    def active(self) -> str | None: ...
+
+    def feed(self, eid: str) -> Feed | None: ...
+
+    def scene_of(self, eid: str, layout: Layout, rate: float) -> Scene: ...
+
+    def geometry(self, sc: Scene, row: np.ndarray, overlay: bool) -> dict[str, np.ndarray]: ...
 
 
 class ClientView:

@@ -23,7 +23,7 @@ from robots.pair import PairRobot
 from scenarios import TeleopSetup
 from sim import _plant
 from sim.environment import Environment, wall_from
-from sim.teleop import element_torque
+from sim.teleop import measure
 
 from . import messages as msg
 from .devices import Device, SimDevice, open_device, open_omni_pair
@@ -231,16 +231,12 @@ class TeleopExperiment(ExperimentBase):
         q2, d2 = self.slave.read(t, tl - dtl)
         if st.coupling is not None and isinstance(self.master, SimDevice):
             self.master.W[-1, 5 : 5 + p.master.m] = self._coupling_target(tl)  # for this tick's forces
-        # the modelled operator acts on a simulated master only: on a real device the human's
-        # torque is not measured, so the law must not be told the model's (zero, or the observer's estimate)
-        tau_op = (np.asarray(st.operator(tl, q1, d1), float) if st.operator and isinstance(self.master, SimDevice)
-                  else np.zeros(n1))
-        tau_sl = (np.asarray(st.slave_forces(tl, q2, d2), float) if st.slave_forces and isinstance(self.slave, SimDevice)
-                  else None)
-        te1, f1 = element_torque(self.arms.master, q1, d1, _elements(self.master))
-        te2, f2 = element_torque(self.arms.slave, q2, d2, _elements(self.slave))
-        tf1 = self.obs.estimate(q1, d1, self.w) if self.obs is not None else tau_op + te1
-        tf2 = te2 if tau_sl is None else te2 + tau_sl
+        # step 1 as offline (sim.teleop.measure). The modelled operator acts on a simulated master
+        # only: on a real device the human's torque is not measured, so the law must not be told
+        # the model's (zero, or the observer's estimate)
+        tau_op, f1, f2, tf1, tf2 = measure(st, self.arms, tl, q1, d1, q2, d2, _elements(self.master),
+                                           _elements(self.slave), self.w, operator=isinstance(self.master, SimDevice),
+                                           slave_forces=isinstance(self.slave, SimDevice))
         tau_cmd = np.zeros(p.n)
         g = 0.0
         hold = hold_now
