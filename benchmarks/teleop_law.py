@@ -3,7 +3,7 @@ Chapter 8 (Omni 2-DOF master, planar RRR slave with the null-space torque).
 
 Baseline: the same law in plain NumPy (``PassiveDecompositionLaw.reference_compute``), timed in
 the same run on the same states. Compiled: ``compute`` (the numba kernel of
-``controllers._teleop`` plus its Python wrapper) and the bare kernel call. The realtime loop's
+``controllers.teleop_kernel`` plus its Python wrapper) and the bare kernel call. The realtime loop's
 budget is 1 ms for law, plant and telemetry together. Run: .venv/bin/python benchmarks/teleop_law.py
 """
 
@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from controllers import _teleop
+from controllers import teleop_kernel as _teleop
 from controllers.passive_decomposition import PassiveDecompositionLaw
 from robots import get_robot
 from robots.pair import PairRobot

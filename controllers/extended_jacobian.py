@@ -3,7 +3,7 @@
 x̄ = [f(theta); y_s(theta)] (4.4), J̄ = [J; J_s] (4.6), e = x̄_d - x̄ (4.8) with the sub-task
 targets inside y_s, r = J̄^-1 (x̄̇_d + alpha e) - thetadot (4.10),
 tau = Y phi_hat + K_r r + J̄^T e (4.14), phi_hat_dot = Gamma Y^T r (4.15). Y is the regressor
-of (4.13) with the exact d/dt J̄^-1(...) (complex step, controllers._laws). A singular J̄ (smallest
+of (4.13) with the exact d/dt J̄^-1(...) (complex step, controllers.law_kernels). A singular J̄ (smallest
 elimination pivot <= eps) is reported as ``singular = 1`` and the law falls back to r_a = 0
 (damping, tau = Y phi_hat - K_r thetadot + J̄^T e) for that evaluation: no division by zero.
 ``adaptive=False`` uses the law robot's phi (exact model). The diagnostic ``ys`` is y_s itself

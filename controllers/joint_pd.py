@@ -30,7 +30,7 @@ class JointPDOptions(pydantic.BaseModel):
 
 
 class JointPD(KernelLaw):
-    """Joint PD: the compiled kernel ``controllers._laws.pd_eval`` on closed-form robots, and
+    """Joint PD: the compiled kernel ``controllers.law_kernels.pd_eval`` on closed-form robots, and
     :meth:`reference_compute` in NumPy (which runs on URDF robots)."""
 
     name = "joint-pd"

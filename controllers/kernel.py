@@ -1,4 +1,4 @@
-"""Laws that run as a compiled kernel of :mod:`controllers._laws`, beside their NumPy reference.
+"""Laws that run as a compiled kernel of :mod:`controllers.law_kernels`, beside their NumPy reference.
 
 A :class:`KernelLaw` packs its gains and settings into the arrays the kernel takes
 (:meth:`KernelLaw.kernel_params`); :meth:`KernelLaw.compute` evaluates the kernel and
@@ -20,15 +20,15 @@ from .base import Array, Law, LawOutput
 from .lazy import lazy_import
 
 if TYPE_CHECKING:
-    from . import _laws as L
+    from . import law_kernels as L
 else:
-    L = lazy_import("controllers._laws")  # the compiled kernels: loaded when a law is first built
+    L = lazy_import("controllers.law_kernels")  # the compiled kernels: loaded when a law is first built
 
 
 class KernelLaw(Law):
-    """A single-arm law with a compiled kernel (``law_id`` in :func:`controllers._laws.law_eval`)."""
+    """A single-arm law with a compiled kernel (``law_id`` in :func:`controllers.law_kernels.law_eval`)."""
 
-    #: the name of the law's id in controllers._laws (CH3, CH4, CH5, CH6, PD)
+    #: the name of the law's id in controllers.law_kernels (CH3, CH4, CH5, CH6, PD)
     kernel: ClassVar[str] = ""
     G: np.ndarray  # packed gains for the kernel (set by _pack)
     cfg: np.ndarray  # packed integer configuration
@@ -59,13 +59,13 @@ class KernelLaw(Law):
 
     @cached_property
     def law_id(self) -> int:
-        """The law's id in :func:`controllers._laws.law_eval` (the constant named ``kernel``),
+        """The law's id in :func:`controllers.law_kernels.law_eval` (the constant named ``kernel``),
         looked up once per law (``compute`` reads it every tick)."""
         return int(getattr(L, self.kernel))
 
     def kernel_params(self) -> tuple[Any, ...]:
         """(law id, the law robot's model id and packed parameters, packed gains G, configuration,
-        sub-task rows S, joint limits): what ``controllers._laws.law_eval`` takes besides the
+        sub-task rows S, joint limits): what ``controllers.law_kernels.law_eval`` takes besides the
         state, as compiled loops pass it."""
         return self.law_id, self.robot.model_id, self.robot.P, self.G, self.cfg, self.S, self.lim
 

@@ -6,8 +6,8 @@ command line's ``--set``, a REST body) needs them and nothing else. The compiled
 something of theirs is used, so that an input error answers in about the time of
 ``import numpy, pydantic``, and a process that runs a law loads its kernels then.
 
-    L = lazy_import("controllers._laws")   # nothing loaded yet
-    L.law_eval(...)                        # controllers._laws executes here, once
+    L = lazy_import("controllers.law_kernels")   # nothing loaded yet
+    L.law_eval(...)                        # controllers.law_kernels executes here, once
 """
 
 from __future__ import annotations

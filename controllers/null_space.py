@@ -12,11 +12,11 @@ Options: the adaptive law (3.27)-(3.28), ``phi_hat_dot = Gamma Y^T r``; the earl
 no null-space control (h = 0).
 
 Y = Y(theta, thetadot, r_a, r_a_dot) is the regressor of (3.8) with the exact r_a_dot (complex
-step, see controllers._laws). Singularity condition (3.16): where ||J_s (I - J+J)|| <= eps the
+step, see controllers.law_kernels). Singularity condition (3.16): where ||J_s (I - J+J)|| <= eps the
 law sets h = 0 for that evaluation and reports ``singular = 1`` (no division by zero). The
 ``- y_s J_s^T`` term of (3.9) stays.
 
-The law runs as a compiled kernel (``controllers._laws``). :meth:`CompiledTaskLaw.reference_compute`
+The law runs as a compiled kernel (``controllers.law_kernels``). :meth:`CompiledTaskLaw.reference_compute`
 is the same law written again in plain NumPy from the equations, through the robot's public
 interface (f, J, M, C, G, the regressor), the sub-tasks' NumPy ``reference`` and a sixth-order
 central difference for r_a-dot (:func:`controllers.base.rate_along`) instead of the complex
@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 
 class CompiledTaskLaw(KernelLaw):
-    """A task-space law of Chapters 3-4 whose computation is a compiled kernel of controllers._laws."""
+    """A task-space law of Chapters 3-4 whose computation is a compiled kernel of controllers.law_kernels."""
 
     ref_space = "task"
     ref_order = 2

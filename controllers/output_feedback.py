@@ -16,7 +16,7 @@ Omni 2-DOF it is I along the Section 6.3 path but flips sign where det J changes
 joint range (where the law's sign convention then changes: tests check the study stays clear). Sat clips each entry to
 +-tau_sat. tau_ff = 0 (the thesis uses no feed-forward term). Law state z = [e_hat (n), r_hat (n)].
 
-The law runs as the compiled kernel ``controllers._laws.ch6_eval`` (D from the pivots' signs of
+The law runs as the compiled kernel ``controllers.law_kernels.ch6_eval`` (D from the pivots' signs of
 J M^-1 with M^-1 J^T by LDL^T); :meth:`OutputFeedbackLaw.reference_compute` is the same law in
 NumPy (:func:`sdu` in full). Where the decomposition does not exist (a zero leading minor) the
 reference raises and the kernel returns a non-finite torque: both are faults in the loop.
@@ -61,7 +61,7 @@ def sdu(A: Array) -> tuple[Array, Array, Array]:
 
 
 class OutputFeedbackLaw(KernelLaw):
-    """Chapter 6 law (6.5)-(6.9): the compiled kernel ``controllers._laws.ch6_eval``, and
+    """Chapter 6 law (6.5)-(6.9): the compiled kernel ``controllers.law_kernels.ch6_eval``, and
     :meth:`reference_compute` in NumPy (see the module docstring)."""
 
     name = "ch6-output-feedback"

@@ -48,7 +48,7 @@ an exact change of the master's task coordinates, so (7.1)-(7.17) hold for x_1' 
 x_E = x_1' - x_2. Without it (the thesis) x_1' = x_1.
 
 Implementation: for closed-form arms (both with a model id) :meth:`compute` runs the compiled
-kernel of ``controllers._teleop`` (a few microseconds); :meth:`reference_compute` is the same
+kernel of ``controllers.teleop_kernel`` (a few microseconds); :meth:`reference_compute` is the same
 law in plain NumPy (~0.3 ms), used for URDF arms and as the tests' reference.
 
 Reference input: the measured external joint torques, ``ref[0] = [tau_f1; tau_f2]`` (2n,) [N m]
@@ -71,9 +71,9 @@ from .subtasks import JointEqualisation, Subtask, evaluate, limits_array, pack
 if TYPE_CHECKING:
     from robots.pair import PairRobot
 
-    from . import _teleop
+    from . import teleop_kernel as _teleop
 else:
-    _teleop = lazy_import("controllers._teleop")  # the compiled kernel: loaded when the law is first built
+    _teleop = lazy_import("controllers.teleop_kernel")  # the compiled kernel: loaded when the law is first built
 
 _EMPTY = np.zeros(0)
 
@@ -300,7 +300,7 @@ class PassiveDecompositionLaw(Law):
 
     def kernel_params(self) -> tuple[Array, ...]:
         """(mapping A, offset, packed gains, configuration, the slave's sub-task rows, its joint
-        limits): what ``controllers._teleop.pd_eval`` takes besides the arms and the state."""
+        limits): what ``controllers.teleop_kernel.pd_eval`` takes besides the arms and the state."""
         return self._Amap, self._xoff, self._G, self._cfg, self._sub, self._lim2
 
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:

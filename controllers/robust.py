@@ -11,7 +11,7 @@ For a non-redundant arm (n = m), with the link lengths phi_j uncertain:
 
     \\dot{\\hat\\phi}_j = \\mathrm{proj}\\{\\Gamma_j W_j^T e\\} \\;(5.16)-(5.18)
 
-The law runs as the compiled kernel ``controllers._laws.ch5_eval``; :meth:`RobustLaw.reference_compute`
+The law runs as the compiled kernel ``controllers.law_kernels.ch5_eval``; :meth:`RobustLaw.reference_compute`
 is the same law in NumPy (its reference in the tests).
 
 The projection stops an estimate at its bound when the update would push it out (with a
@@ -54,7 +54,7 @@ class RobustOptions(pydantic.BaseModel):
 
 
 class RobustLaw(KernelLaw):
-    """Chapter 5 law (5.14)-(5.18): the compiled kernel ``controllers._laws.ch5_eval``, and
+    """Chapter 5 law (5.14)-(5.18): the compiled kernel ``controllers.law_kernels.ch5_eval``, and
     :meth:`reference_compute` in NumPy (see the module docstring)."""
 
     name = "ch5-robust"

@@ -1,6 +1,6 @@
 """Sub-task functions y_s(theta) and their Jacobians J_s = dy_s/dtheta (3.13), (4.3).
 
-Each sub-task packs into one row for the compiled laws (see controllers._laws); the Jacobians
+Each sub-task packs into one row for the compiled laws (see controllers.law_kernels); the Jacobians
 are analytic. ``evaluate(subtasks, robot, q)`` returns (y_s, J_s) with shapes (k,), (k, n).
 
 Each sub-task also has ``reference(robot, q) -> (y_s, J_s)``: the same function and its
@@ -24,9 +24,9 @@ from .lazy import lazy_import
 if TYPE_CHECKING:
     from robots import Robot
 
-    from . import _laws as L
+    from . import law_kernels as L
 else:
-    L = lazy_import("controllers._laws")  # the compiled kernels: loaded when a law first runs
+    L = lazy_import("controllers.law_kernels")  # the compiled kernels: loaded when a law first runs
 
 
 class SubtaskError(ValueError):

@@ -1,4 +1,4 @@
-"""Reference trajectories x_d(t) with derivatives, evaluated by compiled code (controllers._traj).
+"""Reference trajectories x_d(t) with derivatives, evaluated by compiled code (controllers.traj_kernels).
 
 Calling a trajectory, ``traj(t)``, returns an array (4, m): x_d, dx_d/dt, d2x_d/dt2 and
 d3x_d/dt3 [m, m/s, m/s^2, m/s^3]. Laws take the rows they need.
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _traj
+from . import traj_kernels as _traj
 
 
 class TrajectoryError(ValueError):
@@ -29,7 +29,7 @@ class Trajectory:
         return _traj.traj_eval(self.kind, self.R, float(t))
 
     def kernel_params(self) -> tuple[int, np.ndarray]:
-        """(kind, packed coefficients R) for compiled code (``controllers._traj.traj_eval``)."""
+        """(kind, packed coefficients R) for compiled code (``controllers.traj_kernels.traj_eval``)."""
         return self.kind, np.ascontiguousarray(self.R, float)
 
     def __repr__(self) -> str:

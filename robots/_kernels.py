@@ -19,7 +19,7 @@ derived quantities are built here from those forms, generically and exactly:
 The robot-level kernels take and return the types of the signatures defined below (documented
 there; they are compiled lazily, at their first call, and cached on disk, so importing a robot
 compiles and loads nothing; cheap to call from Python). Compiled code reaches them through
-``robots._dispatch``, by the robot's integer model id. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
+``robots.dispatch``, by the robot's integer model id. Conventions: SI units, joint vectors of shape (n,), task vectors (m,).
 """
 
 from __future__ import annotations

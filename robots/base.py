@@ -15,7 +15,7 @@ Conventions (all robots):
 A :class:`Robot` is a frozen description plus methods. Closed-form robots also expose
 ``kernels``, a tuple of compiled functions with fixed signatures (see ``robots._kernels``), and a
 ``model_id`` through which compiled code (the simulator, the laws) calls them directly
-(``robots._dispatch``). Robots without
+(``robots.dispatch``). Robots without
 kernels (URDF through pinocchio) implement the methods in Python and run on the general path.
 """
 
@@ -94,7 +94,7 @@ class Robot:
     fd: viscous friction coefficients, shape (n,) [N m s/rad].
     limits: :class:`Limits`.
     kernels: compiled kernel tuple or None (see module docstring).
-    model_id: the closed form's id for compiled code (``robots._dispatch``), or -1.
+    model_id: the closed form's id for compiled code (``robots.dispatch``), or -1.
     P: packed parameter vector passed to the kernels.
     """
 
@@ -108,7 +108,7 @@ class Robot:
     limits: Limits
     kernels: tuple[Any, ...] | None = None
     reference_kernels: tuple[Any, ...] | None = None
-    #: id of the closed form in ``robots._dispatch`` (-1: none; the robot runs through Python)
+    #: id of the closed form in ``robots.dispatch`` (-1: none; the robot runs through Python)
     model_id: int = -1
     description: str = ""
     urdf_path: str | None = None

@@ -217,7 +217,7 @@ def vel_regressor3(q, qd, P):
 class Omni(Robot):
     """PHANToM Omni, 3 actuated joints, (2.46)-(2.53)."""
 
-    model_id = 0  # robots._dispatch.OMNI
+    model_id = 0  # robots.dispatch.OMNI
     name = "omni"
     description = "PHANToM Omni haptic device, 3 actuated joints, Section 2.2.1, (2.46)-(2.53)"
     n = 3
@@ -382,7 +382,7 @@ def vel_regressor2(q, qd, P):
 class Omni2D(Robot):
     """The Omni as a 2-DOF planar arm (joint 1 fixed at 0), Sections 6.3 and 8.4."""
 
-    model_id = 1  # robots._dispatch.OMNI_2D
+    model_id = 1  # robots.dispatch.OMNI_2D
     name = "omni_2d"
     description = "PHANToM Omni as a 2-DOF planar arm in Y-Z (theta1 = 0), Sections 6.3 and 8.4"
     n = 2

@@ -210,7 +210,7 @@ def _link_phi(mass_, com, inertia_com):
 class PlanarNLink(Robot):
     """A planar N-link arm from physical parameters (see module docstring)."""
 
-    model_id = 3  # robots._dispatch.PLANAR_NLINK
+    model_id = 3  # robots.dispatch.PLANAR_NLINK
     name = "planar_nlink"
     m = 2
     task_names = ("X", "Y")

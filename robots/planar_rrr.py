@@ -176,7 +176,7 @@ def vel_regressor(q, qd, P):
 class PlanarRRR(Robot):
     """Planar 3-DOF RRR arm of Section 2.2.2 (redundant for the 2-D position task)."""
 
-    model_id = 2  # robots._dispatch.PLANAR_RRR
+    model_id = 2  # robots.dispatch.PLANAR_RRR
     name = "planar_rrr"
     description = "Planar 3-DOF RRR arm, Section 2.2.2, (2.54)-(2.61), M13 corrected"
     n = 3

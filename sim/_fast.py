@@ -1,4 +1,4 @@
-"""Compiled closed loop for the compiled laws (controllers._laws) on the closed-form robots.
+"""Compiled closed loop for the compiled laws (controllers.law_kernels) on the closed-form robots.
 
 The whole run (trajectory, law, plant, saturation, hard stops, recording) stays in compiled
 code; it is the same computation as ``sim.simulator.simulate`` without Python per stage.
@@ -10,11 +10,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from controllers import _laws as L
-from controllers import _traj as TR
-from robots import _dispatch as D
+from controllers import law_kernels as L
+from controllers import traj_kernels as TR
+from robots import dispatch as D
 
-from . import _plant
+from . import plant_kernels as _plant
 
 _C3 = _plant._C3
 _A3 = _plant._A3

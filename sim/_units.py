@@ -8,11 +8,12 @@ them on as literals, so that each compiles only its own law and robots (teletune
 import numba as nb
 import numpy as np
 
-import controllers._laws as L
-import controllers._traj as TR
-import robots._dispatch as D
+import controllers.law_kernels as L
+import controllers.traj_kernels as TR
+import robots.dispatch as D
+import sim.plant_kernels as _plant
 
-from . import _fast, _plant
+from . import _fast
 
 
 # sim._fast.run with model = 0, law = 1

@@ -33,9 +33,9 @@ from controllers.lazy import lazy_import
 if TYPE_CHECKING:
     from robots import Robot
 
-    from . import _plant
+    from . import plant_kernels as _plant
 else:
-    _plant = lazy_import("sim._plant")  # the compiled plant: loaded when a wall is first packed
+    _plant = lazy_import("sim.plant_kernels")  # the compiled plant: loaded when a wall is first packed
 
 Array = np.ndarray
 
@@ -83,7 +83,7 @@ class Wall:
         return mag * n
 
     def row(self) -> Array:
-        """This wall as one row of the compiled elements (``sim._plant.ELEM_COLS``)."""
+        """This wall as one row of the compiled elements (``sim.plant_kernels.ELEM_COLS``)."""
         r = np.zeros(_plant.ELEM_COLS)
         r[1:5] = [float(self.enabled), float(self.armed), self.stiffness, self.damping]
         return r

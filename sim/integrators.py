@@ -3,7 +3,7 @@
 ODE3 is what the thesis ran in MATLAB Simulink (fixed step, 3rd order; Simulink's ode3 uses the
 Bogacki-Shampine tableau without its embedded error estimate). RK4 is the classical 4th-order
 method. Both are written once, here, as Butcher tableaux; the compiled plant integrator in
-``sim._plant`` reads these (numba freezes their values into its compiled code, so this file is
+``sim.plant_kernels`` reads these (numba freezes their values into its compiled code, so this file is
 part of the kernel cache's key: the word numba here puts it there, robots/_cache.py).
 """
 

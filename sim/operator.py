@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 from controllers.trajectories import read_numeric_csv
 from robots import Robot
 
-from . import _plant
+from . import plant_kernels as _plant
 
 Array = np.ndarray
 
@@ -85,7 +85,7 @@ class VirtualCoupling:
         self.target = _finite("target", target, (self.robot.m,))
 
     def row(self) -> Array:
-        """The coupling as a compiled element (``sim._plant``), operator port, so the plant
+        """The coupling as a compiled element (``sim.plant_kernels``), operator port, so the plant
         evaluates it at every solver stage."""
         r = np.zeros(_plant.ELEM_COLS)
         m = self.robot.m

@@ -3,7 +3,7 @@
 Integrates ``M(q) qdd + C(q, qd) qd + G(q) + F_d qd = tau + tau_stop`` where ``tau_stop`` is a
 stiff spring-damper at each joint limit (active beyond the limit; the damper acts only while the
 joint moves further in, so it never pulls the joint into the stop). Robots with compiled kernels
-use ``sim._plant``; others (URDF) use the same equations through Python.
+use ``sim.plant_kernels``; others (URDF) use the same equations through Python.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import numpy as np
 
 from robots import Robot
 
-from . import _plant, _units
+from . import _units
+from . import plant_kernels as _plant
 from .errors import SetupError
 from .integrators import METHOD_ID, TABLEAUX, check_method
 
@@ -26,7 +27,7 @@ class HardStops:
     """Joint hard stops at the robot's position limits.
 
     stiffness [N m/rad], damping [N m s/rad], transition delta [rad] of the progressive spring
-    (``sim._plant.stop_torque``); enabled=False removes them. The defaults hold the built-in
+    (``sim.plant_kernels.stop_torque``); enabled=False removes them. The defaults hold the built-in
     arms' torque limits within a few hundredths of a radian and stay well inside the stability
     region of ODE3/RK4 at 1 ms for their mass matrices.
     """
@@ -108,7 +109,7 @@ class Plant:
     def steps_elements(
         self, y: Array, tau: Array, h: float, nsub: int, method: str, W: Array, acc: Array
     ) -> tuple[int, int]:
-        """:meth:`steps` with task-space elements W (walls, couplings; ``sim._plant``) acting at
+        """:meth:`steps` with task-space elements W (walls, couplings; ``sim.plant_kernels``) acting at
         every solver stage; acc (2,) accumulates the energy into the arm through the
         environment and operator ports [J]. W's armed flags are updated in place."""
         check_method(method)

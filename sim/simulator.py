@@ -34,7 +34,7 @@ from controllers import Law
 from robots import Robot, ShapeError
 from robots.base import Vector
 
-from . import _plant
+from . import plant_kernels as _plant
 from .errors import SetupError
 from .integrators import TABLEAUX, check_method, rk_step
 from .plant import HardStops, Plant

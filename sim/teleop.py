@@ -17,7 +17,7 @@ What one sample (period T = 1/rate) does, in order:
    compensation: the thesis gives none).
 4. The torques are held (zero-order hold) while both plants are integrated with steps dt.
    Walls (8.25) and the operator's virtual coupling act at every solver stage
-   (``sim._plant.plant_steps_elements``); joint-torque operator models are held over one dt.
+   (``sim.plant_kernels.plant_steps_elements``); joint-torque operator models are held over one dt.
 5. The observer state advances by forward Euler over T.
 
 Energy (passivity observers, E_obs = integral of f . v, [J]): ``E_op`` is the energy the
@@ -40,7 +40,7 @@ from controllers.force_observer import ForceObserver
 from controllers.passive_decomposition import PassiveDecompositionLaw
 from robots.pair import PairRobot
 
-from . import _plant
+from . import plant_kernels as _plant
 from .channel import Channel
 from .environment import Environment
 from .errors import SetupError

@@ -38,14 +38,14 @@ _IDS = {"law": LAWS, "model": MODELS}
 #: per generated file: its imports, then the families (name, ids, the entry's arguments, the call
 #: with {ids} and {args} filled in)
 SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
-    "controllers/_units.py": ("from . import _laws as L\nfrom . import _teleop as T", [
+    "controllers/_units.py": ("from . import law_kernels as L\nfrom . import teleop_kernel as T", [
         ("law_eval", ("law", "model"), "P, t, q, qd, ref, z, G, cfg, S, lim",
          "L.law_eval({law}, {model}, {args})"),
         ("subtask_eval", ("model",), "S, q, lim, P", "L.subtask_eval(S, q, lim, {model}, P)"),
         ("pd_eval", ("model", "model"), "P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2",
          "T.pd_eval({model0}, P1, {model1}, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)"),
     ]),
-    "sim/_units.py": ("from . import _fast, _plant", [
+    "sim/_units.py": ("from . import _fast", [
         ("run", ("law", "model"), "", "COPY sim._fast.run model=model law=law"),
         ("plant_steps", ("model",), "P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info",
          "_plant.plant_steps({model}, {args})"),

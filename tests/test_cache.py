@@ -31,7 +31,7 @@ def test_the_hash_follows_compiled_sources_only(tmp_path):
         finally:
             path.write_bytes(original)
 
-    for compiled in ("controllers/_laws.py", "robots/_gen_rrr.py", "sim/_plant.py", "server/realtime/_fast_tick.py"):
+    for compiled in ("controllers/law_kernels.py", "robots/_gen_rrr.py", "sim/plant_kernels.py", "server/realtime/_fast_tick.py"):
         assert edited(compiled) != base, compiled
     for pure in ("controllers/null_space.py", "sim/simulator.py", "server/realtime/worker.py", "teletune/cli.py"):
         assert edited(pure) == base, pure

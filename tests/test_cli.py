@@ -59,7 +59,7 @@ def test_an_input_error_answers_without_loading_the_kernels(args, says):
     compiled kernels or scipy (issue 24: an error in about the time of ``import numpy,
     pydantic``; the time is measured by benchmarks/fresh_clone.py, not here)."""
     code = ("import sys\nfrom teletune.cli import main\nrc = main(sys.argv[1:])\n"
-            "print([m for m in ('numba', 'scipy.linalg', 'robots', 'controllers._laws', 'sim._plant') "
+            "print([m for m in ('numba', 'scipy.linalg', 'robots', 'controllers.law_kernels', 'sim.plant_kernels') "
             "if m in sys.modules and type(sys.modules[m]).__name__ != '_LazyModule'], rc)")  # a lazy one: not run
     p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
     assert says in p.stderr, p.stderr

@@ -20,7 +20,7 @@ def test_the_equations_page_is_current_and_lists_every_cited_equation():
     for e in table:
         assert f"| ({e}) |" in page, e
     # the kernel of equation 3.15 and its tests are found
-    assert any(w.startswith("controllers._laws") for w in table["3.15"]["kernel"])
+    assert any(w.startswith("controllers.law_kernels") for w in table["3.15"]["kernel"])
     assert table["3.15"]["tests"]
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from robots import _codegen, get_robot
-from robots import _dispatch as D
+from robots import dispatch as D
 
 from .conftest import random_states
 

@@ -1,4 +1,4 @@
-"""The compiled kernels of the Chapter 5, Chapter 6 and joint-PD laws (controllers._laws)
+"""The compiled kernels of the Chapter 5, Chapter 6 and joint-PD laws (controllers.law_kernels)
 against their NumPy references, at random states and along closed-loop runs.
 
 (The Chapter 3 and 4 kernels are tested the same way in tests/test_laws.py.)"""
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import scenarios
-from controllers import _laws as L
+from controllers import law_kernels as L
 from controllers.joint_pd import JointPD
 from controllers.output_feedback import OutputFeedbackLaw, sdu
 from controllers.robust import RobustLaw

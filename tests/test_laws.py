@@ -6,7 +6,7 @@ import pytest
 
 import scenarios
 from controllers import GainError
-from controllers import _laws as L
+from controllers import law_kernels as L
 from controllers.extended_jacobian import ExtendedJacobianLaw
 from controllers.null_space import NullSpaceLaw
 from controllers.subtasks import (

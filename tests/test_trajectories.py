@@ -115,7 +115,7 @@ def test_subtask_errors_name_the_field():
 
 @pytest.mark.parametrize("name", ["omni", "omni_2d", "planar_rrr", "planar_nlink"])
 def test_jacobian_derivative_against_finite_differences(name):
-    from robots import _dispatch as D
+    from robots import dispatch as D
 
     r = get_robot(name)
     rng = np.random.default_rng(4)

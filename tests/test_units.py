@@ -72,7 +72,7 @@ def test_a_unit_compiles_only_its_own_robot(tmp_path):
 
 
 def test_a_dispatch_on_a_run_time_id_still_works_from_python():
-    from robots import _dispatch as D
+    from robots import dispatch as D
     from robots import get_robot
 
     for name in ("omni", "omni_2d", "planar_rrr"):
@@ -119,14 +119,14 @@ def test_the_dispatch_runs_interpreted_too():
     benchmarks/ch3_study.py, and a debugger's view of the kernels) a dispatch on a model id runs
     the plain Python of that model's kernel: it raised "compiled code only" before."""
     code = ("import json, numpy as np\n"
-            "from robots import _dispatch as D, get_robot\n"
+            "from robots import dispatch as D, get_robot\n"
             "r = get_robot('planar_rrr')\n"
             "print(json.dumps(D.mass(2, r.home, r.P).tolist()))\n")
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     interpreted = json.loads(p.stdout.strip().splitlines()[-1])
-    from robots import _dispatch as D
+    from robots import dispatch as D
     from robots import get_robot
 
     r = get_robot("planar_rrr")

@@ -17,12 +17,12 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from controllers import _laws as L
-from controllers import _teleop
-from controllers import _traj as TR
 from controllers import force_observer_kernel as FO
-from robots import _dispatch as D
-from sim import _plant
+from controllers import law_kernels as L
+from controllers import teleop_kernel as _teleop
+from controllers import traj_kernels as TR
+from robots import dispatch as D
+from sim import plant_kernels as _plant
 
 from . import _safety
 
@@ -249,7 +249,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
 @nb.njit(cache=True)
 def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
     """One tick of :class:`server.realtime.experiment.ArmExperiment` with a compiled law (Chapters 3-6 and
-    joint PD, ``controllers._laws``) on a simulated arm: plant to now, trajectory, law, the state's
+    joint PD, ``controllers.law_kernels``) on a simulated arm: plant to now, trajectory, law, the state's
     forward-Euler step, safety, torque, record. The same computation as its Python tick
     (tested equal). ``sc`` as for :func:`teleop_tick` (the first arm's slots). Returns status
     (0, 1 law output not finite: zero torque, state kept; 2 plant not finite), the end-effector

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from controllers._teleop import small_inv
+from controllers.teleop_kernel import small_inv
 
 
 @nb.njit(cache=True)

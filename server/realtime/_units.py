@@ -8,11 +8,11 @@ them on as literals, so that each compiles only its own law and robots (teletune
 import numba as nb
 import numpy as np
 
-import controllers._laws as L
-import controllers._teleop as _teleop
-import controllers._traj as TR
 import controllers.force_observer_kernel as FO
-import robots._dispatch as D
+import controllers.law_kernels as L
+import controllers.teleop_kernel as _teleop
+import controllers.traj_kernels as TR
+import robots.dispatch as D
 import server.realtime._safety as _safety
 
 from . import _fast_loop, _fast_tick

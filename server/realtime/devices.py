@@ -5,7 +5,7 @@ A device holds the torque it was last given (zero-order hold) and reports its jo
 * :class:`SimDevice`: any built-in robot. ``read(t)`` integrates the compiled plant from the
   previous read to t [s] with the held torque (the scenario's method, ODE3 or RK4, in equal
   steps of at most ``max_step``, the scenario's dt: as the offline sampled simulator), with
-  walls and the operator's coupling acting at every solver stage (``sim._plant``), so the
+  walls and the operator's coupling acting at every solver stage (``sim.plant_kernels``), so the
   simulation runs in real time, driven by the loop's deadlines.
 * :class:`OmniDevice`: the Omni through :mod:`server.realtime.hd`. It needs libHD; without it,
   :func:`open_device` raises :class:`DeviceUnavailable` saying what to install.
@@ -82,7 +82,8 @@ class SimDevice(Device):
     def _warm_up(self) -> None:
         """Load the compiled plant functions now (from the kernel cache, ~10-50 ms the first time),
         not in the first ticks of the loop."""
-        from sim import _plant, _units
+        from sim import _units
+        from sim import plant_kernels as _plant
 
         r, pl = self.robot, self.plant
         y = self.y.copy()

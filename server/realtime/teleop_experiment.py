@@ -21,7 +21,7 @@ import numpy as np
 
 from robots.pair import PairRobot
 from scenarios import TeleopSetup
-from sim import _plant
+from sim import plant_kernels as _plant
 from sim.environment import Environment, wall_from
 from sim.teleop import measure
 

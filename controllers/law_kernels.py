@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots import _dispatch as D
+from robots import dispatch as D
 from robots._kernels import H_CS
 from robots._literal import define
 

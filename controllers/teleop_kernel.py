@@ -3,7 +3,7 @@
 The same computation as :meth:`controllers.passive_decomposition.PassiveDecompositionLaw.reference_compute`
 (plain NumPy, kept as the reference the tests compare against), written with small loop
 products so that one evaluation costs a few microseconds instead of ~0.3 ms. The arms are
-named by their model ids (``robots._dispatch``).
+named by their model ids (``robots.dispatch``).
 
 Arguments of :func:`pd_eval`:
 
@@ -26,9 +26,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots import _dispatch as D
+from robots import dispatch as D
 
-from ._laws import mm, mmt, mtv, mv, subtask_eval
+from .law_kernels import mm, mmt, mtv, mv, subtask_eval
 
 #: (name, size key) of the diagnostics, in order; k = task size, n2 = slave joints
 DIAG_LAYOUT = (("xE", "k"), ("xdot_E", "k"), ("xdot_L", "k"), ("Mbar_offdiag", 1), ("tau_fL", "k"),

@@ -2,7 +2,7 @@
 
 One plant step costs a few microseconds here, against tens of microseconds for the same step
 through Python. The robot is named by its model id
-(``robots._dispatch``), so the functions are cached on disk and cheap to call from Python.
+(``robots.dispatch``), so the functions are cached on disk and cheap to call from Python.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots import _dispatch as D
+from robots import dispatch as D
 
 from .integrators import TABLEAUX
 
