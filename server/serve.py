@@ -138,6 +138,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | Path | None
     background = BackgroundPrecompile(folder) if precompile else None
     app = create_app(lab, hosts=host_names(host), token=token, cors_origins=cors or (), dashboard=dash,
                      kernels=background.state if background is not None else None)
+    import logging
+
+    if not logging.getLogger().handlers:  # the server's own warnings and errors (a bug's traceback) on stderr
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off")
     server = uvicorn.Server(config)
     print(f"teletune serve: dashboard on http://{shown}:{port}/ (3D view: "

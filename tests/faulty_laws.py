@@ -120,11 +120,16 @@ class SlowWarmUp(_Wrap):
 
 
 class BuggyGains(_Wrap):
-    """A law whose gain change in the worker fails with a plain ValueError: a bug of the law's
-    code, not bad input (the gains were valid)."""
+    """A law whose gain change fails in the worker process with a plain ValueError: a bug of
+    the law's code, not bad input (the gains are valid, and the server's own check of them,
+    in the parent process, passes)."""
 
     def with_gains(self, updates):
-        raise ValueError("a bug in with_gains (tests/faulty_laws.py)")
+        import multiprocessing
+
+        if multiprocessing.parent_process() is not None:  # the worker
+            raise ValueError("a bug in with_gains (tests/faulty_laws.py)")
+        return super().with_gains(updates)
 
 
 nan_after, nan_between, raise_after, stall_once, die_after, slow_tick, slow_warm_up, buggy_gains = (

@@ -678,7 +678,7 @@ def test_a_bug_in_the_service_is_a_500_with_its_traceback_and_bad_input_a_422(tm
         assert r.status_code == 500, r.text
         assert "fault of the server (ValueError)" in r.json()["detail"]["message"]
         assert "a bug in the build" in caplog.text and "Traceback" in caplog.text
-        assert c.get("/api/experiments").json()["total"] == 0  # nothing stored
+        assert c.get("/api/experiments").json()["total"] == 0  # nothing stored, and the connection still serves
         monkeypatch.setattr(service.scenarios, "build", bad)
         r = c.post("/api/experiments", json={"scenario": "ch3-emk"})
         assert r.status_code == 422 and "law.gains.Kr = -1" in r.json()["detail"]["message"], r.text

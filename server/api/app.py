@@ -12,6 +12,7 @@ given and what is allowed, and a rejected request changes nothing.
 from __future__ import annotations
 
 import hmac
+import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,6 +26,14 @@ from . import batches, experiments, reference, scenarios, stream
 from .common import clean, error, version
 
 MAX_BODY = 1 << 20
+log = logging.getLogger("teletune.api")
+
+
+def bug_answer(exc: BaseException) -> JSONResponse:
+    """The answer to a request that met a bug: anything but bad input (server/realtime/inputs.py)
+    is a 500 in the one error body, never a 4xx that blames the request."""
+    return error(500, f"a fault of the server ({type(exc).__name__}), logged with its traceback; not a fault of the "
+                 "request")
 
 
 def _validation_message(exc: RequestValidationError) -> tuple[str, list[dict[str, Any]]]:
@@ -97,8 +106,27 @@ class _Guard:
                     return {"type": "http.request", "body": body, "more_body": False}
                 return await receive()
 
-            return await self.app(scope, replay, send)
-        return await self.app(scope, receive, send)
+            return await self._answer(scope, replay, send)
+        return await self._answer(scope, receive, send)
+
+    async def _answer(self, scope: Any, receive: Any, send: Any) -> None:
+        """The app's answer; an exception that reaches here is a bug: its traceback is logged
+        and the answer is a 500 in the one error body, on a connection that stays usable (were
+        it left to the server, it would close the connection after its own 500)."""
+        started = False
+
+        async def sending(message: Any) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sending)
+        except Exception as exc:
+            log.error("%s %s failed (a fault of the server)", scope.get("method"), scope.get("path"), exc_info=exc)
+            if started:  # too late for an answer of its own
+                raise
+            await bug_answer(exc)(scope, receive, send)
 
 
 def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), token: str | None = None,
@@ -131,13 +159,6 @@ def create_app(lab: Lab, hosts: Sequence[str] = ("127.0.0.1", "localhost"), toke
     @app.exception_handler(LabError)
     async def lab_error(request: Request, exc: LabError) -> JSONResponse:
         return JSONResponse({"detail": clean(exc.detail)}, status_code=exc.status)
-
-    @app.exception_handler(Exception)
-    async def bug(request: Request, exc: Exception) -> JSONResponse:
-        # anything but bad input is a bug: 500 in the one error body (Starlette re-raises it
-        # after this answer, so the server logs its traceback); never a 4xx that blames the input
-        return error(500, f"a fault of the server ({type(exc).__name__}), logged with its traceback; not a fault of "
-                     "the request")
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
