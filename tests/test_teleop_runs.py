@@ -10,7 +10,7 @@ import scenarios
 from controllers.passive_decomposition import PassiveDecompositionLaw
 from robots import get_robot
 from robots.pair import PairRobot
-from sim import SimOptions, SimulationError, _plant, simulate
+from sim import SimOptions, SimulationError, plant_kernels, simulate
 from sim.channel import Channel, ChannelError
 from sim.environment import Box, Environment, HalfSpace
 from sim.operator import SinusoidalForces, TaskMapping, VirtualCoupling
@@ -78,13 +78,13 @@ def test_compiled_element_forces_equal_the_wall_classes():
     for _ in range(200):
         q = np.array([0.0, 1.5, 1.5]) + rng.normal(size=3) * 0.05
         qd = rng.normal(size=3)
-        tau_c, f, _ = _plant.elements_torque(r.model_id, r.P, q, qd, W.copy(), 0)
+        tau_c, f, _ = plant_kernels.elements_torque(r.model_id, r.P, q, qd, W.copy(), 0)
         tau_py = env.joint_torque(0.0, q, qd)
         assert np.allclose(tau_c, tau_py, rtol=1e-12, atol=1e-15)
         hits += bool(np.any(f != 0))
     assert 20 < hits < 200  # the states reach the walls (176 of 200), and some leave them
     # at rest at q0 the end-effector is 1 cm into the floor and clear of the box: 80 N/m x 1 cm up
-    _, f0, _ = _plant.elements_torque(r.model_id, r.P, np.array([0.0, 1.5, 1.5]), np.zeros(3), W.copy(), 0)
+    _, f0, _ = plant_kernels.elements_torque(r.model_id, r.P, np.array([0.0, 1.5, 1.5]), np.zeros(3), W.copy(), 0)
     assert np.allclose(f0, [[0.0, 0.8], [0.0, 0.0]], rtol=1e-12, atol=1e-15)
 
 

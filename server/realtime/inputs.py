@@ -25,9 +25,9 @@ def input_errors() -> tuple[type[BaseException], ...]:
     from sim.errors import SetupError
     from sim.operator import OperatorError
 
-    from .realtime.spec import SpecError
-    from .realtime.worker import CommandError
-    from .store.recording import RecordingError
+    from ..store.recording import RecordingError
+    from .messages import CommandError
+    from .spec import SpecError
 
     return (RobotError, GainError, LawError, SubtaskError, UnknownLawError, TrajectoryError, ScenarioError,
             FileRefused, ExpressionError, ChannelError, WallError, SetupError, OperatorError, SpecError,
