@@ -57,15 +57,13 @@ class CompiledTaskLaw(KernelLaw):
         subtasks: Sequence[Subtask] = (),
         phi_hat0: Sequence[float] | None = None,
     ):
-        if robot.model_id < 0:
-            raise LawError(
-                f"{self.name} runs as a compiled kernel and needs a closed-form robot "
-                f"(omni, omni_2d, planar_rrr, planar_nlink), not {robot.name!r}"
-            )
         super().__init__(robot, gains)
         self.subtasks = tuple(subtasks)
         self.S = pack(self.subtasks, robot)
         self.lim = limits_array(robot)
+        # the compiled kernel on a closed-form robot; on any other (a URDF arm through
+        # pinocchio) compute() runs the NumPy reference, the same equations (tested equal)
+        self.compiled = robot.model_id >= 0
         self._pack()
         self.phi_hat0 = np.array(robot.phi if phi_hat0 is None else phi_hat0, float)
         if self.phi_hat0.shape != (robot.p,) or not np.all(np.isfinite(self.phi_hat0)):

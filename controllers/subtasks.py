@@ -153,9 +153,7 @@ class Manipulability(Subtask):
     target: float = 0.0
 
     def row(self, robot: Robot) -> np.ndarray:
-        if robot.model_id < 0:
-            raise SubtaskError(f"Manipulability needs a closed-form robot's dJ/dtheta, not {robot.name!r}")
-        if robot.m > 3:
+        if robot.m > 3:  # the kernel's row (a URDF arm evaluates reference(), with pinocchio's dJ/dt)
             raise SubtaskError(f"Manipulability supports m <= 3 task coordinates, got {robot.m}")
         return _row(L.MANIPULABILITY, [], self.target)
 

@@ -444,3 +444,63 @@ def test_the_sampled_loop_bound_lives_on_the_law():
     worst = float(warn.split("T = ")[1].split()[0])
     assert worst >= law.zoh_number(q, 1000.0) * (1 - 1e-3) and worst > 2.0
     assert sampled_gain_warning(rrr, NullSpaceLaw(rrr, {"Kr": 0.1}, [JointTarget(0, 0.5)]), q, 1000.0) is None
+
+
+# -- the Chapter 3-4 laws on a URDF arm (pinocchio) ------------------------------------------
+URDF_LAWS = [
+    ("ch3-emk", lambda rob: NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)])),
+    ("ch3-emk-3.17", lambda rob: NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0},
+                                              [JointEqualisation(1, 2, 0.1)], null_space="3.17")),
+    ("ch3-manipulability", lambda rob: NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0},
+                                                    [Manipulability(0.01)])),
+    ("ch3-adaptive", lambda rob: NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)],
+                                              adaptive=True)),
+    # (the laser tracer (4.28) needs the closed form's link lengths, which a URDF arm has not)
+    ("ch4", lambda rob: ExtendedJacobianLaw(rob, {"alpha": [3.0, 2.0, 1.0]}, [JointTarget(0, 0.5)])),
+    ("ch4-adaptive", lambda rob: ExtendedJacobianLaw(rob, {"alpha": [3.0, 2.0, 1.0]}, [JointLimitAvoidance()],
+                                                     adaptive=True)),
+]
+
+
+def _rrr_as_built():
+    """The closed-form RRR arm with the lumped parameters the URDF's physical ones imply (the
+    thesis's lumped values differ from them by a few percent, see tests/test_robots.py)."""
+    from robots.planar_rrr import PlanarRRR, lumped_from_physical, physical_parameters
+
+    ph = physical_parameters()
+    return PlanarRRR(phi_dyn=lumped_from_physical(ph["m"], ph["lc"], ph["I"]))
+
+
+@pytest.mark.parametrize("name,make", URDF_LAWS, ids=[n for n, _ in URDF_LAWS])
+def test_a_chapter_3_4_law_on_the_urdf_arm_is_the_law_on_the_closed_form_arm(name, make):
+    """The planar RRR arm as a URDF through pinocchio (planar_rrr_urdf: M, C, G, J and dJ/dt from
+    pinocchio, the law's NumPy reference) against the same arm in closed form (the compiled
+    kernel), at random states: the same torque and diagnostics, to the URDF's 9 printed digits.
+    An adaptive law's parameter vectors differ (pinocchio's 10 per body, the closed form's 7);
+    each starts from its arm's true parameters, where Y phi-hat = M r_a-dot + C r_a + G."""
+    rrr, u = _rrr_as_built(), get_robot("planar_rrr_urdf")
+    a, b = make(rrr), make(u)
+    assert a.compiled and not b.compiled  # the kernel, and the NumPy reference on pinocchio
+    traj = thesis_3_40() if name.startswith("ch3") else thesis_4_27()
+    for q, qd, t, _ in _states(8, seed=11):
+        ref = traj(t)
+        oa = a.compute(t, q, qd, ref, a.initial_state())
+        ob = b.compute(t, q, qd, ref, b.initial_state())
+        scale = max(1.0, np.abs(oa.tau).max())
+        assert np.abs(oa.tau - ob.tau).max() <= 1e-6 * scale, (name, oa.tau, ob.tau)
+        for key in ("e", "r", "ys"):
+            if key in oa.diag:
+                np.testing.assert_allclose(ob.diag[key], oa.diag[key], rtol=1e-7, atol=1e-10, err_msg=key)
+
+
+def test_ch3_runs_on_the_urdf_arm_as_on_the_closed_form_arm():
+    """0.5 s of the Chapter 3 exact-model law closed around each arm (the URDF arm's plant and
+    law through pinocchio, in the Python loop; the closed-form arm compiled): the same joint
+    trajectories, to the URDF's printed digits."""
+    u = get_robot("planar_rrr_urdf")
+    runs = [simulate(rob, NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)]),
+                     [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40()) for rob in (_rrr_as_built(), u)]
+    assert runs[0].info["engine"] == "compiled" and runs[1].info["engine"] == "python"
+    assert len(runs[1].t) == len(runs[0].t) > 100
+    assert np.abs(runs[0].q - runs[1].q).max() <= 1e-7
+    assert np.abs(runs[0].diag["e"] - runs[1].diag["e"]).max() <= 1e-7
