@@ -5,10 +5,14 @@ Use :func:`get_robot` to build a robot by name, :func:`available_robots` to list
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
-from . import _cache  # noqa: F401  (first: sets numba's cache directory)
+from . import (
+    _cache,  # noqa: F401  (first: sets numba's cache directory)
+    arms,
+)
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
 from .omni import Omni, Omni2D
 from .planar_nlink import PlanarNLink
@@ -22,6 +26,8 @@ _BUILTIN: dict[str, Callable[..., Robot]] = {
     "planar_nlink": PlanarNLink,
     "planar_rrr_urdf": lambda **kw: UrdfRobot(builtin_urdf("planar_rrr.urdf"), frame="tip", axes="xy", name="planar_rrr_urdf", **kw),
     "omni_urdf": lambda **kw: UrdfRobot(builtin_urdf("omni.urdf"), frame="tip", axes="xyz", name="omni_urdf", **kw),
+    # the arms labs own, from the example-robot-data package (robots.arms; pip install 'teletune[arms]')
+    **{name: functools.partial(arms.load, name) for name in arms.ARMS},
 }
 
 

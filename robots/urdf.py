@@ -43,9 +43,11 @@ class UrdfRobot(Robot):
         frame: str | None = None,
         axes: str = "xyz",
         fd: Vector | None = None,
-        regress_friction: bool = False,
+        regress_friction: bool | None = None,
         limits: Limits | None = None,
         name: str | None = None,
+        lock: tuple[str, ...] = (),
+        home: Vector | None = None,
     ):
         import pinocchio as pin
 
@@ -58,6 +60,14 @@ class UrdfRobot(Robot):
             # its message may quote the file: name the file and what was expected only
             raise RobotError(f"could not read URDF {path!r}: not a URDF pinocchio can parse "
                              f"({type(exc).__name__})") from None
+        self.lock = tuple(lock)
+        if self.lock:  # joints held at zero and taken out of the model (grippers, fingers)
+            names = list(self.model.names)
+            missing = [j for j in self.lock if j not in names]
+            if missing:
+                raise RobotError(f"lock = {missing}: not joints of {path}; joints: {', '.join(names[1:])}")
+            self.model = pin.buildReducedModel(self.model, [self.model.getJointId(j) for j in self.lock],
+                                               pin.neutral(self.model))
         if self.model.nq != self.model.nv:
             raise RobotError(f"{path}: only revolute/prismatic joints are supported (nq != nv)")
         self.data = self.model.createData()
@@ -97,17 +107,27 @@ class UrdfRobot(Robot):
             limits = Limits(q_min=lo, q_max=hi, tau_max=eff)
         if fd is None:
             fd = np.array(self.model.damping, float)
+        if regress_friction is None:  # a URDF that declares joint damping: F_d is part of phi (2.38)
+            regress_friction = bool(np.any(np.asarray(fd, float) != 0.0))
         super().__init__(phi_dyn, [], fd, regress_friction, limits)
+        self._home = None if home is None else _finite_vector("home", home, self.n, self.name)
 
     def replace(self, **changes: Any) -> Robot:
         if "phi_dyn" in changes or "phi_kin" in changes:
             raise RobotError("UrdfRobot parameters come from the URDF; edit the file instead")
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
-            fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name,
+            fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
+            home=self._home,
         )
         kw.update(changes)
         return UrdfRobot(**kw)
+
+    @property
+    def home(self) -> Array:
+        """The arm's home pose when one was given (a shipped arm's, robots.arms), else the
+        middle of each joint's range [rad] (n,)."""
+        return self._home.copy() if self._home is not None else super().home
 
     # -- model ------------------------------------------------------------------------------
     def fk(self, q: Array) -> Array:

@@ -76,7 +76,9 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
             pass
 
 BUILTIN = ["omni", "omni_2d", "planar_rrr", "planar_nlink"]
-ALL = [*BUILTIN, "planar_rrr_urdf", "omni_urdf"]
+#: the shipped arms (robots.arms, from example-robot-data: a test dependency)
+ARMS = ["panda", "xarm7", "ur5", "so101"]
+ALL = [*BUILTIN, "planar_rrr_urdf", "omni_urdf", *ARMS]
 
 
 def make(name):

@@ -504,3 +504,25 @@ def test_ch3_runs_on_the_urdf_arm_as_on_the_closed_form_arm():
     assert len(runs[1].t) == len(runs[0].t) > 100
     assert np.abs(runs[0].q - runs[1].q).max() <= 1e-7
     assert np.abs(runs[0].diag["e"] - runs[1].diag["e"]).max() <= 1e-7
+
+
+def test_ch4_tracks_a_3d_path_on_the_panda():
+    """examples/scenarios/ch4-panda-position.toml: the extended-Jacobian law (4.13) on the
+    7-DOF Panda (example-robot-data, through pinocchio), position in 3D with four joint-target
+    sub-tasks, sampled at 1 kHz: after 2 s the task error is below 1e-4 m, it never exceeds
+    5 mm, the sub-tasks hold (within 10 mrad, 1e-4 rad at the end), the torques stay inside the arm's limits, and the sampled loop
+    is well inside the zero-order-hold bound."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
+    sc = scenarios.with_overrides(scenarios.load(str(path)), ["duration=2.0"])
+    b = scenarios.build(sc)
+    assert b.robot.name == "panda" and (b.robot.n, b.robot.m) == (7, 3)
+    assert b.law.zoh_number(b.q0, 1000.0) < 0.5
+    res = simulate(b.robot, b.law, b.q0, b.qd0, **b.sim_kwargs())
+    e = np.linalg.norm(res.diag["e"], axis=1)
+    assert e[-1] < 1e-4 and e.max() < 5e-3, (e[-1], e.max())
+    ys = np.abs(res.diag["ys"])
+    assert ys.max() < 1e-2 and ys[-1].max() < 1e-4, (ys.max(), ys[-1])  # [rad]: 4 mrad at most, seen
+    assert np.all(np.abs(res.tau) <= b.robot.limits.tau_max)
+    assert np.abs(res.x[-1] - b.robot.fk(b.q0)).max() > 1e-3  # it moved along the path

@@ -41,15 +41,18 @@ def states(robot):
 
 @pytest.mark.parametrize("name", ALL)
 def test_property4_skew(name):
-    """Mdot - 2C skew-symmetric (2.37); Mdot from central differences of M."""
+    """Mdot - 2C skew-symmetric (2.37); Mdot from fourth-order central differences of M (the
+    second-order ones with h = 1e-6 left 1e-9 of truncation and rounding on the 7-DOF arms;
+    these leave about 1e-11)."""
     robot = ROBOTS[name]
 
     @PROPERTY
     @given(states(robot))
     def check(s):
         q, qd, _, _ = s
-        h = 1e-6
-        Mdot = (robot.mass(q + h * qd) - robot.mass(q - h * qd)) / (2 * h)
+        h = 1e-4
+        M = lambda k: robot.mass(q + k * h * qd)  # noqa: E731
+        Mdot = (M(-2) - 8 * M(-1) + 8 * M(1) - M(2)) / (12 * h)
         S = Mdot - 2 * robot.coriolis(q, qd)
         scale = max(1.0, np.abs(Mdot).max())
         assert np.abs(S + S.T).max() < 1e-9 * scale
@@ -257,3 +260,37 @@ def test_limit_error_names_joint_value_and_limits():
 def test_non_finite_or_misshaped_state_rejected(bad):
     with pytest.raises(ValueError, match="q"):
         PlanarRRR().check_within_limits(bad)
+
+
+def test_the_shipped_arms_have_their_models_limits_and_home_pose():
+    """Panda, xArm7 (7 joints), UR5 (6) and SO-101 (5: the gripper locked out) from
+    example-robot-data: the joints named as in their URDFs, the fingers and gripper gone,
+    limits and torque limits from the URDFs, the home pose inside the limits and away from a
+    singularity (the task Jacobian's smallest singular value > 0.05 m)."""
+    from robots import arms
+
+    want = {"panda": (7, "panda_joint7", 87.0), "xarm7": (7, "joint7", 50.0), "ur5": (6, "wrist_3_joint", 150.0),
+            "so101": (5, "wrist_roll", 10.0)}
+    for name, (n, last, tau0) in want.items():
+        r = get_robot(name)
+        assert (r.n, r.m, r.joint_names[-1]) == (n, 3, last), name
+        assert not set(arms.ARMS[name].lock) & set(r.joint_names)
+        assert r.limits.tau_max[0] == tau0 and np.all(np.isfinite(r.limits.q_min)) and np.all(r.limits.q_min < r.limits.q_max)
+        q = r.home
+        assert q.shape == (n,) and np.all((q > r.limits.q_min) & (q < r.limits.q_max)), name
+        assert np.linalg.svd(r.jacobian(q), compute_uv=False).min() > 0.05, name
+        assert arms.urdf_path(name).is_file() and r.describe()["name"] == name
+
+
+def test_a_shipped_arm_without_its_package_names_the_install_command(monkeypatch):
+    from importlib import metadata
+
+    from robots import RobotError, arms
+
+    def missing(name):
+        raise metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(metadata, "distribution", missing)
+    with pytest.raises(RobotError, match=r"pip install 'teletune\[arms\]'"):
+        get_robot("panda")
+    assert not arms.installed()
