@@ -426,7 +426,7 @@ def test_the_sampled_loop_bound_lives_on_the_law():
     Chapter 3 law, K_d of joint PD), from live gains where given; none for a law without one.
     The command line's warning is the worst of it over the joint range."""
     from controllers import JointPD, ZeroTorque
-    from teletune.cli import sampled_gain_warning
+    from teletune.run_command import sampled_gain_warning
 
     rrr = get_robot("planar_rrr")
     q = np.array([0.3, 1.1, -0.4])
