@@ -10,7 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import (
-    _cache,  # noqa: F401  (first: sets numba's cache directory)
+    _cache,  # noqa: F401  (first: sets the compiled code's cache directory)
     arms,
 )
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
