@@ -106,8 +106,8 @@ def heavy_reader(ring_name: str, stop: mp.Event) -> None:
 
 
 def run_worker(duration: float, rate: float, mode: str, scenario: str = "ch7-teleop") -> dict:
+    from server.realtime.handle import CommandQueueFull, WorkerHandle
     from server.realtime.recorder import Recorder, loop_stats
-    from server.realtime.worker import CommandQueueFull, WorkerHandle
 
     h = WorkerHandle({"scenario": scenario, "duration": duration, "rate": rate, "compiled_loop": mode != "python_loop",
                       "miss_run_limit": 100000})

@@ -1,5 +1,5 @@
 """Start-to-first-tick of a realtime worker: a new process (cold) against one spawned ahead
-(warm, :class:`server.realtime.worker.WarmWorker`), interleaved in the same run.
+(warm, :class:`server.realtime.handle.WarmWorker`), interleaved in the same run.
 
 Measured from the moment a caller with a validated spec asks for a worker (``WorkerHandle``:
 the parent's probe, the spawn or the hand-over, the worker's build and warm-up ticks) to the
@@ -18,7 +18,7 @@ import time
 
 
 def _first_tick(spec: dict, warm=None) -> float:
-    from server.realtime.worker import WorkerHandle
+    from server.realtime.handle import WorkerHandle
 
     t0 = time.perf_counter()
     h = WorkerHandle(spec, warm=warm)
@@ -34,7 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
-    from server.realtime.worker import WarmWorker
+    from server.realtime.handle import WarmWorker
 
     scenarios_ = ("ch3-emk-nullspace", "ch7-teleop-offset", "ch8-teleop-redundant")
     _first_tick({"scenario": scenarios_[0], "duration": 0.2})  # the parent's own imports, out of the figures

@@ -144,9 +144,9 @@ def _teleop_on_the_omni(fake_lib, out, wall=None, seconds=4.0):
     """ch7-teleop-offset with the master on the stand-in Omni (held by FAKE_HD_HAND) and
     optionally a wall given to the worker right after the start; the recorded rows."""
     from server.realtime import messages as msg
+    from server.realtime.handle import WorkerHandle
     from server.realtime.recorder import Recorder
     from server.realtime.spec import WorkerConfig
-    from server.realtime.worker import WorkerHandle
 
     # the Omni's force limit off: it would clip the gravity compensation and the reflected force
     # together at 0.88 N (tested in tests/test_worker.py)
@@ -230,8 +230,8 @@ def test_commands_reach_an_omni_worker_and_a_stop_zeroes_the_device_within_10_ms
     last frame that committed a non-zero torque (FAKE_HD_LOG) comes at most 10 ms after the
     request, and the device was last sent zero."""
     from server.realtime import messages as msg
+    from server.realtime.handle import WorkerHandle
     from server.realtime.spec import WorkerConfig
-    from server.realtime.worker import WorkerHandle
 
     log = tmp_path / "hd.log"
     monkeypatch.setenv("FAKE_HD_LOG", str(log))
@@ -600,9 +600,9 @@ def test_chapter_7_runs_on_two_stand_in_omnis_each_with_its_own_current_device(f
     each device had its own frames with no frame on a device that was not current, and both
     were sent zero before the scheduler stopped once. A spec with walls around a real slave,
     or with two names for one arm, is refused naming why."""
+    from server.realtime.handle import WorkerHandle
     from server.realtime.recorder import Recorder
     from server.realtime.spec import ExperimentSpec, WorkerConfig
-    from server.realtime.worker import WorkerHandle
 
     log = tmp_path / "hd.log"
     for k, v in {"FAKE_HD_HAND": "0.5", "FAKE_HD_LOG": str(log), "FAKE_HD_ANGLES_Left": "0.0,0.26,-0.37",

@@ -115,9 +115,9 @@ def test_one_realtime_session_per_device(tmp_path):
 
 
 def test_a_warm_worker_runs_the_spec_it_is_given(tmp_path):
-    """A worker spawned ahead (server.realtime.worker.WarmWorker) imports and loads the compiled code
+    """A worker spawned ahead (server.realtime.handle.WarmWorker) imports and loads the compiled code
     first, then runs whatever spec it gets, like a new one; it serves one run only."""
-    from server.realtime.worker import WarmWorker, WorkerHandle
+    from server.realtime.handle import WarmWorker, WorkerHandle
 
     warm = WarmWorker()
     try:

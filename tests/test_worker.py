@@ -15,11 +15,11 @@ from controllers import GainError
 from server.realtime import messages as msg
 from server.realtime import telemetry
 from server.realtime.cpus import usable_cpus
+from server.realtime.handle import CommandError, CommandQueueFull, WorkerError, WorkerHandle
 from server.realtime.recorder import Recorder, loop_stats
 from server.realtime.rt import DeadlineClock
 from server.realtime.safety import ForceLimit, Safety
 from server.realtime.spec import ExperimentSpec, WorkerConfig
-from server.realtime.worker import CommandError, CommandQueueFull, WorkerError, WorkerHandle
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 if HERE not in sys.path:  # faulty_laws, for the law_wrapper tests (the spawned worker inherits sys.path)
@@ -335,7 +335,7 @@ PARENT = """
 import os, sys, time
 sys.path.insert(0, {here!r})
 from server.realtime.spec import ExperimentSpec, WorkerConfig
-from server.realtime.worker import WorkerHandle
+from server.realtime.handle import WorkerHandle
 spec = {spec!r}
 h = WorkerHandle(spec, WorkerConfig(libhd=spec.pop("libhd", None)))
 h.start()
@@ -1133,7 +1133,7 @@ def test_a_second_worker_pins_the_same_cpu_and_the_parent_stays_off_it(tmp_path)
     # a fresh process on all of the CPUs: this one's set was narrowed by the workers of the tests before
     code = (
         "import os, sys\n"
-        "from server.realtime.worker import WorkerHandle\n"
+        "from server.realtime.handle import WorkerHandle\n"
         "got = []\n"
         "for _ in range(2):\n"
         "    h = WorkerHandle({'scenario': 'ch7-teleop-offset', 'duration': 0.05, 'miss_run_limit': 500})\n"

@@ -1,6 +1,6 @@
 """The CPUs a realtime worker may pin itself to.
 
-The server moves itself off a running worker's CPU (``server.realtime.worker.WorkerHandle._leave_cpu``),
+The server moves itself off a running worker's CPU (``server.realtime.handle.WorkerHandle._leave_cpu``),
 and a process inherits its parent's CPU set: a second worker started from that server would
 see only the server's CPU, and pin itself there, beside the server, leaving its own CPU idle.
 So the first process that imports this module notes its CPUs in the environment

@@ -3,7 +3,7 @@
 Commands (parent to worker, through the bounded command queue; also the REST bodies):
 
 * :class:`SetGains` ``values`` by name, validated against the law's gain schema before they
-  are queued (:meth:`server.realtime.worker.WorkerHandle.send`), applied bumplessly (rate limit);
+  are queued (:meth:`server.realtime.handle.WorkerHandle.send`), applied bumplessly (rate limit);
 * :class:`Pause`, :class:`Resume`, :class:`Stop`, :class:`ResetFault`;
 * :class:`WallAdd` (a :data:`sim.environment.WallModel`), :class:`WallUpdate` (some of a wall's
   fields), :class:`WallRemove`;
@@ -114,7 +114,7 @@ class Warming(_Message):
     """The worker has built its experiment and opened its devices, and now loads its compiled
     code: from the kernel cache in about a second, or, the first time a law and robot run on this
     machine (or after an edit of the kernels), compiling it, which takes minutes. The parent
-    waits for that without its start timeout (:attr:`server.realtime.worker.WorkerHandle.warming_since`)."""
+    waits for that without its start timeout (:attr:`server.realtime.handle.WorkerHandle.warming_since`)."""
 
     type: Literal["warming"] = "warming"
 

@@ -1,7 +1,7 @@
 """Sessions: one running realtime experiment each, and the manager that holds a process's sessions.
 
 A :class:`Session` owns everything of one run in the realtime worker: the
-:class:`server.realtime.worker.WorkerHandle`, the :class:`server.realtime.recorder.Recorder` writing its
+:class:`server.realtime.handle.WorkerHandle`, the :class:`server.realtime.recorder.Recorder` writing its
 telemetry to disk, the live loop statistics, the event pump (faults, holds, applied and
 rejected commands) and, at the end, the summary (the keys of ``teletune run --realtime
 --json``, its ``loop`` statistics among them), also written as ``summary.json``. The command
@@ -24,10 +24,10 @@ from typing import Any
 import numpy as np
 
 from . import messages as msg
+from .handle import WarmWorker, WorkerHandle
 from .recorder import LiveStats, Recorder, loop_stats
 from .spec import ExperimentSpec, SpecError, WorkerConfig, device_units
 from .telemetry import Layout
-from .worker import WarmWorker, WorkerHandle
 
 #: how many stalls a session keeps (the newest)
 STALLS_KEPT = 100
@@ -137,7 +137,7 @@ class Session:
         return self.handle.alive
 
     def send(self, cmd: msg.Command | dict[str, Any]) -> int:
-        """Validate and queue a command (see :meth:`server.realtime.worker.WorkerHandle.send`)."""
+        """Validate and queue a command (see :meth:`server.realtime.handle.WorkerHandle.send`)."""
         return self.handle.send(cmd)
 
     def heartbeat(self) -> None:
@@ -267,7 +267,7 @@ def realtime_metrics(rows: np.ndarray, layout: Layout, kind: str) -> dict[str, A
 
 class SessionManager:
     """The sessions of one process, by id; one running realtime session per device. With
-    ``warm``, a :class:`server.realtime.worker.WarmWorker` is kept ready, so a start does not wait for a
+    ``warm``, a :class:`server.realtime.handle.WarmWorker` is kept ready, so a start does not wait for a
     new process to import and load the compiled code (the next one is spawned at once)."""
 
     def __init__(self, warm: bool = False) -> None:
