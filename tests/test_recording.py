@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from server.realtime.telemetry import Layout
-from server.store import recording
+from server.store import exports, recording
 
 LAYOUT = Layout([("t", 1), ("q", 3), ("tau", 3), ("diag.e", 2)])
 START = 1_765_000_000_000_000_000
@@ -86,38 +86,38 @@ def test_exports_agree_with_the_recording(rec, tmp_path):
     expect[8, 3] = np.nan
     w = (data[:, 0] >= 0.5) & (data[:, 0] <= 1.25)
 
-    csv = b"".join(recording.export(path, "csv", ["tau"], 0.5, 1.25)).decode().splitlines()
+    csv = b"".join(exports.export(path, "csv", ["tau"], 0.5, 1.25)).decode().splitlines()
     assert csv[0] == "t,tau.0,tau.1,tau.2"
     got = np.array([[float(v) for v in line.split(",")] for line in csv[1:]])
     assert np.array_equal(got, expect[w][:, [0, 4, 5, 6]])
 
-    (tmp_path / "x.mat").write_bytes(b"".join(recording.export(path, "mat", ["q", "diag.e.1"])))
+    (tmp_path / "x.mat").write_bytes(b"".join(exports.export(path, "mat", ["q", "diag.e.1"])))
     m = scipy.io.loadmat(tmp_path / "x.mat")
     assert sorted(k for k in m if not k.startswith("__")) == ["diag_e_1", "q_0", "q_1", "q_2", "t"]
     assert np.array_equal(m["q_1"][:, 0], expect[:, 2], equal_nan=True)
     assert np.array_equal(m["diag_e_1"][:, 0], expect[:, 8])
 
-    table = pq.read_table(io.BytesIO(b"".join(recording.export(path, "parquet"))))
+    table = pq.read_table(io.BytesIO(b"".join(exports.export(path, "parquet"))))
     assert table.column_names == LAYOUT.names()
     assert np.array_equal(table.column("tau.2").to_numpy(), expect[:, 6])
 
-    j = json.loads(b"".join(recording.export(path, "json", ["q.0"], None, 0.002)))
+    j = json.loads(b"".join(exports.export(path, "json", ["q.0"], None, 0.002)))
     assert j == {"columns": ["t", "q.0"], "rows": [[0.0, data[0, 1]], [0.001, data[1, 1]], [0.002, data[2, 1]]]}
 
     window = tmp_path / "w.mcap"
-    window.write_bytes(b"".join(recording.export(path, "mcap", ["q"], 1.0, 1.01)))
+    window.write_bytes(b"".join(exports.export(path, "mcap", ["q"], 1.0, 1.01)))
     assert recording.info(window).layout == Layout([("t", 1), ("q", 3)])
     assert np.array_equal(recording.read_all(window), expect[1000:1011, :4])
-    whole = b"".join(recording.export(path, "mcap"))
+    whole = b"".join(exports.export(path, "mcap"))
     assert whole == path.read_bytes()
 
 
 def test_bad_export_requests_name_what_is_allowed(rec):
     path, _ = rec
     with pytest.raises(KeyError, match=r"'x' is not a recorded signal; signals: t, q, tau, diag\.e"):
-        list(recording.export(path, "csv", ["x"]))
+        list(exports.export(path, "csv", ["x"]))
     with pytest.raises(ValueError, match="format = 'xls'; allowed: mcap, csv, mat, parquet, json"):
-        list(recording.export(path, "xls"))
+        list(exports.export(path, "xls"))
 
 
 def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(tmp_path):

@@ -30,7 +30,7 @@ from ..realtime import messages as msg
 from ..realtime.inputs import input_errors
 from ..realtime.session import DeviceBusy, Session, SessionManager
 from ..realtime.spec import ExperimentSpec, WorkerConfig
-from ..store import ACTIVE, INTERRUPTED, ExperimentRow, Store, recording, utcnow
+from ..store import ACTIVE, INTERRUPTED, ExperimentRow, Store, exports, recording, utcnow
 from ..store import NotFound as StoreNotFound
 from .commands import LiveCommands
 from .errors import BadRequest, Conflict, NotFound, Unavailable
@@ -390,7 +390,7 @@ class Lab(LiveCommands):
         try:
             rec = recording.info(path)
             recording.select(rec.layout, signals)
-            return recording.export(path, fmt, signals, t0, t1)
+            return exports.export(path, fmt, signals, t0, t1)
         except recording.RecordingError as exc:
             raise BadRequest(str(exc)) from None
 
