@@ -36,6 +36,24 @@ def available_robots() -> list[str]:
     return [*list(_BUILTIN), "urdf:PATH"]
 
 
+def describe_all() -> list[dict[str, Any]]:
+    """Every robot's :meth:`Robot.describe` row, for listings (``teletune robots``, ``GET
+    /api/robots``); ``urdf:PATH``, and a shipped arm whose package is not installed, get their
+    name and a description only (the latter naming the command that installs it)."""
+    rows: list[dict[str, Any]] = []
+    for name in available_robots():
+        if name == "urdf:PATH":
+            rows.append({"name": name, "description": "any URDF file through pinocchio (urdf:PATH)"})
+            continue
+        try:
+            rows.append(get_robot(name).describe())
+        except RobotError as exc:
+            if name not in arms.ARMS:
+                raise
+            rows.append({"name": name, "description": f"{arms.ARMS[name].description}: {exc}"})
+    return rows
+
+
 def get_robot(name: str, **options: Any) -> Robot:
     """Build a robot by name.
 
@@ -55,5 +73,5 @@ def get_robot(name: str, **options: Any) -> Robot:
 __all__ = [
     "JointLimitError", "Limits", "Omni", "Omni2D", "PlanarNLink", "PlanarRRR", "Robot",
     "RobotError", "ShapeError", "UnknownRobotError", "UrdfRobot", "available_robots",
-    "builtin_urdf", "get_robot",
+    "builtin_urdf", "describe_all", "get_robot",
 ]

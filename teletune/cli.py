@@ -29,14 +29,9 @@ from .tool_commands import cmd_batch, cmd_omni_check, cmd_precompile
 
 
 def _cmd_robots(args: argparse.Namespace) -> int:
-    from robots import available_robots, get_robot
+    from robots import describe_all
 
-    rows: list[dict] = []
-    for name in available_robots():
-        if name == "urdf:PATH":
-            rows.append({"name": name, "description": "any URDF file through pinocchio"})
-            continue
-        rows.append(get_robot(name).describe())
+    rows = describe_all()
     if args.json:
         print(json.dumps(rows))
     else:

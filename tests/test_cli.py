@@ -323,10 +323,12 @@ def test_robots_lists_every_robot_with_its_dimensions():
     p = teletune("robots", "--json")
     assert p.returncode == 0, p.stderr
     rows = {r["name"]: r for r in json.loads(p.stdout)}
-    assert set(rows) == {"omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf", "urdf:PATH"}
+    assert set(rows) == {"omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf", "urdf:PATH",
+                         "panda", "xarm7", "ur5", "so101"}
     dims = {name: (r["n"], r["m"]) for name, r in rows.items() if "n" in r}
     assert dims["omni"] == (3, 3) and dims["omni_2d"] == (2, 2) and dims["planar_rrr"] == (3, 2)
     assert dims["planar_rrr_urdf"] == (3, 2) and dims["omni_urdf"] == (3, 3)
+    assert dims["panda"] == (7, 3) and dims["xarm7"] == (7, 3) and dims["ur5"] == (6, 3) and dims["so101"] == (5, 3)
     assert rows["planar_rrr"]["q_min"] == pytest.approx([-3.141592653589793, -2.8, -2.8]) and len(rows["omni"]["phi"]) == 10
     plain = teletune("robots")
     assert plain.returncode == 0, plain.stderr

@@ -134,5 +134,8 @@ def test_manipulability_value():
     ys, _ = ST.evaluate([ST.Manipulability(0.0)], r, q)
     J = r.jacobian(q)
     assert ys[0] == pytest.approx(np.sqrt(np.linalg.det(J @ J.T)), rel=1e-12)
-    with pytest.raises(ST.SubtaskError, match="closed-form"):
-        ST.evaluate([ST.Manipulability()], get_robot("planar_rrr_urdf"), q)
+    # on the URDF arm (pinocchio's J and dJ/dt, the NumPy reference): the same value and gradient
+    ys_u, js_u = ST.evaluate([ST.Manipulability(0.0)], get_robot("planar_rrr_urdf"), q)
+    ys_c, js_c = ST.evaluate([ST.Manipulability(0.0)], r, q)
+    assert ys_u[0] == pytest.approx(ys_c[0], rel=1e-9)
+    np.testing.assert_allclose(js_u, js_c, rtol=1e-7, atol=1e-12)

@@ -46,19 +46,12 @@ def landing() -> HTMLResponse:
 @router.get("/api/robots", response_model=list[m.Robot], response_model_exclude_unset=True)
 def robots() -> list[dict[str, Any]]:
     """Every robot model: joints, task, parameters and limits; ``urdf:PATH`` for a URDF file."""
-    from robots import RobotError, arms, available_robots, get_robot
+    from robots import describe_all
 
-    rows: list[dict[str, Any]] = []
-    for name in available_robots():
-        if name == "urdf:PATH":
-            rows.append({"name": name, "description": "a URDF file in the server's data directory, through pinocchio"})
-            continue
-        try:
-            rows.append(get_robot(name).describe())
-        except RobotError as exc:  # a shipped arm without its package: listed, with the command that adds it
-            if name not in arms.ARMS:
-                raise
-            rows.append({"name": name, "description": f"{arms.ARMS[name].description}: {exc}"})
+    rows = describe_all()
+    for r in rows:
+        if r["name"] == "urdf:PATH":  # over REST: a file the server may open, inside its data directory
+            r["description"] = "a URDF file in the server's data directory, through pinocchio"
     return rows
 
 
