@@ -5,7 +5,9 @@ is the position of one frame (default: the last frame of the model) in the world
 to the chosen axes (e.g. ``"xy"`` for a planar arm). It runs on the general (Python) path of the
 simulator: no compiled kernels.
 
-Coriolis matrix and regressor use the Christoffel form, as the closed-form robots do. Since
+Coriolis matrix and regressor use the Christoffel form, as the closed-form robots do (C from
+pinocchio's ``computeCoriolisMatrix``, which is that form; the polarization below is kept as its
+reference). Since
 ``h(w) = C(q, w) w`` is the unique quadratic velocity term (RNEA with zero acceleration, minus
 gravity) and the Christoffel form is symmetric bilinear (Property 7, (2.43)), polarization gives
 ``C(q, qd) v = (h(qd + v) - h(qd - v)) / 4`` exactly. The regressor of (2.38) is
@@ -158,6 +160,14 @@ class UrdfRobot(Robot):
         return np.array(self._pin.rnea(self.model, self.data, q, w, np.zeros(self.n)))
 
     def coriolis(self, q: Array, qd: Array) -> Array:
+        """The Christoffel-form C(q, qd) (n, n): pinocchio's ``computeCoriolisMatrix``, which is
+        that form (equal to the polarization below to rounding, tests/test_robots.py) and one
+        pass instead of 2n RNEA calls (about 5 us against 55 us on the UR5 here)."""
+        return np.array(self._pin.computeCoriolisMatrix(self.model, self.data, _c(q), _c(qd)))
+
+    def coriolis_polarized(self, q: Array, qd: Array) -> Array:
+        """C(q, qd) by polarization of h(w) = C(q, w) w (module docstring): column j is
+        (h(qd + e_j) - h(qd - e_j)) / 4, from RNEA; the reference :meth:`coriolis` is tested against."""
         q, qd = _c(q), _c(qd)
         C = np.empty((self.n, self.n))
         for j in range(self.n):

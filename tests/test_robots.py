@@ -294,3 +294,13 @@ def test_a_shipped_arm_without_its_package_names_the_install_command(monkeypatch
     with pytest.raises(RobotError, match=r"pip install 'teletune\[arms\]'"):
         get_robot("panda")
     assert not arms.installed()
+
+
+@pytest.mark.parametrize("name", ["planar_rrr_urdf", "omni_urdf", "panda", "ur5", "so101"])
+def test_pinocchio_coriolis_is_the_christoffel_form(name):
+    """The URDF arms' C (pinocchio's computeCoriolisMatrix) equals the Christoffel form built by
+    polarization of h(w) = C(q, w) w from RNEA, at random states (the form the regressor uses)."""
+    r = get_robot(name)
+    for q, qd, *_ in random_states(r, 20, seed=21):
+        C, Cp = r.coriolis(q, qd), r.coriolis_polarized(q, qd)
+        assert np.abs(C - Cp).max() <= 1e-12 * max(1.0, np.abs(Cp).max())
