@@ -259,7 +259,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
         session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
                           WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
-    except INPUT_ERRORS as exc:
+    except (*INPUT_ERRORS, DeviceUnavailable) as exc:  # the parent's build opens no device, but checks it
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
     try:

@@ -467,3 +467,14 @@ def test_precompile_only_the_jobs_named_and_their_errors(tmp_path):
     assert p.returncode == 2 and "--only 'loops:ch3-emk': allowed: loop:ID or offline:ID" in p.stderr
     p = teletune("precompile", "--only", "loop:ch9")
     assert p.returncode == 2 and "unknown scenario 'ch9'" in p.stderr and "ch8-teleop-redundant" in p.stderr
+
+
+def test_a_realtime_run_on_a_urdf_arm_is_refused_with_what_to_do(tmp_path):
+    """The realtime worker's simulated device needs a closed-form robot: a URDF arm there is
+    exit code 2 and a message saying so and how to run it (offline), not a traceback."""
+    p = teletune("run", "ch3-emk", "--set", "robot=planar_rrr_urdf", "--realtime", "--duration", "0.5",
+                 "--out", str(tmp_path))
+    rc, err = p.returncode, p.stderr
+    assert rc == 2, err
+    assert "closed-form robot" in err and "'planar_rrr_urdf'" in err and "without --realtime" in err, err
+    assert "Traceback" not in err
