@@ -252,6 +252,8 @@ def _run_realtime(args: argparse.Namespace) -> int:
     from server.realtime.spec import ExperimentSpec, WorkerConfig
     from server.realtime.worker import WorkerError
 
+    # bad input, and a device the scenario cannot run on (the parent's build opens none, but checks it)
+    refused: tuple[type[Exception], ...] = (*INPUT_ERRORS, DeviceUnavailable)
     try:
         sc = _load(args, [])
         rate = args.rate or (sc.rate if sc.kind == "teleop" else 1000.0)
@@ -259,7 +261,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
         session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
                           WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
-    except (*INPUT_ERRORS, DeviceUnavailable) as exc:  # the parent's build opens no device, but checks it
+    except refused as exc:
         print(f"teletune run: {exc}", file=sys.stderr)
         return 2
     try:
