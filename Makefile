@@ -49,12 +49,14 @@ system-test-deps:
 # "realtime" group of tests/conftest.py), the CPU-only modules in the other.
 # The browser tests run in a pytest process of their own, after the rest: in one process after
 # the other modules their first pages failed now and then (cause open, see docs/testing.md);
-# alone they passed every time here. Both parts always run; either failing fails the target.
+# alone they passed every time here. Then the docs site (--strict) and the lint (ruff, mypy), so
+# that CI checks them too. Every step always runs; any failing fails the target.
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
 	$(PY) -m pytest -n $(TEST_JOBS) --dist loadgroup --ignore=tests/test_dashboard.py; a=$$?; \
 	$(PY) -m pytest tests/test_dashboard.py; b=$$?; \
 	$(MAKE) --no-print-directory docs; c=$$?; \
-	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0
+	$(MAKE) --no-print-directory lint; d=$$?; \
+	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0 -a $$d -eq 0
 
 # The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference
 # fails the build (make test runs it, so CI does). The equations page must be current.
