@@ -212,6 +212,24 @@ def test_bad_input_is_refused_naming_field_value_and_range_and_changes_nothing(s
     assert c.get("/api/experiments").json()["total"] == before  # a rejected request changes nothing
 
 
+def test_a_realtime_experiment_on_a_urdf_arm_is_refused_at_creation_and_runs_offline(server):
+    """The realtime worker's simulated device needs a closed-form robot: a realtime experiment
+    on a URDF arm is a 422 at creation naming the robot and what to do (nothing stored), and
+    the same scenario runs as a simulate experiment (the law's NumPy reference on pinocchio)."""
+    c = server.client
+    before = c.get("/api/experiments").json()["total"]
+    body = {"scenario": "ch3-emk", "overrides": {"robot": "planar_rrr_urdf"}, "duration_s": 0.3}
+    r = c.post("/api/experiments", json={**body, "mode": "realtime"})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert "'planar_rrr_urdf'" in d["message"] and "mode = simulate" in d["message"] and d["field"] == "mode", d
+    assert c.get("/api/experiments").json()["total"] == before
+    eid = c.post("/api/experiments", json=body).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    done = wait_status(c, eid)
+    assert done["status"] == "finished" and done["metrics"]["e_final"] < 0.05, done
+
+
 def test_the_host_header_is_checked_against_dns_rebinding(server):
     r = httpx.get(server.url + "/api/health", headers={"Host": "evil.example:80"})
     assert r.status_code == 421 and "not a name this server is bound to" in r.text
