@@ -36,14 +36,14 @@ def available_robots() -> list[str]:
     return [*list(_BUILTIN), "urdf:PATH"]
 
 
-def describe_all() -> list[dict[str, Any]]:
+def describe_all(urdf: str = "any URDF file through pinocchio (urdf:PATH)") -> list[dict[str, Any]]:
     """Every robot's :meth:`Robot.describe` row, for listings (``teletune robots``, ``GET
-    /api/robots``); ``urdf:PATH``, and a shipped arm whose package is not installed, get their
+    /api/robots``); ``urdf:PATH`` (described as ``urdf``), and a shipped arm whose package is not installed, get their
     name and a description only (the latter naming the command that installs it)."""
     rows: list[dict[str, Any]] = []
     for name in available_robots():
         if name == "urdf:PATH":
-            rows.append({"name": name, "description": "any URDF file through pinocchio (urdf:PATH)"})
+            rows.append({"name": name, "description": urdf})
             continue
         try:
             rows.append(get_robot(name).describe())

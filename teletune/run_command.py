@@ -149,7 +149,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if isinstance(built, scenarios.TeleopSetup):
         return _run_teleop(args, sc, built)
     from scenarios.run import arm_summary  # after the input is checked: these load the kernels
-    from sim import SimulationError, simulate
+    from sim import simulate
 
     robot, law, kw = built.robot, built.law, built.sim_kwargs()
     if kw["mode"] == "sampled":
@@ -158,21 +158,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(warn, file=sys.stderr)
     bar, progress = progress_bar(sc.id, disable=args.json)
 
-    t0 = time.perf_counter()
-    failed = None
-    res: Any = None
-    try:
-        res = simulate(built.plant, law, built.q0, built.qd0, progress=progress, **kw)
-    except SimulationError as exc:
-        failed, res = exc, exc.result
-    except ValueError as exc:
-        bar.leave = False  # a refused run leaves no bar behind
-        bar.close()
-        print(f"teletune run: {exc}", file=sys.stderr)
+    ran = _under_bar(bar, lambda: simulate(built.plant, law, built.q0, built.qd0, progress=progress, **kw))
+    if ran is None:
         return 2
-    finally:
-        bar.close()  # always: a bar left open leaves its line without a newline
-    wall = time.perf_counter() - t0
+    res, failed, wall = ran
     out = Path(args.out or f"out/{sc.id}")
 
     def figures() -> list[Path]:  # matplotlib is loaded only for a run that has figures to draw
@@ -198,7 +187,6 @@ ZOH_WARN = 1.5
 
 def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
     from scenarios.run import teleop_summary
-    from sim import SimulationError
     from sim.teleop import simulate_teleop
 
     setup, law = built.teleop, built.law
@@ -208,21 +196,10 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
               f"the sampled loop is near or beyond what a zero-order hold can hold; expect divergence. "
               f"Lower K_v or raise the rate.", file=sys.stderr)
     bar, progress = progress_bar(sc.id, disable=args.json)
-    t0 = time.perf_counter()
-    failed = None
-    res: Any = None
-    try:
-        res = simulate_teleop(setup, built.q0, duration=built.duration, progress=progress)
-    except SimulationError as exc:
-        failed, res = exc, exc.result
-    except ValueError as exc:
-        bar.leave = False  # a refused run leaves no bar behind
-        bar.close()
-        print(f"teletune run: {exc}", file=sys.stderr)
+    ran = _under_bar(bar, lambda: simulate_teleop(setup, built.q0, duration=built.duration, progress=progress))
+    if ran is None:
         return 2
-    finally:
-        bar.close()
-    wall = time.perf_counter() - t0
+    res, failed, wall = ran
     out = Path(args.out or f"out/{sc.id}")
 
     def figures() -> list[Path]:
@@ -240,6 +217,26 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
                    f"g final {'-' if g is None else f'{g:.3g}'}, contact force max {summary['f_contact_max']:.3g} N, "
                    f"energy in: operator {summary['energy_operator']:.3g} J, environment {summary['energy_environment']:.3g} J; "
                    f"{summary['steps']} samples in {wall:.2f} s")
+
+
+def _under_bar(bar: Any, run: Any) -> tuple[Any, Exception | None, float] | None:
+    """``run()`` under its progress bar: (the result, the SimulationError that cut it short or
+    None, the wall time [s]); None when the run was refused (the message printed, exit code 2).
+    The bar is closed either way (one left open leaves its line without a newline)."""
+    from sim import SimulationError
+
+    t0 = time.perf_counter()
+    try:
+        return run(), None, time.perf_counter() - t0
+    except SimulationError as exc:
+        return exc.result, exc, time.perf_counter() - t0
+    except ValueError as exc:
+        bar.leave = False  # a refused run leaves no bar behind
+        bar.close()
+        print(f"teletune run: {exc}", file=sys.stderr)
+        return None
+    finally:
+        bar.close()
 
 
 def _run_realtime(args: argparse.Namespace) -> int:

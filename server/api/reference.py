@@ -48,11 +48,8 @@ def robots() -> list[dict[str, Any]]:
     """Every robot model: joints, task, parameters and limits; ``urdf:PATH`` for a URDF file."""
     from robots import describe_all
 
-    rows = describe_all()
-    for r in rows:
-        if r["name"] == "urdf:PATH":  # over REST: a file the server may open, inside its data directory
-            r["description"] = "a URDF file in the server's data directory, through pinocchio"
-    return rows
+    # over REST: a file the server may open, inside its data directory
+    return describe_all(urdf="a URDF file in the server's data directory, through pinocchio")
 
 
 @router.get("/api/controllers", response_model=list[m.Controller], response_model_exclude_unset=True)
