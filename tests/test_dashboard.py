@@ -323,12 +323,17 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
 
 
 def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
-    """Kr[1] typed into the slider's box (0.5 -> 1): the REST experiment shows it, and the
-    recorded torque of joint 1 steps by dKr r_1 at the tick the worker applied it from ((3.9):
-    tau = ... + K_r r), on top of the smooth change of the other terms. The simulated arm has
-    joint friction the law does not model (``plant.friction``), so r stays away from 0 (about
-    1e-4 rad/s from 2 s on) however late a slow page applies the change: with the exact model
-    r decays to 1e-8 within 4 s, and a clean-clone run's step was too small to see."""
+    """Kr[2] typed into the slider's box three times (0.5 -> 0.65 -> 0.5 -> 0.65): the REST
+    experiment shows each value, and the recorded torque of joint 2 steps by dKr r_2 at the tick
+    the worker applied it from ((3.9): tau = ... + K_r r), on top of the smooth change of the
+    other terms. The simulated arm has joint friction the law does not model
+    (``plant.friction``), so r stays away from 0 (|r_2| has a median of 1.2e-2 rad/s from 2 s
+    on) however late a slow page applies the change; with the exact model r decays to 1e-8
+    within 4 s. r_2 still crosses zero with the arm's motion: about 1 % of the time it is too
+    small for the step to stand clear of the smooth change (a CI run failed so on joint 1,
+    whose r is 100 times smaller). So every change must match dKr r_2, and at least one of the
+    three must be visible (all three too small: about 1e-6). A step of 0.15 r_2 stays below the
+    rate limit (0.015 N m per tick) for every |r_2| seen (at most 0.08 rad/s)."""
     c = server.client
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
@@ -336,51 +341,63 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     eid = start_rest(server, "ch3-emk-nullspace", duration_s=600.0,  # outlives a slow page; stopped below
                      overrides={"gains.Kr": 0.5, "plant.friction": [0.5, 0.5, 0.5]})
     page.get_by_text(eid).wait_for(timeout=30000)
-    thumb, box = slider(page, "Kr[1]")
+    thumb, box = slider(page, "Kr[2]")
     thumb.wait_for(timeout=10000)
     assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.5)
-    box.fill("1")
-    box.press("Enter")
-    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"] == [1.0, 0.5, 0.5],
-             what="the gain in the REST experiment")
-    tick = wait_for(lambda: view_of(server, name)["gains_applied_tick"], what="the applied tick")
-    wait_for(lambda: (lambda d: len(d.get("tick", ())) and d["tick"][-1] >= tick + 5)(recorded(server, eid, "tick")),
-             what="five recorded ticks after the applied one")
+    changes = []  # (the applied tick, dKr)
+    old, last_tick = 0.5, None
+    for typed in ("0.65", "0.5", "0.65"):
+        box.fill(typed)
+        box.press("Enter")
+        kr = wait_for(lambda: (lambda k: k if k[1] == pytest.approx(float(typed)) else None)(
+            c.get(f"/api/experiments/{eid}").json()["gains"]["Kr"]), what=f"Kr[2] = {typed} in the REST experiment")
+        assert kr[0] == kr[2] == 0.5  # the other joints' gains untouched
+        tick = wait_for(lambda: (lambda t: t if t is not None and t != last_tick else None)(
+            view_of(server, name)["gains_applied_tick"]), what=f"the applied tick of Kr[2] = {typed}")
+        wait_for(lambda: (lambda d: len(d.get("tick", ())) and d["tick"][-1] >= tick + 5)(recorded(server, eid, "tick")),
+                 what="five recorded ticks after the applied one")
+        changes.append((tick, kr[1] - old))
+        old, last_tick = kr[1], tick
     c.post(f"/api/experiments/{eid}/stop")
     assert wait_status(c, eid)["status"] == "stopped"
     data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "tick,tau,diag.r"}).json()
     cols = data["columns"]
     a = np.array(data["rows"], dtype=float)
     ticks = a[:, cols.index("tick")]
-    tau = a[:, cols.index("tau.0")]
-    r1 = a[:, cols.index("diag.r.0")]
-    k = int(np.searchsorted(ticks, tick))  # the first recorded tick at or after the applied one
-    assert ticks[k] >= tick and ticks[k - 1] < tick
+    tau = a[:, cols.index("tau.1")]
+    r2 = a[:, cols.index("diag.r.1")]
     # the step over the smooth change, extrapolated across ticks a missed deadline skipped
     g = np.diff(ticks)
     d2 = np.zeros_like(tau)
     d2[2:] = (tau[2:] - tau[1:-1]) - (tau[1:-1] - tau[:-2]) * g[1:] / g[:-1]
-    g1, g0 = g[k - 1], g[k - 2]
-    step = d2[k]
-    # the same difference on the last 60 rows before, each one tick after the two before it: across
-    # a gap of g ticks the extrapolation is off by the curvature times g^2 (a loaded clean-clone
-    # run failed on a 7e-5 N m "smooth" change, 500 times the usual 1e-7; 30 rows cut out of a
-    # passing run's window give 8.4e-5)
-    even = np.flatnonzero((np.arange(len(tau)) < k) & (np.arange(len(tau)) >= 2)
-                          & np.r_[False, False, (g[1:] == 1) & (g[:-1] == 1)])
-    assert len(even) >= 30, f"only {len(even)} evenly spaced rows before the applied tick"
-    smooth = np.abs(d2[even[-60:]]).max()
-    assert abs(r1[k]) * 0.5 > 40 * smooth  # the step is visible
-    assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
-    # A deadline missed right before the applied tick (g1 or g0 > 1, seen in CI) held the old
-    # torque in the plant for a tick: the state then differs from the smooth path by about
-    # dt * (the torque's change per tick) / M, and the law's feedback (K_r r, J^T e) turns that
-    # into a change of tau of about 1e-7 N m here, 0.2 % of the step (measured: 5.5357e-05 against
-    # 0.5 r = 5.5464e-05 after one missed tick). A relative 1 % covers it; a wrong gain (any
-    # other value than 1 off by more than 0.005) still fails.
-    rtol = 0.01 if max(g1, g0) > 1 else 0.0
-    np.testing.assert_allclose(step, 0.5 * r1[k], rtol=rtol, atol=3 * smooth * max(g1, g0) ** 2,
-                               err_msg=f"tick gaps before the step {g[k - 5:k + 1]}, smooth {smooth:.3g}")
+    visible, prev_k = [], 1
+    for tick, dk in changes:
+        k = int(np.searchsorted(ticks, tick))  # the first recorded tick at or after the applied one
+        assert ticks[k] >= tick and ticks[k - 1] < tick
+        g1, g0 = g[k - 1], g[k - 2]
+        step = d2[k]
+        # the same difference on the last 60 rows before, each one tick after the two before it:
+        # across a gap of g ticks the extrapolation is off by the curvature times g^2 (a loaded
+        # clean-clone run failed on a 7e-5 N m "smooth" change, 500 times the usual 1e-7; 30 rows
+        # cut out of a passing run's window give 8.4e-5)
+        even = np.flatnonzero((np.arange(len(tau)) < k) & (np.arange(len(tau)) > prev_k + 1)  # not the last step
+                              & np.r_[False, False, (g[1:] == 1) & (g[:-1] == 1)])
+        assert len(even) >= 30, f"only {len(even)} evenly spaced rows before the applied tick"
+        smooth = np.abs(d2[even[-60:]]).max()
+        visible.append(abs(dk * r2[k]) > 40 * smooth)
+        assert abs(tau[k] - tau[k - 1]) < 0.014  # below the rate limit of 0.015 N m per tick
+        # A deadline missed right before the applied tick (g1 or g0 > 1, seen in CI) held the old
+        # torque in the plant for a tick: the state then differs from the smooth path by about
+        # dt * (the torque's change per tick) / M, and the law's feedback (K_r r, J^T e) turns
+        # that into a change of tau of about 0.2 % of the step (measured: 5.5357e-05 against
+        # 0.5 r = 5.5464e-05 after one missed tick). A relative 1 % covers it; a wrong gain
+        # still fails.
+        rtol = 0.01 if max(g1, g0) > 1 else 0.0
+        np.testing.assert_allclose(step, dk * r2[k], rtol=rtol, atol=3 * smooth * max(g1, g0) ** 2,
+                                   err_msg=f"dKr {dk:g} at tick {tick}: tick gaps before the step "
+                                           f"{g[k - 5:k + 1]}, smooth {smooth:.3g}")
+        prev_k = k
+    assert any(visible), f"no step stood clear of the smooth change: dKr r_2 = {[dk * r2[int(np.searchsorted(ticks, t))] for t, dk in changes]}"
     page.close()
 
 
