@@ -23,7 +23,7 @@ $(VENV)/.installed-test: $(VENV)/.installed pyproject.toml
 	touch $@
 
 # Every kernel compiled into the cache (teletune precompile), again after an edit of their sources
-KERNEL_SOURCES := $(wildcard robots/*.py controllers/*.py sim/*.py server/*.py server/*/*.py)
+KERNEL_SOURCES := $(wildcard robots/*.py controllers/*.py sim/*.py server/*.py server/*/*.py */generated/*.py server/*/generated/*.py)
 $(VENV)/.compiled: $(VENV)/.installed $(KERNEL_SOURCES)
 	$(VENV)/bin/teletune precompile
 	touch $@

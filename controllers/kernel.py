@@ -78,7 +78,7 @@ class KernelLaw(Law):
     def compute(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> LawOutput:
         if not self.compiled:
             return self.reference_compute(t, q, qd, ref, z)
-        from . import _units
+        from .generated import units as _units
 
         ref = np.asarray(ref, float)
         tau, zdot, diag = _units.LAW_EVAL[self.law_id, self.robot.model_id](

@@ -308,7 +308,7 @@ class PassiveDecompositionLaw(Law):
             return self.reference_compute(t, q, qd, ref, z)
         pair: PairRobot = self.robot  # type: ignore[assignment]
         r = np.asarray(ref, float)
-        from . import _units
+        from .generated import units as _units
 
         tau, dg = _units.PD_EVAL[pair.master.model_id, pair.slave.model_id](
             pair.master.P, pair.slave.P,

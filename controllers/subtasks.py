@@ -194,7 +194,7 @@ def limits_array(robot: Robot) -> np.ndarray:
 
 def evaluate(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(y_s (k,), J_s (k, n)) at q."""
-    from . import _units
+    from .generated import units as _units
 
     S = pack(subtasks, robot)  # first: it refuses what the robot cannot give (closed-form kinematics)
     fn = _units.SUBTASK_EVAL.get(robot.model_id)

@@ -1,6 +1,6 @@
 """Developer tool: generate unrolled, allocation-light numba kernels for the built-in arms.
 
-``python -m robots._codegen`` rewrites ``robots/_gen_*.py`` from the symbolic models below
+``python -m robots._codegen`` rewrites ``robots/generated/{omni,omni2d,rrr}.py`` from the symbolic models below
 (sympy, a test-time dependency only). The generated kernels compute M, the Christoffel C (derived
 symbolically from M), G, f, J, dJ/dt, the regressor of (2.38) and a fused forward dynamics
 with common subexpressions shared. tests/test_fast_kernels.py checks them against the generic
@@ -29,7 +29,7 @@ import math
 import numba as nb
 import numpy as np
 
-from . import _kernels as K
+from .. import _kernels as K
 '''
 
 
@@ -183,11 +183,11 @@ def accel{suffix}(q, qd, tau, P, fd):
     return "\n".join(out) + "\n"
 
 
-TARGETS = {"_gen_omni.py": (omni3, "3"), "_gen_omni2d.py": (omni2, "2"), "_gen_rrr.py": (rrr, "")}
+TARGETS = {"omni.py": (omni3, "3"), "omni2d.py": (omni2, "2"), "rrr.py": (rrr, "")}
 
 
 def main() -> None:
-    folder = Path(__file__).parent
+    folder = Path(__file__).parent / "generated"
     for fname, (model, suffix) in TARGETS.items():
         (folder / fname).write_text(render(model(), suffix))
         print("wrote", folder / fname)

@@ -12,7 +12,7 @@ id is a literal.
 Built from a stub with a numba ``overload`` that prefers literal types, and a public compiled
 wrapper (callable from Python; inlined into compiled callers, so it costs them no call). The
 ids of the robots (:mod:`robots.dispatch`) and of the laws (:mod:`controllers.law_kernels`) work
-this way; the entry points that fix them per unit are in each package's ``_units`` module.
+this way; the entry points that fix them per unit are in each package's ``generated/units.py``.
 """
 
 from __future__ import annotations

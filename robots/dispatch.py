@@ -5,7 +5,7 @@ robot's kernels through these functions: ``fk(model, q, P)``, ``mass(model, q, P
 id selects the model's kernel in :data:`TABLE`:
 
 * an integer *literal* (a constant in the compiled caller, or an argument the caller got as a
-  literal: :mod:`robots._units` passes the ids down that way) selects it when the caller is
+  literal: the generated ``units`` modules passes the ids down that way) selects it when the caller is
   compiled, so the compiled unit holds that one model's code and nothing of the others (a
   first run compiles only what it runs);
 * a run-time id (an int64 from Python or from an array) selects it at run time among every
@@ -15,7 +15,7 @@ Calling compiled code from Python with first-class function arguments costs ~100
 call in numba (it types the function objects on every call); an integer id and arrays cost ~1 us,
 and the functions stay cached on disk. Each built-in closed-form robot has a ``model_id``;
 adding one means adding its row to :data:`TABLE`. The fixed arms use the generated, unrolled
-kernels (robots/_gen_*.py); the N-link arm its generic forms.
+kernels (robots/generated/); the N-link arm its generic forms.
 
 Each function here is made from the table by :func:`robots._literal.define`.
 """
@@ -26,7 +26,10 @@ from typing import Any
 
 import numba as nb
 
-from . import _gen_omni, _gen_omni2d, _gen_rrr, omni, planar_nlink, planar_rrr
+from . import omni, planar_nlink, planar_rrr
+from .generated import omni as _gen_omni
+from .generated import omni2d as _gen_omni2d
+from .generated import rrr as _gen_rrr
 from . import _kernels as K
 from ._literal import define
 

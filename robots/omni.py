@@ -28,8 +28,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from . import _gen_omni as G3
-from . import _gen_omni2d as G2
+from .generated import omni as G3
+from .generated import omni2d as G2
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from . import _gen_rrr as G
+from .generated import rrr as G
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
 

@@ -44,7 +44,7 @@ def _stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau
     return dy, tau, applied, diag, ref[0]
 
 
-# The template of sim/_units.py's run__* (copies with the ids set, teletune/units.py): after an
+# The template of sim/generated/units.py's run__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def run(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub,

@@ -14,7 +14,7 @@ import numpy as np
 
 from robots import Robot
 
-from . import _units
+from .generated import units as _units
 from . import plant_kernels as _plant
 from .errors import SetupError
 from .integrators import METHOD_ID, TABLEAUX, check_method
@@ -65,6 +65,42 @@ class Plant:
         """(F_d (n,), q_min (n,), q_max (n,), the stops' (k, b, delta)): what the compiled plant
         step takes besides the robot and the state."""
         return self._fd, self._qmin, self._qmax, self._stop
+
+    def advance(self, y: Array, tau: Array, h: float, nsub: int, method_id: int, info: Array,
+                W: Array | None = None, acc: Array | None = None) -> int:
+        """The hot path of :meth:`steps_elements`, for a loop that calls it every tick (the
+        realtime simulated device): y (2n,) advanced in place by ``nsub`` steps of ``h`` [s] with
+        ``tau`` (n,) [N m] held, the elements W (walls, couplings) acting at every stage when
+        given, with ``acc`` (2,) their port energies [J]. No argument checks (they cost ~10 us a
+        call): the caller passes contiguous float arrays, ``method_id`` from
+        :data:`sim.integrators.METHOD_ID` and ``info`` (1,) int64. Returns 0, or the 1-based
+        failing step with the failing state index in ``info[0]``."""
+        if self.compiled:
+            r = self.robot
+            if W is not None and W.shape[0]:
+                return int(_units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, self._fd, y, tau, h, nsub, method_id, self._qmin,
+                                                                   self._qmax, self._stop, info, W, acc))
+            return int(_units.PLANT_STEPS[r.model_id](r.P, self._fd, y, tau, h, nsub, method_id, self._qmin, self._qmax,
+                                                      self._stop, info))
+        method = next(k for k, v in METHOD_ID.items() if v == method_id)
+        status, joint = self.steps_elements(y, tau, h, nsub, method, np.zeros((0, _plant.ELEM_COLS)) if W is None else W,
+                                            np.zeros(2) if acc is None else acc)
+        info[0] = joint
+        return status
+
+    def warm_up(self) -> None:
+        """Load the compiled plant functions now (from the kernel cache, ~10-50 ms the first
+        time), not in the first ticks of a loop; a no-op for a robot without compiled kernels."""
+        if not self.compiled:
+            return
+        r, n = self.robot, self.robot.n
+        y = np.concatenate([0.5 * (self._qmin + self._qmax), np.zeros(n)])
+        info = np.full(1, -1, dtype=np.int64)
+        W = np.zeros((1, _plant.ELEM_COLS))
+        self.advance(y.copy(), np.zeros(n), 1e-6, 1, 1, info)
+        self.advance(y.copy(), np.zeros(n), 1e-6, 1, 1, info, W, np.zeros(2))
+        _units.ELEMENTS_TORQUE[r.model_id](r.P, y[:n].copy(), y[n:].copy(), W, 0)
+        self.accel(y[:n], y[n:], np.zeros(n))
 
     def stop_torque(self, q: Array, qd: Array) -> Array:
         k, b, delta = self._stop

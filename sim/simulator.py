@@ -378,7 +378,7 @@ def _compiled_ok(robot: Robot, law: Law, reference: Any, opts: SimOptions, tau_e
 
 
 def _simulate_compiled(robot, law, traj, q0, qd0, z0, plant, opts, tau_max, dt, nsteps, mode, sub, rec) -> SimResult:
-    from . import _units
+    from .generated import units as _units
     from .integrators import METHOD_ID
 
     t0 = _time.perf_counter()

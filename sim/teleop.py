@@ -131,7 +131,7 @@ def element_torque(arm: Any, q: Array, qd: Array, W: Array) -> tuple[Array, Arra
     if W.shape[0] == 0:
         return np.zeros(arm.n), np.zeros((2, arm.m))
     if arm.model_id >= 0:
-        from . import _units
+        from .generated import units as _units
 
         tau, f, _ = _units.ELEMENTS_TORQUE[arm.model_id](arm.P, q, qd, W.copy(), 0)
         return tau, f

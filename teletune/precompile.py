@@ -56,7 +56,7 @@ def compile_job(job: Job, wait: bool = True) -> tuple[Job, float | None]:
 
 def _unit(job: Job) -> tuple[Any, ...]:
     """The compiled unit a job needs: (kind, law id, model id) of a single arm, (kind,
-    "teleop", master model id, slave model id) of teleoperation (server.realtime._units, sim._units)."""
+    "teleop", master model id, slave model id) of teleoperation (server.realtime.generated.units, sim.generated.units)."""
     from server.realtime.worker import unit_ids
 
     return (job[0], *unit_ids(job[1]))

@@ -16,8 +16,8 @@ that only calls the shared function costs as much to compile as what it calls (1
 170 s of a cold teleoperation loop), and the shared function a second time. The functions
 copied are the templates: edit them, then regenerate.
 
-``python -m teletune.units`` writes ``controllers/_units.py``, ``sim/_units.py`` and
-``server/realtime/_units.py``; ``tests/test_units.py`` checks that they are current.
+``python -m teletune.units`` writes ``controllers/generated/units.py``, ``sim/generated/units.py`` and
+``server/realtime/generated/units.py``; ``tests/test_units.py`` checks that they are current.
 """
 
 from __future__ import annotations
@@ -38,14 +38,14 @@ _IDS = {"law": LAWS, "model": MODELS}
 #: per generated file: its imports, then the families (name, ids, the entry's arguments, the call
 #: with {ids} and {args} filled in)
 SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
-    "controllers/_units.py": ("from . import law_kernels as L\nfrom . import teleop_kernel as T", [
+    "controllers/generated/units.py": ("from .. import law_kernels as L\nfrom .. import teleop_kernel as T", [
         ("law_eval", ("law", "model"), "P, t, q, qd, ref, z, G, cfg, S, lim",
          "L.law_eval({law}, {model}, {args})"),
         ("subtask_eval", ("model",), "S, q, lim, P", "L.subtask_eval(S, q, lim, {model}, P)"),
         ("pd_eval", ("model", "model"), "P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2",
          "T.pd_eval({model0}, P1, {model1}, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)"),
     ]),
-    "sim/_units.py": ("from . import _fast", [
+    "sim/generated/units.py": ("from .. import _fast", [
         ("run", ("law", "model"), "", "COPY sim._fast.run model=model law=law"),
         ("plant_steps", ("model",), "P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info",
          "_plant.plant_steps({model}, {args})"),
@@ -55,7 +55,7 @@ SPECS: dict[str, tuple[str, list[tuple[str, tuple[str, ...], str, str]]]] = {
         ("stop_torque_and_accel", ("model",), "P, fd, q, qd, tau, qmin, qmax, stop",
          "_plant.stop_torque_and_accel({model}, {args})"),
     ]),
-    "server/realtime/_units.py": ("from . import _fast_loop, _fast_tick", [
+    "server/realtime/generated/units.py": ("from .. import _fast_loop, _fast_tick", [
         ("arm_tick", ("law", "model"), "", "COPY server.realtime._fast_tick.arm_tick law_id=law m=model"),
         ("teleop_tick", ("model", "model"), "", "COPY server.realtime._fast_tick.teleop_tick m1=model0 m2=model1"),
         ("run_arm", ("law", "model"), "", "COPY server.realtime._fast_loop.run_arm law_id=law m=model arm_tick->arm_tick"),

@@ -31,7 +31,7 @@ def test_the_hash_follows_compiled_sources_only(tmp_path):
         finally:
             path.write_bytes(original)
 
-    for compiled in ("controllers/law_kernels.py", "robots/_gen_rrr.py", "sim/plant_kernels.py", "server/realtime/_fast_tick.py"):
+    for compiled in ("controllers/law_kernels.py", "robots/generated/rrr.py", "sim/plant_kernels.py", "server/realtime/_fast_tick.py"):
         assert edited(compiled) != base, compiled
     for pure in ("controllers/null_space.py", "sim/simulator.py", "server/realtime/worker.py", "teletune/cli.py"):
         assert edited(pure) == base, pure
@@ -82,7 +82,7 @@ def test_a_second_checkout_of_the_same_sources_loads_the_compiled_code(tmp_path)
     checkout (robots/_cache.py, CheckoutLocator), not under a hash of its absolute path."""
     import numpy as np
 
-    from robots import _gen_rrr as rrr  # the kernels the robot's methods call
+    from robots.generated import rrr  # the kernels the robot's methods call
     from robots import get_robot
 
     r = get_robot("planar_rrr")
@@ -93,7 +93,7 @@ def test_a_second_checkout_of_the_same_sources_loads_the_compiled_code(tmp_path)
         shutil.copytree(ROOT / pkg, copy / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     code = (
         "import numpy as np, robots\n"
-        "from robots import get_robot, _gen_rrr as rrr, _cache\n"
+        "from robots import get_robot, _cache\nfrom robots.generated import rrr\n"
         "r = get_robot('planar_rrr'); M = r.mass(r.home)\n"
         "print(robots.__file__); print(_cache.CACHE_DIR)\n"
         "print(sum(rrr.mass.stats.cache_hits.values()), sum(rrr.mass.stats.cache_misses.values()))\n"

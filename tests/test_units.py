@@ -21,9 +21,9 @@ def test_the_generated_unit_files_are_current():
 
 
 def test_every_unit_table_covers_every_combination():
-    from controllers import _units as C
-    from server.realtime import _units as S
-    from sim import _units as M
+    from controllers.generated import units as C
+    from server.realtime.generated import units as S
+    from sim.generated import units as M
 
     n_m, n_l = len(units.MODELS), len(units.LAWS)
     assert len(C.LAW_EVAL) == len(M.RUN) == len(S.ARM_TICK) == len(S.RUN_ARM) == n_l * n_m
@@ -64,8 +64,8 @@ def test_a_unit_compiles_only_its_own_robot(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     names = out["names"]
-    assert any(n.startswith("robots._gen_rrr.") for n in names), names
-    others = [n for n in names if n.startswith(("robots._gen_omni", "robots._gen_omni2d", "robots.omni."))
+    assert any(n.startswith("robots.generated.rrr.") for n in names), names
+    others = [n for n in names if n.startswith(("robots.generated.omni", "robots.omni."))
               or ("planar_nlink" in n and "planar_djac" not in n)]
     assert others == [], others
     assert out["status"] == [0, -1] and np.all(np.isfinite(out["y"])) and out["y"][0] != 0.0
@@ -85,7 +85,7 @@ def test_a_dispatch_on_a_run_time_id_still_works_from_python():
 def test_the_realtime_loops_release_the_gil():
     """The compiled realtime loops run for a whole experiment: holding the GIL there would starve
     the worker's queue feeder (its events reach the server only at the end) and its lifeline."""
-    from server.realtime import _units
+    from server.realtime.generated import units as _units
     loops = [*_units.RUN_ARM.values(), *_units.RUN_TELEOP.values()]
     assert len(loops) == 36 and all(fn.targetoptions.get("nogil") is True for fn in loops)
     assert not any(fn.targetoptions.get("nogil") for fn in _units.ARM_TICK.values())  # the ticks need not

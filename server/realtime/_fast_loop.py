@@ -150,14 +150,14 @@ def _publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2):
 
 # One loop per kernel, alike but for the tick they call: a loop that took its tick as an
 # argument would not be served from numba's cache (it compiled anew in every process). Each
-# unit of server.realtime._units is a copy of one of them with its ids set, calling its own unit's tick.
+# unit of server.realtime.generated.units is a copy of one of them with its ids set, calling its own unit's tick.
 # The tick's structures are passed one by one, not as ``*args``: numba types a call with a
 # starred tuple with every literal argument made plain (int64), so the tick behind the loop
 # was compiled a second time with run-time ids, every law on every robot compiled in (about
 # half of a cold realtime start: benchmarks/compile_cost.py).
 
 
-# The template of server/realtime/_units.py's run_teleop__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/generated/units.py's run_teleop__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True, nogil=True)
 def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
@@ -173,7 +173,7 @@ def run(m1, m2, sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
-# The template of server/realtime/_units.py's run_arm__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/generated/units.py's run_arm__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True, nogil=True)
 def run_arm(law_id, m, sc, args, rec, hcol, data, header, li, lf, buf):

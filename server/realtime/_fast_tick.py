@@ -90,12 +90,12 @@ def _elements(model, P, q, qd, W, n, m):
     return tau, f
 
 
-# The template of server/realtime/_units.py's teleop_tick__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/generated/units.py's teleop_tick__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     """One tick of :class:`server.realtime.experiment.TeleopExperiment`; ``m1``, ``m2``: the master's and
-    the slave's model ids (literals from :mod:`server.realtime._units`: only those robots are compiled in;
+    the slave's model ids (literals from :mod:`server.realtime.generated.units`: only those robots are compiled in;
     the ids in the structures are the same and not read). The structures, each built by its owner:
 
     * ``dev1``, ``dev2``: the simulated master and slave (:meth:`server.realtime.devices.SimDevice.kernel_state`):
@@ -244,7 +244,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
     return status, fm1, fm2
 
 
-# The template of server/realtime/_units.py's arm_tick__* (copies with the ids set, teletune/units.py): after an
+# The template of server/realtime/generated/units.py's arm_tick__* (copies with the ids set, teletune/units.py): after an
 # edit, run `python -m teletune.units` (tests/test_units.py checks that they are current).
 @nb.njit(cache=True)
 def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
@@ -259,7 +259,7 @@ def arm_tick(law_id, m, sc, dev, lawp, traj, state, safe, out):
     :meth:`controllers.kernel.KernelLaw.kernel_params`; ``traj``:
     :meth:`controllers.trajectories.Trajectory.kernel_params`; ``state``: the law's state z and
     its last derivative. ``law_id``, ``m``: the law's id and the arm's model id (literals from
-    :mod:`server.realtime._units`: only that law and robot are compiled in; the ids in the structures are
+    :mod:`server.realtime.generated.units`: only that law and robot are compiled in; the ids in the structures are
     the same and not read; the law's model is the arm's)."""
     _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
     _law, _model, Pl, G, cfg, S, lim = lawp

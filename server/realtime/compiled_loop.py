@@ -1,6 +1,6 @@
 """The worker's side of the compiled loop (:mod:`server.realtime._fast_loop`): its state
 arrays, synced with the Python loop and the experiment at every entry and return, and the
-call of the experiment's generated unit (:mod:`server.realtime._units`). Loaded by the worker
+call of the experiment's generated unit (:mod:`server.realtime.generated.units`). Loaded by the worker
 process only when it runs a compiled loop."""
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class CompiledLoop:
                 lf[i : i + 5] = (1.0, fl.allowed, fl.peak, fl.continuous, fl.ramp_s)
             else:
                 lf[i] = 0.0
-        from . import _units
+        from .generated import units as _units
 
         args = exp.fast_args()
         fn = {"teleop_tick": _units.RUN_TELEOP, "arm_tick": _units.RUN_ARM}[exp.fast_kernel][exp.fast_ids]

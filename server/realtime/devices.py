@@ -82,22 +82,13 @@ class SimDevice(Device):
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Load the compiled plant functions now (from the kernel cache, ~10-50 ms the first time),
-        not in the first ticks of the loop."""
-        from sim import _units
-        from sim import plant_kernels as _plant
-
-        r, pl = self.robot, self.plant
-        y = self.y.copy()
-        _units.PLANT_STEPS[r.model_id](r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
-                                       self._info.copy())
-        W = self.W.copy() if self.W.shape[0] else np.zeros((1, _plant.ELEM_COLS))
-        _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, y, self.tau, 1e-6, 1, 1, pl._qmin, pl._qmax, pl._stop,
-                                                self._info.copy(), W, np.zeros(2))
-        _units.ELEMENTS_TORQUE[r.model_id](r.P, y[: r.n].copy(), y[r.n :].copy(), W, 0)
-        r.fk(y[: r.n])
-        r.jacobian(y[: r.n])
-        r.gravity(y[: r.n])
+        """Load the compiled plant and kinematics now (from the kernel cache), not in the first
+        ticks of the loop."""
+        q = self.y[: self.robot.n]
+        self.plant.warm_up()
+        self.robot.fk(q)
+        self.robot.jacobian(q)
+        self.robot.gravity(q)
 
     def write(self, tau: Array) -> None:
         self.tau = np.ascontiguousarray(tau, dtype=float)
@@ -117,47 +108,29 @@ class SimDevice(Device):
         """The arm at time t [s], integrated from the previous read with the held torque;
         ``t_law`` [s] is the law time at the start of the span (for ``external`` and
         ``coupling_target``; default: t of the previous read)."""
-        from sim import _units
-
         n = self.robot.n
         span = t - self.t
         if span > 0 and not self.frozen and (self.external is not None or self.coupling_target is not None):
             self._read_world(span, self.t if t_law is None else t_law)
         elif span > 0 and not self.frozen:
             k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
-            h = span / k
-            pl, r = self.plant, self.robot
-            # the compiled plant directly (Plant.steps* add ~10 us of checks per call)
-            if self.W.shape[0]:
-                status = _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, self.y, self.tau, h, k, self.method,
-                                                                 pl._qmin, pl._qmax, pl._stop, self._info, self.W,
-                                                                 self.energy)
-            else:
-                status = _units.PLANT_STEPS[r.model_id](r.P, pl._fd, self.y, self.tau, h, k, self.method,
-                                                        pl._qmin, pl._qmax, pl._stop, self._info)
-            if status:
+            if self.plant.advance(self.y, self.tau, span / k, k, self.method, self._info, self.W, self.energy):
                 self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
         self.t = max(self.t, t)
         return self.y[:n].copy(), self.y[n:].copy()
 
     def _read_world(self, span: float, t0: float) -> None:
         """``read`` step by step, the modelled world evaluated at each step's start."""
-        from sim import _units
-
-        n, pl, r = self.robot.n, self.plant, self.robot
+        n, m = self.robot.n, self.robot.m
         k = max(1, int(np.ceil(span / self.max_step - 1e-9)))
         h = span / k
-        m = r.m
         for s in range(k):
             ts = t0 + s * h
             if self.coupling_target is not None:
                 self.W[-1, 5 : 5 + m] = self.coupling_target(ts)
             ext = np.zeros(n) if self.external is None else np.asarray(self.external(ts, self.y[:n], self.y[n:]), float)
             q_before = self.y[:n].copy()
-            status = _units.PLANT_STEPS_ELEMENTS[r.model_id](r.P, pl._fd, self.y, self.tau + ext, h, 1, self.method,
-                                                             pl._qmin, pl._qmax, pl._stop, self._info, self.W,
-                                                             self.energy)
-            if status:
+            if self.plant.advance(self.y, self.tau + ext, h, 1, self.method, self._info, self.W, self.energy):
                 self._faults.append(f"sim_nonfinite:{self.robot.joint_names[int(self._info[0]) % n]}")
                 return
             self.work[0] += float(ext @ (self.y[:n] - q_before))  # held torque: exact work

@@ -103,7 +103,7 @@ class ExperimentBase:
 
     @property
     def fast_ids(self) -> tuple[int, int]:
-        """The ids the compiled tick's unit is chosen by (server.realtime._units): (law id, model id) of
+        """The ids the compiled tick's unit is chosen by (server.realtime.generated.units): (law id, model id) of
         a single arm, (master, slave) model ids of teleoperation."""
         raise NotImplementedError
 
@@ -121,7 +121,7 @@ class ExperimentBase:
     def _fast_tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:
         """One compiled tick called from Python (the compiled loop does the same in itself)."""
         from . import _fast_tick as F
-        from . import _units
+        from .generated import units as _units
 
         devs, safes = self.fast_parts()
         sc = self._sc

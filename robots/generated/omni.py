@@ -10,7 +10,7 @@ import math
 import numba as nb
 import numpy as np
 
-from . import _kernels as K
+from .. import _kernels as K
 
 
 

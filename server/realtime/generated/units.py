@@ -15,7 +15,7 @@ import controllers.traj_kernels as TR
 import robots.dispatch as D
 import server.realtime._safety as _safety
 
-from . import _fast_loop, _fast_tick
+from .. import _fast_loop, _fast_tick
 
 
 # server.realtime._fast_tick.arm_tick with law_id = 1, m = 0

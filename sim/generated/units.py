@@ -13,7 +13,7 @@ import controllers.traj_kernels as TR
 import robots.dispatch as D
 import sim.plant_kernels as _plant
 
-from . import _fast
+from .. import _fast
 
 
 # sim._fast.run with model = 0, law = 1

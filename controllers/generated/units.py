@@ -7,8 +7,8 @@ them on as literals, so that each compiles only its own law and robots (teletune
 
 import numba as nb
 
-from . import law_kernels as L
-from . import teleop_kernel as T
+from .. import law_kernels as L
+from .. import teleop_kernel as T
 
 
 @nb.njit(cache=True)

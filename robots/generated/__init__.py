@@ -1,0 +1,1 @@
+"""Generated code: rewritten by its generator (see each module's first line), never edited by hand."""
