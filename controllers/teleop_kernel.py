@@ -28,7 +28,8 @@ import numpy as np
 
 from robots import dispatch as D
 
-from .law_kernels import mm, mmt, mtv, mv, subtask_eval
+from .law_kernels import subtask_eval
+from .matrix_kernels import mm, mmt, mtv, mv
 
 #: (name, size key) of the diagnostics, in order; k = task size, n2 = slave joints
 DIAG_LAYOUT = (("xE", "k"), ("xdot_E", "k"), ("xdot_L", "k"), ("Mbar_offdiag", 1), ("tau_fL", "k"),

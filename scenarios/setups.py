@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -41,8 +41,10 @@ from sim.operator import (
 )
 from sim.teleop import Teleop
 
-from . import models as M
 from .errors import ScenarioError
+
+if TYPE_CHECKING:  # the models are told apart by their tags here: scenarios.models calls build
+    from . import models as M
 
 Array = np.ndarray
 
@@ -117,7 +119,7 @@ class TeleopSetup:
 def build(sc: M.ArmScenario | M.TeleopScenario) -> ArmSetup | TeleopSetup:
     """The setup of a scenario model, every robot-dependent part checked."""
     try:
-        if isinstance(sc, M.TeleopScenario):
+        if sc.kind == "teleop":
             return _build_teleop(sc)
         return _build_arm(sc)
     except (GainError, ScenarioError):
@@ -185,11 +187,11 @@ def _plant(robot: Robot, spec: M.PlantModel, where: str = "plant") -> Robot:
 
 
 def _trajectory(spec: Any) -> Trajectory:
-    if isinstance(spec, M.ThesisTrajectory):
+    if spec.type == "thesis":
         return THESIS_TRAJECTORIES[spec.equation]()
-    if isinstance(spec, M.SinesTrajectory):
+    if spec.type == "sines":
         return Sines(list(spec.constants), [list(t) for t in spec.terms])
-    if isinstance(spec, M.MinJerkTrajectory):
+    if spec.type == "min_jerk":
         return min_jerk([list(w) for w in spec.waypoints], list(spec.times))
     return from_csv(Path(spec.path))
 
@@ -244,9 +246,9 @@ def _operator(setup: Teleop, spec: Any, xm0: Array) -> None:
     if spec is None:
         return
     master = setup.pair.master
-    if isinstance(spec, M.SinesForces):
+    if spec.type == "sines":
         setup.operator = _sines(spec, "operator")
-    elif isinstance(spec, M.CouplingOperator):
+    elif spec.type == "coupling":
         pts = [xm0 if p == "start" else np.asarray(p, float) for p in spec.waypoints]
         times = [0.0] * len(pts) if spec.times is None else list(spec.times)
         setup.coupling = VirtualCoupling(master, pts[0], spec.stiffness, spec.damping)
@@ -276,7 +278,7 @@ def _walls(setup: Teleop, walls: tuple[Any, ...], mapping: TaskMapping | None) -
         wall = w.build()
         if frame == "master" and w.arm == "slave":  # given in the master's frame: mapped into the slave's
             mp = mapping or TaskMapping(np.zeros(setup.pair.master.m))
-            if isinstance(w, M.ScenarioBox):
+            if w.type == "box":
                 if not np.allclose(mp.R, np.eye(len(mp.offset))):
                     raise ScenarioError(f"walls[{i}]: a box given in the master's frame needs a mapping without rotation")
                 wall = dataclasses.replace(wall, center=mp.to_slave(np.asarray(w.center)), half=mp.scale * np.asarray(w.half))

@@ -1,5 +1,6 @@
 """Batch routes: submit a batch of runs, follow it, cancel it, its figures and results. The
-engines that run it live in :mod:`server.batches`; these routes only call its manager."""
+engines that run it live in :mod:`server.batches`; these routes only call its manager
+(:mod:`server.lab.batches`)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ _RESULTS = {"type": "array", "items": {"type": "object"}}
 
 
 def _batch(fn: Any, *args: Any) -> Any:
-    from ..batches import NotRunning
+    from ..lab.batches import NotRunning
 
     try:
         return fn(*args)

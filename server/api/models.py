@@ -1,7 +1,7 @@
 """The REST API's response models: what every 2xx answer holds, so the OpenAPI document
 (``/openapi.json``) gives a schema for each and clients, the fuzzer and the docs know it.
 
-The routes return what :class:`server.lab.Lab` and :class:`server.batches.BatchManager` give
+The routes return what :class:`server.lab.Lab` and :class:`server.lab.batches.BatchManager` give
 (plain JSON-ready dicts, which the dashboard uses too); FastAPI checks them against these
 models and answers with exactly the keys given (``response_model_exclude_unset``), so a field
 the service leaves out is not sent as null. The models forbid unknown keys: a field added to a

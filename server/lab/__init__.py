@@ -11,7 +11,8 @@ typed commands; it never computes control.
   HTTP status (:class:`BadRequest` 422, :class:`NotFound` 404, :class:`Conflict` 409,
   :class:`Busy` 429, :class:`Unavailable` 503).
 
-The batches' manager is :class:`server.batches.BatchManager` (``Lab.batches``).
+- :mod:`.batches`: :class:`~.batches.BatchManager`, the batches (``Lab.batches``), run by the
+  engines of :mod:`server.batches`.
 """
 
 from ..store import FINAL

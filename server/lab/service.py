@@ -4,7 +4,7 @@ typed commands; it never computes control.
 :class:`Lab` holds the :class:`server.store.Store`, the data directory (one folder per
 experiment: ``recording.mcap``, ``summary.json``), the realtime
 :class:`server.realtime.session.SessionManager`, the simulate-mode processes
-(:class:`server.offline.OfflineRun`) and the batches (:class:`server.batches.BatchManager`).
+(:class:`server.offline.OfflineRun`) and the batches (:class:`server.lab.batches.BatchManager`).
 A monitor thread pumps the running experiments every 50 ms: events, progress, the end, and
 writes what it learns to the store. The live commands are :class:`.commands.LiveCommands`.
 """
@@ -51,7 +51,7 @@ class Lab(LiveCommands):
         self.db_url = db_url or f"sqlite:///{self.data_dir / 'teletune.db'}"
         self.store = Store(self.db_url, owner=owner or f"{socket.gethostname()}:{self.data_dir}")
         self.recovered = self.store.recover()
-        from ..batches import BatchManager
+        from .batches import BatchManager
 
         #: offline batches on a local process pool (resumes the interrupted ones now)
         self.sessions = SessionManager(warm=warm)
