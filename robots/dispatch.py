@@ -26,12 +26,12 @@ from typing import Any
 
 import numba as nb
 
+from . import _kernels as K
 from . import omni, planar_nlink, planar_rrr
+from ._literal import define
 from .generated import omni as _gen_omni
 from .generated import omni2d as _gen_omni2d
 from .generated import rrr as _gen_rrr
-from . import _kernels as K
-from ._literal import define
 
 OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
 MODEL_NAMES = {OMNI: "omni", OMNI_2D: "omni_2d", PLANAR_RRR: "planar_rrr", PLANAR_NLINK: "planar_nlink"}

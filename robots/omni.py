@@ -28,10 +28,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .generated import omni as G3
-from .generated import omni2d as G2
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
+from .generated import omni as G3
+from .generated import omni2d as G2
 
 #: (2.53)
 K_THESIS = (

@@ -20,9 +20,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .generated import rrr as G
 from . import _kernels as K
 from .base import Limits, Robot, kernels_of
+from .generated import rrr as G
 
 NP = 7  # dynamic parameters
 NQ = 3

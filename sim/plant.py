@@ -14,9 +14,9 @@ import numpy as np
 
 from robots import Robot
 
-from .generated import units as _units
 from . import plant_kernels as _plant
 from .errors import SetupError
+from .generated import units as _units
 from .integrators import METHOD_ID, TABLEAUX, check_method
 
 Array = np.ndarray

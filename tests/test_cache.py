@@ -82,8 +82,8 @@ def test_a_second_checkout_of_the_same_sources_loads_the_compiled_code(tmp_path)
     checkout (robots/_cache.py, CheckoutLocator), not under a hash of its absolute path."""
     import numpy as np
 
-    from robots.generated import rrr  # the kernels the robot's methods call
     from robots import get_robot
+    from robots.generated import rrr  # the kernels the robot's methods call
 
     r = get_robot("planar_rrr")
     r.mass(r.home)  # compiled or loaded here: the cache holds it now

@@ -38,6 +38,6 @@ def test_dispatch_forward_dynamics(name):
 def test_generated_files_are_current():
     from pathlib import Path
 
-    folder = Path(_codegen.__file__).parent
+    folder = Path(_codegen.__file__).parent / "generated"
     for fname, (model, suffix) in _codegen.TARGETS.items():
         assert (folder / fname).read_text() == _codegen.render(model(), suffix), f"run python -m robots._codegen ({fname})"
