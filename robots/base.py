@@ -248,6 +248,12 @@ class Robot:
         return P
 
     @property
+    def task_units(self) -> tuple[str, ...]:
+        """The unit of each task coordinate (m,): "m" for a position; a pose task's rotation
+        coordinates are "rad" (:class:`robots.urdf.UrdfRobot`)."""
+        return ("m",) * self.m
+
+    @property
     def home(self) -> Array:
         """A default configuration inside the limits (the middle of each range)."""
         return 0.5 * (self.limits.q_min + self.limits.q_max)

@@ -2,8 +2,20 @@
 
 :class:`UrdfRobot` implements the :class:`robots.base.Robot` interface with pinocchio. The task
 is the position of one frame (default: the last frame of the model) in the world frame, reduced
-to the chosen axes (e.g. ``"xy"`` for a planar arm). It runs on the general (Python) path of the
-simulator: no compiled kernels.
+to the chosen axes (e.g. ``"xy"`` for a planar arm), or with ``pose=True`` its full pose
+(m = 6, below). It runs on the general (Python) path of the simulator: no compiled kernels.
+
+**Pose task.** x = [p; phi] (6,): p the frame's position in the world frame [m], phi =
+log(R_0^T R) [rad] the rotation vector of its orientation R relative to R_0, its orientation at
+the home pose. These are minimal coordinates, so the laws' task error e = x_d - x and their
+x_d - f(theta) forms apply unchanged. The orientation error phi_d - phi is the difference of two
+rotation vectors about R_0, not the rotation vector of R_d R^T; the two agree to first order in
+the error, and both vanish exactly when R = R_d (log is one-to-one for |phi| < pi). The
+Jacobian is the analytic one: J = [J_v; Jlog(R_0^T R) R^T J_w], with J_v, J_w pinocchio's frame
+Jacobian (world-aligned) and Jlog the Jacobian of SO(3)'s log (pinocchio's ``Jlog3``), which
+grows without bound as |phi| -> pi: keep the orientation within about 2.5 rad of the home
+orientation. dJ/dt of the pose task is a fourth-order central difference of J along
+theta-dot (an approximation, about 1e-10 relative here); the position task's is pinocchio's.
 
 Coriolis matrix and regressor use the Christoffel form, as the closed-form robots do (C from
 pinocchio's ``computeCoriolisMatrix``, which is that form; the polarization below is kept as its
@@ -50,6 +62,7 @@ class UrdfRobot(Robot):
         name: str | None = None,
         lock: tuple[str, ...] = (),
         home: Vector | None = None,
+        pose: bool = False,
     ):
         import pinocchio as pin
 
@@ -81,8 +94,12 @@ class UrdfRobot(Robot):
         if any(c not in _AXES for c in axes) or not axes or len(set(axes)) != len(axes):
             raise RobotError(f"axes must be distinct letters from 'xyz', got {axes!r}")
         self.axes = [_AXES[c] for c in axes]
-        self.m = len(self.axes)
-        self.task_names = tuple(c.upper() for c in axes)
+        self.pose = bool(pose)
+        if self.pose and axes != "xyz":
+            raise RobotError(f"pose = true is the frame's full pose (x, y, z and the rotation vector); axes must be "
+                             f"'xyz' with it, got {axes!r}")
+        self.m = 6 if self.pose else len(self.axes)
+        self.task_names = ("X", "Y", "Z", "RX", "RY", "RZ") if self.pose else tuple(c.upper() for c in axes)
         self.joint_names = tuple(self.model.names[1:])
         frames = [f.name for f in self.model.frames]
         frame = frame or frames[-1]
@@ -113,6 +130,8 @@ class UrdfRobot(Robot):
             regress_friction = bool(np.any(np.asarray(fd, float) != 0.0))
         super().__init__(phi_dyn, [], fd, regress_friction, limits)
         self._home = None if home is None else _finite_vector("home", home, self.n, self.name)
+        #: R_0, the task frame's orientation at the home pose (the pose task's reference)
+        self.R0 = np.array(self._placement(self.home).rotation)
 
     def replace(self, **changes: Any) -> Robot:
         if "phi_dyn" in changes or "phi_kin" in changes:
@@ -120,10 +139,14 @@ class UrdfRobot(Robot):
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
-            home=self._home,
+            home=self._home, pose=self.pose,
         )
         kw.update(changes)
         return UrdfRobot(**kw)
+
+    @property
+    def task_units(self) -> tuple[str, ...]:
+        return ("m", "m", "m", "rad", "rad", "rad") if self.pose else ("m",) * self.m
 
     @property
     def home(self) -> Array:
@@ -132,19 +155,38 @@ class UrdfRobot(Robot):
         return self._home.copy() if self._home is not None else super().home
 
     # -- model ------------------------------------------------------------------------------
+    def _placement(self, q: Array) -> Any:
+        """The task frame's placement in the world frame at q (a pinocchio SE3)."""
+        self._pin.framesForwardKinematics(self.model, self.data, _c(q))
+        return self.data.oMf[self.fid]
+
     def fk(self, q: Array) -> Array:
-        pin = self._pin
-        pin.framesForwardKinematics(self.model, self.data, _c(q))
-        return np.array(self.data.oMf[self.fid].translation)[self.axes]
+        """The task x (m,): the frame's position [m] on ``axes``, or [p; phi] with ``pose``."""
+        M = self._placement(q)
+        if not self.pose:
+            return np.array(M.translation)[self.axes]
+        return np.concatenate([M.translation, self._pin.log3(self.R0.T @ M.rotation)])  # phi = log(R_0^T R)
 
     def jacobian(self, q: Array, phi_kin: Array | None = None) -> Array:
+        """dx/dtheta (m, n); with ``pose`` the analytic Jacobian [J_v; Jlog(R_0^T R) R^T J_w]."""
         if phi_kin is not None:
             raise RobotError("UrdfRobot has no kinematic parameter vector")
         pin = self._pin
         J = pin.computeFrameJacobian(self.model, self.data, _c(q), self.fid, pin.LOCAL_WORLD_ALIGNED)
-        return np.array(J[:3])[self.axes]
+        if not self.pose:
+            return np.array(J[:3])[self.axes]
+        R = self.data.oMf[self.fid].rotation  # updated by computeFrameJacobian
+        # d phi/dt = Jlog(R_rel) w_body, w_body = R^T w (R_rel = R_0^T R moves as R_rel [w_body]x)
+        return np.vstack([J[:3], pin.Jlog3(self.R0.T @ R) @ R.T @ J[3:]])
 
     def jacobian_dot(self, q: Array, qd: Array) -> Array:
+        """dJ/dt (m, n) along theta-dot [1/s per column unit]: pinocchio's for the position task,
+        a fourth-order central difference of :meth:`jacobian` along theta-dot for the pose task."""
+        if self.pose:
+            q, qd = _c(q), _c(qd)
+            h = 1e-4 / max(1.0, float(np.abs(qd).max(initial=0.0)))
+            J = self.jacobian
+            return (8.0 * (J(q + h * qd) - J(q - h * qd)) - (J(q + 2 * h * qd) - J(q - 2 * h * qd))) / (12.0 * h)
         pin = self._pin
         pin.computeJointJacobiansTimeVariation(self.model, self.data, _c(q), _c(qd))
         pin.updateFramePlacements(self.model, self.data)

@@ -36,6 +36,8 @@ class SimResult:
     joint_names: tuple[str, ...] = ()
     task_names: tuple[str, ...] = ()
     state_names: tuple[str, ...] = ()
+    #: the unit of each task coordinate ("m", or "rad" for a pose task's rotation vector)
+    task_units: tuple[str, ...] = ()
 
     @staticmethod
     def recorder(robot: Any, law: Any, opts: Any, **info: Any) -> _Recorder:
@@ -131,13 +133,13 @@ class _Recorder:
             ref=np.array(r["ref"], float).reshape(len(r["t"]), -1) if r["ref"] else np.zeros((0, 0)),
             diag=diag, info=info,
             joint_names=tuple(self.robot.joint_names), task_names=tuple(self.robot.task_names),
-            state_names=tuple(self.law.state_names()),
+            state_names=tuple(self.law.state_names()), task_units=tuple(getattr(self.robot, "task_units", ())),
         )
 
 
 def run_summary(scenario: str, res: SimResult, wall: float, law: Any = None) -> dict[str, Any]:
     """A single-arm run's summary, the keys of ``teletune run --json``: the task error's final,
-    rms and largest norm [m], the sub-task's final norm (None without sub-tasks), the largest
+    rms and largest norm [m] (a pose task: of its [m] and [rad] coordinates together), the sub-task's final norm (None without sub-tasks), the largest
     torque [N m], the steps, the simulated and wall times [s] and the engine."""
     e = np.atleast_2d(res.diag["e"].T).T if "e" in res.diag else np.zeros((len(res.t), 1))
     en = np.linalg.norm(e, axis=1)

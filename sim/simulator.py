@@ -394,7 +394,7 @@ def _simulate_compiled(robot, law, traj, q0, qd0, z0, plant, opts, tau_max, dt, 
         t=T, q=Q, qd=QD, tau=TAU, tau_cmd=TAUC, z=Z, x=X, ref=REF, diag=law.split_diag(DG),
         info=dict(rec.info, samples=len(T), wall_time_s=wall, engine="compiled"),
         joint_names=tuple(robot.joint_names), task_names=tuple(robot.task_names),
-        state_names=tuple(law.state_names()),
+        state_names=tuple(law.state_names()), task_units=tuple(robot.task_units),
     )
     if status:
         n = robot.n

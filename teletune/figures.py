@@ -26,6 +26,11 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _unit(res: SimResult, j: int) -> str:
+    """Task coordinate j's unit: "m", or "rad" for a pose task's rotation vector."""
+    return res.task_units[j] if j < len(res.task_units) else "m"
+
+
 def joint_figures(res: SimResult, out: Path, title: str) -> list[Path]:
     """Joint positions, joint torques and the end-effector path; returns the written files."""
     out.mkdir(parents=True, exist_ok=True)
@@ -51,7 +56,8 @@ def joint_figures(res: SimResult, out: Path, title: str) -> list[Path]:
     ax.plot(res.x[:, a], res.x[:, b], label="end-effector path")
     ax.plot(res.x[0, a], res.x[0, b], "o", label="start")
     ax.plot(res.x[-1, a], res.x[-1, b], "s", label="end")
-    ax.set(xlabel=f"{res.task_names[a]} [m]", ylabel=f"{res.task_names[b]} [m]", title=f"{title}: task space")
+    ax.set(xlabel=f"{res.task_names[a]} [{_unit(res, a)}]", ylabel=f"{res.task_names[b]} [{_unit(res, b)}]",
+           title=f"{title}: task space")
     ax.axis("equal")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -67,8 +73,9 @@ def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Pat
     e = np.atleast_2d(res.diag["e"].T).T
     fig, ax = plt.subplots(figsize=(7, 3.6))
     for j, name in enumerate(res.task_names[: e.shape[1]]):
-        ax.plot(res.t, e[:, j] * 1e3, label=f"e_{name}")
-    ax.set(xlabel="time [s]", ylabel="task error [mm]", title=f"{title}: task-space tracking error e(t)")
+        ax.plot(res.t, e[:, j] * 1e3, label=f"e_{name} [m{_unit(res, j)}]")
+    units = sorted({f"m{_unit(res, j)}" for j in range(e.shape[1])}, reverse=True)
+    ax.set(xlabel="time [s]", ylabel=f"task error [{', '.join(units)}]", title=f"{title}: task-space tracking error e(t)")
     ax.grid(alpha=0.3)
     ax.legend()
     files.append(_save(fig, out / "task_error.png"))
@@ -79,7 +86,7 @@ def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Pat
     for j, ax in enumerate(axes):
         ax.plot(res.t, res.ref[:, j], "--", label="desired")
         ax.plot(res.t, res.x[:, j], label="actual")
-        ax.set(ylabel=f"{res.task_names[j]} [m]")
+        ax.set(ylabel=f"{res.task_names[j]} [{_unit(res, j)}]")
         ax.grid(alpha=0.3)
     axes[0].legend()
     axes[0].set_title(f"{title}: desired and actual task-space trajectories")

@@ -177,8 +177,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         c = summary.get("gain_conditions", {}).get(eq)
         if c is not None and not c["holds"] and not args.json:
             print(f"note: gain condition ({eq}) does not hold: {c}", file=sys.stderr)
+    u = "m" if set(robot.task_units) <= {"m"} else "(m and rad: a pose task's norm)"
     return _report(args, summary, out, failed,
-                   f"{sc.id}: e_final {summary['e_final']:.3g} m, e_max {summary['e_max']:.3g} m, "
+                   f"{sc.id}: e_final {summary['e_final']:.3g} {u}, e_max {summary['e_max']:.3g} {u}, "
                    f"tau_max {summary['tau_max']:.3g} N m, {summary['steps']} steps in {summary['wall_time_s']:.2f} s")
 
 

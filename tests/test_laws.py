@@ -526,3 +526,50 @@ def test_ch4_tracks_a_3d_path_on_the_panda():
     assert ys.max() < 1e-2 and ys[-1].max() < 1e-4, (ys.max(), ys[-1])  # [rad]: 4 mrad at most, seen
     assert np.all(np.abs(res.tau) <= b.robot.limits.tau_max)
     assert np.abs(res.x[-1] - b.robot.fk(b.q0)).max() > 1e-3  # it moved along the path
+
+
+def _panda_pose_run(name: str, duration: float):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / f"{name}.toml"
+    sc = scenarios.with_overrides(scenarios.load(str(path)), [f"duration={duration}"])
+    b = scenarios.build(sc)
+    return b, simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
+
+
+def test_ch3_tracks_the_full_pose_of_the_panda_exact_model_and_adaptive():
+    """examples/scenarios/ch3-panda-pose.toml and ch3-panda-pose-adaptive.toml, 1.5 s (out to
+    the far waypoint): the Chapter 3 law (3.9), (3.15) on the 7-DOF Panda with the hand's pose as
+    its 6-D task (one redundant DOF) and joint 3 held by the sub-task, on a plant with friction
+    the exact-model law does not know of. Both follow the path (the hand moved 10 cm and turned
+    0.36 rad, the error stays below 6 cm / 60 mrad in norm, so every coordinate moved with the
+    reference), the pose reached is the desired pose (R = R_d to the rotation error), the
+    sub-task holds, the torques stay in the limits; the adaptive law's estimate of the wrist's
+    friction rises from the URDF's 0.003 towards the plant's 0.5, and its final error is below a
+    third of the exact-model law's."""
+    import pinocchio as pin
+
+    runs = {name: _panda_pose_run(name, 1.5) for name in ("ch3-panda-pose", "ch3-panda-pose-adaptive")}
+    errors = {}
+    for name, (b, res) in runs.items():
+        assert b.robot.name == "panda" and (b.robot.n, b.robot.m) == (7, 6), name
+        assert res.info["engine"] == "python"
+        e = np.linalg.norm(res.diag["e"], axis=1)
+        errors[name] = e
+        assert e.max() < 0.06, (name, e.max())
+        x = res.x[-1]
+        assert np.linalg.norm(x[:3] - res.x[0, :3]) > 0.08 and np.linalg.norm(x[3:]) > 0.3, (name, x)
+        # the orientation error as a rotation: the angle of R_d^T R equals |phi_d - phi| to first order
+        R, Rd = pin.exp3(x[3:]), pin.exp3(res.ref[-1, 3:6])
+        angle = np.linalg.norm(pin.log3(Rd.T @ R))
+        assert angle <= 1.05 * np.linalg.norm(res.diag["e"][-1, 3:]) + 1e-9, (name, angle)
+        assert np.abs(res.diag["ys"]).max() < 0.05, name  # joint 3 within 50 mrad of 0
+        assert np.all(np.abs(res.tau) <= b.robot.limits.tau_max), name
+    b, res = runs["ch3-panda-pose-adaptive"]
+    assert all(n.startswith("fd_panda_joint") for n in res.state_names[-7:]), res.state_names[-7:]
+    assert np.all(res.z[0, -7:] == pytest.approx(0.003)), res.z[0, -7:]
+    # the path is not persistently exciting, so the estimates need not reach the plant's values:
+    # the wrist joint's friction, which the hand's turn drives hardest, rises most (0.2 by 1.5 s)
+    assert res.z[-1, -1] > 0.1, res.z[-1, -7:]
+    assert errors["ch3-panda-pose-adaptive"][-1] < errors["ch3-panda-pose"][-1] / 3, \
+        (errors["ch3-panda-pose-adaptive"][-1], errors["ch3-panda-pose"][-1])

@@ -282,6 +282,39 @@ def test_the_shipped_arms_have_their_models_limits_and_home_pose():
         assert arms.urdf_path(name).is_file() and r.describe()["name"] == name
 
 
+def test_the_pose_task_is_position_and_rotation_vector_with_its_analytic_jacobian():
+    """robot_options pose = true on the Panda: x = [p; log(R_0^T R)] (m = 6), zero rotation at
+    home; J matches central differences of fk to 1e-8 and dJ/dt those of J along theta-dot, at
+    seeded random states; the rotation part is the orientation itself: fk's rotation vector
+    rebuilds R through exp; and a pose task with other axes is refused, naming the field."""
+    import pinocchio as pin
+
+    from robots import RobotError
+
+    r = get_robot("panda", pose=True)
+    assert (r.n, r.m) == (7, 6) and r.task_names[3:] == ("RX", "RY", "RZ")
+    assert r.task_units == ("m", "m", "m", "rad", "rad", "rad")
+    x0 = r.fk(r.home)
+    np.testing.assert_allclose(x0[:3], get_robot("panda").fk(r.home), atol=1e-15)
+    assert np.abs(x0[3:]).max() < 1e-12
+    rng = np.random.default_rng(3)
+    h = 1e-6
+    for _ in range(4):
+        q = r.home + rng.uniform(-0.5, 0.5, r.n)
+        qd = rng.uniform(-1.0, 1.0, r.n)
+        J = r.jacobian(q)
+        Jn = np.column_stack([(r.fk(q + h * e) - r.fk(q - h * e)) / (2 * h) for e in np.eye(r.n)])
+        np.testing.assert_allclose(J, Jn, atol=1e-8)
+        Jdn = (r.jacobian(q + h * qd) - r.jacobian(q - h * qd)) / (2 * h)
+        np.testing.assert_allclose(r.jacobian_dot(q, qd), Jdn, atol=1e-7)
+        x = r.fk(q)
+        pin.framesForwardKinematics(r.model, r.data, q)
+        np.testing.assert_allclose(r.R0 @ pin.exp3(x[3:]), r.data.oMf[r.fid].rotation, atol=1e-12)
+        assert np.abs(x[3:]).max() > 0.05  # the random states turned the hand
+    with pytest.raises(RobotError, match=r"axes must be 'xyz'.*'xy'"):
+        get_robot("panda", pose=True, axes="xy")
+
+
 def test_a_shipped_arm_without_its_package_names_the_install_command(monkeypatch):
     from importlib import metadata
 
