@@ -316,7 +316,9 @@ def test_on_the_simulator_a_stall_is_reported_and_the_run_goes_on(tmp_path):
     assert fin.reason == "duration" and fin.faults == {}, fin
     assert len(stalls) == 1 and stalls[0].missed > 20 and 0.3 < stalls[0].t < 0.45, stalls
     t = _col(data, cols, "t")[:, 0]
-    assert t[-1] == pytest.approx(0.999, abs=1.5e-3)
+    # it ran to its end: the last tick is the one before t = 1 s, or a few before it when the
+    # loop's last deadlines were missed on a loaded machine (a CI run's ended at 0.997 s)
+    assert 0.99 <= t[-1] <= 0.999 + 1e-9, t[-1]
     assert np.abs(_col(data, cols, "tau")[t > 0.5]).max() > 0  # no zero-torque latch after the stall
 
 
