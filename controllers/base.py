@@ -328,7 +328,7 @@ _FD6_OFFSETS = np.array([-3.0, -2.0, -1.0, 1.0, 2.0, 3.0])
 _FD6_WEIGHTS = np.array([-1.0, 9.0, -45.0, 45.0, -9.0, 1.0]) / 60.0
 
 
-def rate_along(fn: Any, q: Array, qd: Array, ref: Array, step: float = 2e-3, rtol: float = 1e-13,
+def rate_along(fn: Any, q: Array, qd: Array, ref: Array, step: float = 2e-3, rtol: float = 1e-10,
                halvings: int = 8) -> Array:
     """d/dt of ``fn(q, x_d, xdot_d)`` along the motion: theta moving at thetadot and the
     reference along its derivatives, by sixth-order central differences with step control.
@@ -338,8 +338,10 @@ def rate_along(fn: Any, q: Array, qd: Array, ref: Array, step: float = 2e-3, rto
     time derivative. The first step [s] moves theta by at most ``step`` rad. The step is then
     halved while the estimate changes (truncation error O(h^6): each halving divides it by 64)
     and until the change is below ``rtol`` relative, or stops improving (rounding, which grows
-    as 1/h, has taken over). The result is the finest estimate that still improved; on smooth
-    functions of order one it is good to about 1e-11. Used by the laws' NumPy references for
+    as 1/h, has taken over). The result is the finest estimate that still improved: its
+    truncation error is about the last change / 64, so the default 1e-10 gives about 1e-12
+    relative (on smooth functions of order one), in 12 evaluations of ``fn`` where 1e-13 took
+    18 on the Panda (the law's torque then changes by 1e-15 relative). Used by the laws' NumPy references for
     r_a-dot of (3.8) and d/dt J-bar^-1 (...) of (4.13), instead of the kernels' complex step.
     """
     q, qd = np.asarray(q, float), np.asarray(qd, float)

@@ -196,10 +196,11 @@ class NullSpaceLaw(CompiledTaskLaw):
     def reference_terms(self, t: float, q: Array, qd: Array, ref: Array, z: Array) -> dict[str, Any]:
         q, qd, ref, z = (np.asarray(a, float) for a in (q, qd, ref, z))
         eps = self.gains["eps"]
-        _, parts = self._reference_ra(q, ref[0], ref[1])
+        ra, parts = self._reference_ra(q, ref[0], ref[1])
         singular = self.null_space == "3.15" and not parts["js_null_sq"] > eps * eps  # (3.16) fails
         h_on = not singular  # where (3.16) fails: h = 0 for this evaluation (and along its derivative)
-        ra, parts = self._reference_ra(q, ref[0], ref[1], h_on)
+        if singular:
+            ra, parts = self._reference_ra(q, ref[0], ref[1], h_on)
         ra_dot = rate_along(lambda qq, a, b: self._reference_ra(qq, a, b, h_on)[0], q, qd, ref)
         r = ra - qd  # (3.6)
         y_phi, zdot = self._reference_model_term(q, qd, ra, ra_dot, r, z)

@@ -240,6 +240,20 @@ def _under_bar(bar: Any, run: Any) -> tuple[Any, Exception | None, float] | None
         bar.close()
 
 
+def _check_tick_budget(sc: Any, device: str, rate: float) -> None:
+    """A URDF arm's Python tick must fit in the loop's period (:mod:`server.realtime.budget`);
+    the closed-form arms run a compiled tick and are not timed."""
+    from scenarios.robot_sizes import known
+
+    names = [sc.robot] if sc.kind == "arm" else [sc.master, sc.slave]
+    if all(name in known() for name in names):
+        return
+    import scenarios
+    from server.realtime.budget import check_rate
+
+    check_rate(sc.kind, scenarios.build(sc), device, rate)
+
+
 def _run_realtime(args: argparse.Namespace) -> int:
     """``teletune run ID --realtime``: the scenario in the realtime worker, against a device,
     through a :class:`server.realtime.session.Session`."""
@@ -257,6 +271,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         rate = args.rate or (sc.rate if sc.kind == "teleop" else 1000.0)
         duration = args.duration if args.duration is not None else sc.duration
         spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
+        _check_tick_budget(sc, args.device, rate)
         session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
                           WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
     except refused as exc:

@@ -3,6 +3,7 @@ loopback port, a real SQLite file in its data directory), through plain httpx.""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -212,18 +213,36 @@ def test_bad_input_is_refused_naming_field_value_and_range_and_changes_nothing(s
     assert c.get("/api/experiments").json()["total"] == before  # a rejected request changes nothing
 
 
-def test_a_realtime_experiment_on_a_urdf_arm_is_refused_at_creation_and_runs_offline(server):
-    """The realtime worker's simulated device needs a closed-form robot: a realtime experiment
-    on a URDF arm is a 422 at creation naming the robot and what to do (nothing stored), and
-    the same scenario runs as a simulate experiment (the law's NumPy reference on pinocchio)."""
+def test_a_realtime_experiment_on_a_urdf_arm_runs_at_a_rate_its_python_tick_can_hold(server):
+    """A URDF arm has no compiled tick (the law's NumPy reference on pinocchio, about 1.5 ms an
+    evaluation here even for the 3-joint arm): at 1 kHz a realtime experiment is a 422 at
+    creation naming rate_hz, the tick's cost and the highest rate that fits (nothing stored);
+    at 100 Hz, with K_r scaled to the rate (lambda_max(M^-1 K_r) T = 0.7), it runs in the
+    realtime worker, the simulated device stepping the plant through pinocchio, and tracks; the
+    same scenario runs as a simulate experiment too."""
     c = server.client
     before = c.get("/api/experiments").json()["total"]
-    body = {"scenario": "ch3-emk", "overrides": {"robot": "planar_rrr_urdf"}, "duration_s": 0.3}
+    body = {"scenario": "ch3-emk", "overrides": {"robot": "planar_rrr_urdf", "gains.Kr": 0.1}, "duration_s": 1.5}
     r = c.post("/api/experiments", json={**body, "mode": "realtime"})
     assert r.status_code == 422, r.text
     d = r.json()["detail"]
-    assert "'planar_rrr_urdf'" in d["message"] and "mode = simulate" in d["message"] and d["field"] == "mode", d
+    assert d["field"] == "rate_hz" and d["value"] == 1000.0, d
+    assert "'planar_rrr_urdf' has no compiled tick" in d["message"] and "mode = simulate" in d["message"], d
+    most = int(re.search(r"at most (\d+) Hz", d["message"]).group(1))
+    assert 100 < most < 1000, d["message"]
     assert c.get("/api/experiments").json()["total"] == before
+    r = c.post("/api/experiments", json={**body, "mode": "realtime", "rate_hz": 100.0})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    done = wait_status(c, eid)
+    assert done["status"] == "finished" and not done["faults"], done
+    loop = done["loop"]
+    assert loop["ticks"] >= 140 and loop["rate_hz"] == pytest.approx(100.0, rel=0.05), loop
+    data = c.get(f"/api/experiments/{eid}/data", params={"format": "json", "signals": "t,diag.e"}).json()
+    a = np.array(data["rows"], dtype=float)
+    e = np.linalg.norm(a[:, 1:], axis=1)
+    assert a[-1, 0] > 1.4 and e.max() < 0.02 and e[-1] < 5e-3, (a[-1, 0], e.max(), e[-1])  # the thesis path
     eid = c.post("/api/experiments", json=body).json()["id"]
     assert c.post(f"/api/experiments/{eid}/start").status_code == 200
     done = wait_status(c, eid)

@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -470,11 +471,12 @@ def test_precompile_only_the_jobs_named_and_their_errors(tmp_path):
 
 
 def test_a_realtime_run_on_a_urdf_arm_is_refused_with_what_to_do(tmp_path):
-    """The realtime worker's simulated device needs a closed-form robot: a URDF arm there is
-    exit code 2 and a message saying so and how to run it (offline), not a traceback."""
+    """A URDF arm's Python tick does not fit in a 1 kHz loop: exit code 2 and a message naming
+    the rate that fits and the offline run, not a traceback."""
     p = teletune("run", "ch3-emk", "--set", "robot=planar_rrr_urdf", "--realtime", "--duration", "0.5",
                  "--out", str(tmp_path))
     rc, err = p.returncode, p.stderr
     assert rc == 2, err
-    assert "closed-form robot" in err and "'planar_rrr_urdf'" in err and "without --realtime" in err, err
+    assert "no compiled tick" in err and "'planar_rrr_urdf'" in err and "without --realtime" in err, err
+    assert re.search(r"at most \d+ Hz \(rate_hz, or --rate\)", err), err
     assert "Traceback" not in err

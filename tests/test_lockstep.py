@@ -273,3 +273,34 @@ def test_ch5_converges_in_the_worker_with_missed_ticks():
     e = np.linalg.norm(exp.layout.block(rows, "diag.e"), axis=1)
     assert missed > 150  # about 1 % of 10 000 deadlines, in runs of up to 5
     assert e[-1] < 1e-3 and e.max() < 0.01
+
+
+def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run():
+    """examples/scenarios/ch3-panda-pose.toml, the Panda's 6-D pose through pinocchio: no
+    compiled tick, so the worker's Python tick runs the law's NumPy reference and the simulated
+    device steps the plant through pinocchio. At 100 Hz (K_r scaled to the rate: lambda_max(M^-1
+    K_r) T = 0.28, as the example's at 1 kHz) the lockstep loop is the offline sampled run, to
+    the bound of the module docstring."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"
+    base = scenarios.load(str(path))
+    kr = [k / 10 for k in base.gains["Kr"]]
+    rate, duration = 100.0, 0.5
+    sc = scenarios.with_overrides(base, {"options.saturate": True, "duration": duration, "gains.Kr": kr})
+    built = scenarios.build(sc)
+    assert built.robot.model_id < 0 and built.law.zoh_number(built.q0, rate) < 0.35
+    kw = built.sim_kwargs()
+    kw.update(mode="sampled", rate=rate, duration=duration)
+
+    def run(q0):
+        return simulate(built.plant, built.law, q0, built.qd0, **kw)
+
+    off = run(built.q0)
+    assert off.info["engine"] == "python"
+    exp, rows = _lockstep(sc, rate, len(off.t))
+    assert exp.fast_ready(0.0) is False  # the Python tick
+    tol = _bounds(off, run, built.q0, _arm_pairs)
+    for name, ref in _arm_pairs(off):
+        _close(exp.layout.block(rows, name), ref, name, tol[name])
+    assert np.abs(off.q[-1] - off.q[0]).max() > 0.01  # it moved

@@ -27,9 +27,10 @@ import scenarios
 
 from ..offline import OfflineRun
 from ..realtime import messages as msg
+from ..realtime.budget import check_rate
 from ..realtime.inputs import input_errors
 from ..realtime.session import DeviceBusy, Session, SessionManager
-from ..realtime.spec import ExperimentSpec, WorkerConfig, simulated_robots
+from ..realtime.spec import ExperimentSpec, SpecError, WorkerConfig
 from ..store import ACTIVE, INTERRUPTED, ExperimentRow, Store, exports, recording, utcnow
 from ..store import NotFound as StoreNotFound
 from .commands import LiveCommands
@@ -141,11 +142,10 @@ class Lab(LiveCommands):
                 ExperimentSpec(scenario=sc, device=req.device, rate=rate, duration=duration)
             except pydantic.ValidationError as exc:
                 raise BadRequest(scenarios.describe_errors(exc)) from None
-            for robot in simulated_robots(sc.kind, built, req.device):
-                if robot.model_id < 0:  # the worker's simulated device steps the compiled plant only
-                    raise BadRequest(f"robot {robot.name!r}: the realtime worker's simulated device needs a closed-form "
-                                     "robot (omni, omni_2d, planar_rrr, planar_nlink); a URDF arm runs offline for now "
-                                     "(mode = simulate)", field="mode", value="realtime")
+            try:  # a URDF arm's Python tick must fit in the loop's period
+                check_rate(sc.kind, built, req.device, rate)
+            except SpecError as exc:
+                raise BadRequest(str(exc), field="rate_hz", value=rate) from None
         self._check_disk(rate or 1.0 / float(sc.dt), float(duration or 0.0), built)
         walls = {}
         teleop = getattr(built, "teleop", None)

@@ -59,10 +59,6 @@ class SimDevice(Device):
     def __init__(self, robot: Robot, q0: Array, qd0: Array | None = None, max_step: float = 1e-3,
                  elements: Array | None = None, stops: HardStops | None = None, method: str = "rk4"):
         super().__init__(robot)
-        if robot.model_id < 0:
-            raise DeviceUnavailable(f"the simulated device needs a closed-form robot (omni, omni_2d, planar_rrr, "
-                                    f"planar_nlink), not {robot.name!r}: a URDF arm runs offline for now (teletune "
-                                    "run without --realtime, or a simulate experiment over REST)")
         self.plant = Plant(robot, stops or HardStops())
         self.y = np.concatenate([robot.check_within_limits(q0), np.zeros(robot.n) if qd0 is None else np.asarray(qd0, float)])
         self.t = 0.0

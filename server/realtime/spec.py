@@ -39,18 +39,6 @@ def device_names(device: str) -> list[str | None] | None:
     return list(device.split(":", 1)[1].split(","))
 
 
-def simulated_robots(kind: str, built: Any, device: str) -> list[Any]:
-    """The robots a realtime run of a built scenario (``kind`` "arm" or "teleop") on ``device``
-    simulates; the others are real devices."""
-    names = device_names(device)
-    if kind == "arm":
-        return [built.robot] if names is None else []
-    arms = built.teleop.arms
-    if names is None:
-        return [arms.master, arms.slave]
-    return [] if len(names) == 2 else [arms.slave]
-
-
 def _check_device(v: str) -> str:
     import re
 
@@ -145,7 +133,7 @@ class WorkerConfig(BaseModel):
     libhd: str | None = Field(None, description="path of libHD.so (default $TELETUNE_LIBHD, then the system's)")
 
 
-__all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "SpecError", "WorkerConfig", "device_names", "simulated_robots"]
+__all__ = ["MISS_RUN_LIMIT", "ExperimentSpec", "SpecError", "WorkerConfig", "device_names"]
 
 
 def _check_two_omnis(sc: Any, device: str) -> None:
