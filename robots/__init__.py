@@ -24,8 +24,8 @@ _BUILTIN: dict[str, Callable[..., Robot]] = {
     "omni_2d": Omni2D,
     "planar_rrr": PlanarRRR,
     "planar_nlink": PlanarNLink,
-    "planar_rrr_urdf": lambda **kw: UrdfRobot(builtin_urdf("planar_rrr.urdf"), frame="tip", axes="xy", name="planar_rrr_urdf", **kw),
-    "omni_urdf": lambda **kw: UrdfRobot(builtin_urdf("omni.urdf"), frame="tip", axes="xyz", name="omni_urdf", **kw),
+    "planar_rrr_urdf": lambda **kw: UrdfRobot(builtin_urdf("planar_rrr.urdf"), frame="tip", axes="xy", name="planar_rrr_urdf", up="y", **kw),
+    "omni_urdf": lambda **kw: UrdfRobot(builtin_urdf("omni.urdf"), frame="tip", axes="xyz", name="omni_urdf", up="y", **kw),
     # the arms labs own, from the example-robot-data package (robots.arms; pip install 'teletune[arms]')
     **{name: functools.partial(arms.load, name) for name in arms.ARMS},
 }

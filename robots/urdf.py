@@ -63,6 +63,7 @@ class UrdfRobot(Robot):
         lock: tuple[str, ...] = (),
         home: Vector | None = None,
         pose: bool = False,
+        up: str = "z",
     ):
         import pinocchio as pin
 
@@ -95,6 +96,12 @@ class UrdfRobot(Robot):
             raise RobotError(f"axes must be distinct letters from 'xyz', got {axes!r}")
         self.axes = [_AXES[c] for c in axes]
         self.pose = bool(pose)
+        if up not in _AXES:
+            raise RobotError(f"up = {up!r}: the world frame's up axis is one of 'x', 'y', 'z'")
+        #: the world frame's up axis: "z" by the URDF convention (REP 103); the two built-in URDFs
+        #: of the closed-form arms keep those arms' frames (the Omni's device frame, a planar arm's
+        #: plane), "y" up
+        self.up = up
         if self.pose and axes != "xyz":
             raise RobotError(f"pose = true is the frame's full pose (x, y, z and the rotation vector); axes must be "
                              f"'xyz' with it, got {axes!r}")
@@ -139,7 +146,7 @@ class UrdfRobot(Robot):
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
-            home=self._home, pose=self.pose,
+            home=self._home, pose=self.pose, up=self.up,
         )
         kw.update(changes)
         return UrdfRobot(**kw)

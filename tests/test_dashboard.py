@@ -322,6 +322,38 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     page.close()
 
 
+def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
+    """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch4-panda-position.toml
+    at 50 Hz, the URDF arm's Python tick, K_r scaled to the rate): the page draws it with its
+    visual meshes (viser's URDF support), and the 3D view changes as the arm moves."""
+    import scenarios
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
+    base = scenarios.load(str(path))
+    sc = scenarios.with_overrides(base, {"gains.Kr": [k / 20 for k in base.gains["Kr"]]})
+    eid = start_rest(server, sc.model_dump(mode="json"), duration_s=600.0, rate_hz=50.0)  # stopped below
+    before = {v["client"] for v in views(server)}
+    page = open_page(browser, server)
+    name = my_view(server, before)
+    wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], timeout=60,
+             what="the live view of the Panda")
+    v = view_of(server, name)
+    assert len(v["q"]) == 7 and v["meshes"].get("arm", 0) >= 5, v["meshes"]
+    page.get_by_text(eid).wait_for(timeout=60000)
+    a = pixels(canvas_png(page))
+    assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank
+
+    def changed():
+        b = pixels(canvas_png(page))
+        return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
+
+    wait_for(changed, timeout=60, what="the 3D view to change while the Panda moves")
+    c = server.client
+    c.post(f"/api/experiments/{eid}/stop")
+    assert wait_status(c, eid)["status"] == "stopped"
+    page.close()
+
+
 def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     """Kr[2] typed into the slider's box three times (0.5 -> 0.65 -> 0.5 -> 0.65): the REST
     experiment shows each value, and the recorded torque of joint 2 steps by dKr r_2 at the tick

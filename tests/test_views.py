@@ -16,7 +16,7 @@ from server.dashboard import Feed, Throttle
 from server.dashboard.views import ArmView, Overlay, quat_z_to, wall_box
 from server.realtime.telemetry import Layout
 
-ROBOTS = ["omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf"]
+ROBOTS = ["omni", "omni_2d", "planar_rrr", "planar_nlink", "planar_rrr_urdf", "omni_urdf", "panda", "so101"]
 
 
 @pytest.mark.parametrize("name", ROBOTS)
@@ -35,6 +35,44 @@ def test_the_drawn_tip_is_the_forward_kinematics(name):
         np.testing.assert_allclose(np.linalg.norm(np.diff(pts, axis=0), axis=1),
                                    np.linalg.norm(np.diff(own, axis=0), axis=1), atol=1e-12)
     assert abs(np.linalg.det(v.place.A) - 1.0) < 1e-12
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5", "so101"])
+def test_a_shipped_arm_is_drawn_with_its_meshes_where_its_model_puts_its_links(name):
+    """The dashboard draws a shipped arm with its visual meshes (viser's URDF support; the
+    Panda's and the UR5's are Collada files, the SO-101's STL), standing as its URDF has it (z
+    up), and poses them from the model's joint angles: at seeded random states every link's
+    drawn pose is pinocchio's placement of that link in the arm's model, whose locked joints
+    (the Panda's fingers, the SO-101's gripper) are drawn where the model holds them. The
+    primitives stay for the closed-form arms and for a URDF without mesh files."""
+    import pinocchio as pin
+    import viser
+
+    from server.dashboard.meshes import MeshArm, has_meshes
+    from tests.conftest import free_port
+
+    r = get_robot(name)
+    assert has_meshes(r) and not has_meshes(get_robot("planar_rrr_urdf")) and not has_meshes(get_robot("omni"))
+    view = ArmView(r)
+    np.testing.assert_array_equal(view.place.A, np.eye(3))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        arm = MeshArm(server, r, view.place, "arm")
+        assert arm.meshes >= 5, arm.meshes
+        links = [f.name for f in r.model.frames if f.type == pin.FrameType.BODY]
+        assert len(links) >= r.n
+        data = r.model.createData()
+        rng = np.random.default_rng(5)
+        for _ in range(3):
+            q = rng.uniform(r.limits.q_min, r.limits.q_max)
+            arm.update(q)
+            pin.framesForwardKinematics(r.model, data, q)
+            for link in links:
+                want = data.oMf[r.model.getFrameId(link)].homogeneous
+                np.testing.assert_allclose(arm.link_pose(link, q), want, atol=1e-9, err_msg=f"{name}: {link}")
+        arm.remove()
+    finally:
+        server.stop()
 
 
 def test_a_planar_slave_and_an_omni_2dof_master_move_the_same_way_on_screen():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import logging
 import sys
 import threading
 import time
@@ -28,6 +29,8 @@ from .parts import (
     client_name,
 )
 from .replaying import Replaying
+
+log = logging.getLogger("teletune.dashboard")
 
 #: the start notification's text: a first run compiles the kernels of its law and robots
 STARTING_BODY = ("building it and loading its compiled code: {s:.0f} s so far. The first run of a law and robot "
@@ -294,6 +297,7 @@ class ClientView(Controls, Replaying, Drawing):
                     f"/{name}/links", np.zeros((1, 2, 3)), color, thickness=0.012)
                 self.scene_handles[f"{name}/joints"] = cs.add_point_cloud(
                     f"/{name}/joints", np.zeros((1, 3)), (40, 40, 40), point_size=0.02, point_shape="circle")
+                self._add_meshes(name, sc.views[name])
             self.scene_handles["trace"] = cs.add_line_segments("/trace/ee", np.zeros((1, 2, 3)), (20, 160, 80),
                                                                thickness=0.005)
             if sc.kind == "arm":
@@ -316,6 +320,20 @@ class ClientView(Controls, Replaying, Drawing):
         self._plots(sc)
         self._walls_changed()
 
+    def _add_meshes(self, name: str, view: Any) -> None:
+        """A URDF arm's visual meshes over its primitives (server.dashboard.meshes); a URDF whose
+        meshes cannot be read keeps the primitives, and the log says why."""
+        from .meshes import MeshArm, has_meshes
+
+        robot = view.skeleton.robot
+        if not has_meshes(robot):
+            return
+        try:
+            self.scene_handles[f"{name}/mesh"] = MeshArm(self.client, robot, view.place, name)
+        except Exception as exc:  # a missing or unreadable mesh file: the arm is drawn as primitives
+            log.warning("the meshes of %s (%s) could not be drawn: %s: %s", robot.name, robot.urdf_path,
+                        type(exc).__name__, exc)
+
     def describe(self) -> dict[str, Any]:
         """What this client shows: its lease name, the experiment, live or replay, the time and
         joints of the drawn sample, and its camera (for tests and support)."""
@@ -330,7 +348,8 @@ class ClientView(Controls, Replaying, Drawing):
                            "up": [float(v) for v in cam.up_direction], "fov": float(cam.fov)},
                 "operator": None if self.scene_handles.get("operator") is None else
                 [float(v) for v in self.scene_handles["operator"].position],
-                "walls": {n: [float(v) for v in h["gizmo"].position] for n, h in self.wall_handles.items()}}
+                "walls": {n: [float(v) for v in h["gizmo"].position] for n, h in self.wall_handles.items()},
+                "meshes": {k.split("/")[0]: h.meshes for k, h in self.scene_handles.items() if k.endswith("/mesh")}}
 
     def close(self) -> None:
         self.throttle.close()

@@ -106,6 +106,11 @@ class Drawing(ViewBase):
         ov = sc.overlay if self.overlay_cb.value else None
         tip = None
         geo = self.dash.geometry(sc, row, ov is not None)
+        q = sc.block(row, "q")
+        for name in sc.views:
+            mesh = self.scene_handles.get(f"{name}/mesh")
+            if mesh is not None:  # a URDF arm's meshes (server.dashboard.meshes)
+                mesh.update(q if name == "arm" else q[: sc.n1] if name == "master" else q[sc.n1:])
         for name in sc.views:
             pts = geo[name]
             if name == "slave":

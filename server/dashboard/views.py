@@ -8,6 +8,9 @@ in the scene by a rigid display transform ``p_scene = A p_arm + b``:
   (scene = (X, -Z, Y));
 * a planar arm moves in its x-y plane; it is shown standing in the scene's x-z plane, the same
   way (scene = (x, 0, y));
+* a URDF arm in the URDF convention (z up: the shipped arms, a user's URDF) stands as it is
+  (scene = arm frame), drawn with its visual meshes where its URDF has them
+  (:mod:`server.dashboard.meshes`);
 * the Omni 2-DOF (theta_1 = 0) moves in its device Y-Z plane, and its task (Y, Z) is mapped
   onto a planar slave's (x, y) (Chapter 8, R = I): it is shown with Y along the scene's x and
   Z along its z (scene = (Y, -X, Z)), so that both arms move the same way on the screen; its
@@ -58,10 +61,14 @@ class Skeleton:
 
             path = builtin_urdf(path)
         self._pin = None
-        if path is not None:
+        if getattr(robot, "model", None) is not None and getattr(robot, "fid", None) is not None:
+            # a URDF arm: its own model, with the joints it locks (fingers, a gripper) taken out
+            import pinocchio as pin
+
+            self._pin, self._model, self._tips = pin, robot.model, [robot.fid]
+            self._data = robot.model.createData()
+        elif path is not None:
             self._pin, self._model, self._tips, self._data = _pin_chain(path)
-            if getattr(robot, "fid", None) is not None:
-                self._tips = [robot.fid]
 
     def points(self, q: Array) -> Array:
         q = np.asarray(q, float)
@@ -86,7 +93,7 @@ class Skeleton:
         """A point of the arm frame (3,) whose task components are ``x``; the others from
         ``rest`` (default 0)."""
         p = np.zeros(3) if rest is None else np.array(rest, float)
-        p[list(self.task_axes)] = np.asarray(x, float)
+        p[list(self.task_axes)] = np.asarray(x, float)[: len(self.task_axes)]  # a pose task: its position
         return p
 
 
@@ -115,7 +122,11 @@ class Placement:
 
 
 def placement(robot: Any, offset: Array | tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Placement:
-    """The display transform of ``robot`` (see the module docstring), moved by ``offset`` [m]."""
+    """The display transform of ``robot`` (see the module docstring), moved by ``offset`` [m]. A
+    URDF arm whose world frame has z up (the URDF convention: the shipped arms, a user's URDF)
+    stands as it is."""
+    if getattr(robot, "up", None) == "z":
+        return Placement(np.eye(3), np.asarray(offset, float))
     A = TASK_PLANE_YZ if _task_axes(robot) == (1, 2) else UPRIGHT
     return Placement(A.copy(), np.asarray(offset, float))
 
