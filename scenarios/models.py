@@ -211,12 +211,17 @@ class TeleopLaw(PassiveDecompositionLaw.Options):  # type: ignore[misc, valid-ty
 
 
 class Mapping(_Model):
-    """The master-to-slave task mapping: the offset that puts both start poses into
-    coordination, with a motion ``scale`` and, for planar tasks, a rotation [deg]."""
+    """The master-to-slave task mapping x_s = offset + scale R x_m: the offset that puts both
+    start poses into coordination, with a motion ``scale`` and a rotation R, given for planar
+    tasks as an angle [deg] and for spatial ones as a matrix (rows), e.g. the Omni's device
+    frame (Y up, Z towards the user) turned into a z-up arm's world frame."""
 
     type: Literal["coordinating"] = "coordinating"
     scale: Positive = 1.0
     rotation_deg: FiniteFloat | None = None
+    rotation: tuple[tuple[FiniteFloat, FiniteFloat, FiniteFloat], tuple[FiniteFloat, FiniteFloat, FiniteFloat],
+                    tuple[FiniteFloat, FiniteFloat, FiniteFloat]] | None = Field(
+        None, description="R for spatial (m = 3) tasks: a rotation matrix, by rows")
 
 
 class SinesForces(_Model):

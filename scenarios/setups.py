@@ -225,11 +225,21 @@ def _mapping(spec: M.Mapping | None, xm0: Array, xs0: Array, m: int) -> TaskMapp
     if spec is None:
         return None
     R = None
+    if spec.rotation_deg is not None and spec.rotation is not None:
+        raise ScenarioError("mapping: give rotation_deg (planar tasks) or rotation (spatial tasks), not both")
     if spec.rotation_deg is not None:
         if m != 2:
             raise ScenarioError("mapping.rotation_deg is for planar (m = 2) tasks")
         a = np.radians(spec.rotation_deg)
         R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    if spec.rotation is not None:
+        if m != 3:
+            raise ScenarioError(f"mapping.rotation is for spatial (m = 3) tasks; these tasks have m = {m} "
+                                "(planar tasks: rotation_deg)")
+        R = np.array(spec.rotation, float)
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.linalg.det(R) < 0:
+            raise ScenarioError(f"mapping.rotation = {spec.rotation}: allowed: a rotation matrix (orthonormal rows "
+                                "to 1e-9, determinant +1)")
     try:
         return TaskMapping.coordinating(xm0, xs0, R, spec.scale)
     except (OperatorError, TypeError, ValueError) as exc:

@@ -201,3 +201,26 @@ def test_a_bad_gain_is_answered_before_the_build_with_the_builds_error(sid):
     with pytest.raises(scenarios.ScenarioError) as err:
         scenarios.with_overrides(sc, {"gainz.x": 1.0})
     assert schema.listing() in str(err.value)
+
+
+def test_a_spatial_mapping_rotation_is_a_rotation_matrix_for_a_spatial_task():
+    """mapping.rotation (x_s = offset + scale R x_m for m = 3 tasks): a rotation builds into
+    the law's mapping; a matrix that is not a rotation (a reflection, a shear), a rotation for
+    a planar task and both rotation forms at once are refused, naming the field and what is
+    allowed."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
+    sc = scenarios.load(str(path))
+    b = scenarios.build(sc)
+    R = np.array(sc.mapping.rotation)
+    np.testing.assert_allclose(b.teleop.law._Amap, 2.0 * R, atol=0)
+    bad = {"reflection": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]],
+           "shear": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}
+    for m in bad.values():
+        with pytest.raises(scenarios.ScenarioError, match=r"mapping.rotation = .*allowed: a rotation matrix"):
+            scenarios.build(scenarios.with_overrides(sc, {"mapping.rotation": m}))
+    with pytest.raises(scenarios.ScenarioError, match="not both"):
+        scenarios.build(scenarios.with_overrides(sc, {"mapping.rotation_deg": 10.0}))
+    with pytest.raises(scenarios.ScenarioError, match=r"mapping.rotation is for spatial \(m = 3\) tasks.*m = 2"):
+        scenarios.build(scenarios.with_overrides(scenarios.load("ch8-teleop-redundant"), {"mapping.rotation": bad["shear"]}))

@@ -299,3 +299,40 @@ def test_teleoperation_of_a_urdf_slave_runs_the_numpy_law_like_its_closed_form()
     urdf, closed = runs["planar_rrr_urdf"], runs["planar_rrr"]
     assert urdf[0] == pytest.approx(0.01, rel=1e-9) and urdf[-1] < 0.5 * urdf[0]  # coordinating
     assert np.abs(urdf - closed).max() < 1e-4 * urdf[0]  # 8e-6 seen
+
+
+def test_the_omni_teleoperates_a_panda_onto_a_table():
+    """examples/scenarios/ch8-omni-panda.toml: the full 3-DOF Omni drives a 7-DOF Panda (four
+    redundant DOF, the law's NumPy reference on pinocchio) in 3D through a rotated, scaled
+    mapping, the force observer estimating the human's torque and a box table under the hand.
+    The slave follows the mapped master to a fraction of a millimetre; the hand goes down 5 cm
+    and stops on the table, less than 1 cm into its spring, which pushes back with K_s times that; the table takes energy, never gives it; the
+    null-space control lowers the joint-limit cost g; the observer's estimate is the modelled
+    human's torque to a few percent after the first second."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
+    sc = scenarios.load(str(path))
+    b = scenarios.build(sc)
+    pair = b.teleop.pair
+    assert (pair.master.name, pair.slave.name, pair.slave.n, pair.slave.m) == ("omni", "panda", 7, 3)
+    assert not b.teleop.law.compiled
+    res = simulate_teleop(b.teleop, b.q0, duration=sc.duration)
+    xE = np.linalg.norm(res.diag["xE"], axis=1)
+    assert xE.max() < 1e-3, xE.max()
+    xm, xs = res.x[:, :3], res.x[:, 3:]
+    assert np.linalg.norm(xm[-1] - xm[0]) > 0.02  # the operator moved the stylus
+    top = 0.437
+    depth = top - xs[:, 2].min()
+    assert xs[0, 2] - top > 0.045 and 0.0 < depth < 0.01 and abs(xs[-1, 2] - top) < 3e-3, (xs[0], depth, xs[-1])
+    f = np.linalg.norm(res.diag["f_env"], axis=1)
+    assert f.max() > 1.0 and f[0] == 0.0, f.max()
+    # the table's spring: the largest force is K_s times the deepest penetration, give or take
+    # its damper (K_d = 5 N s/m) and the hand's sideways slide
+    assert f.max() == pytest.approx(500.0 * depth, rel=0.3), (f.max(), depth)
+    assert res.diag["E_env"].max() <= 1e-9, res.diag["E_env"].max()  # the energy the table put into the arm [J]
+    g = res.diag["g"]
+    assert g[-1] < 0.9 * g[0], (g[0], g[-1])
+    late = res.t > 1.0
+    op, est = res.diag["tau_op"][late], res.diag["tau_f_hat"][late]
+    assert np.sqrt(((est - op) ** 2).mean()) < 0.05 * np.sqrt((op**2).mean())
