@@ -240,7 +240,7 @@ def _under_bar(bar: Any, run: Any) -> tuple[Any, Exception | None, float] | None
         bar.close()
 
 
-def _check_tick_budget(sc: Any, device: str, rate: float) -> None:
+def _check_tick_budget(sc: Any, spec: Any) -> None:
     """A URDF arm's Python tick must fit in the loop's period (:mod:`server.realtime.budget`);
     the closed-form arms run a compiled tick and are not timed."""
     from scenarios.robot_sizes import known
@@ -251,7 +251,7 @@ def _check_tick_budget(sc: Any, device: str, rate: float) -> None:
     import scenarios
     from server.realtime.budget import check_rate
 
-    check_rate(sc.kind, scenarios.build(sc), device, rate)
+    check_rate(sc.kind, scenarios.build(sc), spec.device, float(spec.rate), spec)
 
 
 def _run_realtime(args: argparse.Namespace) -> int:
@@ -271,7 +271,7 @@ def _run_realtime(args: argparse.Namespace) -> int:
         rate = args.rate or (sc.rate if sc.kind == "teleop" else 1000.0)
         duration = args.duration if args.duration is not None else sc.duration
         spec = ExperimentSpec(scenario=sc, device=args.device, rate=rate, duration=duration, miss_run_limit=args.miss_limit)
-        _check_tick_budget(sc, args.device, rate)
+        _check_tick_budget(sc, spec)
         session = Session(spec, Path(args.out or f"out/{sc.id}-realtime"),
                           WorkerConfig(law_wrapper=args.law_wrapper, libhd=args.libhd))
     except refused as exc:

@@ -323,15 +323,21 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
 
 
 def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
-    """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch4-panda-position.toml
-    at 50 Hz, the URDF arm's Python tick, K_r scaled to the rate): the page draws it with its
-    visual meshes (viser's URDF support), and the 3D view changes as the arm moves."""
+    """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch4-panda-position.toml,
+    the URDF arm's Python tick at a third of the rate the server says it holds, at most 50 Hz,
+    K_r scaled to the rate): the page draws it with its visual meshes (viser's URDF support),
+    and the 3D view changes as the arm moves."""
     import scenarios
 
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
     base = scenarios.load(str(path))
-    sc = scenarios.with_overrides(base, {"gains.Kr": [k / 20 for k in base.gains["Kr"]]})
-    eid = start_rest(server, sc.model_dump(mode="json"), duration_s=600.0, rate_hz=50.0)  # stopped below
+    # the rate its Python tick holds on this machine now (the 422 at 1 kHz says), with a margin
+    r = server.client.post("/api/experiments", json={"scenario": base.model_dump(mode="json"), "mode": "realtime"})
+    assert r.status_code == 422, r.text
+    rate = float(min(50, int(re.search(r"at most (\d+) Hz", r.json()["detail"]["message"]).group(1)) // 3))
+    assert rate >= 5, r.json()["detail"]
+    sc = scenarios.with_overrides(base, {"gains.Kr": [k * rate / 1000.0 for k in base.gains["Kr"]]})
+    eid = start_rest(server, sc.model_dump(mode="json"), duration_s=600.0, rate_hz=rate)  # stopped below
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
@@ -348,6 +354,12 @@ def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
         return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
 
     wait_for(changed, timeout=60, what="the 3D view to change while the Panda moves")
+    out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
+    if out:
+        for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
+            b_.click()
+        time.sleep(0.5)
+        page.screenshot(path=str(Path(out) / "dashboard-panda.png"))
     c = server.client
     c.post(f"/api/experiments/{eid}/stop")
     assert wait_status(c, eid)["status"] == "stopped"

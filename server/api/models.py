@@ -89,6 +89,7 @@ class ClientView(Out):
     camera: Camera
     operator: list[float] | None
     walls: dict[str, list[float]]
+    meshes: dict[str, int] = Field(description="per arm drawn with its visual meshes, how many mesh nodes")
 
 
 class DashboardStats(Out):

@@ -263,9 +263,16 @@ class ClientView(Controls, Replaying, Drawing):
         self._rebuild()
 
     def _frame_camera(self, sc: Scene) -> None:
-        """Look at the arms from the front (the scene's -y side), far enough to see them all."""
+        """Look at the arms from the front (the scene's -y side), far enough to see them all; a
+        z-up URDF arm (a Panda is about 1 m tall) from the middle of its home pose, at a distance
+        that grows with its size."""
         center = np.mean([v.place.b for v in sc.views.values()], axis=0)
         d = 0.75 if sc.kind == "arm" else 1.05
+        if any(getattr(v.skeleton.robot, "up", None) == "z" for v in sc.views.values()):
+            pts = np.vstack([v.points(v.skeleton.robot.home) for v in sc.views.values()])
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            center = 0.5 * (lo + hi)
+            d = max(d, 1.8 * float(np.linalg.norm(hi - lo)))
         self.client.camera.look_at = tuple(center)
         self.client.camera.position = tuple(center + np.array([0.0, -d, 0.2 * d]))
 

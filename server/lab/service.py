@@ -139,11 +139,11 @@ class Lab(LiveCommands):
         duration = req.duration_s if req.mode == "realtime" else float(sc.duration)
         if req.mode == "realtime":
             try:
-                ExperimentSpec(scenario=sc, device=req.device, rate=rate, duration=duration)
+                spec = ExperimentSpec(scenario=sc, device=req.device, rate=rate, duration=duration)
             except pydantic.ValidationError as exc:
                 raise BadRequest(scenarios.describe_errors(exc)) from None
             try:  # a URDF arm's Python tick must fit in the loop's period
-                check_rate(sc.kind, built, req.device, rate)
+                check_rate(sc.kind, built, req.device, rate, spec)
             except SpecError as exc:
                 raise BadRequest(str(exc), field="rate_hz", value=rate) from None
         self._check_disk(rate or 1.0 / float(sc.dt), float(duration or 0.0), built)

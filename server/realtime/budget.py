@@ -93,6 +93,26 @@ def costs(kind: str, built: Any, device: str) -> tuple[float, float]:
     return law, sum(_plant_cost(robot, q, None, float(sc.dt)) for robot, q in plants)
 
 
+def tick_time(spec: Any) -> float:
+    """The median time [s] of the experiment's own Python tick: ``spec``'s experiment built on
+    simulated devices (no hardware opened) and ticked a few times from its start, as the worker
+    would. It counts what the law-and-plant estimate leaves out (the observer, the walls' and
+    operator's forces, the safety, the record: about 1 ms of a teleoperation tick)."""
+    from .experiment import build
+
+    exp = build(spec.model_copy(update={"device": "sim"}))
+    try:
+        T = 1.0 / float(spec.rate)
+        times = []
+        for k in range(8):
+            t0 = time.perf_counter()
+            exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0))
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times[2:]))  # the first ticks load what they need
+    finally:
+        exp.close()
+
+
 def tick_cost(kind: str, built: Any, device: str, rate: float) -> float:
     """The estimated time of one Python tick [s] at ``rate`` [Hz]: the law once, and one
     period of the simulated plants."""
@@ -100,14 +120,18 @@ def tick_cost(kind: str, built: Any, device: str, rate: float) -> float:
     return law + plant / rate
 
 
-def check_rate(kind: str, built: Any, device: str, rate: float) -> None:
+def check_rate(kind: str, built: Any, device: str, rate: float, spec: Any = None) -> None:
     """Raise :class:`SpecError` when the run has an arm without a compiled tick and one tick
     would take more than :data:`SHARE` of the period at ``rate`` [Hz]; the message names the
-    robot, the cost and the highest rate that fits."""
+    robot, the cost and the highest rate that fits. The cost is the larger of the law at moving
+    states plus the plants (:func:`costs`) and, given the run's ``spec``, its own tick
+    (:func:`tick_time`, at the start state, where the laws' rate estimates are cheapest)."""
     slow = _slow_robots(kind, built)
     if not slow:
         return
     law, plant = costs(kind, built, device)
+    if spec is not None:  # what the tick adds to the law and the plants: the same share at any rate
+        law = max(law, tick_time(spec) - plant / rate)
     cost = law + plant / rate
     if cost <= SHARE / rate:
         return
