@@ -137,6 +137,10 @@ class PassiveDecompositionOptions(pydantic.BaseModel):
     gravity_compensation: bool = pydantic.Field(True, description="add each arm's G(theta) ((2.44) has none)")
 
 
+#: the sub-tasks that are costs g with a minimum, which (8.20) can descend
+G_COSTS = ("joint_equalisation", "joint_limits")
+
+
 class PassiveDecompositionLaw(Law):
     name = "ch7-passive-decomposition"
     conditions = (
@@ -182,6 +186,14 @@ class PassiveDecompositionLaw(Law):
         self.projector = projector
         if self.redundant and subtask is None:
             subtask = JointEqualisation(1, 2) if robot.n2 >= 3 else None
+        if subtask is not None and subtask.key not in G_COSTS:
+            # (8.20) descends grad g: g must be a cost with a minimum, not a residual whose
+            # gradient never vanishes (a constant one for joint_target drove a Panda's joint 3 to
+            # -1.14 rad in 4 s) nor a measure to raise (manipulability would be lowered)
+            raise LawError(f"subtask = {subtask.key!r}: the Chapter 8 null-space control (8.20), tau_null = -K_null "
+                           f"grad g, lowers g; allowed: {', '.join(G_COSTS)} (squared costs with a minimum). The "
+                           "residual sub-tasks (joint_target, laser_tracer) and manipulability are for the Chapter 3-4 "
+                           "laws, which drive y_s to 0")
         self.subtask = subtask
         self.gravity_compensation = bool(gravity_compensation)
         self.robot = robot

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
+from controllers import LawError
 from controllers.passive_decomposition import PassiveDecompositionLaw
+from controllers.subtasks import JointEqualisation, JointLimitAvoidance, JointTarget, Manipulability
 from robots import get_robot
 from robots.pair import PairRobot
 from sim import SimulationError, simulate
@@ -209,3 +211,14 @@ def test_damped_null_space_with_the_dynamic_projector():
             acc = d["J2"] @ np.linalg.solve(d["M2"], out.diag["tau_null"])
             assert np.abs(acc).max() < 1e-9 * max(1e-12, np.abs(d["J2"] @ np.linalg.solve(d["M2"], np.ones(3))).max())
     assert peak[0.0] > 10.0 and peak[0.2] < 0.5
+
+
+@pytest.mark.parametrize("sub", [JointTarget(2, 0.0), Manipulability(0.1)])
+def test_the_chapter_8_null_space_control_refuses_a_sub_task_that_is_not_a_cost(sub):
+    """(8.20) descends grad g, so g must have a minimum: a residual (joint_target: a constant
+    gradient, which would drive the joint without end) or a measure to raise (manipulability)
+    is refused, naming the sub-task and what is allowed; the squared costs are taken."""
+    with pytest.raises(LawError, match=rf"subtask = '{sub.key}'.*allowed: joint_equalisation, joint_limits"):
+        PassiveDecompositionLaw(PAIR8, subtask=sub)
+    for ok in (JointEqualisation(1, 2), JointLimitAvoidance()):
+        assert PassiveDecompositionLaw(PAIR8, subtask=ok).subtask is ok
