@@ -376,8 +376,9 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     within 4 s. r_2 still crosses zero with the arm's motion: about 1 % of the time it is too
     small for the step to stand clear of the smooth change (a CI run failed so on joint 1,
     whose r is 100 times smaller). So every change must match dKr r_2, and at least one of the
-    three must be visible (all three too small: about 1e-6). A step of 0.15 r_2 stays below the
-    rate limit (0.015 N m per tick) for every |r_2| seen (at most 0.08 rad/s)."""
+    three must be visible (all three too small: about 1e-6). The changes wait until the run is
+    past its first 2.5 s: from 2 s on |r_2| stays below 0.08 rad/s, so a step of 0.15 r_2 stays
+    below the rate limit (0.015 N m per tick)."""
     c = server.client
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
@@ -388,6 +389,9 @@ def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
     thumb, box = slider(page, "Kr[2]")
     thumb.wait_for(timeout=10000)
     assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(0.5)
+    # past the start's transient (|r_2| up to 1 rad/s in the first 2 s, where a step of 0.15 r_2
+    # would meet the rate limit; a clean-clone run's did): from 2 s on |r_2| stays below 0.08
+    wait_for(lambda: (view_of(server, name)["t"] or 0.0) > 2.5, timeout=30, what="the run past 2.5 s")
     changes = []  # (the applied tick, dKr)
     old, last_tick = 0.5, None
     for typed in ("0.65", "0.5", "0.65"):

@@ -8,10 +8,11 @@ too, about 1-5 ms a tick on the 7-DOF arms here. Such a run is timed at its star
 (:func:`check_rate`): the error names the rate it can run at. The half leaves room for the
 recorder, the telemetry ring and the server on the same cores.
 
-The estimate is the largest median of a few evaluations of the law at three moving states,
-plus one period of the simulated plants. It is an estimate: a state unlike those may cost more
-(the laws' rate estimates refine their step where the motion is fast), and the loop reports
-missed ticks then.
+The estimate is the largest of the least times of a few evaluations of the law at three
+moving states, plus one period of the simulated plants: least times, so that it is the cost
+itself and not the time other processes took (the half of the period left is for them). It
+is an estimate: a state unlike those may cost more (the laws' rate estimates refine their
+step where the motion is fast), and the loop reports missed ticks then.
 """
 
 from __future__ import annotations
@@ -34,14 +35,17 @@ def _slow_robots(kind: str, built: Any) -> list[Any]:
     return [r for r in robots if r.model_id < 0]
 
 
-def _median_time(fn: Any, repeats: int = 5) -> float:
+def _least_time(fn: Any, repeats: int = 5) -> float:
+    """The least time [s] of ``repeats`` calls of ``fn`` after a first one: what the call
+    costs, without the time other processes took the core (on a loaded machine a median was
+    seen at 8 times the idle cost, and the check then refused every rate)."""
     fn()  # the first call loads what it needs
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return float(min(times))
 
 
 def _plant_cost(robot: Any, q0: Any, stops: Any, dt: float) -> float:
@@ -54,12 +58,11 @@ def _plant_cost(robot: Any, q0: Any, stops: Any, dt: float) -> float:
     y0 = np.concatenate([np.asarray(q0, float), np.zeros(robot.n)])
     info = np.full(1, -1, dtype=np.int64)
     k = 10
-    return _median_time(lambda: plant.advance(y0.copy(), np.zeros(robot.n), dt, k, METHOD_ID["rk4"], info),
-                        repeats=3) / (k * dt)
+    return _least_time(lambda: plant.advance(y0.copy(), np.zeros(robot.n), dt, k, METHOD_ID["rk4"], info)) / (k * dt)
 
 
 def _law_cost(law: Any, q0: Any, ref_at: Any, times: tuple[float, ...]) -> float:
-    """The law's cost per evaluation [s]: the largest median over a few states, the arm at q0
+    """The law's cost per evaluation [s]: the largest least time over a few states, the arm at q0
     moving at seeded random rates (up to 0.5 rad/s) against the reference at ``times``: at
     rest the laws' rate estimates take fewer evaluations, so the start state alone says too
     little (measured on the Panda: 1.4 ms at rest, up to 4.7 ms moving)."""
@@ -70,7 +73,7 @@ def _law_cost(law: Any, q0: Any, ref_at: Any, times: tuple[float, ...]) -> float
         qd = rng.uniform(-0.5, 0.5, q0.shape)
         ref = ref_at(t)
         z = np.asarray(law.initial_state(q0, qd, ref), float)
-        worst = max(worst, _median_time(lambda t=t, qd=qd, ref=ref, z=z: law.compute(t, q0, qd, ref, z), repeats=3))
+        worst = max(worst, _least_time(lambda t=t, qd=qd, ref=ref, z=z: law.compute(t, q0, qd, ref, z), repeats=4))
     return worst
 
 
@@ -94,7 +97,7 @@ def costs(kind: str, built: Any, device: str) -> tuple[float, float]:
 
 
 def tick_time(spec: Any) -> float:
-    """The median time [s] of the experiment's own Python tick: ``spec``'s experiment built on
+    """The least time [s] of the experiment's own Python tick: ``spec``'s experiment built on
     simulated devices (no hardware opened) and ticked a few times from its start, as the worker
     would. It counts what the law-and-plant estimate leaves out (the observer, the walls' and
     operator's forces, the safety, the record: about 1 ms of a teleoperation tick)."""
@@ -108,7 +111,7 @@ def tick_time(spec: Any) -> float:
             t0 = time.perf_counter()
             exp.tick(k, k * T, T if k else 0.0, (0.0, k * T, 0, 0))
             times.append(time.perf_counter() - t0)
-        return float(np.median(times[2:]))  # the first ticks load what they need
+        return float(min(times[2:]))  # the first ticks load what they need
     finally:
         exp.close()
 
