@@ -323,13 +323,14 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
 
 
 def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
-    """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch4-panda-position.toml,
+    """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch3-panda-pose.toml,
     the URDF arm's Python tick at a third of the rate the server says it holds, at most 50 Hz,
     K_r scaled to the rate): the page draws it with its visual meshes (viser's URDF support),
-    and the 3D view changes as the arm moves."""
+    its pose task's frame where the drawn x puts it and the desired pose as a second frame, and
+    the 3D view changes as the arm moves."""
     import scenarios
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"
     base = scenarios.load(str(path))
     # the rate its Python tick holds on this machine now (the 422 at 1 kHz says), with a margin
     r = server.client.post("/api/experiments", json={"scenario": base.model_dump(mode="json"), "mode": "realtime"})
@@ -345,6 +346,13 @@ def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
              what="the live view of the Panda")
     v = view_of(server, name)
     assert len(v["q"]) == 7 and v["meshes"].get("arm", 0) >= 5, v["meshes"]
+    wait_for(lambda: view_of(server, name)["frames"].get("task_frame"), what="the pose task's frames")
+    v = view_of(server, name)
+    fr = v["frames"]
+    assert set(fr) == {"task_frame", "desired_frame"}, fr
+    np.testing.assert_allclose(fr["task_frame"][:3], v["x"][:3], atol=1e-6)  # the drawn x's position
+    assert abs(np.linalg.norm(fr["task_frame"][3:]) - 1.0) < 1e-6  # a unit quaternion
+    assert np.linalg.norm(np.subtract(fr["desired_frame"][:3], fr["task_frame"][:3])) < 0.05  # tracking
     page.get_by_text(eid).wait_for(timeout=60000)
     a = pixels(canvas_png(page))
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank

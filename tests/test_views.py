@@ -75,6 +75,31 @@ def test_a_shipped_arm_is_drawn_with_its_meshes_where_its_model_puts_its_links(n
         server.stop()
 
 
+def test_a_pose_task_is_drawn_as_the_frame_the_model_computes():
+    """A pose task's x = [p; phi] becomes a scene frame at the task frame's placement: at seeded
+    random states the frame of fk(q) is pinocchio's placement of panda_hand_tcp (position and
+    orientation), and a desired pose turned by a rotation vector about R_0 is that turn."""
+    import pinocchio as pin
+    import viser.transforms as tf
+
+    r = get_robot("panda", pose=True)
+    v = ArmView(r)
+    assert v.has_pose and not ArmView(get_robot("panda")).has_pose
+    data = r.model.createData()
+    rng = np.random.default_rng(8)
+    for _ in range(4):
+        q = r.home + rng.uniform(-0.4, 0.4, r.n)
+        pos, wxyz = v.pose_to_scene(r.fk(q))
+        pin.framesForwardKinematics(r.model, data, q)
+        M = data.oMf[r.fid]
+        np.testing.assert_allclose(pos, M.translation, atol=1e-12)
+        np.testing.assert_allclose(tf.SO3(wxyz).as_matrix(), M.rotation, atol=1e-9)
+    x = r.fk(r.home)
+    turn = np.array([0.0, 0.0, 0.3])
+    _, wxyz = v.pose_to_scene(np.concatenate([x[:3], turn]))
+    np.testing.assert_allclose(tf.SO3(wxyz).as_matrix(), r.R0 @ pin.exp3(turn), atol=1e-12)
+
+
 def test_a_planar_slave_and_an_omni_2dof_master_move_the_same_way_on_screen():
     """Chapter 8 maps the master's (Y, Z) onto the slave's (x, y) with R = I: both task planes
     are drawn as the scene's x-z plane, with the same orientation."""

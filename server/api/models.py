@@ -90,6 +90,8 @@ class ClientView(Out):
     operator: list[float] | None
     walls: dict[str, list[float]]
     meshes: dict[str, int] = Field(description="per arm drawn with its visual meshes, how many mesh nodes")
+    frames: dict[str, list[float]] = Field(
+        description="a pose task's drawn frames (task_frame, desired_frame): position [m] and (w, x, y, z)")
 
 
 class DashboardStats(Out):

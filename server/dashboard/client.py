@@ -312,6 +312,11 @@ class ClientView(Controls, Replaying, Drawing):
                     "/trace/desired_path", np.zeros((1, 2, 3)), (220, 60, 60), thickness=0.003)
                 self.scene_handles["desired"] = cs.add_point_cloud("/trace/desired", np.zeros((1, 3)), (220, 30, 30),
                                                                    point_size=0.015, point_shape="diamond")
+                if sc.views["arm"].has_pose:  # a pose task: the task frame and the desired pose as axes
+                    self.scene_handles["task_frame"] = cs.add_frame("/trace/task_frame", axes_length=0.08,
+                                                                    axes_radius=0.003)
+                    self.scene_handles["desired_frame"] = cs.add_frame("/trace/desired_frame", axes_length=0.06,
+                                                                       axes_radius=0.002, origin_color=(220, 30, 30))
             else:
                 self.scene_handles["f_env"] = cs.add_line_segments("/force/env", np.zeros((1, 2, 3)), (220, 30, 30),
                                                                    thickness=0.006)
@@ -356,7 +361,9 @@ class ClientView(Controls, Replaying, Drawing):
                 "operator": None if self.scene_handles.get("operator") is None else
                 [float(v) for v in self.scene_handles["operator"].position],
                 "walls": {n: [float(v) for v in h["gizmo"].position] for n, h in self.wall_handles.items()},
-                "meshes": {k.split("/")[0]: h.meshes for k, h in self.scene_handles.items() if k.endswith("/mesh")}}
+                "meshes": {k.split("/")[0]: h.meshes for k, h in self.scene_handles.items() if k.endswith("/mesh")},
+                "frames": {k: [*map(float, self.scene_handles[k].position), *map(float, self.scene_handles[k].wxyz)]
+                           for k in ("task_frame", "desired_frame") if k in self.scene_handles}}
 
     def close(self) -> None:
         self.throttle.close()

@@ -128,7 +128,13 @@ class Drawing(ViewBase):
                 self.scene_handles["trace"].points = np.stack([tr[:-1], tr[1:]], axis=1).astype(np.float32)
         if sc.kind == "arm" and "diag.e" in sc.layout:
             xd = x + sc.block(row, "diag.e")
-            pd = sc.views["arm"].task_to_scene(xd)
+            view = sc.views["arm"]
+            pd = view.task_to_scene(xd)
+            if view.has_pose and "task_frame" in self.scene_handles:  # the pose task's frames
+                for key, pose in (("task_frame", x), ("desired_frame", xd)):
+                    pos, wxyz = view.pose_to_scene(pose)
+                    self.scene_handles[key].position = tuple(pos)
+                    self.scene_handles[key].wxyz = tuple(wxyz)
             self.scene_handles["desired"].points = pd[None].astype(np.float32)
             self.desired_trace.append(pd)
             if len(self.desired_trace) > 1:

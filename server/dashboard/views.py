@@ -146,6 +146,22 @@ class ArmView:
     def task_to_scene(self, x: Array) -> Array:
         return self.place(self.skeleton.frame_of_task(x))
 
+    @property
+    def has_pose(self) -> bool:
+        """Whether the task carries an orientation (a URDF arm's pose task, m = 6)."""
+        return bool(getattr(self.skeleton.robot, "pose", False))
+
+    def pose_to_scene(self, x: Array) -> tuple[Array, Array]:
+        """A pose task's x = [p; phi] (6,) as a scene frame: (position (3,) [m], orientation
+        (w, x, y, z)), the orientation R = A R_0 exp(phi) (robots.urdf: phi is the rotation
+        vector relative to R_0, the home orientation)."""
+        import pinocchio as pin
+        import viser.transforms as tf
+
+        x = np.asarray(x, float)
+        R = self.place.A @ self.skeleton.robot.R0 @ pin.exp3(x[3:6])
+        return self.place(x[:3]), np.asarray(tf.SO3.from_matrix(R).wxyz, float)
+
     def scene_to_task(self, p: Array) -> Array:
         return self.place.inverse(p)[list(self.skeleton.task_axes)]
 
