@@ -64,6 +64,7 @@ class UrdfRobot(Robot):
         home: Vector | None = None,
         pose: bool = False,
         up: str = "z",
+        phi_dyn: Vector | None = None,
     ):
         import pinocchio as pin
 
@@ -120,6 +121,11 @@ class UrdfRobot(Robot):
             for w in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
         )
         self.kin_names = ()
+        if phi_dyn is not None:  # the bodies' inertial parameters changed (a plant unlike its URDF)
+            phi = _finite_vector("phi_dyn", phi_dyn, 10 * (self.model.njoints - 1), self.name)
+            for i in range(1, self.model.njoints):
+                self.model.inertias[i] = pin.Inertia.FromDynamicParameters(phi[10 * (i - 1) : 10 * i])
+            self.data = self.model.createData()
         phi_dyn = np.concatenate(
             [self.model.inertias[i].toDynamicParameters() for i in range(1, self.model.njoints)]
         )
@@ -141,8 +147,14 @@ class UrdfRobot(Robot):
         self.R0 = np.array(self._placement(self.home).rotation)
 
     def replace(self, **changes: Any) -> Robot:
-        if "phi_dyn" in changes or "phi_kin" in changes:
-            raise RobotError("UrdfRobot parameters come from the URDF; edit the file instead")
+        """A copy with some of fd, regress_friction, limits, the task options or ``phi_dyn`` (the
+        bodies' 10 inertial parameters each, pinocchio's order: a plant heavier than its URDF,
+        e.g. a batch's ``plant.scale.m_panda_joint7``) changed. There are no kinematic
+        parameters: ``phi_kin`` must stay empty."""
+        phi_kin = changes.pop("phi_kin", None)
+        if phi_kin is not None and np.size(phi_kin):
+            raise RobotError(f"{self.name}: a URDF arm has no kinematic parameter vector (its lengths are in the file), "
+                             f"got phi_kin of {np.size(phi_kin)} values")
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,

@@ -466,3 +466,35 @@ def test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it(
         assert ours and not [p for p in ours if os.path.exists(p)]
     finally:
         s.stop()
+
+
+def test_a_plant_sweep_on_a_urdf_arm_scales_its_bodies_and_the_law_keeps_its_model():
+    """examples/scenarios/ch4-panda-position.toml (0.5 s) over the Panda's hand link: its mass
+    and first moments (m, m c) together scaled 1.0 and 1.5 times the URDF's (the centre of mass
+    stays, the link is heavier), the law on the nominal model. The plant's M and G are those
+    of the changed inertias (pinocchio, linear in phi), the heavier hand leaves a larger error,
+    and each row equals that plant's run alone."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
+    base = scenarios.with_overrides(scenarios.load(str(path)), {"duration": 0.5})
+    link = "panda_joint7"
+    params = {f"plant.scale.{w}_{link}": [1.0, 1.5] for w in ("m", "mcx", "mcy", "mcz")}
+    runs = [{k: v[i] for k, v in params.items()} for i in range(2)]
+    spec = BatchSpec(scenario=base.model_dump(mode="json"), sweep={"type": "list", "runs": runs},
+                     metrics=("e_max", "e_rms"))
+    rows = run_batch(spec, workers=2)
+    assert [r["status"] for r in rows] == ["finished"] * 2, rows
+    assert rows[1]["e_rms"] > 1.05 * rows[0]["e_rms"], rows
+    heavy = scenarios.with_overrides(base, {k: v[1] for k, v in params.items()})
+    b = scenarios.build(heavy)
+    assert b.plant is not b.robot and b.law.robot is b.robot  # the law keeps the nominal Panda
+    i = b.robot.phi_dyn_names.index(f"m_{link}")
+    assert b.plant.phi_dyn[i] == pytest.approx(1.5 * b.robot.phi_dyn[i], rel=1e-15)
+    q = b.robot.home
+    dphi = b.plant.phi_dyn - b.robot.phi_dyn
+    np.testing.assert_allclose(b.plant.gravity(q) - b.robot.gravity(q),
+                               b.robot.regressor(q, np.zeros(7), np.zeros(7), np.zeros(7))[:, : len(dphi)] @ dphi,
+                               atol=1e-10)  # G is linear in phi: the change is the regressor's
+    alone = run(heavy).summary
+    assert rows[1]["e_rms"] == alone["e_rms"] and rows[1]["e_max"] == alone["e_max"]
