@@ -304,3 +304,31 @@ def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run():
     for name, ref in _arm_pairs(off):
         _close(exp.layout.block(rows, name), ref, name, tol[name])
     assert np.abs(off.q[-1] - off.q[0]).max() > 0.01  # it moved
+
+
+def test_the_omni_and_a_panda_in_lockstep_are_the_offline_run():
+    """examples/scenarios/ch8-omni-panda.toml for 1.6 s, its table raised to 1.3 mm under the
+    hand's start so that the run reaches the contact: the teleoperation law on a URDF slave runs
+    the worker's Python tick (the law's NumPy reference, the Panda's plant through pinocchio,
+    the force observer, the table and the virtual coupling in the plant steps), and in lockstep
+    it is the offline run, to the bound of the module docstring."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
+    duration = 1.6
+    base = scenarios.load(str(path))
+    table = {**base.walls[0].model_dump(mode="json"), "center": [0.45, 0.0, 0.2855]}  # its top at z = 0.4855 m
+    sc = scenarios.with_overrides(base, {"duration": duration, "walls": [table]})
+    built = scenarios.build(sc)
+    assert built.teleop.pair.slave.model_id < 0
+
+    def run(q0):
+        return simulate_teleop(built.teleop, q0, duration=duration)
+
+    off = run(built.q0)
+    exp, rows = _lockstep(sc, sc.rate, len(off.t))
+    assert not exp.fast_ready(0.0)  # the Python tick
+    tol = _bounds(off, run, built.q0, _teleop_pairs)
+    for name, ref in _teleop_pairs(off):
+        _close(exp.layout.block(rows, name), ref, name, tol[name])
+    assert np.abs(off.diag["f_env"]).max() > 0.1  # the comparison includes the contact
