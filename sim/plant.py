@@ -21,6 +21,9 @@ from .integrators import METHOD_ID, TABLEAUX, check_method
 
 Array = np.ndarray
 
+#: method id -> name (the inverse of METHOD_ID), for :meth:`Plant.advance`'s Python path
+_METHOD_NAME = {v: k for k, v in METHOD_ID.items()}
+
 
 @dataclasses.dataclass(frozen=True)
 class HardStops:
@@ -82,8 +85,7 @@ class Plant:
                                                                    self._qmax, self._stop, info, W, acc))
             return int(_units.PLANT_STEPS[r.model_id](r.P, self._fd, y, tau, h, nsub, method_id, self._qmin, self._qmax,
                                                       self._stop, info))
-        method = next(k for k, v in METHOD_ID.items() if v == method_id)
-        status, joint = self.steps_elements(y, tau, h, nsub, method, np.zeros((0, _plant.ELEM_COLS)) if W is None else W,
+        status, joint = self.steps_elements(y, tau, h, nsub, _METHOD_NAME[method_id], np.zeros((0, _plant.ELEM_COLS)) if W is None else W,
                                             np.zeros(2) if acc is None else acc)
         info[0] = joint
         return status

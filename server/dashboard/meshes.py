@@ -102,7 +102,7 @@ class MeshArm:
         # the URDF's actuated joints from the model's joint angles; the others (locked) at 0
         index = {j: i for i, j in enumerate(robot.joint_names)}
         self._take = np.array([index.get(j, -1) for j in self.names], dtype=int)
-        self.meshes = len(self.view._meshes)
+        self.meshes = len(self.view._meshes)  # ViserUrdf keeps its mesh handles there; it has no public count
         self.update(np.zeros(robot.n))
 
     def config(self, q: Array) -> Array:

@@ -3,8 +3,8 @@
 The closed-form arms (omni, omni_2d, planar_rrr, planar_nlink) run as one compiled tick of a
 few tens of microseconds. A URDF arm has no compiled tick: its law runs as the law's NumPy
 reference on pinocchio's model, and the simulated device steps its plant through pinocchio
-too, about 1-5 ms a tick on the 7-DOF arms here. Such a run is timed at its start state
-(:func:`tick_cost`) and refused when a tick would take more than half the loop's period
+too, about 1-5 ms a tick on the 7-DOF arms here. Such a run is timed before it is created
+(:func:`costs`, :func:`tick_time`) and refused when a tick would take more than half the loop's period
 (:func:`check_rate`): the error names the rate it can run at. The half leaves room for the
 recorder, the telemetry ring and the server on the same cores.
 
@@ -116,13 +116,6 @@ def tick_time(spec: Any) -> float:
         exp.close()
 
 
-def tick_cost(kind: str, built: Any, device: str, rate: float) -> float:
-    """The estimated time of one Python tick [s] at ``rate`` [Hz]: the law once, and one
-    period of the simulated plants."""
-    law, plant = costs(kind, built, device)
-    return law + plant / rate
-
-
 def check_rate(kind: str, built: Any, device: str, rate: float, spec: Any = None) -> None:
     """Raise :class:`SpecError` when the run has an arm without a compiled tick and one tick
     would take more than :data:`SHARE` of the period at ``rate`` [Hz]; the message names the
@@ -151,4 +144,4 @@ def check_rate(kind: str, built: Any, device: str, rate: float, spec: Any = None
         "lambda_max(M^-1 K_r) T < 2.")
 
 
-__all__ = ["SHARE", "check_rate", "costs", "tick_cost"]
+__all__ = ["SHARE", "check_rate", "costs", "tick_time"]
