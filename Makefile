@@ -44,19 +44,16 @@ system-test-deps:
 	bash scripts/install-test-system-packages.sh
 
 # Installs everything, including the test-only system packages, and runs the whole suite.
-# Part 1 runs in two pytest-xdist workers (one on a single core): the modules that time a
-# realtime loop, a server or the C servo in one of them, one after the other (the
-# "realtime" group of tests/conftest.py), the CPU-only modules in the other.
-# The browser tests run in a pytest process of their own, after the rest: in one process after
-# the other modules their first pages failed now and then (cause open, see docs/testing.md);
-# alone they passed every time here. Then the docs site (--strict) and the lint (ruff, mypy), so
-# that CI checks them too. Every step always runs; any failing fails the target.
+# The suite runs in two pytest-xdist workers (one on a single core): the modules that time a
+# realtime loop, a server, the C servo or a browser page in one of them, one after the other
+# (the "realtime" group of tests/conftest.py), everything else in the other, and in the first
+# once its group is done. Then the docs site (--strict) and the lint (ruff, mypy), so that CI
+# checks them too. Every step always runs; any failing fails the target.
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
-	$(PY) -m pytest -n $(TEST_JOBS) --dist loadgroup --ignore=tests/test_dashboard.py; a=$$?; \
-	$(PY) -m pytest tests/test_dashboard.py; b=$$?; \
+	$(PY) -m pytest -n $(TEST_JOBS) --dist loadgroup; a=$$?; \
 	$(MAKE) --no-print-directory docs; c=$$?; \
 	$(MAKE) --no-print-directory lint; d=$$?; \
-	test $$a -eq 0 -a $$b -eq 0 -a $$c -eq 0 -a $$d -eq 0
+	test $$a -eq 0 -a $$c -eq 0 -a $$d -eq 0
 
 # The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference
 # fails the build (make test runs it, so CI does). The equations page must be current.

@@ -27,16 +27,16 @@ def pytest_sessionfinish(session, exitstatus):
         session.exitstatus = 1
 
 
-#: the modules whose tests time a realtime loop, a server or a C servo thread: under pytest-xdist
-#: (``make test`` runs ``-n 2 --dist loadgroup``) they all run in one worker, one after the other,
-#: so that two realtime loops never compete for the machine's two cores; the other tests (CPU
-#: only: models, laws, kernels, offline runs and batches, the store, the command line's offline
-#: runs) run in the other worker meanwhile. That is the load of ``scripts/with-cpu-load`` (one
-#: busy process beside the loop), under which the suite passed. In ``PARTLY_REALTIME`` only the
-#: tests that run the realtime loop (``realtime`` in their id or parameters) join the group. The
-#: browser module runs in a pytest process of its own (Makefile).
-REALTIME_MODULES = {"test_api", "test_dashboard", "test_hardening", "test_hd", "test_lockstep", "test_routes",
-                    "test_session", "test_worker"}
+#: the modules whose tests time a realtime loop, a server, a C servo thread or a browser page:
+#: under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) they run in one worker, one
+#: after the other (the timed lane), so that two timed loops never compete for the machine's two
+#: cores; the other tests (models, laws, kernels, offline runs and batches, the store, the
+#: command line's offline runs, and the realtime tests that time nothing, :data:`UNTIMED`) run in
+#: the other worker meanwhile, and the timed lane's worker takes the rest of them once it is
+#: done. That is the load of ``scripts/with-cpu-load`` (one busy process beside the loop), under
+#: which the suite passed. In ``PARTLY_REALTIME`` only the tests that run the realtime loop
+#: (``realtime`` in their id or parameters) join the group.
+REALTIME_MODULES = {"test_api", "test_dashboard", "test_hardening", "test_hd", "test_routes", "test_worker"}
 PARTLY_REALTIME = {"test_batch", "test_cli"}
 #: tests of those modules that start no realtime loop (a background precompile, an offline run or
 #: batch on a server): CPU only, like the batch tests of the other worker
@@ -46,9 +46,31 @@ NOT_REALTIME = ("test_serve_precompile_compiles_in_the_background", "test_a_kill
                 "test_a_cancelled_batch_keeps_its_rows_and_stops_its_runs")
 
 
+#: tests of those modules that do run a realtime loop but time nothing (no deadline, latency,
+#: rate or stall is asserted; each starts its own server): they run in the other lane, with
+#: the loops they start pinned to the first CPU (see :func:`pytest_runtest_setup`), while the
+#: timed lane's loops take the last one, so two loops never share a core
+UNTIMED = ("test_a_fuzz_run_of_the_openapi_schema_finds_no_server_error",
+           "test_every_json_route_answers_as_its_openapi_document_says",
+           "test_sigterm_stops_running_experiments_and_closes_their_recordings",
+           "test_a_server_killed_while_recording_leaves_a_readable_recording",
+           "test_the_server_on_postgresql_runs_exports_and_recovers_after_a_kill",
+           "test_a_killed_server_leaves_no_process_behind[realtime",
+           "test_off_loopback_a_token_guards_every_route_the_websocket_cors_and_bodies",
+           "test_a_bug_in_the_worker_is_a_500_with_its_traceback_and_bad_input_stays_a_422",
+           "test_a_token_guards_every_route_but_health",
+           "test_a_warm_up_longer_than_the_start_timeout_is_waited_for_and_reported",
+           "test_walls_added_moved_and_removed_in_the_worker",
+           "test_cli_omni_without_library_is_a_clear_error_and_sim_still_works",
+           "test_a_realtime_batch_over_rest_waits_for_the_device_and_the_estop_stops_it",
+           "test_realtime_run_stopped_with_ctrl_c_keeps_its_samples")
+#: this machine's CPUs, as the suite started
+CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
 def _realtime(item) -> bool:
     module = item.module.__name__.rsplit(".", 1)[-1]
-    if item.name.startswith(NOT_REALTIME):
+    if item.name.startswith(NOT_REALTIME + UNTIMED):
         return False
     if module in REALTIME_MODULES:
         return True
@@ -60,6 +82,16 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _realtime(item):
             item.add_marker(pytest.mark.xdist_group("realtime"))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """The CPUs a realtime worker started by this test may pin itself to (``TELETUNE_CPUS``,
+    :mod:`server.realtime.cpus`; set before the test's fixtures, so that the servers they start
+    inherit it): every CPU for the timed lane (its workers take the last), the first alone for
+    the other lane."""
+    if len(CPUS) > 1:
+        os.environ["TELETUNE_CPUS"] = ",".join(map(str, CPUS if _realtime(item) else CPUS[:1]))
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

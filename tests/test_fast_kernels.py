@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from robots import _codegen, get_robot
-from robots import dispatch as D
+from sim import HardStops, Plant
 
 from .conftest import random_states
 
@@ -27,10 +27,17 @@ def test_generated_equal_reference(name):
 
 @pytest.mark.parametrize("name", ["omni", "omni_2d", "planar_rrr", "planar_nlink"])
 def test_dispatch_forward_dynamics(name):
+    """The compiled forward dynamics, (2.33)-(2.34), as the compiled plant reaches it (the robot's
+    id a literal in its unit, loaded from the kernel cache; inside the limits no stop acts),
+    equals M^-1 (tau - C qd - g - F_d qd) from the robot's own matrices. (The run-time id form,
+    every model compiled in, is not cached and costs ~10 s to compile: tests/test_units.py
+    checks that form on D.mass.)"""
     r = get_robot(name).with_friction(np.full(get_robot(name).n, 0.01))
+    plant = Plant(r, HardStops(enabled=False))
+    assert plant.compiled
     for q, qd, tau, _ in random_states(r, 10, seed=22):
         tau = 0.05 * tau
-        qdd = D.forward_dynamics(r.model_id, q, qd, tau, r.P, r.fd)
+        qdd = plant.accel(q, qd, tau)
         ref = np.linalg.solve(r.mass(q), tau - r.coriolis(q, qd) @ qd - r.gravity(q) - r.fd * qd)
         assert np.allclose(qdd, ref, rtol=1e-10, atol=1e-12)
 

@@ -66,18 +66,22 @@ def _drift(robot, q0, qd0, stops, seconds=10.0, h=1e-4):
 
 @pytest.mark.parametrize("name", ["planar_rrr", "planar_nlink"])
 def test_energy_conserved_planar(name):
-    """Unforced, frictionless, no stops needed (horizontal plane), RK4 at 0.1 ms over 10 s."""
+    """Unforced, frictionless, no stops needed (horizontal plane), RK4 at 0.1 ms over 10 s (the
+    N-link arm over 2.5 s: its generic compiled forms take ~80 us a step, 10 s cost 10 s)."""
     r = get_robot(name, n=3) if name == "planar_nlink" else get_robot(name)
-    drift, bound, y = _drift(r, r.home, np.array([0.3, -0.2, 0.25]), HardStops(enabled=False))
+    drift, bound, y = _drift(r, r.home, np.array([0.3, -0.2, 0.25]), HardStops(enabled=False),
+                             seconds=2.5 if name == "planar_nlink" else 10.0)
     assert drift < bound < 1e-12, (drift, bound)
     assert np.abs(y[r.n:]).max() > 0.05  # it really moved
 
 
 def test_energy_conserved_nlink_under_gravity():
-    """A 3-link pendulum chain swinging freely in a vertical plane (the stops are never reached)."""
+    """A 3-link pendulum chain swinging freely in a vertical plane (the stops are never reached),
+    over 2.5 s (several swings)."""
     r = get_robot("planar_nlink", n=3, gravity=9.81, limits=None)
     r = r.replace(limits=type(r.limits)(q_min=np.full(3, -50.0), q_max=np.full(3, 50.0), tau_max=np.ones(3)))
-    drift, bound, _ = _drift(r, np.array([-1.2, 0.3, 0.2]), np.zeros(3), HardStops(enabled=False))
+    drift, bound, y = _drift(r, np.array([-1.2, 0.3, 0.2]), np.zeros(3), HardStops(enabled=False), seconds=2.5)
+    assert np.abs(y[3:]).max() > 1.0  # it swings
     assert drift < bound < 1e-12, (drift, bound)
 
 
