@@ -72,7 +72,9 @@ class ForceObserver:
 
         r = self.robot
         tau_hat, ef = self._tau_hat(qd, w)
-        model = np.linalg.solve(r.mass(q), tau - r.coriolis(q, qd) @ qd - r.gravity(q) - r.friction(qd))
+        f64 = lambda a: np.ascontiguousarray(a, float)  # noqa: E731
+        model = FO.model_term(f64(r.mass(q)), f64(r.coriolis(q, qd)), f64(r.gravity(q)), f64(np.broadcast_to(r.fd, (r.n,))),
+                              f64(qd), f64(tau))  # (8.22)
         wdot = np.empty(3 * r.n)
         FO.derivative(np.ascontiguousarray(model, float), tau_hat, ef, wdot)  # (8.22), d/dt of the integrals
         return wdot

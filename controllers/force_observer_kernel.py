@@ -2,8 +2,8 @@
 
 :class:`controllers.force_observer.ForceObserver` (on any robot: the model terms come from the
 robot's Python API) and the realtime worker's compiled teleoperation tick (``server.realtime._fast_tick``,
-the model terms from the compiled kinematics) both call these two functions; only the model
-term M^-1 (tau - C qd - G - F_d qd) is each caller's own.
+the model terms from the compiled kinematics) both call these three functions; only where M,
+C and G come from is each caller's own.
 
 The observer's state is w = [theta_hat_dot_1 (n) [rad/s], int e_f (n) [rad], int tanh(e_f) (n) [s]].
 """
@@ -22,6 +22,22 @@ def tau_hat(qd, w, Kf, Kl):
     ef = qd - w[:n]  # (8.23): e_f = theta_dot_1 - theta_hat_dot_1
     th = (Kf + 1.0) * (ef + w[n : 2 * n]) + Kl * w[2 * n :]  # (8.24)
     return th, ef
+
+
+@nb.njit(cache=True)
+def model_term(M, C, G, fd, qd, tau):
+    """The observer's model of the arm in (8.22), M_1^-1 (tau_1 - C_1 theta_dot_1 - G_1 - F_d
+    theta_dot_1) (n,) [rad/s^2]: M (n, n) [kg m^2], C (n, n) [kg m^2/s] (C qd the Coriolis and
+    centripetal torque), G (n,) [N m], fd (n,) [N m s/rad] the viscous friction's diagonal, qd
+    (n,) [rad/s], tau (n,) [N m] the applied joint torque."""
+    n = qd.shape[0]
+    rhs = tau - G
+    for i in range(n):
+        s = fd[i] * qd[i]
+        for j in range(n):
+            s += C[i, j] * qd[j]
+        rhs[i] -= s
+    return np.linalg.solve(M, rhs)  # (8.22)
 
 
 @nb.njit(cache=True)

@@ -59,8 +59,9 @@ class _ScenarioMethods:
         return with_overrides(self, sets)  # type: ignore[arg-type]
 
     def build(self) -> Any:
-        """The typed setup that runs (see :func:`scenarios.build`)."""
-        from .setups import build
+        """The typed setup that runs (see :func:`scenarios.build`; the package loads
+        :mod:`scenarios.setups`, which builds from these models: this module does not import it)."""
+        from . import build
 
         return build(self)  # type: ignore[arg-type]
 

@@ -43,7 +43,7 @@ from sim.teleop import Teleop
 
 from .errors import ScenarioError
 
-if TYPE_CHECKING:  # the models are told apart by their tags here: scenarios.models calls build
+if TYPE_CHECKING:  # the models are told apart by their tags here (loading them costs nothing at run time)
     from . import models as M
 
 Array = np.ndarray

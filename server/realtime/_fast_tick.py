@@ -194,13 +194,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)  # (8.22): M^-1 (tau - C qd - G - F_d qd)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)  # (8.22): M^-1 (tau - C qd - G - F_d qd)
         FO.derivative(model, th, ef, wdot)  # the observer's derivative, applied at the next tick (8.21)-(8.24)
     # the record (offsets: q, qd, tau, tau_cmd, x, xE, xE_norm, g, f_env, f_op, tau_op, tau_f_hat, E_op, E_env)
     n = n1 + n2
