@@ -152,9 +152,14 @@ class RobustLaw(KernelLaw):
         zdot = np.concatenate([r, g["beta"] * np.sign(r), dphi, np.zeros(n)])  # (5.15)
         return LawOutput(tau, zdot, {"e": e, "r": r, "phi_j_hat": phi_j.copy()})
 
-    def gain_conditions(self, samples: int = 2000, seed: int = 0) -> dict[str, Any]:
+    def gain_conditions(self, samples: int | None = None, seed: int = 0) -> dict[str, Any]:
         """(5.22) and (5.23) with xi = the largest ||J_hat||_inf over the joint range and the
-        projection box (seeded samples, plus the box corners); (5.21) is not evaluable."""
+        projection box (seeded samples of the joints, each at every corner of the box); (5.21)
+        is not evaluable. Samples: 2000 by default, and on an arm without compiled kernels (a
+        URDF arm: a Jacobian costs ~20 us in Python) as many as keep it to about 20 000
+        Jacobians (a sampled estimate of the maximum, so xi may be a little low)."""
+        if samples is None:
+            samples = 2000 if self.robot.model_id >= 0 else max(20, 20000 // 2 ** self.pk)
         rng = np.random.default_rng(seed)
         lim = self.robot.limits
         qs = rng.uniform(lim.q_min, lim.q_max, (samples, self.robot.n))

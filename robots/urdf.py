@@ -26,6 +26,18 @@ gravity) and the Christoffel form is symmetric bilinear (Property 7, (2.43)), po
 ``Y(q, qd, v, a) = Y_p(q, 0, a) + (Y_p(q, qd + v, 0) - Y_p(q, qd - v, 0)) / 4`` with pinocchio's
 joint-torque regressor Y_p; phi holds pinocchio's 10 dynamic parameters per body
 (m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz about the joint frame).
+
+**Link lengths (Chapter 5).** On an arm of revolute joints, each offset along the chain that
+moves with a joint (the origin of the next joint in joint i's frame, and the task frame in its
+joint's frame) is a length l_k > 0 along a fixed direction u_k: t_k = l_k u_k. The task
+frame's position is p = p_1 + sum_k R_k(q) u_k l_k (R_k the rotation of the joint frame that
+carries offset k), linear in phi_kin = (l_1, ...), the URDF's norms of those offsets (``kin_names``
+``l_<joint>``: the offset from that joint to the next, or to the task frame). So
+J(q; phi_kin) qd = W_j(q, qd) phi_kin on the position rows, (2.29), with column k of W_j equal
+to w_k x (R_k u_k), w_k = sum_{j <= k} z_j qd_j the angular velocity of that frame. With
+``pose`` the orientation rows of J do not depend on the lengths: those rows of W_j are zero,
+and (J(q; phi) - J(q; phi')) qd = W_j (phi - phi') still holds, which is what the Chapter 5
+update (5.16)-(5.17) uses. The lengths are what a law may estimate; the plant's stay the file's.
 """
 
 from __future__ import annotations
@@ -120,7 +132,7 @@ class UrdfRobot(Robot):
             for body in self.joint_names
             for w in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
         )
-        self.kin_names = ()
+        self._chain_lengths()
         if phi_dyn is not None:  # the bodies' inertial parameters changed (a plant unlike its URDF)
             phi = _finite_vector("phi_dyn", phi_dyn, 10 * (self.model.njoints - 1), self.name)
             for i in range(1, self.model.njoints):
@@ -141,7 +153,7 @@ class UrdfRobot(Robot):
             fd = np.array(self.model.damping, float)
         if regress_friction is None:  # a URDF that declares joint damping: F_d is part of phi (2.38)
             regress_friction = bool(np.any(np.asarray(fd, float) != 0.0))
-        super().__init__(phi_dyn, [], fd, regress_friction, limits)
+        super().__init__(phi_dyn, self._l_nominal, fd, regress_friction, limits)
         self._home = None if home is None else _finite_vector("home", home, self.n, self.name)
         #: R_0, the task frame's orientation at the home pose (the pose task's reference)
         self.R0 = np.array(self._placement(self.home).rotation)
@@ -149,12 +161,12 @@ class UrdfRobot(Robot):
     def replace(self, **changes: Any) -> Robot:
         """A copy with some of fd, regress_friction, limits, the task options or ``phi_dyn`` (the
         bodies' 10 inertial parameters each, pinocchio's order: a plant heavier than its URDF,
-        e.g. a batch's ``plant.scale.m_panda_joint7``) changed. There are no kinematic
-        parameters: ``phi_kin`` must stay empty."""
+        e.g. a batch's ``plant.scale.m_panda_joint7``) changed. The link lengths ``phi_kin``
+        are the file's and cannot change."""
         phi_kin = changes.pop("phi_kin", None)
-        if phi_kin is not None and np.size(phi_kin):
-            raise RobotError(f"{self.name}: a URDF arm has no kinematic parameter vector (its lengths are in the file), "
-                             f"got phi_kin of {np.size(phi_kin)} values")
+        if phi_kin is not None and (np.shape(phi_kin) != self.phi_kin.shape or not np.allclose(phi_kin, self.phi_kin)):
+            raise RobotError(f"{self.name}: a URDF arm's lengths are the file's (phi_kin = {self.phi_kin.tolist()}); "
+                             f"a law may estimate them, a plant cannot change them: got phi_kin = {np.asarray(phi_kin).tolist()}")
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
@@ -187,16 +199,91 @@ class UrdfRobot(Robot):
         return np.concatenate([M.translation, self._pin.log3(self.R0.T @ M.rotation)])  # phi = log(R_0^T R)
 
     def jacobian(self, q: Array, phi_kin: Array | None = None) -> Array:
-        """dx/dtheta (m, n); with ``pose`` the analytic Jacobian [J_v; Jlog(R_0^T R) R^T J_w]."""
-        if phi_kin is not None:
-            raise RobotError("UrdfRobot has no kinematic parameter vector")
+        """dx/dtheta (m, n); with ``pose`` the analytic Jacobian [J_v; Jlog(R_0^T R) R^T J_w].
+        With ``phi_kin`` (the link lengths, module docstring) the position rows are those of an
+        arm with those lengths, J_v column j = z_j x (p - p_j) (Chapter 5's J-hat, (5.4))."""
         pin = self._pin
-        J = pin.computeFrameJacobian(self.model, self.data, _c(q), self.fid, pin.LOCAL_WORLD_ALIGNED)
+        J = np.array(pin.computeFrameJacobian(self.model, self.data, _c(q), self.fid, pin.LOCAL_WORLD_ALIGNED))
+        if phi_kin is not None:
+            J[:3] = self._position_jacobian(_finite_vector("phi_kin", phi_kin, len(self.kin_names), self.name), J[3:])
         if not self.pose:
-            return np.array(J[:3])[self.axes]
+            return J[:3][self.axes]
         R = self.data.oMf[self.fid].rotation  # updated by computeFrameJacobian
         # d phi/dt = Jlog(R_rel) w_body, w_body = R^T w (R_rel = R_0^T R moves as R_rel [w_body]x)
         return np.vstack([J[:3], pin.Jlog3(self.R0.T @ R) @ R.T @ J[3:]])
+
+    # -- link lengths (module docstring) -----------------------------------------------------
+    def _chain_lengths(self) -> None:
+        """The offsets along the chain from the base to the task frame that move with a joint:
+        their joint ids, directions and nominal lengths (``kin_names``, ``_l_nominal``)."""
+        m = self.model
+        parent = m.frames[self.fid].parentJoint
+        chain = []
+        j = parent
+        while j > 0:
+            chain.append(j)
+            j = m.parents[j]
+        self._chain = chain[::-1]  # joint ids from the base out
+        offsets = [(j, np.array(m.jointPlacements[k].translation), m.names[j])
+                   for j, k in zip(self._chain[:-1], self._chain[1:], strict=True)]
+        offsets.append((parent, np.array(m.frames[self.fid].placement.translation), m.names[parent]))
+        self._revolute = all(m.joints[j].shortname().startswith("JointModelR") for j in self._chain)
+        names, dirs, lens, where = [], [], [], []
+        if self._revolute and len(self._chain) == self.n:
+            for j, t, name in offsets:
+                length = float(np.linalg.norm(t))
+                if length > 1e-9:
+                    names.append(f"l_{name}")
+                    dirs.append(t / length)
+                    lens.append(length)
+                    where.append(j)
+        self.kin_names = tuple(names)
+        self._l_nominal = np.array(lens, float)
+        self._l_dir = np.array(dirs, float).reshape(-1, 3)
+        self._l_joint = where  # the joint frame that carries each length
+
+    def _position_jacobian(self, lengths: Array, Jw: Array) -> Array:
+        """J_v (3, n) of the arm with link lengths ``lengths`` [m], at the joint placements of the
+        last kinematics pass; ``Jw`` (3, n) the joint axes z_j in the world frame (the
+        world-aligned Jacobian's angular rows): column j = z_j x (p - p_j)."""
+        d = self.data
+        p = np.array(d.oMi[self._chain[0]].translation)  # the first joint's origin: no length moves it
+        origins = [p.copy()]
+        k = 0
+        for i, a in enumerate(self._chain):
+            R = np.array(d.oMi[a].rotation)
+            if k < len(self._l_joint) and self._l_joint[k] == a:
+                p = p + R @ (self._l_dir[k] * lengths[k])
+                k += 1
+            if i + 1 < len(self._chain):
+                origins.append(p.copy())
+        J = np.zeros((3, self.n))
+        for i, j in enumerate(self._chain):
+            c = self.model.idx_vs[j]
+            J[:, c] = np.cross(Jw[:, c], p - origins[i])
+        return J
+
+    def velocity_regressor(self, q: Array, qd: Array) -> Array:
+        """W_j(q, qd) (m, p_kin) with W_j phi_kin = the part of J(q) qd linear in the link
+        lengths (all of it on the position rows; zero rows for the pose task's orientation),
+        (2.29) and the module docstring: column k = w_k x (R_k u_k)."""
+        if not self.kin_names:
+            raise RobotError(f"{self.name}: no link lengths (an arm of revolute joints from the base to the task "
+                             f"frame has them); the Chapter 5 laws need them")
+        pin = self._pin
+        q, qd = _c(q), _c(_finite_vector("qd", qd, self.n, self.name))
+        Jw = np.array(pin.computeFrameJacobian(self.model, self.data, q, self.fid, pin.LOCAL_WORLD_ALIGNED))[3:]
+        d = self.data
+        W = np.zeros((6 if self.pose else 3, len(self.kin_names)))
+        w = np.zeros(3)
+        k = 0
+        for j in self._chain:
+            c = self.model.idx_vs[j]
+            w = w + Jw[:, c] * qd[c]  # the angular velocity of joint j's frame
+            while k < len(self._l_joint) and self._l_joint[k] == j:
+                W[:3, k] = np.cross(w, np.array(d.oMi[j].rotation) @ self._l_dir[k])
+                k += 1
+        return W if self.pose else W[self.axes]
 
     def jacobian_dot(self, q: Array, qd: Array) -> Array:
         """dJ/dt (m, n) along theta-dot [1/s per column unit]: pinocchio's for the position task,
@@ -250,12 +337,6 @@ class UrdfRobot(Robot):
         Yp = lambda w, acc: np.array(pin.computeJointTorqueRegressor(self.model, self.data, q, w, acc))  # noqa: E731
         Y = Yp(z, a) + 0.25 * (Yp(qd + v, z) - Yp(qd - v, z))
         return np.hstack([Y, np.diag(qd)]) if self.regress_friction else Y
-
-    def velocity_regressor(self, q: Array, qd: Array) -> Array:
-        raise RobotError(
-            f"{self.name}: a URDF arm has no link-length regressor W_j; the Chapter 5 laws "
-            "need a built-in arm (omni, omni_2d, planar_rrr, planar_nlink)"
-        )
 
     def forward_dynamics(self, q: Array, qd: Array, tau: Array) -> Array:
         q, qd = _c(q), _c(qd)

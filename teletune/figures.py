@@ -114,7 +114,22 @@ def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Pat
         ax.legend()
         files.append(_save(fig, out / "observer.png"))
 
-    if res.z.shape[1] > 0 and "e_hat" not in res.diag:
+    if "phi_j_hat" in res.diag:  # Ch5: the link-length estimates (5.16)-(5.18), the model's lengths dashed
+        ph = np.atleast_2d(res.diag["phi_j_hat"].T).T
+        robot = getattr(law, "robot", None)
+        names = tuple(getattr(robot, "kin_names", ())) or tuple(f"phi_j{j + 1}" for j in range(ph.shape[1]))
+        nominal = getattr(robot, "phi_kin", None)
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        for j in range(ph.shape[1]):
+            (line,) = ax.plot(res.t, ph[:, j] * 1e3, label=f"{names[j]} estimate")
+            if nominal is not None and len(nominal) == ph.shape[1]:
+                ax.axhline(nominal[j] * 1e3, ls="--", lw=0.8, color=line.get_color())
+        ax.set(xlabel="time [s]", ylabel="length [mm]",
+               title=f"{title}: link-length estimates (dashed: the model's lengths)")
+        ax.grid(alpha=0.3)
+        ax.legend(ncol=2, fontsize=8)
+        files.append(_save(fig, out / "estimates.png"))
+    elif res.z.shape[1] > 0 and "e_hat" not in res.diag:
         fig, ax = plt.subplots(figsize=(7, 3.6))
         for j, name in enumerate(res.state_names):
             ax.plot(res.t, res.z[:, j], label=name)

@@ -573,3 +573,30 @@ def test_ch3_tracks_the_full_pose_of_the_panda_exact_model_and_adaptive():
     assert res.z[-1, -1] > 0.1, res.z[-1, -7:]
     assert errors["ch3-panda-pose-adaptive"][-1] < errors["ch3-panda-pose"][-1] / 3, \
         (errors["ch3-panda-pose-adaptive"][-1], errors["ch3-panda-pose"][-1])
+
+
+def test_ch5_tracks_the_full_pose_of_a_ur5_with_its_link_lengths_estimated():
+    """examples/scenarios/ch5-ur5-robust.toml: the continuous robust law (5.14)-(5.18) on the
+    UR5's tool pose (m = 6 = n), its six link lengths (robots/urdf.py) estimated from 80 % of
+    the true ones, sampled at 1 kHz. The pose error stays under 5 mm and 15 mrad and ends under
+    10 um and 50 urad; the estimates move under (5.17) and stay in the projection box (5.18);
+    the torques stay inside the arm's limits; (5.22)-(5.23) hold for these gains."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch5-ur5-robust.toml"
+    b = scenarios.build(scenarios.load(str(path)))
+    r = b.robot
+    assert r.name == "ur5" and (r.n, r.m) == (6, 6) and len(r.kin_names) == 6
+    np.testing.assert_allclose(b.law.phi_j0, 0.8 * r.phi_kin, rtol=1e-4)
+    res = simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
+    e = res.diag["e"]
+    pos, ori = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
+    assert pos.max() < 5e-3 and ori.max() < 15e-3, (pos.max(), ori.max())
+    assert pos[-1] < 1e-5 and ori[-1] < 5e-5, (pos[-1], ori[-1])
+    phi = res.diag["phi_j_hat"]
+    assert np.abs(phi[-1] - phi[0]).max() > 1e-3  # (5.17) moved them
+    assert np.all(phi >= b.law.lo - 1e-12) and np.all(phi <= b.law.hi + 1e-12)
+    assert np.all(np.abs(res.tau) <= r.limits.tau_max)
+    assert np.abs(res.x[:, :3] - res.x[0, :3]).max() > 0.04  # it moved along the path
+    cond = b.law.gain_conditions()
+    assert cond["5.22"]["holds"] and cond["5.23"]["holds"], cond

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from robots import JointLimitError, UnknownRobotError, available_robots, get_robot
+from robots import JointLimitError, RobotError, UnknownRobotError, available_robots, get_robot
 from robots.omni import Omni
 from robots.planar_rrr import P_THESIS, PlanarRRR, lumped_from_physical, physical_parameters
 from robots.urdf_gen import GENERATORS
@@ -337,3 +337,56 @@ def test_pinocchio_coriolis_is_the_christoffel_form(name):
     for q, qd, *_ in random_states(r, 20, seed=21):
         C, Cp = r.coriolis(q, qd), r.coriolis_polarized(q, qd)
         assert np.abs(C - Cp).max() <= 1e-12 * max(1.0, np.abs(Cp).max())
+
+
+@pytest.mark.parametrize("name,options", [("ur5", {"pose": True}), ("ur5", {}), ("panda", {}), ("xarm7", {}),
+                                          ("so101", {}), ("omni_urdf", {}), ("planar_rrr_urdf", {})])
+def test_a_urdf_arm_has_link_lengths_and_their_regressor(name, options):
+    """The link lengths of a URDF arm (robots/urdf.py): J(q; phi_kin) of other lengths equals
+    pinocchio's Jacobian of the model with its offsets scaled so (an independent computation),
+    J(q; nominal) is the arm's own, and W_j (2.29) is the part of J qd linear in the lengths:
+    W_j phi = J qd on the position rows, zero on the pose's orientation rows, and
+    (J(q; phi) - J(q; phi')) qd = W_j (phi - phi')."""
+    import pinocchio as pin
+
+    r = get_robot(name, **options)
+    assert len(r.kin_names) == len(r.phi_kin) >= 2 and np.all(r.phi_kin > 0)
+    rng = np.random.default_rng(11)
+    scale = rng.uniform(0.6, 1.4, len(r.phi_kin))
+    other = r.phi_kin * scale
+    # the model with those lengths: each offset along the chain scaled by its length's ratio
+    model = pin.Model(r.model)
+    k = 0
+    for b in [*r._chain[1:], None]:
+        t = np.array(model.jointPlacements[b].translation) if b is not None else np.array(model.frames[r.fid].placement.translation)
+        if np.linalg.norm(t) > 1e-9:
+            if b is not None:
+                model.jointPlacements[b].translation = t * scale[k]
+            else:
+                model.frames[r.fid].placement.translation = t * scale[k]
+            k += 1
+    assert k == len(scale)
+    data = model.createData()
+    for q, qd, *_ in random_states(r, 5, seed=12, margin=0.2):
+        J = r.jacobian(q)
+        np.testing.assert_allclose(r.jacobian(q, phi_kin=r.phi_kin), J, atol=1e-14)
+        Jv = np.array(pin.computeFrameJacobian(model, data, q, r.fid, pin.LOCAL_WORLD_ALIGNED))[:3]
+        J_other = r.jacobian(q, phi_kin=other)
+        np.testing.assert_allclose(J_other[:3] if r.pose else J_other, Jv if r.pose else Jv[r.axes], atol=1e-13)
+        if r.pose:
+            np.testing.assert_allclose(J_other[3:], J[3:], atol=0)  # the orientation does not depend on them
+        W = r.velocity_regressor(q, qd)
+        assert W.shape == (r.m, len(r.phi_kin))
+        lin = (J @ qd)[:3] if r.pose else J @ qd
+        np.testing.assert_allclose(W[:3] @ r.phi_kin if r.pose else W @ r.phi_kin, lin, atol=1e-13)
+        if r.pose:
+            assert not W[3:].any()
+        np.testing.assert_allclose((J_other - J) @ qd, W @ (other - r.phi_kin), atol=1e-13)
+
+
+def test_a_urdf_arms_lengths_are_the_files():
+    """A plant cannot change a URDF arm's lengths (they are the file's); a law estimates them."""
+    r = get_robot("ur5")
+    assert r.replace(phi_kin=r.phi_kin.copy()).phi_kin.tolist() == r.phi_kin.tolist()
+    with pytest.raises(RobotError, match="phi_kin"):
+        r.replace(phi_kin=1.1 * r.phi_kin)

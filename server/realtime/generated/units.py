@@ -1303,13 +1303,7 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -1430,13 +1424,7 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -1557,13 +1545,7 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -1684,13 +1666,7 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -1811,13 +1787,7 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -1938,13 +1908,7 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2065,13 +2029,7 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2192,13 +2150,7 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2319,13 +2271,7 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2446,13 +2392,7 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2573,13 +2513,7 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2700,13 +2634,7 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2827,13 +2755,7 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -2954,13 +2876,7 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -3081,13 +2997,7 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
@@ -3208,13 +3118,7 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
         M1 = D.mass(m1, q1, Pl1)
         C1 = D.coriolis(m1, q1, d1, Pl1)
         G1 = D.gravity(m1, q1, Pl1)
-        rhs = tau1 - G1
-        for i in range(n1):
-            s = fdl1[i] * d1[i]
-            for j in range(n1):
-                s += C1[i, j] * d1[j]
-            rhs[i] -= s
-        model = np.linalg.solve(M1, rhs)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
         FO.derivative(model, th, ef, wdot)
     n = n1 + n2
     for i in range(n):
