@@ -133,9 +133,12 @@ def task_figures(res: SimResult, out: Path, title: str, law: object) -> list[Pat
         fig, ax = plt.subplots(figsize=(7, 3.6))
         for j, name in enumerate(res.state_names):
             ax.plot(res.t, res.z[:, j], label=name)
-        ax.set(xlabel="time [s]", ylabel="estimate", title=f"{title}: parameter estimates")
+        many = len(res.state_names) > 16  # a 7-DOF arm's 70 inertial parameters: no room for their names
+        ax.set(xlabel="time [s]", ylabel="estimate",
+               title=f"{title}: parameter estimates" + (f" ({len(res.state_names)}; names in the CSV)" if many else ""))
         ax.grid(alpha=0.3)
-        ax.legend(ncol=2, fontsize=8)
+        if not many:
+            ax.legend(ncol=2, fontsize=8)
         files.append(_save(fig, out / "estimates.png"))
     return files
 
