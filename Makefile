@@ -47,12 +47,18 @@ system-test-deps:
 # The suite runs in two pytest-xdist workers (one on a single core): the modules that time a
 # realtime loop, a server, the C servo or a browser page in one of them, one after the other
 # (the "realtime" group of tests/conftest.py), everything else in the other, and in the first
-# once its group is done. Then the docs site (--strict) and the lint (ruff, mypy), so that CI
-# checks them too. Every step always runs; any failing fails the target.
+# once its group is done. The docs site (--strict) and the lint (ruff, mypy) run beside it at
+# nice 19, on the cycles the suite leaves idle (it keeps the two cores about two-thirds busy),
+# so that CI checks them too; their output follows the suite's. Every step always runs; any
+# failing fails the target.
 test: $(VENV)/.installed-test $(VENV)/.compiled system-test-deps
+	@rm -f $(VENV)/.docs.rc $(VENV)/.lint.rc
+	@nice -n 19 sh -c '$(MAKE) --no-print-directory docs > $(VENV)/.docs.log 2>&1; echo $$? > $(VENV)/.docs.rc' & \
+	nice -n 19 sh -c '$(MAKE) --no-print-directory lint > $(VENV)/.lint.log 2>&1; echo $$? > $(VENV)/.lint.rc' & \
 	$(PY) -m pytest -n $(TEST_JOBS) --dist loadgroup; a=$$?; \
-	$(MAKE) --no-print-directory docs; c=$$?; \
-	$(MAKE) --no-print-directory lint; d=$$?; \
+	wait; cat $(VENV)/.docs.log $(VENV)/.lint.log; \
+	c=$$(cat $(VENV)/.docs.rc 2>/dev/null || echo 1); d=$$(cat $(VENV)/.lint.rc 2>/dev/null || echo 1); \
+	echo "make test: suite exit $$a, docs exit $$c, lint exit $$d"; \
 	test $$a -eq 0 -a $$c -eq 0 -a $$d -eq 0
 
 # The documentation site (docs/, mkdocs.yml) into site/; --strict: a broken link or reference
