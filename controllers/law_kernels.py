@@ -27,9 +27,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from robots import H_CS
 from robots import dispatch as D
-from robots._kernels import H_CS
-from robots._literal import define
+from robots.literal import define
 
 from .matrix_kernels import cstep_vec, mm, mmt, mtv, mv, right_pinv, solve_general, solve_sym
 
@@ -414,7 +414,7 @@ CH3, CH4, CH5, CH6, PD = 1, 2, 3, 4, 5
 
 
 #: the compiled laws by id: (tau, zdot, diag) = law_eval(law, model, P, t, q, qd, ref, z, G, cfg, S, lim);
-#: a literal law id (and model id) compiles that law (on that model) only (robots._literal)
+#: a literal law id (and model id) compiles that law (on that model) only (robots.literal)
 law_eval = define("law_eval", "model, P, t, q, qd, ref, z, G, cfg, S, lim",
                   {CH3: ch3_eval, CH4: ch4_eval, CH5: ch5_eval, CH6: ch6_eval, PD: pd_eval},
                   "Dispatch on the law id (CH3, CH4, CH5, CH6, PD): (tau, zdot, diag)", __name__, id_name="law")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots._kernels import H_CS
+from robots import H_CS
 
 
 @nb.njit(cache=True)

@@ -13,6 +13,8 @@ from . import (
     _cache,  # noqa: F401  (first: sets the compiled code's cache directory)
     arms,
 )
+from ._cache import CACHE_DIR
+from ._kernels import H_CS
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
 from .omni import Omni, Omni2D
 from .planar_nlink import PlanarNLink
@@ -71,7 +73,7 @@ def get_robot(name: str, **options: Any) -> Robot:
 
 
 __all__ = [
-    "JointLimitError", "Limits", "Omni", "Omni2D", "PlanarNLink", "PlanarRRR", "Robot",
+    "CACHE_DIR", "H_CS", "JointLimitError", "Limits", "Omni", "Omni2D", "PlanarNLink", "PlanarRRR", "Robot",
     "RobotError", "ShapeError", "UnknownRobotError", "UrdfRobot", "available_robots",
     "builtin_urdf", "describe_all", "get_robot",
 ]

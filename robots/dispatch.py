@@ -17,7 +17,7 @@ and the functions stay cached on disk. Each built-in closed-form robot has a ``m
 adding one means adding its row to :data:`TABLE`. The fixed arms use the generated, unrolled
 kernels (robots/generated/); the N-link arm its generic forms.
 
-Each function here is made from the table by :func:`robots._literal.define`.
+Each function here is made from the table by :func:`robots.literal.define`.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ import numba as nb
 
 from . import _kernels as K
 from . import omni, planar_nlink, planar_rrr
-from ._literal import define
 from .generated import omni as _gen_omni
 from .generated import omni2d as _gen_omni2d
 from .generated import rrr as _gen_rrr
+from .literal import define
 
 OMNI, OMNI_2D, PLANAR_RRR, PLANAR_NLINK = 0, 1, 2, 3
 MODEL_NAMES = {OMNI: "omni", OMNI_2D: "omni_2d", PLANAR_RRR: "planar_rrr", PLANAR_NLINK: "planar_nlink"}

@@ -116,7 +116,7 @@ def precompile(jobs: int | None = None, progress: Callable[[int, int, str], None
         raise ValueError(f"jobs = {jobs}: allowed: 1 or more")
     t0 = time.perf_counter()
     import scenarios
-    from robots._cache import CACHE_DIR
+    from robots import CACHE_DIR
 
     ids = list(scenarios.available()) if only is None else sorted({sid for _, sid in only})
     rest: list[Job]

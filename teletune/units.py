@@ -1,7 +1,7 @@
 """The compiled units: one entry point per law, robot model or pair of models, generated.
 
 The compiled code dispatches on integer ids (robots by model id, laws by law id) through
-:func:`robots._literal.define`: an id that is a literal in the compiled caller selects its
+:func:`robots.literal.define`: an id that is a literal in the compiled caller selects its
 implementation when that caller is compiled, so nothing of the other robots or laws is in it.
 The entry points here fix the ids as literals, one per combination: ``run__ch3__planar_rrr``
 compiles the offline simulator of the Chapter 3 law on the planar RRR arm and nothing else.

@@ -19,8 +19,7 @@ from controllers.subtasks import (
     evaluate_reference,
 )
 from controllers.trajectories import thesis_3_40, thesis_4_27
-from robots import get_robot
-from robots._kernels import H_CS
+from robots import H_CS, get_robot
 from sim import simulate
 
 RRR = get_robot("planar_rrr")

@@ -1,5 +1,5 @@
 """The compiled units (teletune/units.py): generated files current, and each unit compiles only
-its own law and robots (the literal dispatch of robots._literal)."""
+its own law and robots (the literal dispatch of robots.literal)."""
 
 import json
 import os
