@@ -63,6 +63,42 @@ class Sines(Trajectory):
         self.description = description
 
 
+    @property
+    def constants(self) -> np.ndarray:
+        """c (m,) [m]."""
+        return self.R[2 : 2 + self.m].copy()
+
+    @property
+    def terms(self) -> np.ndarray:
+        """(K, 5): the rows (axis, a, w, ph, lam)."""
+        return self.R[2 + self.m :].reshape(-1, 5).copy()
+
+
+def in_plane(planar: Sines, origin: Sequence[float], u: Sequence[float], v: Sequence[float], m: int = 3) -> Sines:
+    """A planar trajectory (X, Y) carried into a plane of 3D space: x_d = origin + X u + Y v
+    (3,) [m], with u, v (3,) orthonormal (the plane's axes) and origin (3,) [m] where the plane
+    trajectory's (0, 0) lands. It stays a sum of ramped sines (each term along each axis of
+    space that u or v has a share of), so the compiled trajectory kernel evaluates it. m = 6:
+    three zeros follow (a pose task's orientation held at its reference, robots/urdf.py)."""
+    if planar.m != 2:
+        raise TrajectoryError(f"only a planar trajectory (2 coordinates) can be carried into a plane; this one has {planar.m}")
+    o, a, b = (np.asarray(w, float) for w in (origin, u, v))
+    for name, w in (("origin", o), ("u", a), ("v", b)):
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise TrajectoryError(f"{name} = {np.asarray(w).tolist()}: allowed: three finite numbers")
+    if abs(np.linalg.norm(a) - 1) > 1e-9 or abs(np.linalg.norm(b) - 1) > 1e-9 or abs(a @ b) > 1e-9:
+        raise TrajectoryError(f"u = {a.tolist()}, v = {b.tolist()}: allowed: two orthonormal vectors (unit length, "
+                              f"u . v = 0, to 1e-9), the plane's axes")
+    if m not in (3, 6):
+        raise TrajectoryError(f"m = {m}: allowed: 3 (a position) or 6 (a pose)")
+    c2 = planar.constants
+    c = np.zeros(m)
+    c[:3] = o + c2[0] * a + c2[1] * b
+    rows = [(k, amp * (a if int(ax) == 0 else b)[k], w, ph, lam)
+            for ax, amp, w, ph, lam in planar.terms for k in range(3) if (a if int(ax) == 0 else b)[k] != 0.0]
+    return Sines(c.tolist(), rows, f"{planar.description} in the plane origin {o.tolist()}, u {a.tolist()}, v {b.tolist()}")
+
+
 class PiecewisePolynomial(Trajectory):
     """x_d(t) from polynomial pieces: breaks (K+1,) [s], coefficients (K, deg+1, m), highest
     power first, in powers of (t - break_k). Held constant outside the breaks."""

@@ -100,11 +100,22 @@ else:
 
 
 # -- trajectories ---------------------------------------------------------------------------
+class Plane(_Model):
+    """A plane of the workspace for a planar trajectory: x_d = origin + X u + Y v, u and v
+    orthonormal (controllers.trajectories.in_plane)."""
+
+    origin: tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+    u: tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+    v: tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
 class ThesisTrajectory(_Model):
-    """One of the thesis's desired trajectories: (3.40), (4.27), (5.39) or (6.11)."""
+    """One of the thesis's desired trajectories: (3.40), (4.27), (5.39) or (6.11); a planar one
+    ((3.40), (4.27)) carried into a ``plane`` of the workspace for an arm in 3D."""
 
     type: Literal["thesis"]
     equation: Literal["3.40", "4.27", "5.39", "6.11"]
+    plane: Plane | None = None
 
 
 class SinesTrajectory(_Model):

@@ -21,6 +21,7 @@ from controllers.trajectories import (
     Trajectory,
     TrajectoryError,
     from_csv,
+    in_plane,
     min_jerk,
     thesis_3_40,
     thesis_4_27,
@@ -142,7 +143,7 @@ def _law(cls_name: str, robot: Any, spec: Any, gains: dict[str, Any], subtasks: 
 def _build_arm(sc: M.ArmScenario) -> ArmSetup:
     robot = get_robot(sc.robot, **sc.robot_options)
     law = _law(sc.law.type, robot, sc.law, sc.gains, sc.subtasks)
-    traj = _trajectory(sc.trajectory)
+    traj = _trajectory(sc.trajectory, robot.m)
     if traj.m != robot.m:
         raise ScenarioError(f"the trajectory has {traj.m} coordinates, {robot.name} has m = {robot.m}")
     o = sc.options
@@ -186,9 +187,17 @@ def _plant(robot: Robot, spec: M.PlantModel, where: str = "plant") -> Robot:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
-def _trajectory(spec: Any) -> Trajectory:
+def _trajectory(spec: Any, m: int) -> Trajectory:
+    """The desired trajectory of ``spec`` for a task of m coordinates."""
     if spec.type == "thesis":
-        return THESIS_TRAJECTORIES[spec.equation]()
+        traj = THESIS_TRAJECTORIES[spec.equation]()
+        if spec.plane is None:
+            return traj
+        p = spec.plane
+        try:
+            return in_plane(traj, p.origin, p.u, p.v, 6 if m == 6 else 3)
+        except TrajectoryError as exc:
+            raise ScenarioError(f"trajectory.plane: {exc}") from None
     if spec.type == "sines":
         return Sines(list(spec.constants), [list(t) for t in spec.terms])
     if spec.type == "min_jerk":

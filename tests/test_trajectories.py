@@ -8,6 +8,7 @@ from controllers.trajectories import (
     Sines,
     TrajectoryError,
     from_csv,
+    in_plane,
     min_jerk,
     thesis_3_40,
     thesis_4_27,
@@ -41,6 +42,64 @@ def test_thesis_trajectory_derivatives(make):
 def test_sines_with_fast_ramp_derivatives():
     tr = Sines([0.1, -0.2], [(0, 0.05, 2.0, 0.3, 1.5), (1, 0.02, 5.0, -1.0, 0.0), (0, 0.01, 7.0, 0.0, 3.0)])
     _check_derivatives(tr, [0.05, 0.7, 2.2], tol=1e-6)
+
+
+@pytest.mark.parametrize("make", [thesis_3_40, thesis_4_27])
+def test_a_planar_thesis_trajectory_in_a_plane_of_the_workspace(make):
+    """(3.40) and (4.27) carried into a tilted plane: x_d = origin + X u + Y v with its three
+    derivatives (each the planar one's along u and v), still a sum of ramped sines; for a pose
+    task three zeros follow."""
+    planar = make()
+    o = np.array([0.3, -0.1, 0.45])
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    u, v = np.array([c, s_, 0.0]), np.array([-s_ * 0.6, c * 0.6, 0.8])
+    lifted = in_plane(planar, o, u, v)
+    assert lifted.m == 3 and isinstance(lifted, Sines)
+    for t in (0.0, 2.3, 17.0, 61.0):
+        p, q = lifted(t), planar(t)
+        np.testing.assert_allclose(p[0], o + q[0, 0] * u + q[0, 1] * v, atol=1e-15)
+        for d in (1, 2, 3):
+            np.testing.assert_allclose(p[d], q[d, 0] * u + q[d, 1] * v, atol=1e-15)
+    _check_derivatives(lifted, [0.0 + 1e-4, 1.3, 17.0])
+    pose = in_plane(planar, o, u, v, m=6)
+    assert pose.m == 6
+    np.testing.assert_allclose(pose(5.0)[:, :3], lifted(5.0), atol=0)
+    assert not pose(5.0)[:, 3:].any()
+
+
+def test_a_plane_that_is_not_orthonormal_is_refused_by_name():
+    with pytest.raises(TrajectoryError, match="orthonormal"):
+        in_plane(thesis_3_40(), [0, 0, 0], [1, 0, 0], [1, 1, 0])
+    with pytest.raises(TrajectoryError, match="origin"):
+        in_plane(thesis_3_40(), [0, np.nan, 0], [1, 0, 0], [0, 1, 0])
+    import scenarios
+
+    base = scenarios.load("ch5-robust")  # (5.39) is 3D already
+    with pytest.raises(scenarios.ScenarioError, match=r"trajectory\.plane: only a planar trajectory"):
+        scenarios.build(scenarios.with_overrides(base, {"trajectory.plane": {"origin": [0, 0, 0], "u": [1, 0, 0],
+                                                                             "v": [0, 1, 0]}}))
+
+
+def test_a_urdf_arm_follows_the_thesis_path_in_a_plane():
+    """ch4-panda-position with (3.40) carried into the vertical plane through the hand's home
+    position (X along the world's Y, Y along Z): a 3-coordinate task the scenario builds, whose
+    path starts there."""
+    from pathlib import Path
+
+    import scenarios
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-panda-position.toml"
+    base = scenarios.load(str(path))
+    b0 = scenarios.build(base)
+    home = b0.robot.fk(b0.q0)
+    origin = (home - np.array([0.0, 0.0, 0.13])).tolist()  # (3.40) starts at (0, 0.13)
+    sc = scenarios.with_overrides(base, {"trajectory": {"type": "thesis", "equation": "3.40",
+                                                        "plane": {"origin": origin, "u": [0, 1, 0], "v": [0, 0, 1]}}})
+    b = scenarios.build(sc)
+    assert b.trajectory.m == 3
+    np.testing.assert_allclose(b.trajectory(0.0)[0], home, atol=1e-12)
+    np.testing.assert_allclose(b.trajectory(31.4159)[0], home + np.array([0, 0.02 * np.sin(3.14159), 0.02 * (1 - np.cos(3.14159))]),
+                               atol=1e-9)
 
 
 def test_min_jerk_through_waypoints():
