@@ -527,26 +527,29 @@ def test_ch4_tracks_a_3d_path_on_the_panda():
     assert np.abs(res.x[-1] - b.robot.fk(b.q0)).max() > 1e-3  # it moved along the path
 
 
-def test_ch4_tracks_a_3d_path_on_the_xarm7():
-    """examples/scenarios/ch4-xarm7-position.toml: the extended-Jacobian law (4.13) on the
-    7-DOF xArm7 (example-robot-data), position in 3D with four joint-target sub-tasks, sampled
-    at 1 kHz, on an arm whose light wrist joints have the study's damping (robot_options fd):
-    after 2 s the task error is below 5e-5 m, it never exceeds 1 cm, the sub-tasks hold
-    (within 10 mrad, 5e-5 rad at the end), the torques stay inside the arm's limits, and the
-    sampled loop is well inside the zero-order-hold bound."""
+@pytest.mark.parametrize("name,n,zoh,e_end,ys_end", [("xarm7", 7, 0.5, 5e-5, 5e-5), ("so101", 5, 0.6, 1e-5, 2e-5)])
+def test_ch4_tracks_a_3d_path_on_the_xarm7_and_the_so101(name, n, zoh, e_end, ys_end):
+    """examples/scenarios/ch4-xarm7-position.toml and ch4-so101-position.toml: the
+    extended-Jacobian law (4.13) on the 7-DOF xArm7 (its light wrist joints with the study's
+    damping, robot_options fd) and on the 5-DOF SO-101 (example-robot-data), position in 3D with
+    n - 3 joint-target sub-tasks, sampled at 1 kHz: after 2 s the task error is below
+    ``e_end`` [m], it never exceeds 1 cm, the sub-tasks hold (within 10 mrad, ``ys_end`` [rad]
+    at the end), the torques stay inside the arm's limits, and the sampled loop is inside the
+    zero-order-hold bound (``zoh`` of the 2 allowed, at the start)."""
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch4-xarm7-position.toml"
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / f"ch4-{name}-position.toml"
     sc = scenarios.with_overrides(scenarios.load(str(path)), ["duration=2.0"])
     b = scenarios.build(sc)
-    assert b.robot.name == "xarm7" and (b.robot.n, b.robot.m) == (7, 3)
-    np.testing.assert_allclose(b.robot.fd, [10.0, 10.0, 5.0, 5.0, 0.2, 0.5, 0.007])
-    assert b.law.zoh_number(b.q0, 1000.0) < 0.5
+    assert b.robot.name == name and (b.robot.n, b.robot.m) == (n, 3) and len(b.law.subtasks) == n - 3
+    if name == "xarm7":
+        np.testing.assert_allclose(b.robot.fd, [10.0, 10.0, 5.0, 5.0, 0.2, 0.5, 0.007])
+    assert b.law.zoh_number(b.q0, 1000.0) < zoh
     res = simulate(b.robot, b.law, b.q0, b.qd0, **b.sim_kwargs())
     e = np.linalg.norm(res.diag["e"], axis=1)
-    assert e[-1] < 5e-5 and e.max() < 1e-2, (e[-1], e.max())
+    assert e[-1] < e_end and e.max() < 1e-2, (e[-1], e.max())
     ys = np.abs(res.diag["ys"])
-    assert ys.max() < 1e-2 and ys[-1].max() < 5e-5, (ys.max(), ys[-1])
+    assert ys.max() < 1e-2 and ys[-1].max() < ys_end, (ys.max(), ys[-1])
     assert np.all(np.abs(res.tau) <= b.robot.limits.tau_max)
     assert np.abs(res.x[-1] - b.robot.fk(b.q0)).max() > 1e-3  # it moved along the path
 
