@@ -227,9 +227,9 @@ class UrdfRobot(Robot):
         offsets = [(j, np.array(m.jointPlacements[k].translation), m.names[j])
                    for j, k in zip(self._chain[:-1], self._chain[1:], strict=True)]
         offsets.append((parent, np.array(m.frames[self.fid].placement.translation), m.names[parent]))
-        self._revolute = all(m.joints[j].shortname().startswith("JointModelR") for j in self._chain)
+        revolute = all(m.joints[j].shortname().startswith("JointModelR") for j in self._chain)
         names, dirs, lens, where = [], [], [], []
-        if self._revolute and len(self._chain) == self.n:
+        if revolute and len(self._chain) == self.n:
             for j, t, name in offsets:
                 length = float(np.linalg.norm(t))
                 if length > 1e-9:
@@ -280,7 +280,7 @@ class UrdfRobot(Robot):
         for j in self._chain:
             c = self.model.idx_vs[j]
             w = w + Jw[:, c] * qd[c]  # the angular velocity of joint j's frame
-            while k < len(self._l_joint) and self._l_joint[k] == j:
+            if k < len(self._l_joint) and self._l_joint[k] == j:  # a joint carries one length at most
                 W[:3, k] = np.cross(w, np.array(d.oMi[j].rotation) @ self._l_dir[k])
                 k += 1
         return W if self.pose else W[self.axes]

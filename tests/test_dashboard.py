@@ -295,6 +295,27 @@ def pixels(png: bytes) -> np.ndarray:
     return mpimg.imread(io.BytesIO(png), format="png")
 
 
+def wait_view_changed(page, a, what):
+    """Wait until the 3D view's canvas differs from the pixels ``a`` (a tenth of full scale, in
+    more than 1e-4 of the pixels)."""
+    def changed():
+        b = pixels(canvas_png(page))
+        return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
+
+    wait_for(changed, timeout=60, what=what)
+
+
+def save_screenshot(page, name):
+    """The whole page into $TELETUNE_SCREENSHOT_DIR/name when that is set (the docs' pictures),
+    the software-WebGL notice closed first."""
+    out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
+    if out:
+        for b_ in page.locator(".mantine-Notification-closeButton").all():
+            b_.click()
+        time.sleep(0.5)
+        page.screenshot(path=str(Path(out) / name))
+
+
 def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     # ch8: the scripted operator moves the master, and the slave follows it along the wall
     eid = start_rest(server, "ch8-teleop-redundant", duration_s=600.0)  # outlives a slow page; stopped at the end
@@ -308,17 +329,8 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
     a = pixels(canvas_png(page))  # the first one waits out software WebGL's shader compilation
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank: the grid and the arm
 
-    def changed():
-        b = pixels(canvas_png(page))
-        return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
-
-    wait_for(changed, timeout=60, what="the 3D view to change while the arm moves")
-    out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
-    if out:
-        for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
-            b_.click()
-        time.sleep(0.5)
-        page.screenshot(path=str(Path(out) / "dashboard.png"))
+    wait_view_changed(page, a, "the 3D view to change while the arm moves")
+    save_screenshot(page, "dashboard.png")
     page.close()
 
 
@@ -357,17 +369,8 @@ def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
     a = pixels(canvas_png(page))
     assert a.shape[0] > 500 and a[..., :3].std() > 0.05  # not blank
 
-    def changed():
-        b = pixels(canvas_png(page))
-        return (np.abs(a[..., :3] - b[..., :3]).max(axis=2) > 0.1).mean() > 1e-4
-
-    wait_for(changed, timeout=60, what="the 3D view to change while the Panda moves")
-    out = os.environ.get("TELETUNE_SCREENSHOT_DIR")
-    if out:
-        for b_ in page.locator(".mantine-Notification-closeButton").all():  # the software-WebGL notice
-            b_.click()
-        time.sleep(0.5)
-        page.screenshot(path=str(Path(out) / "dashboard-panda.png"))
+    wait_view_changed(page, a, "the 3D view to change while the Panda moves")
+    save_screenshot(page, "dashboard-panda.png")
     c = server.client
     c.post(f"/api/experiments/{eid}/stop")
     assert wait_status(c, eid)["status"] == "stopped"
