@@ -158,7 +158,7 @@ class GainSchema:
             )
         cls = pydantic.create_model(
             f"{self.law.title().replace('-', '').replace('_', '')}Gains",
-            __config__=pydantic.ConfigDict(extra="forbid"),
+            __config__=pydantic.ConfigDict(extra="forbid", defer_build=True),
             **fields,
         )
         return cls
@@ -193,7 +193,7 @@ class LawOutput:
 
 
 #: the configuration of every option model: frozen, unknown keys rejected (with their path)
-OPTIONS_CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
+OPTIONS_CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
 
 class NoOptions(pydantic.BaseModel):

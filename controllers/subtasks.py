@@ -235,7 +235,7 @@ def spec_model(cls: type[Subtask]) -> type[pydantic.BaseModel]:
             raise SubtaskError(f"{cls.key}: {exc}") from None
 
     model = pydantic.create_model(  # type: ignore[call-overload]
-        f"{cls.__name__}Spec", __config__=pydantic.ConfigDict(extra="forbid", frozen=True), **fields)
+        f"{cls.__name__}Spec", __config__=pydantic.ConfigDict(extra="forbid", frozen=True, defer_build=True), **fields)
     setattr(model, "build", build)  # noqa: B010
     model.__doc__ = cls.__doc__
     return model  # type: ignore[no-any-return]

@@ -30,7 +30,7 @@ from sim.environment import BoxModel, HalfSpaceModel
 
 from .files import FileRef
 
-CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True)
+CONFIG = pydantic.ConfigDict(extra="forbid", frozen=True, defer_build=True)
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Vector = tuple[FiniteFloat, ...]
@@ -335,4 +335,4 @@ Scenario = Annotated[
     Annotated[ArmScenario, pydantic.Tag("arm")] | Annotated[TeleopScenario, pydantic.Tag("teleop")],
     pydantic.Discriminator(lambda v: (v.get("kind", "arm") if isinstance(v, dict) else getattr(v, "kind", "arm"))),
 ]
-SCENARIO: pydantic.TypeAdapter[ArmScenario | TeleopScenario] = pydantic.TypeAdapter(Scenario)
+SCENARIO: pydantic.TypeAdapter[ArmScenario | TeleopScenario] = pydantic.TypeAdapter(Scenario, config=pydantic.ConfigDict(defer_build=True))

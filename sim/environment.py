@@ -162,7 +162,7 @@ _Vec = tuple[FiniteFloat, ...]
 
 
 class _WallModel(pydantic.BaseModel):
-    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True, defer_build=True)
     stiffness: _NonNeg = pydantic.Field(100.0, description="K_s of (8.25) [N/m]")
     damping: _NonNeg = pydantic.Field(1.0, description="K_d of (8.25) [N s/m]")
     enabled: bool = True
@@ -216,7 +216,7 @@ WallModel = Annotated[
     Annotated[BoxModel, pydantic.Tag("box")] | Annotated[HalfSpaceModel, pydantic.Tag("half_space")],
     pydantic.Discriminator(lambda v: v.get("type", "box") if isinstance(v, dict) else getattr(v, "type", "box")),
 ]
-WALL_ADAPTER: pydantic.TypeAdapter[Any] = pydantic.TypeAdapter(WallModel)
+WALL_ADAPTER: pydantic.TypeAdapter[Any] = pydantic.TypeAdapter(WallModel, config=pydantic.ConfigDict(defer_build=True))
 
 
 def wall_from(data: Any) -> Wall:

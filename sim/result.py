@@ -76,9 +76,9 @@ class SimResult:
         with path.open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(list(cols))
-            data = np.column_stack(list(cols.values()))
-            for row in data:
-                w.writerow([repr(float(v)) for v in row])
+            data = np.column_stack(list(cols.values())).astype(float, copy=False)
+            # repr of a Python float: the shortest text that reads back to the same double
+            fh.writelines(",".join(map(repr, row)) + "\r\n" for row in data.tolist())  # as csv.writer ends lines
         return path
 
     def to_mat(self, path: str | Path) -> Path:
