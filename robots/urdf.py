@@ -3,7 +3,10 @@
 :class:`UrdfRobot` implements the :class:`robots.base.Robot` interface with pinocchio. The task
 is the position of one frame (default: the last frame of the model) in the world frame, reduced
 to the chosen axes (e.g. ``"xy"`` for a planar arm), or with ``pose=True`` its full pose
-(m = 6, below). It runs on the general (Python) path of the simulator: no compiled kernels.
+(m = 6, below). The methods here are pinocchio's, from Python. An arm whose joints are one chain
+of revolute joints (every shipped arm) also has a closed form for compiled code: the kernels of
+:mod:`robots.serial` (model id ``SERIAL``), checked against these methods by the tests; any other
+runs on the general (Python) path of the simulator, as any arm does with ``compiled=False``.
 
 **Pose task.** x = [p; phi] (6,): p the frame's position in the world frame [m], phi =
 log(R_0^T R) [rad] the rotation vector of its orientation R relative to R_0, its orientation at
@@ -50,6 +53,8 @@ import numpy as np
 
 from .base import Array, Limits, Robot, RobotError, Vector, _c, _finite_vector
 
+SERIAL = 4  # robots.dispatch.SERIAL (not imported: that would load the compiler)
+
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -77,6 +82,7 @@ class UrdfRobot(Robot):
         pose: bool = False,
         up: str = "z",
         phi_dyn: Vector | None = None,
+        compiled: bool = True,
     ):
         import pinocchio as pin
 
@@ -89,6 +95,9 @@ class UrdfRobot(Robot):
             # its message may quote the file: name the file and what was expected only
             raise RobotError(f"could not read URDF {path!r}: not a URDF pinocchio can parse "
                              f"({type(exc).__name__})") from None
+        #: False: no compiled chain even where the arm has one; everything runs through pinocchio
+        #: from Python (the reference the compiled kernels are tested against)
+        self.compiled = bool(compiled)
         self.lock = tuple(lock)
         if self.lock:  # joints held at zero and taken out of the model (grippers, fingers)
             names = list(self.model.names)
@@ -157,6 +166,18 @@ class UrdfRobot(Robot):
         self._home = None if home is None else _finite_vector("home", home, self.n, self.name)
         #: R_0, the task frame's orientation at the home pose (the pose task's reference)
         self.R0 = np.array(self._placement(self.home).rotation)
+        if self.model_id >= 0:
+            self.P = self._pack()  # again, now with R_0
+
+    def _extra(self) -> Array:
+        """The chain for robots.serial's kernels (its module docstring), then len(phi_kin)."""
+        if self.model_id < 0:
+            return np.zeros(0)
+        from .serial import pack_chain
+
+        chain = pack_chain(self.model, self._chain, self.fid, self._lengths_at, np.array(self.model.gravity.linear),
+                           self.pose, self.axes, getattr(self, "R0", np.eye(3)))
+        return np.concatenate([chain, [float(len(self.kin_names))]])
 
     def replace(self, **changes: Any) -> Robot:
         """A copy with some of fd, regress_friction, limits, the task options or ``phi_dyn`` (the
@@ -170,7 +191,7 @@ class UrdfRobot(Robot):
         kw: dict[str, Any] = dict(
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
-            home=self._home, pose=self.pose, up=self.up,
+            home=self._home, pose=self.pose, up=self.up, compiled=self.compiled,
         )
         kw.update(changes)
         return UrdfRobot(**kw)
@@ -228,15 +249,29 @@ class UrdfRobot(Robot):
                    for j, k in zip(self._chain[:-1], self._chain[1:], strict=True)]
         offsets.append((parent, np.array(m.frames[self.fid].placement.translation), m.names[parent]))
         revolute = all(m.joints[j].shortname().startswith("JointModelR") for j in self._chain)
-        names, dirs, lens, where = [], [], [], []
+        names: list[str] = []
+        dirs: list[Array] = []
+        lens: list[float] = []
+        where: list[int] = []
+        #: where each length sits in the compiled chain (robots.serial): the joint id whose
+        #: placement it is, or "task" for the task frame's, -> (index in phi_kin, direction)
+        self._lengths_at: dict[Any, tuple[int, Array]] = {}
+        children: list[Any] = [*self._chain[1:], "task"]
         if revolute and len(self._chain) == self.n:
-            for j, t, name in offsets:
+            for (j, t, name), child in zip(offsets, children, strict=True):
                 length = float(np.linalg.norm(t))
                 if length > 1e-9:
+                    self._lengths_at[child] = (len(names), t / length)
                     names.append(f"l_{name}")
                     dirs.append(t / length)
                     lens.append(length)
                     where.append(j)
+        #: one chain of revolute joints from the base, in the model's order: the compiled
+        #: kernels of robots.serial run it (robots.dispatch.SERIAL); any other model runs through
+        #: pinocchio from Python
+        serial = revolute and self._chain == list(range(1, self.n + 1)) and all(
+            m.idx_vs[j] == j - 1 and m.parents[j] == j - 1 for j in self._chain)
+        self.model_id = SERIAL if serial and self.compiled else -1
         self.kin_names = tuple(names)
         self._l_nominal = np.array(lens, float)
         self._l_dir = np.array(dirs, float).reshape(-1, 3)

@@ -31,7 +31,7 @@ import textwrap
 from pathlib import Path
 from typing import Any
 
-MODELS = {0: "omni", 1: "omni_2d", 2: "planar_rrr", 3: "planar_nlink"}
+MODELS = {0: "omni", 1: "omni_2d", 2: "planar_rrr", 3: "planar_nlink", 4: "serial"}
 LAWS = {1: "ch3", 2: "ch4", 3: "ch5", 4: "ch6", 5: "pd"}
 _IDS = {"law": LAWS, "model": MODELS}
 

@@ -214,23 +214,25 @@ def test_bad_input_is_refused_naming_field_value_and_range_and_changes_nothing(s
 
 
 def test_a_realtime_experiment_on_a_urdf_arm_runs_at_a_rate_its_python_tick_can_hold(server):
-    """A URDF arm has no compiled tick (the law's NumPy reference on pinocchio, about 1.5 ms an
-    evaluation here even for the 3-joint arm): at 1 kHz a realtime experiment is a 422 at
-    creation naming rate_hz, the tick's cost and the highest rate that fits (nothing stored).
+    """A URDF arm without a compiled chain (the planar RRR's with robot_options.compiled = false:
+    the law's NumPy reference on pinocchio, 0.5-1.5 ms an evaluation here even for the 3-joint
+    arm): at 20 kHz a realtime experiment is a 422 at creation naming rate_hz, the tick's cost
+    and the highest rate that fits (nothing stored).
     At a third of that rate (at most 50 Hz; the bound depends on the machine's load), with K_r
     scaled to the rate (lambda_max(M^-1 K_r) T = 0.7), it runs in the realtime worker, the
     simulated device stepping the plant through pinocchio, and tracks; the same scenario runs
     as a simulate experiment too."""
     c = server.client
     before = c.get("/api/experiments").json()["total"]
-    body = {"scenario": "ch3-emk", "overrides": {"robot": "planar_rrr_urdf", "gains.Kr": 0.1}, "duration_s": 1.5}
-    r = c.post("/api/experiments", json={**body, "mode": "realtime"})
+    body = {"scenario": "ch3-emk", "overrides": {"robot": "planar_rrr_urdf", "robot_options.compiled": False,
+                                                 "gains.Kr": 0.1}, "duration_s": 1.5}
+    r = c.post("/api/experiments", json={**body, "mode": "realtime", "rate_hz": 20000.0})
     assert r.status_code == 422, r.text
     d = r.json()["detail"]
-    assert d["field"] == "rate_hz" and d["value"] == 1000.0, d
+    assert d["field"] == "rate_hz" and d["value"] == 20000.0, d
     assert "'planar_rrr_urdf' has no compiled tick" in d["message"] and "mode = simulate" in d["message"], d
     most = int(re.search(r"at most (\d+) Hz", d["message"]).group(1))
-    assert 20 <= most < 1000, d["message"]
+    assert 20 <= most < 20000, d["message"]
     assert c.get("/api/experiments").json()["total"] == before
     rate = float(min(50, most // 3))
     run = {**body, "overrides": {**body["overrides"], "gains.Kr": 0.1 * rate / 100.0}}

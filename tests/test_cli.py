@@ -471,10 +471,11 @@ def test_precompile_only_the_jobs_named_and_their_errors(tmp_path):
 
 
 def test_a_realtime_run_on_a_urdf_arm_is_refused_with_what_to_do(tmp_path):
-    """A URDF arm's Python tick does not fit in a 1 kHz loop: exit code 2 and a message naming
-    the rate that fits and the offline run, not a traceback."""
-    p = teletune("run", "ch3-emk", "--set", "robot=planar_rrr_urdf", "--realtime", "--duration", "0.5",
-                 "--out", str(tmp_path))
+    """A URDF arm without a compiled chain (here the planar RRR's with compiled = false: its law
+    the NumPy reference on pinocchio, about 0.5 ms a tick) does not fit in a 20 kHz loop: exit
+    code 2 and a message naming the rate that fits and the offline run, not a traceback."""
+    p = teletune("run", "ch3-emk", "--set", "robot=planar_rrr_urdf", "--set", "robot_options.compiled=false",
+                 "--realtime", "--rate", "20000", "--duration", "0.5", "--out", str(tmp_path))
     rc, err = p.returncode, p.stderr
     assert rc == 2, err
     assert "no compiled tick" in err and "'planar_rrr_urdf'" in err and "without --realtime" in err, err

@@ -336,25 +336,19 @@ def test_the_page_renders_the_moving_arm(server, browser, tmp_path):
 
 def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
     """A realtime Panda from a scenario model sent over REST (examples/scenarios/ch3-panda-pose.toml,
-    the URDF arm's Python tick at a third of the rate the server says it holds, at most 50 Hz,
-    K_r scaled to the rate): the page draws it with its visual meshes (viser's URDF support),
-    its pose task's frame where the drawn x puts it and the desired pose as a second frame, and
-    the 3D view changes as the arm moves."""
+    its compiled chain's tick at 1 kHz with the example's gains; a cold cache compiles that tick
+    first, 25-40 s here): the page draws it with its visual meshes (viser's URDF support), its
+    pose task's frame where the drawn x puts it and the desired pose as a second frame, and the
+    3D view changes as the arm moves."""
     import scenarios
 
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"
     base = scenarios.load(str(path))
-    # the rate its Python tick holds on this machine now (the 422 at 1 kHz says), with a margin
-    r = server.client.post("/api/experiments", json={"scenario": base.model_dump(mode="json"), "mode": "realtime"})
-    assert r.status_code == 422, r.text
-    rate = float(min(50, int(re.search(r"at most (\d+) Hz", r.json()["detail"]["message"]).group(1)) // 3))
-    assert rate >= 5, r.json()["detail"]
-    sc = scenarios.with_overrides(base, {"gains.Kr": [k * rate / 1000.0 for k in base.gains["Kr"]]})
-    eid = start_rest(server, sc.model_dump(mode="json"), duration_s=600.0, rate_hz=rate)  # stopped below
+    eid = start_rest(server, base.model_dump(mode="json"), duration_s=600.0, rate_hz=1000.0)  # stopped below
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
-    wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], timeout=60,
+    wait_for(lambda: view_of(server, name)["experiment"] == eid and view_of(server, name)["q"], timeout=180,
              what="the live view of the Panda")
     v = view_of(server, name)
     assert len(v["q"]) == 7 and v["meshes"].get("arm", 0) >= 5, v["meshes"]

@@ -104,13 +104,17 @@ def test_joint_pd_kernel_equals_the_numpy_reference(gravity):
     _compare(law, traj, lambda *a: np.zeros(0), seed=5)
 
 
-def test_a_law_on_a_urdf_robot_runs_its_numpy_reference():
-    urdf = get_robot("omni_urdf")
+@pytest.mark.parametrize("compiled", [False, True], ids=["pinocchio", "serial"])
+def test_a_law_on_a_urdf_robot_runs_its_numpy_reference_or_its_compiled_chain(compiled):
+    """A URDF arm through pinocchio (``compiled = false``): the law runs its NumPy reference; on
+    its compiled chain (robots.serial), the kernel. Both give PD plus pinocchio's gravity."""
+    urdf = get_robot("omni_urdf", compiled=compiled)
     law = JointPD(urdf, {"Kp": 1.0, "Kd": 0.05})
-    assert not law.compiled and not law.kernel_ready
+    assert law.compiled == compiled and law.kernel_ready == compiled
     q = np.array([0.1, 0.5, 0.3])
     out = law.compute(0.0, q, np.zeros(3), np.array([[0.0, 0.5, 0.4], [0.0] * 3]), np.zeros(0))
-    assert out.tau == pytest.approx(urdf.gravity(q) + np.array([-0.1, 0.0, 0.1]), abs=1e-12)
+    ref = get_robot("omni_urdf", compiled=False).gravity(q)
+    assert out.tau == pytest.approx(ref + np.array([-0.1, 0.0, 0.1]), abs=1e-12)
 
 
 @pytest.mark.parametrize("sid", ["ch5-robust", "ch6-ofb", "ch6-ofb-gravity"])

@@ -470,16 +470,19 @@ def _rrr_as_built():
     return PlanarRRR(phi_dyn=lumped_from_physical(ph["m"], ph["lc"], ph["I"]))
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["serial", "pinocchio"])
 @pytest.mark.parametrize("name,make", URDF_LAWS, ids=[n for n, _ in URDF_LAWS])
-def test_a_chapter_3_4_law_on_the_urdf_arm_is_the_law_on_the_closed_form_arm(name, make):
-    """The planar RRR arm as a URDF through pinocchio (planar_rrr_urdf: M, C, G, J and dJ/dt from
-    pinocchio, the law's NumPy reference) against the same arm in closed form (the compiled
-    kernel), at random states: the same torque and diagnostics, to the URDF's 9 printed digits.
-    An adaptive law's parameter vectors differ (pinocchio's 10 per body, the closed form's 7);
-    each starts from its arm's true parameters, where Y phi-hat = M r_a-dot + C r_a + G."""
-    rrr, u = _rrr_as_built(), get_robot("planar_rrr_urdf")
+def test_a_chapter_3_4_law_on_the_urdf_arm_is_the_law_on_the_closed_form_arm(name, make, compiled):
+    """The planar RRR arm as a URDF (planar_rrr_urdf) against the same arm in closed form (the
+    compiled kernel), at random states: the same torque and diagnostics, to the URDF's 9 printed
+    digits. The URDF arm runs either the compiled kernel on its compiled chain (robots.serial,
+    ``serial``) or the law's NumPy reference with M, C, G, J and dJ/dt from pinocchio
+    (``compiled = false``). An adaptive law's parameter vectors differ (pinocchio's 10 per body,
+    the closed form's 7); each starts from its arm's true parameters, where
+    Y phi-hat = M r_a-dot + C r_a + G."""
+    rrr, u = _rrr_as_built(), get_robot("planar_rrr_urdf", compiled=compiled)
     a, b = make(rrr), make(u)
-    assert a.compiled and not b.compiled  # the kernel, and the NumPy reference on pinocchio
+    assert a.compiled and b.compiled == compiled  # the kernel; on the URDF the kernel or the NumPy reference
     traj = thesis_3_40() if name.startswith("ch3") else thesis_4_27()
     for q, qd, t, _ in _states(8, seed=11):
         ref = traj(t)
@@ -493,16 +496,19 @@ def test_a_chapter_3_4_law_on_the_urdf_arm_is_the_law_on_the_closed_form_arm(nam
 
 
 def test_ch3_runs_on_the_urdf_arm_as_on_the_closed_form_arm():
-    """0.5 s of the Chapter 3 exact-model law closed around each arm (the URDF arm's plant and
-    law through pinocchio, in the Python loop; the closed-form arm compiled): the same joint
-    trajectories, to the URDF's printed digits."""
-    u = get_robot("planar_rrr_urdf")
+    """0.5 s of the Chapter 3 exact-model law closed around each arm: the closed-form arm and the
+    URDF arm's compiled chain in the compiled simulator, and the URDF arm through pinocchio
+    (plant and law) in the Python loop: the same joint trajectories, to the URDF's printed
+    digits, and the two URDF runs to rounding."""
+    arms = (_rrr_as_built(), get_robot("planar_rrr_urdf"), get_robot("planar_rrr_urdf", compiled=False))
     runs = [simulate(rob, NullSpaceLaw(rob, {"alpha": 2.0, "Kr": 3.0, "ks": 2.0}, [JointTarget(0, 0.5)]),
-                     [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40()) for rob in (_rrr_as_built(), u)]
-    assert runs[0].info["engine"] == "compiled" and runs[1].info["engine"] == "python"
-    assert len(runs[1].t) == len(runs[0].t) > 100
-    assert np.abs(runs[0].q - runs[1].q).max() <= 1e-7
-    assert np.abs(runs[0].diag["e"] - runs[1].diag["e"]).max() <= 1e-7
+                     [0, 1.5, 1.5], duration=0.5, reference=thesis_3_40()) for rob in arms]
+    assert [r.info["engine"] for r in runs] == ["compiled", "compiled", "python"]
+    assert len(runs[2].t) == len(runs[1].t) == len(runs[0].t) > 100
+    for res in runs[1:]:
+        assert np.abs(runs[0].q - res.q).max() <= 1e-7
+        assert np.abs(runs[0].diag["e"] - res.diag["e"]).max() <= 1e-7
+    assert np.abs(runs[1].q - runs[2].q).max() <= 1e-11
 
 
 def test_ch4_tracks_a_3d_path_on_the_panda():
@@ -579,7 +585,7 @@ def test_ch3_tracks_the_full_pose_of_the_panda_exact_model_and_adaptive():
     errors = {}
     for name, (b, res) in runs.items():
         assert b.robot.name == "panda" and (b.robot.n, b.robot.m) == (7, 6), name
-        assert res.info["engine"] == "python"
+        assert res.info["engine"] == "compiled"  # the law's kernel on the Panda's compiled chain
         e = np.linalg.norm(res.diag["e"], axis=1)
         errors[name] = e
         assert e.max() < 0.06, (name, e.max())

@@ -275,21 +275,24 @@ def test_ch5_converges_in_the_worker_with_missed_ticks():
     assert e[-1] < 1e-3 and e.max() < 0.01
 
 
-def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run():
-    """examples/scenarios/ch3-panda-pose.toml, the Panda's 6-D pose through pinocchio: no
-    compiled tick, so the worker's Python tick runs the law's NumPy reference and the simulated
-    device steps the plant through pinocchio. At 100 Hz (K_r scaled to the rate: lambda_max(M^-1
-    K_r) T = 0.28, as the example's at 1 kHz) the lockstep loop is the offline sampled run, to
-    the bound of the module docstring."""
+@pytest.mark.parametrize("compiled", [True, False], ids=["serial", "pinocchio"])
+def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run(compiled):
+    """examples/scenarios/ch3-panda-pose.toml, the Panda's 6-D pose. On its compiled chain
+    (robots.serial) the worker runs the compiled tick at 1 kHz with the example's gains; through
+    pinocchio (robot_options.compiled = false) its Python tick runs the law's NumPy reference
+    and the simulated device steps the plant through pinocchio, at 100 Hz (K_r scaled to the
+    rate: lambda_max(M^-1 K_r) T = 0.28, as the example's at 1 kHz). Either way the lockstep
+    loop is the offline sampled run, to the bound of the module docstring."""
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"
     base = scenarios.load(str(path))
-    kr = [k / 10 for k in base.gains["Kr"]]
-    rate, duration = 100.0, 0.5
-    sc = scenarios.with_overrides(base, {"options.saturate": True, "duration": duration, "gains.Kr": kr})
+    kr = list(base.gains["Kr"]) if compiled else [k / 10 for k in base.gains["Kr"]]
+    rate, duration = (1000.0, 0.5) if compiled else (100.0, 0.5)
+    sc = scenarios.with_overrides(base, {"options.saturate": True, "duration": duration, "gains.Kr": kr,
+                                         "robot_options.compiled": compiled})
     built = scenarios.build(sc)
-    assert built.robot.model_id < 0 and built.law.zoh_number(built.q0, rate) < 0.35
+    assert (built.robot.model_id >= 0) == compiled and built.law.zoh_number(built.q0, rate) < 0.35
     kw = built.sim_kwargs()
     kw.update(mode="sampled", rate=rate, duration=duration)
 
@@ -297,9 +300,9 @@ def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run():
         return simulate(built.plant, built.law, q0, built.qd0, **kw)
 
     off = run(built.q0)
-    assert off.info["engine"] == "python"
+    assert off.info["engine"] == ("compiled" if compiled else "python")
     exp, rows = _lockstep(sc, rate, len(off.t))
-    assert exp.fast_ready(0.0) is False  # the Python tick
+    assert exp.fast_ready(0.0) is compiled  # the compiled tick, or the Python tick
     tol = _bounds(off, run, built.q0, _arm_pairs)
     for name, ref in _arm_pairs(off):
         _close(exp.layout.block(rows, name), ref, name, tol[name])
@@ -308,8 +311,8 @@ def test_a_urdf_arm_in_lockstep_is_the_offline_sampled_run():
 
 def test_the_omni_and_a_panda_in_lockstep_are_the_offline_run():
     """examples/scenarios/ch8-omni-panda.toml for 1.6 s, its table raised to 1.3 mm under the
-    hand's start so that the run reaches the contact: the teleoperation law on a URDF slave runs
-    the worker's Python tick (the law's NumPy reference, the Panda's plant through pinocchio,
+    hand's start so that the run reaches the contact: the teleoperation law on the Panda's
+    compiled chain (robots.serial) runs the worker's compiled tick (the law, the Panda's plant,
     the force observer, the table and the virtual coupling in the plant steps), and in lockstep
     it is the offline run, to the bound of the module docstring."""
     from pathlib import Path
@@ -320,14 +323,14 @@ def test_the_omni_and_a_panda_in_lockstep_are_the_offline_run():
     table = {**base.walls[0].model_dump(mode="json"), "center": [0.45, 0.0, 0.2855]}  # its top at z = 0.4855 m
     sc = scenarios.with_overrides(base, {"duration": duration, "walls": [table]})
     built = scenarios.build(sc)
-    assert built.teleop.pair.slave.model_id < 0
+    assert built.teleop.pair.slave.model_id >= 0
 
     def run(q0):
         return simulate_teleop(built.teleop, q0, duration=duration)
 
     off = run(built.q0)
     exp, rows = _lockstep(sc, sc.rate, len(off.t))
-    assert not exp.fast_ready(0.0)  # the Python tick
+    assert exp.fast_ready(0.0)  # the compiled tick
     tol = _bounds(off, run, built.q0, _teleop_pairs)
     for name, ref in _teleop_pairs(off):
         _close(exp.layout.block(rows, name), ref, name, tol[name])

@@ -285,25 +285,28 @@ def test_cli_warns_about_the_thesis_kv_at_100_hz(tmp_path):
 
 
 def test_teleoperation_of_a_urdf_slave_runs_the_numpy_law_like_its_closed_form():
-    """A URDF slave (pinocchio) has no compiled kernel: the law runs reference_compute, the
-    reference given as one row like the kernel's. Its coordination matches the closed-form RRR
-    arm that the URDF models (their mass matrices differ by ~0.6 %)."""
+    """A URDF slave through pinocchio (``compiled = false``) has no compiled kernel: the law runs
+    reference_compute, the reference given as one row like the kernel's; on its compiled chain
+    (robots.serial) the kernel runs. Both coordinate like the closed-form RRR arm that the URDF
+    models (their mass matrices differ by ~0.6 %), and like each other to rounding."""
     q0 = np.array([0.55, 0.43, 0.0, 1.57, 1.57])
     runs = {}
-    for slave in ("planar_rrr_urdf", "planar_rrr"):
-        pair = PairRobot(get_robot("omni_2d"), get_robot(slave))
+    for key, slave in (("pinocchio", get_robot("planar_rrr_urdf", compiled=False)), ("serial", get_robot("planar_rrr_urdf")),
+                       ("closed", get_robot("planar_rrr"))):
+        pair = PairRobot(get_robot("omni_2d"), slave)
         xm, xs = pair.master.fk(q0[:2]), pair.slave.fk(q0[2:])
         law = PassiveDecompositionLaw(pair, mapping=TaskMapping.coordinating(xm + np.array([0.01, 0.0]), xs))
-        assert law.compiled == (slave == "planar_rrr")
-        runs[slave] = simulate_teleop(Teleop(pair, law), q0, duration=0.5).diag["xE_norm"]
-    urdf, closed = runs["planar_rrr_urdf"], runs["planar_rrr"]
+        assert law.compiled == (key != "pinocchio")
+        runs[key] = simulate_teleop(Teleop(pair, law), q0, duration=0.5).diag["xE_norm"]
+    urdf, closed = runs["pinocchio"], runs["closed"]
     assert urdf[0] == pytest.approx(0.01, rel=1e-9) and urdf[-1] < 0.5 * urdf[0]  # coordinating
     assert np.abs(urdf - closed).max() < 1e-4 * urdf[0]  # 8e-6 seen
+    assert np.abs(runs["serial"] - urdf).max() < 1e-9 * urdf[0]
 
 
 def test_the_omni_teleoperates_a_panda_onto_a_table():
     """examples/scenarios/ch8-omni-panda.toml: the full 3-DOF Omni drives a 7-DOF Panda (four
-    redundant DOF, the law's NumPy reference on pinocchio) in 3D through a rotated, scaled
+    redundant DOF, the law's kernel on the Panda's compiled chain) in 3D through a rotated, scaled
     mapping, the force observer estimating the human's torque and a box table under the hand.
     The slave follows the mapped master to a fraction of a millimetre; the hand goes down 5 cm
     and stops on the table, less than 1 cm into its spring, which pushes back with K_s times that; the table takes energy, never gives it; the
@@ -316,7 +319,7 @@ def test_the_omni_teleoperates_a_panda_onto_a_table():
     b = scenarios.build(sc)
     pair = b.teleop.pair
     assert (pair.master.name, pair.slave.name, pair.slave.n, pair.slave.m) == ("omni", "panda", 7, 3)
-    assert not b.teleop.law.compiled
+    assert b.teleop.law.compiled  # the Panda's compiled chain (robots.serial)
     res = simulate_teleop(b.teleop, b.q0, duration=sc.duration)
     xE = np.linalg.norm(res.diag["xE"], axis=1)
     assert xE.max() < 1e-3, xE.max()

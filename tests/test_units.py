@@ -87,7 +87,10 @@ def test_the_realtime_loops_release_the_gil():
     the worker's queue feeder (its events reach the server only at the end) and its lifeline."""
     from server.realtime.generated import units as _units
     loops = [*_units.RUN_ARM.values(), *_units.RUN_TELEOP.values()]
-    assert len(loops) == 36 and all(fn.targetoptions.get("nogil") is True for fn in loops)
+    from teletune.units import LAWS, MODELS
+
+    assert len(loops) == len(LAWS) * len(MODELS) + len(MODELS) ** 2 == 50  # every law on every model, every pair
+    assert all(fn.targetoptions.get("nogil") is True for fn in loops)
     assert not any(fn.targetoptions.get("nogil") for fn in _units.ARM_TICK.values())  # the ticks need not
 
 

@@ -32,6 +32,11 @@ def law_eval__ch3__planar_nlink(P, t, q, qd, ref, z, G, cfg, S, lim):
 
 
 @nb.njit(cache=True)
+def law_eval__ch3__serial(P, t, q, qd, ref, z, G, cfg, S, lim):
+    return L.law_eval(1, 4, P, t, q, qd, ref, z, G, cfg, S, lim)
+
+
+@nb.njit(cache=True)
 def law_eval__ch4__omni(P, t, q, qd, ref, z, G, cfg, S, lim):
     return L.law_eval(2, 0, P, t, q, qd, ref, z, G, cfg, S, lim)
 
@@ -49,6 +54,11 @@ def law_eval__ch4__planar_rrr(P, t, q, qd, ref, z, G, cfg, S, lim):
 @nb.njit(cache=True)
 def law_eval__ch4__planar_nlink(P, t, q, qd, ref, z, G, cfg, S, lim):
     return L.law_eval(2, 3, P, t, q, qd, ref, z, G, cfg, S, lim)
+
+
+@nb.njit(cache=True)
+def law_eval__ch4__serial(P, t, q, qd, ref, z, G, cfg, S, lim):
+    return L.law_eval(2, 4, P, t, q, qd, ref, z, G, cfg, S, lim)
 
 
 @nb.njit(cache=True)
@@ -72,6 +82,11 @@ def law_eval__ch5__planar_nlink(P, t, q, qd, ref, z, G, cfg, S, lim):
 
 
 @nb.njit(cache=True)
+def law_eval__ch5__serial(P, t, q, qd, ref, z, G, cfg, S, lim):
+    return L.law_eval(3, 4, P, t, q, qd, ref, z, G, cfg, S, lim)
+
+
+@nb.njit(cache=True)
 def law_eval__ch6__omni(P, t, q, qd, ref, z, G, cfg, S, lim):
     return L.law_eval(4, 0, P, t, q, qd, ref, z, G, cfg, S, lim)
 
@@ -89,6 +104,11 @@ def law_eval__ch6__planar_rrr(P, t, q, qd, ref, z, G, cfg, S, lim):
 @nb.njit(cache=True)
 def law_eval__ch6__planar_nlink(P, t, q, qd, ref, z, G, cfg, S, lim):
     return L.law_eval(4, 3, P, t, q, qd, ref, z, G, cfg, S, lim)
+
+
+@nb.njit(cache=True)
+def law_eval__ch6__serial(P, t, q, qd, ref, z, G, cfg, S, lim):
+    return L.law_eval(4, 4, P, t, q, qd, ref, z, G, cfg, S, lim)
 
 
 @nb.njit(cache=True)
@@ -111,27 +131,37 @@ def law_eval__pd__planar_nlink(P, t, q, qd, ref, z, G, cfg, S, lim):
     return L.law_eval(5, 3, P, t, q, qd, ref, z, G, cfg, S, lim)
 
 
+@nb.njit(cache=True)
+def law_eval__pd__serial(P, t, q, qd, ref, z, G, cfg, S, lim):
+    return L.law_eval(5, 4, P, t, q, qd, ref, z, G, cfg, S, lim)
+
+
 LAW_EVAL = {
     (1, 0): law_eval__ch3__omni,
     (1, 1): law_eval__ch3__omni_2d,
     (1, 2): law_eval__ch3__planar_rrr,
     (1, 3): law_eval__ch3__planar_nlink,
+    (1, 4): law_eval__ch3__serial,
     (2, 0): law_eval__ch4__omni,
     (2, 1): law_eval__ch4__omni_2d,
     (2, 2): law_eval__ch4__planar_rrr,
     (2, 3): law_eval__ch4__planar_nlink,
+    (2, 4): law_eval__ch4__serial,
     (3, 0): law_eval__ch5__omni,
     (3, 1): law_eval__ch5__omni_2d,
     (3, 2): law_eval__ch5__planar_rrr,
     (3, 3): law_eval__ch5__planar_nlink,
+    (3, 4): law_eval__ch5__serial,
     (4, 0): law_eval__ch6__omni,
     (4, 1): law_eval__ch6__omni_2d,
     (4, 2): law_eval__ch6__planar_rrr,
     (4, 3): law_eval__ch6__planar_nlink,
+    (4, 4): law_eval__ch6__serial,
     (5, 0): law_eval__pd__omni,
     (5, 1): law_eval__pd__omni_2d,
     (5, 2): law_eval__pd__planar_rrr,
     (5, 3): law_eval__pd__planar_nlink,
+    (5, 4): law_eval__pd__serial,
 }
 
 
@@ -155,11 +185,17 @@ def subtask_eval__planar_nlink(S, q, lim, P):
     return L.subtask_eval(S, q, lim, 3, P)
 
 
+@nb.njit(cache=True)
+def subtask_eval__serial(S, q, lim, P):
+    return L.subtask_eval(S, q, lim, 4, P)
+
+
 SUBTASK_EVAL = {
     0: subtask_eval__omni,
     1: subtask_eval__omni_2d,
     2: subtask_eval__planar_rrr,
     3: subtask_eval__planar_nlink,
+    4: subtask_eval__serial,
 }
 
 
@@ -184,6 +220,11 @@ def pd_eval__omni__planar_nlink(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, 
 
 
 @nb.njit(cache=True)
+def pd_eval__omni__serial(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(0, P1, 4, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
 def pd_eval__omni_2d__omni(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     return T.pd_eval(1, P1, 0, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
 
@@ -201,6 +242,11 @@ def pd_eval__omni_2d__planar_rrr(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub,
 @nb.njit(cache=True)
 def pd_eval__omni_2d__planar_nlink(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     return T.pd_eval(1, P1, 3, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__omni_2d__serial(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(1, P1, 4, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
 
 
 @nb.njit(cache=True)
@@ -224,6 +270,11 @@ def pd_eval__planar_rrr__planar_nlink(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, 
 
 
 @nb.njit(cache=True)
+def pd_eval__planar_rrr__serial(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(2, P1, 4, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
 def pd_eval__planar_nlink__omni(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
     return T.pd_eval(3, P1, 0, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
 
@@ -243,21 +294,60 @@ def pd_eval__planar_nlink__planar_nlink(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg
     return T.pd_eval(3, P1, 3, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
 
 
+@nb.njit(cache=True)
+def pd_eval__planar_nlink__serial(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(3, P1, 4, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__serial__omni(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(4, P1, 0, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__serial__omni_2d(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(4, P1, 1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__serial__planar_rrr(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(4, P1, 2, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__serial__planar_nlink(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(4, P1, 3, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
+@nb.njit(cache=True)
+def pd_eval__serial__serial(P1, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2):
+    return T.pd_eval(4, P1, 4, P2, q, qd, tau_f, Amap, xoff, G, cfg, Ssub, lim2)
+
+
 PD_EVAL = {
     (0, 0): pd_eval__omni__omni,
     (0, 1): pd_eval__omni__omni_2d,
     (0, 2): pd_eval__omni__planar_rrr,
     (0, 3): pd_eval__omni__planar_nlink,
+    (0, 4): pd_eval__omni__serial,
     (1, 0): pd_eval__omni_2d__omni,
     (1, 1): pd_eval__omni_2d__omni_2d,
     (1, 2): pd_eval__omni_2d__planar_rrr,
     (1, 3): pd_eval__omni_2d__planar_nlink,
+    (1, 4): pd_eval__omni_2d__serial,
     (2, 0): pd_eval__planar_rrr__omni,
     (2, 1): pd_eval__planar_rrr__omni_2d,
     (2, 2): pd_eval__planar_rrr__planar_rrr,
     (2, 3): pd_eval__planar_rrr__planar_nlink,
+    (2, 4): pd_eval__planar_rrr__serial,
     (3, 0): pd_eval__planar_nlink__omni,
     (3, 1): pd_eval__planar_nlink__omni_2d,
     (3, 2): pd_eval__planar_nlink__planar_rrr,
     (3, 3): pd_eval__planar_nlink__planar_nlink,
+    (3, 4): pd_eval__planar_nlink__serial,
+    (4, 0): pd_eval__serial__omni,
+    (4, 1): pd_eval__serial__omni_2d,
+    (4, 2): pd_eval__serial__planar_rrr,
+    (4, 3): pd_eval__serial__planar_nlink,
+    (4, 4): pd_eval__serial__serial,
 }

@@ -1,9 +1,11 @@
 """Can the worker's Python tick keep up with the loop? Asked before a realtime run is created.
 
-The closed-form arms (omni, omni_2d, planar_rrr, planar_nlink) run as one compiled tick of a
-few tens of microseconds. A URDF arm has no compiled tick: its law runs as the law's NumPy
-reference on pinocchio's model, and the simulated device steps its plant through pinocchio
-too, about 1-5 ms a tick on the 7-DOF arms here. Such a run is timed before it is created
+The closed-form arms (omni, omni_2d, planar_rrr, planar_nlink) and the URDF arms whose joints
+are one chain of revolute joints (every shipped arm: robots.serial) run as one compiled tick of
+tens of microseconds (about 110 us p99 for Chapter 3 on the Panda's pose). Any other URDF arm
+(a prismatic joint, a branch, or ``robot_options.compiled = false``) has no compiled tick: its
+law runs as the law's NumPy reference on pinocchio's model, and the simulated device steps its
+plant through pinocchio too, about 0.5 ms a tick on a 3-joint arm and 1-5 ms on a 7-DOF arm here. Such a run is timed before it is created
 (:func:`costs`, :func:`tick_time`) and refused when a tick would take more than half the loop's period
 (:func:`check_rate`): the error names the rate it can run at. The half leaves room for the
 recorder, the telemetry ring and the server on the same cores.
@@ -30,7 +32,7 @@ SHARE = 0.5
 
 
 def _slow_robots(kind: str, built: Any) -> list[Any]:
-    """The law's robots that have no compiled tick (URDF arms)."""
+    """The law's robots that have no compiled tick (URDF arms without a compiled chain)."""
     robots = [built.robot] if kind == "arm" else [built.teleop.pair.master, built.teleop.pair.slave]
     return [r for r in robots if r.model_id < 0]
 
@@ -138,8 +140,8 @@ def check_rate(kind: str, built: Any, device: str, rate: float, spec: Any = None
                "the run offline (its simulated plant alone takes more than half of real time here)")
     raise SpecError(
         f"rate = {rate:g} Hz: a tick of this run takes about {cost * 1e3:.2g} ms here, more than half the "
-        f"loop's {1e3 / rate:.3g} ms. {names} has no compiled tick (a URDF arm: the law runs as its NumPy "
-        f"reference on pinocchio's model, {law * 1e3:.2g} ms an evaluation). Allowed: {allowed} (mode = "
+        f"loop's {1e3 / rate:.3g} ms. {names} has no compiled tick (a URDF arm that is not one chain of revolute "
+        f"joints, or robot_options.compiled = false: the law runs as its NumPy reference on pinocchio's model, {law * 1e3:.2g} ms an evaluation). Allowed: {allowed} (mode = "
         "simulate, or teletune run without --realtime). Scale the gains to the rate: the sampled loop needs "
         "lambda_max(M^-1 K_r) T < 2.")
 

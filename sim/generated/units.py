@@ -448,6 +448,114 @@ def run__ch3__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, m
     return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 4, law = 1
+@nb.njit(cache=True)
+def run__ch3__serial(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
+    model = 4
+    law = 1
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
+
+
 # sim._fast.run with model = 0, law = 2
 @nb.njit(cache=True)
 def run__ch4__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
@@ -776,6 +884,114 @@ def run__ch4__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, met
 @nb.njit(cache=True)
 def run__ch4__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
     model = 3
+    law = 2
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
+
+
+# sim._fast.run with model = 4, law = 2
+@nb.njit(cache=True)
+def run__ch4__serial(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
+    model = 4
     law = 2
     n = qmin.shape[0]
     nz = y0.shape[0] - 2 * n
@@ -1312,6 +1528,114 @@ def run__ch5__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, m
     return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 4, law = 3
+@nb.njit(cache=True)
+def run__ch5__serial(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
+    model = 4
+    law = 3
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
+
+
 # sim._fast.run with model = 0, law = 4
 @nb.njit(cache=True)
 def run__ch6__omni(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
@@ -1640,6 +1964,114 @@ def run__ch6__planar_rrr(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, met
 @nb.njit(cache=True)
 def run__ch6__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
     model = 3
+    law = 4
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
+
+
+# sim._fast.run with model = 4, law = 4
+@nb.njit(cache=True)
+def run__ch6__serial(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
+    model = 4
     law = 4
     n = qmin.shape[0]
     nz = y0.shape[0] - 2 * n
@@ -2176,27 +2608,140 @@ def run__pd__planar_nlink(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, me
     return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
 
 
+# sim._fast.run with model = 4, law = 5
+@nb.njit(cache=True)
+def run__pd__serial(Pp, fdp, Pl, G, cfg, S, lim, tk, R, y0, dt, nsteps, method, sampled, sub, sat, tau_max, qmin, qmax, stop, ndiag, every):
+    model = 4
+    law = 5
+    n = qmin.shape[0]
+    nz = y0.shape[0] - 2 * n
+    m = int(R[0])
+    if method == 0:
+        C, A, B = (_fast._C3, _fast._A3, _fast._B3)
+    else:
+        C, A, B = (_fast._C4, _fast._A4, _fast._B4)
+    s = B.shape[0]
+    nrec = nsteps // (sub * every) + 1 if sampled == 1 else nsteps // every + 1
+    T = np.empty(nrec)
+    Q = np.empty((nrec, n))
+    QD = np.empty((nrec, n))
+    TAU = np.empty((nrec, n))
+    TAUC = np.empty((nrec, n))
+    Z = np.empty((nrec, nz))
+    DG = np.empty((nrec, ndiag))
+    REF = np.empty((nrec, m))
+    X = np.empty((nrec, D.fk(model, y0[:n].copy(), Pp).shape[0]))
+    y = y0.copy()
+    K = np.empty((s, 2 * n + nz))
+    yi = np.empty(2 * n + nz)
+    k = 0
+    status = 0
+    fail_t = 0.0
+    fail_i = -1
+    if sampled == 0:
+        for i in range(nsteps + 1):
+            t = i * dt
+            dy0, tau, applied, diag, xd = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t, y, n, nz, sat, tau_max, qmin, qmax, stop)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            if i % every == 0 and k < nrec:
+                T[k] = t
+                Q[k] = y[:n]
+                QD[k] = y[n:2 * n]
+                TAU[k] = applied
+                TAUC[k] = tau
+                Z[k] = y[2 * n:]
+                DG[k] = diag
+                REF[k] = xd
+                X[k] = D.fk(model, y[:n], Pp)
+                k += 1
+            if i == nsteps:
+                break
+            K[0] = dy0
+            ny = 2 * n + nz
+            for st in range(1, s):
+                for r in range(ny):
+                    acc = y[r]
+                    for j in range(st):
+                        acc += dt * A[st, j] * K[j, r]
+                    yi[r] = acc
+                K[st] = _fast._stage(model, Pp, fdp, law, Pl, G, cfg, S, lim, tk, R, t + C[st] * dt, yi, n, nz, sat, tau_max, qmin, qmax, stop)[0]
+            for r in range(ny):
+                acc = 0.0
+                for st in range(s):
+                    acc += B[st] * K[st, r]
+                y[r] += dt * acc
+            for j in range(2 * n + nz):
+                if not np.isfinite(y[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + dt, j)
+    else:
+        info = np.full(1, -1, dtype=np.int64)
+        nsamp = nsteps // sub
+        yp = y[:2 * n].copy()
+        z = y[2 * n:].copy()
+        qv = yp[:n]
+        qdv = yp[n:]
+        for kk in range(nsamp + 1):
+            t = kk * sub * dt
+            ref = TR.traj_eval(tk, R, t)
+            tau, zdot, diag = L.law_eval(law, model, Pl, t, qv, qdv, ref, z, G, cfg, S, lim)
+            for j in range(n):
+                if not np.isfinite(tau[j]):
+                    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 1, t, j)
+            applied = tau
+            if sat:
+                applied = tau.copy()
+                for j in range(n):
+                    applied[j] = min(max(applied[j], -tau_max[j]), tau_max[j])
+            if kk % every == 0 and k < nrec:
+                T[k] = t
+                for j in range(n):
+                    Q[k, j] = yp[j]
+                    QD[k, j] = yp[n + j]
+                    TAU[k, j] = applied[j]
+                    TAUC[k, j] = tau[j]
+                Z[k] = z
+                DG[k] = diag
+                REF[k] = ref[0]
+                X[k] = D.fk(model, qv, Pp)
+                k += 1
+            if kk == nsamp:
+                break
+            st = _plant.plant_steps(model, Pp, fdp, yp, applied, dt, sub, method, qmin, qmax, stop, info)
+            if st != 0:
+                return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], 2, t + st * dt, info[0])
+            for j in range(nz):
+                z[j] += sub * dt * zdot[j]
+    return (T[:k], Q[:k], QD[:k], TAU[:k], TAUC[:k], Z[:k], DG[:k], REF[:k], X[:k], status, fail_t, fail_i)
+
+
 RUN = {
     (1, 0): run__ch3__omni,
     (1, 1): run__ch3__omni_2d,
     (1, 2): run__ch3__planar_rrr,
     (1, 3): run__ch3__planar_nlink,
+    (1, 4): run__ch3__serial,
     (2, 0): run__ch4__omni,
     (2, 1): run__ch4__omni_2d,
     (2, 2): run__ch4__planar_rrr,
     (2, 3): run__ch4__planar_nlink,
+    (2, 4): run__ch4__serial,
     (3, 0): run__ch5__omni,
     (3, 1): run__ch5__omni_2d,
     (3, 2): run__ch5__planar_rrr,
     (3, 3): run__ch5__planar_nlink,
+    (3, 4): run__ch5__serial,
     (4, 0): run__ch6__omni,
     (4, 1): run__ch6__omni_2d,
     (4, 2): run__ch6__planar_rrr,
     (4, 3): run__ch6__planar_nlink,
+    (4, 4): run__ch6__serial,
     (5, 0): run__pd__omni,
     (5, 1): run__pd__omni_2d,
     (5, 2): run__pd__planar_rrr,
     (5, 3): run__pd__planar_nlink,
+    (5, 4): run__pd__serial,
 }
 
 
@@ -2220,11 +2765,17 @@ def plant_steps__planar_nlink(P, fd, y, tau, h, nsub, method, qmin, qmax, stop, 
     return _plant.plant_steps(3, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info)
 
 
+@nb.njit(cache=True)
+def plant_steps__serial(P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info):
+    return _plant.plant_steps(4, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info)
+
+
 PLANT_STEPS = {
     0: plant_steps__omni,
     1: plant_steps__omni_2d,
     2: plant_steps__planar_rrr,
     3: plant_steps__planar_nlink,
+    4: plant_steps__serial,
 }
 
 
@@ -2248,11 +2799,17 @@ def plant_steps_elements__planar_nlink(P, fd, y, tau, h, nsub, method, qmin, qma
     return _plant.plant_steps_elements(3, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc)
 
 
+@nb.njit(cache=True)
+def plant_steps_elements__serial(P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc):
+    return _plant.plant_steps_elements(4, P, fd, y, tau, h, nsub, method, qmin, qmax, stop, info, W, acc)
+
+
 PLANT_STEPS_ELEMENTS = {
     0: plant_steps_elements__omni,
     1: plant_steps_elements__omni_2d,
     2: plant_steps_elements__planar_rrr,
     3: plant_steps_elements__planar_nlink,
+    4: plant_steps_elements__serial,
 }
 
 
@@ -2276,11 +2833,17 @@ def elements_torque__planar_nlink(P, q, qd, W, update):
     return _plant.elements_torque(3, P, q, qd, W, update)
 
 
+@nb.njit(cache=True)
+def elements_torque__serial(P, q, qd, W, update):
+    return _plant.elements_torque(4, P, q, qd, W, update)
+
+
 ELEMENTS_TORQUE = {
     0: elements_torque__omni,
     1: elements_torque__omni_2d,
     2: elements_torque__planar_rrr,
     3: elements_torque__planar_nlink,
+    4: elements_torque__serial,
 }
 
 
@@ -2304,9 +2867,15 @@ def stop_torque_and_accel__planar_nlink(P, fd, q, qd, tau, qmin, qmax, stop):
     return _plant.stop_torque_and_accel(3, P, fd, q, qd, tau, qmin, qmax, stop)
 
 
+@nb.njit(cache=True)
+def stop_torque_and_accel__serial(P, fd, q, qd, tau, qmin, qmax, stop):
+    return _plant.stop_torque_and_accel(4, P, fd, q, qd, tau, qmin, qmax, stop)
+
+
 STOP_TORQUE_AND_ACCEL = {
     0: stop_torque_and_accel__omni,
     1: stop_torque_and_accel__omni_2d,
     2: stop_torque_and_accel__planar_rrr,
     3: stop_torque_and_accel__planar_nlink,
+    4: stop_torque_and_accel__serial,
 }

@@ -254,6 +254,65 @@ def arm_tick__ch3__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
+# server.realtime._fast_tick.arm_tick with law_id = 1, m = 4
+@nb.njit(cache=True)
+def arm_tick__ch3__serial(sc, dev, lawp, traj, state, safe, out):
+    law_id = 1
+    m = 4
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
+    tl, dt, span, allowed, rdt = (sc[_fast_tick.SC_TL], sc[_fast_tick.SC_DT], sc[_fast_tick.SC_SPAN1], sc[_fast_tick.SC_ALLOWED1], sc[_fast_tick.SC_RATE_DT])
+    n = hold.shape[0]
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]
+    s1 = _fast_tick._read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0
+    if status == 0:
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(x.shape[0]):
+        rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return (status, fm, 0.0)
+
+
 # server.realtime._fast_tick.arm_tick with law_id = 2, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch4__omni(sc, dev, lawp, traj, state, safe, out):
@@ -436,6 +495,65 @@ def arm_tick__ch4__planar_rrr(sc, dev, lawp, traj, state, safe, out):
 def arm_tick__ch4__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 2
     m = 3
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
+    tl, dt, span, allowed, rdt = (sc[_fast_tick.SC_TL], sc[_fast_tick.SC_DT], sc[_fast_tick.SC_SPAN1], sc[_fast_tick.SC_ALLOWED1], sc[_fast_tick.SC_RATE_DT])
+    n = hold.shape[0]
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]
+    s1 = _fast_tick._read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0
+    if status == 0:
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(x.shape[0]):
+        rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return (status, fm, 0.0)
+
+
+# server.realtime._fast_tick.arm_tick with law_id = 2, m = 4
+@nb.njit(cache=True)
+def arm_tick__ch4__serial(sc, dev, lawp, traj, state, safe, out):
+    law_id = 2
+    m = 4
     _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
     _law, _model, Pl, G, cfg, S, lim = lawp
     tk, R = traj
@@ -726,6 +844,65 @@ def arm_tick__ch5__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
+# server.realtime._fast_tick.arm_tick with law_id = 3, m = 4
+@nb.njit(cache=True)
+def arm_tick__ch5__serial(sc, dev, lawp, traj, state, safe, out):
+    law_id = 3
+    m = 4
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
+    tl, dt, span, allowed, rdt = (sc[_fast_tick.SC_TL], sc[_fast_tick.SC_DT], sc[_fast_tick.SC_SPAN1], sc[_fast_tick.SC_ALLOWED1], sc[_fast_tick.SC_RATE_DT])
+    n = hold.shape[0]
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]
+    s1 = _fast_tick._read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0
+    if status == 0:
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(x.shape[0]):
+        rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return (status, fm, 0.0)
+
+
 # server.realtime._fast_tick.arm_tick with law_id = 4, m = 0
 @nb.njit(cache=True)
 def arm_tick__ch6__omni(sc, dev, lawp, traj, state, safe, out):
@@ -908,6 +1085,65 @@ def arm_tick__ch6__planar_rrr(sc, dev, lawp, traj, state, safe, out):
 def arm_tick__ch6__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     law_id = 4
     m = 3
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
+    tl, dt, span, allowed, rdt = (sc[_fast_tick.SC_TL], sc[_fast_tick.SC_DT], sc[_fast_tick.SC_SPAN1], sc[_fast_tick.SC_ALLOWED1], sc[_fast_tick.SC_RATE_DT])
+    n = hold.shape[0]
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]
+    s1 = _fast_tick._read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0
+    if status == 0:
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(x.shape[0]):
+        rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return (status, fm, 0.0)
+
+
+# server.realtime._fast_tick.arm_tick with law_id = 4, m = 4
+@nb.njit(cache=True)
+def arm_tick__ch6__serial(sc, dev, lawp, traj, state, safe, out):
+    law_id = 4
+    m = 4
     _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
     _law, _model, Pl, G, cfg, S, lim = lawp
     tk, R = traj
@@ -1198,27 +1434,91 @@ def arm_tick__pd__planar_nlink(sc, dev, lawp, traj, state, safe, out):
     return (status, fm, 0.0)
 
 
+# server.realtime._fast_tick.arm_tick with law_id = 5, m = 4
+@nb.njit(cache=True)
+def arm_tick__pd__serial(sc, dev, lawp, traj, state, safe, out):
+    law_id = 5
+    m = 4
+    _id, P, fd, y, hold, qmin, qmax, stop, W, acc, _work, max_step, method = dev
+    _law, _model, Pl, G, cfg, S, lim = lawp
+    tk, R = traj
+    z, zdot_prev = state
+    tmax, rate, flim, prev = safe
+    rec, off, info = out
+    tl, dt, span, allowed, rdt = (sc[_fast_tick.SC_TL], sc[_fast_tick.SC_DT], sc[_fast_tick.SC_SPAN1], sc[_fast_tick.SC_ALLOWED1], sc[_fast_tick.SC_RATE_DT])
+    n = hold.shape[0]
+    for i in range(z.shape[0]):
+        z[i] += dt * zdot_prev[i]
+    s1 = _fast_tick._read(m, P, fd, y, hold, qmin, qmax, stop, W, acc, span, max_step, method, info)
+    q = y[:n].copy()
+    qd = y[n:].copy()
+    ref = TR.traj_eval(tk, R, tl)
+    tau_cmd, zdot, diag = L.law_eval(law_id, m, Pl, tl, q, qd, ref, z, G, cfg, S, lim)
+    status = 0
+    for i in range(n):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    for i in range(zdot.shape[0]):
+        if not np.isfinite(zdot[i]):
+            status = 1
+    fm = np.nan
+    for i in range(z.shape[0]):
+        zdot_prev[i] = zdot[i] if status == 0 else 0.0
+    if status == 0:
+        JT = np.ascontiguousarray(D.jac(m, q, P).T) if flim else np.zeros((0, 0))
+        if JT.shape[0] != JT.shape[1]:
+            JT = np.zeros((0, 0))
+        out, fm, _flags = _safety.apply(tau_cmd.copy(), tmax, prev, rate * rdt, JT, allowed)
+    else:
+        out = np.zeros(n)
+    for i in range(n):
+        prev[i] = out[i]
+        hold[i] = out[i]
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[2] + i] = out[i]
+        rec[off[3] + i] = tau_cmd[i]
+    x = D.fk(m, q, P)
+    for r in range(x.shape[0]):
+        rec[off[4] + r] = x[r]
+    for r in range(min(ref.shape[1], off[6] - off[5])):
+        rec[off[5] + r] = ref[0, r]
+    for i in range(z.shape[0]):
+        rec[off[6] + i] = z[i]
+    for i in range(diag.shape[0]):
+        rec[off[7] + i] = diag[i]
+    if s1 != 0:
+        status = 2
+    return (status, fm, 0.0)
+
+
 ARM_TICK = {
     (1, 0): arm_tick__ch3__omni,
     (1, 1): arm_tick__ch3__omni_2d,
     (1, 2): arm_tick__ch3__planar_rrr,
     (1, 3): arm_tick__ch3__planar_nlink,
+    (1, 4): arm_tick__ch3__serial,
     (2, 0): arm_tick__ch4__omni,
     (2, 1): arm_tick__ch4__omni_2d,
     (2, 2): arm_tick__ch4__planar_rrr,
     (2, 3): arm_tick__ch4__planar_nlink,
+    (2, 4): arm_tick__ch4__serial,
     (3, 0): arm_tick__ch5__omni,
     (3, 1): arm_tick__ch5__omni_2d,
     (3, 2): arm_tick__ch5__planar_rrr,
     (3, 3): arm_tick__ch5__planar_nlink,
+    (3, 4): arm_tick__ch5__serial,
     (4, 0): arm_tick__ch6__omni,
     (4, 1): arm_tick__ch6__omni_2d,
     (4, 2): arm_tick__ch6__planar_rrr,
     (4, 3): arm_tick__ch6__planar_nlink,
+    (4, 4): arm_tick__ch6__serial,
     (5, 0): arm_tick__pd__omni,
     (5, 1): arm_tick__pd__omni_2d,
     (5, 2): arm_tick__pd__planar_rrr,
     (5, 3): arm_tick__pd__planar_nlink,
+    (5, 4): arm_tick__pd__serial,
 }
 
 
@@ -1590,6 +1890,127 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
 def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 0
     m2 = 3
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 0, m2 = 4
+@nb.njit(cache=True)
+def teleop_tick__omni__serial(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 0
+    m2 = 4
     _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
     _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
     op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
@@ -2190,6 +2611,127 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
     return (status, fm1, fm2)
 
 
+# server.realtime._fast_tick.teleop_tick with m1 = 1, m2 = 4
+@nb.njit(cache=True)
+def teleop_tick__omni_2d__serial(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 1
+    m2 = 4
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
 # server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 0
 @nb.njit(cache=True)
 def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
@@ -2558,6 +3100,127 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
 def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
     m1 = 2
     m2 = 3
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 2, m2 = 4
+@nb.njit(cache=True)
+def teleop_tick__planar_rrr__serial(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 2
+    m2 = 4
     _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
     _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
     op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
@@ -3158,23 +3821,758 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
     return (status, fm1, fm2)
 
 
+# server.realtime._fast_tick.teleop_tick with m1 = 3, m2 = 4
+@nb.njit(cache=True)
+def teleop_tick__planar_nlink__serial(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 3
+    m2 = 4
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 4, m2 = 0
+@nb.njit(cache=True)
+def teleop_tick__serial__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 4
+    m2 = 0
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 4, m2 = 1
+@nb.njit(cache=True)
+def teleop_tick__serial__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 4
+    m2 = 1
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 4, m2 = 2
+@nb.njit(cache=True)
+def teleop_tick__serial__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 4
+    m2 = 2
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 4, m2 = 3
+@nb.njit(cache=True)
+def teleop_tick__serial__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 4
+    m2 = 3
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
+# server.realtime._fast_tick.teleop_tick with m1 = 4, m2 = 4
+@nb.njit(cache=True)
+def teleop_tick__serial__serial(sc, dev1, dev2, world, law, model, obs, safe1, safe2, out):
+    m1 = 4
+    m2 = 4
+    _id1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, work1, max_step, method = dev1
+    _id2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, work2, _step2, _method2 = dev2
+    op_on, opA, opf, opph, sl_on, slA, slf, slph, cp_traj, tk, R = world
+    Amap, xoff, G, cfg, Ssub, lim2 = law
+    Pl1, fdl1, Pl2 = model
+    obs_on, Kf, Kl, w, wdot = obs
+    tmax1, rate1, flim1, prev1 = safe1
+    tmax2, rate2, flim2, prev2 = safe2
+    rec, off, info = out
+    tl, dt, span1, span2, allowed1, allowed2, rdt = (sc[0], sc[1], sc[2], sc[3], sc[4], sc[5], sc[6])
+    n1 = hold1.shape[0]
+    n2 = hold2.shape[0]
+    k = Amap.shape[0]
+    m2t = k
+    s1 = _fast_tick._read_world(m1, P1, fd1, y1, hold1, qmin1, qmax1, stop1, W1, acc1, span1, max_step, method, info, op_on, opA, opf, opph, cp_traj, tk, R, tl - dt, work1)
+    s2 = _fast_tick._read_world(m2, P2, fd2, y2, hold2, qmin2, qmax2, stop2, W2, acc2, span2, max_step, method, info, sl_on, slA, slf, slph, False, tk, R, tl - dt, work2)
+    if cp_traj:
+        x = TR.traj_eval(tk, R, tl)
+        for r in range(k):
+            W1[W1.shape[0] - 1, 5 + r] = x[0, r]
+    q1 = y1[:n1].copy()
+    d1 = y1[n1:].copy()
+    q2 = y2[:n2].copy()
+    d2 = y2[n2:].copy()
+    tau_op = _fast_tick._sines(opA, opf, opph, tl) if op_on else np.zeros(n1)
+    te1, f1 = _fast_tick._elements(m1, P1, q1, d1, W1, n1, k)
+    te2, f2 = _fast_tick._elements(m2, P2, q2, d2, W2, n2, m2t)
+    tf1 = np.empty(n1)
+    if obs_on:
+        for i in range(w.shape[0]):
+            w[i] += dt * wdot[i]
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        for i in range(n1):
+            s = 0.0
+            for j in range(n1):
+                s += M1[i, j] * th[j]
+            tf1[i] = s
+    else:
+        for i in range(n1):
+            tf1[i] = tau_op[i] + te1[i]
+    tau_sl = _fast_tick._sines(slA, slf, slph, tl) if sl_on else np.zeros(n2)
+    q = np.concatenate((q1, q2))
+    qd = np.concatenate((d1, d2))
+    tf = np.concatenate((tf1, te2 + tau_sl))
+    tau_cmd, dg = _teleop.pd_eval(m1, Pl1, m2, Pl2, q, qd, tf, Amap, xoff, G, cfg, Ssub, lim2)
+    status = 0
+    for i in range(n1 + n2):
+        if not np.isfinite(tau_cmd[i]):
+            status = 1
+    fm1 = 0.0
+    fm2 = 0.0
+    if status == 0:
+        JT1 = np.ascontiguousarray(D.jac(m1, q1, Pl1).T) if flim1 else np.zeros((0, 0))
+        JT2 = np.ascontiguousarray(D.jac(m2, q2, Pl2).T) if flim2 else np.zeros((0, 0))
+        if JT1.shape[0] != JT1.shape[1]:
+            JT1 = np.zeros((0, 0))
+        if JT2.shape[0] != JT2.shape[1]:
+            JT2 = np.zeros((0, 0))
+        out1, fm1, _flags1 = _safety.apply(tau_cmd[:n1].copy(), tmax1, prev1, rate1 * rdt, JT1, allowed1)
+        out2, fm2, _flags2 = _safety.apply(tau_cmd[n1:].copy(), tmax2, prev2, rate2 * rdt, JT2, allowed2)
+    else:
+        out1 = np.zeros(n1)
+        out2 = np.zeros(n2)
+    for i in range(n1):
+        prev1[i] = out1[i]
+        hold1[i] = out1[i]
+    for i in range(n2):
+        prev2[i] = out2[i]
+        hold2[i] = out2[i]
+    if obs_on:
+        tau1 = out1
+        th, ef = FO.tau_hat(d1, w, Kf, Kl)
+        M1 = D.mass(m1, q1, Pl1)
+        C1 = D.coriolis(m1, q1, d1, Pl1)
+        G1 = D.gravity(m1, q1, Pl1)
+        model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)
+        FO.derivative(model, th, ef, wdot)
+    n = n1 + n2
+    for i in range(n):
+        rec[off[0] + i] = q[i]
+        rec[off[1] + i] = qd[i]
+        rec[off[3] + i] = tau_cmd[i]
+    for i in range(n1):
+        rec[off[2] + i] = out1[i]
+    for i in range(n2):
+        rec[off[2] + n1 + i] = out2[i]
+    x1 = D.fk(m1, q1, P1)
+    x2 = D.fk(m2, q2, P2)
+    nrm = 0.0
+    for r in range(k):
+        rec[off[4] + r] = x1[r]
+        rec[off[4] + k + r] = x2[r]
+        xe = xoff[r] - x2[r]
+        for c in range(k):
+            xe += Amap[r, c] * x1[c]
+        rec[off[5] + r] = xe
+        nrm += xe * xe
+        rec[off[8] + r] = f2[0, r]
+        rec[off[9] + r] = f1[1, r]
+    rec[off[6]] = np.sqrt(nrm)
+    rec[off[7]] = dg[dg.shape[0] - 1]
+    rec[off[12]] = acc1[1] + work1[0]
+    rec[off[13]] = acc2[0] + work2[0]
+    J1 = D.jac(m1, q1, P1)
+    for i in range(n1):
+        s = tau_op[i]
+        for r in range(k):
+            s += J1[r, i] * f1[1, r]
+        rec[off[10] + i] = s
+        rec[off[11] + i] = tf1[i]
+    if s1 != 0 or s2 != 0:
+        status = 2
+    return (status, fm1, fm2)
+
+
 TELEOP_TICK = {
     (0, 0): teleop_tick__omni__omni,
     (0, 1): teleop_tick__omni__omni_2d,
     (0, 2): teleop_tick__omni__planar_rrr,
     (0, 3): teleop_tick__omni__planar_nlink,
+    (0, 4): teleop_tick__omni__serial,
     (1, 0): teleop_tick__omni_2d__omni,
     (1, 1): teleop_tick__omni_2d__omni_2d,
     (1, 2): teleop_tick__omni_2d__planar_rrr,
     (1, 3): teleop_tick__omni_2d__planar_nlink,
+    (1, 4): teleop_tick__omni_2d__serial,
     (2, 0): teleop_tick__planar_rrr__omni,
     (2, 1): teleop_tick__planar_rrr__omni_2d,
     (2, 2): teleop_tick__planar_rrr__planar_rrr,
     (2, 3): teleop_tick__planar_rrr__planar_nlink,
+    (2, 4): teleop_tick__planar_rrr__serial,
     (3, 0): teleop_tick__planar_nlink__omni,
     (3, 1): teleop_tick__planar_nlink__omni_2d,
     (3, 2): teleop_tick__planar_nlink__planar_rrr,
     (3, 3): teleop_tick__planar_nlink__planar_nlink,
+    (3, 4): teleop_tick__planar_nlink__serial,
+    (4, 0): teleop_tick__serial__omni,
+    (4, 1): teleop_tick__serial__omni_2d,
+    (4, 2): teleop_tick__serial__planar_rrr,
+    (4, 3): teleop_tick__serial__planar_nlink,
+    (4, 4): teleop_tick__serial__serial,
 }
 
 
@@ -3225,6 +4623,19 @@ def run_arm__ch3__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
         if r >= 0:
             return r
         status, fm1, fm2 = arm_tick__ch3__planar_nlink(sc, args[0], args[1], args[2], args[3], args[4], args[5])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run_arm with law_id = 1, m = 4
+@nb.njit(cache=True, nogil=True)
+def run_arm__ch3__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick__ch3__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5])
         r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
@@ -3282,6 +4693,19 @@ def run_arm__ch4__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
+# server.realtime._fast_loop.run_arm with law_id = 2, m = 4
+@nb.njit(cache=True, nogil=True)
+def run_arm__ch4__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick__ch4__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
 # server.realtime._fast_loop.run_arm with law_id = 3, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__ch5__omni(sc, args, rec, hcol, data, header, li, lf, buf):
@@ -3329,6 +4753,19 @@ def run_arm__ch5__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
         if r >= 0:
             return r
         status, fm1, fm2 = arm_tick__ch5__planar_nlink(sc, args[0], args[1], args[2], args[3], args[4], args[5])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run_arm with law_id = 3, m = 4
+@nb.njit(cache=True, nogil=True)
+def run_arm__ch5__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick__ch5__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5])
         r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
@@ -3386,6 +4823,19 @@ def run_arm__ch6__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
+# server.realtime._fast_loop.run_arm with law_id = 4, m = 4
+@nb.njit(cache=True, nogil=True)
+def run_arm__ch6__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick__ch6__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
 # server.realtime._fast_loop.run_arm with law_id = 5, m = 0
 @nb.njit(cache=True, nogil=True)
 def run_arm__pd__omni(sc, args, rec, hcol, data, header, li, lf, buf):
@@ -3438,27 +4888,45 @@ def run_arm__pd__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
             return r
 
 
+# server.realtime._fast_loop.run_arm with law_id = 5, m = 4
+@nb.njit(cache=True, nogil=True)
+def run_arm__pd__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = arm_tick__pd__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
 RUN_ARM = {
     (1, 0): run_arm__ch3__omni,
     (1, 1): run_arm__ch3__omni_2d,
     (1, 2): run_arm__ch3__planar_rrr,
     (1, 3): run_arm__ch3__planar_nlink,
+    (1, 4): run_arm__ch3__serial,
     (2, 0): run_arm__ch4__omni,
     (2, 1): run_arm__ch4__omni_2d,
     (2, 2): run_arm__ch4__planar_rrr,
     (2, 3): run_arm__ch4__planar_nlink,
+    (2, 4): run_arm__ch4__serial,
     (3, 0): run_arm__ch5__omni,
     (3, 1): run_arm__ch5__omni_2d,
     (3, 2): run_arm__ch5__planar_rrr,
     (3, 3): run_arm__ch5__planar_nlink,
+    (3, 4): run_arm__ch5__serial,
     (4, 0): run_arm__ch6__omni,
     (4, 1): run_arm__ch6__omni_2d,
     (4, 2): run_arm__ch6__planar_rrr,
     (4, 3): run_arm__ch6__planar_nlink,
+    (4, 4): run_arm__ch6__serial,
     (5, 0): run_arm__pd__omni,
     (5, 1): run_arm__pd__omni_2d,
     (5, 2): run_arm__pd__planar_rrr,
     (5, 3): run_arm__pd__planar_nlink,
+    (5, 4): run_arm__pd__serial,
 }
 
 
@@ -3509,6 +4977,19 @@ def run_teleop__omni__planar_nlink(sc, args, rec, hcol, data, header, li, lf, bu
         if r >= 0:
             return r
         status, fm1, fm2 = teleop_tick__omni__planar_nlink(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 0, m2 = 4
+@nb.njit(cache=True, nogil=True)
+def run_teleop__omni__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__omni__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
         r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
@@ -3566,6 +5047,19 @@ def run_teleop__omni_2d__planar_nlink(sc, args, rec, hcol, data, header, li, lf,
             return r
 
 
+# server.realtime._fast_loop.run with m1 = 1, m2 = 4
+@nb.njit(cache=True, nogil=True)
+def run_teleop__omni_2d__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__omni_2d__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
 # server.realtime._fast_loop.run with m1 = 2, m2 = 0
 @nb.njit(cache=True, nogil=True)
 def run_teleop__planar_rrr__omni(sc, args, rec, hcol, data, header, li, lf, buf):
@@ -3613,6 +5107,19 @@ def run_teleop__planar_rrr__planar_nlink(sc, args, rec, hcol, data, header, li, 
         if r >= 0:
             return r
         status, fm1, fm2 = teleop_tick__planar_rrr__planar_nlink(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 2, m2 = 4
+@nb.njit(cache=True, nogil=True)
+def run_teleop__planar_rrr__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__planar_rrr__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
         r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
         if r >= 0:
             return r
@@ -3670,21 +5177,108 @@ def run_teleop__planar_nlink__planar_nlink(sc, args, rec, hcol, data, header, li
             return r
 
 
+# server.realtime._fast_loop.run with m1 = 3, m2 = 4
+@nb.njit(cache=True, nogil=True)
+def run_teleop__planar_nlink__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__planar_nlink__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 4, m2 = 0
+@nb.njit(cache=True, nogil=True)
+def run_teleop__serial__omni(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__serial__omni(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 4, m2 = 1
+@nb.njit(cache=True, nogil=True)
+def run_teleop__serial__omni_2d(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__serial__omni_2d(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 4, m2 = 2
+@nb.njit(cache=True, nogil=True)
+def run_teleop__serial__planar_rrr(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__serial__planar_rrr(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 4, m2 = 3
+@nb.njit(cache=True, nogil=True)
+def run_teleop__serial__planar_nlink(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__serial__planar_nlink(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
+# server.realtime._fast_loop.run with m1 = 4, m2 = 4
+@nb.njit(cache=True, nogil=True)
+def run_teleop__serial__serial(sc, args, rec, hcol, data, header, li, lf, buf):
+    while True:
+        r = _fast_loop._wake(sc, header, li, lf, buf)
+        if r >= 0:
+            return r
+        status, fm1, fm2 = teleop_tick__serial__serial(sc, args[0], args[1], args[2], args[3], args[4], args[5], args[6], args[7], args[8])
+        r = _fast_loop._publish(sc, rec, hcol, data, header, li, lf, buf, status, fm1, fm2)
+        if r >= 0:
+            return r
+
+
 RUN_TELEOP = {
     (0, 0): run_teleop__omni__omni,
     (0, 1): run_teleop__omni__omni_2d,
     (0, 2): run_teleop__omni__planar_rrr,
     (0, 3): run_teleop__omni__planar_nlink,
+    (0, 4): run_teleop__omni__serial,
     (1, 0): run_teleop__omni_2d__omni,
     (1, 1): run_teleop__omni_2d__omni_2d,
     (1, 2): run_teleop__omni_2d__planar_rrr,
     (1, 3): run_teleop__omni_2d__planar_nlink,
+    (1, 4): run_teleop__omni_2d__serial,
     (2, 0): run_teleop__planar_rrr__omni,
     (2, 1): run_teleop__planar_rrr__omni_2d,
     (2, 2): run_teleop__planar_rrr__planar_rrr,
     (2, 3): run_teleop__planar_rrr__planar_nlink,
+    (2, 4): run_teleop__planar_rrr__serial,
     (3, 0): run_teleop__planar_nlink__omni,
     (3, 1): run_teleop__planar_nlink__omni_2d,
     (3, 2): run_teleop__planar_nlink__planar_rrr,
     (3, 3): run_teleop__planar_nlink__planar_nlink,
+    (3, 4): run_teleop__planar_nlink__serial,
+    (4, 0): run_teleop__serial__omni,
+    (4, 1): run_teleop__serial__omni_2d,
+    (4, 2): run_teleop__serial__planar_rrr,
+    (4, 3): run_teleop__serial__planar_nlink,
+    (4, 4): run_teleop__serial__serial,
 }

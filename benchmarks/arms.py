@@ -1,0 +1,124 @@
+"""The thesis laws on the arms labs own: the compiled chain (robots.serial) against pinocchio.
+
+For each law on a shipped URDF arm (the examples' scenarios, and the laws they do not cover
+built from them), on this machine, in the same run:
+
+* offline: the study's simulated seconds per wall second with the compiled chain (the unit
+  loaded first, then timed), against the same law through pinocchio from Python
+  (``robot_options.compiled = false``: the NumPy reference and pinocchio's plant, the baseline),
+  each over the same simulated time; the ratio is what the compiled chain gains;
+* realtime: the law in the realtime worker on the sim device at 1 kHz for ``--seconds``, its
+  compute p99 and missed ticks.
+
+Targets (issue 26): compute p99 < 300 us at 1 kHz for every law on the Panda (Chapters 5 and 6
+need as many joints as task coordinates, n = m: they run on the UR5's 6-D pose), and an offline
+Panda study at >= 20x real time.
+
+Run: .venv/bin/python benchmarks/arms.py [--seconds 5] [--json]
+(about two minutes with the kernels compiled; the first run compiles them, a few minutes more)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+EX = ROOT / "examples" / "scenarios"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def cases() -> list[tuple[str, object]]:
+    """(label, scenario model) for every law on a shipped arm."""
+    import scenarios
+
+    load = lambda name: scenarios.load(str(EX / f"{name}.toml"))  # noqa: E731
+    pose = load("ch3-panda-pose")
+    pd = scenarios.with_overrides(pose, {"id": "pd-panda", "law": {"type": "joint-pd"}, "gains": {},
+                                         "subtasks": [], "trajectory": None})
+    ch4a = scenarios.with_overrides(load("ch4-panda-position"), {"id": "ch4-panda-position-adaptive",
+                                                                 "law.adaptive": True})
+    ur5 = load("ch5-ur5-robust")
+    return [
+        ("ch3 EMK, Panda pose", pose),
+        ("ch3 adaptive, Panda pose", load("ch3-panda-pose-adaptive")),
+        ("ch4 EMK, Panda position", load("ch4-panda-position")),
+        ("ch4 adaptive, Panda position", ch4a),
+        ("joint PD, Panda", pd),
+        ("ch5 robust, UR5 pose", ur5),
+        ("ch4 EMK, xArm7 position", load("ch4-xarm7-position")),
+        ("ch4 EMK, SO-101 position", load("ch4-so101-position")),
+        ("ch8 Omni -> Panda", load("ch8-omni-panda")),
+    ]
+
+
+def offline(sc, seconds: float, compiled: bool) -> float:
+    """Simulated seconds per wall second over ``seconds`` of ``sc``, its unit loaded (or
+    compiled) by a first short run, untimed; NaN where there is no pinocchio baseline (a
+    teleoperation scenario has no options for its slave)."""
+    import scenarios
+    from sim import simulate
+    from sim.teleop import simulate_teleop
+
+    over: dict = {"duration": seconds}
+    if sc.kind == "arm":
+        over["robot_options.compiled"] = compiled
+    elif not compiled:
+        return float("nan")
+    b = scenarios.build(scenarios.with_overrides(sc, over))
+    if sc.kind == "arm":
+        kw = b.sim_kwargs()
+        run = lambda d: simulate(b.plant, b.law, b.q0, b.qd0, **{**kw, "duration": d})  # noqa: E731
+    else:
+        run = lambda d: simulate_teleop(b.teleop, b.q0, duration=d)  # noqa: E731
+    run(0.01 if compiled else 0.002)
+    t0 = time.perf_counter()
+    run(seconds)
+    return seconds / (time.perf_counter() - t0)
+
+
+def realtime(sc, seconds: float) -> dict:
+    from realtime_loop import run_worker
+
+    r = run_worker(seconds, 1000.0, "plain", sc)
+    return {"compute_p99_us": float(np.percentile(r["compute_us"], 99)), "missed": int(r["missed"]),
+            "compiled_loop": r["compiled_loop"], "error_final": r["error_final"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=5.0, help="realtime seconds per law (default 5)")
+    ap.add_argument("--offline", type=float, default=2.0, help="simulated seconds offline (default 2)")
+    ap.add_argument("--baseline", type=float, default=0.2, help="simulated seconds through pinocchio (default 0.2)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    rows = {}
+    print(f"{'law, arm':<30} {'offline x real time':>20} {'pinocchio':>10} {'gain':>6} {'rt compute p99':>15} "
+          f"{'missed':>7}")
+    for label, sc in cases():
+        fast = offline(sc, args.offline, True)
+        slow = offline(sc, args.baseline, False)
+        rt = realtime(sc, args.seconds)
+        rows[label] = {"offline_x_real_time": fast, "pinocchio_x_real_time": slow, **rt}
+        gain = "n/a" if np.isnan(slow) else f"{fast / slow:.0f}x"
+        slow_s = "n/a" if np.isnan(slow) else f"{slow:.2f}x"
+        print(f"{label:<30} {fast:>19.1f}x {slow_s:>10} {gain:>6} {rt['compute_p99_us']:>12.1f} us {rt['missed']:>7d}",
+              flush=True)
+    panda = [r for k, r in rows.items() if "Panda" in k]
+    worst = max(r["compute_p99_us"] for r in rows.values())
+    print(f"target compute p99 < 300 us at 1 kHz for every law: {'met' if worst < 300 else 'NOT met'} "
+          f"(worst {worst:.1f} us)")
+    slowest = min(r["offline_x_real_time"] for r in panda)
+    print(f"target offline Panda study >= 20x real time: {'met' if slowest >= 20 else 'NOT met'} "
+          f"(slowest {slowest:.1f}x)")
+    if args.json:
+        print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
