@@ -39,8 +39,11 @@ def cases() -> list[tuple[str, object]]:
 
     load = lambda name: scenarios.load(str(EX / f"{name}.toml"))  # noqa: E731
     pose = load("ch3-panda-pose")
-    pd = scenarios.with_overrides(pose, {"id": "pd-panda", "law": {"type": "joint-pd"}, "gains": {},
-                                         "subtasks": [], "trajectory": None})
+    data = pose.model_dump(mode="json", exclude={"trajectory"})
+    q0 = list(pose.q0)
+    pd = scenarios.parse({**data, "id": "pd-panda", "law": {"type": "joint-pd"}, "gains": {"Kp": 50.0, "Kd": 5.0},
+                          "subtasks": [], "trajectory": {"type": "sines", "constants": q0,
+                                                         "terms": [[3, 0.2, 1.0, 0.0, 0.0]]}})
     ch4a = scenarios.with_overrides(load("ch4-panda-position"), {"id": "ch4-panda-position-adaptive",
                                                                  "law.adaptive": True})
     ur5 = load("ch5-ur5-robust")

@@ -143,9 +143,13 @@ def _law(cls_name: str, robot: Any, spec: Any, gains: dict[str, Any], subtasks: 
 def _build_arm(sc: M.ArmScenario) -> ArmSetup:
     robot = get_robot(sc.robot, **sc.robot_options)
     law = _law(sc.law.type, robot, sc.law, sc.gains, sc.subtasks)
-    traj = _trajectory(sc.trajectory, robot.m)
-    if traj.m != robot.m:
-        raise ScenarioError(f"the trajectory has {traj.m} coordinates, {robot.name} has m = {robot.m}")
+    # a joint-space law (joint PD) follows a path of the n joints, a task-space law one of the m
+    # task coordinates
+    dim, what = (robot.n, "n") if law.ref_space == "joint" else (robot.m, "m")
+    traj = _trajectory(sc.trajectory, dim)
+    if traj.m != dim:
+        raise ScenarioError(f"the trajectory has {traj.m} coordinates, {robot.name} has {what} = {dim}"
+                            + (f" joints (law {sc.law.type} follows the joints)" if what == "n" else ""))
     o = sc.options
     try:
         opts = SimOptions(method=sc.method, saturate=o.saturate, tau_max=o.tau_max, stops=HardStops(enabled=o.hard_stops),

@@ -224,3 +224,22 @@ def test_a_spatial_mapping_rotation_is_a_rotation_matrix_for_a_spatial_task():
         scenarios.build(scenarios.with_overrides(sc, {"mapping.rotation_deg": 10.0}))
     with pytest.raises(scenarios.ScenarioError, match=r"mapping.rotation is for spatial \(m = 3\) tasks.*m = 2"):
         scenarios.build(scenarios.with_overrides(scenarios.load("ch8-teleop-redundant"), {"mapping.rotation": bad["shear"]}))
+
+
+def test_a_joint_space_law_follows_a_path_of_the_joints_on_a_redundant_arm():
+    """Joint PD on the planar RRR arm (n = 3 joints, m = 2 task coordinates): its trajectory has
+    one coordinate per joint (a 3-column path builds and is followed; a 2-column one is refused
+    naming n), where the task-space laws' has one per task coordinate."""
+    from sim import simulate
+
+    body = {"id": "pd-rrr", "robot": "planar_rrr", "q0": [0.1, 1.2, 1.0], "duration": 2.0,
+            "law": {"type": "joint-pd"}, "gains": {"Kp": 20.0, "Kd": 3.0},
+            "trajectory": {"type": "sines", "constants": [0.1, 1.2, 1.0], "terms": [[0, 0.1, 0.5, 0.0, 0.0]]}}
+    b = scenarios.build(scenarios.parse(body))
+    assert b.law.ref_space == "joint" and (b.robot.n, b.robot.m) == (3, 2)
+    res = simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
+    ref = b.sim_kwargs()["reference"]
+    assert np.abs(res.q[-1] - ref(res.t[-1])[0]).max() < 0.02  # PD with gravity: a small lag
+    two = {**body, "trajectory": {"type": "sines", "constants": [0.1, 1.2], "terms": [[0, 0.1, 0.5, 0.0, 0.0]]}}
+    with pytest.raises(ScenarioError, match=r"n = 3 joints"):
+        scenarios.build(scenarios.parse(two))
