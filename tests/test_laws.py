@@ -569,6 +569,18 @@ def _panda_pose_run(name: str, duration: float):
     return b, simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
 
 
+@pytest.mark.parametrize("name", ["ch3-panda-pose", "ch3-panda-pose-adaptive"])
+def test_ch3_on_the_panda_converges_to_the_pose(name):
+    """The same studies for 10 s (the path ends at 3 s, back at the home pose): the pose error
+    is below 1e-6 (m and rad together) at the end, and the sub-task's joint is back at its
+    target, on the compiled chain (about a second of wall time each here)."""
+    b, res = _panda_pose_run(name, 10.0)
+    assert res.info["engine"] == "compiled"
+    e = np.linalg.norm(res.diag["e"], axis=1)
+    assert e[-1] < 1e-6 and e[:3000].max() > 1e-3, (e[-1], e.max())  # it moved, then converged
+    assert abs(res.diag["ys"][-1]) < 1e-6, res.diag["ys"][-1]
+
+
 def test_ch3_tracks_the_full_pose_of_the_panda_exact_model_and_adaptive():
     """examples/scenarios/ch3-panda-pose.toml and ch3-panda-pose-adaptive.toml, 1.5 s (out to
     the far waypoint): the Chapter 3 law (3.9), (3.15) on the 7-DOF Panda with the hand's pose as
