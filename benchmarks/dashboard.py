@@ -56,7 +56,7 @@ def slider_box(page, label: str):
     return page.locator(f'[id="{uuid}"]').locator("xpath=..").locator("input.mantine-NumberInput-input")
 
 
-def run_once(c: httpx.Client, browser, viser_url: str, scenario: str, seconds: float, pages: int) -> dict:
+def run_once(c: httpx.Client, browser, viser_url: str, scenario: str | dict, seconds: float, pages: int) -> dict:
     opened = []
     before = {v["client"] for v in c.get("/api/dashboard").json()["views"]}
     for _ in range(pages):
@@ -117,10 +117,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=40.0)
-    ap.add_argument("--scenario", default="ch8-teleop-redundant")
+    ap.add_argument("--scenario", default="ch8-teleop-redundant",
+                    help="a built-in teleoperation scenario's id, or a scenario file (e.g. "
+                         "examples/scenarios/ch8-omni-panda.toml: the Panda drawn with its meshes)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
+
+    scenario: str | dict = args.scenario
+    if args.scenario.endswith(".toml"):  # a user's scenario: sent as its model
+        import scenarios
+
+        scenario = scenarios.load(args.scenario).model_dump(mode="json")
 
     folder = Path(tempfile.mkdtemp(prefix="teletune-bench-"))
     proc, url = start_serve(folder)
@@ -134,7 +142,7 @@ def main() -> int:
             for r in range(args.rounds):
                 order = list(conditions) if r % 2 == 0 else list(conditions)[::-1]
                 for name in order:
-                    x = run_once(c, browser, viser_url, args.scenario, args.seconds, conditions[name])
+                    x = run_once(c, browser, viser_url, scenario, args.seconds, conditions[name])
                     out[name].append(x)
                     print(f"round {r + 1}/{args.rounds} {name}: {x['status']}, {x['loop']['ticks']} ticks, missed "
                           f"{x['loop']['missed_ticks']}" + (f" ({x['reason']})" if x["reason"] else ""), file=sys.stderr)

@@ -17,7 +17,14 @@ Sub-tasks (packed rows S[k] = [kind, p0, ..., p5, target], one row per sub-task)
   mid, half the centre and half-range of the limits, on joints p0..p0+p1-1 (w_i = 1/count);
   the limits are passed in the law's extra parameters;
 * 5 manipulability: y = w(theta) - target with w = sqrt(det(J J^T)) (Yoshikawa);
-  dw/dtheta_k = w tr(J+ dJ/dtheta_k), from the analytic dJ/dtheta of the robot.
+  dw/dtheta_k = w tr(J+ dJ/dtheta_k), from the analytic dJ/dtheta of the robot;
+* 6 elbow (swivel) angle of a URDF chain: y = psi - target [rad], psi the angle of the elbow's
+  origin about the shoulder-wrist line (p0, p1, p2 = the joints whose origins are the shoulder,
+  the elbow and the wrist; p3 = the world's up axis), from the plane through that line and the
+  up axis, positive about the line: a = (p_w - p_s)/|p_w - p_s|, d = the elbow's offset from the
+  line, v = up's, psi = atan2(a . (v x d), v . d). dpsi/dtheta_j is its derivative along the
+  points' motion for a unit rate of joint j (dp_i = z_j x (p_i - p_j) for j < i), by the
+  product rule through each step (controllers.subtasks.ElbowAngle is the NumPy reference).
 
 Packed gains G and configuration cfg are documented at each law.
 """
@@ -27,13 +34,13 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots import H_CS
+from robots import H_CS, atan2_
 from robots import dispatch as D
 from robots.literal import define
 
 from .matrix_kernels import cstep_vec, mm, mmt, mtv, mv, right_pinv, solve_general, solve_sym
 
-JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS, MANIPULABILITY = 1, 2, 3, 4, 5
+JOINT_TARGET, TRACER, JOINT_EQUALISATION, JOINT_LIMITS, MANIPULABILITY, ELBOW = 1, 2, 3, 4, 5, 6
 SUB_COLS = 8
 
 
@@ -94,7 +101,70 @@ def subtask_eval(S, q, lim, model, P):
                         tr = tr + Jp[i, a] * Hk[k2, a, i]
                 Js[r, k2] = w * tr
             ys[r] = w - target
+        elif kind == ELBOW:
+            ys[r], row = _elbow(q, model, P, int(S[r, 1]), int(S[r, 2]), int(S[r, 3]), int(S[r, 4]))
+            ys[r] = ys[r] - target
+            for j in range(n):
+                Js[r, j] = row[j]
     return ys, Js
+
+
+@nb.njit(cache=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@nb.njit(cache=True)
+def _crs(a, b):
+    out = np.empty(3, dtype=a.dtype)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@nb.njit(cache=True)
+def _point_rate(p, z, i, j):
+    """d p_i / d theta_j = z_j x (p_i - p_j) for j < i (joint i's origin moves with the joints
+    before it), else 0."""
+    if j < i:
+        return _crs(z[j], p[i] - p[j])
+    return np.zeros(3, dtype=p.dtype)
+
+
+@nb.njit(cache=True)
+def _elbow(q, model, P, i_s, i_e, i_w, up_axis):
+    """(psi, dpsi/dtheta (n,)) of sub-task kind 6 (module docstring), real or complex q."""
+    p, z = D.origins_any(model, q, P)
+    n = q.shape[0]
+    up = np.zeros(3, dtype=q.dtype)
+    up[up_axis] = 1.0
+    s = p[i_w] - p[i_s]
+    L = np.sqrt(_dot(s, s))
+    a = s / L
+    d0 = p[i_e] - p[i_s]
+    c = _dot(d0, a)
+    d = d0 - c * a
+    ua = _dot(up, a)
+    v = up - ua * a
+    X = _dot(v, d)
+    w = _crs(v, d)
+    Y = _dot(a, w)
+    psi = atan2_(Y, X)
+    J = np.zeros(n, dtype=q.dtype)
+    for j in range(n):
+        dps, dpe, dpw = _point_rate(p, z, i_s, j), _point_rate(p, z, i_e, j), _point_rate(p, z, i_w, j)
+        ds = dpw - dps
+        da = (ds - a * _dot(a, ds)) / L
+        dd0 = dpe - dps
+        dc = _dot(dd0, a) + _dot(d0, da)
+        dd = dd0 - dc * a - c * da
+        dv = -_dot(up, da) * a - ua * da
+        dX = _dot(dv, d) + _dot(v, dd)
+        dw = _crs(dv, d) + _crs(v, dd)
+        dY = _dot(da, w) + _dot(a, dw)
+        J[j] = (X * dY - Y * dX) / (X * X + Y * Y)
+    return psi, J
 
 
 @nb.njit(cache=True)

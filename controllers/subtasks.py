@@ -172,6 +172,64 @@ class Manipulability(Subtask):
         return w - self.target, Js
 
 
+@dataclasses.dataclass(frozen=True)
+class ElbowAngle(Subtask):
+    """The elbow's swivel angle psi [rad] of a URDF arm: the angle of the elbow's origin about
+    the shoulder-wrist line, measured from the plane through that line and the world's up axis
+    (positive about the line, shoulder to wrist); y = psi - target. ``shoulder``, ``elbow``,
+    ``wrist``: the joints whose origins are those points (0-based; the Panda's and the xArm7's
+    defaults 1, 3, 5). On a 7-DOF arm with the hand's pose held it is the self-motion's angle:
+    the elbow sub-task of Chapter 3 on the Panda. Needs a URDF arm (joint origins); undefined
+    where the shoulder-wrist line is vertical (the up axis gives no reference plane there)."""
+
+    key = "elbow"
+
+    shoulder: int = 1
+    elbow: int = 3
+    wrist: int = 5
+    target: float = 0.0
+
+    def row(self, robot: Robot) -> np.ndarray:
+        if getattr(robot, "urdf_path", None) is None or not hasattr(robot, "joint_origins"):
+            raise SubtaskError(f"ElbowAngle needs a URDF arm (its joints' origins); {robot.name!r} is a closed-form "
+                               f"robot: use joint_target or joint_limits")
+        s, e, w = (self._joint(robot, f, getattr(self, f)) for f in ("shoulder", "elbow", "wrist"))
+        if not s < e < w:
+            raise SubtaskError(f"ElbowAngle: shoulder < elbow < wrist along the chain, got {s}, {e}, {w}")
+        return _row(L.ELBOW, [s, e, w, "xyz".index(getattr(robot, "up", "z"))], self.target)
+
+    def reference(self, robot: Robot, q: np.ndarray) -> tuple[float, np.ndarray]:
+        """psi and its Jacobian in NumPy from the robot's joint origins (pinocchio): the same
+        steps as the compiled row, for all joints at once."""
+        p, z = robot.joint_origins(q)  # type: ignore[attr-defined]
+        up = np.eye(3)["xyz".index(getattr(robot, "up", "z"))]
+        i_s, i_e, i_w = self.shoulder, self.elbow, self.wrist
+
+        def rates(i: int) -> np.ndarray:  # d p_i / d theta_j (n, 3): z_j x (p_i - p_j) for j < i
+            out = np.zeros((robot.n, 3))
+            out[:i] = np.cross(z[:i], p[i] - p[:i])
+            return out
+
+        s = p[i_w] - p[i_s]
+        L_ = np.sqrt(s @ s)
+        a = s / L_
+        d0 = p[i_e] - p[i_s]
+        c = d0 @ a
+        d = d0 - c * a
+        v = up - (up @ a) * a
+        X, w = v @ d, np.cross(v, d)
+        Y = a @ w
+        ds = rates(i_w) - rates(i_s)
+        da = (ds - np.outer(ds @ a, a)) / L_
+        dd0 = rates(i_e) - rates(i_s)
+        dc = dd0 @ a + da @ d0
+        dd = dd0 - np.outer(dc, a) - c * da
+        dv = -np.outer(da @ up, a) - (up @ a) * da
+        dX = dv @ d + dd @ v
+        dY = da @ w + np.cross(dv, d) @ a + np.cross(v, dd) @ a
+        return float(np.arctan2(Y, X) - self.target), (X * dY - Y * dX) / (X * X + Y * Y)
+
+
 def _row(kind: int, params: Sequence[float], target: float) -> np.ndarray:
     if not np.isfinite(target):
         raise SubtaskError(f"sub-task target must be finite, got {target!r}")
@@ -213,7 +271,7 @@ def evaluate_reference(subtasks: Sequence[Subtask], robot: Robot, q: np.ndarray)
 
 
 SUBTASKS: dict[str, type[Subtask]] = {c.key: c for c in (JointTarget, LaserTracer, JointEqualisation,
-                                                          JointLimitAvoidance, Manipulability)}
+                                                          JointLimitAvoidance, Manipulability, ElbowAngle)}
 
 
 def spec_model(cls: type[Subtask]) -> type[pydantic.BaseModel]:

@@ -14,7 +14,7 @@ from . import (
     arms,
 )
 from ._cache import CACHE_DIR
-from ._kernels import H_CS
+from ._kernels import H_CS, atan2_
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
 from .omni import Omni, Omni2D
 from .planar_nlink import PlanarNLink
@@ -73,7 +73,22 @@ def get_robot(name: str, **options: Any) -> Robot:
 
 
 __all__ = [
-    "CACHE_DIR", "H_CS", "JointLimitError", "Limits", "Omni", "Omni2D", "PlanarNLink", "PlanarRRR", "Robot",
-    "RobotError", "ShapeError", "UnknownRobotError", "UrdfRobot", "available_robots",
-    "builtin_urdf", "describe_all", "get_robot",
+    "CACHE_DIR",
+    "H_CS",
+    "JointLimitError",
+    "Limits",
+    "Omni",
+    "Omni2D",
+    "PlanarNLink",
+    "PlanarRRR",
+    "Robot",
+    "RobotError",
+    "ShapeError",
+    "UnknownRobotError",
+    "UrdfRobot",
+    "atan2_",
+    "available_robots",
+    "builtin_urdf",
+    "describe_all",
+    "get_robot",
 ]

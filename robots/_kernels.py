@@ -184,6 +184,23 @@ def cos_(x):
     return np.cos(x)
 
 
+def atan2_(y, x):
+    """atan2 for real y, x, or for complex-step arguments a + i b (b tiny):
+    atan2(a_y, a_x) + i (a_x b_y - a_y b_x) / (a_x^2 + a_y^2). Compiled code only."""
+    return np.arctan2(y, x)
+
+
+@nb.extending.overload(atan2_)
+def _ov_atan2(y, x):
+    if isinstance(y, nt.Complex) or isinstance(x, nt.Complex):
+        def impl(y, x):
+            yc, xc = complex(y), complex(x)
+            d = xc.real * xc.real + yc.real * yc.real
+            return complex(np.arctan2(yc.real, xc.real), (xc.real * yc.imag - yc.real * xc.imag) / d)
+        return impl
+    return lambda y, x: np.arctan2(y, x)
+
+
 @nb.extending.overload(sin_)
 def _ov_sin(x):
     if isinstance(x, nt.Complex):

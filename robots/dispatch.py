@@ -26,6 +26,7 @@ from __future__ import annotations
 from typing import Any
 
 import numba as nb
+import numpy as np
 
 from . import _kernels as K
 from . import omni, planar_nlink, planar_rrr, serial
@@ -55,6 +56,16 @@ def _rrr_djac(q, P):
 def _nlink_djac(q, P):
     n = q.shape[0]
     return planar_nlink.planar_djac(q, P[4 * n : 5 * n])
+
+
+@nb.njit(cache=True)
+def _no_origins(q, P):
+    """The closed-form arms do not expose their joints' origins (the elbow sub-task refuses
+    them before anything runs): NaN."""
+    n = q.shape[0]
+    p = np.zeros((n, 3), dtype=q.dtype)
+    p[:] = np.nan
+    return p, p.copy()
 
 
 #: operation -> (its arguments after the model id, {model id: kernel}); the docstring of each
@@ -87,6 +98,9 @@ OPS: dict[str, tuple[str, dict[int, Any], str]] = {
                "f(q) for real or complex q (complex steps through the kinematics, for exact derivatives)"),
     "jac_any": ("q, P", {OMNI: omni._jac3, OMNI_2D: omni._jac2, PLANAR_RRR: planar_rrr._jac,
                          PLANAR_NLINK: planar_nlink._jac, SERIAL: serial.jac_any}, "J(q) for real or complex q"),
+    "origins_any": ("q, P", {OMNI: _no_origins, OMNI_2D: _no_origins, PLANAR_RRR: _no_origins,
+                             PLANAR_NLINK: _no_origins, SERIAL: serial.origins_any},
+                    "the joints' origins and axes in the world frame, (n, 3) each, real or complex q (URDF chains)"),
     "djac_any": ("q, P", {OMNI: omni._djac3, OMNI_2D: omni._djac2, PLANAR_RRR: _rrr_djac, PLANAR_NLINK: _nlink_djac, SERIAL: serial.djac_any},
                  "dJ/dtheta_k, shape (n, m, n) ([k] along joint k), for real or complex q"),
 }
@@ -108,3 +122,4 @@ forward_dynamics: Any
 fk_any: Any
 jac_any: Any
 djac_any: Any
+origins_any: Any

@@ -365,6 +365,14 @@ def djac_any(q, P):
 
 
 @nb.njit(cache=True)
+def origins_any(q, P):
+    """Each joint's origin p (n, 3) [m] and axis z (n, 3) in the world frame, real or complex q
+    (the elbow sub-task's points: controllers.law_kernels)."""
+    _, p, z, _, _ = frames(q, P)
+    return p, z
+
+
+@nb.njit(cache=True)
 def fk(q, P):
     return fk_any(q, P)
 
@@ -732,4 +740,5 @@ def _placement_block(placement, length) -> tuple[list[float], list[float]]:
 
 
 __all__ = ["coriolis", "djac_any", "fk", "fk_any", "forward_dynamics", "frames", "gravity", "jac", "jac_any",
-           "jdot", "jlog3", "log3", "mass", "pack_chain", "potential", "regressor", "rnea", "vel_regressor"]
+           "jdot", "jlog3", "log3", "mass", "origins_any", "pack_chain", "potential", "regressor", "rnea",
+           "vel_regressor"]

@@ -298,6 +298,27 @@ class UrdfRobot(Robot):
             J[:, c] = np.cross(Jw[:, c], p - origins[i])
         return J
 
+    def joint_origins(self, q: Array) -> tuple[Array, Array]:
+        """Each joint's origin p (n, 3) [m] and axis z (n, 3) in the world frame at q, by
+        pinocchio (robots.serial.origins_any is the compiled form): the points of the elbow
+        sub-task (controllers.subtasks.ElbowAngle). Revolute joints only."""
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, _c(q))
+        p = np.empty((self.n, 3))
+        z = np.empty((self.n, 3))
+        unit = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+        for jid in range(1, self.model.njoints):
+            joint = self.model.joints[jid]
+            name = joint.shortname()
+            if not name.startswith("JointModelR"):
+                raise RobotError(f"{self.name}: joint {self.model.names[jid]!r} is not revolute ({name})")
+            axis = np.array(unit[name] if name in unit else joint.extract().axis, float)
+            c = self.model.idx_vs[jid]
+            M = self.data.oMi[jid]
+            p[c] = np.array(M.translation)
+            z[c] = np.array(M.rotation) @ (axis / np.linalg.norm(axis))
+        return p, z
+
     def velocity_regressor(self, q: Array, qd: Array) -> Array:
         """W_j(q, qd) (m, p_kin) with W_j phi_kin = the part of J(q) qd linear in the link
         lengths (all of it on the position rows; zero rows for the pose task's orientation),

@@ -161,9 +161,10 @@ def test_files_inside_the_data_directory_work_and_errors_never_quote_them(gate):
     assert c.get("/api/scenarios/mine").json()["trajectory"]["path"] == "traj.csv"  # stored as given
     r = c.post("/api/experiments", json={"scenario": "mine", "mode": "simulate", "duration_s": 0.05})
     assert r.status_code == 201, r.text
-    # a URDF arm inside (joint PD: the Chapter 3-6 laws need a closed-form robot so far)
+    # a URDF arm inside (joint PD, whose path has one coordinate per joint)
     r = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "simulate", "duration_s": 0.05, "overrides": {
-        "robot": "urdf:arm.urdf", "robot_options": {"axes": "xy"}, "law": {"type": "joint-pd"}, "gains": {}}})
+        "robot": "urdf:arm.urdf", "robot_options": {"axes": "xy"}, "law": {"type": "joint-pd"}, "gains": {},
+        "subtasks": [], "trajectory": {"type": "sines", "constants": [0.0, 1.5, 1.5], "terms": []}}})
     assert r.status_code == 201, r.text
     # a malformed file inside: named with its line, its contents never shown
     r = c.post("/api/experiments", json={"scenario": "ch3-emk", "mode": "simulate",

@@ -574,7 +574,7 @@ def test_ch3_on_the_panda_converges_to_the_pose(name):
     """The same studies for 10 s (the path ends at 3 s, back at the home pose): the pose error
     is below 1e-6 (m and rad together) at the end, and the sub-task's joint is back at its
     target, on the compiled chain (about a second of wall time each here)."""
-    b, res = _panda_pose_run(name, 10.0)
+    _, res = _panda_pose_run(name, 10.0)
     assert res.info["engine"] == "compiled"
     e = np.linalg.norm(res.diag["e"], axis=1)
     assert e[-1] < 1e-6 and e[:3000].max() > 1e-3, (e[-1], e.max())  # it moved, then converged

@@ -6,6 +6,8 @@ regressor W_j, at seeded random states inside the joint limits; and the complex 
 compiled laws take through the chain give the Jacobian and dJ/dtheta_k exactly.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -109,3 +111,82 @@ def test_an_arm_that_is_not_a_revolute_chain_runs_through_pinocchio(tmp_path):
     path.write_text(PRISMATIC)
     r = get_robot(f"urdf:{path}", axes="xy")
     assert r.model_id == -1 and r.P.shape == (10 * r.n + len(r.kin_names),)
+
+
+def _psi_plain(r, q):
+    """The swivel angle from pinocchio's joint placements, written plainly (normalised vectors,
+    numpy's arctan2): the elbow sub-task's independent reference."""
+    import pinocchio as pin
+
+    pin.forwardKinematics(r.model, r.data, q)
+    ps, pe, pw = (np.array(r.data.oMi[j + 1].translation) for j in (1, 3, 5))
+    a = (pw - ps) / np.linalg.norm(pw - ps)
+    d = (pe - ps) - ((pe - ps) @ a) * a
+    up = np.array([0.0, 0.0, 1.0])
+    v = up - (up @ a) * a
+    d, v = d / np.linalg.norm(d), v / np.linalg.norm(v)
+    return float(np.arctan2(np.cross(v, d) @ a, v @ d))
+
+
+@pytest.mark.parametrize("name", ["panda", "xarm7"])
+def test_the_elbow_angle_is_the_elbows_swivel_about_the_shoulder_wrist_line(name):
+    """The elbow sub-task (controllers.subtasks.ElbowAngle, compiled row 6): y_s and J_s from the
+    compiled chain and from the NumPy reference on pinocchio equal the swivel angle computed
+    plainly from pinocchio's joint placements, and J_s its central differences, at random states;
+    turning the arm about the shoulder-wrist line by its self-motion changes psi by that angle."""
+    from controllers.subtasks import ElbowAngle, evaluate, evaluate_reference
+
+    r = get_robot(name)
+    st = [ElbowAngle(target=0.1)]
+    for q, *_ in random_states(r, 8, seed=17, margin=0.3):
+        psi = _psi_plain(r, q)
+        y, J = evaluate(st, r, q)
+        yr, Jr = evaluate_reference(st, get_robot(name, compiled=False), q)
+        assert abs(y[0] - (psi - 0.1)) < 1e-12 and abs(yr[0] - (psi - 0.1)) < 1e-12, (y, yr, psi)
+        h = 1e-6
+        fd = np.array([(_psi_plain(r, q + h * e) - _psi_plain(r, q - h * e)) / (2 * h) for e in np.eye(r.n)])
+        assert rel(J[0], fd) < 1e-7 and rel(Jr[0], fd) < 1e-7, (J[0], fd)
+        assert rel(J[0], Jr[0]) < 1e-12
+
+
+def test_the_elbow_sub_task_needs_a_urdf_arm():
+    from controllers import NullSpaceLaw
+    from controllers.subtasks import ElbowAngle, SubtaskError
+
+    with pytest.raises(SubtaskError, match="needs a URDF arm"):
+        NullSpaceLaw(get_robot("planar_rrr"), {}, [ElbowAngle()])
+    with pytest.raises(SubtaskError, match="shoulder < elbow < wrist"):
+        NullSpaceLaw(get_robot("panda"), {}, [ElbowAngle(shoulder=3, elbow=1)])
+
+
+def test_chapter_3_swings_the_pandas_elbow_while_the_hand_holds_its_pose():
+    """Chapter 3 (3.9), (3.15) on the Panda's 6-D pose with the elbow sub-task: the reference
+    holds the hand at its home pose and the sub-task asks the elbow 0.3 rad round the
+    shoulder-wrist line (a step: y_s(0) = 0.3 rad). The one redundant DOF turns the elbow there
+    (y_s below 1 mrad at 3 s; psi computed plainly moved 0.3 rad) while the hand stays put (the
+    step's transient moves it 2 mm/mrad at most, 5e-6 at the end, seen); the compiled law equals its
+    NumPy reference (rate estimates by differences instead of the complex step) at states of the run."""
+    import scenarios
+    from sim import simulate
+
+    base = scenarios.load(str(Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"))
+    r = get_robot("panda", pose=True)
+    psi0 = _psi_plain(r, np.asarray(base.q0))
+    home = list(r.fk(np.asarray(base.q0)))
+    sc = scenarios.with_overrides(base, {
+        "duration": 3.0, "plant": {}, "subtasks": [{"type": "elbow", "target": psi0 + 0.3}],
+        "trajectory": {"type": "min_jerk", "waypoints": [home, home], "times": [0.0, 3.0]}})
+    b = scenarios.build(sc)
+    res = simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
+    assert res.info["engine"] == "compiled"
+    ys = np.abs(res.diag["ys"])
+    e = np.linalg.norm(res.diag["e"], axis=1)
+    assert ys[0] == pytest.approx(0.3, abs=1e-9) and ys[-1] < 1e-3, (ys[0], ys[-1])
+    assert _psi_plain(r, res.q[-1]) - psi0 == pytest.approx(0.3, abs=1e-3)
+    assert e.max() < 5e-3 and e[-1] < 2e-5, (e.max(), e[-1])
+    ref = b.sim_kwargs()["reference"]
+    for i in (0, 500, 1500):
+        q, qd, t = res.q[i], res.qd[i], res.t[i]
+        a = b.law.compute(t, q, qd, ref(t), np.zeros(0))
+        c = b.law.reference_compute(t, q, qd, ref(t), np.zeros(0))
+        assert rel(a.tau, c.tau) < 1e-9, (i, a.tau, c.tau)
