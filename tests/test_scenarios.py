@@ -115,7 +115,7 @@ def test_the_registry_holds_every_law_with_its_options_model():
     assert set(LAWS) == {"ch3-null-space", "ch4-extended-jacobian", "ch5-robust", "ch6-output-feedback",
                          "ch7-passive-decomposition", "joint-pd", "zero"}
     assert set(SUBTASKS) == set(SUBTASK_SPECS) == {"joint_target", "laser_tracer", "joint_equalisation", "joint_limits",
-                                                   "manipulability"}
+                                                   "manipulability", "elbow"}
     rrr = get_robot("planar_rrr")
     for name, cls in LAWS.items():
         assert issubclass(cls, Law) and cls.name == name and cls.summary
