@@ -106,10 +106,22 @@ WARM_ROWS = [("warm teletune run ch3-emk --duration 1", ["run", "ch3-emk", "--du
              ("teletune run ch3-emk --set gains.Kr=-1", ["run", "ch3-emk", "--set", "gains.Kr=-1"], 1.5)]
 
 
+#: the floors under the targets (issue 24's note): a program that validates one value with one
+#: pydantic model, and one with numba ready to load a kernel (its import, its target registry, and
+#: the scipy.linalg that the registry's BLAS check imports), before any kernel is loaded
+FLOORS = [("floor: one pydantic model validating one value",
+           "import numpy, pydantic\nclass M(pydantic.BaseModel):\n    x: float = pydantic.Field(1.0, ge=0)\nM(x=2)"),
+          ("floor: numba ready to load a kernel (its import, target registry and BLAS check)",
+           "import numpy, pydantic, numba\nfrom numba.core.registry import cpu_target\ncpu_target.target_context.refresh()")]
+
+
 def warm_rows(py: Path, env: dict, cwd: Path, out_dir: Path) -> tuple[float, list[dict]]:
-    """The baseline import and each warm command's median time and ratio to it."""
+    """The baseline import and each warm command's median time and ratio to it, the floors first."""
     base, _ = timed([str(py), "-c", "import numpy, pydantic"], env, cwd, runs=5)
     rows = []
+    for name, code in FLOORS:
+        s, rc = timed([str(py), "-c", code], env, cwd, runs=5)
+        rows.append({"what": name, "s": round(s, 3), "ratio": round(s / base, 2), "target_ratio": None, "exit": rc})
     done = out_dir / "figures.json"
 
     def figures_done() -> None:  # the background drawer of a run: finished before the next run
