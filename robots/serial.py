@@ -81,38 +81,6 @@ def _mat3(P, b, like):
 
 
 @nb.njit(cache=True)
-def _vec3(P, b, like):
-    v = np.zeros(3, dtype=like.dtype)
-    for i in range(3):
-        v[i] = P[b + i]
-    return v
-
-
-@nb.njit(cache=True)
-def _translation(P, b, n, like):
-    """t = t_fixed + l u of the block whose t_fixed starts at b (u at b + 3, index at b + 6)."""
-    t = np.zeros(3, dtype=like.dtype)
-    k = int(P[b + 6])
-    length = P[10 * n + k] if k >= 0 else 0.0
-    for i in range(3):
-        t[i] = P[b + i] + length * P[b + 3 + i]
-    return t
-
-
-@nb.njit(cache=True)
-def _mm(A, B):
-    """A B for 3 x 3 matrices of one dtype."""
-    C = np.zeros((3, 3), dtype=A.dtype)
-    for i in range(3):
-        for j in range(3):
-            s = A[i, 0] * B[0, j]
-            for k in range(1, 3):
-                s += A[i, k] * B[k, j]
-            C[i, j] = s
-    return C
-
-
-@nb.njit(cache=True)
 def _mtm(A, B):
     """A^T B for 3 x 3 matrices of one dtype."""
     C = np.zeros((3, 3), dtype=A.dtype)
@@ -151,30 +119,6 @@ def _cross(a, b):
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
     return out
-
-
-@nb.njit(cache=True)
-def _dot3(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@nb.njit(cache=True)
-def _axis_rotation(a, th, like):
-    """Rot(a, theta) = cos I + sin [a]x + (1 - cos) a a^T, for real or complex theta (the dtype
-    of ``like``); a (3,) real, unit."""
-    c, s = K.cos_(th), K.sin_(th)
-    R = np.zeros((3, 3), dtype=like.dtype)
-    for i in range(3):
-        for j in range(3):
-            R[i, j] = (1.0 - c) * a[i] * a[j]
-        R[i, i] += c
-    R[0, 1] -= s * a[2]
-    R[0, 2] += s * a[1]
-    R[1, 0] += s * a[2]
-    R[1, 2] -= s * a[0]
-    R[2, 0] -= s * a[1]
-    R[2, 1] += s * a[0]
-    return R
 
 
 @nb.njit(cache=True)
