@@ -339,12 +339,28 @@ def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
     its compiled chain's tick at 1 kHz with the example's gains; a cold cache compiles that tick
     first, 25-40 s here): the page draws it with its visual meshes (viser's URDF support), its
     pose task's frame where the drawn x puts it and the desired pose as a second frame, and the
-    3D view changes as the arm moves."""
+    3D view changes as the arm moves. The experiment is stopped however the test ends, so that
+    a failure here does not hold the simulated device for the tests after it."""
     import scenarios
 
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch3-panda-pose.toml"
     base = scenarios.load(str(path))
-    eid = start_rest(server, base.model_dump(mode="json"), duration_s=600.0, rate_hz=1000.0)  # stopped below
+    c = server.client
+    r = c.post("/api/experiments", json={"scenario": base.model_dump(mode="json"), "mode": "realtime",
+                                         "duration_s": 600.0, "rate_hz": 1000.0})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    try:
+        # the built-in scenarios' units are precompiled, this example's are not: on a cold cache
+        # the start waits while the worker compiles its realtime loop (1-3 min on a loaded host)
+        assert c.post(f"/api/experiments/{eid}/start", timeout=600).status_code == 200
+        _the_panda_is_drawn(server, browser, eid)
+    finally:
+        c.post(f"/api/experiments/{eid}/stop")
+    assert wait_status(c, eid)["status"] == "stopped"
+
+
+def _the_panda_is_drawn(server, browser, eid):
     before = {v["client"] for v in views(server)}
     page = open_page(browser, server)
     name = my_view(server, before)
@@ -365,9 +381,6 @@ def test_a_panda_is_drawn_with_its_meshes_and_moves(server, browser):
 
     wait_view_changed(page, a, "the 3D view to change while the Panda moves")
     save_screenshot(page, "dashboard-panda.png")
-    c = server.client
-    c.post(f"/api/experiments/{eid}/stop")
-    assert wait_status(c, eid)["status"] == "stopped"
     page.close()
 
 
