@@ -140,6 +140,39 @@ def min_jerk(waypoints: Sequence[Sequence[float]] | Sequence[np.ndarray], times:
     return PiecewisePolynomial(T, coeffs, "minimum-jerk through waypoints")
 
 
+def move_to(start: np.ndarray, t0: float, target: Sequence[float] | np.ndarray, duration: float) -> PiecewisePolynomial:
+    """A move from a reference's state at t0 [s] to ``target`` (m,), at rest ``duration`` [s]
+    later, and held there: the degree-7 polynomial in tau = t - t0 whose value and first three
+    derivatives equal ``start`` (4, m) (x_d, its velocity, acceleration and jerk at t0, as a
+    trajectory returns them) at tau = 0 and (target, 0, 0, 0) at tau = duration. So a new target
+    taken mid-move (a dragged handle) leaves x_d and its derivatives continuous up to the
+    third, which the laws of Chapters 3-6 use (r_a-dot takes d3x_d/dt3)."""
+    s = np.asarray(start, float)
+    x1 = np.asarray(target, float)
+    T = float(duration)
+    if s.ndim != 2 or s.shape[0] != 4 or x1.shape != (s.shape[1],):
+        raise TrajectoryError(f"move_to needs a start (4, m) and a target (m,), got {s.shape} and {x1.shape}")
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(x1)) and np.isfinite(T) and T > 0):
+        raise TrajectoryError("move_to needs a finite start and target and a duration > 0")
+    c = np.zeros((8, s.shape[1]))  # powers 0..7 of tau
+    c[0], c[1], c[2], c[3] = s[0], s[1], s[2] / 2.0, s[3] / 6.0
+    # the end conditions on the powers 4..7: d^r/dtau^r of sum_k c_k tau^k at T, r = 0..3
+    k = range(4, 8)
+    A = np.array([[_falling(kk, r) * T ** (kk - r) for kk in k] for r in range(4)])
+    head = np.array([[_falling(kk, r) * T ** (kk - r) if kk >= r else 0.0 for kk in range(4)] for r in range(4)])
+    rhs = np.vstack([x1, np.zeros((3, len(x1)))]) - head @ c[:4]
+    c[4:] = np.linalg.solve(A, rhs)
+    return PiecewisePolynomial([t0, t0 + T], c[::-1][None], f"a move to {np.round(x1, 4).tolist()} in {T:g} s")
+
+
+def _falling(k: int, r: int) -> float:
+    """k (k - 1) ... (k - r + 1): the factor of d^r/dtau^r tau^k = falling(k, r) tau^(k - r)."""
+    out = 1.0
+    for i in range(r):
+        out *= k - i
+    return out
+
+
 def read_numeric_csv(path: str | Path, what: str, error: type[ValueError] = ValueError) -> np.ndarray:
     """The rows after the header of a CSV of numbers (``#`` lines skipped), as a 2-D array.
 

@@ -381,7 +381,50 @@ def _the_panda_is_drawn(server, browser, eid):
 
     wait_view_changed(page, a, "the 3D view to change while the Panda moves")
     save_screenshot(page, "dashboard-panda.png")
+    _the_panda_follows_the_operators_target(server, page, name, eid)
     page.close()
+
+
+def _the_panda_follows_the_operators_target(server, page, name, eid):
+    """The pose task's operator handle is a 6-DOF gizmo riding on the desired pose. Dragged 4 cm
+    down its z arrow, it sends the pose it shows as the arm's target: the reference moves there
+    (0.5 s) and holds it, and the hand settles on it. Then a target turned 0.2 rad about the
+    home frame's z, sent over REST as the same client, turns the hand (position and rotation
+    vector within 2 mm / 2 mrad of the target from 1.5 s of the loop's time after each command on)."""
+    c = server.client
+    wait_for(lambda: view_of(server, name)["operator"], what="the operator's handle")
+    v = view_of(server, name)
+    assert v["operator_turns"] is True  # a pose task: the handle turns as well as moves
+    # it rides on the desired pose: where the desired frame is drawn (both refreshed at 5 Hz or more)
+    assert np.linalg.norm(np.subtract(v["operator"], v["frames"]["desired_frame"][:3])) < 0.01, v
+    z0 = v["operator"][2]
+    # its z arrow is the hand's z, which points down at home: 4 cm along it is 4 cm down
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, 0.04,
+                       lambda n: view_of(server, n)["operator_target"] is not None,
+                       turn=lambda n: view_of(server, n)["operator_wxyz"], steps=4)  # a meshed page: 1 s a move here
+    targets = [np.array(view_of(server, name)["operator_target"])]
+    assert len(targets[0]) == 6 and targets[0][2] < z0 - 0.01, (z0, targets[0])  # it went down
+    after_drag = recorded(server, eid, "t")["t"][-1]
+    nxt = targets[0] + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2])
+    for i, t_cmd in enumerate([after_drag, None]):
+        if t_cmd is None:  # the turn, over REST, as the page's client (it holds the lease)
+            r = c.post(f"/api/experiments/{eid}/operator", json={"target": nxt.tolist()},
+                       headers={"X-Teletune-Client": name})
+            assert r.status_code == 200, r.text
+            targets.append(nxt)
+            t_cmd = recorded(server, eid, "t")["t"][-1]
+        wait_recorded(server, eid, t_cmd + 2.0, what="2 s of the loop after the target")
+        # the last target the page sent may land up to a throttle period after the first
+        target = np.array(view_of(server, name)["operator_target"]) if i == 0 else targets[-1]
+        d = recorded(server, eid, "x,xd", t0=t_cmd + 1.5)
+        x = np.c_[[d[f"x.{j}"] for j in range(6)]].T
+        xd = np.c_[[d[f"xd.{j}"] for j in range(6)]].T
+        np.testing.assert_allclose(xd, np.broadcast_to(target, xd.shape), atol=1e-9)  # the reference holds it
+        err = np.abs(x - target).max(axis=0)
+        print(f"target {i}: |x - target| per coordinate {np.round(err, 5)} [m, rad]")
+        assert err.max() < 2e-3, err
+    assert c.post(f"/api/experiments/{eid}/operator", json={"target": [0.0, 0.0, 0.5, 0.0, 0.0, 3.0]},
+                  headers={"X-Teletune-Client": name}).json()["detail"]["message"].endswith("at most 2.5 rad is allowed")
 
 
 def test_a_slider_reaches_the_worker_and_the_recorded_torque(server, browser):
@@ -490,10 +533,12 @@ def test_start_pause_resume_stop_and_estop_from_the_page(server, browser):
     page.close()
 
 
-def _gizmo_drag(page, server, name, where, axis, dist, moved):
+def _gizmo_drag(page, server, name, where, axis, dist, moved, turn=None, steps=15):
     """Drag a transform gizmo by its ``axis`` arrow over ``dist`` [m]; ``where(name)`` gives its
     scene position in the page's view ``name``, ``moved(name)`` tells when the server has seen
-    the drag. Returns the view's name (a new one if the page had to be reloaded).
+    the drag, ``turn(name)`` its orientation (w, x, y, z) when it turns (its arrows are its own
+    axes then), in ``steps`` pointer moves. Returns the view's name (a new one if the page had to
+    be reloaded).
 
     The arrow is found by projecting it onto the screen from the browser's camera; the pointer
     comes to rest over it before the button goes down. A grab that misses (the camera's last
@@ -513,10 +558,16 @@ def _gizmo_drag(page, server, name, where, axis, dist, moved):
             page.get_by_role("button", name="Start").wait_for(timeout=30000)
             name = my_view(server, before)
             wait_for(lambda: where(name) is not None and view_of(server, name)["camera"], what="the reloaded page's gizmo")
-        for along in (0.08, 0.06, 0.1):
+        # a turning gizmo's rotation arcs meet its arrows where they start (0.08 of 0.12 here):
+        # it is grabbed near the arrow's head instead
+        for along in ((0.08, 0.06, 0.1) if turn is None else (0.105, 0.11, 0.1)):
             cam = view_of(server, name)["camera"]
+            if turn is not None:
+                import viser.transforms as tf
+
+                e = tf.SO3(np.asarray(turn(name), float)).as_matrix()[:, axis]
             grab = np.asarray(where(name)) + along * e  # on the arrow (it points along +axis)
-            drag(page, project(cam, grab), project(cam, grab + dist * e), settle=0.15)
+            drag(page, project(cam, grab), project(cam, grab + dist * e), steps=steps, settle=0.15)
             deadline = time.monotonic() + 3.0
             while time.monotonic() < deadline:
                 if moved(name):

@@ -100,6 +100,23 @@ def test_a_pose_task_is_drawn_as_the_frame_the_model_computes():
     np.testing.assert_allclose(tf.SO3(wxyz).as_matrix(), r.R0 @ pin.exp3(turn), atol=1e-12)
 
 
+def test_the_operator_handle_of_a_pose_task_reads_back_as_the_pose_it_shows():
+    """The 6-DOF handle's frame (position, wxyz) is read as the pose task's x = [p; phi]: the
+    inverse of the drawing, at seeded random poses up to 2.4 rad from home (and on a placed
+    arm: a planar arm's (X, Y) through its display transform)."""
+    r = get_robot("panda", pose=True)
+    v = ArmView(r, offset=(0.1, -0.2, 0.0))
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        x = np.concatenate([rng.uniform(-0.5, 0.5, 3), rng.uniform(0.0, 2.4) * axis / np.linalg.norm(axis)])
+        pos, wxyz = v.pose_to_scene(x)
+        np.testing.assert_allclose(v.scene_to_pose(pos, wxyz), x, atol=1e-9)
+    planar = ArmView(get_robot("planar_rrr"), offset=(0.25, 0.0, 0.0))
+    assert not planar.has_pose and not planar.joint_space and planar.plane_axes().count(True) == 2
+    np.testing.assert_allclose(planar.scene_to_task(planar.task_to_scene(np.array([0.1, 0.2]))), [0.1, 0.2], atol=1e-12)
+
+
 def test_a_planar_slave_and_an_omni_2dof_master_move_the_same_way_on_screen():
     """Chapter 8 maps the master's (Y, Z) onto the slave's (x, y) with R = I: both task planes
     are drawn as the scene's x-z plane, with the same orientation."""

@@ -1039,10 +1039,64 @@ def test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law(scenario):
         for k in range(2000):
             if k == 1000:
                 exp.command({"type": "gains", "values": NEW_GAIN.get(scenario, {"alpha": 5.0})}, 1.0)
+            if k == 1500:  # the operator's target: a move from the reference as it is
+                exp.command({"type": "operator_target", "target": list(exp.traj(exp.t_law)[0] + 0.002)}, 1.5)
             rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
         recs.append(np.array(rows))
     scale = np.abs(recs[1]).max(axis=0) + 1e-12
     assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
+
+
+def test_an_operator_target_moves_a_single_arm_smoothly_and_holds_it():
+    """ch3-emk (the planar RRR, its tip's (X, Y)) ticked in this process: an operator target 3 cm
+    from the reference takes the reference there along a move whose x_d and first three
+    derivatives are continuous where it starts (the jump of x_d at the command's tick is one
+    tick's worth of its speed), that ends at rest on the target after 0.5 s, and the arm's tip
+    settles on it. Bad targets are refused naming the value and what is allowed; the move
+    they would have replaced goes on."""
+    from controllers.trajectories import move_to
+    from server.realtime.experiment import ExperimentSpec, build
+
+    exp = build(ExperimentSpec(scenario="ch3-emk", overrides=["gains.Kr=0.8"]))
+    L = exp.layout
+    xs, xds = L.slice("x"), L.slice("xd")
+    rows = []
+    k_cmd, target = 1000, None
+    for k in range(4000):
+        if k == k_cmd:
+            ref = exp.traj(exp.t_law)
+            target = ref[0] + np.array([0.03, -0.02])
+            exp.command({"type": "operator_target", "target": list(target)}, 1.0)
+            moved = exp.traj
+            for bad, match in (([0.1], r"target must be 2 finite numbers \(task coordinates \[m\]\), got \[0.1\]"),
+                               ([0.1, float("inf")], "finite")):
+                with pytest.raises(msg.CommandError, match=match):
+                    exp.operator_target(np.array(bad))
+            assert exp.traj is moved  # nothing changed
+        rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
+    r = np.array(rows)
+    t, x, xd = r[:, L.index("t")], r[:, xs], r[:, xds]
+    t_cmd = t[k_cmd - 1]
+    assert abs(exp.traj.R[3] - t_cmd) < 1e-12 and abs(exp.traj.R[4] - t_cmd - 0.5) < 1e-12  # the move's breaks
+    # continuity: the step of x_d at the command's tick is one tick of the old speed
+    v_old = (xd[k_cmd - 1] - xd[k_cmd - 2]) / 1e-3
+    np.testing.assert_allclose(xd[k_cmd] - xd[k_cmd - 1], v_old * 1e-3, atol=1e-9)
+    # the move's derivatives at its start are the old reference's (checked on the polynomial)
+    old = build(ExperimentSpec(scenario="ch3-emk")).traj(t_cmd)
+    mv = move_to(old, t_cmd, target, 0.5)
+    np.testing.assert_allclose(mv(t_cmd + 1e-9), old, atol=1e-5 * (1 + np.abs(old).max()))
+    np.testing.assert_allclose(mv(t_cmd + 0.5 - 1e-9)[1:], 0.0, atol=1e-6)
+    after = t >= t_cmd + 0.5
+    np.testing.assert_allclose(xd[after], np.broadcast_to(target, xd[after].shape), atol=1e-12)  # held
+    err = np.linalg.norm(x - target, axis=1)
+    print(f"tip to target [m]: {err[k_cmd]:.4f} at the command, {err[t >= t_cmd + 2.0].max():.2e} from 2 s after it")
+    assert err[k_cmd] > 0.03 and err[t >= t_cmd + 2.0].max() < 1e-3
+    # joint PD follows the joints: its target is n joint angles, within the joint limits
+    pd = build(ExperimentSpec(scenario=PD_SCENARIO))
+    with pytest.raises(msg.CommandError, match=r"target\.2 = 9\.0 rad is outside joint 2's limits \[-?\d"):
+        pd.operator_target(np.array([0.0, 0.5, 9.0]))
+    pd.operator_target(np.array([0.1, 0.5, 0.4]))
+    np.testing.assert_allclose(pd.traj(10.0)[0], [0.1, 0.5, 0.4], atol=1e-12)
 
 
 def _lockstep(scenario, ticks, rate=1000.0, sets=()):

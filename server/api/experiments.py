@@ -147,7 +147,9 @@ def put_walls(eid: str, lab: LabDep, body: Annotated[dict[str, Any], Body(
 @router.post("/api/experiments/{eid}/operator", operation_id="operator", response_model=m.OperatorApplied,
              response_model_exclude_unset=True)
 def operator(eid: str, req: OperatorRequest, lab: LabDep, client: Client = ANONYMOUS) -> dict[str, Any]:
-    """Move the operator's set point (the master's task frame) of a teleoperation."""
+    """Move the operator's set point: a teleoperation's virtual-coupling target (the master's
+    task frame), or a single arm's task target, which the reference then moves to smoothly
+    (in 0.5 s or more: at most 0.25 m/s and 0.5 rad/s on average) and holds."""
     return lab.operator(eid_of(eid), req.target, client)
 
 

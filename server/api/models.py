@@ -87,7 +87,9 @@ class ClientView(Out):
     read_only: bool
     sliders: list[str]
     camera: Camera
-    operator: list[float] | None
+    operator: list[float] | None = Field(description="[m] the operator's handle, in the scene")
+    operator_wxyz: list[float] | None = Field(description="the operator's handle's orientation (w, x, y, z)")
+    operator_turns: bool = Field(description="whether the handle turns (a pose task's 6-DOF target)")
     walls: dict[str, list[float]]
     meshes: dict[str, int] = Field(description="per arm drawn with its visual meshes, how many mesh nodes")
     frames: dict[str, list[float]] = Field(
@@ -213,7 +215,7 @@ class WallsApplied(Walls):
 
 
 class OperatorApplied(Out):
-    target: list[float] = Field(description="[m] the coupling's set point")
+    target: list[float] = Field(description="the coupling's set point [m] or the arm's task target")
     applied_tick: int | None
 
 

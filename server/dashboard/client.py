@@ -154,7 +154,7 @@ class ClientView(Controls, Replaying, Drawing):
         with gui.add_folder("View"):
             self.overlay_cb = gui.add_checkbox("Overlay through the mapping", False)
             self.operator_cb = gui.add_checkbox("Operator drag handle", True,
-                                                hint="drag it to move the master through the virtual coupling")
+                                                hint="drag it to move the master through the virtual coupling, or a single arm's target")
         self.overlay_cb.on_update(lambda _: self._rebuild())
         self.operator_cb.on_update(lambda _: self._rebuild())
         self.plots_folder = gui.add_folder("Plots")
@@ -312,11 +312,19 @@ class ClientView(Controls, Replaying, Drawing):
                     "/trace/desired_path", np.zeros((1, 2, 3)), (220, 60, 60), thickness=0.003)
                 self.scene_handles["desired"] = cs.add_point_cloud("/trace/desired", np.zeros((1, 3)), (220, 30, 30),
                                                                    point_size=0.015, point_shape="diamond")
-                if sc.views["arm"].has_pose:  # a pose task: the task frame and the desired pose as axes
+                view = sc.views["arm"]
+                if view.has_pose:  # a pose task: the task frame and the desired pose as axes
                     self.scene_handles["task_frame"] = cs.add_frame("/trace/task_frame", axes_length=0.08,
                                                                     axes_radius=0.003)
                     self.scene_handles["desired_frame"] = cs.add_frame("/trace/desired_frame", axes_length=0.06,
                                                                        axes_radius=0.002, origin_color=(220, 30, 30))
+                if self.operator_cb.value and self.replay is None and not view.joint_space:
+                    # the operator's target: it rides on the desired pose until dragged; a pose
+                    # task's handle turns too (a full 6-DOF gizmo)
+                    g = cs.add_transform_controls("/operator", scale=0.12, disable_rotations=not view.has_pose,
+                                                  active_axes=view.plane_axes(), depth_test=False)
+                    self.scene_handles["operator"] = g
+                    g.on_update(lambda _h: self._operator_moved())
             else:
                 self.scene_handles["f_env"] = cs.add_line_segments("/force/env", np.zeros((1, 2, 3)), (220, 30, 30),
                                                                    thickness=0.006)
@@ -360,6 +368,10 @@ class ClientView(Controls, Replaying, Drawing):
                            "up": [float(v) for v in cam.up_direction], "fov": float(cam.fov)},
                 "operator": None if self.scene_handles.get("operator") is None else
                 [float(v) for v in self.scene_handles["operator"].position],
+                "operator_wxyz": None if self.scene_handles.get("operator") is None else
+                [float(v) for v in self.scene_handles["operator"].wxyz],
+                "operator_turns": bool(self.scene_handles.get("operator") is not None
+                                       and not self.scene_handles["operator"].disable_rotations),
                 "walls": {n: [float(v) for v in h["gizmo"].position] for n, h in self.wall_handles.items()},
                 "meshes": {k.split("/")[0]: h.meshes for k, h in self.scene_handles.items() if k.endswith("/mesh")},
                 "frames": {k: [*map(float, self.scene_handles[k].position), *map(float, self.scene_handles[k].wxyz)]

@@ -209,7 +209,10 @@ class Controls(ViewBase):
             return
         self._operator_grabbed = True
         p = np.asarray(g.position, float)
-        if self.overlay_cb.value and sc.overlay is not None:
+        if sc.kind == "arm":  # a single arm's target: its task's coordinates
+            view = sc.views["arm"]
+            x = view.scene_to_pose(p, np.asarray(g.wxyz, float)) if view.has_pose else view.scene_to_task(p)
+        elif self.overlay_cb.value and sc.overlay is not None:
             xs = sc.views["slave"].scene_to_task(p)
             x = sc.overlay.R.T @ (xs - sc.overlay.off) / sc.overlay.s
         else:

@@ -4,7 +4,7 @@ status line and the stability conditions."""
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -136,6 +136,7 @@ class Drawing(ViewBase):
                     self.scene_handles[key].position = tuple(pos)
                     self.scene_handles[key].wxyz = tuple(wxyz)
             self.scene_handles["desired"].points = pd[None].astype(np.float32)
+            self._target_handle_rides(view, xd, pd)
             self.desired_trace.append(pd)
             if len(self.desired_trace) > 1:
                 tr = np.array(self.desired_trace)
@@ -157,6 +158,25 @@ class Drawing(ViewBase):
                 # it is first dragged; from then on it is the coupling's target and stays put
                 self._operator_moved_at = now
                 g.position = tuple(xm_scene)
+
+    def _target_handle_rides(self, view: Any, xd: np.ndarray, pd: np.ndarray) -> None:
+        """A single arm's target handle rides on the desired pose xd (scene point pd) at 5 Hz, when
+        it has moved by 2 mm or 2 mrad (an update in the middle of a drag would take the handle
+        from the pointer), until it is first dragged; from then on it shows the target."""
+        g = self.scene_handles.get("operator")
+        now = time.monotonic()
+        if g is None or self._operator_grabbed or now - self._operator_moved_at <= 0.2:
+            return
+        if view.has_pose:
+            pos, wxyz = view.pose_to_scene(xd)
+            turned = 2.0 * np.arccos(min(1.0, abs(float(np.dot(g.wxyz, wxyz))))) > 2e-3
+        else:
+            pos, wxyz, turned = pd, None, False
+        if turned or np.linalg.norm(np.asarray(g.position) - pos) > 2e-3:
+            self._operator_moved_at = now
+            g.position = tuple(pos)
+            if wxyz is not None:
+                g.wxyz = tuple(wxyz)
 
     def _draw_plots(self, sc: Scene, win: np.ndarray) -> None:
         if len(win) < 3:

@@ -149,7 +149,8 @@ class Scene:
             overlay = Overlay(views["master"], views["slave"], getattr(built.teleop.law, "mapping", None))
             return cls("teleop", layout, views, pair.n1, pair.master.m, overlay, built.teleop.law, pair, rate,
                        built.teleop.coupling is not None)
-        return cls("arm", layout, {"arm": ArmView(built.robot)}, built.robot.n, built.robot.m, None, built.law,
+        view = ArmView(built.robot, law_space=built.law.ref_space)
+        return cls("arm", layout, {"arm": view}, built.robot.n, built.robot.m, None, built.law,
                    built.robot, rate, False)
 
     def block(self, row: np.ndarray, name: str) -> np.ndarray:

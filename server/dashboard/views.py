@@ -134,8 +134,10 @@ def placement(robot: Any, offset: Array | tuple[float, float, float] = (0.0, 0.0
 class ArmView:
     """One arm in the scene: its skeleton, placement and task frame."""
 
-    def __init__(self, robot: Any, offset: Array | tuple[float, float, float] = (0.0, 0.0, 0.0)):
+    def __init__(self, robot: Any, offset: Array | tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 law_space: str = "task"):
         self.skeleton = Skeleton(robot)
+        self.law_space = law_space  # what the arm's law follows: "task" or "joint" (joint PD)
         self.place = placement(robot, offset)
         self.m = robot.m
 
@@ -145,6 +147,11 @@ class ArmView:
 
     def task_to_scene(self, x: Array) -> Array:
         return self.place(self.skeleton.frame_of_task(x))
+
+    @property
+    def joint_space(self) -> bool:
+        """Whether the arm's law follows its joints (joint PD): no task target to drag."""
+        return self.law_space == "joint"
 
     @property
     def has_pose(self) -> bool:
@@ -161,6 +168,16 @@ class ArmView:
         x = np.asarray(x, float)
         R = self.place.A @ self.skeleton.robot.R0 @ pin.exp3(x[3:6])
         return self.place(x[:3]), np.asarray(tf.SO3.from_matrix(R).wxyz, float)
+
+    def scene_to_pose(self, position: Array, wxyz: Array) -> Array:
+        """The inverse of :meth:`pose_to_scene`: a scene frame (position (3,) [m], orientation
+        (w, x, y, z)) as the pose task's x = [p; phi] (6,), phi = log(R_0^T A^T R_scene) [rad]."""
+        import pinocchio as pin
+        import viser.transforms as tf
+
+        R = self.place.A.T @ tf.SO3(np.asarray(wxyz, float)).as_matrix()
+        phi = pin.log3(self.skeleton.robot.R0.T @ R)
+        return np.concatenate([self.place.inverse(position), np.asarray(phi, float)])
 
     def scene_to_task(self, p: Array) -> Array:
         return self.place.inverse(p)[list(self.skeleton.task_axes)]

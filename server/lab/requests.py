@@ -33,7 +33,7 @@ class ExperimentRequest(pydantic.BaseModel):
 
 class OperatorRequest(pydantic.BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    target: tuple[Finite, ...] = Field(min_length=1, description="the coupling's set point [m], the master's task frame")
+    target: tuple[Finite, ...] = Field(min_length=1, description="a teleoperation: the coupling's set point [m], the master's task frame; a single arm: the task's target (m coordinates: a position [m], and for a pose task the rotation vector [rad] relative to the home orientation), reached along a smooth move")
 
 
 __all__ = ["ANONYMOUS", "EXPERIMENT_ID", "ExperimentRequest", "Finite", "OperatorRequest"]

@@ -1,5 +1,6 @@
 """A single-arm experiment: a law of Chapters 3-6 (or joint PD) tracking its scenario's
-trajectory on a device (the simulated arm or the Omni).
+trajectory on a device (the simulated arm or the Omni), or the operator's target once one is
+set (``operator_target``: the browser's handle, ``POST /api/experiments/{id}/operator``).
 
 The common case, a simulated arm under a compiled law (Chapters 3-6, joint PD), runs as one compiled tick
 (:func:`server.realtime._fast_tick.arm_tick`, tested equal to :meth:`ArmExperiment.tick` running the
@@ -14,14 +15,27 @@ import numpy as np
 
 from scenarios import ArmSetup
 
+from . import messages as msg
 from .devices import Device, SimDevice, open_device
 from .experiment_base import Array, ExperimentBase, diag_sizes
 from .safety import Safety
 from .spec import ExperimentSpec, WorkerConfig
 
+#: The operator's target is reached in this long at least [s], longer for a far one (see
+#: :meth:`ArmExperiment.operator_target`), along a smooth move from the reference as it was.
+TARGET_MOVE_S = 0.5
+#: The speeds a move to a target stays under on average: its position coordinates [m/s] and a
+#: pose task's rotation vector [rad/s] (a degree-7 move from rest peaks at 2.19x its average).
+TARGET_SPEED = 0.25
+TARGET_TURN_RATE = 0.5
+#: A pose task's rotation vector phi = log(R_0^T R) stays within this of the home orientation
+#: [rad] (robots.urdf: its Jacobian grows without bound as |phi| -> pi).
+TARGET_PHI_MAX = 2.5
+
 
 class ArmExperiment(ExperimentBase):
-    """A single-arm law (Chapters 3-6, or joint PD) tracking its scenario's trajectory."""
+    """A single-arm law (Chapters 3-6, or joint PD) tracking its scenario's trajectory, or the
+    operator's target once one is set."""
 
     kind = "arm"
     fast_kernel = "arm_tick"
@@ -87,6 +101,42 @@ class ArmExperiment(ExperimentBase):
 
     def set_gains(self, values: dict[str, Any]) -> None:
         super().set_gains(values)
+        self._argv = None
+
+    def operator_target(self, target: Array) -> None:
+        """From the next tick on, the reference moves from where it is (x_d and its first three
+        derivatives at the last tick's law time) to ``target`` and stays there
+        (:func:`controllers.trajectories.move_to`). ``target`` holds the reference's
+        coordinates: the task's (m,) (a position [m]; a pose task's rotation vector relative to
+        the home orientation [rad] in its last three), or joint PD's joint angles (n,) [rad],
+        within the joint limits. The move takes ``TARGET_MOVE_S``, or longer where its average
+        speed would pass ``TARGET_SPEED`` or ``TARGET_TURN_RATE`` (joint PD: its joints at most
+        ``TARGET_TURN_RATE``). A new target mid-move starts from the move as it is."""
+        from controllers.trajectories import move_to
+
+        joints = getattr(self.law, "ref_space", "task") == "joint"  # joint PD follows the n joints
+        m = self.robot.n if joints else self.robot.m
+        pose = not joints and bool(getattr(self.robot, "pose", False))
+        what = ("joint angles [rad]" if joints else "position [m] and rotation vector [rad]" if pose
+                else "task coordinates [m]")
+        if target.shape != (m,) or not np.all(np.isfinite(target)):
+            raise msg.CommandError(f"target must be {m} finite numbers ({what}), got {target.tolist()}")
+        if joints:
+            lim = self.robot.limits
+            for i, (v, lo, hi) in enumerate(zip(target, lim.q_min, lim.q_max, strict=True)):
+                if not lo <= v <= hi:
+                    raise msg.CommandError(f"target.{i} = {float(v)!r} rad is outside joint {i}'s limits [{lo:.4g}, {hi:.4g}] rad")
+        start = np.asarray(self.traj(self.t_law), float)
+        lin = slice(0, 3) if pose else slice(0, m)
+        speed = TARGET_TURN_RATE if joints else TARGET_SPEED  # joint PD's path is in [rad]
+        T = max(TARGET_MOVE_S, float(np.linalg.norm(target[lin] - start[0, lin])) / speed)
+        if pose:
+            phi = float(np.linalg.norm(target[3:6]))
+            if phi > TARGET_PHI_MAX:
+                raise msg.CommandError(f"target rotation vector {target[3:6].tolist()} is {phi:.3f} rad from the home "
+                                       f"orientation; at most {TARGET_PHI_MAX} rad is allowed")
+            T = max(T, float(np.linalg.norm(target[3:6] - start[0, 3:6])) / TARGET_TURN_RATE)
+        self.traj = move_to(start, self.t_law, target, T)
         self._argv = None
 
     def tick(self, k: int, t: float, dt: float, timing: tuple[float, float, int, int]) -> Array:

@@ -7,7 +7,8 @@ Commands (parent to worker, through the bounded command queue; also the REST bod
 * :class:`Pause`, :class:`Resume`, :class:`Stop`, :class:`ResetFault`;
 * :class:`WallAdd` (a :data:`sim.environment.WallModel`), :class:`WallUpdate` (some of a wall's
   fields), :class:`WallRemove`;
-* :class:`OperatorTarget`: the virtual coupling's set point [m] in the master's task frame.
+* :class:`OperatorTarget`: the virtual coupling's set point [m] in the master's task frame, or a
+  single arm's task target (the reference moves there and holds).
 
 The operator's heartbeat is not a command: it is a time stamp the parent writes into the
 telemetry ring's header (:meth:`server.realtime.telemetry.Ring.beat`), which the loop reads every tick.
