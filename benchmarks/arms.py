@@ -54,6 +54,7 @@ def cases() -> list[tuple[str, object]]:
         ("ch4 adaptive, Panda position", ch4a),
         ("joint PD, Panda", pd),
         ("ch5 robust, UR5 pose", ur5),
+        ("ch6 output feedback, UR5 pose", load("ch6-ur5-ofb")),
         ("ch4 EMK, xArm7 position", load("ch4-xarm7-position")),
         ("ch4 EMK, SO-101 position", load("ch4-so101-position")),
         ("ch8 Omni -> Panda", load("ch8-omni-panda")),
@@ -98,12 +99,15 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="realtime seconds per law (default 5)")
     ap.add_argument("--offline", type=float, default=2.0, help="simulated seconds offline (default 2)")
     ap.add_argument("--baseline", type=float, default=0.2, help="simulated seconds through pinocchio (default 0.2)")
+    ap.add_argument("--only", default="", help="the rows whose label contains this (default: all)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rows = {}
     print(f"{'law, arm':<30} {'offline x real time':>20} {'pinocchio':>10} {'gain':>6} {'rt compute p99':>15} "
           f"{'missed':>7}")
     for label, sc in cases():
+        if args.only not in label:
+            continue
         fast = offline(sc, args.offline, True)
         slow = offline(sc, args.baseline, False)
         rt = realtime(sc, args.seconds)
@@ -112,13 +116,14 @@ def main() -> None:
         slow_s = "n/a" if np.isnan(slow) else f"{slow:.2f}x"
         print(f"{label:<30} {fast:>19.1f}x {slow_s:>10} {gain:>6} {rt['compute_p99_us']:>12.1f} us {rt['missed']:>7d}",
               flush=True)
-    panda = [r for k, r in rows.items() if "Panda" in k]
+    panda = [r for k, r in rows.items() if "Panda" in k and "ch8" not in k]  # the single-arm studies
     worst = max(r["compute_p99_us"] for r in rows.values())
     print(f"target compute p99 < 300 us at 1 kHz for every law: {'met' if worst < 300 else 'NOT met'} "
           f"(worst {worst:.1f} us)")
-    slowest = min(r["offline_x_real_time"] for r in panda)
-    print(f"target offline Panda study >= 20x real time: {'met' if slowest >= 20 else 'NOT met'} "
-          f"(slowest {slowest:.1f}x)")
+    if panda:
+        slowest = min(r["offline_x_real_time"] for r in panda)
+        print(f"target offline single-arm Panda study >= 20x real time: {'met' if slowest >= 20 else 'NOT met'} "
+              f"(slowest {slowest:.1f}x)")
     if args.json:
         print(json.dumps(rows))
 

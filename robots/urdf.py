@@ -83,6 +83,7 @@ class UrdfRobot(Robot):
         up: str = "z",
         phi_dyn: Vector | None = None,
         compiled: bool = True,
+        gravity: Vector | None = None,
     ):
         import pinocchio as pin
 
@@ -108,6 +109,10 @@ class UrdfRobot(Robot):
                                                pin.neutral(self.model))
         if self.model.nq != self.model.nv:
             raise RobotError(f"{path}: only revolute/prismatic joints are supported (nq != nv)")
+        if gravity is not None:  # (3,) [m/s^2] in the world frame: [0, 0, 0] for an arm whose own
+            # controller compensates its weight (the torque commanded is on top of that)
+            g = _finite_vector("gravity", gravity, 3, name or os.path.basename(path))
+            self.model.gravity = pin.Motion(g, np.zeros(3))
         self.data = self.model.createData()
         self.path = path
         self.name = name or f"urdf:{os.path.basename(path)}"
@@ -180,7 +185,7 @@ class UrdfRobot(Robot):
         return np.concatenate([chain, [float(len(self.kin_names))]])
 
     def replace(self, **changes: Any) -> Robot:
-        """A copy with some of fd, regress_friction, limits, the task options or ``phi_dyn`` (the
+        """A copy with some of fd, regress_friction, limits, gravity, the task options or ``phi_dyn`` (the
         bodies' 10 inertial parameters each, pinocchio's order: a plant heavier than its URDF,
         e.g. a batch's ``plant.scale.m_panda_joint7``) changed. The link lengths ``phi_kin``
         are the file's and cannot change."""
@@ -192,6 +197,7 @@ class UrdfRobot(Robot):
             path=self.path, frame=self.frame, axes="".join("xyz"[i] for i in self.axes),
             fd=self.fd, regress_friction=self.regress_friction, limits=self.limits, name=self.name, lock=self.lock,
             home=self._home, pose=self.pose, up=self.up, compiled=self.compiled,
+            gravity=np.array(self.model.gravity.linear),
         )
         kw.update(changes)
         return UrdfRobot(**kw)

@@ -644,3 +644,40 @@ def test_ch5_tracks_the_full_pose_of_a_ur5_with_its_link_lengths_estimated():
     assert np.abs(res.x[:, :3] - res.x[0, :3]).max() > 0.04  # it moved along the path
     cond = b.law.gain_conditions()
     assert cond["5.22"]["holds"] and cond["5.23"]["holds"], cond
+
+
+def test_ch6_tracks_the_full_pose_of_a_gravity_compensated_ur5_from_its_positions_only():
+    """examples/scenarios/ch6-ur5-ofb.toml: the output-feedback law (6.7) with its high-gain
+    observer (6.8)-(6.9) on the UR5's tool pose (m = 6 = n), sampled at 1 kHz, the arm's weight
+    compensated (robot_options gravity = [0, 0, 0]: pinocchio's model and the compiled chain
+    both). The sign matrix D of (6.3) stays the same all along the run; the pose error stays
+    under 3 mm and 2 mrad and ends under 1 mm and 0.1 mrad (ultimately bounded, Theorem 6.2.1);
+    the observer's e_hat tracks e; the torques stay within Sat and the arm moved along the
+    path."""
+    from pathlib import Path
+
+    from controllers.output_feedback import sdu
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch6-ur5-ofb.toml"
+    b = scenarios.build(scenarios.load(str(path)))
+    r = b.robot
+    assert r.name == "ur5" and (r.n, r.m) == (6, 6)
+    np.testing.assert_allclose(r.gravity(b.q0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(b.plant.gravity(b.q0), 0.0, atol=1e-12)  # the plant's weight compensated too
+    assert np.abs(get_robot("ur5", pose=True).gravity(b.q0)).max() > 1.0  # by default the arm has its weight
+    with pytest.raises(ValueError, match=r"ur5: gravity\[2\] = nan is not finite"):
+        get_robot("ur5", gravity=[0.0, 0.0, float("nan")])
+    res = simulate(b.plant, b.law, b.q0, b.qd0, **b.sim_kwargs())
+    e = res.diag["e"]
+    pos, ori = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
+    print(f"pose error: max {pos.max():.2e} m, {ori.max():.2e} rad; end {pos[-1]:.2e} m, {ori[-1]:.2e} rad")
+    assert pos.max() < 3e-3 and ori.max() < 2e-3, (pos.max(), ori.max())
+    assert pos[-1] < 1e-3 and ori[-1] < 1e-4, (pos[-1], ori[-1])
+    d0 = np.diag(sdu(r.jacobian(b.q0) @ np.linalg.inv(r.mass(b.q0)))[1])
+    for q in res.q[:: len(res.q) // 40]:
+        np.testing.assert_array_equal(np.diag(sdu(r.jacobian(q) @ np.linalg.inv(r.mass(q)))[1]), d0)
+    e_hat = res.z[:, :6]
+    late = res.t >= 0.5  # after the observer's transient
+    assert np.abs(e_hat[late] - e[late]).max() < 0.2 * np.abs(e[late]).max() + 1e-5
+    assert np.all(np.abs(res.tau) <= b.law.gains["tau_sat"] + 1e-12)
+    assert np.abs(res.x[:, :3] - res.x[0, :3]).max() > 0.04  # it moved along the path
