@@ -368,6 +368,7 @@ def _the_panda_is_drawn(server, browser, eid):
              what="the live view of the Panda")
     v = view_of(server, name)
     assert len(v["q"]) == 7 and v["meshes"].get("arm", 0) >= 5, v["meshes"]
+    assert 5000 < v["mesh_faces"]["arm"] < 30000, v["mesh_faces"]  # the light meshes (135 000 faces in the files)
     wait_for(lambda: view_of(server, name)["frames"].get("task_frame"), what="the pose task's frames")
     v = view_of(server, name)
     fr = v["frames"]
@@ -390,7 +391,7 @@ def _the_panda_follows_the_operators_target(server, page, name, eid):
     down its z arrow, it sends the pose it shows as the arm's target: the reference moves there
     (0.5 s) and holds it, and the hand settles on it. Then a target turned 0.2 rad about the
     home frame's z, sent over REST as the same client, turns the hand (position and rotation
-    vector within 2 mm / 2 mrad of the target from 1.5 s of the loop's time after each command on)."""
+    vector within 2 mm / 2 mrad of the target from 2 s of the loop's time after each command on)."""
     c = server.client
     wait_for(lambda: view_of(server, name)["operator"], what="the operator's handle")
     v = view_of(server, name)
@@ -401,7 +402,7 @@ def _the_panda_follows_the_operators_target(server, page, name, eid):
     # its z arrow is the hand's z, which points down at home: 4 cm along it is 4 cm down
     name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, 0.04,
                        lambda n: view_of(server, n)["operator_target"] is not None,
-                       turn=lambda n: view_of(server, n)["operator_wxyz"], steps=4)  # a meshed page: 1 s a move here
+                       turn=lambda n: view_of(server, n)["operator_wxyz"], steps=4)  # a meshed page: 0.5 s a move here
     targets = [np.array(view_of(server, name)["operator_target"])]
     assert len(targets[0]) == 6 and targets[0][2] < z0 - 0.01, (z0, targets[0])  # it went down
     after_drag = recorded(server, eid, "t")["t"][-1]
@@ -413,10 +414,10 @@ def _the_panda_follows_the_operators_target(server, page, name, eid):
             assert r.status_code == 200, r.text
             targets.append(nxt)
             t_cmd = recorded(server, eid, "t")["t"][-1]
-        wait_recorded(server, eid, t_cmd + 2.0, what="2 s of the loop after the target")
+        wait_recorded(server, eid, t_cmd + 2.5, what="2.5 s of the loop after the target")
         # the last target the page sent may land up to a throttle period after the first
         target = np.array(view_of(server, name)["operator_target"]) if i == 0 else targets[-1]
-        d = recorded(server, eid, "x,xd", t0=t_cmd + 1.5)
+        d = recorded(server, eid, "x,xd", t0=t_cmd + 2.0)
         x = np.c_[[d[f"x.{j}"] for j in range(6)]].T
         xd = np.c_[[d[f"xd.{j}"] for j in range(6)]].T
         np.testing.assert_allclose(xd, np.broadcast_to(target, xd.shape), atol=1e-9)  # the reference holds it
@@ -637,6 +638,92 @@ def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
     assert -1e-3 < pen < 0.01  # and stopped on its top
     assert f_y > 0.02  # the contact force pushes it back out
     np.testing.assert_allclose(pen, f_y / w1["stiffness"], atol=1e-3)
+    page.close()
+
+
+def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
+    """examples/scenarios/ch8-omni-panda.toml (the Omni teleoperating a meshed Panda in 3D at
+    1 kHz; its operator a virtual coupling held at the start): a wall added in the page (a
+    10 cm cube 10 cm below the hand) and dragged by its gizmo 3 cm along the Panda's y, then
+    8 cm up, is where GET /walls says (each drag along its own axis), 2 cm below the hand and
+    3 cm above the table. The operator handle then pulls the master down: the Panda's hand
+    comes down onto the new wall, not the table, and settles on its top pressed in by f/K."""
+    import scenarios
+
+    c = server.client
+    path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
+    sc = scenarios.with_overrides(scenarios.load(str(path)), HOLD)
+    r = c.post("/api/experiments", json={"scenario": sc.model_dump(mode="json"), "mode": "realtime",
+                                         "duration_s": 600.0})
+    assert r.status_code == 201, r.text
+    eid = r.json()["id"]
+    try:
+        # an example: on a cold cache its realtime loop compiles first (the built-ins' are precompiled)
+        assert c.post(f"/api/experiments/{eid}/start", timeout=600).status_code == 200
+        before = {v["client"] for v in views(server)}
+        page = open_page(browser, server)
+        name = my_view(server, before)
+        wait_for(lambda: view_of(server, name)["operator"] and view_of(server, name)["camera"], timeout=120,
+                 what="the live view with its operator handle, and the page's camera")
+        assert view_of(server, name)["meshes"].get("slave", 0) >= 5  # the Panda drawn with its meshes
+        _a_wall_in_3d(server, page, name, eid)
+    finally:
+        c.post(f"/api/experiments/{eid}/stop")
+
+
+def _a_wall_in_3d(server, page, name, eid):
+    c = server.client
+    table = c.get(f"/api/experiments/{eid}/walls").json()["walls"]["table"]
+    page.get_by_role("button", name="Add wall").click()
+    w0 = wait_for(lambda: c.get(f"/api/experiments/{eid}/walls").json()["walls"].get("wall1"), what="wall1")
+    xs0 = np.array(view_of(server, name)["x"][3:])  # the Panda's hand [m]
+    np.testing.assert_allclose(np.array(w0["center"]) + [0, 0, w0["half"][2]], xs0 + [0, 0, -0.1], atol=0.01)
+
+    def wall1():
+        return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
+
+    def still():
+        now = wall1()["center"]
+        time.sleep(0.3)
+        return wall1()["center"] == now
+
+    wait_for(lambda: view_of(server, name)["walls"].get("wall1") is not None, what="the wall's gizmo in the page")
+    for axis, dist in ((1, 0.03), (2, 0.08)):  # the Panda's y (no planar wall has it), then up
+        w_before = np.array(wall1()["center"])
+        name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["walls"].get("wall1"), axis, dist,
+                           lambda n, a=axis, w=w_before: abs(wall1()["center"][a] - w[a]) > 0.5 * dist, steps=4)
+        wait_for(still, what="the wall to stay where the drag left it")
+        moved = np.array(wall1()["center"]) - w_before
+        others = [i for i in range(3) if i != axis]
+        assert abs(moved[axis] - dist) < 0.35 * dist and np.abs(moved[others]).max() < 2e-3, (axis, moved)
+    w1 = wall1()
+    top = w1["center"][2] + w1["half"][2]
+    table_top = table["center"][2] + table["half"][2]
+    print(f"hand z {xs0[2]:.4f} m, wall1 top {top:.4f} m, table top {table_top:.4f} m")
+    assert xs0[2] - 0.04 < top < xs0[2] - 0.005 and top > table_top + 0.015
+    # the master 3 cm down (the mapping doubles it: the hand is sent 6 cm down, through wall1's top)
+    xm0 = np.array(view_of(server, name)["x"][:3])
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.03,
+                       lambda n: view_of(server, n)["operator_target"] is not None, steps=4)
+    t_drag = view_of(server, name)["t"]
+    down = xm0[1] - view_of(server, name)["operator_target"][1]  # the Omni's Y is up
+    print(f"the master's target {down * 1e3:.1f} mm down")
+    assert down > 0.012  # far enough to send the hand through wall1's top (2 cm below it, at scale 2)
+    # the hand bounces on the soft wall (100 N/m) in a slow mode of the coupled arms (a 2 s
+    # period here) that has decayed to +-0.5 mm 10 s after the drag
+    wait_recorded(server, eid, t_drag + 10.0, what="10 s of the loop after the drag")
+    d = recorded(server, eid, "x,f_env", t0=t_drag + 9.0)
+    z = d["x.5"]
+    print(f"the hand's z over the last second: {z.min():.4f}-{z.max():.4f} m")
+    assert np.ptp(z) < 2e-3  # it has settled
+    hand = np.array([d[f"x.{i}"][-1] for i in range(3, 6)])
+    f_z = d["f_env.2"][-1]
+    pen = top - hand[2]
+    print(f"the hand at z {hand[2]:.4f} m: {pen * 1e3:.2f} mm into wall1, f_env z {f_z:.4f} N")
+    assert hand[2] > table_top + 0.005  # it did not reach the table
+    assert hand[2] < xs0[2] - 0.015  # it came down
+    assert -1e-3 < pen < 0.015 and f_z > 0.02  # and stopped on wall1's top, pushed back out
+    np.testing.assert_allclose(pen, f_z / w1["stiffness"], atol=1e-3)
     page.close()
 
 

@@ -75,6 +75,33 @@ def test_a_shipped_arm_is_drawn_with_its_meshes_where_its_model_puts_its_links(n
         server.stop()
 
 
+@pytest.mark.parametrize("name", ["panda", "ur5", "so101"])
+def test_the_light_meshes_have_fewer_faces_in_the_same_place_and_colours(name):
+    """The dashboard's default meshes (server/dashboard/meshes.py, "light"): every mesh of more
+    than LIGHT_ABOVE faces decimated, so the arm has at most a third of its faces (the Panda a
+    sixth: measured 22 600 of 135 000; the SO-101's CAD meshes keep more, 120 000 of 399 000);
+    each mesh keeps its place (bounding box within 3 mm, its extent within 5 %), and its
+    material's main colour."""
+    from server.dashboard import meshes
+
+    path = str(get_robot(name).urdf_path)
+    full, light = meshes.faces(path, False), meshes.faces(path, True)
+    print(f"{name}: {full} faces, light {light}")
+    assert light < full / 3 and (name != "panda" or light < full / 5)
+    fu, lu = meshes._urdf(path, False)[0].scene.geometry, meshes._urdf(path, True)[0].scene.geometry
+    assert set(fu) == set(lu)
+    for k, g in fu.items():
+        h = lu[k]
+        if len(g.faces) <= meshes.LIGHT_ABOVE:
+            np.testing.assert_array_equal(h.faces, g.faces)  # kept as it is
+            continue
+        assert len(h.faces) < 0.6 * len(g.faces), k
+        np.testing.assert_allclose(h.bounds, g.bounds, atol=3e-3 + 0.05 * np.ptp(g.bounds, axis=0).max(), err_msg=k)
+        mat = getattr(g.visual, "material", None)
+        want = mat.main_color if mat is not None else g.visual.main_color
+        np.testing.assert_array_equal(h.visual.main_color, want, err_msg=k)
+
+
 def test_a_pose_task_is_drawn_as_the_frame_the_model_computes():
     """A pose task's x = [p; phi] becomes a scene frame at the task frame's placement: at seeded
     random states the frame of fk(q) is pinocchio's placement of panda_hand_tcp (position and

@@ -92,6 +92,7 @@ class ClientView(Out):
     operator_turns: bool = Field(description="whether the handle turns (a pose task's 6-DOF target)")
     walls: dict[str, list[float]]
     meshes: dict[str, int] = Field(description="per arm drawn with its visual meshes, how many mesh nodes")
+    mesh_faces: dict[str, int] = Field(description="per arm drawn with its visual meshes, how many faces they have")
     frames: dict[str, list[float]] = Field(
         description="a pose task's drawn frames (task_frame, desired_frame): position [m] and (w, x, y, z)")
 

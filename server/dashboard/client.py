@@ -153,10 +153,14 @@ class ClientView(Controls, Replaying, Drawing):
             h.on_update(lambda _: self._wall_fields())
         with gui.add_folder("View"):
             self.overlay_cb = gui.add_checkbox("Overlay through the mapping", False)
+            self.full_meshes_cb = gui.add_checkbox("Full-detail meshes", False,
+                                                   hint="a URDF arm's meshes as their files give them; unticked, a "
+                                                        "tenth of the faces (for a browser without a GPU)")
             self.operator_cb = gui.add_checkbox("Operator drag handle", True,
                                                 hint="drag it to move the master through the virtual coupling, or a single arm's target")
         self.overlay_cb.on_update(lambda _: self._rebuild())
         self.operator_cb.on_update(lambda _: self._rebuild())
+        self.full_meshes_cb.on_update(lambda _: self._rebuild())
         self.plots_folder = gui.add_folder("Plots")
         with gui.add_folder("Replay", expand_by_default=False):
             self.replay_dd = gui.add_dropdown("Finished experiment", ["(none)"])
@@ -349,7 +353,8 @@ class ClientView(Controls, Replaying, Drawing):
         if not has_meshes(robot):
             return
         try:
-            self.scene_handles[f"{name}/mesh"] = MeshArm(self.client, robot, view.place, name)
+            self.scene_handles[f"{name}/mesh"] = MeshArm(self.client, robot, view.place, name,
+                                                         light=not self.full_meshes_cb.value)
         except Exception as exc:  # a missing or unreadable mesh file: the arm is drawn as primitives
             log.warning("the meshes of %s (%s) could not be drawn: %s: %s", robot.name, robot.urdf_path,
                         type(exc).__name__, exc)
@@ -374,6 +379,7 @@ class ClientView(Controls, Replaying, Drawing):
                                        and not self.scene_handles["operator"].disable_rotations),
                 "walls": {n: [float(v) for v in h["gizmo"].position] for n, h in self.wall_handles.items()},
                 "meshes": {k.split("/")[0]: h.meshes for k, h in self.scene_handles.items() if k.endswith("/mesh")},
+                "mesh_faces": {k.split("/")[0]: h.faces for k, h in self.scene_handles.items() if k.endswith("/mesh")},
                 "frames": {k: [*map(float, self.scene_handles[k].position), *map(float, self.scene_handles[k].wxyz)]
                            for k in ("task_frame", "desired_frame") if k in self.scene_handles}}
 

@@ -14,6 +14,13 @@ client's pose from mixing with another's while its transforms are read.
 
 The arm's joint angles are the model's (:class:`robots.urdf.UrdfRobot`); the joints the model
 locks (the Panda's fingers, the SO-101's gripper) are drawn at 0, where the model holds them.
+
+Two levels of detail. ``light`` (the default) draws every mesh of more than ``LIGHT_ABOVE``
+faces with a tenth of them (quadric decimation, ``fast-simplification`` through trimesh), each
+in its material's main colour: the Panda's 135 000 faces become about 16 000. A browser
+without a GPU (software WebGL) draws the full Panda at about one frame a second here, which
+makes a drag of a handle lag by a second a step. ``full`` draws the files as they are (the
+panel's "Full-detail meshes" box). Where ``fast-simplification`` is missing, both are full.
 """
 
 from __future__ import annotations
@@ -27,8 +34,10 @@ import numpy as np
 Array = np.ndarray
 
 _LOCK = threading.Lock()
-_URDFS: dict[str, Any] = {}
-_LOCKS: dict[str, threading.Lock] = {}
+_URDFS: dict[tuple[str, bool], Any] = {}
+_LOCKS: dict[tuple[str, bool], threading.Lock] = {}
+#: the light meshes keep a mesh of up to this many faces as it is, and a larger one with a tenth
+LIGHT_ABOVE = 1000
 
 
 def _resolver(urdf_path: str) -> Any:
@@ -64,18 +73,52 @@ def has_meshes(robot: Any) -> bool:
         return "<mesh" in f.read()
 
 
-def _urdf(path: str) -> tuple[Any, threading.Lock]:
-    """The URDF at ``path`` with its visual meshes loaded (once per server), and its lock."""
+def _urdf(path: str, light: bool = False) -> tuple[Any, threading.Lock]:
+    """The URDF at ``path`` with its visual meshes loaded (once per server and level of
+    detail; ``light``: see the module docstring), and its lock."""
     import yourdfpy
 
+    key = (path, light)
     with _LOCK:
-        hit = _URDFS.get(path)
+        hit = _URDFS.get(key)
         if hit is None:
             hit = yourdfpy.URDF.load(path, build_scene_graph=True, load_meshes=True, build_collision_scene_graph=False,
                                      load_collision_meshes=False, filename_handler=_resolver(path))
-            _URDFS[path] = hit
-            _LOCKS[path] = threading.Lock()
-        return hit, _LOCKS[path]
+            if light:
+                _lighten(hit.scene)
+            _URDFS[key] = hit
+            _LOCKS[key] = threading.Lock()
+        return hit, _LOCKS[key]
+
+
+def _lighten(scene: Any) -> None:
+    """Each mesh of ``scene`` with more than LIGHT_ABOVE faces replaced by one with a tenth of
+    them, in its material's main colour (the decimated mesh has no texture coordinates). Does
+    nothing where fast-simplification is missing."""
+    import trimesh
+
+    try:
+        import fast_simplification  # noqa: F401
+    except ImportError:
+        return
+    for name, mesh in list(scene.geometry.items()):
+        n = len(getattr(mesh, "faces", ()))
+        if n <= LIGHT_ABOVE:
+            continue
+        vis = mesh.visual
+        material = getattr(vis, "material", None)
+        color = getattr(material, "main_color", None) if material is not None else getattr(vis, "main_color", None)
+        merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # an STL's triangles share no vertices
+        small = merged.simplify_quadric_decimation(face_count=n // 10)
+        if color is not None:
+            small.visual = trimesh.visual.ColorVisuals(small, face_colors=np.asarray(color, np.uint8))
+        scene.geometry[name] = small
+
+
+def faces(path: str, light: bool) -> int:
+    """How many faces the arm at ``path`` is drawn with."""
+    urdf, _ = _urdf(path, light)
+    return int(sum(len(getattr(g, "faces", ())) for g in urdf.scene.geometry.values()))
 
 
 def _wxyz(A: Array) -> tuple[float, float, float, float]:
@@ -89,11 +132,12 @@ class MeshArm:
     """One URDF arm's visual meshes in a client's scene under ``/{name}/mesh``, placed by the
     arm's display transform (:class:`server.dashboard.views.Placement`)."""
 
-    def __init__(self, client: Any, robot: Any, place: Any, name: str):
+    def __init__(self, client: Any, robot: Any, place: Any, name: str, light: bool = True):
         from viser.extras import ViserUrdf
 
         self.path = str(robot.urdf_path)
-        urdf, self._lock = _urdf(self.path)
+        urdf, self._lock = _urdf(self.path, light)
+        self.faces = faces(self.path, light)
         self.root = client.scene.add_frame(f"/{name}/mesh", position=tuple(float(v) for v in place.b),
                                            wxyz=_wxyz(place.A), show_axes=False)
         with self._lock:
@@ -126,4 +170,4 @@ class MeshArm:
         self.root.remove()  # and with it every frame and mesh under it
 
 
-__all__ = ["MeshArm", "has_meshes"]
+__all__ = ["LIGHT_ABOVE", "MeshArm", "faces", "has_meshes"]
