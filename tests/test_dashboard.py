@@ -677,7 +677,7 @@ def _a_wall_in_3d(server, page, name, eid):
     page.get_by_role("button", name="Add wall").click()
     w0 = wait_for(lambda: c.get(f"/api/experiments/{eid}/walls").json()["walls"].get("wall1"), what="wall1")
     xs0 = np.array(view_of(server, name)["x"][3:])  # the Panda's hand [m]
-    np.testing.assert_allclose(np.array(w0["center"]) + [0, 0, w0["half"][2]], xs0 + [0, 0, -0.1], atol=0.01)
+    np.testing.assert_allclose(np.add(w0["center"], np.array([0.0, 0.0, w0["half"][2]])), xs0 - np.array([0.0, 0.0, 0.1]), atol=0.01)
 
     def wall1():
         return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
