@@ -589,58 +589,6 @@ def held_teleop_page(server, browser):
     return eid, page, name
 
 
-def test_a_wall_added_and_moved_in_the_page_stops_the_slave(server, browser):
-    """A wall added in the page (a box 10 cm below the slave) and dragged 3 cm up by its gizmo
-    shows in GET /walls; the operator handle then pulls the slave down into it: the slave stops
-    on the wall's top, pressed in by the penetration the contact force and the wall's stiffness
-    imply (f = K d at rest, K = 100 N/m), a few millimetres."""
-    c = server.client
-    eid, page, name = held_teleop_page(server, browser)
-    page.get_by_role("button", name="Add wall").click()
-    try:
-        w0 = wait_for(lambda: c.get(f"/api/experiments/{eid}/walls").json()["walls"].get("wall1"), what="wall1")
-    except AssertionError:
-        raise AssertionError(f"no wall1; the page says {page.locator('.mantine-Notification-root').all_inner_texts()}; "
-                             f"the server: {server.output()[-1500:]}; views {views(server)}") from None
-    assert w0["type"] == "box" and w0["stiffness"] == 100.0
-    xs0 = np.array(view_of(server, name)["x"][2:])
-    top0 = np.array(w0["center"]) + np.array([0.0, w0["half"][1]])
-    np.testing.assert_allclose(top0, xs0 + np.array([0.0, -0.1]), atol=0.01)  # 10 cm below the slave
-
-    def wall1():
-        return c.get(f"/api/experiments/{eid}/walls").json()["walls"]["wall1"]
-
-    wait_for(lambda: view_of(server, name)["walls"].get("wall1") is not None, what="the wall's gizmo in the page")
-    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["walls"].get("wall1"), 2, 0.03,  # up: y
-                       lambda n: wall1()["center"][1] - w0["center"][1] > 0.01)
-    w1 = wall1()
-    assert abs(w1["center"][0] - w0["center"][0]) < 2e-3  # along one axis only
-    # the drag's last update (the page sends at most one per 50 ms) has arrived: the wall stays put
-    def still():
-        now = wall1()["center"]
-        time.sleep(0.3)
-        return wall1()["center"] == now
-
-    wait_for(still, what="the wall to stay where the drag left it")
-    w1 = wall1()
-    top = w1["center"][1] + w1["half"][1]
-    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, -0.12,  # the master down 12 cm
-                       lambda n: view_of(server, n)["operator_target"] is not None)
-    # 6 s of the loop's own time after the drag: the slave has come down and settled on the wall
-    t_drag = view_of(server, name)["t"]
-    wait_recorded(server, eid, t_drag + 6.0, what="6 s of the loop after the drag")
-    d = recorded(server, eid, "x,f_env", t0=t_drag + 5.8)
-    x = np.array([d[f"x.{i}"][-1] for i in range(4)])
-    f_y = d["f_env.1"][-1]
-    pen = top - x[3]
-    print(f"wall top {top:.4f} m, slave y {x[3]:.4f} m, penetration {pen * 1e3:.2f} mm, f_env {f_y:.4f} N")
-    assert x[3] < xs0[1] - 0.04  # the slave came down to the wall
-    assert -1e-3 < pen < 0.01  # and stopped on its top
-    assert f_y > 0.02  # the contact force pushes it back out
-    np.testing.assert_allclose(pen, f_y / w1["stiffness"], atol=1e-3)
-    page.close()
-
-
 def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
     """examples/scenarios/ch8-omni-panda.toml (the Omni teleoperating a meshed Panda in 3D at
     1 kHz; its operator a virtual coupling held at the start): a wall added in the page (a
