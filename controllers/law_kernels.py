@@ -34,7 +34,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from robots import H_CS, atan2_
+from robots import H_CS, atan2_, cross3, dot3
 from robots import dispatch as D
 from robots.literal import define
 
@@ -110,25 +110,11 @@ def subtask_eval(S, q, lim, model, P):
 
 
 @nb.njit(cache=True)
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@nb.njit(cache=True)
-def _crs(a, b):
-    out = np.empty(3, dtype=a.dtype)
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-    return out
-
-
-@nb.njit(cache=True)
 def _point_rate(p, z, i, j):
     """d p_i / d theta_j = z_j x (p_i - p_j) for j < i (joint i's origin moves with the joints
     before it), else 0."""
     if j < i:
-        return _crs(z[j], p[i] - p[j])
+        return cross3(z[j], p[i] - p[j])
     return np.zeros(3, dtype=p.dtype)
 
 
@@ -140,29 +126,29 @@ def _elbow(q, model, P, i_s, i_e, i_w, up_axis):
     up = np.zeros(3, dtype=q.dtype)
     up[up_axis] = 1.0
     s = p[i_w] - p[i_s]
-    L = np.sqrt(_dot(s, s))
+    L = np.sqrt(dot3(s, s))
     a = s / L
     d0 = p[i_e] - p[i_s]
-    c = _dot(d0, a)
+    c = dot3(d0, a)
     d = d0 - c * a
-    ua = _dot(up, a)
+    ua = dot3(up, a)
     v = up - ua * a
-    X = _dot(v, d)
-    w = _crs(v, d)
-    Y = _dot(a, w)
+    X = dot3(v, d)
+    w = cross3(v, d)
+    Y = dot3(a, w)
     psi = atan2_(Y, X)
     J = np.zeros(n, dtype=q.dtype)
     for j in range(n):
         dps, dpe, dpw = _point_rate(p, z, i_s, j), _point_rate(p, z, i_e, j), _point_rate(p, z, i_w, j)
         ds = dpw - dps
-        da = (ds - a * _dot(a, ds)) / L
+        da = (ds - a * dot3(a, ds)) / L
         dd0 = dpe - dps
-        dc = _dot(dd0, a) + _dot(d0, da)
+        dc = dot3(dd0, a) + dot3(d0, da)
         dd = dd0 - dc * a - c * da
-        dv = -_dot(up, da) * a - ua * da
-        dX = _dot(dv, d) + _dot(v, dd)
-        dw = _crs(dv, d) + _crs(v, dd)
-        dY = _dot(da, w) + _dot(a, dw)
+        dv = -dot3(up, da) * a - ua * da
+        dX = dot3(dv, d) + dot3(v, dd)
+        dw = cross3(dv, d) + cross3(v, dd)
+        dY = dot3(da, w) + dot3(a, dw)
         J[j] = (X * dY - Y * dX) / (X * X + Y * Y)
     return psi, J
 

@@ -14,7 +14,7 @@ from . import (
     arms,
 )
 from ._cache import CACHE_DIR
-from ._kernels import H_CS, atan2_
+from ._kernels import H_CS, atan2_, cross3, dot3
 from .base import JointLimitError, Limits, Robot, RobotError, ShapeError, UnknownRobotError
 from .omni import Omni, Omni2D
 from .planar_nlink import PlanarNLink
@@ -89,6 +89,8 @@ __all__ = [
     "atan2_",
     "available_robots",
     "builtin_urdf",
+    "cross3",
     "describe_all",
+    "dot3",
     "get_robot",
 ]

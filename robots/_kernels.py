@@ -130,6 +130,22 @@ def regressor_from_bases(B, dB, Gb, qd, v, a):
 
 
 @nb.njit(cache=True)
+def cross3(a, b):
+    """a x b (3,) for 3-vectors of one dtype (real or complex-step)."""
+    out = np.zeros(3, dtype=a.dtype)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@nb.njit(cache=True)
+def dot3(a, b):
+    """a . b of 3-vectors (no conjugate: complex-step safe)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@nb.njit(cache=True)
 def cholesky_solve(A, b):
     """Solve A x = b for a small symmetric positive-definite A (n <= ~10); A and b unchanged.
 
