@@ -120,6 +120,9 @@ def main() -> int:
     ap.add_argument("--scenario", default="ch8-teleop-redundant",
                     help="a built-in teleoperation scenario's id, or a scenario file (e.g. "
                          "examples/scenarios/ch8-omni-panda.toml: the Panda drawn with its meshes)")
+    ap.add_argument("--max-pages", type=int, default=3, choices=(1, 3),
+                    help="the most browsers of a condition (default 3; 1: no browsers and 1 browser only, e.g. for "
+                         "a meshed arm, whose three software-rendered pages starve this 2-core machine)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
@@ -133,6 +136,8 @@ def main() -> int:
     folder = Path(tempfile.mkdtemp(prefix="teletune-bench-"))
     proc, url = start_serve(folder)
     conditions = {"no browsers": 0, "1 browser": 1, "3 browsers": 3}
+    if args.max_pages == 1:
+        del conditions["3 browsers"]
     out: dict[str, list[dict]] = {name: [] for name in conditions}
     try:
         c = httpx.Client(base_url=url, timeout=30)
