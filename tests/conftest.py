@@ -39,11 +39,15 @@ def pytest_sessionfinish(session, exitstatus):
 REALTIME_MODULES = {"test_api", "test_dashboard", "test_hardening", "test_hd", "test_routes", "test_worker"}
 PARTLY_REALTIME = {"test_batch", "test_cli"}
 #: tests of those modules that start no realtime loop (a background precompile, an offline run or
-#: batch on a server): CPU only, like the batch tests of the other worker
+#: batch on a server; an experiment ticked in the test's own process on an exact clock): CPU
+#: only, like the batch tests of the other worker
 NOT_REALTIME = ("test_serve_precompile_compiles_in_the_background", "test_a_killed_server_leaves_no_process_behind[precompile]",
                 "test_a_killed_server_leaves_no_process_behind[batch]",
                 "test_a_killed_server_leaves_no_process_behind[simulate]",
-                "test_a_cancelled_batch_keeps_its_rows_and_stops_its_runs")
+                "test_a_cancelled_batch_keeps_its_rows_and_stops_its_runs",
+                "test_compiled_arm_tick_equals_the_python_tick_with_the_numpy_law",
+                "test_compiled_tick_equals_the_python_tick",
+                "test_an_operator_target_moves_a_single_arm_smoothly_and_holds_it")
 
 
 #: tests of those modules that do run a realtime loop but time nothing (no deadline, latency,
