@@ -325,24 +325,25 @@ class ClientView(Controls, Replaying, Drawing):
                 if self.operator_cb.value and self.replay is None and not view.joint_space:
                     # the operator's target: it rides on the desired pose until dragged; a pose
                     # task's handle turns too (a full 6-DOF gizmo)
-                    g = cs.add_transform_controls("/operator", scale=0.12, disable_rotations=not view.has_pose,
-                                                  active_axes=view.plane_axes(), depth_test=False)
-                    self.scene_handles["operator"] = g
-                    g.on_update(lambda _h: self._operator_moved())
+                    self._add_operator_handle(view, turns=view.has_pose)
             else:
                 self.scene_handles["f_env"] = cs.add_line_segments("/force/env", np.zeros((1, 2, 3)), (220, 30, 30),
                                                                    thickness=0.006)
                 self.scene_handles["f_op"] = cs.add_line_segments("/force/op", np.zeros((1, 2, 3)), (30, 120, 220),
                                                                   thickness=0.006)
                 if sc.coupling and self.operator_cb.value and self.replay is None:
-                    view = sc.views["master"]
-                    g = cs.add_transform_controls("/operator", scale=0.12, disable_rotations=True,
-                                                  active_axes=view.plane_axes(), depth_test=False)
-                    self.scene_handles["operator"] = g
-                    g.on_update(lambda _h: self._operator_moved())
+                    self._add_operator_handle(sc.views["master"], turns=False)
         self._gains(sc if self.replay is None else None)
         self._plots(sc)
         self._walls_changed()
+
+    def _add_operator_handle(self, view: Any, turns: bool) -> None:
+        """The operator's drag handle, moving along ``view``'s task axes (and turning, for a pose
+        task): dragging it sends its pose as the target (``_operator_moved``)."""
+        g = self.client.scene.add_transform_controls("/operator", scale=0.12, disable_rotations=not turns,
+                                                     active_axes=view.plane_axes(), depth_test=False)
+        self.scene_handles["operator"] = g
+        g.on_update(lambda _h: self._operator_moved())
 
     def _add_meshes(self, name: str, view: Any) -> None:
         """A URDF arm's visual meshes over its primitives (server.dashboard.meshes); a URDF whose

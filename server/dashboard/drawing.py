@@ -150,28 +150,24 @@ class Drawing(ViewBase):
             xm_scene = ov.task_to_scene(x[:m]) if ov is not None else master.task_to_scene(x[:m])
             f_op = master.vector_to_scene(sc.block(row, "f_op"))
             self.scene_handles["f_op"].points = np.array([[xm_scene, xm_scene + 0.05 * f_op]], np.float32)
-            g = self.scene_handles.get("operator")
-            now = time.monotonic()
-            if (g is not None and not self._operator_grabbed and now - self._operator_moved_at > 0.2
-                    and np.linalg.norm(np.asarray(g.position) - xm_scene) > 2e-3):
-                # the handle rides on the master's end-effector (at 5 Hz, when it has moved) until
-                # it is first dragged; from then on it is the coupling's target and stays put
-                self._operator_moved_at = now
-                g.position = tuple(xm_scene)
+            self._handle_rides(xm_scene)  # on the master's end-effector: the coupling's target
 
     def _target_handle_rides(self, view: Any, xd: np.ndarray, pd: np.ndarray) -> None:
-        """A single arm's target handle rides on the desired pose xd (scene point pd) at 5 Hz, when
-        it has moved by 2 mm or 2 mrad (an update in the middle of a drag would take the handle
-        from the pointer), until it is first dragged; from then on it shows the target."""
+        """A single arm's target handle rides on the desired pose xd (scene point pd)."""
+        if view.has_pose:
+            self._handle_rides(*view.pose_to_scene(xd))
+        else:
+            self._handle_rides(pd)
+
+    def _handle_rides(self, pos: np.ndarray, wxyz: np.ndarray | None = None) -> None:
+        """The operator's handle rides on the scene pose (pos, wxyz) at 5 Hz, when it has moved
+        by 2 mm or 2 mrad (an update in the middle of a drag would take the handle from the
+        pointer), until it is first dragged; from then on it is the target and stays put."""
         g = self.scene_handles.get("operator")
         now = time.monotonic()
         if g is None or self._operator_grabbed or now - self._operator_moved_at <= 0.2:
             return
-        if view.has_pose:
-            pos, wxyz = view.pose_to_scene(xd)
-            turned = 2.0 * np.arccos(min(1.0, abs(float(np.dot(g.wxyz, wxyz))))) > 2e-3
-        else:
-            pos, wxyz, turned = pd, None, False
+        turned = wxyz is not None and 2.0 * np.arccos(min(1.0, abs(float(np.dot(g.wxyz, wxyz))))) > 2e-3
         if turned or np.linalg.norm(np.asarray(g.position) - pos) > 2e-3:
             self._operator_moved_at = now
             g.position = tuple(pos)
