@@ -591,8 +591,8 @@ def held_teleop_page(server, browser):
 
 def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
     """examples/scenarios/ch8-omni-panda.toml (the Omni teleoperating a meshed Panda in 3D at
-    1 kHz; its operator a virtual coupling held at the start): a wall added in the page (a
-    10 cm cube 10 cm below the hand) and dragged by its gizmo 3 cm along the Panda's y, then
+    1 kHz; its operator a virtual coupling held at the start, damped more than the example's): a
+    wall added in the page (a 10 cm cube 10 cm below the hand) and dragged by its gizmo 3 cm along the Panda's y, then
     8 cm up, is where GET /walls says (each drag along its own axis), 2 cm below the hand and
     3 cm above the table. The operator handle then pulls the master down: the Panda's hand
     comes down onto the new wall, not the table, and settles on its top pressed in by f/K."""
@@ -600,7 +600,12 @@ def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
 
     c = server.client
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
-    sc = scenarios.with_overrides(scenarios.load(str(path)), HOLD)
+    # the human's damping 10 N s/m instead of the example's 2: pressing on the page's soft wall
+    # (100 N/m, 1 N s/m), the coupled arms have a slow, lightly damped mode (a 2 s period; the
+    # master's coupling and the wall are its only dampers). With 2 N s/m its bounce was still
+    # +-1.2 mm 10 s after the drag in one run of six (offline: 2 mm ptp at 15 s); with 10 N s/m
+    # it is under 0.7 mm ptp from 8 s on (offline, the same drag)
+    sc = scenarios.with_overrides(scenarios.load(str(path)), HOLD | {"operator.damping": 10.0})
     r = c.post("/api/experiments", json={"scenario": sc.model_dump(mode="json"), "mode": "realtime",
                                          "duration_s": 600.0})
     assert r.status_code == 201, r.text
@@ -657,8 +662,7 @@ def _a_wall_in_3d(server, page, name, eid):
     down = xm0[1] - view_of(server, name)["operator_target"][1]  # the Omni's Y is up
     print(f"the master's target {down * 1e3:.1f} mm down")
     assert down > 0.012  # far enough to send the hand through wall1's top (2 cm below it, at scale 2)
-    # the hand bounces on the soft wall (100 N/m) in a slow mode of the coupled arms (a 2 s
-    # period here) that has decayed to +-0.5 mm 10 s after the drag
+    # the slow mode of the coupled arms on the soft wall (see above) has decayed 10 s after the drag
     wait_recorded(server, eid, t_drag + 10.0, what="10 s of the loop after the drag")
     d = recorded(server, eid, "x,f_env", t0=t_drag + 9.0)
     z = d["x.5"]
