@@ -152,19 +152,36 @@ class RobustLaw(KernelLaw):
         zdot = np.concatenate([r, g["beta"] * np.sign(r), dphi, np.zeros(n)])  # (5.15)
         return LawOutput(tau, zdot, {"e": e, "r": r, "phi_j_hat": phi_j.copy()})
 
-    def gain_conditions(self, samples: int | None = None, seed: int = 0) -> dict[str, Any]:
+    def _length_basis(self, q: Array) -> tuple[Array, Array]:
+        """(J_0 (m, n), B (p_kin, m, n)) with J_hat(q; phi_j) = J_0 + sum_k phi_j[k] B_k."""
+        basis = getattr(self.robot, "jacobian_lengths", None)
+        if basis is not None:
+            J0, B = basis(q)
+            return J0, B
+        J0 = self.robot.jacobian(q, phi_kin=np.zeros(self.pk))
+        return J0, np.stack([self.robot.jacobian(q, phi_kin=e) - J0 for e in np.eye(self.pk)])
+
+    def gain_conditions(self, samples: int = 2000, seed: int = 0) -> dict[str, Any]:
         """(5.22) and (5.23) with xi = the largest ||J_hat||_inf over the joint range and the
-        projection box (seeded samples of the joints, each at every corner of the box); (5.21)
-        is not evaluable. Samples: 2000 by default, and on an arm without compiled kernels (a
-        URDF arm: a Jacobian costs ~20 us in Python) as many as keep it to about 20 000
-        Jacobians (a sampled estimate of the maximum, so xi may be a little low)."""
-        if samples is None:
-            samples = 2000 if self.robot.model_id >= 0 else max(20, 20000 // 2 ** self.pk)
+        projection box (``samples`` seeded samples of the joints, each at every corner of the
+        box: a sampled estimate of the maximum, so xi may be a little low); (5.21) is not
+        evaluable.
+
+        J_hat is affine in the link lengths (the velocity kinematics are linear in them,
+        Property 1, (2.29)), so each sample takes p_kin + 1 Jacobians (J at zero lengths and at
+        each unit length), or one kinematics pass on a URDF arm
+        (:meth:`robots.urdf.UrdfRobot.jacobian_lengths`), and the 2^p_kin corners follow by
+        linear combination. (Evaluating every corner's Jacobian took 41 s on the UR5's six
+        lengths: 128 000 Jacobians in Python.)"""
         rng = np.random.default_rng(seed)
         lim = self.robot.limits
         qs = rng.uniform(lim.q_min, lim.q_max, (samples, self.robot.n))
         corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(self.lo, self.hi, strict=True)])).reshape(self.pk, -1).T
-        xi = max(np.abs(self.robot.jacobian(q, phi_kin=c)).sum(axis=1).max() for q in qs for c in corners)
+        xi = 0.0
+        for q in qs:
+            J0, B = self._length_basis(q)
+            Jc = J0 + np.tensordot(corners, B, axes=1)  # J_hat at each corner (2^p_kin, m, n)
+            xi = max(xi, float(np.abs(Jc).sum(axis=2).max()))
         a_min, g_min = float(np.min(self.gains["alpha"])), float(np.min(self.gains["Gamma"]))
         return {
             "xi_J_hat": float(xi),

@@ -304,6 +304,35 @@ class UrdfRobot(Robot):
             J[:, c] = np.cross(Jw[:, c], p - origins[i])
         return J
 
+    def jacobian_lengths(self, q: Array) -> tuple[Array, Array]:
+        """J(q; phi_kin) = J_0 + sum_k phi_kin[k] B_k at q: (J_0 (m, n), B (p_kin, m, n)).
+
+        The Jacobian is affine in the link lengths (module docstring): B_k's position rows have
+        column j = z_j x (R_k u_k) for every joint j from the base up to the one that carries
+        offset k (zero beyond it), and J_0 holds the orientation rows of a pose task (lengths do
+        not move them; zero position rows). One kinematics pass for any number of lengths:
+        Chapter 5's gain conditions take the largest ||J_hat||_inf over every corner of the
+        projection box through it (:meth:`controllers.robust.RobustLaw.gain_conditions`)."""
+        pin = self._pin
+        J = np.array(pin.computeFrameJacobian(self.model, self.data, _c(q), self.fid, pin.LOCAL_WORLD_ALIGNED))
+        Jw = J[3:]
+        d = self.data
+        B = np.zeros((len(self.kin_names), 6, self.n))
+        at = {a: i for i, a in enumerate(self._chain)}
+        for k, a in enumerate(self._l_joint):
+            v = np.array(d.oMi[a].rotation) @ self._l_dir[k]
+            cols = [self.model.idx_vs[j] for j in self._chain[: at[a] + 1]]
+            skew = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+            Bk = np.zeros((3, self.n))
+            Bk[:, cols] = -skew @ Jw[:, cols]  # z_j x v = -(v x z_j)
+            B[k, :3] = Bk
+        J0 = np.zeros((6, self.n))
+        if not self.pose:
+            return J0[:3][self.axes], B[:, :3][:, self.axes]
+        R = d.oMf[self.fid].rotation  # updated by computeFrameJacobian
+        J0[3:] = pin.Jlog3(self.R0.T @ R) @ R.T @ Jw
+        return J0, B
+
     def joint_origins(self, q: Array) -> tuple[Array, Array]:
         """Each joint's origin p (n, 3) [m] and axis z (n, 3) in the world frame at q, by
         pinocchio (robots.serial.origins_any is the compiled form): the points of the elbow

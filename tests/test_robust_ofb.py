@@ -73,6 +73,36 @@ def test_robust_gain_conditions_are_reported():
     assert "not evaluable" in gc["5.21"]
 
 
+@pytest.mark.parametrize("name, kw", [("omni", {}), ("ur5", {"pose": True})])
+def test_the_gain_conditions_xi_is_the_largest_norm_over_every_corner(name, kw):
+    """xi of (5.22)-(5.23) from the affine form J_hat = J_0 + sum_k phi_k B_k equals the
+    maximum of ||J_hat(q; c)||_inf over every corner c of the projection box, each Jacobian
+    evaluated directly (the same seeded samples)."""
+    r = get_robot(name, **kw)
+    law = RobustLaw(r, {"alpha": 40.0, "Gamma": 0.1})
+    rng = np.random.default_rng(0)
+    qs = rng.uniform(r.limits.q_min, r.limits.q_max, (30, r.n))
+    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(law.lo, law.hi, strict=True)])).reshape(law.pk, -1).T
+    direct = max(np.abs(r.jacobian(q, phi_kin=c)).sum(axis=1).max() for q in qs for c in corners)
+    assert law.gain_conditions(samples=30)["xi_J_hat"] == pytest.approx(direct, rel=1e-12)
+
+
+@pytest.mark.parametrize("kw", [{"pose": True}, {}, {"axes": "xz"}])
+def test_a_urdf_arms_jacobian_is_affine_in_its_link_lengths(kw):
+    """UrdfRobot.jacobian_lengths: J_0 + sum_k l_k B_k is the Jacobian of the arm with lengths
+    l (robots/urdf.py, J_v column j = z_j x (p - p_j)) at random states and lengths, to 1e-12;
+    J_0's position rows are zero."""
+    r = get_robot("panda", **kw)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        q = rng.uniform(r.limits.q_min, r.limits.q_max)
+        lengths = r.phi_kin * rng.uniform(0.5, 1.5, len(r.kin_names))
+        J0, B = r.jacobian_lengths(q)
+        assert B.shape == (len(r.kin_names), r.m, r.n)
+        np.testing.assert_allclose(J0 + np.tensordot(lengths, B, axes=1), r.jacobian(q, phi_kin=lengths), atol=1e-12)
+        np.testing.assert_array_equal(J0[:3] if r.pose else J0, 0.0)
+
+
 def test_robust_rejects_bad_bounds():
     with pytest.raises(ValueError, match="phi_j_min <= phi_j0 <= phi_j_max"):
         RobustLaw(get_robot("omni"), phi_j0=[0.3, 0.1], phi_j_min=[0.05, 0.05], phi_j_max=[0.25, 0.25])
