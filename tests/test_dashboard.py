@@ -261,20 +261,36 @@ def project(cam, p, size=(VIEW["width"], VIEW["height"])):
     return (w / 2 * (1 + x / (z * t * w / h)), h / 2 * (1 - y / (z * t)))
 
 
+#: two frames drawn (or 5 s gone): the page has handled the pointer events before it
+TWO_FRAMES_JS = """() => new Promise((done) => {
+  setTimeout(() => done(false), 5000);
+  requestAnimationFrame(() => requestAnimationFrame(() => done(true)));
+})"""
+
+
 def drag(page, a, b, steps=15, settle=0.0):
     """A mouse drag from pixel ``a`` to ``b``; with ``settle`` [s] the pointer comes onto ``a``
-    from 20 px away and rests there before and after the button goes down."""
+    from 20 px away and rests there, two frames and ``settle`` s, before and after the button
+    goes down, and the release waits two frames after the last move. (A meshed page under
+    load draws about one frame a second, and a button pressed before the frame after the
+    hover may take no drag: the likely reason why, in a loaded suite run, six drags of the Panda's
+    gizmo with the button down 0.15 s after the hover never started.)"""
     if settle:
         page.mouse.move(a[0] - 20, a[1] + 20)
         page.mouse.move(*a, steps=4)
+        page.evaluate(TWO_FRAMES_JS)
         time.sleep(settle)
     else:
         page.mouse.move(*a)
     page.mouse.down()
-    time.sleep(settle)
+    if settle:
+        page.evaluate(TWO_FRAMES_JS)
+        time.sleep(settle)
     for i in range(1, steps + 1):
         page.mouse.move(a[0] + (b[0] - a[0]) * i / steps, a[1] + (b[1] - a[1]) * i / steps)
         time.sleep(0.02)
+    if settle:
+        page.evaluate(TWO_FRAMES_JS)
     page.mouse.up()
 
 
@@ -387,36 +403,25 @@ def _the_panda_is_drawn(server, browser, eid):
 
 
 def _the_panda_follows_the_operators_target(server, page, name, eid):
-    """The pose task's operator handle is a 6-DOF gizmo riding on the desired pose. Dragged 4 cm
-    down its z arrow, it sends the pose it shows as the arm's target: the reference moves there
-    (0.5 s) and holds it, and the hand settles on it. Then a target turned 0.2 rad about the
-    home frame's z, sent over REST as the same client, turns the hand (position and rotation
-    vector within 2 mm / 2 mrad of the target from 2 s of the loop's time after each command on)."""
+    """The pose task's operator handle is a 6-DOF gizmo riding on the desired pose. A target
+    turned 0.2 rad about the home frame's z from the desired pose, sent over REST as the page's
+    client (it holds the lease), turns the hand, and the handle rides to it and stays there.
+    Dragged 4 cm down its z arrow, the handle then sends the pose it shows as the arm's
+    target: the reference moves there (0.5 s) and holds it, and the hand settles on it
+    (position and rotation vector within 2 mm / 2 mrad of the target from 2 s of the loop's
+    time after each command on). The REST target comes first so that the drag grabs a still
+    handle: riding on the path, it moves 5 times a second, and on a loaded host the page's
+    drag start reached the server too late to stop it (an update of the handle from the
+    server takes it from the pointer: six drags failed that way in one suite run)."""
     c = server.client
     wait_for(lambda: view_of(server, name)["operator"], what="the operator's handle")
     v = view_of(server, name)
     assert v["operator_turns"] is True  # a pose task: the handle turns as well as moves
     # it rides on the desired pose: where the desired frame is drawn (both refreshed at 5 Hz or more)
     assert np.linalg.norm(np.subtract(v["operator"], v["frames"]["desired_frame"][:3])) < 0.01, v
-    z0 = v["operator"][2]
-    # its z arrow is the hand's z, which points down at home: 4 cm along it is 4 cm down
-    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, 0.04,
-                       lambda n: view_of(server, n)["operator_target"] is not None,
-                       turn=lambda n: view_of(server, n)["operator_wxyz"], steps=4)  # a meshed page: 0.5 s a move here
-    targets = [np.array(view_of(server, name)["operator_target"])]
-    assert len(targets[0]) == 6 and targets[0][2] < z0 - 0.01, (z0, targets[0])  # it went down
-    after_drag = recorded(server, eid, "t")["t"][-1]
-    nxt = targets[0] + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2])
-    for i, t_cmd in enumerate([after_drag, None]):
-        if t_cmd is None:  # the turn, over REST, as the page's client (it holds the lease)
-            r = c.post(f"/api/experiments/{eid}/operator", json={"target": nxt.tolist()},
-                       headers={"X-Teletune-Client": name})
-            assert r.status_code == 200, r.text
-            targets.append(nxt)
-            t_cmd = recorded(server, eid, "t")["t"][-1]
+
+    def settles_on(target, t_cmd, i):
         wait_recorded(server, eid, t_cmd + 2.5, what="2.5 s of the loop after the target")
-        # the last target the page sent may land up to a throttle period after the first
-        target = np.array(view_of(server, name)["operator_target"]) if i == 0 else targets[-1]
         d = recorded(server, eid, "x,xd", t0=t_cmd + 2.0)
         x = np.c_[[d[f"x.{j}"] for j in range(6)]].T
         xd = np.c_[[d[f"xd.{j}"] for j in range(6)]].T
@@ -424,6 +429,28 @@ def _the_panda_follows_the_operators_target(server, page, name, eid):
         err = np.abs(x - target).max(axis=0)
         print(f"target {i}: |x - target| per coordinate {np.round(err, 5)} [m, rad]")
         assert err.max() < 2e-3, err
+
+    # 1. the turn, over REST, as the page's client
+    d = recorded(server, eid, "xd")
+    turned = np.array([d[f"xd.{j}"][-1] for j in range(6)]) + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2])
+    r = c.post(f"/api/experiments/{eid}/operator", json={"target": turned.tolist()}, headers={"X-Teletune-Client": name})
+    assert r.status_code == 200, r.text
+    settles_on(turned, recorded(server, eid, "t")["t"][-1], 0)
+    # the handle has ridden to the held target (the 0.2 rad turn included)
+    wait_for(lambda: np.linalg.norm(np.subtract(view_of(server, name)["operator"], turned[:3])) < 2e-3,
+             what="the handle on the held target")
+    z0 = view_of(server, name)["operator"][2]
+    # 2. the drag: its z arrow is the hand's z, which points down at home (and after a turn
+    # about it): 4 cm along it is 4 cm down
+    name = _gizmo_drag(page, server, name, lambda n: view_of(server, n)["operator"], 2, 0.04,
+                       lambda n: view_of(server, n)["operator_target"] is not None,
+                       turn=lambda n: view_of(server, n)["operator_wxyz"], steps=4)  # a meshed page: 0.5 s a move here
+    dragged = np.array(view_of(server, name)["operator_target"])
+    assert len(dragged) == 6 and dragged[2] < z0 - 0.01, (z0, dragged)  # it went down
+    t_drag = recorded(server, eid, "t")["t"][-1]
+    wait_recorded(server, eid, t_drag + 0.5, what="the drag's last target")
+    # the last target the page sent may land up to a throttle period after the first
+    settles_on(np.array(view_of(server, name)["operator_target"]), t_drag, 1)
     assert c.post(f"/api/experiments/{eid}/operator", json={"target": [0.0, 0.0, 0.5, 0.0, 0.0, 3.0]},
                   headers={"X-Teletune-Client": name}).json()["detail"]["message"].endswith("at most 2.5 rad is allowed")
 
