@@ -830,6 +830,9 @@ def test_compiled_tick_equals_the_python_tick(scenario, overrides):
             rows.append(exp.tick(k, k * 1e-3, 1e-3 if k else 0.0, (0.0, 0.0, 0, 0)).copy())
         recs.append(np.array(rows))
     scale = np.abs(recs[1]).max(axis=0) + 1e-12
+    # Mbar_offdiag is a ratio to M-bar's largest entry that the decomposition makes zero: what
+    # is left is rounding (1e-16), compared on the ratio's own scale
+    scale[exp.layout.slice("Mbar_offdiag")] = 1.0
     assert np.all(np.abs(recs[0] - recs[1]) <= 1e-9 * scale)
 
 

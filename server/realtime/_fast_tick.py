@@ -196,12 +196,19 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
         G1 = D.gravity(m1, q1, Pl1)
         model = FO.model_term(M1, C1, G1, fdl1, d1, tau1)  # (8.22): M^-1 (tau - C qd - G - F_d qd)
         FO.derivative(model, th, ef, wdot)  # the observer's derivative, applied at the next tick (8.21)-(8.24)
-    # the record (offsets: q, qd, tau, tau_cmd, x, xE, xE_norm, g, f_env, f_op, tau_op, tau_f_hat, E_op, E_env)
+    # the record (offsets: q, qd, tau, tau_cmd, x, xE, xE_norm, g, f_env, f_op, tau_op, tau_f_hat, E_op, E_env,
+    # tau_f, z, f_fix, E_fix, Mbar_offdiag, tau_null)
     n = n1 + n2
     for i in range(n):
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]  # [tau_f1; tau_f2], the external torques the law used (7.9)
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]  # the observer's state at this tick (8.21)
+    rec[off[18]] = dg[3 * k]  # the law's diagnostics (controllers.teleop_kernel.DIAG_LAYOUT)
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -219,6 +226,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]  # the master's virtual fixtures
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     # the port energies before the J^T f loop below: written after it (as before the compiled
@@ -226,6 +234,7 @@ def teleop_tick(m1, m2, sc, dev1, dev2, world, law, model, obs, safe1, safe2, ou
     # tests/test_worker.py::test_compiled_tick_equals_the_python_tick checks every column
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]

@@ -96,7 +96,8 @@ class TeleopExperiment(ExperimentBase):
         k, m = p.master.m, p.slave.m
         self.columns += [("q", p.n), ("qd", p.n), ("tau", p.n), ("tau_cmd", p.n), ("x", p.m), ("xE", k),
                          ("xE_norm", 1), ("g", 1), ("f_env", m), ("f_op", k), ("tau_op", p.n1),
-                         ("tau_f_hat", p.n1), ("E_op", 1), ("E_env", 1)]
+                         ("tau_f_hat", p.n1), ("E_op", 1), ("E_env", 1), ("tau_f", p.n), ("z", len(self.w)),
+                         ("f_fix", k), ("E_fix", 1), ("Mbar_offdiag", 1), ("tau_null", p.n2)]
         self.rec = np.zeros(self.width)
         self._fast = self._fast_args()
 
@@ -124,7 +125,8 @@ class TeleopExperiment(ExperimentBase):
             return True, np.ascontiguousarray(op.a, float), float(op.f), np.ascontiguousarray(op.ph, float)
 
         traj = getattr(st.coupling_target, "traj", None)
-        names = ["q", "qd", "tau", "tau_cmd", "x", "xE", "xE_norm", "g", "f_env", "f_op", "tau_op", "tau_f_hat", "E_op", "E_env"]
+        names = ["q", "qd", "tau", "tau_cmd", "x", "xE", "xE_norm", "g", "f_env", "f_op", "tau_op", "tau_f_hat", "E_op", "E_env",
+                 "tau_f", "z", "f_fix", "E_fix", "Mbar_offdiag", "tau_null"]
         kf = np.broadcast_to(self.obs.gains["Kf"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
         kl = np.broadcast_to(self.obs.gains["Kl"], (p.n1,)) if self.obs is not None else np.zeros(p.n1)
         return {
@@ -239,12 +241,14 @@ class TeleopExperiment(ExperimentBase):
                                            slave_forces=isinstance(self.slave, SimDevice))
         tau_cmd = np.zeros(p.n)
         g = 0.0
+        law_diag = (0.0, np.zeros(p.n2))  # (Mbar_offdiag, tau_null) of the law's evaluation, if any
         hold = hold_now
         if not self.paused and not hold:
             self.hold_q = None
             try:
-                tau_cmd, out_m, _, _, _ = self.sites.torque(tl, q1, d1, q2, d2, tf1, tf2)
+                tau_cmd, out_m, _, _, tf2 = self.sites.torque(tl, q1, d1, q2, d2, tf1, tf2)  # tf2: the slave's torque the master site used
                 g = float(out_m.diag.get("g", 0.0))
+                law_diag = (float(out_m.diag["Mbar_offdiag"]), np.asarray(out_m.diag["tau_null"], float))
                 if not np.all(np.isfinite(tau_cmd)):
                     self.fault("law_nonfinite", f"t = {tl:.4f} s: the law returned a non-finite torque")
             except Exception as exc:
@@ -269,9 +273,9 @@ class TeleopExperiment(ExperimentBase):
         self.slave.write(tau[n1:])
         if self.obs is not None and not self.paused:
             self.wdot = self.obs.derivative(q1, d1, tau[:n1], self.w)
-        return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold)
+        return self._record(k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, tf2, g, law_diag, hold)
 
-    def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, g, hold) -> Array:
+    def _record(self, k, t, timing, q1, d1, q2, d2, tau, tau_cmd, f1, f2, tau_op, tf1, tf2, g, law_diag, hold) -> Array:
         r, L = self.rec, self.layout
         self.write_header(k, t, timing, self.paused, hold)
         x1, x2 = self.arms.master.fk(q1), self.arms.slave.fk(q2)  # the true arms (the plant)
@@ -279,9 +283,12 @@ class TeleopExperiment(ExperimentBase):
         top = tau_op + (self.arms.master.jacobian(q1).T @ f1[1] if self.W1.shape[0] else 0.0)
         e_op = float(self.master.energy[1] + self.master.work[0]) if isinstance(self.master, SimDevice) else 0.0
         e_env = float(self.slave.energy[0] + self.slave.work[0]) if isinstance(self.slave, SimDevice) else 0.0
+        e_fix = float(self.master.energy[0]) if isinstance(self.master, SimDevice) else 0.0
         for name, v in (("q", (q1, q2)), ("qd", (d1, d2)), ("tau", tau), ("tau_cmd", tau_cmd), ("x", (x1, x2)),
                         ("xE", xE), ("xE_norm", np.sqrt(xE @ xE)), ("g", g), ("f_env", f2[0]), ("f_op", f1[1]),
-                        ("tau_op", top), ("tau_f_hat", tf1), ("E_op", e_op), ("E_env", e_env)):
+                        ("tau_op", top), ("tau_f_hat", tf1), ("E_op", e_op), ("E_env", e_env), ("tau_f", (tf1, tf2)),
+                        ("z", self.w), ("f_fix", f1[0]), ("E_fix", e_fix), ("Mbar_offdiag", law_diag[0]),
+                        ("tau_null", law_diag[1])):
             r[L.slice(name)] = np.concatenate(v) if isinstance(v, tuple) else v
         return r
 

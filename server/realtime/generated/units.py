@@ -1610,6 +1610,12 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -1627,10 +1633,12 @@ def teleop_tick__omni__omni(sc, dev1, dev2, world, law, model, obs, safe1, safe2
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -1731,6 +1739,12 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -1748,10 +1762,12 @@ def teleop_tick__omni__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, sa
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -1852,6 +1868,12 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -1869,10 +1891,12 @@ def teleop_tick__omni__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe1,
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -1973,6 +1997,12 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -1990,10 +2020,12 @@ def teleop_tick__omni__planar_nlink(sc, dev1, dev2, world, law, model, obs, safe
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2094,6 +2126,12 @@ def teleop_tick__omni__serial(sc, dev1, dev2, world, law, model, obs, safe1, saf
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2111,10 +2149,12 @@ def teleop_tick__omni__serial(sc, dev1, dev2, world, law, model, obs, safe1, saf
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2215,6 +2255,12 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2232,10 +2278,12 @@ def teleop_tick__omni_2d__omni(sc, dev1, dev2, world, law, model, obs, safe1, sa
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2336,6 +2384,12 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2353,10 +2407,12 @@ def teleop_tick__omni_2d__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1,
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2457,6 +2513,12 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2474,10 +2536,12 @@ def teleop_tick__omni_2d__planar_rrr(sc, dev1, dev2, world, law, model, obs, saf
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2578,6 +2642,12 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2595,10 +2665,12 @@ def teleop_tick__omni_2d__planar_nlink(sc, dev1, dev2, world, law, model, obs, s
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2699,6 +2771,12 @@ def teleop_tick__omni_2d__serial(sc, dev1, dev2, world, law, model, obs, safe1, 
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2716,10 +2794,12 @@ def teleop_tick__omni_2d__serial(sc, dev1, dev2, world, law, model, obs, safe1, 
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2820,6 +2900,12 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2837,10 +2923,12 @@ def teleop_tick__planar_rrr__omni(sc, dev1, dev2, world, law, model, obs, safe1,
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -2941,6 +3029,12 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -2958,10 +3052,12 @@ def teleop_tick__planar_rrr__omni_2d(sc, dev1, dev2, world, law, model, obs, saf
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3062,6 +3158,12 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3079,10 +3181,12 @@ def teleop_tick__planar_rrr__planar_rrr(sc, dev1, dev2, world, law, model, obs, 
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3183,6 +3287,12 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3200,10 +3310,12 @@ def teleop_tick__planar_rrr__planar_nlink(sc, dev1, dev2, world, law, model, obs
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3304,6 +3416,12 @@ def teleop_tick__planar_rrr__serial(sc, dev1, dev2, world, law, model, obs, safe
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3321,10 +3439,12 @@ def teleop_tick__planar_rrr__serial(sc, dev1, dev2, world, law, model, obs, safe
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3425,6 +3545,12 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3442,10 +3568,12 @@ def teleop_tick__planar_nlink__omni(sc, dev1, dev2, world, law, model, obs, safe
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3546,6 +3674,12 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3563,10 +3697,12 @@ def teleop_tick__planar_nlink__omni_2d(sc, dev1, dev2, world, law, model, obs, s
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3667,6 +3803,12 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3684,10 +3826,12 @@ def teleop_tick__planar_nlink__planar_rrr(sc, dev1, dev2, world, law, model, obs
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3788,6 +3932,12 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3805,10 +3955,12 @@ def teleop_tick__planar_nlink__planar_nlink(sc, dev1, dev2, world, law, model, o
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -3909,6 +4061,12 @@ def teleop_tick__planar_nlink__serial(sc, dev1, dev2, world, law, model, obs, sa
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -3926,10 +4084,12 @@ def teleop_tick__planar_nlink__serial(sc, dev1, dev2, world, law, model, obs, sa
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -4030,6 +4190,12 @@ def teleop_tick__serial__omni(sc, dev1, dev2, world, law, model, obs, safe1, saf
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -4047,10 +4213,12 @@ def teleop_tick__serial__omni(sc, dev1, dev2, world, law, model, obs, safe1, saf
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -4151,6 +4319,12 @@ def teleop_tick__serial__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, 
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -4168,10 +4342,12 @@ def teleop_tick__serial__omni_2d(sc, dev1, dev2, world, law, model, obs, safe1, 
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -4272,6 +4448,12 @@ def teleop_tick__serial__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -4289,10 +4471,12 @@ def teleop_tick__serial__planar_rrr(sc, dev1, dev2, world, law, model, obs, safe
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -4393,6 +4577,12 @@ def teleop_tick__serial__planar_nlink(sc, dev1, dev2, world, law, model, obs, sa
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -4410,10 +4600,12 @@ def teleop_tick__serial__planar_nlink(sc, dev1, dev2, world, law, model, obs, sa
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
@@ -4514,6 +4706,12 @@ def teleop_tick__serial__serial(sc, dev1, dev2, world, law, model, obs, safe1, s
         rec[off[0] + i] = q[i]
         rec[off[1] + i] = qd[i]
         rec[off[3] + i] = tau_cmd[i]
+        rec[off[14] + i] = tf[i]
+    for i in range(w.shape[0]):
+        rec[off[15] + i] = w[i]
+    rec[off[18]] = dg[3 * k]
+    for i in range(n2):
+        rec[off[19] + i] = dg[4 * k + 1 + i]
     for i in range(n1):
         rec[off[2] + i] = out1[i]
     for i in range(n2):
@@ -4531,10 +4729,12 @@ def teleop_tick__serial__serial(sc, dev1, dev2, world, law, model, obs, safe1, s
         nrm += xe * xe
         rec[off[8] + r] = f2[0, r]
         rec[off[9] + r] = f1[1, r]
+        rec[off[16] + r] = f1[0, r]
     rec[off[6]] = np.sqrt(nrm)
     rec[off[7]] = dg[dg.shape[0] - 1]
     rec[off[12]] = acc1[1] + work1[0]
     rec[off[13]] = acc2[0] + work2[0]
+    rec[off[17]] = acc1[0]
     J1 = D.jac(m1, q1, P1)
     for i in range(n1):
         s = tau_op[i]
