@@ -7,6 +7,9 @@ built from them), on this machine, in the same run:
   loaded first, then timed), against the same law through pinocchio from Python
   (``robot_options.compiled = false``: the NumPy reference and pinocchio's plant, the baseline),
   each over the same simulated time; the ratio is what the compiled chain gains;
+* for the teleoperation study (Omni -> Panda) the baseline is the offline simulator's Python
+  loop around the compiled law and plants (``sim.teleop.simulate_teleop``), and the compiled run
+  the realtime worker's compiled loop run free (``server.realtime.offline``);
 * realtime: the law in the realtime worker on the sim device at 1 kHz for ``--seconds``, its
   compute p99 and missed ticks.
 
@@ -57,27 +60,31 @@ def cases() -> list[tuple[str, object]]:
         ("ch6 output feedback, UR5 pose", load("ch6-ur5-ofb")),
         ("ch4 EMK, xArm7 position", load("ch4-xarm7-position")),
         ("ch4 EMK, SO-101 position", load("ch4-so101-position")),
-        ("ch8 Omni -> Panda", load("ch8-omni-panda")),
+        ("ch8 Omni -> Panda (vs Python loop)", load("ch8-omni-panda")),
     ]
 
 
 def offline(sc, seconds: float, compiled: bool) -> float:
     """Simulated seconds per wall second over ``seconds`` of ``sc``, its unit loaded (or
-    compiled) by a first short run, untimed; NaN where there is no pinocchio baseline (a
-    teleoperation scenario has no options for its slave)."""
+    compiled) by a first short run, untimed. The baseline (``compiled`` false): the law through
+    pinocchio for an arm, the Python loop for a teleoperation (module docstring)."""
     import scenarios
+    from server.realtime.offline import simulate_teleop_compiled
     from sim import simulate
     from sim.teleop import simulate_teleop
 
     over: dict = {"duration": seconds}
     if sc.kind == "arm":
         over["robot_options.compiled"] = compiled
-    elif not compiled:
-        return float("nan")
     b = scenarios.build(scenarios.with_overrides(sc, over))
     if sc.kind == "arm":
         kw = b.sim_kwargs()
         run = lambda d: simulate(b.plant, b.law, b.q0, b.qd0, **{**kw, "duration": d})  # noqa: E731
+    elif compiled:
+        def run(d):
+            res = simulate_teleop_compiled(scenarios.with_overrides(sc, {"duration": d}))
+            assert res is not None, "the compiled loop does not apply"
+            return res
     else:
         run = lambda d: simulate_teleop(b.teleop, b.q0, duration=d)  # noqa: E731
     run(0.01 if compiled else 0.002)
@@ -109,20 +116,20 @@ def main() -> None:
         if args.only not in label:
             continue
         fast = offline(sc, args.offline, True)
-        slow = offline(sc, args.baseline, False)
+        slow = offline(sc, args.baseline if sc.kind == "arm" else args.offline, False)
         rt = realtime(sc, args.seconds)
         rows[label] = {"offline_x_real_time": fast, "pinocchio_x_real_time": slow, **rt}
         gain = "n/a" if np.isnan(slow) else f"{fast / slow:.0f}x"
         slow_s = "n/a" if np.isnan(slow) else f"{slow:.2f}x"
         print(f"{label:<30} {fast:>19.1f}x {slow_s:>10} {gain:>6} {rt['compute_p99_us']:>12.1f} us {rt['missed']:>7d}",
               flush=True)
-    panda = [r for k, r in rows.items() if "Panda" in k and "ch8" not in k]  # the single-arm studies
+    panda = [r for k, r in rows.items() if "Panda" in k]  # the single-arm studies and the Omni -> Panda
     worst = max(r["compute_p99_us"] for r in rows.values())
     print(f"target compute p99 < 300 us at 1 kHz for every law: {'met' if worst < 300 else 'NOT met'} "
           f"(worst {worst:.1f} us)")
     if panda:
         slowest = min(r["offline_x_real_time"] for r in panda)
-        print(f"target offline single-arm Panda study >= 20x real time: {'met' if slowest >= 20 else 'NOT met'} "
+        print(f"target offline Panda study >= 20x real time: {'met' if slowest >= 20 else 'NOT met'} "
               f"(slowest {slowest:.1f}x)")
     if args.json:
         print(json.dumps(rows))

@@ -57,14 +57,14 @@ def teleop_summary(sc: TeleopScenario, res: Any, wall: float, built: TeleopSetup
         "scenario": sc.id, **metrics(res),
         "tau_max": float(np.abs(res.tau).max()),
         "steps": round(res.t[-1] * setup.rate), "sim_time_s": float(res.t[-1]), "wall_time_s": wall,
-        "engine": res.info.get("engine"), "rate_hz": setup.rate,
+        "engine": res.info.get("engine"), "loop": res.info.get("loop"), "rate_hz": setup.rate,
         "zoh_number_max": zoh_max(built.law, res.q, setup.rate),
         "channel": res.info.get("channel"),
     }
 
 
 def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | None = None,
-        stop: tuple[str, ...] = ()) -> Outcome:
+        stop: tuple[str, ...] = (), teleop: Callable[..., Any] | None = None) -> Outcome:
     """Simulate ``sc`` offline. A run the simulator refuses raises ``ValueError``; one that
     stops early (divergence, a non-finite state) returns with ``failed`` set.
 
@@ -72,7 +72,12 @@ def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | No
     at the first sample where one holds: the result and its summary end there and ``stopped``
     says which rule, at what time. (Offline the simulation runs to its end first, the compiled
     loop being one call; the cut is applied to the recording, so the metrics are those at the
-    stop. This is an approximation of stopping only in the time it takes.)"""
+    stop. This is an approximation of stopping only in the time it takes.)
+
+    ``teleop``: how a Chapter 7-8 run is simulated, ``teleop(sc, built, progress)`` returning
+    the :class:`sim.result.SimResult` of :func:`sim.teleop.simulate_teleop` (the default); the
+    server passes :func:`server.realtime.offline.simulate_teleop` (the realtime worker's
+    compiled loop run free, which this layer cannot import)."""
     from sim import SimulationError, simulate
     from sim.teleop import simulate_teleop
 
@@ -81,7 +86,10 @@ def run(sc: ArmScenario | TeleopScenario, progress: Callable[[float], None] | No
     failed = None
     try:
         if isinstance(built, TeleopSetup):
-            res = simulate_teleop(built.teleop, built.q0, duration=built.duration, progress=progress)
+            if teleop is not None:
+                res = teleop(sc, built, progress)
+            else:
+                res = simulate_teleop(built.teleop, built.q0, duration=built.duration, progress=progress)
         else:
             assert isinstance(built, ArmSetup)
             res = simulate(built.plant, built.law, built.q0, built.qd0, progress=progress, **built.sim_kwargs())

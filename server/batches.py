@@ -39,8 +39,10 @@ def run_one(base: dict[str, Any], overrides: dict[str, Any], metrics: tuple[str,
     from scenarios.run import run
     from scenarios.signals import metric, signals
 
+    from .realtime.offline import simulate_teleop
+
     try:
-        out = run(scenarios.with_overrides(scenarios.parse(base), overrides), stop=tuple(stop))
+        out = run(scenarios.with_overrides(scenarios.parse(base), overrides), stop=tuple(stop), teleop=simulate_teleop)
         s = out.summary
         keys = metrics or tuple(k for k, v in s.items()
                                 if isinstance(v, int | float | type(None)) and not isinstance(v, bool))

@@ -48,6 +48,7 @@ def _child(scenario: dict[str, Any], out: str, progress: Any, start_ns: int, met
         import scenarios
         from scenarios.run import run
 
+        from .realtime.offline import simulate_teleop
         from .store import recording
 
         sc = scenarios.parse(scenario)
@@ -55,7 +56,7 @@ def _child(scenario: dict[str, Any], out: str, progress: Any, start_ns: int, met
         def report(frac: float) -> None:
             progress.value = float(frac)
 
-        outcome = run(sc, progress=report)
+        outcome = run(sc, progress=report, teleop=simulate_teleop)
         layout, rows = result_layout(outcome.result)
         size = recording.write_rows(folder / "recording.mcap", layout,
                                     (rows[i:i + 4096] for i in range(0, len(rows), 4096)), start_ns, meta)

@@ -203,7 +203,7 @@ def simulate_teleop(
     cols: dict[str, list[Any]] = {k: [] for k in ("t", "q", "qd", "tau", "tau_cmd", "x", "ref", "z")}
     diag: dict[str, list[Any]] = {}
     info = {"robot": pair.name, "law": law.name, "method": setup.method, "mode": "sampled", "dt": dt,
-            "rate": setup.rate, "engine": "teleop"}
+            "rate": setup.rate, "engine": "teleop", "loop": "python"}
     t_wall = _time.perf_counter()
     every = max(1, nsamples // 100)
     sites = Sites(setup, q0a, qd0a)

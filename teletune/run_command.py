@@ -188,7 +188,9 @@ ZOH_WARN = 1.5
 
 def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
     from scenarios.run import teleop_summary
-    from sim.teleop import simulate_teleop
+
+    # on the realtime worker's compiled loop where it applies, else the Python loop
+    from server.realtime.offline import simulate_teleop
 
     setup, law = built.teleop, built.law
     zoh0 = law.zoh_number(built.q0, setup.rate)
@@ -197,7 +199,7 @@ def _run_teleop(args: argparse.Namespace, sc: Any, built: Any) -> int:
               f"the sampled loop is near or beyond what a zero-order hold can hold; expect divergence. "
               f"Lower K_v or raise the rate.", file=sys.stderr)
     bar, progress = progress_bar(sc.id, disable=args.json)
-    ran = _under_bar(bar, lambda: simulate_teleop(setup, built.q0, duration=built.duration, progress=progress))
+    ran = _under_bar(bar, lambda: simulate_teleop(sc, built, progress=progress))
     if ran is None:
         return 2
     res, failed, wall = ran

@@ -183,6 +183,29 @@ def test_a_simulate_experiment_from_creation_to_its_downloads(server, tmp_path):
     assert not (server.data_dir / "experiments" / eid).exists()
 
 
+def test_a_simulate_teleoperation_runs_on_the_compiled_loop_and_records_every_field(server):
+    """ch8-teleop-redundant for 2 s in simulate mode: the realtime worker's compiled loop run free
+    (server/realtime/offline.py; its equality with the Python loop: tests/test_offline_teleop.py).
+    The summary says so, and the recording holds the Python loop's fields (the observer's state,
+    the measured torques, the law's null-space torque) with the metrics read from it."""
+    c = server.client
+    eid = c.post("/api/experiments", json={"scenario": "ch8-teleop-redundant", "duration_s": 2.0}).json()["id"]
+    assert c.post(f"/api/experiments/{eid}/start").status_code == 200
+    d = wait_status(c, eid)
+    assert d["status"] == "finished", d
+    m = d["metrics"]
+    assert m["loop"] == "compiled" and m["engine"] == "teleop" and m["sim_time_s"] == pytest.approx(2.0, abs=1e-9)
+    csv = c.get(f"/api/experiments/{eid}/data", params={"format": "csv"}).text.splitlines()
+    head = csv[0].split(",")
+    for col in ("z.0", "ref.0", "diag.tau_null.0", "diag.Mbar_offdiag", "diag.tau_f_hat.0", "diag.E_fix"):
+        assert col in head, (col, head)
+    rows = np.array([[float(v) for v in line.split(",")] for line in csv[1:]])
+    assert len(rows) == 2001
+    xe = rows[:, head.index("diag.xE_norm")]
+    assert xe[-1] == pytest.approx(m["xE_final"], rel=1e-12) and xe.max() == pytest.approx(m["xE_max"], rel=1e-12)
+    assert np.abs(rows[:, head.index("z.0")]).max() > 0  # the observer's state moved
+
+
 def test_bad_input_is_refused_naming_field_value_and_range_and_changes_nothing(server):
     c = server.client
     before = c.get("/api/experiments").json()["total"]

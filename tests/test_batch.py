@@ -17,6 +17,7 @@ from scenarios import ScenarioError
 from scenarios.batch import BatchSpec
 from scenarios.run import run
 from server.batches import run_batch, write_results
+from server.realtime.offline import simulate_teleop
 
 SHORT = {"duration": 0.3}
 
@@ -316,10 +317,13 @@ def test_a_teleoperation_plant_sweep_changes_the_slave_and_the_law_keeps_its_mod
     assert [r["status"] for r in rows] == ["finished"] * 3, rows
     x = [r["xE_rms"] for r in rows]
     assert len(set(x)) == 3, x  # the plant changed each run
-    nominal = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0})).summary
+    # alone as the batch runs it: on the realtime worker's compiled loop (server.realtime.offline)
+    nominal = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0}), teleop=simulate_teleop).summary
     assert nominal["xE_rms"] not in x  # with friction even k1 = 1 is not the law's model
     alone = run(scenarios.with_overrides(scenarios.load("ch7-teleop"), {"duration": 1.0, "plant.slave.scale.k1": 1.2,
-                                                                        "plant.slave.friction": [0.01, 0.01, 0.01]})).summary
+                                                                        "plant.slave.friction": [0.01, 0.01, 0.01]}),
+                teleop=simulate_teleop).summary
+    assert alone["loop"] == "compiled"
     assert rows[2]["xE_rms"] == alone["xE_rms"] and rows[2]["xE_max"] == alone["xE_max"]
 
 

@@ -289,6 +289,7 @@ def test_run_teleop_json_keys_and_figures(tmp_path):
     for key in ("xE_final", "xE_rms", "g_final", "f_contact_max", "energy_operator", "energy_environment"):
         assert key in s, key
     assert s["steps"] == 12000 and s["xE_final"] < 1e-3 and s["g_final"] < 1e-4 and s["f_contact_max"] > 1e-4
+    assert s["loop"] == "compiled"  # the realtime worker's loop, run free (server/realtime/offline.py)
     for f in ("ee_positions.png", "ee_paths.png", "shape.png", "torques.png", "slave_joints.png", "forces.png",
               "energy.png", "timeseries.csv", "timeseries.mat"):
         assert (tmp_path / f).stat().st_size > 1000, f

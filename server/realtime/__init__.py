@@ -8,6 +8,7 @@ the server uses to start, command and read it.
 - :mod:`.experiment`, :mod:`.experiment_base`, :mod:`.arm_experiment`,
   :mod:`.teleop_experiment` (one tick of an arm or a teleoperation, in Python), and the
   compiled ticks and loops (:mod:`._fast_tick`, :mod:`._fast_loop`, :mod:`.generated.units`, generated);
+- :mod:`.offline` (an offline teleoperation run on the compiled loop, run free);
 - :mod:`.telemetry` (the shared-memory ring), :mod:`.recorder` (ring to MCAP);
 - :mod:`.safety` and :mod:`._safety` (torque limits, rate limit, faults);
 - :mod:`.devices` (the simulated arm, the Omni) and :mod:`.hd` with ``hd_servo.c`` (libHD).
