@@ -618,7 +618,7 @@ def held_teleop_page(server, browser):
 
 def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
     """examples/scenarios/ch8-omni-panda.toml (the Omni teleoperating a meshed Panda in 3D at
-    1 kHz; its operator a virtual coupling held at the start, damped more than the example's): a
+    1 kHz; its operator a virtual coupling held at the start): a
     wall added in the page (a 10 cm cube 10 cm below the hand) and dragged by its gizmo 3 cm along the Panda's y, then
     8 cm up, is where GET /walls says (each drag along its own axis), 2 cm below the hand and
     3 cm above the table. The operator handle then pulls the master down: the Panda's hand
@@ -627,12 +627,13 @@ def test_a_wall_placed_in_3d_stops_the_panda_above_the_table(server, browser):
 
     c = server.client
     path = Path(__file__).resolve().parents[1] / "examples" / "scenarios" / "ch8-omni-panda.toml"
-    # the human's damping 10 N s/m instead of the example's 2: pressing on the page's soft wall
-    # (100 N/m, 1 N s/m), the coupled arms have a slow, lightly damped mode (a 2 s period; the
-    # master's coupling and the wall are its only dampers). With 2 N s/m its bounce was still
+    # the example's human damping, 10 N s/m: pressing on the page's soft wall (100 N/m, 1 N s/m),
+    # the coupled arms have a slow, lightly damped mode (a 2 s period; the master's coupling and
+    # the wall are its only dampers). With 2 N s/m (the example's before) its bounce was still
     # +-1.2 mm 10 s after the drag in one run of six (offline: 2 mm ptp at 15 s); with 10 N s/m
     # it is under 0.7 mm ptp from 8 s on (offline, the same drag)
-    sc = scenarios.with_overrides(scenarios.load(str(path)), HOLD | {"operator.damping": 10.0})
+    sc = scenarios.with_overrides(scenarios.load(str(path)), HOLD)
+    assert sc.operator.damping == 10.0
     r = c.post("/api/experiments", json={"scenario": sc.model_dump(mode="json"), "mode": "realtime",
                                          "duration_s": 600.0})
     assert r.status_code == 201, r.text

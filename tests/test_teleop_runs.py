@@ -309,7 +309,8 @@ def test_the_omni_teleoperates_a_panda_onto_a_table():
     redundant DOF, the law's kernel on the Panda's compiled chain) in 3D through a rotated, scaled
     mapping, the force observer estimating the human's torque and a box table under the hand.
     The slave follows the mapped master to a fraction of a millimetre; the hand goes down 5 cm
-    and stops on the table, less than 1 cm into its spring, which pushes back with K_s times that; the table takes energy, never gives it; the
+    and stops on the table, less than 1 cm into its spring, which pushes back with K_s times that, and
+    settles there (the human's coupling damped 10 N s/m); the table takes energy, never gives it; the
     null-space control lowers the joint-limit cost g; the observer's estimate is the modelled
     human's torque to a few percent after the first second."""
     from pathlib import Path
@@ -328,6 +329,8 @@ def test_the_omni_teleoperates_a_panda_onto_a_table():
     top = 0.437
     depth = top - xs[:, 2].min()
     assert xs[0, 2] - top > 0.045 and 0.0 < depth < 0.01 and abs(xs[-1, 2] - top) < 3e-3, (xs[0], depth, xs[-1])
+    last = res.t > res.t[-1] - 1.0
+    assert np.ptp(xs[last, 2]) < 1e-3, np.ptp(xs[last, 2])  # settled on the table (seen: 0.4 mm; 4.9 mm at 2 N s/m)
     f = np.linalg.norm(res.diag["f_env"], axis=1)
     assert f.max() > 1.0 and f[0] == 0.0, f.max()
     # the table's spring: the largest force is K_s times the deepest penetration, give or take
