@@ -11,7 +11,10 @@ built from them), on this machine, in the same run:
   loop around the compiled law and plants (``sim.teleop.simulate_teleop``), and the compiled run
   the realtime worker's compiled loop run free (``server.realtime.offline``);
 * realtime: the law in the realtime worker on the sim device at 1 kHz for ``--seconds``, its
-  compute p99 and missed ticks.
+  compute p99 and missed ticks, beside two baselines run just before it for as long: a bare loop
+  with the worker's clock and settings doing nothing, and the same loop running a fixed
+  compiled workload of 150 us each tick (about the Panda laws' compute), so that the misses the
+  host causes are told from the law's.
 
 Targets (issue 26): compute p99 < 300 us at 1 kHz for every law on the Panda (Chapters 5 and 6
 need as many joints as task coordinates, n = m: they run on the UR5's 6-D pose), and an offline
@@ -94,10 +97,14 @@ def offline(sc, seconds: float, compiled: bool) -> float:
 
 
 def realtime(sc, seconds: float) -> dict:
-    from realtime_loop import run_worker
+    from realtime_loop import run_bare, run_worker
 
+    bare = run_bare(seconds, 1000.0)
+    busy = run_bare(seconds, 1000.0, work_us=150.0)
     r = run_worker(seconds, 1000.0, "plain", sc)
     return {"compute_p99_us": float(np.percentile(r["compute_us"], 99)), "missed": int(r["missed"]),
+            "missed_bare": int(bare["missed"]), "missed_bare_150us": int(busy["missed"]),
+            "compute_p99_bare_150us": float(np.percentile(busy["compute_us"], 99)),
             "compiled_loop": r["compiled_loop"], "error_final": r["error_final"]}
 
 
@@ -111,7 +118,7 @@ def main() -> None:
     args = ap.parse_args()
     rows = {}
     print(f"{'law, arm':<30} {'offline x real time':>20} {'pinocchio':>10} {'gain':>6} {'rt compute p99':>15} "
-          f"{'missed':>7}")
+          f"{'missed':>7} {'bare loop':>10} {'bare+150us':>11}")
     for label, sc in cases():
         if args.only not in label:
             continue
@@ -121,8 +128,8 @@ def main() -> None:
         rows[label] = {"offline_x_real_time": fast, "pinocchio_x_real_time": slow, **rt}
         gain = "n/a" if np.isnan(slow) else f"{fast / slow:.0f}x"
         slow_s = "n/a" if np.isnan(slow) else f"{slow:.2f}x"
-        print(f"{label:<30} {fast:>19.1f}x {slow_s:>10} {gain:>6} {rt['compute_p99_us']:>12.1f} us {rt['missed']:>7d}",
-              flush=True)
+        print(f"{label:<30} {fast:>19.1f}x {slow_s:>10} {gain:>6} {rt['compute_p99_us']:>12.1f} us {rt['missed']:>7d} "
+              f"{rt['missed_bare']:>10d} {rt['missed_bare_150us']:>11d}", flush=True)
     panda = [r for k, r in rows.items() if "Panda" in k]  # the single-arm studies and the Omni -> Panda
     worst = max(r["compute_p99_us"] for r in rows.values())
     print(f"target compute p99 < 300 us at 1 kHz for every law: {'met' if worst < 300 else 'NOT met'} "
