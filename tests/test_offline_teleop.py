@@ -44,6 +44,13 @@ CASES = {
     "ch8-teleop-redundant-100hz": (lambda: scenarios.with_overrides(scenarios.load("ch8-teleop-redundant-100hz"),
                                                                     {"duration": 12.0})),
     "ch8-omni-panda": (lambda: _omni_panda(1.6)),
+    # the simulated arms heavier, longer and with friction where the law keeps its model (a batch's
+    # plant sweep): the plants, walls and records use the arms, the law and observer the model
+    "ch8-teleop-redundant-100hz plant": (lambda: scenarios.with_overrides(
+        scenarios.load("ch8-teleop-redundant-100hz"), {"duration": 12.0, "plant.master.scale.k4": 1.2,
+                                                       "plant.master.friction": [0.002, 0.002],
+                                                       "plant.slave.scale.p1": 1.2, "plant.slave.scale.l1": 1.05,
+                                                       "plant.slave.friction": [0.01, 0.01, 0.01]})),
 }
 
 
