@@ -99,6 +99,9 @@ def test_where_the_compiled_loop_does_not_apply_the_python_loop_runs():
     assert out.summary["xE_max"] == run(sc).summary["xE_max"]
     fast = run(scenarios.with_overrides(sc, {"channel.delay": 0.0}), teleop=simulate_teleop)
     assert fast.summary["loop"] == "compiled"
+    fine = scenarios.with_overrides(sc, {"channel.delay": 0.0, "rate": 40000.0, "dt": 2.5e-5, "duration": 0.01})
+    assert simulate_teleop_compiled(fine) is None  # a rate beyond the worker's 20 kHz
+    assert run(fine, teleop=simulate_teleop).summary["loop"] == "python"
 
 
 def test_a_run_that_turns_non_finite_says_where_as_the_python_loop_does():

@@ -97,7 +97,10 @@ def simulate_teleop_compiled(sc: Any, progress: Callable[[float], None] | None =
     nsamples = steps_for(built.duration, 1.0 / st.rate, "the sample period 1/rate", "duration")
     steps_for(1.0 / st.rate, st.dt, "dt", "the sample period 1/rate")
     check_recording(nsamples + 1, 10 * pair.n + 8 * pair.m + 24, f"duration = {built.duration!r} s")
-    spec = ExperimentSpec(scenario=sc, rate=st.rate, torque_rate=1e12, realtime=False, telemetry_capacity=1024)
+    try:
+        spec = ExperimentSpec(scenario=sc, rate=st.rate, torque_rate=1e12, realtime=False, telemetry_capacity=1024)
+    except ValueError:  # a rate the worker does not run (over 20 kHz): the Python loop has no such bound
+        return None
     exp = TeleopExperiment(spec, built)
     try:
         if not exp.fast_capable:
