@@ -162,6 +162,20 @@ def measure(setup: Teleop, arms: PairRobot, t: float, q1: Array, d1: Array, q2: 
     return tau_op, f1, f2, tf1, tf2
 
 
+def checked_run(setup: Teleop, q0: Array, qd0: Array | None, duration: float) -> tuple[Array, Array, int, int]:
+    """What a run of ``setup`` from q0 (qd0, None: at rest) for ``duration`` [s] is refused for,
+    raised before it starts (ValueError naming the field): joints outside the limits, a
+    duration or dt that is not a whole number of periods, a recording too large for memory.
+    Returns (q0, qd0 checked, the number of samples, plant steps per sample)."""
+    pair = setup.pair
+    q0a = pair.check_within_limits(q0)
+    qd0a = pair.check_q(np.zeros(pair.n) if qd0 is None else qd0, "qd0")
+    nsamples = steps_for(duration, 1.0 / setup.rate if setup.rate > 0 else -1.0, "the sample period 1/rate", "duration")
+    nsub = steps_for(1.0 / setup.rate, setup.dt, "dt", "the sample period 1/rate")
+    check_recording(nsamples + 1, 10 * pair.n + 8 * pair.m + 24, f"duration = {duration!r} s")
+    return q0a, qd0a, nsamples, nsub
+
+
 def simulate_teleop(
     setup: Teleop,
     q0: Array,
@@ -182,11 +196,7 @@ def simulate_teleop(
     """
     pair, law = setup.pair, setup.law
     n1, n2, n = pair.n1, pair.n2, pair.n
-    q0a = pair.check_within_limits(q0)
-    qd0a = pair.check_q(np.zeros(n) if qd0 is None else qd0, "qd0")
-    nsamples = steps_for(duration, 1.0 / setup.rate if setup.rate > 0 else -1.0, "the sample period 1/rate", "duration")
-    nsub = steps_for(1.0 / setup.rate, setup.dt, "dt", "the sample period 1/rate")
-    check_recording(nsamples + 1, 10 * n + 8 * pair.m + 24, f"duration = {duration!r} s")
+    q0a, qd0a, nsamples, nsub = checked_run(setup, q0, qd0, duration)
     T, dt = 1.0 / setup.rate, setup.dt
     arms = setup.arms  # the simulated arms; the law and the observer keep the law's models (pair)
     plants = (Plant(arms.master, setup.stops), Plant(arms.slave, setup.stops))

@@ -53,13 +53,6 @@ class _FreeClock:
         self.t0_ns = time.monotonic_ns() - (1 << 61)
 
 
-class _LoopState:
-    prev_k = -1
-    missed_total = 0
-    busy_prev = 0.0
-    taken = 0
-
-
 class _Ring:
     """What :class:`server.realtime.compiled_loop.CompiledLoop` reads of a telemetry ring: its
     rows (one per tick here, never wrapped) and its header."""
@@ -79,12 +72,13 @@ def simulate_teleop_compiled(sc: Any, progress: Callable[[float], None] | None =
     used would not start the Python loop where a new one does."""
     import scenarios
     from sim.result import SimResult
-    from sim.simulator import check_recording, steps_for
+    from sim.teleop import checked_run
 
     from ._fast_loop import LI_NTICKS
     from .compiled_loop import R_END, CompiledLoop
     from .spec import ExperimentSpec
     from .teleop_experiment import TeleopExperiment
+    from .worker import LoopState
 
     built = scenarios.build(sc)
     if not isinstance(built, scenarios.TeleopSetup):
@@ -92,11 +86,7 @@ def simulate_teleop_compiled(sc: Any, progress: Callable[[float], None] | None =
     st = built.teleop
     if st.fixtures is not None and len(st.fixtures.walls):
         return None  # the compiled tick records the fixtures' force only as part of the master's
-    pair = st.pair
-    pair.check_within_limits(built.q0)  # the errors of the Python loop, before anything runs
-    nsamples = steps_for(built.duration, 1.0 / st.rate, "the sample period 1/rate", "duration")
-    steps_for(1.0 / st.rate, st.dt, "dt", "the sample period 1/rate")
-    check_recording(nsamples + 1, 10 * pair.n + 8 * pair.m + 24, f"duration = {built.duration!r} s")
+    _, _, nsamples, _ = checked_run(st, built.q0, None, built.duration)  # the Python loop's errors, up front
     try:
         spec = ExperimentSpec(scenario=sc, rate=st.rate, torque_rate=1e12, realtime=False, telemetry_capacity=1024)
     except ValueError:  # a rate the worker does not run (over 20 kHz): the Python loop has no such bound
@@ -115,7 +105,7 @@ def simulate_teleop_compiled(sc: Any, progress: Callable[[float], None] | None =
         n = nsamples + 1
         ring = _Ring(n, exp.width)
         loop = CompiledLoop(_FreeClock(1.0 / st.rate), ring, 0, os.getppid(), 1 << 40)  # type: ignore[arg-type]
-        state = _LoopState()
+        state = LoopState()
         done = 0
         while done < n:
             done = min(n, done + CHUNK)

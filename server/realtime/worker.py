@@ -105,7 +105,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
         fast = None
         if exp.fast_capable and spec.compiled_loop:  # the whole loop compiled, for the compiled tick (server.realtime._fast_loop)
             fast = compiled_loop.CompiledLoop(clock, ring, n_ticks, parent_pid, spec.miss_run_limit)
-            fast.warm_up(exp, _LoopState())
+            fast.warm_up(exp, LoopState())
         # SCHED_FIFO and the CPU only now: a warm-up that compiles (minutes, the first time)
         # must not hold a CPU at realtime priority over the server and everything else on it
         rt = realtime_setup() if spec.realtime else {"sched": "other", "cpu": None, "timer_slack_ns": None}
@@ -130,7 +130,7 @@ def worker_main(spec_json: str, config_json: str, ring_name: str, cmd_q: Any, ev
     exp.last_heartbeat = 0.0  # a run starts with a heartbeat; later ones come through the ring's header
     fault_col = exp.layout.index("fault")
     T = clock.T
-    st = _LoopState()
+    st = LoopState()
     reason = "duration"
     n_gc = 0
     next_gc = time.monotonic_ns() + 10**9
@@ -243,8 +243,9 @@ def take_commands(exp: Any, cmd_q: Any, ev_q: Any, now: float, next_tick: int,
     return taken
 
 
-class _LoopState:
-    """The worker loop's own state, shared with the compiled loop (server.realtime._fast_loop)."""
+class LoopState:
+    """The worker loop's own state, shared with the compiled loop (server.realtime._fast_loop;
+    also the state of an offline run on it, server.realtime.offline)."""
 
     def __init__(self) -> None:
         self.prev_k = -1  # the last executed tick
@@ -320,7 +321,7 @@ def load_loop(sid: str) -> None:
     if exp.fast_capable:
         ring = telemetry.Ring.create(exp.width, 1024)
         try:
-            compiled_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, _LoopState())
+            compiled_loop.CompiledLoop(DeadlineClock(1000.0), ring, 1, -1, 20).warm_up(exp, LoopState())
         finally:
             ring.close()
     exp.close()
@@ -345,7 +346,7 @@ def unit_name(kind: str, sid: str) -> str:
     return "-".join(str(v) for v in (kind, *unit_ids(sid)))
 
 
-def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: _LoopState, w: Any, t0: int, T: float) -> None:
+def _python_tick(exp: Any, writer: telemetry.Writer, spec: ExperimentSpec, st: LoopState, w: Any, t0: int, T: float) -> None:
     """One tick in Python (every experiment; for the compiled tick's experiments, the ticks it
     hands over): the missed-ticks fault, the tick, its timing columns, the record."""
     if w.missed > spec.miss_run_limit:
